@@ -1,0 +1,400 @@
+//! The measurements behind `vm-engine bench`: every kernel on every available backend, side by
+//! side in one run, as a table or JSON records.
+//!
+//! # What each column means
+//!
+//! * `median_ms`: median over repeated runs after warm-up (the first run of a GPU pipeline
+//!   compiles it). CPU rows time the CPU twin on prepared inputs and a preallocated output; GPU
+//!   rows time the kernel on resident buffers, by timestamp queries where the adapter has them
+//!   (`timing = "timestamp"`), else by wall clock around submit and wait (`"wall"`).
+//! * `gbps`: the bytes the kernel must read plus write, per second.
+//! * `floor_ratio`: `median_ms` over the time the same backend takes to copy the kernel's output
+//!   bytes ([`crate::kernels::memcopy`]), measured in the same run: 1.0 means the kernel runs as
+//!   fast as memory can take its output; compute-bound kernels with small outputs sit far above.
+//! * `baseline_ratio`: CPU rows only: how many times faster the CPU twin is than a plain
+//!   single-threaded loop ([`crate::kernels::distances::reference`]) on the same input.
+//! * `items_per_s`, `unit`: throughput in the kernel's natural unit.
+//! * `vs_matrix`: nearest-neighbour rows only: their time over the full matrix's time for the same
+//!   shape and backend (below 1.0: cheaper than materialising `D`).
+//!
+//! lavapipe (a software Vulkan adapter) runs the shaders correctly but its timings say nothing
+//! about a GPU; its rows are marked `software = true`.
+
+use std::time::Instant;
+
+use glam::Vec3;
+use serde::Serialize;
+
+use crate::error::Result;
+use crate::gpu::timing::PassTimer;
+use crate::gpu::{Backend, GpuContext};
+use crate::kernels::distances::{self, PointPairs, cpu as dist_cpu, gpu as dist_gpu, reference};
+use crate::kernels::memcopy;
+use crate::rng::Rng;
+
+/// One row of the benchmark table.
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchRow {
+    /// Kernel name, e.g. `distance_matrix`.
+    pub kernel: String,
+    /// Problem shape, e.g. `64x512x512` (pairs × robot points × object points).
+    pub shape: String,
+    /// `cpu` or `gpu`.
+    pub backend: String,
+    /// Adapter name (or CPU thread count).
+    pub adapter: String,
+    /// Whether the adapter is a software rasteriser (timings meaningless for GPUs).
+    pub software: bool,
+    /// Median time of one run, milliseconds.
+    pub median_ms: f64,
+    /// Runs the median is over.
+    pub runs: usize,
+    /// `timestamp` or `wall`.
+    pub timing: String,
+    /// Bytes read plus written per second, in GB/s (10⁹ bytes).
+    pub gbps: f64,
+    /// `median_ms` over the time to copy the output bytes on the same backend.
+    pub floor_ratio: Option<f64>,
+    /// Speed-up of the CPU twin over a plain single-threaded loop (CPU rows).
+    pub baseline_ratio: Option<f64>,
+    /// Throughput in `unit`s per second.
+    pub items_per_s: Option<f64>,
+    /// The throughput unit (`distances`, `points`, `bytes`, …).
+    pub unit: Option<String>,
+    /// Nearest-neighbour rows: time over the full matrix's time for the same shape and backend.
+    pub vs_matrix: Option<f64>,
+}
+
+/// How long to measure.
+#[derive(Clone, Debug)]
+pub struct BenchConfig {
+    /// Run only kernels whose name contains this.
+    pub filter: Option<String>,
+    /// Untimed runs before measuring.
+    pub warmup: usize,
+    /// At least this many timed runs…
+    pub min_runs: usize,
+    /// …and more until this much time is spent (seconds), up to `max_runs`.
+    pub target_seconds: f64,
+    /// Upper bound of timed runs.
+    pub max_runs: usize,
+}
+
+impl Default for BenchConfig {
+    fn default() -> Self {
+        BenchConfig { filter: None, warmup: 2, min_runs: 7, target_seconds: 0.5, max_runs: 200 }
+    }
+}
+
+impl BenchConfig {
+    fn wants(&self, kernel: &str) -> bool {
+        self.filter.as_deref().is_none_or(|f| kernel.contains(f))
+    }
+}
+
+/// Median of the timings (ms) that `run_once` returns, after `warmup` untimed runs.
+fn measure(config: &BenchConfig, mut run_once: impl FnMut() -> Result<f64>) -> Result<(f64, usize)> {
+    for _ in 0..config.warmup {
+        let _ = run_once()?;
+    }
+    let started = Instant::now();
+    let mut times = Vec::new();
+    while times.len() < config.min_runs
+        || (started.elapsed().as_secs_f64() < config.target_seconds && times.len() < config.max_runs)
+    {
+        times.push(run_once()?);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok((times[times.len() / 2], times.len()))
+}
+
+/// Wall-clock milliseconds of `f`.
+fn wall_ms(f: impl FnOnce()) -> f64 {
+    let started = Instant::now();
+    f();
+    started.elapsed().as_secs_f64() * 1e3
+}
+
+/// The problem shapes the distance rows use: `(pairs, robot points, object points)`.
+pub const DISTANCE_SHAPES: &[(usize, usize, usize)] = &[(1, 1024, 2048), (64, 512, 512)];
+
+/// Deterministic grasp-like point pairs of the given shape (seeded, the same on every machine):
+/// object points on the surface of a 5 cm sphere, robot points in the shell 0–2 cm outside it
+/// over one hemisphere, as a hand's surface points lie around a grasped object.
+pub fn synthetic_pairs(pairs: usize, robot: usize, object: usize, seed: u64) -> Result<PointPairs> {
+    const OBJECT_RADIUS: f32 = 0.05;
+    let mut rng = Rng::new(seed);
+    let direction = |rng: &mut Rng| loop {
+        let v = rng.point_in_box(Vec3::ZERO, 1.0);
+        if (1e-3..=1.0).contains(&v.length_squared()) {
+            break v.normalize();
+        }
+    };
+    let mut robot_sets = Vec::with_capacity(pairs);
+    let mut object_sets = Vec::with_capacity(pairs);
+    for _ in 0..pairs {
+        object_sets.push((0..object).map(|_| direction(&mut rng) * OBJECT_RADIUS).collect::<Vec<Vec3>>());
+        robot_sets.push(
+            (0..robot)
+                .map(|_| {
+                    let mut d = direction(&mut rng);
+                    d.z = d.z.abs();
+                    d * (OBJECT_RADIUS + rng.uniform(0.0, 0.02))
+                })
+                .collect::<Vec<Vec3>>(),
+        );
+    }
+    PointPairs::new(&robot_sets, &object_sets)
+}
+
+fn shape_name(&(b, n, m): &(usize, usize, usize)) -> String {
+    if b == 1 { format!("{n}x{m}") } else { format!("{b}x{n}x{m}") }
+}
+
+/// Times copying `bytes` on `backend` (the floor), in ms.
+fn copy_floor(config: &BenchConfig, backend: &Backend, bytes: u64) -> Result<(f64, usize, String)> {
+    let len = (bytes as usize).div_ceil(16).max(1);
+    let source: Vec<[u32; 4]> = (0..len as u32).map(|i| [i, i ^ 1, i ^ 2, i ^ 3]).collect();
+    match backend {
+        Backend::Cpu => {
+            let mut destination = vec![[0u32; 4]; len];
+            let (ms, runs) = measure(config, || Ok(wall_ms(|| memcopy::copy_cpu(&source, &mut destination))))?;
+            Ok((ms, runs, "wall".into()))
+        }
+        Backend::Gpu(ctx) => {
+            let job = memcopy::GpuCopy::new(ctx, &source)?;
+            let mut timer = PassTimer::new(ctx, 1);
+            let timing = timing_name(&timer);
+            let (ms, runs) = measure(config, || gpu_time(ctx, timer.as_mut(), |ctx, t| job.run(ctx, t)))?;
+            Ok((ms, runs, timing))
+        }
+    }
+}
+
+fn timing_name(timer: &Option<PassTimer>) -> String {
+    if timer.is_some() { "timestamp".into() } else { "wall".into() }
+}
+
+/// Runs `run` once; its timestamp time if it has one, else the wall time around it.
+fn gpu_time(
+    ctx: &GpuContext,
+    timer: Option<&mut PassTimer>,
+    run: impl FnOnce(&GpuContext, Option<&mut PassTimer>) -> Result<Option<f64>>,
+) -> Result<f64> {
+    let started = Instant::now();
+    let gpu_ms = run(ctx, timer)?;
+    Ok(gpu_ms.unwrap_or_else(|| started.elapsed().as_secs_f64() * 1e3))
+}
+
+/// Times every prepared chunk in turn (one run = all chunks), in ms.
+fn gpu_chunks_time(
+    ctx: &GpuContext,
+    kernel: &'static str,
+    chunks: &[dist_gpu::PreparedChunk],
+    timer: &mut Option<PassTimer>,
+) -> Result<f64> {
+    let mut total = 0.0;
+    for chunk in chunks {
+        total += gpu_time(ctx, timer.as_mut(), |ctx, t| chunk.run(ctx, kernel, t))?;
+    }
+    Ok(total)
+}
+
+struct Measured {
+    ms: f64,
+    runs: usize,
+    timing: String,
+}
+
+/// Every kernel on every backend in `backends`, in one run.
+pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
+    let mut rows = Vec::new();
+    for shape in DISTANCE_SHAPES {
+        let want_matrix = config.wants("distance_matrix");
+        let want_nearest = config.wants("nearest_neighbors");
+        let want_copy = config.wants("memcopy");
+        if !(want_matrix || want_nearest || want_copy) {
+            continue;
+        }
+        let pairs = synthetic_pairs(shape.0, shape.1, shape.2, 42)?;
+        let matrix_plan = distances::plan_matrix(&pairs, dist_cpu::CHUNK_BYTES)?;
+        let nearest_plan = distances::plan_nearest(&pairs, dist_cpu::CHUNK_BYTES)?;
+        let input_bytes = (pairs.points().len() * 16) as u64;
+        let matrix_bytes = (pairs.matrix_len() * 4) as u64;
+        let nearest_bytes = (pairs.points().len() * 8) as u64;
+
+        // Plain-loop baselines, CPU only and once per shape.
+        let cpu_baseline = |config: &BenchConfig, which: &str| -> Result<f64> {
+            let quick = BenchConfig { warmup: 1, min_runs: 3, target_seconds: 0.2, ..config.clone() };
+            let mut scratch = Vec::with_capacity(pairs.matrix_len());
+            let (ms, _) = measure(&quick, || {
+                Ok(wall_ms(|| {
+                    if which == "matrix" {
+                        reference::distance_matrix_into(&pairs, &mut scratch);
+                    } else {
+                        scratch.clear();
+                        scratch.extend(reference::nearest_neighbors(&pairs).iter().map(|n| n.distance));
+                    }
+                }))
+            })?;
+            Ok(ms)
+        };
+
+        for backend in backends {
+            let adapter = backend.adapter_name();
+            let software = backend.gpu().is_some_and(|ctx| ctx.is_software());
+            let row = |kernel: &str, m: &Measured, bytes: u64, floor_ms: Option<f64>, items: f64, unit: &str| {
+                BenchRow {
+                    kernel: kernel.into(),
+                    shape: shape_name(shape),
+                    backend: backend.kind().into(),
+                    adapter: adapter.clone(),
+                    software,
+                    median_ms: m.ms,
+                    runs: m.runs,
+                    timing: m.timing.clone(),
+                    gbps: bytes as f64 / (m.ms * 1e-3) / 1e9,
+                    floor_ratio: floor_ms.map(|f| m.ms / f),
+                    baseline_ratio: None,
+                    items_per_s: Some(items / (m.ms * 1e-3)),
+                    unit: Some(unit.into()),
+                    vs_matrix: None,
+                }
+            };
+
+            let matrix_floor = copy_floor(config, backend, matrix_bytes)?;
+            if want_copy {
+                let m = Measured { ms: matrix_floor.0, runs: matrix_floor.1, timing: matrix_floor.2.clone() };
+                let mut copy_row = row("memcopy", &m, 2 * matrix_bytes, Some(matrix_floor.0), matrix_bytes as f64, "bytes");
+                copy_row.shape = format!("{} MiB", matrix_bytes >> 20);
+                rows.push(copy_row);
+            }
+
+            let mut matrix_ms = None;
+            if want_matrix {
+                let m = match backend {
+                    Backend::Cpu => {
+                        let mut out = vec![0f32; pairs.matrix_len()];
+                        let (ms, runs) = measure(config, || {
+                            Ok(wall_ms(|| dist_cpu::distance_matrix(&pairs, &matrix_plan, &mut out)))
+                        })?;
+                        Measured { ms, runs, timing: "wall".into() }
+                    }
+                    Backend::Gpu(ctx) => {
+                        let plan = distances::plan_matrix(&pairs, ctx.max_binding_bytes())?;
+                        let chunks = plan
+                            .iter()
+                            .map(|c| dist_gpu::PreparedChunk::matrix(ctx, &pairs, c))
+                            .collect::<Result<Vec<_>>>()?;
+                        let mut timer = PassTimer::new(ctx, 1);
+                        let timing = timing_name(&timer);
+                        let (ms, runs) =
+                            measure(config, || gpu_chunks_time(ctx, "distance_matrix", &chunks, &mut timer))?;
+                        Measured { ms, runs, timing }
+                    }
+                };
+                let mut r = row(
+                    "distance_matrix",
+                    &m,
+                    matrix_bytes + input_bytes,
+                    Some(matrix_floor.0),
+                    pairs.matrix_len() as f64,
+                    "distances",
+                );
+                if matches!(backend, Backend::Cpu) {
+                    r.baseline_ratio = Some(cpu_baseline(config, "matrix")? / m.ms);
+                }
+                matrix_ms = Some(m.ms);
+                rows.push(r);
+            }
+
+            if want_nearest {
+                let nearest_floor = copy_floor(config, backend, nearest_bytes)?;
+                let m = match backend {
+                    Backend::Cpu => {
+                        let mut out = vec![distances::Nearest::default(); pairs.points().len()];
+                        let (ms, runs) = measure(config, || {
+                            Ok(wall_ms(|| dist_cpu::nearest_neighbors(&nearest_plan, &mut out)))
+                        })?;
+                        Measured { ms, runs, timing: "wall".into() }
+                    }
+                    Backend::Gpu(ctx) => {
+                        let plan = distances::plan_nearest(&pairs, ctx.max_binding_bytes())?;
+                        let chunks = plan
+                            .chunks
+                            .iter()
+                            .map(|c| dist_gpu::PreparedChunk::nearest(ctx, &plan, c))
+                            .collect::<Result<Vec<_>>>()?;
+                        let mut timer = PassTimer::new(ctx, 1);
+                        let timing = timing_name(&timer);
+                        let (ms, runs) =
+                            measure(config, || gpu_chunks_time(ctx, "nearest_neighbors", &chunks, &mut timer))?;
+                        Measured { ms, runs, timing }
+                    }
+                };
+                let mut r = row(
+                    "nearest_neighbors",
+                    &m,
+                    nearest_bytes + input_bytes,
+                    Some(nearest_floor.0),
+                    pairs.points().len() as f64,
+                    "points",
+                );
+                if matches!(backend, Backend::Cpu) {
+                    r.baseline_ratio = Some(cpu_baseline(config, "nearest")? / m.ms);
+                }
+                r.vs_matrix = matrix_ms.map(|matrix| m.ms / matrix);
+                rows.push(r);
+            }
+        }
+    }
+    Ok(rows)
+}
+
+fn opt(value: Option<f64>, digits: usize) -> String {
+    value.map_or_else(|| "-".into(), |v| format!("{v:.digits$}"))
+}
+
+/// The rows as an aligned text table.
+pub fn format_table(rows: &[BenchRow]) -> String {
+    let header = [
+        "kernel", "shape", "backend", "adapter", "median ms", "GB/s", "x floor", "x plain loop", "items/s", "vs D",
+    ];
+    let body: Vec<[String; 10]> = rows
+        .iter()
+        .map(|r| {
+            [
+                r.kernel.clone(),
+                r.shape.clone(),
+                format!("{}{}", r.backend, if r.software { " (sw)" } else { "" }),
+                r.adapter.clone(),
+                format!("{:.3}", r.median_ms),
+                format!("{:.2}", r.gbps),
+                opt(r.floor_ratio, 2),
+                opt(r.baseline_ratio, 1),
+                match (r.items_per_s, &r.unit) {
+                    (Some(v), Some(u)) => format!("{v:.3e} {u}"),
+                    _ => "-".into(),
+                },
+                opt(r.vs_matrix, 2),
+            ]
+        })
+        .collect();
+    let mut widths = header.map(str::len);
+    for cells in &body {
+        for (w, c) in widths.iter_mut().zip(cells) {
+            *w = (*w).max(c.len());
+        }
+    }
+    let mut out = String::new();
+    let line = |cells: &[&str], out: &mut String| {
+        let padded: Vec<String> = cells.iter().zip(widths).map(|(c, w)| format!("{c:<w$}")).collect();
+        out.push_str(padded.join("  ").trim_end());
+        out.push('\n');
+    };
+    line(&header, &mut out);
+    for cells in &body {
+        line(&cells.iter().map(String::as_str).collect::<Vec<_>>(), &mut out);
+    }
+    out
+}

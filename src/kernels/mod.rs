@@ -1,0 +1,18 @@
+//! The compute kernels: each a WGSL shader in `shaders/` and its CPU twin here, side by side.
+//!
+//! Every kernel has one public entry taking a [`crate::Backend`] and typed inputs, returning the
+//! same typed output on either backend. The CPU twin mirrors the shader's work items and loops so
+//! that the two can be read together, and is the production path where there is no GPU.
+//!
+//! | kernel | shader | what it computes |
+//! | --- | --- | --- |
+//! | [`distances`] | `distances.wgsl` | distance matrices and nearest neighbours of point-set pairs |
+//! | [`memcopy`] | `memcopy.wgsl` | a plain copy: the bandwidth floor benchmarks compare against |
+
+pub mod distances;
+pub mod memcopy;
+
+use crate::gpu::ShaderSource;
+
+/// Every shader compiled into the binary (tests validate each and check it is listed here).
+pub const SHADERS: &[ShaderSource] = &[distances::gpu::SHADER, memcopy::SHADER];

@@ -1,0 +1,58 @@
+//! # vm-engine
+//!
+//! A GPU-compute engine for the VideoManip pipeline: dexterous robot hands learning grasping and
+//! manipulation from ordinary RGB videos of people. Perception outputs come in (metric depth,
+//! masks, hand keypoints, an object mesh); reconstructed hand–object trajectories, robot grasps
+//! and policies come out. The heavy work runs as WGSL compute kernels on any Vulkan adapter through
+//! wgpu, and every kernel has a native CPU twin that serves machines without a GPU and that tests
+//! compare the GPU against.
+//!
+//! ## Quick start
+//!
+//! ```no_run
+//! use glam::Vec3;
+//! use vm_engine::{Backend, kernels::distances};
+//!
+//! # fn main() -> vm_engine::Result<()> {
+//! let backend = Backend::from_env()?.backend; // VM_BACKEND=auto|gpu|cpu
+//! let robot = vec![vec![Vec3::ZERO, Vec3::X]];
+//! let object = vec![vec![Vec3::new(0.0, 0.0, 0.1)]];
+//! let pairs = distances::PointPairs::new(&robot, &object)?;
+//! let d = distances::distance_matrix(&backend, &pairs)?;
+//! assert!((d.get(0, 0, 0) - 0.1).abs() < 1e-6);
+//! # Ok(()) }
+//! ```
+//!
+//! ## Modules
+//!
+//! | module | what it holds |
+//! | --- | --- |
+//! | [`gpu`] | backend choice, the wgpu device, buffers, dispatch, chunking, timing |
+//! | [`kernels`] | every kernel: WGSL dispatch and CPU twin side by side |
+//! | [`bench`] | the measurements behind `vm-engine bench` |
+//! | [`rng`] | the seeded generator every random draw comes from |
+//!
+//! ## Backends
+//!
+//! | `VM_BACKEND` | backend |
+//! | --- | --- |
+//! | `auto` (default) | hardware GPU, else software Vulkan (lavapipe), else CPU |
+//! | `gpu` | any Vulkan adapter; error without one |
+//! | `cpu` | CPU twins only |
+//!
+//! `WGPU_ADAPTER_NAME=substring` picks among several adapters. Units throughout: metres, radians,
+//! seconds, kilograms; right-handed frames.
+
+#![warn(missing_docs)]
+#![deny(unused_must_use)]
+#![forbid(unsafe_op_in_unsafe_fn)]
+
+pub mod bench;
+pub mod error;
+pub mod gpu;
+pub mod kernels;
+pub mod rng;
+
+pub use error::{Error, Result};
+pub use gpu::{Backend, BackendChoice, GpuContext};
+pub use glam;
