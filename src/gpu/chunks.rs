@@ -11,34 +11,49 @@ use std::ops::Range;
 
 use crate::error::{Error, Result};
 
-/// Groups consecutive units with the given byte `costs` into chunks of at most `budget` bytes.
+/// Groups consecutive units `0..count` into chunks of at most `budget` bytes, greedily.
 ///
-/// Returns the unit ranges, covering `0..costs.len()` in order; none is empty unless `costs` is.
-/// A single unit larger than the budget is an [`Error::LimitExceeded`] naming `what`.
-pub fn split_by_budget(costs: &[u64], budget: u64, what: &str) -> Result<Vec<Range<usize>>> {
+/// `cost(range)` is the bytes a chunk of those units needs; it must not decrease as the range
+/// grows at its end (for example the larger of its output bytes and of the input span it reads).
+/// Returns the unit ranges, covering `0..count` in order, none empty. A single unit over the
+/// budget is an [`Error::LimitExceeded`] naming `what`.
+pub fn split_by_budget(
+    count: usize,
+    budget: u64,
+    what: &str,
+    cost: impl Fn(Range<usize>) -> u64,
+) -> Result<Vec<Range<usize>>> {
     let mut chunks = Vec::new();
     let mut start = 0;
-    let mut used = 0u64;
-    for (index, &cost) in costs.iter().enumerate() {
-        if cost > budget {
+    for index in 0..count {
+        let alone = cost(index..index + 1);
+        if alone > budget {
             return Err(Error::LimitExceeded {
                 what: format!("{what} (unit {index})"),
                 limit: "max_storage_buffer_binding_size",
-                requested: cost,
+                requested: alone,
                 max: budget,
             });
         }
-        if used + cost > budget {
+        if index > start && cost(start..index + 1) > budget {
             chunks.push(start..index);
             start = index;
-            used = 0;
         }
-        used += cost;
     }
-    if start < costs.len() {
-        chunks.push(start..costs.len());
+    if start < count {
+        chunks.push(start..count);
     }
     Ok(chunks)
+}
+
+/// [`split_by_budget`] for units whose costs simply add up.
+pub fn split_additive(costs: &[u64], budget: u64, what: &str) -> Result<Vec<Range<usize>>> {
+    let mut prefix = Vec::with_capacity(costs.len() + 1);
+    prefix.push(0u64);
+    for &c in costs {
+        prefix.push(prefix[prefix.len() - 1] + c);
+    }
+    split_by_budget(costs.len(), budget, what, |r| prefix[r.end] - prefix[r.start])
 }
 
 #[cfg(test)]
@@ -48,18 +63,18 @@ mod tests {
     #[test]
     fn chunks_cover_all_units_in_order_within_budget() {
         let costs = [4, 4, 4, 10, 1, 1, 9];
-        let chunks = split_by_budget(&costs, 10, "test").unwrap();
+        let chunks = split_additive(&costs, 10, "test").unwrap();
         assert_eq!(chunks, vec![0..2, 2..3, 3..4, 4..6, 6..7]);
     }
 
     #[test]
     fn a_unit_over_budget_is_an_error() {
-        let err = split_by_budget(&[4, 11], 10, "rows").unwrap_err();
+        let err = split_additive(&[4, 11], 10, "rows").unwrap_err();
         assert!(err.to_string().contains("rows (unit 1)"), "{err}");
     }
 
     #[test]
     fn no_units_no_chunks() {
-        assert!(split_by_budget(&[], 10, "x").unwrap().is_empty());
+        assert!(split_additive(&[], 10, "x").unwrap().is_empty());
     }
 }

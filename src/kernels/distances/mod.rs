@@ -409,13 +409,23 @@ pub fn plan_matrix(pairs: &PointPairs, budget_bytes: u64) -> Result<Vec<Chunk<Ma
             row += rows;
         }
     }
+    let mut output_prefix = vec![0u64];
+    for &c in &costs {
+        output_prefix.push(output_prefix[output_prefix.len() - 1] + c);
+    }
+    // The points a range of units reads: from its first pair's first point to its last pair's last.
+    let points_of = |range: &Range<usize>| {
+        pairs.span(units[range.start].0).robot_start..pairs.span(units[range.end - 1].0).points().end
+    };
+    // Each chunk binds its output and its points: both must fit.
+    let chunk_bytes = |range: Range<usize>| {
+        let output = output_prefix[range.end] - output_prefix[range.start];
+        output.max((points_of(&range).len() * 16) as u64)
+    };
     let mut chunks = Vec::new();
     let mut output_start = 0usize;
-    for range in chunks::split_by_budget(&costs, budget_bytes, "one row block of a distance matrix")? {
-        let first_pair = units[range.start].0;
-        let last_pair = units[range.end - 1].0;
-        let points = pairs.span(first_pair).robot_start..pairs.span(last_pair).points().end;
-        check_points_fit(&points, budget_bytes)?;
+    for range in chunks::split_by_budget(units.len(), budget_bytes, "one row block of a distance matrix", chunk_bytes)? {
+        let points = points_of(&range);
         let base = points.start;
         let mut out_offset = 0usize;
         let items = units[range]
@@ -486,7 +496,7 @@ pub fn plan_nearest(pairs: &PointPairs, budget_bytes: u64) -> Result<NearestPlan
 
     let costs: Vec<u64> = pairs.spans().iter().map(|s| (s.points().len() * 16) as u64).collect();
     let mut chunks = Vec::new();
-    for range in chunks::split_by_budget(&costs, budget_bytes, "the points of one pair")? {
+    for range in chunks::split_additive(&costs, budget_bytes, "the points of one pair")? {
         let points_range = pairs.span(range.start).robot_start..pairs.span(range.end - 1).points().end;
         let tiles_range = first_tiles[range.start][0]..
             (first_tiles[range.end - 1][1] + pairs.span(range.end - 1).object_len.div_ceil(tile));
@@ -589,17 +599,4 @@ fn nearest_box(queries: &[[f32; 4]], boxes: &[[f32; 4]]) -> usize {
         }
     }
     best.1
-}
-
-fn check_points_fit(points: &Range<usize>, budget_bytes: u64) -> Result<()> {
-    let bytes = (points.len() * 16) as u64;
-    if bytes > budget_bytes {
-        return Err(Error::LimitExceeded {
-            what: "the points of one chunk of distance-matrix work".into(),
-            limit: "max_storage_buffer_binding_size",
-            requested: bytes,
-            max: budget_bytes,
-        });
-    }
-    Ok(())
 }
