@@ -245,6 +245,20 @@ pub fn required_limits(adapter: &wgpu::Limits) -> wgpu::Limits {
     }
 }
 
+/// [`required_limits`] for an adapter, or an [`Error::AdapterLimit`] naming the first limit the
+/// adapter cannot meet.
+pub fn checked_limits(adapter_name: &str, adapter: &wgpu::Limits) -> Result<wgpu::Limits> {
+    let limits = required_limits(adapter);
+    let mut missing = None;
+    limits.check_limits_with_fail_fn(adapter, true, |limit, required, available| {
+        missing = Some(Error::AdapterLimit { adapter: adapter_name.to_string(), limit, required, available });
+    });
+    match missing {
+        Some(err) => Err(err),
+        None => Ok(limits),
+    }
+}
+
 fn device_type_rank(device_type: wgpu::DeviceType) -> u32 {
     match device_type {
         wgpu::DeviceType::DiscreteGpu => 0,
@@ -287,20 +301,7 @@ impl GpuContext {
     /// it, `TIMESTAMP_QUERY` for kernel timing.
     pub fn from_adapter(instance: wgpu::Instance, adapter: wgpu::Adapter) -> Result<Self> {
         let info = adapter.get_info();
-        let adapter_limits = adapter.limits();
-        let limits = required_limits(&adapter_limits);
-        let mut missing = None;
-        limits.check_limits_with_fail_fn(&adapter_limits, true, |limit, required, available| {
-            missing = Some(Error::AdapterLimit {
-                adapter: info.name.clone(),
-                limit,
-                required,
-                available,
-            });
-        });
-        if let Some(err) = missing {
-            return Err(err);
-        }
+        let limits = checked_limits(&info.name, &adapter.limits())?;
         let features = adapter.features() & wgpu::Features::TIMESTAMP_QUERY;
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("vm-engine"),
@@ -402,5 +403,32 @@ impl GpuContext {
             .poll(wgpu::PollType::wait_indefinitely())
             .map(|_| ())
             .map_err(|err| Error::Gpu { kernel, message: err.to_string() })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn limits_follow_the_adapter_and_name_what_is_missing() {
+        let generous = wgpu::Limits {
+            max_storage_buffer_binding_size: 4 << 30,
+            max_buffer_size: 8 << 30,
+            ..wgpu::Limits::defaults()
+        };
+        let limits = checked_limits("big", &generous).unwrap();
+        assert_eq!(limits.max_storage_buffer_binding_size, MAX_BINDING_BYTES);
+        assert_eq!(limits.max_buffer_size, MAX_BINDING_BYTES);
+
+        let lavapipe_like = wgpu::Limits { max_storage_buffer_binding_size: 128 << 20, ..wgpu::Limits::defaults() };
+        assert_eq!(checked_limits("lvp", &lavapipe_like).unwrap().max_storage_buffer_binding_size, 128 << 20);
+
+        let small = wgpu::Limits { max_compute_workgroup_storage_size: 8192, ..wgpu::Limits::defaults() };
+        let err = checked_limits("tiny gpu", &small).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "adapter \"tiny gpu\" offers max_compute_workgroup_storage_size = 8192, vm-engine needs 16384"
+        );
     }
 }
