@@ -48,6 +48,7 @@
 #![forbid(unsafe_op_in_unsafe_fn)]
 
 pub mod bench;
+pub mod geom;
 pub mod error;
 pub mod gpu;
 pub mod kernels;

@@ -1,0 +1,260 @@
+//! Triangle meshes: loading from OBJ and STL files, primitive shapes, transforms.
+
+use std::path::Path;
+
+use glam::{DAffine3, Vec3};
+
+use crate::error::{Error, Result};
+
+/// An indexed triangle mesh in metres, in its own frame. Triangles are counter-clockwise seen
+/// from outside where the source is consistently oriented.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TriMesh {
+    /// Vertex positions.
+    pub vertices: Vec<Vec3>,
+    /// Vertex indices of each triangle.
+    pub triangles: Vec<[u32; 3]>,
+}
+
+impl TriMesh {
+    /// Loads an OBJ (`.obj`, all objects merged, materials ignored) or STL (`.stl`, ASCII or
+    /// binary) file, then [`TriMesh::validate`]s it.
+    ///
+    /// Errors name the file: a missing file ([`Error::Io`]), an unknown extension or a file the
+    /// parser rejects, NaN vertices, out-of-range indices, or no triangle of positive area
+    /// ([`Error::Format`]).
+    pub fn load(path: &Path) -> Result<Self> {
+        let extension = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+        let mesh = match extension.as_deref() {
+            Some("obj") => load_obj(path)?,
+            Some("stl") => load_stl(path)?,
+            _ => {
+                return Err(Error::Format {
+                    path: path.to_path_buf(),
+                    message: "unsupported mesh format (expected .obj or .stl)".into(),
+                });
+            }
+        };
+        mesh.validate().map_err(|message| Error::Format { path: path.to_path_buf(), message })?;
+        Ok(mesh)
+    }
+
+    /// Checks that every vertex is finite, every index is in range and at least one triangle has
+    /// positive area; the message says what is wrong.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if let Some(i) = self.vertices.iter().position(|v| !v.is_finite()) {
+            return Err(format!("vertex {i} is not finite: {:?}", self.vertices[i]));
+        }
+        let n = self.vertices.len() as u32;
+        if let Some(t) = self.triangles.iter().position(|t| t.iter().any(|&i| i >= n)) {
+            return Err(format!("triangle {t} indexes a vertex past the {n} vertices"));
+        }
+        if self.total_area() <= 0.0 {
+            return Err(format!("no triangle of positive area ({} triangles)", self.triangles.len()));
+        }
+        Ok(())
+    }
+
+    /// The three corners of triangle `t`.
+    pub fn corners(&self, t: usize) -> [Vec3; 3] {
+        self.triangles[t].map(|i| self.vertices[i as usize])
+    }
+
+    /// Area of triangle `t`, m².
+    pub fn triangle_area(&self, t: usize) -> f32 {
+        let [a, b, c] = self.corners(t);
+        0.5 * (b - a).cross(c - a).length()
+    }
+
+    /// Sum of triangle areas, m².
+    pub fn total_area(&self) -> f32 {
+        (0..self.triangles.len()).map(|t| self.triangle_area(t)).sum()
+    }
+
+    /// Axis-aligned bounding box `(min, max)`; zeros for an empty mesh.
+    pub fn bounds(&self) -> (Vec3, Vec3) {
+        if self.vertices.is_empty() {
+            return (Vec3::ZERO, Vec3::ZERO);
+        }
+        self.vertices.iter().fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)))
+    }
+
+    /// This mesh with every vertex scaled per axis, then moved by `pose`.
+    pub fn transformed(&self, scale: Vec3, pose: &DAffine3) -> TriMesh {
+        let vertices = self
+            .vertices
+            .iter()
+            .map(|&v| pose.transform_point3((v * scale).as_dvec3()).as_vec3())
+            .collect();
+        // A mirroring scale (odd number of negative axes) flips orientation: swap to keep it.
+        let mirrored = scale.x * scale.y * scale.z < 0.0;
+        let triangles =
+            self.triangles.iter().map(|&[a, b, c]| if mirrored { [a, c, b] } else { [a, b, c] }).collect();
+        TriMesh { vertices, triangles }
+    }
+
+    /// Appends `other`'s triangles to this mesh.
+    pub fn append(&mut self, other: &TriMesh) {
+        let base = self.vertices.len() as u32;
+        self.vertices.extend_from_slice(&other.vertices);
+        self.triangles.extend(other.triangles.iter().map(|t| t.map(|i| i + base)));
+    }
+
+    /// An axis-aligned box of the given full extents, centred at the origin (12 triangles).
+    pub fn cuboid(size: Vec3) -> TriMesh {
+        let h = size * 0.5;
+        let vertices = (0..8)
+            .map(|i| Vec3::new(if i & 1 == 0 { -h.x } else { h.x }, if i & 2 == 0 { -h.y } else { h.y }, if i & 4 == 0 { -h.z } else { h.z }))
+            .collect();
+        // Faces as quads (outward, counter-clockwise), two triangles each.
+        let quads = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
+        let triangles = quads.iter().flat_map(|&[a, b, c, d]| [[a, b, c], [a, c, d]]).collect();
+        TriMesh { vertices, triangles }
+    }
+
+    /// A sphere of `radius` as a latitude–longitude mesh (`segments` around, `segments / 2` rings).
+    pub fn sphere(radius: f32, segments: u32) -> TriMesh {
+        TriMesh::capsule(radius, 0.0, segments)
+    }
+
+    /// A capsule along z: a cylinder of `length` capped by hemispheres of `radius` (total length
+    /// `length + 2 radius`), centred at the origin. `length = 0` gives a sphere.
+    pub fn capsule(radius: f32, length: f32, segments: u32) -> TriMesh {
+        let segments = segments.max(6);
+        let rings = (segments / 2).max(3) | 1; // odd: the equator is a ring, split into two caps
+        let mut vertices = vec![Vec3::new(0.0, 0.0, -radius - length * 0.5)];
+        for ring in 1..rings {
+            let polar = std::f32::consts::PI * ring as f32 / rings as f32; // from the bottom pole
+            let z = -radius * polar.cos();
+            let shift = if ring <= rings / 2 { -length * 0.5 } else { length * 0.5 };
+            let r = radius * polar.sin();
+            for s in 0..segments {
+                let a = std::f32::consts::TAU * s as f32 / segments as f32;
+                vertices.push(Vec3::new(r * a.cos(), r * a.sin(), z + shift));
+            }
+            if ring == rings / 2 && length > 0.0 {
+                // Duplicate the equator ring at the top of the cylinder part.
+                for s in 0..segments {
+                    let a = std::f32::consts::TAU * s as f32 / segments as f32;
+                    vertices.push(Vec3::new(r * a.cos(), r * a.sin(), z + length * 0.5));
+                }
+            }
+        }
+        vertices.push(Vec3::new(0.0, 0.0, radius + length * 0.5));
+        let ring_count = (vertices.len() as u32 - 2) / segments;
+        let ring_start = |k: u32| 1 + k * segments;
+        let mut triangles = Vec::new();
+        for s in 0..segments {
+            let next = (s + 1) % segments;
+            triangles.push([0, ring_start(0) + next, ring_start(0) + s]);
+            let top = vertices.len() as u32 - 1;
+            let last = ring_start(ring_count - 1);
+            triangles.push([top, last + s, last + next]);
+        }
+        for k in 0..ring_count - 1 {
+            for s in 0..segments {
+                let next = (s + 1) % segments;
+                let (a, b) = (ring_start(k) + s, ring_start(k) + next);
+                let (c, d) = (ring_start(k + 1) + s, ring_start(k + 1) + next);
+                triangles.push([a, b, d]);
+                triangles.push([a, d, c]);
+            }
+        }
+        TriMesh { vertices, triangles }
+    }
+
+    /// A closed cylinder along z of `radius` and `length`, centred at the origin.
+    pub fn cylinder(radius: f32, length: f32, segments: u32) -> TriMesh {
+        let segments = segments.max(6);
+        let h = length * 0.5;
+        let mut vertices = vec![Vec3::new(0.0, 0.0, -h), Vec3::new(0.0, 0.0, h)];
+        for z in [-h, h] {
+            for s in 0..segments {
+                let a = std::f32::consts::TAU * s as f32 / segments as f32;
+                vertices.push(Vec3::new(radius * a.cos(), radius * a.sin(), z));
+            }
+        }
+        let (bottom, top) = (2, 2 + segments);
+        let mut triangles = Vec::new();
+        for s in 0..segments {
+            let next = (s + 1) % segments;
+            triangles.push([0, bottom + next, bottom + s]);
+            triangles.push([1, top + s, top + next]);
+            triangles.push([bottom + s, bottom + next, top + next]);
+            triangles.push([bottom + s, top + next, top + s]);
+        }
+        TriMesh { vertices, triangles }
+    }
+}
+
+fn format_error(path: &Path, message: impl Into<String>) -> Error {
+    Error::Format { path: path.to_path_buf(), message: message.into() }
+}
+
+fn load_obj(path: &Path) -> Result<TriMesh> {
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut reader = std::io::BufReader::new(file);
+    let options = tobj::LoadOptions { single_index: true, triangulate: true, ignore_points: true, ignore_lines: true };
+    // Materials are irrelevant to geometry: never open .mtl files.
+    let (models, _) = tobj::load_obj_buf(&mut reader, &options, |_| Ok(Default::default()))
+        .map_err(|e| format_error(path, format!("OBJ: {e}")))?;
+    let mut mesh = TriMesh::default();
+    for model in models {
+        let base = mesh.vertices.len() as u32;
+        mesh.vertices.extend(model.mesh.positions.chunks_exact(3).map(|p| Vec3::new(p[0], p[1], p[2])));
+        mesh.triangles.extend(model.mesh.indices.chunks_exact(3).map(|t| [t[0] + base, t[1] + base, t[2] + base]));
+    }
+    Ok(mesh)
+}
+
+fn load_stl(path: &Path) -> Result<TriMesh> {
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut reader = std::io::BufReader::new(file);
+    let stl = stl_io::read_stl(&mut reader).map_err(|e| format_error(path, format!("STL: {e}")))?;
+    let vertices = stl.vertices.iter().map(|v| Vec3::new(v[0], v[1], v[2])).collect();
+    let mut triangles = Vec::with_capacity(stl.faces.len());
+    for (index, face) in stl.faces.iter().enumerate() {
+        let t = face.vertices.map(|i| u32::try_from(i).unwrap_or(u32::MAX));
+        if t.contains(&u32::MAX) {
+            return Err(format_error(path, format!("STL face {index} has an index beyond u32")));
+        }
+        triangles.push(t);
+    }
+    Ok(TriMesh { vertices, triangles })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn primitives_have_the_right_area_and_bounds() {
+        let cube = TriMesh::cuboid(Vec3::new(1.0, 2.0, 3.0));
+        assert!((cube.total_area() - 22.0).abs() < 1e-5);
+        assert_eq!(cube.bounds(), (Vec3::new(-0.5, -1.0, -1.5), Vec3::new(0.5, 1.0, 1.5)));
+        let sphere = TriMesh::sphere(1.0, 64);
+        let area = 4.0 * std::f32::consts::PI;
+        assert!((sphere.total_area() - area).abs() / area < 0.01, "{}", sphere.total_area());
+        let capsule = TriMesh::capsule(0.5, 2.0, 64);
+        let area = 4.0 * std::f32::consts::PI * 0.25 + std::f32::consts::TAU * 0.5 * 2.0;
+        assert!((capsule.total_area() - area).abs() / area < 0.01, "{}", capsule.total_area());
+        assert!((capsule.bounds().1.z - 1.5).abs() < 1e-6);
+        let cylinder = TriMesh::cylinder(1.0, 2.0, 128);
+        let area = std::f32::consts::TAU * 2.0 + 2.0 * std::f32::consts::PI;
+        assert!((cylinder.total_area() - area).abs() / area < 0.01);
+        for mesh in [cube, sphere, capsule, cylinder] {
+            mesh.validate().unwrap();
+        }
+    }
+
+    #[test]
+    fn validation_names_the_problem() {
+        let mut mesh = TriMesh::cuboid(Vec3::ONE);
+        mesh.vertices[3].y = f32::NAN;
+        assert!(mesh.validate().unwrap_err().contains("vertex 3"));
+        let flat = TriMesh { vertices: vec![Vec3::ZERO; 3], triangles: vec![[0, 1, 2]] };
+        assert!(flat.validate().unwrap_err().contains("no triangle of positive area"));
+        let bad = TriMesh { vertices: vec![Vec3::ZERO; 3], triangles: vec![[0, 1, 7]] };
+        assert!(bad.validate().unwrap_err().contains("triangle 0"));
+    }
+}
