@@ -53,6 +53,7 @@ pub mod error;
 pub mod gpu;
 pub mod kernels;
 pub mod rng;
+pub mod robot;
 
 pub use error::{Error, Result};
 pub use gpu::{Backend, BackendChoice, GpuContext};

@@ -20,6 +20,11 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Robot hands: inspect a URDF, place its surface points.
+    Robot {
+        #[command(subcommand)]
+        command: RobotCommand,
+    },
     /// Print the chosen backend, the adapter, and the limits and features the kernels use.
     Info,
     /// Time every kernel on the CPU twin and (if any) the GPU, side by side.
@@ -39,6 +44,31 @@ enum Command {
     },
 }
 
+#[derive(Subcommand)]
+enum RobotCommand {
+    /// Print the kinematic tree, degrees of freedom, joints with limits and mimic relations,
+    /// links with geometry counts, and mass.
+    Info {
+        /// The URDF file.
+        urdf: PathBuf,
+        /// Where `package://NAME/...` paths point: NAME=DIR (repeatable).
+        #[arg(long = "package", value_name = "NAME=DIR")]
+        packages: Vec<String>,
+        /// Add the 6-DoF floating wrist in front of the root.
+        #[arg(long)]
+        floating_wrist: bool,
+    },
+}
+
+fn load_options(packages: &[String], floating_wrist: bool) -> anyhow::Result<vm_engine::robot::LoadOptions> {
+    let mut options = vm_engine::robot::LoadOptions { floating_wrist, ..Default::default() };
+    for entry in packages {
+        let (name, dir) = entry.split_once('=').with_context(|| format!("--package {entry:?}: expected NAME=DIR"))?;
+        let _ = options.packages.insert(name.to_string(), PathBuf::from(dir));
+    }
+    Ok(options)
+}
+
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -49,9 +79,13 @@ fn main() -> anyhow::Result<()> {
         .with_target(false)
         .init();
     let cli = Cli::parse();
+    if let Command::Robot { command } = &cli.command {
+        return run_robot(command);
+    }
     let choice: BackendChoice = cli.backend.parse()?;
     let selection = Backend::select(choice)?;
     match cli.command {
+        Command::Robot { .. } => unreachable!("handled before backend selection"),
         Command::Info => print_info(&selection),
         Command::Bench { json, output, filter, quick } => {
             let mut config = BenchConfig { filter, ..BenchConfig::default() };
@@ -74,6 +108,16 @@ fn main() -> anyhow::Result<()> {
             if let Some(path) = output {
                 write_atomically(&path, records.as_bytes())?;
             }
+            Ok(())
+        }
+    }
+}
+
+fn run_robot(command: &RobotCommand) -> anyhow::Result<()> {
+    match command {
+        RobotCommand::Info { urdf, packages, floating_wrist } => {
+            let model = vm_engine::robot::RobotModel::load(urdf, &load_options(packages, *floating_wrist)?)?;
+            print!("{}", model.describe());
             Ok(())
         }
     }

@@ -1,0 +1,263 @@
+//! Robot model tests: hand-derived kinematics, Jacobians against finite differences, the real
+//! LEAP and Inspire URDFs against an independent forward kinematics, malformed URDFs.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use glam::{DMat4, DVec3};
+
+use super::*;
+use crate::rng::Rng;
+
+fn from_str(urdf: &str) -> crate::Result<RobotModel> {
+    from_str_with(urdf, &LoadOptions::default())
+}
+
+fn from_str_with(urdf: &str, options: &LoadOptions) -> crate::Result<RobotModel> {
+    RobotModel::from_urdf_str(urdf, Path::new("test.urdf"), Path::new("."), options)
+}
+
+/// Two revolute joints about z, links 1 m long, a tip 1 m past the second joint; a prismatic
+/// joint and a two-deep mimic chain hang off the base.
+const ARM: &str = r#"<robot name="arm">
+  <link name="base"/> <link name="upper"/> <link name="fore"/> <link name="tip"/>
+  <link name="slider"/> <link name="m1"/> <link name="m2"/>
+  <joint name="shoulder" type="revolute"><parent link="base"/><child link="upper"/>
+    <axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <joint name="elbow" type="revolute"><parent link="upper"/><child link="fore"/>
+    <origin xyz="1 0 0"/><axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <joint name="tip_joint" type="fixed"><parent link="fore"/><child link="tip"/><origin xyz="1 0 0"/></joint>
+  <joint name="slide" type="prismatic"><parent link="base"/><child link="slider"/>
+    <origin xyz="0 0 0.5" rpy="0 1.5707963267948966 0"/><axis xyz="1 0 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+  <joint name="follow1" type="revolute"><parent link="slider"/><child link="m1"/><origin xyz="0.2 0 0"/>
+    <axis xyz="0 1 0"/><limit lower="-3" upper="3" effort="1" velocity="1"/><mimic joint="elbow" multiplier="2" offset="0.1"/></joint>
+  <joint name="follow2" type="revolute"><parent link="m1"/><child link="m2"/><origin xyz="0.3 0 0"/>
+    <axis xyz="1 0 0"/><limit lower="-3" upper="3" effort="1" velocity="1"/><mimic joint="follow1" multiplier="-0.5" offset="0.2"/></joint>
+</robot>"#;
+
+#[test]
+fn arm_forward_kinematics_matches_the_hand_derivation() {
+    let arm = from_str(ARM).unwrap();
+    assert_eq!((arm.dof(), arm.actuated_len(), arm.mimic_len()), (5, 3, 2));
+    let tip = arm.link_index("tip").unwrap();
+    for (t1, t2) in [(0.0, 0.0), (0.3, -1.1), (2.0, 1.0)] {
+        let q = arm.configuration(&BTreeMap::from([("shoulder".into(), t1), ("elbow".into(), t2)])).unwrap();
+        let p = arm.forward(&q)[tip].translation;
+        let want = DVec3::new(t1.cos() + (t1 + t2).cos(), t1.sin() + (t1 + t2).sin(), 0.0);
+        assert!((p - want).length() < 1e-12, "{p} vs {want}");
+    }
+    // Slider: origin rotated +90° about y, so its x axis points along world −z.
+    let q = arm.configuration(&BTreeMap::from([("slide".into(), 0.25)])).unwrap();
+    let slider = arm.forward(&q)[arm.link_index("slider").unwrap()].translation;
+    assert!((slider - DVec3::new(0.0, 0.0, 0.25)).length() < 1e-12, "{slider}");
+    // Mimic chain: follow2 = -0.5 (2 elbow + 0.1) + 0.2.
+    let q = arm.configuration(&BTreeMap::from([("elbow".into(), 0.7)])).unwrap();
+    let values = arm.joint_values(&q);
+    let follow2 = arm.joint_index("follow2").unwrap();
+    assert!((values[follow2] - (-0.5 * (2.0 * 0.7 + 0.1) + 0.2)).abs() < 1e-15);
+}
+
+fn assert_jacobian_matches_finite_differences(model: &RobotModel, rng: &mut Rng, trials: usize) {
+    let limits = model.actuated_limits();
+    for _ in 0..trials {
+        let q: Vec<f64> = limits
+            .iter()
+            .map(|&(lo, hi)| {
+                let (lo, hi) = (lo.max(-2.0), hi.min(2.0));
+                lo + (hi - lo) * f64::from(rng.next_f32())
+            })
+            .collect();
+        for link in 0..model.links.len() {
+            let point = DVec3::new(f64::from(rng.uniform(-0.05, 0.05)), f64::from(rng.uniform(-0.05, 0.05)), f64::from(rng.uniform(-0.05, 0.05)));
+            let (p, columns) = model.point_jacobian(&q, link, point);
+            let scale = columns.iter().map(|c| c.length()).fold(1e-3, f64::max);
+            for (i, column) in columns.iter().enumerate() {
+                let h = 1e-6;
+                let (mut plus, mut minus) = (q.clone(), q.clone());
+                plus[i] += h;
+                minus[i] -= h;
+                let fd = (model.forward(&plus)[link].transform_point3(point) - model.forward(&minus)[link].transform_point3(point)) / (2.0 * h);
+                let error = (fd - *column).length() / scale;
+                assert!(error <= 1e-4, "{}: link {} joint {}: {column} vs {fd} (relative {error:e})", model.name, model.links[link].name, model.actuated_names()[i]);
+            }
+            assert!(p.is_finite());
+        }
+    }
+}
+
+#[test]
+fn jacobians_match_finite_differences_for_every_joint_kind_and_mimic() {
+    let mut rng = Rng::new(3);
+    let arm = from_str_with(ARM, &LoadOptions { floating_wrist: true, ..Default::default() }).unwrap();
+    assert_eq!(arm.actuated_len(), 9);
+    assert_jacobian_matches_finite_differences(&arm, &mut rng, 10);
+    for hand in real_hands() {
+        assert_jacobian_matches_finite_differences(&hand, &mut rng, 3);
+    }
+}
+
+#[test]
+fn configurations_are_keyed_by_name_and_checked() {
+    let arm = from_str(ARM).unwrap();
+    let err = arm.configuration(&BTreeMap::from([("wrist".into(), 0.0)])).unwrap_err();
+    assert!(err.to_string().contains("no such joint"), "{err}");
+    let err = arm.configuration(&BTreeMap::from([("follow1".into(), 0.0)])).unwrap_err();
+    assert!(err.to_string().contains("is a mimic of \"elbow\""), "{err}");
+    let err = arm.configuration(&BTreeMap::from([("elbow".into(), f64::NAN)])).unwrap_err();
+    assert!(err.to_string().contains("not finite"), "{err}");
+    let mut q = arm.configuration(&BTreeMap::from([("elbow".into(), 9.0)])).unwrap();
+    arm.clamp(&mut q);
+    assert_eq!(arm.named(&q)["elbow"], 3.0);
+}
+
+// ---- the real hands ---------------------------------------------------------------------------
+
+fn shared_hands() -> Option<PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/assets/hands");
+    if dir.is_dir() {
+        Some(dir)
+    } else {
+        use std::io::Write;
+        let _ = writeln!(std::io::stderr(), "skipped: {} is absent", dir.display());
+        None
+    }
+}
+
+fn real_hands() -> Vec<RobotModel> {
+    let Some(dir) = shared_hands() else { return Vec::new() };
+    let mut options = LoadOptions::default();
+    let _ = options.packages.insert("handright01091".into(), dir.join("inspire_hand"));
+    vec![
+        RobotModel::load(&dir.join("leap_hand/leap_hand_right.urdf"), &options).unwrap(),
+        RobotModel::load(&dir.join("inspire_hand/inspire_hand_right.urdf"), &options).unwrap(),
+    ]
+}
+
+#[test]
+fn real_hands_load_with_their_meshes_and_degrees_of_freedom() {
+    let hands = real_hands();
+    if hands.is_empty() {
+        return;
+    }
+    let (leap, inspire) = (&hands[0], &hands[1]);
+    println!("LEAP: dof {}, actuated {}; Inspire: dof {}, actuated {}, mimic {}", leap.dof(), leap.actuated_len(), inspire.dof(), inspire.actuated_len(), inspire.mimic_len());
+    assert_eq!((leap.dof(), leap.actuated_len(), leap.mimic_len()), (16, 16, 0));
+    assert_eq!((inspire.dof(), inspire.actuated_len(), inspire.mimic_len()), (12, 6, 6));
+    let meshes = |m: &RobotModel| m.links.iter().flat_map(|l| l.visuals.iter().chain(&l.collisions)).filter(|g| matches!(g.shape, Shape::Mesh { .. })).count();
+    assert_eq!(meshes(leap), 17 + 4); // a visual mesh on each of 17 links, 4 fingertip collision meshes
+    assert!(meshes(inspire) >= 13);
+}
+
+/// An independent forward kinematics straight from urdf-rs's data with 4×4 matrices, sharing no
+/// code with the model: walks from the link up to the root by parent names.
+fn independent_fk(urdf: &urdf_rs::Robot, values: &BTreeMap<String, f64>, link: &str) -> DVec3 {
+    let value_of = |name: &str| -> f64 {
+        let joint = urdf.joints.iter().find(|j| j.name == name).unwrap();
+        match &joint.mimic {
+            Some(m) => {
+                let source = urdf.joints.iter().find(|j| j.name == m.joint).unwrap();
+                let source_value = match &source.mimic {
+                    Some(m2) => m2.multiplier.unwrap_or(1.0) * values.get(&m2.joint).copied().unwrap_or(0.0) + m2.offset.unwrap_or(0.0),
+                    None => values.get(&source.name).copied().unwrap_or(0.0),
+                };
+                m.multiplier.unwrap_or(1.0) * source_value + m.offset.unwrap_or(0.0)
+            }
+            None => values.get(name).copied().unwrap_or(0.0),
+        }
+    };
+    let mut transform = DMat4::IDENTITY;
+    let mut current = link.to_string();
+    while let Some(joint) = urdf.joints.iter().find(|j| j.child.link == current) {
+        let [x, y, z] = joint.origin.xyz.0;
+        let [r, p, yw] = joint.origin.rpy.0;
+        let rot = DMat4::from_rotation_z(yw) * DMat4::from_rotation_y(p) * DMat4::from_rotation_x(r);
+        let origin = DMat4::from_translation(DVec3::new(x, y, z)) * rot;
+        let axis = DVec3::from_array(joint.axis.xyz.0).normalize();
+        let q = value_of(&joint.name);
+        let motion = match joint.joint_type {
+            urdf_rs::JointType::Revolute | urdf_rs::JointType::Continuous => DMat4::from_axis_angle(axis, q),
+            urdf_rs::JointType::Prismatic => DMat4::from_translation(axis * q),
+            _ => DMat4::IDENTITY,
+        };
+        transform = origin * motion * transform;
+        current = joint.parent.link.clone();
+    }
+    transform.transform_point3(DVec3::ZERO)
+}
+
+#[test]
+fn real_hands_fingertips_match_an_independent_forward_kinematics() {
+    let Some(dir) = shared_hands() else { return };
+    let mut rng = Rng::new(11);
+    for (hand, file, tips) in [
+        (0, "leap_hand/leap_hand_right.urdf", &["index_tip_head", "middle_tip_head", "ring_tip_head", "thumb_tip_head"][..]),
+        (1, "inspire_hand/inspire_hand_right.urdf", &["R_FF_Tip", "R_MF_Tip", "R_TH_L4", "R_RF_L2", "R_LF_L2"][..]),
+    ] {
+        let model = &real_hands()[hand];
+        let text = std::fs::read_to_string(dir.join(file)).unwrap();
+        let urdf = urdf_rs::read_from_string(&super::load::with_limit_velocity_for_tests(&text)).unwrap();
+        for trial in 0..6 {
+            let limits = model.actuated_limits();
+            let q: Vec<f64> = limits
+                .iter()
+                .map(|&(lo, hi)| match trial {
+                    0 => lo,
+                    1 => hi,
+                    2 => 0.5 * (lo + hi),
+                    _ => lo + (hi - lo) * f64::from(rng.next_f32()),
+                })
+                .collect();
+            let poses = model.forward(&q);
+            let named = model.named(&q);
+            for tip in tips {
+                let ours = poses[model.link_index(tip).unwrap()].translation;
+                let theirs = independent_fk(&urdf, &named, tip);
+                assert!((ours - theirs).length() < 1e-9, "{} {tip} trial {trial}: {ours} vs {theirs}", model.name);
+            }
+        }
+    }
+}
+
+// ---- malformed URDFs --------------------------------------------------------------------------
+
+fn error_of(urdf: &str) -> String {
+    from_str(urdf).unwrap_err().to_string()
+}
+
+#[test]
+fn malformed_urdfs_give_errors_naming_the_element() {
+    let joint = |name: &str, parent: &str, child: &str, extra: &str| {
+        format!(r#"<joint name="{name}" type="revolute"><parent link="{parent}"/><child link="{child}"/><axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="1" velocity="1"/>{extra}</joint>"#)
+    };
+    let robot = |body: String| format!(r#"<robot name="bad"><link name="a"/><link name="b"/><link name="c"/>{body}</robot>"#);
+
+    let e = error_of(&robot(joint("j1", "nope", "b", "") + &joint("j2", "b", "c", "")));
+    assert!(e.contains("joint \"j1\": parent link \"nope\" is not defined"), "{e}");
+    let e = error_of(&robot(joint("j1", "a", "ghost", "") + &joint("j2", "a", "c", "")));
+    assert!(e.contains("joint \"j1\": child link \"ghost\" is not defined"), "{e}");
+    let e = error_of(&robot(joint("j1", "a", "b", "")));
+    assert!(e.contains("more than one root link") && e.contains("a, c"), "{e}");
+    let e = error_of(&robot(joint("j1", "a", "b", "") + &joint("j2", "b", "c", "") + &joint("j3", "c", "b", "")));
+    assert!(e.contains("link \"b\" is the child of two joints"), "{e}");
+    let e = error_of(&format!(r#"<robot name="loop"><link name="a"/><link name="b"/>{}{}</robot>"#, joint("j1", "a", "b", ""), joint("j2", "b", "a", "")));
+    assert!(e.contains("no root link") || e.contains("cycle"), "{e}");
+    let e = error_of(&robot(joint("j1", "a", "b", r#"<mimic joint="phantom"/>"#) + &joint("j2", "b", "c", "")));
+    assert!(e.contains("joint \"j1\": mimics joint \"phantom\", which is not defined"), "{e}");
+    let e = error_of(&robot(joint("j1", "a", "b", r#"<origin xyz="0 nan 0"/>"#) + &joint("j2", "b", "c", "")));
+    assert!(e.contains("joint \"j1\": <origin> has a non-finite value"), "{e}");
+    let e = error_of(r#"<robot name="m"><link name="a"><visual><geometry><mesh filename="missing/part.obj"/></geometry></visual></link></robot>"#);
+    assert!(e.contains("link \"a\" visual 0: mesh file") && e.contains("does not exist"), "{e}");
+    let e = error_of(r#"<robot name="p"><link name="a"><collision><geometry><mesh filename="package://pkg/part.stl"/></geometry></collision></link></robot>"#);
+    assert!(e.contains("link \"a\" collision 0: mesh \"package://pkg/part.stl\" not found (give --package pkg=DIR"), "{e}");
+    let e = error_of("<robot name=\"x\"><link name=\"a\"></robot>");
+    assert!(e.starts_with("test.urdf: not a valid URDF"), "{e}");
+
+    // A mesh without triangles.
+    let dir = std::env::temp_dir().join(format!("vm-engine-urdf-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("empty.obj"), "v 0 0 0\nv 1 0 0\nv 0 1 0\n").unwrap();
+    let urdf = r#"<robot name="e"><link name="a"><visual><geometry><mesh filename="empty.obj"/></geometry></visual></link></robot>"#;
+    let e = RobotModel::from_urdf_str(urdf, Path::new("e.urdf"), &dir, &LoadOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("link \"a\" visual 0") && e.contains("empty.obj") && e.contains("no triangle of positive area"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
