@@ -9,5 +9,6 @@ mod common;
 
 mod backend;
 mod distances;
+mod kinematics;
 mod memcopy;
 mod shaders;

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use vm_engine::kernels::{self, distances, memcopy};
+use vm_engine::kernels::{self, distances, kinematics, memcopy};
 
 fn shader_dir() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders")
@@ -68,6 +68,9 @@ fn shaders_constants_match_their_cpu_twins() {
     let module = parse("distances.wgsl", distances::gpu::SHADER.wgsl);
     assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), distances::WORKGROUP_SIZE);
     assert_eq!(u32_constant(&module, "TILE_LEN"), distances::TILE_LEN);
+    let module = parse("kinematics.wgsl", kinematics::SHADER.wgsl);
+    assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), kinematics::WORKGROUP_SIZE);
+    assert_eq!(u32_constant(&module, "POINTS_PER_INVOCATION"), kinematics::POINTS_PER_INVOCATION);
     let module = parse("memcopy.wgsl", memcopy::SHADER.wgsl);
     assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), memcopy::WORKGROUP_SIZE);
     assert_eq!(u32_constant(&module, "VECTORS_PER_INVOCATION"), memcopy::VECTORS_PER_INVOCATION);
@@ -84,11 +87,26 @@ fn shaders_struct_layouts_match_the_rust_mirrors() {
         ("NearestItem", std::mem::size_of::<distances::NearestItem>()),
         ("Nearest", std::mem::size_of::<distances::Nearest>()),
     ] {
-        let (handle, _) = module
-            .types
-            .iter()
-            .find(|(_, t)| t.name.as_deref() == Some(name))
-            .unwrap_or_else(|| panic!("no struct {name}"));
-        assert_eq!(layouter[handle].size as usize, rust_size, "size of {name}");
+        assert_eq!(struct_size(&module, &mut layouter, name), rust_size, "size of {name}");
     }
+    let module = parse("kinematics.wgsl", kinematics::SHADER.wgsl);
+    let mut layouter = naga::proc::Layouter::default();
+    layouter.update(module.to_ctx()).unwrap();
+    for (name, rust_size) in [
+        ("Params", std::mem::size_of::<kinematics::Params>()),
+        ("KinematicJoint", std::mem::size_of::<kinematics::KinematicJoint>()),
+        ("LinkPose", std::mem::size_of::<kinematics::LinkPose>()),
+        ("PointOnLink", std::mem::size_of::<kinematics::PointOnLink>()),
+    ] {
+        assert_eq!(struct_size(&module, &mut layouter, name), rust_size, "size of {name}");
+    }
+}
+
+fn struct_size(module: &naga::Module, layouter: &mut naga::proc::Layouter, name: &str) -> usize {
+    let (handle, _) = module
+        .types
+        .iter()
+        .find(|(_, t)| t.name.as_deref() == Some(name))
+        .unwrap_or_else(|| panic!("no struct {name}"));
+    layouter[handle].size as usize
 }

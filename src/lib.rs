@@ -51,6 +51,7 @@ pub mod bench;
 pub mod geom;
 pub mod error;
 pub mod gpu;
+pub mod io;
 pub mod kernels;
 pub mod rng;
 pub mod robot;

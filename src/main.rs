@@ -1,7 +1,6 @@
 //! The `vm-engine` command line: parse, call the library, print. No logic lives here.
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -58,6 +57,39 @@ enum RobotCommand {
         #[arg(long)]
         floating_wrist: bool,
     },
+    /// Sample the hand's surface points, place them at a configuration, write a PLY (x y z nx ny nz).
+    Points {
+        /// The URDF file.
+        urdf: PathBuf,
+        /// Joint values: name=value,... (radians, metres); joints not named are 0, clamped.
+        #[arg(long, value_name = "NAME=VALUE,...", default_value = "")]
+        q: String,
+        /// Output PLY file.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Number of points (farthest-point sampled).
+        #[arg(long, default_value_t = 512)]
+        count: usize,
+        /// Sample collision geometry instead of visual geometry.
+        #[arg(long)]
+        collision: bool,
+        /// Where `package://NAME/...` paths point: NAME=DIR (repeatable).
+        #[arg(long = "package", value_name = "NAME=DIR")]
+        packages: Vec<String>,
+        /// Add the 6-DoF floating wrist in front of the root.
+        #[arg(long)]
+        floating_wrist: bool,
+    },
+}
+
+fn parse_joint_values(text: &str) -> anyhow::Result<std::collections::BTreeMap<String, f64>> {
+    let mut values = std::collections::BTreeMap::new();
+    for entry in text.split(',').map(str::trim).filter(|e| !e.is_empty()) {
+        let (name, value) = entry.split_once('=').with_context(|| format!("--q {entry:?}: expected NAME=VALUE"))?;
+        let value: f64 = value.trim().parse().with_context(|| format!("--q {entry:?}: {value:?} is not a number"))?;
+        let _ = values.insert(name.trim().to_string(), value);
+    }
+    Ok(values)
 }
 
 fn load_options(packages: &[String], floating_wrist: bool) -> anyhow::Result<vm_engine::robot::LoadOptions> {
@@ -79,10 +111,10 @@ fn main() -> anyhow::Result<()> {
         .with_target(false)
         .init();
     let cli = Cli::parse();
-    if let Command::Robot { command } = &cli.command {
-        return run_robot(command);
-    }
     let choice: BackendChoice = cli.backend.parse()?;
+    if let Command::Robot { command } = &cli.command {
+        return run_robot(command, choice);
+    }
     let selection = Backend::select(choice)?;
     match cli.command {
         Command::Robot { .. } => unreachable!("handled before backend selection"),
@@ -106,18 +138,33 @@ fn main() -> anyhow::Result<()> {
                 print!("{}", bench::format_table(&rows));
             }
             if let Some(path) = output {
-                write_atomically(&path, records.as_bytes())?;
+                vm_engine::io::write_atomically(&path, records.as_bytes())?;
             }
             Ok(())
         }
     }
 }
 
-fn run_robot(command: &RobotCommand) -> anyhow::Result<()> {
+fn run_robot(command: &RobotCommand, choice: BackendChoice) -> anyhow::Result<()> {
+    use vm_engine::kernels::kinematics::{KinematicTable, hand_points};
+    use vm_engine::robot::{RobotModel, SurfaceOptions, SurfaceSource};
     match command {
         RobotCommand::Info { urdf, packages, floating_wrist } => {
-            let model = vm_engine::robot::RobotModel::load(urdf, &load_options(packages, *floating_wrist)?)?;
+            let model = RobotModel::load(urdf, &load_options(packages, *floating_wrist)?)?;
             print!("{}", model.describe());
+            Ok(())
+        }
+        RobotCommand::Points { urdf, q, output, count, collision, packages, floating_wrist } => {
+            let model = RobotModel::load(urdf, &load_options(packages, *floating_wrist)?)?;
+            let mut config = model.configuration(&parse_joint_values(q)?)?;
+            model.clamp(&mut config);
+            let source = if *collision { SurfaceSource::Collision } else { SurfaceSource::Visual };
+            let points = model.surface_points(&SurfaceOptions { count: *count, source, seed: 0 })?;
+            let backend = Backend::select(choice)?.backend;
+            let values: Vec<f32> = config.iter().map(|&v| v as f32).collect();
+            let placed = hand_points(&backend, &KinematicTable::new(&model), &values, &points)?;
+            vm_engine::io::write_points_ply(output, &placed.positions, &placed.normals)?;
+            println!("wrote {} points of {:?} to {}", points.len(), model.name, output.display());
             Ok(())
         }
     }
@@ -156,15 +203,5 @@ fn print_info(selection: &vm_engine::gpu::Selection) -> anyhow::Result<()> {
         has(wgpu::Features::SUBGROUP),
         has(wgpu::Features::SHADER_F64));
     println!("subgroup size: {}..{}", info.subgroup_min_size, info.subgroup_max_size);
-    Ok(())
-}
-
-/// Writes `bytes` to a temporary file beside `path` and renames it, so `path` is never half-written.
-fn write_atomically(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let file_name = path.file_name().with_context(|| format!("{}: not a file path", path.display()))?;
-    let tmp = path.with_file_name(format!(".{}.tmp", file_name.to_string_lossy()));
-    let mut file = std::fs::File::create(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
-    file.write_all(bytes).and_then(|()| file.sync_all()).with_context(|| format!("{}: cannot write", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("{}: cannot rename into place", path.display()))?;
     Ok(())
 }

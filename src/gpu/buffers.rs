@@ -138,14 +138,22 @@ pub fn read_back<T: Pod>(
     buffer: &wgpu::Buffer,
     len: usize,
 ) -> Result<Vec<T>> {
-    let len_bytes = (len * std::mem::size_of::<T>()) as u64;
-    let staging_buffer = staging(ctx, "read-back", len_bytes);
-    let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(kernel) });
-    encoder.copy_buffer_to_buffer(buffer, 0, &staging_buffer, 0, round_up(len_bytes.max(4), 4));
-    let _ = ctx.queue.submit([encoder.finish()]);
     let mut out = vec![T::zeroed(); len];
-    read_staging_into(ctx, kernel, &staging_buffer, &mut out)?;
+    read_back_into(ctx, kernel, buffer, &mut out)?;
     Ok(out)
+}
+
+/// Copies `out.len()` elements from the start of `buffer` into `out`.
+pub fn read_back_into<T: Pod>(ctx: &GpuContext, kernel: &'static str, buffer: &wgpu::Buffer, out: &mut [T]) -> Result<()> {
+    let len_bytes = std::mem::size_of_val(out) as u64;
+    let staging_buffer = staging(ctx, "read-back", len_bytes);
+    ctx.scoped(kernel, || {
+        let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(kernel) });
+        encoder.copy_buffer_to_buffer(buffer, 0, &staging_buffer, 0, round_up(len_bytes.max(4), 4));
+        let _ = ctx.queue.submit([encoder.finish()]);
+        Ok(())
+    })?;
+    read_staging_into(ctx, kernel, &staging_buffer, out)
 }
 
 /// Workgroup grid for `count` workgroups, linearised as `x + y * grid_x` in the shader.

@@ -321,7 +321,7 @@ fn build(urdf: &urdf_rs::Robot, base_dir: &Path, options: &LoadOptions) -> std::
         }
     }
 
-    Ok(RobotModel { name: urdf.name.clone(), source: None, links, joints, root, actuated })
+    Ok(RobotModel { name: urdf.name.clone(), source: None, links, joints, root, actuated, surface_cache: Default::default() })
 }
 
 fn virtual_link(name: &str) -> Link {

@@ -23,8 +23,10 @@
 mod load;
 pub mod kinematics;
 pub mod model;
+pub mod surface;
 #[cfg(test)]
 mod tests;
 
 pub use load::LoadOptions;
+pub use surface::{SurfaceOptions, SurfaceSource};
 pub use model::{Geometry, Joint, JointKind, JointSource, Link, RobotModel, Shape};

@@ -167,6 +167,8 @@ pub struct RobotModel {
     pub root: usize,
     /// Joint indices of the actuated joints, in configuration order.
     pub actuated: Vec<usize>,
+    /// Surface points already sampled, by options (see [`RobotModel::surface_points`]).
+    pub(crate) surface_cache: Arc<std::sync::Mutex<std::collections::HashMap<super::surface::SurfaceOptions, Arc<Vec<crate::kernels::kinematics::PointOnLink>>>>>,
 }
 
 impl RobotModel {
@@ -271,6 +273,15 @@ impl RobotModel {
                 JointSource::Mimic { actuated, multiplier, offset } => multiplier * q[actuated] + offset,
             })
             .collect()
+    }
+}
+
+impl RobotModel {
+    pub(crate) fn lock_surface_cache(
+        &self,
+    ) -> std::sync::MutexGuard<'_, std::collections::HashMap<super::surface::SurfaceOptions, Arc<Vec<crate::kernels::kinematics::PointOnLink>>>> {
+        // Entries are inserted whole; a poisoned lock still holds a consistent map.
+        self.surface_cache.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 }
 
