@@ -35,7 +35,9 @@ fn gripper(floating_wrist: bool) -> RobotModel {
 }
 
 fn models() -> Vec<RobotModel> {
+    let wrist = LoadOptions { floating_wrist: true, ..Default::default() };
     let mut all = vec![gripper(false), gripper(true)];
+    all.extend(["leap", "inspire"].map(|name| vm_engine::robot::Hand::bundled(name, &wrist).unwrap().model));
     let hands = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/assets/hands");
     if hands.is_dir() {
         let mut options = LoadOptions { floating_wrist: true, ..Default::default() };

@@ -8,6 +8,7 @@
 mod common;
 
 mod backend;
+mod cli;
 mod distances;
 mod kinematics;
 mod memcopy;

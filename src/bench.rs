@@ -206,9 +206,103 @@ struct Measured {
     timing: String,
 }
 
+/// Configurations per run of the hand-points rows.
+pub const HAND_CONFIGS: usize = 4096;
+/// Surface points per configuration of the hand-points rows (DRO's count).
+pub const HAND_POINTS: usize = 512;
+
+/// Forward kinematics plus placement of 512 surface points of the bundled LEAP hand (with the
+/// floating wrist: 22 DoF) for [`HAND_CONFIGS`] random configurations, per backend.
+fn hand_point_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
+    use crate::kernels::kinematics::{self, GpuJob, KinematicTable, PlacedPoints};
+    use crate::robot::{Hand, LoadOptions, SurfaceOptions};
+    let hand = Hand::bundled("leap", &LoadOptions { floating_wrist: true, ..Default::default() })?;
+    let model = &hand.model;
+    let table = KinematicTable::new(model);
+    let points = model.surface_points(&SurfaceOptions { count: HAND_POINTS, ..Default::default() })?;
+    let mut rng = Rng::new(9);
+    let limits = model.actuated_limits();
+    let configurations: Vec<f32> = (0..HAND_CONFIGS)
+        .flat_map(|_| limits.iter().map(|&(lo, hi)| rng.uniform(lo.max(-1.0) as f32, hi.min(1.0) as f32)).collect::<Vec<_>>())
+        .collect();
+    let out_bytes = (HAND_CONFIGS * HAND_POINTS * 32) as u64;
+    let in_bytes = (configurations.len() * 4 + points.len() * 32) as u64;
+    let shape = format!("leap22 {HAND_POINTS}pts x{HAND_CONFIGS}");
+    let mut rows = Vec::new();
+    for backend in backends {
+        let floor = copy_floor(config, backend, out_bytes)?;
+        let m = match backend {
+            Backend::Cpu => {
+                let mut poses = vec![kinematics::LinkPose::default(); HAND_CONFIGS * model.links.len()];
+                let mut placed = PlacedPoints { positions: vec![[0.0; 4]; HAND_CONFIGS * HAND_POINTS], normals: vec![[0.0; 4]; HAND_CONFIGS * HAND_POINTS] };
+                let (ms, runs) = measure(config, || {
+                    Ok(wall_ms(|| {
+                        kinematics::forward_cpu(&table, &configurations, &mut poses);
+                        kinematics::place_cpu(&table, &poses, &points, &mut placed);
+                    }))
+                })?;
+                Measured { ms, runs, timing: "wall".into() }
+            }
+            Backend::Gpu(ctx) => {
+                let job = GpuJob::new(ctx, &table, &configurations, &points)?;
+                let mut timer = PassTimer::new(ctx, 2);
+                let timing = timing_name(&timer);
+                let (ms, runs) = measure(config, || gpu_time(ctx, timer.as_mut(), |ctx, t| job.run(ctx, t)))?;
+                Measured { ms, runs, timing }
+            }
+        };
+        let baseline_ratio = match backend {
+            // The plain loop: the model's forward kinematics, then every point and normal
+            // transformed with glam and stored, one thread, same outputs.
+            Backend::Cpu => {
+                let quick = BenchConfig { warmup: 1, min_runs: 3, target_seconds: 0.2, ..config.clone() };
+                let configs64: Vec<f64> = configurations.iter().map(|&v| f64::from(v)).collect();
+                let mut positions = vec![[0f32; 4]; HAND_CONFIGS * HAND_POINTS];
+                let mut normals = vec![[0f32; 4]; HAND_CONFIGS * HAND_POINTS];
+                let (ms, _) = measure(&quick, || {
+                    Ok(wall_ms(|| {
+                        for (b, q) in configs64.chunks(model.actuated_len()).enumerate() {
+                            let poses: Vec<glam::Affine3A> = model.forward(q).iter().map(|p| p.as_affine3a()).collect();
+                            for (i, p) in points.iter().enumerate() {
+                                let pose = &poses[p.link as usize];
+                                let x = pose.transform_point3(Vec3::from_array(p.position));
+                                let n = pose.transform_vector3(Vec3::from_array(p.normal));
+                                positions[b * HAND_POINTS + i] = [x.x, x.y, x.z, 0.0];
+                                normals[b * HAND_POINTS + i] = [n.x, n.y, n.z, 0.0];
+                            }
+                        }
+                    }))
+                })?;
+                Some(ms / m.ms)
+            }
+            Backend::Gpu(_) => None,
+        };
+        rows.push(BenchRow {
+            kernel: "hand_points".into(),
+            shape: shape.clone(),
+            backend: backend.kind().into(),
+            adapter: backend.adapter_name(),
+            software: backend.gpu().is_some_and(|ctx| ctx.is_software()),
+            median_ms: m.ms,
+            runs: m.runs,
+            timing: m.timing,
+            gbps: (out_bytes + in_bytes) as f64 / (m.ms * 1e-3) / 1e9,
+            floor_ratio: Some(m.ms / floor.0),
+            baseline_ratio,
+            items_per_s: Some(HAND_CONFIGS as f64 / (m.ms * 1e-3)),
+            unit: Some("configurations".into()),
+            vs_matrix: None,
+        });
+    }
+    Ok(rows)
+}
+
 /// Every kernel on every backend in `backends`, in one run.
 pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
     let mut rows = Vec::new();
+    if config.wants("hand_points") {
+        rows.extend(hand_point_rows(backends, config)?);
+    }
     for shape in DISTANCE_SHAPES {
         let want_matrix = config.wants("distance_matrix");
         let want_nearest = config.wants("nearest_neighbors");

@@ -46,6 +46,8 @@
 #![warn(missing_docs)]
 #![deny(unused_must_use)]
 #![forbid(unsafe_op_in_unsafe_fn)]
+// Frame names follow the house convention `obj_T_world` (maps world coordinates to the object frame).
+#![allow(non_snake_case)]
 
 pub mod bench;
 pub mod geom;

@@ -36,10 +36,8 @@ impl RobotModel {
     /// Parses URDF `text`; `origin` names it in errors and relative mesh paths resolve against
     /// `base_dir`.
     pub fn from_urdf_str(text: &str, origin: &Path, base_dir: &Path, options: &LoadOptions) -> Result<RobotModel> {
-        let fail = |message: String| Error::Format { path: origin.to_path_buf(), message };
-        let text = with_limit_velocity(text);
-        let urdf = urdf_rs::read_from_string(&text).map_err(|e| fail(format!("not a valid URDF: {e}")))?;
-        build(&urdf, base_dir, options).map_err(fail)
+        let urdf = read_urdf_str(text, origin)?;
+        build(&urdf, base_dir, options).map_err(|message| Error::Format { path: origin.to_path_buf(), message })
     }
 }
 
@@ -71,10 +69,12 @@ fn with_limit_velocity(text: &str) -> std::borrow::Cow<'_, str> {
     std::borrow::Cow::Owned(out)
 }
 
-/// [`with_limit_velocity`] for the tests' independent reading of real files.
-#[cfg(test)]
-pub(crate) fn with_limit_velocity_for_tests(text: &str) -> String {
-    with_limit_velocity(text).into_owned()
+/// Parses URDF `text` into urdf-rs's raw description, tolerating what real files omit (see
+/// [`with_limit_velocity`]); `origin` names the file in errors. For tools that need the URDF's
+/// own numbers; the engine itself uses [`RobotModel`].
+pub fn read_urdf_str(text: &str, origin: &Path) -> Result<urdf_rs::Robot> {
+    urdf_rs::read_from_string(&with_limit_velocity(text))
+        .map_err(|e| Error::Format { path: origin.to_path_buf(), message: format!("not a valid URDF: {e}") })
 }
 
 fn finite3(v: &[f64; 3]) -> bool {

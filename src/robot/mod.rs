@@ -20,6 +20,7 @@
 //! 1e-4); the batched kernels in [`crate::kernels::kinematics`] run it in `f32` for thousands of
 //! configurations at once.
 
+mod hand;
 mod load;
 pub mod kinematics;
 pub mod model;
@@ -27,6 +28,7 @@ pub mod surface;
 #[cfg(test)]
 mod tests;
 
-pub use load::LoadOptions;
+pub use hand::{HUMAN_KEYPOINTS, Hand, KeypointFrame};
+pub use load::{LoadOptions, WRIST_JOINTS, read_urdf_str};
 pub use surface::{SurfaceOptions, SurfaceSource};
 pub use model::{Geometry, Joint, JointKind, JointSource, Link, RobotModel, Shape};

@@ -195,7 +195,7 @@ fn real_hands_fingertips_match_an_independent_forward_kinematics() {
     ] {
         let model = &real_hands()[hand];
         let text = std::fs::read_to_string(dir.join(file)).unwrap();
-        let urdf = urdf_rs::read_from_string(&super::load::with_limit_velocity_for_tests(&text)).unwrap();
+        let urdf = read_urdf_str(&text, Path::new(file)).unwrap();
         for trial in 0..6 {
             let limits = model.actuated_limits();
             let q: Vec<f64> = limits
@@ -260,4 +260,93 @@ fn malformed_urdfs_give_errors_naming_the_element() {
     let e = RobotModel::from_urdf_str(urdf, Path::new("e.urdf"), &dir, &LoadOptions::default()).unwrap_err().to_string();
     assert!(e.contains("link \"a\" visual 0") && e.contains("empty.obj") && e.contains("no triangle of positive area"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+// ---- bundled hands ----------------------------------------------------------------------------
+
+#[test]
+fn bundled_hands_load_with_their_keypoint_maps() {
+    let leap = Hand::bundled("leap", &LoadOptions::default()).unwrap();
+    assert_eq!((leap.model.dof(), leap.model.actuated_len()), (16, 16));
+    let inspire = Hand::bundled("inspire", &LoadOptions { floating_wrist: true, ..Default::default() }).unwrap();
+    assert_eq!((inspire.model.dof(), inspire.model.actuated_len(), inspire.model.mimic_len()), (18, 12, 6));
+    // Every finger's tip is mapped; LEAP has no little finger.
+    for (hand, tips) in [(&leap, &[4usize, 8, 12, 16][..]), (&inspire, &[4, 8, 12, 16, 20][..])] {
+        for &tip in tips {
+            assert!(hand.keypoints.iter().any(|k| k.index == tip), "{}: tip {tip} unmapped", hand.model.name);
+        }
+        assert!(hand.keypoints.iter().any(|k| k.index == 0), "wrist unmapped");
+        assert!(!hand.closing.is_empty());
+        let q = vec![0.0; hand.model.actuated_len()];
+        assert!(hand.keypoint_positions(&q)[8].is_some());
+    }
+    assert!(leap.keypoint_positions(&[0.0; 16])[20].is_none());
+    let err = Hand::bundled("shadow", &LoadOptions::default()).unwrap_err();
+    assert!(err.to_string().contains("one of leap, inspire"), "{err}");
+}
+
+#[test]
+fn bundled_hand_descriptions_reject_bad_maps() {
+    let model = Hand::bundled("leap", &LoadOptions::default()).unwrap().model;
+    let check = |text: &str| Hand::from_description_for_tests(model.clone(), text).unwrap_err().to_string();
+    assert!(check("urdf = \"x\"\nkeypoints = [{ index = 3, name = \"a\", link = \"nope\" }]").contains("has no link \"nope\""));
+    assert!(check("urdf = \"x\"\nkeypoints = [{ index = 30, name = \"a\", link = \"base\" }]").contains("index 30"));
+    assert!(check("urdf = \"x\"\nkeypoints = []\n[closing]\nnope = 1.0").contains("no joint \"nope\""));
+    assert!(check("urdf = \"x\"\nkeypoints = []\nextra = 1").contains("unknown field"));
+}
+
+/// The geometric fingertip of a real hand's distal link: the vertex of its visual meshes, and of
+/// its geometry-carrying fixed children, farthest from the distal joint, in the distal link frame.
+fn real_fingertip(model: &RobotModel, distal: &str) -> DVec3 {
+    let link = model.link_index(distal).unwrap();
+    let mut candidates = Vec::new();
+    let mut add = |l: usize, link_T_l: glam::DAffine3| {
+        for g in &model.links[l].visuals {
+            for v in g.shape.to_mesh().vertices {
+                candidates.push(link_T_l.transform_point3((g.origin.transform_point3(v.as_dvec3())).into()));
+            }
+        }
+    };
+    add(link, glam::DAffine3::IDENTITY);
+    for joint in model.joints.iter().filter(|j| j.parent == link && j.kind == JointKind::Fixed) {
+        add(joint.child, joint.origin);
+    }
+    candidates.into_iter().max_by(|a, b| a.length_squared().total_cmp(&b.length_squared())).unwrap()
+}
+
+#[test]
+fn bundled_fingertip_workspace_matches_the_real_hands_within_a_centimetre() {
+    let hands = real_hands();
+    if hands.is_empty() {
+        return;
+    }
+    let mut rng = Rng::new(5);
+    for (real, bundled, fingers) in [
+        (&hands[0], "leap", &[("fingertip", "index_tip"), ("fingertip_2", "middle_tip"), ("fingertip_3", "ring_tip"), ("thumb_fingertip", "thumb_tip")][..]),
+        (&hands[1], "inspire", &[("R_FF_L2", "index_tip"), ("R_MF_L2", "middle_tip"), ("R_RF_L2", "ring_tip"), ("R_LF_L2", "little_tip"), ("R_TH_L4", "thumb_tip")][..]),
+    ] {
+        let ours = Hand::bundled(bundled, &LoadOptions::default()).unwrap().model;
+        assert_eq!(ours.actuated_names(), real.actuated_names());
+        let limits = real.actuated_limits();
+        let mut worst = 0.0f64;
+        for trial in 0..8 {
+            let q: Vec<f64> = limits
+                .iter()
+                .map(|&(lo, hi)| match trial {
+                    0 => lo,
+                    1 => hi,
+                    2 => 0.5 * (lo + hi),
+                    _ => lo + (hi - lo) * f64::from(rng.next_f32()),
+                })
+                .collect();
+            let (real_poses, our_poses) = (real.forward(&q), ours.forward(&q));
+            for (distal, tip) in fingers {
+                let want = real_poses[real.link_index(distal).unwrap()].transform_point3(real_fingertip(real, distal));
+                let got = our_poses[ours.link_index(tip).unwrap()].translation;
+                worst = worst.max((want - got).length());
+            }
+        }
+        println!("{bundled}: worst fingertip distance to the real hand {:.2} mm", worst * 1e3);
+        assert!(worst < 0.01, "{bundled}: fingertips {worst} m from the real hand's");
+    }
 }

@@ -1,0 +1,56 @@
+//! The `vm-engine robot` commands, as a user runs them.
+
+use std::path::Path;
+use std::process::Command;
+
+fn vm_engine(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_vm-engine"))
+        .args(args)
+        .env("XDG_RUNTIME_DIR", "/tmp")
+        .env("VM_BACKEND", "cpu")
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .expect("run vm-engine");
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+fn bundled(file: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/hands").join(file).display().to_string()
+}
+
+#[test]
+fn cli_robot_info_prints_tree_dof_and_mimics() {
+    let (ok, stdout, stderr) = vm_engine(&["robot", "info", &bundled("inspire/inspire_right.urdf"), "--floating-wrist"]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.contains("dof 18 (12 actuated, 6 mimic)"), "{stdout}");
+    assert!(stdout.contains("mimic of \"R_TH_J3\" (source \"R_TH_J2\""), "{stdout}");
+    assert!(stdout.contains("wrist_rz"), "{stdout}");
+}
+
+#[test]
+fn cli_robot_points_writes_a_ply_atomically() {
+    let dir = std::env::temp_dir().join(format!("vm-engine-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let ply = dir.join("leap.ply");
+    let (ok, stdout, stderr) = vm_engine(&[
+        "robot", "points", &bundled("leap/leap_right.urdf"), "--q", "1=0.5, 2=0.7", "--count", "100", "-o", ply.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.contains("wrote 100 points"), "{stdout}");
+    let text = std::fs::read_to_string(&ply).unwrap();
+    assert!(text.starts_with("ply\nformat ascii 1.0\n"));
+    assert!(text.contains("element vertex 100\n"));
+    let body = text.split("end_header\n").nth(1).unwrap();
+    assert_eq!(body.lines().count(), 100);
+    assert!(body.lines().all(|l| l.split_whitespace().count() == 6 && l.split_whitespace().all(|v| v.parse::<f32>().is_ok())));
+    let leftovers: Vec<_> = std::fs::read_dir(&dir).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().ends_with(".tmp")).collect();
+    assert!(leftovers.is_empty(), "temporary file left behind");
+
+    let (ok, _, stderr) = vm_engine(&["robot", "points", &bundled("leap/leap_right.urdf"), "--q", "thumb=1", "-o", ply.to_str().unwrap()]);
+    assert!(!ok);
+    assert!(stderr.contains("joint \"thumb\"") && stderr.contains("no such joint"), "{stderr}");
+    let (ok, _, stderr) = vm_engine(&["robot", "info", "/nonexistent/hand.urdf"]);
+    assert!(!ok);
+    assert!(stderr.contains("/nonexistent/hand.urdf"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
