@@ -248,10 +248,7 @@ pub fn place_points(backend: &Backend, table: &KinematicTable, poses: &[LinkPose
             let n = points.len();
             for range in plan(ctx, table, configs, n)? {
                 let job = GpuJob::from_poses(ctx, table, &poses[range.start * links..range.end * links], points)?;
-                let _ = job.run(ctx, None)?;
-                let (positions, normals) = job.outputs.as_ref().expect("points were given");
-                buffers::read_back_into(ctx, KERNEL, positions, &mut placed.positions[range.start * n..range.end * n])?;
-                buffers::read_back_into(ctx, KERNEL, normals, &mut placed.normals[range.start * n..range.end * n])?;
+                job.run_and_read_points(ctx, range.start * n..range.end * n, &mut placed)?;
             }
         }
     }
@@ -274,10 +271,7 @@ pub fn hand_points(backend: &Backend, table: &KinematicTable, configurations: &[
             let a = table.actuated as usize;
             for range in plan(ctx, table, configs, n)? {
                 let job = GpuJob::new(ctx, table, &configurations[range.start * a..range.end * a], points)?;
-                let _ = job.run(ctx, None)?;
-                let (positions, normals) = job.outputs.as_ref().expect("points were given");
-                buffers::read_back_into(ctx, KERNEL, positions, &mut placed.positions[range.start * n..range.end * n])?;
-                buffers::read_back_into(ctx, KERNEL, normals, &mut placed.normals[range.start * n..range.end * n])?;
+                job.run_and_read_points(ctx, range.start * n..range.end * n, &mut placed)?;
             }
         }
     }
@@ -433,5 +427,13 @@ impl GpuJob {
     pub fn run(&self, ctx: &GpuContext, timer: Option<&mut PassTimer>) -> Result<Option<f64>> {
         let dispatches: Vec<&Dispatch> = self.dispatches.iter().collect();
         dispatch::run(ctx, KERNEL, &dispatches, timer)
+    }
+
+    /// Runs the job and reads its placed points into `placed`'s entries `range`.
+    fn run_and_read_points(&self, ctx: &GpuContext, range: Range<usize>, placed: &mut PlacedPoints) -> Result<()> {
+        let _ = self.run(ctx, None)?;
+        let (positions, normals) = self.outputs.as_ref().expect("a job with points");
+        buffers::read_back_into(ctx, KERNEL, positions, &mut placed.positions[range.clone()])?;
+        buffers::read_back_into(ctx, KERNEL, normals, &mut placed.normals[range])
     }
 }

@@ -198,15 +198,7 @@ fn real_hands_fingertips_match_an_independent_forward_kinematics() {
         let urdf = read_urdf_str(&text, Path::new(file)).unwrap();
         for trial in 0..6 {
             let limits = model.actuated_limits();
-            let q: Vec<f64> = limits
-                .iter()
-                .map(|&(lo, hi)| match trial {
-                    0 => lo,
-                    1 => hi,
-                    2 => 0.5 * (lo + hi),
-                    _ => lo + (hi - lo) * f64::from(rng.next_f32()),
-                })
-                .collect();
+            let q = trial_configuration(&limits, trial, &mut rng);
             let poses = model.forward(&q);
             let named = model.named(&q);
             for tip in tips {
@@ -216,6 +208,19 @@ fn real_hands_fingertips_match_an_independent_forward_kinematics() {
             }
         }
     }
+}
+
+/// Trial 0: every joint at its lower limit; 1: upper; 2: mid-range; later: uniform in the limits.
+fn trial_configuration(limits: &[(f64, f64)], trial: usize, rng: &mut Rng) -> Vec<f64> {
+    limits
+        .iter()
+        .map(|&(lo, hi)| match trial {
+            0 => lo,
+            1 => hi,
+            2 => 0.5 * (lo + hi),
+            _ => lo + (hi - lo) * f64::from(rng.next_f32()),
+        })
+        .collect()
 }
 
 // ---- malformed URDFs --------------------------------------------------------------------------
@@ -330,15 +335,7 @@ fn bundled_fingertip_workspace_matches_the_real_hands_within_a_centimetre() {
         let limits = real.actuated_limits();
         let mut worst = 0.0f64;
         for trial in 0..8 {
-            let q: Vec<f64> = limits
-                .iter()
-                .map(|&(lo, hi)| match trial {
-                    0 => lo,
-                    1 => hi,
-                    2 => 0.5 * (lo + hi),
-                    _ => lo + (hi - lo) * f64::from(rng.next_f32()),
-                })
-                .collect();
+            let q = trial_configuration(&limits, trial, &mut rng);
             let (real_poses, our_poses) = (real.forward(&q), ours.forward(&q));
             for (distal, tip) in fingers {
                 let want = real_poses[real.link_index(distal).unwrap()].transform_point3(real_fingertip(real, distal));
