@@ -1,4 +1,4 @@
-//! Triangle meshes: loading from OBJ and STL files, primitive shapes, transforms.
+//! Triangle meshes: loading from OBJ, STL, PLY and glTF/GLB files, primitive shapes, transforms.
 
 use std::path::Path;
 
@@ -17,8 +17,10 @@ pub struct TriMesh {
 }
 
 impl TriMesh {
-    /// Loads an OBJ (`.obj`, all objects merged, materials ignored) or STL (`.stl`, ASCII or
-    /// binary) file, then [`TriMesh::validate`]s it.
+    /// Loads a mesh file by extension, then [`TriMesh::validate`]s it: OBJ (`.obj`, all objects
+    /// merged, materials ignored), STL (`.stl`, ASCII or binary), PLY (`.ply`, ASCII or binary,
+    /// polygons fanned into triangles), glTF (`.gltf` with embedded or neighbouring buffers, or
+    /// binary `.glb`; every mesh of the default scene placed by its node transforms).
     ///
     /// Errors name the file: a missing file ([`Error::Io`]), an unknown extension or a file the
     /// parser rejects, NaN vertices, out-of-range indices, or no triangle of positive area
@@ -28,10 +30,12 @@ impl TriMesh {
         let mesh = match extension.as_deref() {
             Some("obj") => load_obj(path)?,
             Some("stl") => load_stl(path)?,
+            Some("ply") => load_ply(path)?,
+            Some("gltf" | "glb") => load_gltf(path)?,
             _ => {
                 return Err(Error::Format {
                     path: path.to_path_buf(),
-                    message: "unsupported mesh format (expected .obj or .stl)".into(),
+                    message: "unsupported mesh format (expected .obj, .stl, .ply, .gltf or .glb)".into(),
                 });
             }
         };
@@ -223,6 +227,134 @@ fn load_stl(path: &Path) -> Result<TriMesh> {
     Ok(TriMesh { vertices, triangles })
 }
 
+fn load_ply(path: &Path) -> Result<TriMesh> {
+    use ply_rs_bw::ply::Property;
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut reader = std::io::BufReader::new(file);
+    let parser = ply_rs_bw::parser::Parser::<ply_rs_bw::ply::DefaultElement>::new();
+    let ply = parser.read_ply(&mut reader).map_err(|e| format_error(path, format!("PLY: {e}")))?;
+    let scalar = |p: Option<&Property>| -> Option<f32> {
+        Some(match p? {
+            Property::Float(v) => *v,
+            Property::Double(v) => *v as f32,
+            Property::Int(v) => *v as f32,
+            Property::UInt(v) => *v as f32,
+            Property::Short(v) => f32::from(*v),
+            Property::UShort(v) => f32::from(*v),
+            Property::Char(v) => f32::from(*v),
+            Property::UChar(v) => f32::from(*v),
+            _ => return None,
+        })
+    };
+    let mut mesh = TriMesh::default();
+    let vertices = ply.payload.get("vertex").ok_or_else(|| format_error(path, "PLY has no vertex element"))?;
+    for (i, v) in vertices.iter().enumerate() {
+        match (scalar(v.get("x")), scalar(v.get("y")), scalar(v.get("z"))) {
+            (Some(x), Some(y), Some(z)) => mesh.vertices.push(Vec3::new(x, y, z)),
+            _ => return Err(format_error(path, format!("PLY vertex {i} lacks numeric x, y, z"))),
+        }
+    }
+    for (f, face) in ply.payload.get("face").map(Vec::as_slice).unwrap_or_default().iter().enumerate() {
+        let indices: Vec<i64> = match face.get("vertex_indices").or_else(|| face.get("vertex_index")) {
+            Some(Property::ListInt(v)) => v.iter().map(|&i| i64::from(i)).collect(),
+            Some(Property::ListUInt(v)) => v.iter().map(|&i| i64::from(i)).collect(),
+            Some(Property::ListShort(v)) => v.iter().map(|&i| i64::from(i)).collect(),
+            Some(Property::ListUShort(v)) => v.iter().map(|&i| i64::from(i)).collect(),
+            Some(Property::ListChar(v)) => v.iter().map(|&i| i64::from(i)).collect(),
+            Some(Property::ListUChar(v)) => v.iter().map(|&i| i64::from(i)).collect(),
+            _ => return Err(format_error(path, format!("PLY face {f} has no integer vertex_indices list"))),
+        };
+        if indices.iter().any(|&i| i < 0 || i > i64::from(u32::MAX)) {
+            return Err(format_error(path, format!("PLY face {f} has a negative or oversized index")));
+        }
+        // Polygons as triangle fans.
+        for k in 1..indices.len().saturating_sub(1) {
+            mesh.triangles.push([indices[0] as u32, indices[k] as u32, indices[k + 1] as u32]);
+        }
+    }
+    Ok(mesh)
+}
+
+fn load_gltf(path: &Path) -> Result<TriMesh> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let gltf = gltf::Gltf::from_slice(&bytes).map_err(|e| format_error(path, format!("glTF: {e}")))?;
+    let mut buffers = Vec::new();
+    for buffer in gltf.buffers() {
+        let data = match buffer.source() {
+            gltf::buffer::Source::Bin => {
+                gltf.blob.clone().ok_or_else(|| format_error(path, "glTF buffer refers to a missing BIN chunk"))?
+            }
+            gltf::buffer::Source::Uri(uri) => match uri.strip_prefix("data:") {
+                Some(data) => {
+                    let (_, payload) = data.split_once(";base64,").ok_or_else(|| format_error(path, "glTF data URI is not base64"))?;
+                    decode_base64(payload).ok_or_else(|| format_error(path, "glTF data URI has invalid base64"))?
+                }
+                None => {
+                    let file = path.parent().unwrap_or(Path::new(".")).join(uri);
+                    std::fs::read(&file).map_err(|e| Error::io(file, e))?
+                }
+            },
+        };
+        if data.len() < buffer.length() {
+            return Err(format_error(path, format!("glTF buffer {} holds {} of {} bytes", buffer.index(), data.len(), buffer.length())));
+        }
+        buffers.push(data);
+    }
+    let mut mesh = TriMesh::default();
+    let roots: Vec<gltf::Node<'_>> = match gltf.default_scene().or_else(|| gltf.scenes().next()) {
+        Some(scene) => scene.nodes().collect(),
+        None => Vec::new(),
+    };
+    let mut stack: Vec<(gltf::Node<'_>, glam::Mat4)> = roots.into_iter().map(|n| (n, glam::Mat4::IDENTITY)).collect();
+    while let Some((node, parent)) = stack.pop() {
+        let world = parent * glam::Mat4::from_cols_array_2d(&node.transform().matrix());
+        if let Some(node_mesh) = node.mesh() {
+            for primitive in node_mesh.primitives() {
+                if primitive.mode() != gltf::mesh::Mode::Triangles {
+                    continue;
+                }
+                let reader = primitive.reader(|b| buffers.get(b.index()).map(Vec::as_slice));
+                let Some(positions) = reader.read_positions() else { continue };
+                let base = mesh.vertices.len() as u32;
+                mesh.vertices.extend(positions.map(|p| world.transform_point3(Vec3::from_array(p))));
+                let count = mesh.vertices.len() as u32 - base;
+                let indices: Vec<u32> = match reader.read_indices() {
+                    Some(indices) => indices.into_u32().collect(),
+                    None => (0..count).collect(),
+                };
+                mesh.triangles.extend(indices.chunks_exact(3).map(|t| [t[0] + base, t[1] + base, t[2] + base]));
+            }
+        }
+        stack.extend(node.children().map(|child| (child, world)));
+    }
+    Ok(mesh)
+}
+
+/// Standard base64 (RFC 4648, padding optional); `None` on any other character.
+fn decode_base64(text: &str) -> Option<Vec<u8>> {
+    let value = |c: u8| -> Option<u32> {
+        Some(match c {
+            b'A'..=b'Z' => c - b'A',
+            b'a'..=b'z' => c - b'a' + 26,
+            b'0'..=b'9' => c - b'0' + 52,
+            b'+' => 62,
+            b'/' => 63,
+            _ => return None,
+        } as u32)
+    };
+    let digits: Vec<u8> = text.bytes().filter(|&c| c != b'=' && !c.is_ascii_whitespace()).collect();
+    let mut out = Vec::with_capacity(digits.len() * 3 / 4);
+    for chunk in digits.chunks(4) {
+        let mut bits = 0u32;
+        for (k, &c) in chunk.iter().enumerate() {
+            bits |= value(c)? << (18 - 6 * k);
+        }
+        let bytes = bits.to_be_bytes();
+        out.extend_from_slice(&bytes[1..chunk.len()]);
+    }
+    Some(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -245,6 +377,77 @@ mod tests {
         for mesh in [cube, sphere, capsule, cylinder] {
             mesh.validate().unwrap();
         }
+    }
+
+    fn temp_file(name: &str, bytes: &[u8]) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("vm-engine-mesh-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join(name);
+        std::fs::write(&path, bytes).unwrap();
+        path
+    }
+
+    #[test]
+    fn every_format_loads_the_same_square() {
+        // A unit square in z = 0 as two triangles (PLY: one quad, fanned).
+        let obj = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3\nf 1 3 4\n";
+        let stl = "solid s\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\nvertex 1 1 0\nendloop\nendfacet\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 1 0\nvertex 0 1 0\nendloop\nendfacet\nendsolid s\n";
+        let ply = "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n";
+        // glTF with an embedded buffer: 4 float3 positions (48 bytes) + 6 u16 indices (12 bytes),
+        // and a node that moves the square up by 2.
+        let mut buffer = Vec::new();
+        for p in [[0f32, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]] {
+            for v in p {
+                buffer.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        for i in [0u16, 1, 2, 0, 2, 3] {
+            buffer.extend_from_slice(&i.to_le_bytes());
+        }
+        let encoded = encode_base64_for_tests(&buffer);
+        let gltf = format!(
+            r#"{{"asset":{{"version":"2.0"}},"scene":0,"scenes":[{{"nodes":[0]}}],"nodes":[{{"mesh":0,"translation":[0,0,2]}}],
+            "meshes":[{{"primitives":[{{"attributes":{{"POSITION":0}},"indices":1}}]}}],
+            "buffers":[{{"byteLength":60,"uri":"data:application/octet-stream;base64,{encoded}"}}],
+            "bufferViews":[{{"buffer":0,"byteOffset":0,"byteLength":48}},{{"buffer":0,"byteOffset":48,"byteLength":12}}],
+            "accessors":[{{"bufferView":0,"componentType":5126,"count":4,"type":"VEC3","min":[0,0,0],"max":[1,1,0]}},
+                         {{"bufferView":1,"componentType":5123,"count":6,"type":"SCALAR"}}]}}"#
+        );
+        for (name, text) in [("square.obj", obj.to_string()), ("square.stl", stl.to_string()), ("square.ply", ply.to_string()), ("square.gltf", gltf)] {
+            let mesh = TriMesh::load(&temp_file(name, text.as_bytes())).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(mesh.triangles.len(), 2, "{name}");
+            assert!((mesh.total_area() - 1.0).abs() < 1e-6, "{name}: area {}", mesh.total_area());
+            let expected_z = if name.ends_with("gltf") { 2.0 } else { 0.0 };
+            assert!(mesh.vertices.iter().all(|v| v.z == expected_z), "{name}");
+        }
+        let err = TriMesh::load(&temp_file("empty.ply", b"ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\nend_header\n")).unwrap_err();
+        assert!(err.to_string().contains("empty.ply") && err.to_string().contains("no triangle"), "{err}");
+        let err = TriMesh::load(&temp_file("bad.gltf", b"{ not json")).unwrap_err();
+        assert!(err.to_string().contains("bad.gltf: glTF"), "{err}");
+        let err = TriMesh::load(Path::new("/nonexistent/mesh.obj")).unwrap_err();
+        assert!(err.to_string().starts_with("/nonexistent/mesh.obj"), "{err}");
+    }
+
+    fn encode_base64_for_tests(bytes: &[u8]) -> String {
+        const ALPHABET: &[u8] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+        let mut out = String::new();
+        for chunk in bytes.chunks(3) {
+            let b = [chunk[0], *chunk.get(1).unwrap_or(&0), *chunk.get(2).unwrap_or(&0)];
+            let n = (u32::from(b[0]) << 16) | (u32::from(b[1]) << 8) | u32::from(b[2]);
+            for k in 0..=chunk.len() {
+                out.push(ALPHABET[((n >> (18 - 6 * k)) & 63) as usize] as char);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn base64_round_trips() {
+        for len in 0..10 {
+            let bytes: Vec<u8> = (0..len).map(|i| (i * 37 + 5) as u8).collect();
+            assert_eq!(decode_base64(&encode_base64_for_tests(&bytes)).unwrap(), bytes);
+        }
+        assert!(decode_base64("ab$c").is_none());
     }
 
     #[test]

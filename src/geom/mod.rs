@@ -1,4 +1,4 @@
-//! Geometry shared by every stage: triangle meshes (loading OBJ and STL, primitives), surface
+//! Geometry shared by every stage: triangle meshes (loading OBJ, STL, PLY, glTF/GLB; primitives), surface
 //! sampling, and SE(3) helpers.
 //!
 //! Frames follow the house rule: a pose named `a_T_b` maps coordinates in frame `b` to frame `a`.

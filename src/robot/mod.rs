@@ -3,7 +3,7 @@
 //! Any URDF a user has loads: revolute, continuous, prismatic and fixed joints, `<mimic>` joints
 //! (chains included: a mimic of a mimic resolves to its actuated source with the multipliers and
 //! offsets composed), limits, inertials, and visual and collision geometry (boxes, cylinders,
-//! spheres, capsules, and OBJ or STL meshes with their `scale`). Mesh paths written as
+//! spheres, capsules, and OBJ, STL, PLY or glTF/GLB meshes with their `scale`). Mesh paths written as
 //! `package://NAME/...` resolve through the directories the user gives for `NAME`
 //! ([`LoadOptions::packages`]), then next to the URDF.
 //!
