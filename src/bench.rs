@@ -17,6 +17,11 @@
 //! * `vs_matrix`: nearest-neighbour rows only: their time over the full matrix's time for the same
 //!   shape and backend (below 1.0: cheaper than materialising `D`).
 //!
+//! Kernel rows (`distance_matrix`, `nearest_neighbors`) time the kernel alone on prepared inputs
+//! and a warm, preallocated output. Rows ending in `.api` time the public entry points end to end,
+//! as a caller pays: planning, a freshly allocated output (for `D`, first-touch page faults of
+//! tens of MiB), and on the GPU the uploads and read-backs.
+//!
 //! lavapipe (a software Vulkan adapter) runs the shaders correctly but its timings say nothing
 //! about a GPU; its rows are marked `software = true`.
 
@@ -438,6 +443,27 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
                     r.baseline_ratio = Some(cpu_baseline(config, "nearest")? / m.ms);
                 }
                 r.vs_matrix = matrix_ms.map(|matrix| m.ms / matrix);
+                rows.push(r);
+            }
+
+            // What a caller of the public entry points pays: planning, allocating the output
+            // (first-touch page faults of a fresh D), on the GPU uploads and read-backs too.
+            if want_matrix && want_nearest {
+                let api = |f: &mut dyn FnMut() -> Result<()>| -> Result<Measured> {
+                    let (ms, runs) = measure(config, || {
+                        let started = Instant::now();
+                        f()?;
+                        Ok(started.elapsed().as_secs_f64() * 1e3)
+                    })?;
+                    Ok(Measured { ms, runs, timing: "wall".into() })
+                };
+                let matrix_api = api(&mut || distances::distance_matrix(backend, &pairs).map(drop))?;
+                let nearest_api = api(&mut || distances::nearest_neighbors(backend, &pairs).map(drop))?;
+                let mut r = row("distance_matrix.api", &matrix_api, matrix_bytes + input_bytes, Some(matrix_floor.0), pairs.matrix_len() as f64, "distances");
+                r.timing = "wall".into();
+                rows.push(r);
+                let mut r = row("nearest_neighbors.api", &nearest_api, nearest_bytes + input_bytes, None, pairs.points().len() as f64, "points");
+                r.vs_matrix = Some(nearest_api.ms / matrix_api.ms);
                 rows.push(r);
             }
         }

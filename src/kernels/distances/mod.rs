@@ -555,19 +555,21 @@ fn morton_order(points: &[[f32; 4]]) -> Vec<usize> {
         let extent = high[a] - low[a];
         if extent > 0.0 { 1023.0 / extent } else { 0.0 }
     });
-    let code = |p: &[f32; 4]| -> u32 {
-        let mut code = 0u32;
-        for axis in 0..3 {
-            let cell = (((p[axis] - low[axis]) * scale[axis]) as u32).min(1023);
-            for bit in 0..10 {
-                code |= ((cell >> bit) & 1) << (3 * bit + axis as u32);
-            }
-        }
-        code
+    // Spreads the 10 bits of v to every third bit (the classic magic-number interleave).
+    let spread = |mut v: u32| {
+        v = (v | (v << 16)) & 0x0300_00FF;
+        v = (v | (v << 8)) & 0x0300_F00F;
+        v = (v | (v << 4)) & 0x030C_30C3;
+        (v | (v << 2)) & 0x0924_9249
     };
-    let mut order: Vec<usize> = (0..points.len()).collect();
-    order.sort_by_key(|&i| code(&points[i]));
-    order
+    let code = |p: &[f32; 4]| -> u32 {
+        let cell = |axis: usize| (((p[axis] - low[axis]) * scale[axis]) as u32).min(1023);
+        spread(cell(0)) | (spread(cell(1)) << 1) | (spread(cell(2)) << 2)
+    };
+    // Codes computed once (not per comparison); the index breaks ties, so the order is total.
+    let mut keyed: Vec<(u32, u32)> = points.iter().enumerate().map(|(i, p)| (code(p), i as u32)).collect();
+    keyed.sort_unstable();
+    keyed.into_iter().map(|(_, i)| i as usize).collect()
 }
 
 fn bounding_box(points: &[[f32; 4]]) -> ([f32; 4], [f32; 4]) {
