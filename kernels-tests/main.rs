@@ -12,4 +12,5 @@ mod cli;
 mod distances;
 mod kinematics;
 mod memcopy;
+mod raster;
 mod shaders;

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use vm_engine::kernels::{self, distances, kinematics, memcopy};
+use vm_engine::kernels::{self, distances, kinematics, memcopy, raster};
 
 fn shader_dir() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders")
@@ -71,6 +71,8 @@ fn shaders_constants_match_their_cpu_twins() {
     let module = parse("kinematics.wgsl", kinematics::SHADER.wgsl);
     assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), kinematics::WORKGROUP_SIZE);
     assert_eq!(u32_constant(&module, "POINTS_PER_INVOCATION"), kinematics::POINTS_PER_INVOCATION);
+    let module = parse("raster.wgsl", raster::SHADER.wgsl);
+    assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), raster::WORKGROUP_SIZE);
     let module = parse("memcopy.wgsl", memcopy::SHADER.wgsl);
     assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), memcopy::WORKGROUP_SIZE);
     assert_eq!(u32_constant(&module, "VECTORS_PER_INVOCATION"), memcopy::VECTORS_PER_INVOCATION);
@@ -98,6 +100,12 @@ fn shaders_struct_layouts_match_the_rust_mirrors() {
         ("LinkPose", std::mem::size_of::<kinematics::LinkPose>()),
         ("PointOnLink", std::mem::size_of::<kinematics::PointOnLink>()),
     ] {
+        assert_eq!(struct_size(&module, &mut layouter, name), rust_size, "size of {name}");
+    }
+    let module = parse("raster.wgsl", raster::SHADER.wgsl);
+    let mut layouter = naga::proc::Layouter::default();
+    layouter.update(module.to_ctx()).unwrap();
+    for (name, rust_size) in [("Params", std::mem::size_of::<raster::Params>()), ("Instance", std::mem::size_of::<raster::GpuInstance>())] {
         assert_eq!(struct_size(&module, &mut layouter, name), rust_size, "size of {name}");
     }
 }
