@@ -302,9 +302,63 @@ fn hand_point_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<Ben
     Ok(rows)
 }
 
+/// Views per run of the raster rows.
+pub const RASTER_VIEWS: u32 = 16;
+
+/// A 640 × 480 render of a 20 480-triangle sphere and a box in each of [`RASTER_VIEWS`] views
+/// (the scale-and-pose candidates of reconstruction), per backend.
+fn raster_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
+    use crate::geom::TriMesh;
+    use crate::kernels::raster::{self, Camera, Instance, MeshSet};
+    let camera = Camera { fx: 600.0, fy: 600.0, cx: 320.0, cy: 240.0, width: 640, height: 480, near: 0.01 };
+    let mut meshes = MeshSet::new();
+    let sphere = meshes.add(&TriMesh::sphere(0.06, 160))?;
+    let cube = meshes.add(&TriMesh::cuboid(glam::Vec3::new(0.3, 0.02, 0.3)))?;
+    let instances: Vec<Instance> = (0..RASTER_VIEWS)
+        .flat_map(|view| {
+            let shift = glam::Vec3::new(0.01 * view as f32, 0.0, 0.5);
+            [
+                Instance { view, mesh: sphere, id: 1, cam_T_mesh: glam::Affine3A::from_translation(shift) },
+                Instance { view, mesh: cube, id: 2, cam_T_mesh: glam::Affine3A::from_translation(shift + glam::Vec3::new(0.0, 0.08, 0.05)) },
+            ]
+        })
+        .collect();
+    let triangles: usize = 160 * 80 * 2 + 12;
+    let out_bytes = (RASTER_VIEWS * camera.width * camera.height * 8) as u64;
+    let mut rows = Vec::new();
+    for backend in backends {
+        let floor = copy_floor(config, backend, out_bytes)?;
+        let (ms, runs) = measure(config, || {
+            let started = Instant::now();
+            let _ = raster::rasterize(backend, &camera, RASTER_VIEWS, &meshes, &instances)?;
+            Ok(started.elapsed().as_secs_f64() * 1e3)
+        })?;
+        rows.push(BenchRow {
+            kernel: "rasterize".into(),
+            shape: format!("{RASTER_VIEWS}x640x480 {}k tris", triangles / 1000),
+            backend: backend.kind().into(),
+            adapter: backend.adapter_name(),
+            software: backend.gpu().is_some_and(|ctx| ctx.is_software()),
+            median_ms: ms,
+            runs,
+            timing: "wall".into(),
+            gbps: out_bytes as f64 / (ms * 1e-3) / 1e9,
+            floor_ratio: Some(ms / floor.0),
+            baseline_ratio: None,
+            items_per_s: Some(f64::from(RASTER_VIEWS) / (ms * 1e-3)),
+            unit: Some("frames".into()),
+            vs_matrix: None,
+        });
+    }
+    Ok(rows)
+}
+
 /// Every kernel on every backend in `backends`, in one run.
 pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
     let mut rows = Vec::new();
+    if config.wants("rasterize") {
+        rows.extend(raster_rows(backends, config)?);
+    }
     if config.wants("hand_points") {
         rows.extend(hand_point_rows(backends, config)?);
     }
