@@ -53,6 +53,7 @@ pub mod bench;
 pub mod geom;
 pub mod error;
 pub mod gpu;
+pub mod human;
 pub mod io;
 pub mod kernels;
 pub mod rng;
