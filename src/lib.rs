@@ -29,7 +29,11 @@
 //! | --- | --- |
 //! | [`gpu`] | backend choice, the wgpu device, buffers, dispatch, chunking, timing |
 //! | [`kernels`] | every kernel: WGSL dispatch and CPU twin side by side |
-//! | [`bench`] | the measurements behind `vm-engine bench` |
+//! | [`geom`] | triangle meshes (OBJ, STL, PLY, glTF/GLB, primitives), surface sampling, SE(3) |
+//! | [`robot`] | URDF hands: kinematic model, FK, Jacobians, surface points, bundled hands |
+//! | [`human`] | the 21-keypoint human hand skeleton with a capsule surface |
+//! | [`io`] | atomic output files, PLY point clouds |
+//! | [`mod@bench`] | the measurements behind `vm-engine bench` |
 //! | [`rng`] | the seeded generator every random draw comes from |
 //!
 //! ## Backends

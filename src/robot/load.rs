@@ -70,7 +70,7 @@ fn with_limit_velocity(text: &str) -> std::borrow::Cow<'_, str> {
 }
 
 /// Parses URDF `text` into urdf-rs's raw description, tolerating what real files omit (see
-/// [`with_limit_velocity`]); `origin` names the file in errors. For tools that need the URDF's
+/// a missing `<limit velocity>` is read as 0); `origin` names the file in errors. For tools that need the URDF's
 /// own numbers; the engine itself uses [`RobotModel`].
 pub fn read_urdf_str(text: &str, origin: &Path) -> Result<urdf_rs::Robot> {
     urdf_rs::read_from_string(&with_limit_velocity(text))
