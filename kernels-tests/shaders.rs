@@ -80,41 +80,39 @@ fn shaders_constants_match_their_cpu_twins() {
 
 #[test]
 fn shaders_struct_layouts_match_the_rust_mirrors() {
-    let module = parse("distances.wgsl", distances::gpu::SHADER.wgsl);
-    let mut layouter = naga::proc::Layouter::default();
-    layouter.update(module.to_ctx()).unwrap();
-    for (name, rust_size) in [
-        ("Params", std::mem::size_of::<distances::Params>()),
-        ("MatrixItem", std::mem::size_of::<distances::MatrixItem>()),
-        ("NearestItem", std::mem::size_of::<distances::NearestItem>()),
-        ("Nearest", std::mem::size_of::<distances::Nearest>()),
-    ] {
-        assert_eq!(struct_size(&module, &mut layouter, name), rust_size, "size of {name}");
+    use std::mem::size_of;
+    let cases: [(&vm_engine::gpu::ShaderSource, &[(&str, usize)]); 3] = [
+        (
+            &distances::gpu::SHADER,
+            &[
+                ("Params", size_of::<distances::Params>()),
+                ("MatrixItem", size_of::<distances::MatrixItem>()),
+                ("NearestItem", size_of::<distances::NearestItem>()),
+                ("Nearest", size_of::<distances::Nearest>()),
+            ],
+        ),
+        (
+            &kinematics::SHADER,
+            &[
+                ("Params", size_of::<kinematics::Params>()),
+                ("KinematicJoint", size_of::<kinematics::KinematicJoint>()),
+                ("LinkPose", size_of::<kinematics::LinkPose>()),
+                ("PointOnLink", size_of::<kinematics::PointOnLink>()),
+            ],
+        ),
+        (&raster::SHADER, &[("Params", size_of::<raster::Params>()), ("Instance", size_of::<raster::GpuInstance>())]),
+    ];
+    for (shader, structs) in cases {
+        let module = parse(shader.name, shader.wgsl);
+        let mut layouter = naga::proc::Layouter::default();
+        layouter.update(module.to_ctx()).unwrap();
+        for &(name, rust_size) in structs {
+            let (handle, _) = module
+                .types
+                .iter()
+                .find(|(_, t)| t.name.as_deref() == Some(name))
+                .unwrap_or_else(|| panic!("{}: no struct {name}", shader.name));
+            assert_eq!(layouter[handle].size as usize, rust_size, "{}: size of {name}", shader.name);
+        }
     }
-    let module = parse("kinematics.wgsl", kinematics::SHADER.wgsl);
-    let mut layouter = naga::proc::Layouter::default();
-    layouter.update(module.to_ctx()).unwrap();
-    for (name, rust_size) in [
-        ("Params", std::mem::size_of::<kinematics::Params>()),
-        ("KinematicJoint", std::mem::size_of::<kinematics::KinematicJoint>()),
-        ("LinkPose", std::mem::size_of::<kinematics::LinkPose>()),
-        ("PointOnLink", std::mem::size_of::<kinematics::PointOnLink>()),
-    ] {
-        assert_eq!(struct_size(&module, &mut layouter, name), rust_size, "size of {name}");
-    }
-    let module = parse("raster.wgsl", raster::SHADER.wgsl);
-    let mut layouter = naga::proc::Layouter::default();
-    layouter.update(module.to_ctx()).unwrap();
-    for (name, rust_size) in [("Params", std::mem::size_of::<raster::Params>()), ("Instance", std::mem::size_of::<raster::GpuInstance>())] {
-        assert_eq!(struct_size(&module, &mut layouter, name), rust_size, "size of {name}");
-    }
-}
-
-fn struct_size(module: &naga::Module, layouter: &mut naga::proc::Layouter, name: &str) -> usize {
-    let (handle, _) = module
-        .types
-        .iter()
-        .find(|(_, t)| t.name.as_deref() == Some(name))
-        .unwrap_or_else(|| panic!("no struct {name}"));
-    layouter[handle].size as usize
 }

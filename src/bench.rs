@@ -191,18 +191,23 @@ fn gpu_time(
     Ok(gpu_ms.unwrap_or_else(|| started.elapsed().as_secs_f64() * 1e3))
 }
 
-/// Times every prepared chunk in turn (one run = all chunks), in ms.
-fn gpu_chunks_time(
+/// Measures running every prepared chunk in turn (one run = all chunks).
+fn measure_gpu_chunks(
+    config: &BenchConfig,
     ctx: &GpuContext,
     kernel: &'static str,
     chunks: &[dist_gpu::PreparedChunk],
-    timer: &mut Option<PassTimer>,
-) -> Result<f64> {
-    let mut total = 0.0;
-    for chunk in chunks {
-        total += gpu_time(ctx, timer.as_mut(), |ctx, t| chunk.run(ctx, kernel, t))?;
-    }
-    Ok(total)
+) -> Result<Measured> {
+    let mut timer = PassTimer::new(ctx, 1);
+    let timing = timing_name(&timer);
+    let (ms, runs) = measure(config, || {
+        let mut total = 0.0;
+        for chunk in chunks {
+            total += gpu_time(ctx, timer.as_mut(), |ctx, t| chunk.run(ctx, kernel, t))?;
+        }
+        Ok(total)
+    })?;
+    Ok(Measured { ms, runs, timing })
 }
 
 struct Measured {
@@ -435,15 +440,9 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
                     }
                     Backend::Gpu(ctx) => {
                         let plan = distances::plan_matrix(&pairs, ctx.max_binding_bytes())?;
-                        let chunks = plan
-                            .iter()
-                            .map(|c| dist_gpu::PreparedChunk::matrix(ctx, &pairs, c))
-                            .collect::<Result<Vec<_>>>()?;
-                        let mut timer = PassTimer::new(ctx, 1);
-                        let timing = timing_name(&timer);
-                        let (ms, runs) =
-                            measure(config, || gpu_chunks_time(ctx, "distance_matrix", &chunks, &mut timer))?;
-                        Measured { ms, runs, timing }
+                        let chunks =
+                            plan.iter().map(|c| dist_gpu::PreparedChunk::matrix(ctx, &pairs, c)).collect::<Result<Vec<_>>>()?;
+                        measure_gpu_chunks(config, ctx, "distance_matrix", &chunks)?
                     }
                 };
                 let mut r = row(
@@ -478,11 +477,7 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
                             .iter()
                             .map(|c| dist_gpu::PreparedChunk::nearest(ctx, &plan, c))
                             .collect::<Result<Vec<_>>>()?;
-                        let mut timer = PassTimer::new(ctx, 1);
-                        let timing = timing_name(&timer);
-                        let (ms, runs) =
-                            measure(config, || gpu_chunks_time(ctx, "nearest_neighbors", &chunks, &mut timer))?;
-                        Measured { ms, runs, timing }
+                        measure_gpu_chunks(config, ctx, "nearest_neighbors", &chunks)?
                     }
                 };
                 let mut r = row(
