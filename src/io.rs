@@ -37,3 +37,114 @@ pub fn write_points_ply(path: &Path, positions: &[[f32; 4]], normals: &[[f32; 4]
     }
     write_atomically(path, text.as_bytes())
 }
+
+/// A decoded 8-bit image: `height × width × channels` bytes, row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Image8 {
+    /// Width, pixels.
+    pub width: u32,
+    /// Height, pixels.
+    pub height: u32,
+    /// 1 (gray), 2 (gray + alpha), 3 (RGB) or 4 (RGBA).
+    pub channels: u32,
+    /// Pixel bytes.
+    pub data: Vec<u8>,
+}
+
+/// Reads a PNG of any colour type and depth as 8-bit channels (palettes expanded, 16-bit cut).
+pub fn read_png(path: &Path) -> Result<Image8> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let fail = |message: String| Error::Format { path: path.to_path_buf(), message };
+    let mut decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+    decoder.set_transformations(png::Transformations::normalize_to_color8());
+    let mut reader = decoder.read_info().map_err(|e| fail(format!("PNG: {e}")))?;
+    let size = reader.output_buffer_size().ok_or_else(|| fail("PNG too large".into()))?;
+    let mut data = vec![0; size];
+    let info = reader.next_frame(&mut data).map_err(|e| fail(format!("PNG: {e}")))?;
+    data.truncate(info.buffer_size());
+    let channels = info.color_type.samples() as u32;
+    Ok(Image8 { width: info.width, height: info.height, channels, data })
+}
+
+/// Writes an 8-bit PNG (`channels` 1, 3 or 4) atomically.
+pub fn write_png(path: &Path, width: u32, height: u32, channels: u32, data: &[u8]) -> Result<()> {
+    let color = match channels {
+        1 => png::ColorType::Grayscale,
+        3 => png::ColorType::Rgb,
+        4 => png::ColorType::Rgba,
+        _ => return Err(Error::InvalidValue { what: "PNG channels".into(), problem: format!("{channels} (expected 1, 3 or 4)") }),
+    };
+    if data.len() != (width * height * channels) as usize {
+        return Err(Error::ShapeMismatch { what: format!("{}: PNG bytes", path.display()), expected: (width * height * channels) as usize, got: data.len() });
+    }
+    let mut bytes = Vec::new();
+    {
+        let mut encoder = png::Encoder::new(&mut bytes, width, height);
+        encoder.set_color(color);
+        encoder.set_depth(png::BitDepth::Eight);
+        let mut writer = encoder.write_header().map_err(|e| Error::Format { path: path.to_path_buf(), message: format!("PNG: {e}") })?;
+        writer.write_image_data(data).map_err(|e| Error::Format { path: path.to_path_buf(), message: format!("PNG: {e}") })?;
+    }
+    write_atomically(path, &bytes)
+}
+
+/// Reads a `.npy` array of `f32` or `f64` (C order) as `f32`, with its shape.
+pub fn read_npy_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let fail = |message: String| Error::Format { path: path.to_path_buf(), message };
+    let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| fail(format!("not a .npy file: {e}")))?;
+    if npy.order() != npyz::Order::C {
+        return Err(fail("Fortran-ordered arrays are not supported (save with C order)".into()));
+    }
+    let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
+    let descr = npy.dtype().descr().trim_matches('\'').to_string();
+    let values = match descr.as_str() {
+        "<f4" => npy.into_vec::<f32>().map_err(|e| fail(e.to_string()))?,
+        "<f8" => npy.into_vec::<f64>().map_err(|e| fail(e.to_string()))?.into_iter().map(|v| v as f32).collect(),
+        other => return Err(fail(format!("dtype {other} (expected float32 <f4 or float64 <f8)"))),
+    };
+    Ok((shape, values))
+}
+
+/// Writes a C-order little-endian `float32` `.npy` array of `shape`, atomically.
+pub fn write_npy_f32(path: &Path, shape: &[usize], values: &[f32]) -> Result<()> {
+    let count: usize = shape.iter().product();
+    if count != values.len() {
+        return Err(Error::ShapeMismatch { what: format!("{}: values for shape {shape:?}", path.display()), expected: count, got: values.len() });
+    }
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let shape_text = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_text}, }}");
+    // Magic (6) + version (2) + length (2) + header, padded with spaces to a multiple of 64, '\n'-ended.
+    let total = (10 + header.len() + 1).div_ceil(64) * 64;
+    header.push_str(&" ".repeat(total - 10 - header.len() - 1));
+    header.push('\n');
+    let mut bytes = Vec::with_capacity(total + values.len() * 4);
+    bytes.extend_from_slice(b"\x93NUMPY\x01\x00");
+    bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    bytes.extend_from_slice(header.as_bytes());
+    for v in values {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    write_atomically(path, &bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn npy_and_png_round_trip() {
+        let dir = std::env::temp_dir().join(format!("vm-engine-io-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let values: Vec<f32> = (0..12).map(|i| i as f32 * 0.5).collect();
+        write_npy_f32(&dir.join("a.npy"), &[3, 4], &values).unwrap();
+        assert_eq!(read_npy_f32(&dir.join("a.npy")).unwrap(), (vec![3, 4], values));
+        let pixels: Vec<u8> = (0..6 * 4 * 3).map(|i| i as u8).collect();
+        write_png(&dir.join("a.png"), 6, 4, 3, &pixels).unwrap();
+        assert_eq!(read_png(&dir.join("a.png")).unwrap(), Image8 { width: 6, height: 4, channels: 3, data: pixels });
+        std::fs::write(dir.join("bad.npy"), b"not numpy").unwrap();
+        assert!(read_npy_f32(&dir.join("bad.npy")).unwrap_err().to_string().contains("bad.npy: not a .npy file"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -54,6 +54,7 @@
 #![allow(non_snake_case)]
 
 pub mod bench;
+pub mod capture;
 pub mod geom;
 pub mod error;
 pub mod gpu;

@@ -19,6 +19,11 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Capture bundles: check one.
+    Capture {
+        #[command(subcommand)]
+        command: CaptureCommand,
+    },
     /// Robot hands: inspect a URDF, place its surface points.
     Robot {
         #[command(subcommand)]
@@ -40,6 +45,15 @@ enum Command {
         /// Shorter measurement (fewer repetitions), for smoke tests.
         #[arg(long)]
         quick: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum CaptureCommand {
+    /// Read every file of a capture bundle; print a summary or every problem (file, frame, what).
+    Check {
+        /// The capture folder (with capture.toml).
+        dir: PathBuf,
     },
 }
 
@@ -115,9 +129,23 @@ fn main() -> anyhow::Result<()> {
     if let Command::Robot { command } = &cli.command {
         return run_robot(command, choice);
     }
+    if let Command::Capture { command: CaptureCommand::Check { dir } } = &cli.command {
+        let report = vm_engine::capture::check(dir)?;
+        println!("{}: {}", dir.display(), report.summary());
+        if !report.empty_mask_frames.is_empty() {
+            println!("flagged: empty object mask in frames {:?}", report.empty_mask_frames);
+        }
+        for problem in &report.problems {
+            println!("problem: {problem}");
+        }
+        if !report.problems.is_empty() {
+            anyhow::bail!("{} problems in {}", report.problems.len(), dir.display());
+        }
+        return Ok(());
+    }
     let selection = Backend::select(choice)?;
     match cli.command {
-        Command::Robot { .. } => unreachable!("handled before backend selection"),
+        Command::Robot { .. } | Command::Capture { .. } => unreachable!("handled before backend selection"),
         Command::Info => print_info(&selection),
         Command::Bench { json, output, filter, quick } => {
             let mut config = BenchConfig { filter, ..BenchConfig::default() };
