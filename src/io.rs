@@ -143,8 +143,24 @@ mod tests {
         let pixels: Vec<u8> = (0..6 * 4 * 3).map(|i| i as u8).collect();
         write_png(&dir.join("a.png"), 6, 4, 3, &pixels).unwrap();
         assert_eq!(read_png(&dir.join("a.png")).unwrap(), Image8 { width: 6, height: 4, channels: 3, data: pixels });
+        let cube = crate::geom::TriMesh::cuboid(glam::Vec3::new(1.0, 2.0, 3.0));
+        write_obj(&dir.join("cube.obj"), &cube).unwrap();
+        assert_eq!(crate::geom::TriMesh::load(&dir.join("cube.obj")).unwrap(), cube);
         std::fs::write(dir.join("bad.npy"), b"not numpy").unwrap();
         assert!(read_npy_f32(&dir.join("bad.npy")).unwrap_err().to_string().contains("bad.npy: not a .npy file"));
         let _ = std::fs::remove_dir_all(&dir);
     }
+}
+
+/// Writes `mesh` as a Wavefront OBJ (vertices and triangles, 1-based), atomically.
+pub fn write_obj(path: &Path, mesh: &crate::geom::TriMesh) -> Result<()> {
+    use std::fmt::Write as _;
+    let mut text = String::from("# vm-engine mesh, metres\n");
+    for v in &mesh.vertices {
+        let _ = writeln!(text, "v {} {} {}", v.x, v.y, v.z);
+    }
+    for t in &mesh.triangles {
+        let _ = writeln!(text, "f {} {} {}", t[0] + 1, t[1] + 1, t[2] + 1);
+    }
+    write_atomically(path, text.as_bytes())
 }

@@ -19,6 +19,15 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The bundled objects: list them, or export one as OBJ.
+    Objects {
+        /// Export this object's mesh (metres, z up, resting on z = 0).
+        #[arg(long, value_name = "NAME", requires = "output")]
+        export: Option<String>,
+        /// Output OBJ file for --export.
+        #[arg(short, long)]
+        output: Option<PathBuf>,
+    },
     /// Capture bundles: check one.
     Capture {
         #[command(subcommand)]
@@ -129,6 +138,31 @@ fn main() -> anyhow::Result<()> {
     if let Command::Robot { command } = &cli.command {
         return run_robot(command, choice);
     }
+    if let Command::Objects { export, output } = &cli.command {
+        match (export, output) {
+            (Some(name), Some(path)) => {
+                let object = vm_engine::geom::objects::bundled_object(name)?;
+                vm_engine::io::write_obj(path, &object.mesh)?;
+                println!("wrote {} ({} triangles) to {}", object.name, object.mesh.triangles.len(), path.display());
+            }
+            _ => {
+                println!("{:<16} {:<16} {:>8} {:>22} {:>10}", "name", "category", "mass kg", "size m (x y z)", "triangles");
+                for object in vm_engine::geom::objects::bundled_objects()? {
+                    let (lo, hi) = object.mesh.bounds();
+                    let size = hi - lo;
+                    println!(
+                        "{:<16} {:<16} {:>8.3} {:>22} {:>10}",
+                        object.name,
+                        object.category,
+                        object.mass,
+                        format!("{:.3} {:.3} {:.3}", size.x, size.y, size.z),
+                        object.mesh.triangles.len()
+                    );
+                }
+            }
+        }
+        return Ok(());
+    }
     if let Command::Capture { command: CaptureCommand::Check { dir } } = &cli.command {
         let report = vm_engine::capture::check(dir)?;
         println!("{}: {}", dir.display(), report.summary());
@@ -145,7 +179,9 @@ fn main() -> anyhow::Result<()> {
     }
     let selection = Backend::select(choice)?;
     match cli.command {
-        Command::Robot { .. } | Command::Capture { .. } => unreachable!("handled before backend selection"),
+        Command::Robot { .. } | Command::Capture { .. } | Command::Objects { .. } => {
+            unreachable!("handled before backend selection")
+        }
         Command::Info => print_info(&selection),
         Command::Bench { json, output, filter, quick } => {
             let mut config = BenchConfig { filter, ..BenchConfig::default() };

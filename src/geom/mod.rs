@@ -5,7 +5,9 @@
 //! Lengths are metres.
 
 pub mod mesh;
+pub mod objects;
 pub mod sampling;
+pub mod shapes;
 
 pub use mesh::TriMesh;
 
