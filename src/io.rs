@@ -145,7 +145,10 @@ mod tests {
         assert_eq!(read_png(&dir.join("a.png")).unwrap(), Image8 { width: 6, height: 4, channels: 3, data: pixels });
         let cube = crate::geom::TriMesh::cuboid(glam::Vec3::new(1.0, 2.0, 3.0));
         write_obj(&dir.join("cube.obj"), &cube).unwrap();
-        assert_eq!(crate::geom::TriMesh::load(&dir.join("cube.obj")).unwrap(), cube);
+        // The loader may renumber vertices (first use order); the triangles' corners must match.
+        let loaded = crate::geom::TriMesh::load(&dir.join("cube.obj")).unwrap();
+        let corners = |m: &crate::geom::TriMesh| (0..m.triangles.len()).map(|t| m.corners(t)).collect::<Vec<_>>();
+        assert_eq!(corners(&loaded), corners(&cube));
         std::fs::write(dir.join("bad.npy"), b"not numpy").unwrap();
         assert!(read_npy_f32(&dir.join("bad.npy")).unwrap_err().to_string().contains("bad.npy: not a .npy file"));
         let _ = std::fs::remove_dir_all(&dir);
