@@ -19,6 +19,20 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Write a PNG of one capture frame: depth colour map (or RGB), mask tints, hand keypoints.
+    Render {
+        /// The capture folder.
+        dir: PathBuf,
+        /// Frame number.
+        #[arg(long, default_value_t = 0)]
+        frame: usize,
+        /// Show the RGB frame underneath instead of depth.
+        #[arg(long)]
+        rgb: bool,
+        /// Output PNG.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
     /// The bundled objects: list them, or export one as OBJ.
     Objects {
         /// Export this object's mesh (metres, z up, resting on z = 0).
@@ -163,6 +177,13 @@ fn main() -> anyhow::Result<()> {
         }
         return Ok(());
     }
+    if let Command::Render { dir, frame, rgb, output } = &cli.command {
+        use vm_engine::capture::render::{Base, render_frame};
+        let image = render_frame(dir, *frame, if *rgb { Base::Rgb } else { Base::Depth })?;
+        vm_engine::io::write_png(output, image.width, image.height, 3, &image.data)?;
+        println!("wrote frame {frame} of {} to {}", dir.display(), output.display());
+        return Ok(());
+    }
     if let Command::Capture { command: CaptureCommand::Check { dir } } = &cli.command {
         let report = vm_engine::capture::check(dir)?;
         println!("{}: {}", dir.display(), report.summary());
@@ -179,7 +200,7 @@ fn main() -> anyhow::Result<()> {
     }
     let selection = Backend::select(choice)?;
     match cli.command {
-        Command::Robot { .. } | Command::Capture { .. } | Command::Objects { .. } => {
+        Command::Robot { .. } | Command::Capture { .. } | Command::Objects { .. } | Command::Render { .. } => {
             unreachable!("handled before backend selection")
         }
         Command::Info => print_info(&selection),

@@ -44,6 +44,8 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+pub mod render;
+
 use crate::error::{Error, Result};
 use crate::geom::TriMesh;
 use crate::io::{read_npy_f32, read_png};
@@ -223,8 +225,8 @@ impl MediapipeHand {
 }
 
 #[derive(Deserialize)]
-struct HandFile<T> {
-    hands: Vec<T>,
+pub(crate) struct HandFile<T> {
+    pub(crate) hands: Vec<T>,
 }
 
 /// A problem found in a capture.

@@ -130,3 +130,21 @@ fn malformed_captures_are_reported_by_file_and_frame() {
     let err = check(Path::new("/nonexistent/capture")).unwrap_err().to_string();
     assert!(err.starts_with("/nonexistent/capture/capture.toml"), "{err}");
 }
+
+#[test]
+fn render_shows_depth_mask_and_keypoints() {
+    let dir = fixture("render", "hamer", &hamer_hand(true));
+    let image = render::render_frame(&dir, 0, render::Base::Depth).unwrap();
+    assert_eq!((image.width, image.height, image.channels), (W, H, 3));
+    let at = |x: u32, y: u32| &image.data[3 * (y * W + x) as usize..3 * (y * W + x) as usize + 3];
+    // Pixel 0 has invalid depth and no overlay: black.
+    assert_eq!(at(0, 0), &[0, 0, 0]);
+    // Mask pixel 20 = (4, 2) is tinted green (unless a keypoint dot covers it).
+    let masked = at(4, 2);
+    assert!(masked[1] >= 127 || masked == [255, 0, 0] || masked == [255, 255, 255], "{masked:?}");
+    // Keypoint 0 lands at box_center + box_size * (-0.4, -0.1) = (2, 2.5): a red dot.
+    assert_eq!(at(2, 2), &[255, 0, 0]);
+    let err = render::render_frame(&dir, 7, render::Base::Depth).unwrap_err();
+    assert!(err.to_string().contains("the capture has 3 frames"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
