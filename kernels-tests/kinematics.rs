@@ -79,7 +79,7 @@ fn kinematics_cpu_twin_matches_the_f64_model() {
                 let got = poses[b * model.links.len() + l];
                 let t = pose.translation.as_vec3().to_array();
                 assert!(close3(&got.translation[..3], &t, 2e-5), "{} link {l}: {:?} vs {t:?}", model.name, got.translation);
-                let r = DQuat::from_mat3(&pose.matrix3.into()).as_quat().to_array();
+                let r = DQuat::from_mat3(&pose.matrix3).as_quat().to_array();
                 assert!(same_rotation(got.rotation, r, 1e-5), "{} link {l} rotation", model.name);
             }
         }

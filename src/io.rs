@@ -129,6 +129,19 @@ pub fn write_npy_f32(path: &Path, shape: &[usize], values: &[f32]) -> Result<()>
     write_atomically(path, &bytes)
 }
 
+/// Writes `mesh` as a Wavefront OBJ (vertices and triangles, 1-based), atomically.
+pub fn write_obj(path: &Path, mesh: &crate::geom::TriMesh) -> Result<()> {
+    use std::fmt::Write as _;
+    let mut text = String::from("# vm-engine mesh, metres\n");
+    for v in &mesh.vertices {
+        let _ = writeln!(text, "v {} {} {}", v.x, v.y, v.z);
+    }
+    for t in &mesh.triangles {
+        let _ = writeln!(text, "f {} {} {}", t[0] + 1, t[1] + 1, t[2] + 1);
+    }
+    write_atomically(path, text.as_bytes())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -153,17 +166,4 @@ mod tests {
         assert!(read_npy_f32(&dir.join("bad.npy")).unwrap_err().to_string().contains("bad.npy: not a .npy file"));
         let _ = std::fs::remove_dir_all(&dir);
     }
-}
-
-/// Writes `mesh` as a Wavefront OBJ (vertices and triangles, 1-based), atomically.
-pub fn write_obj(path: &Path, mesh: &crate::geom::TriMesh) -> Result<()> {
-    use std::fmt::Write as _;
-    let mut text = String::from("# vm-engine mesh, metres\n");
-    for v in &mesh.vertices {
-        let _ = writeln!(text, "v {} {} {}", v.x, v.y, v.z);
-    }
-    for t in &mesh.triangles {
-        let _ = writeln!(text, "f {} {} {}", t[0] + 1, t[1] + 1, t[2] + 1);
-    }
-    write_atomically(path, text.as_bytes())
 }

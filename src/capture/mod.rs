@@ -306,28 +306,25 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
     if manifest.frames == 0 || manifest.width == 0 || manifest.height == 0 {
         return fail("frames, width and height must be positive".into());
     }
-    if let Some(k) = manifest.intrinsics {
-        if ![k.fx, k.fy, k.cx, k.cy].iter().all(|v| v.is_finite()) || k.fx <= 0.0 || k.fy <= 0.0 {
+    if let Some(k) = manifest.intrinsics
+        && (![k.fx, k.fy, k.cx, k.cy].iter().all(|v| v.is_finite()) || k.fx <= 0.0 || k.fy <= 0.0) {
             return fail(format!("intrinsics {k:?} must be finite with fx, fy > 0"));
         }
-    }
     if let Some(g) = manifest.gravity_cam {
         let norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
         if !norm.is_finite() || (norm - 1.0).abs() > 1e-3 {
             return fail(format!("gravity_cam {g:?} must be a unit vector"));
         }
     }
-    if let Some(t) = manifest.world_t_cam {
-        if t.iter().flatten().any(|v| !v.is_finite()) || t[3] != [0.0, 0.0, 0.0, 1.0] {
+    if let Some(t) = manifest.world_t_cam
+        && (t.iter().flatten().any(|v| !v.is_finite()) || t[3] != [0.0, 0.0, 0.0, 1.0]) {
             return fail("world_T_cam must be a finite 4x4 rigid transform with last row 0 0 0 1".into());
         }
-    }
     for (name, value) in [("size_hint", manifest.object.size_hint), ("mass", manifest.object.mass)] {
-        if let Some(v) = value {
-            if !(v.is_finite() && v > 0.0) {
+        if let Some(v) = value
+            && !(v.is_finite() && v > 0.0) {
                 return fail(format!("object.{name} {v} must be positive"));
             }
-        }
     }
     Ok(manifest)
 }

@@ -131,7 +131,7 @@ impl KinematicTable {
                     JointSource::Actuated(i) => (i as u32, 1.0, 0.0),
                     JointSource::Mimic { actuated, multiplier, offset } => (actuated as u32, multiplier as f32, offset as f32),
                 };
-                let rotation = glam::DQuat::from_mat3(&joint.origin.matrix3.into()).normalize().as_quat();
+                let rotation = glam::DQuat::from_mat3(&joint.origin.matrix3).normalize().as_quat();
                 KinematicJoint {
                     origin_rotation: rotation.to_array(),
                     origin_translation: joint.origin.translation.as_vec3().to_array(),
@@ -172,7 +172,7 @@ impl KinematicTable {
     /// Checks `configurations` (B × actuated values) and returns B.
     fn check_configurations(&self, configurations: &[f32]) -> Result<usize> {
         let n = self.actuated.max(1) as usize;
-        if configurations.is_empty() || configurations.len() % n != 0 {
+        if configurations.is_empty() || !configurations.len().is_multiple_of(n) {
             return Err(Error::ShapeMismatch {
                 what: format!("configuration values (a multiple of {n} actuated joints, at least one configuration)"),
                 expected: n * (configurations.len() / n).max(1),
@@ -237,7 +237,7 @@ pub fn forward_kinematics(backend: &Backend, table: &KinematicTable, configurati
 pub fn place_points(backend: &Backend, table: &KinematicTable, poses: &[LinkPose], points: &[PointOnLink]) -> Result<PlacedPoints> {
     table.check_points(points)?;
     let links = table.links as usize;
-    if poses.is_empty() || poses.len() % links != 0 {
+    if poses.is_empty() || !poses.len().is_multiple_of(links) {
         return Err(Error::ShapeMismatch { what: format!("link poses (a multiple of {links} links)"), expected: links, got: poses.len() });
     }
     let configs = poses.len() / links;

@@ -76,7 +76,7 @@ impl RobotModel {
             .collect();
         let areas: Vec<f64> = meshes.iter().map(|m| f64::from(m.total_area())).collect();
         let total: f64 = areas.iter().sum();
-        if !(total > 0.0) || options.count == 0 {
+        if total.is_nan() || total <= 0.0 || options.count == 0 {
             return Err(Error::Empty { what: format!("surface of robot {:?} (no geometry with area)", self.name) });
         }
         // Dense, area-weighted samples: each link gets its share of the total.

@@ -308,7 +308,7 @@ fn real_fingertip(model: &RobotModel, distal: &str) -> DVec3 {
     let mut add = |l: usize, link_T_l: glam::DAffine3| {
         for g in &model.links[l].visuals {
             for v in g.shape.to_mesh().vertices {
-                candidates.push(link_T_l.transform_point3((g.origin.transform_point3(v.as_dvec3())).into()));
+                candidates.push(link_T_l.transform_point3(g.origin.transform_point3(v.as_dvec3())));
             }
         }
     };

@@ -46,7 +46,7 @@ impl Columns {
 }
 
 /// Splits `out` into one mutable slice per item, of the given lengths, in order.
-fn split_per_item<'a, T>(mut out: &'a mut [T], lens: impl Iterator<Item = usize>) -> Vec<&'a mut [T]> {
+fn split_per_item<T>(mut out: &mut [T], lens: impl Iterator<Item = usize>) -> Vec<&mut [T]> {
     let mut slices = Vec::new();
     for len in lens {
         let (head, tail) = std::mem::take(&mut out).split_at_mut(len);
