@@ -51,7 +51,8 @@ fn distance_benches(c: &mut Criterion) {
                             for chunk in chunks {
                                 let started = Instant::now();
                                 let gpu_ms = chunk.run(ctx, "bench", timer.as_mut()).unwrap();
-                                total += gpu_ms.map_or_else(|| started.elapsed(), |ms| Duration::from_secs_f64(ms * 1e-3));
+                                total +=
+                                    gpu_ms.map_or_else(|| started.elapsed(), |ms| Duration::from_secs_f64(ms * 1e-3));
                             }
                         }
                         total

@@ -13,7 +13,8 @@ use vm_engine::robot::{Hand, LoadOptions, SurfaceOptions};
 use vm_engine::{Backend, BackendChoice};
 
 fn kinematics_benches(c: &mut Criterion) {
-    let hand = Hand::bundled("leap", &LoadOptions { floating_wrist: true, ..Default::default() }).expect("bundled hand");
+    let hand =
+        Hand::bundled("leap", &LoadOptions { floating_wrist: true, ..Default::default() }).expect("bundled hand");
     let model = &hand.model;
     let table = KinematicTable::new(model);
     let points = model.surface_points(&SurfaceOptions { count: HAND_POINTS, ..Default::default() }).unwrap();
@@ -24,7 +25,10 @@ fn kinematics_benches(c: &mut Criterion) {
     group.sample_size(10).measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(300));
     group.throughput(Throughput::Elements(HAND_CONFIGS as u64));
     let mut poses = vec![LinkPose::default(); HAND_CONFIGS * model.links.len()];
-    let mut placed = PlacedPoints { positions: vec![[0.0; 4]; HAND_CONFIGS * HAND_POINTS], normals: vec![[0.0; 4]; HAND_CONFIGS * HAND_POINTS] };
+    let mut placed = PlacedPoints {
+        positions: vec![[0.0; 4]; HAND_CONFIGS * HAND_POINTS],
+        normals: vec![[0.0; 4]; HAND_CONFIGS * HAND_POINTS],
+    };
     group.bench_function("hand_points/cpu", |bench| {
         bench.iter(|| {
             kinematics::forward_cpu(&table, &configurations, &mut poses);

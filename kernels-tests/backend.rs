@@ -29,7 +29,11 @@ fn vm_engine(args: &[&str], hide_drivers: bool) -> (bool, String, String) {
         command.env("VK_ICD_FILENAMES", "/nonexistent.json").env("VK_DRIVER_FILES", "/nonexistent.json");
     }
     let out = command.output().expect("run vm-engine");
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 #[test]
@@ -69,7 +73,18 @@ fn bench_json_has_the_documented_fields() {
         assert!(rows.iter().any(|r| r["kernel"] == kernel), "no {kernel} row");
     }
     for row in rows {
-        for field in ["kernel", "shape", "backend", "adapter", "median_ms", "gbps", "floor_ratio", "baseline_ratio", "items_per_s", "unit"] {
+        for field in [
+            "kernel",
+            "shape",
+            "backend",
+            "adapter",
+            "median_ms",
+            "gbps",
+            "floor_ratio",
+            "baseline_ratio",
+            "items_per_s",
+            "unit",
+        ] {
             assert!(row.get(field).is_some(), "row lacks {field}: {row}");
         }
         assert!(row["median_ms"].as_f64().unwrap() > 0.0);

@@ -11,7 +11,11 @@ fn vm_engine(args: &[&str]) -> (bool, String, String) {
         .env("RUST_BACKTRACE", "0")
         .output()
         .expect("run vm-engine");
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 fn bundled(file: &str) -> String {
@@ -20,7 +24,8 @@ fn bundled(file: &str) -> String {
 
 #[test]
 fn cli_robot_info_prints_tree_dof_and_mimics() {
-    let (ok, stdout, stderr) = vm_engine(&["robot", "info", &bundled("inspire/inspire_right.urdf"), "--floating-wrist"]);
+    let (ok, stdout, stderr) =
+        vm_engine(&["robot", "info", &bundled("inspire/inspire_right.urdf"), "--floating-wrist"]);
     assert!(ok, "{stderr}");
     assert!(stdout.contains("dof 18 (12 actuated, 6 mimic)"), "{stdout}");
     assert!(stdout.contains("mimic of \"R_TH_J3\" (source \"R_TH_J2\""), "{stdout}");
@@ -33,7 +38,15 @@ fn cli_robot_points_writes_a_ply_atomically() {
     std::fs::create_dir_all(&dir).unwrap();
     let ply = dir.join("leap.ply");
     let (ok, stdout, stderr) = vm_engine(&[
-        "robot", "points", &bundled("leap/leap_right.urdf"), "--q", "1=0.5, 2=0.7", "--count", "100", "-o", ply.to_str().unwrap(),
+        "robot",
+        "points",
+        &bundled("leap/leap_right.urdf"),
+        "--q",
+        "1=0.5, 2=0.7",
+        "--count",
+        "100",
+        "-o",
+        ply.to_str().unwrap(),
     ]);
     assert!(ok, "{stderr}");
     assert!(stdout.contains("wrote 100 points"), "{stdout}");
@@ -42,11 +55,26 @@ fn cli_robot_points_writes_a_ply_atomically() {
     assert!(text.contains("element vertex 100\n"));
     let body = text.split("end_header\n").nth(1).unwrap();
     assert_eq!(body.lines().count(), 100);
-    assert!(body.lines().all(|l| l.split_whitespace().count() == 6 && l.split_whitespace().all(|v| v.parse::<f32>().is_ok())));
-    let leftovers: Vec<_> = std::fs::read_dir(&dir).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().ends_with(".tmp")).collect();
+    assert!(
+        body.lines()
+            .all(|l| l.split_whitespace().count() == 6 && l.split_whitespace().all(|v| v.parse::<f32>().is_ok()))
+    );
+    let leftovers: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
+        .collect();
     assert!(leftovers.is_empty(), "temporary file left behind");
 
-    let (ok, _, stderr) = vm_engine(&["robot", "points", &bundled("leap/leap_right.urdf"), "--q", "thumb=1", "-o", ply.to_str().unwrap()]);
+    let (ok, _, stderr) = vm_engine(&[
+        "robot",
+        "points",
+        &bundled("leap/leap_right.urdf"),
+        "--q",
+        "thumb=1",
+        "-o",
+        ply.to_str().unwrap(),
+    ]);
     assert!(!ok);
     assert!(stderr.contains("joint \"thumb\"") && stderr.contains("no such joint"), "{stderr}");
     let (ok, _, stderr) = vm_engine(&["robot", "info", "/nonexistent/hand.urdf"]);

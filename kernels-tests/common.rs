@@ -10,15 +10,13 @@ use vm_engine::{Backend, BackendChoice};
 /// `VM_REQUIRE_GPU` is not set).
 pub fn gpu() -> Option<Backend> {
     static GPU: OnceLock<Result<Backend, String>> = OnceLock::new();
-    let gpu = GPU.get_or_init(|| {
-        match Backend::select(BackendChoice::Gpu) {
-            Ok(selection) => {
-                use std::io::Write;
-                let _ = writeln!(std::io::stderr(), "GPU tests run on: {}", selection.reason);
-                Ok(selection.backend)
-            }
-            Err(err) => Err(err.to_string()),
+    let gpu = GPU.get_or_init(|| match Backend::select(BackendChoice::Gpu) {
+        Ok(selection) => {
+            use std::io::Write;
+            let _ = writeln!(std::io::stderr(), "GPU tests run on: {}", selection.reason);
+            Ok(selection.backend)
         }
+        Err(err) => Err(err.to_string()),
     });
     match gpu {
         Ok(backend) => Some(backend.clone()),

@@ -48,12 +48,20 @@ fn assert_nearest_close(what: &str, pairs: &PointPairs, got: &NearestNeighbors, 
             assert_eq!(results.len(), queries.len(), "{what}: pair {b} result count");
             for (found, q) in results.iter().zip(queries) {
                 let expected = want[q];
-                assert!(close(found.distance, expected.distance), "{what}: pair {b} point {q}: {found:?} vs {expected:?}");
+                assert!(
+                    close(found.distance, expected.distance),
+                    "{what}: pair {b} point {q}: {found:?} vs {expected:?}"
+                );
                 assert!((found.index as usize) < targets.len(), "{what}: index out of range");
                 let t = points[targets.start + found.index as usize];
                 let p = points[q];
                 let actual = Vec3::new(p[0] - t[0], p[1] - t[1], p[2] - t[2]).length();
-                assert!(close(actual, found.distance), "{what}: pair {b} point {q}: index {} is at {actual}, reported {}", found.index, found.distance);
+                assert!(
+                    close(actual, found.distance),
+                    "{what}: pair {b} point {q}: index {} is at {actual}, reported {}",
+                    found.index,
+                    found.distance
+                );
             }
         }
     }
@@ -220,7 +228,9 @@ fn distances_nearest_plan_sorts_within_each_set() {
     let expected: usize = pairs
         .spans()
         .iter()
-        .map(|s| s.robot_len.div_ceil(distances::TILE_LEN as usize) + s.object_len.div_ceil(distances::TILE_LEN as usize))
+        .map(|s| {
+            s.robot_len.div_ceil(distances::TILE_LEN as usize) + s.object_len.div_ceil(distances::TILE_LEN as usize)
+        })
         .sum();
     assert_eq!(boxes, expected);
 }

@@ -31,7 +31,13 @@ const GRIPPER: &str = r#"<robot name="gripper">
 </robot>"#;
 
 fn gripper(floating_wrist: bool) -> RobotModel {
-    RobotModel::from_urdf_str(GRIPPER, Path::new("gripper.urdf"), Path::new("."), &LoadOptions { floating_wrist, ..Default::default() }).unwrap()
+    RobotModel::from_urdf_str(
+        GRIPPER,
+        Path::new("gripper.urdf"),
+        Path::new("."),
+        &LoadOptions { floating_wrist, ..Default::default() },
+    )
+    .unwrap()
 }
 
 fn models() -> Vec<RobotModel> {
@@ -52,7 +58,9 @@ fn random_configurations(model: &RobotModel, count: usize, seed: u64) -> Vec<f32
     let mut rng = Rng::new(seed);
     let limits = model.actuated_limits();
     (0..count)
-        .flat_map(|_| limits.iter().map(|&(lo, hi)| rng.uniform(lo.max(-3.0) as f32, hi.min(3.0) as f32)).collect::<Vec<_>>())
+        .flat_map(|_| {
+            limits.iter().map(|&(lo, hi)| rng.uniform(lo.max(-3.0) as f32, hi.min(3.0) as f32)).collect::<Vec<_>>()
+        })
         .collect()
 }
 
@@ -78,7 +86,12 @@ fn kinematics_cpu_twin_matches_the_f64_model() {
             for (l, pose) in want.iter().enumerate() {
                 let got = poses[b * model.links.len() + l];
                 let t = pose.translation.as_vec3().to_array();
-                assert!(close3(&got.translation[..3], &t, 2e-5), "{} link {l}: {:?} vs {t:?}", model.name, got.translation);
+                assert!(
+                    close3(&got.translation[..3], &t, 2e-5),
+                    "{} link {l}: {:?} vs {t:?}",
+                    model.name,
+                    got.translation
+                );
                 let r = DQuat::from_mat3(&pose.matrix3).as_quat().to_array();
                 assert!(same_rotation(got.rotation, r, 1e-5), "{} link {l} rotation", model.name);
             }
@@ -108,7 +121,8 @@ fn kinematics_gpu_matches_cpu_twin() {
         let table = KinematicTable::new(&model);
         for count in [1, 63, 1000] {
             let configs = random_configurations(&model, count, 7 + count as u64);
-            let cpu: Vec<LinkPose> = kinematics::forward_kinematics(&vm_engine::Backend::Cpu, &table, &configs).unwrap();
+            let cpu: Vec<LinkPose> =
+                kinematics::forward_kinematics(&vm_engine::Backend::Cpu, &table, &configs).unwrap();
             let got = kinematics::forward_kinematics(&gpu, &table, &configs).unwrap();
             for (k, (g, c)) in got.iter().zip(&cpu).enumerate() {
                 // Tolerance: f32 with sin/cos that may differ by a few ulps between backends.
@@ -123,7 +137,8 @@ fn kinematics_gpu_matches_cpu_twin() {
 fn kinematics_points_gpu_matches_cpu_and_the_model() {
     for model in models() {
         let table = KinematicTable::new(&model);
-        let points: Arc<Vec<PointOnLink>> = model.surface_points(&SurfaceOptions { count: 300, ..Default::default() }).unwrap();
+        let points: Arc<Vec<PointOnLink>> =
+            model.surface_points(&SurfaceOptions { count: 300, ..Default::default() }).unwrap();
         assert_eq!(points.len(), 300);
         let configs = random_configurations(&model, 37, 3);
         let cpu = kinematics::hand_points(&vm_engine::Backend::Cpu, &table, &configs, &points).unwrap();
@@ -138,12 +153,20 @@ fn kinematics_points_gpu_matches_cpu_and_the_model() {
         }
         for backend in backends().into_iter().skip(1) {
             let got = kinematics::hand_points(&backend, &table, &configs, &points).unwrap();
-            assert!(got.positions.iter().zip(&cpu.positions).all(|(a, b)| close3(a, b, 1e-5)), "{}: positions", model.name);
+            assert!(
+                got.positions.iter().zip(&cpu.positions).all(|(a, b)| close3(a, b, 1e-5)),
+                "{}: positions",
+                model.name
+            );
             assert!(got.normals.iter().zip(&cpu.normals).all(|(a, b)| close3(a, b, 1e-5)), "{}: normals", model.name);
             // Placement alone, from poses computed on the CPU.
             let cpu_poses = kinematics::forward_kinematics(&vm_engine::Backend::Cpu, &table, &configs).unwrap();
             let placed = kinematics::place_points(&backend, &table, &cpu_poses, &points).unwrap();
-            assert!(placed.positions.iter().zip(&cpu.positions).all(|(a, b)| close3(a, b, 1e-5)), "{}: place_points", model.name);
+            assert!(
+                placed.positions.iter().zip(&cpu.positions).all(|(a, b)| close3(a, b, 1e-5)),
+                "{}: place_points",
+                model.name
+            );
         }
     }
 }

@@ -27,7 +27,14 @@ fn raster_depth_of_a_tilted_plane_matches_its_formula() {
     let normal = rotation * Vec3::Z;
     let front = centre - normal * 0.5e-3;
     for backend in backends() {
-        let renders = raster::rasterize(&backend, &CAMERA, 1, &meshes, &[Instance { view: 0, mesh: square, id: 7, cam_T_mesh: pose }]).unwrap();
+        let renders = raster::rasterize(
+            &backend,
+            &CAMERA,
+            1,
+            &meshes,
+            &[Instance { view: 0, mesh: square, id: 7, cam_T_mesh: pose }],
+        )
+        .unwrap();
         let mut checked = 0;
         for j in (0..CAMERA.height).step_by(7) {
             for i in (0..CAMERA.width).step_by(7) {
@@ -51,7 +58,14 @@ fn raster_sphere_depth_and_silhouette_match_their_formulas() {
     let sphere = meshes.add(&TriMesh::sphere(radius, 256)).unwrap();
     let pose = Affine3A::from_translation(Vec3::new(0.0, 0.0, distance));
     for backend in backends() {
-        let renders = raster::rasterize(&backend, &camera, 1, &meshes, &[Instance { view: 0, mesh: sphere, id: 1, cam_T_mesh: pose }]).unwrap();
+        let renders = raster::rasterize(
+            &backend,
+            &camera,
+            1,
+            &meshes,
+            &[Instance { view: 0, mesh: sphere, id: 1, cam_T_mesh: pose }],
+        )
+        .unwrap();
         // Depth along a few rays against the ray-sphere intersection.
         for (i, j) in [(80, 60), (79, 59), (90, 65), (70, 52), (95, 60)] {
             let r = ray(&camera, i, j);
@@ -111,9 +125,19 @@ fn raster_gpu_matches_cpu_twin_on_random_scenes() {
     let mut instances = Vec::new();
     for view in 0..views {
         for k in 0..5 {
-            let rotation = Quat::from_euler(vm_engine::glam::EulerRot::XYZ, rng.uniform(-3.0, 3.0), rng.uniform(-3.0, 3.0), rng.uniform(-3.0, 3.0));
+            let rotation = Quat::from_euler(
+                vm_engine::glam::EulerRot::XYZ,
+                rng.uniform(-3.0, 3.0),
+                rng.uniform(-3.0, 3.0),
+                rng.uniform(-3.0, 3.0),
+            );
             let translation = Vec3::new(rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1), rng.uniform(0.3, 0.9));
-            instances.push(Instance { view, mesh: shapes[rng.below(shapes.len())], id: 1 + k, cam_T_mesh: Affine3A::from_rotation_translation(rotation, translation) });
+            instances.push(Instance {
+                view,
+                mesh: shapes[rng.below(shapes.len())],
+                id: 1 + k,
+                cam_T_mesh: Affine3A::from_rotation_translation(rotation, translation),
+            });
         }
     }
     let cpu = raster::rasterize(&vm_engine::Backend::Cpu, &CAMERA, views, &meshes, &instances).unwrap();
@@ -145,7 +169,10 @@ fn raster_rejects_bad_input() {
     let cpu = vm_engine::Backend::Cpu;
     let at = |view, id| Instance { view, mesh: cube, id, cam_T_mesh: Affine3A::from_translation(Vec3::Z * 3.0) };
     let nan_camera = Camera { fx: f32::NAN, ..CAMERA };
-    assert!(matches!(raster::rasterize(&cpu, &nan_camera, 1, &meshes, &[at(0, 1)]).unwrap_err(), Error::InvalidValue { .. }));
+    assert!(matches!(
+        raster::rasterize(&cpu, &nan_camera, 1, &meshes, &[at(0, 1)]).unwrap_err(),
+        Error::InvalidValue { .. }
+    ));
     let err = raster::rasterize(&cpu, &CAMERA, 1, &meshes, &[at(1, 1)]).unwrap_err();
     assert_eq!(err.to_string(), "instance 0: view 1 of 1");
     let err = raster::rasterize(&cpu, &CAMERA, 1, &meshes, &[at(0, 0)]).unwrap_err();

@@ -12,7 +12,8 @@ fn shader_dir() -> std::path::PathBuf {
 fn parse(name: &str, source: &str) -> naga::Module {
     let module = naga::front::wgsl::parse_str(source)
         .unwrap_or_else(|err| panic!("{name}: parse error:\n{}", err.emit_to_string(source)));
-    let mut validator = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all());
+    let mut validator =
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all());
     if let Err(err) = validator.validate(&module) {
         panic!("{name}: validation error:\n{}", err.emit_to_string(source));
     }

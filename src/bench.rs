@@ -233,7 +233,9 @@ fn hand_point_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<Ben
     let mut rng = Rng::new(9);
     let limits = model.actuated_limits();
     let configurations: Vec<f32> = (0..HAND_CONFIGS)
-        .flat_map(|_| limits.iter().map(|&(lo, hi)| rng.uniform(lo.max(-1.0) as f32, hi.min(1.0) as f32)).collect::<Vec<_>>())
+        .flat_map(|_| {
+            limits.iter().map(|&(lo, hi)| rng.uniform(lo.max(-1.0) as f32, hi.min(1.0) as f32)).collect::<Vec<_>>()
+        })
         .collect();
     let out_bytes = (HAND_CONFIGS * HAND_POINTS * 32) as u64;
     let in_bytes = (configurations.len() * 4 + points.len() * 32) as u64;
@@ -244,7 +246,10 @@ fn hand_point_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<Ben
         let m = match backend {
             Backend::Cpu => {
                 let mut poses = vec![kinematics::LinkPose::default(); HAND_CONFIGS * model.links.len()];
-                let mut placed = PlacedPoints { positions: vec![[0.0; 4]; HAND_CONFIGS * HAND_POINTS], normals: vec![[0.0; 4]; HAND_CONFIGS * HAND_POINTS] };
+                let mut placed = PlacedPoints {
+                    positions: vec![[0.0; 4]; HAND_CONFIGS * HAND_POINTS],
+                    normals: vec![[0.0; 4]; HAND_CONFIGS * HAND_POINTS],
+                };
                 let (ms, runs) = measure(config, || {
                     Ok(wall_ms(|| {
                         kinematics::forward_cpu(&table, &configurations, &mut poses);
@@ -324,7 +329,12 @@ fn raster_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRo
             let shift = glam::Vec3::new(0.01 * view as f32, 0.0, 0.5);
             [
                 Instance { view, mesh: sphere, id: 1, cam_T_mesh: glam::Affine3A::from_translation(shift) },
-                Instance { view, mesh: cube, id: 2, cam_T_mesh: glam::Affine3A::from_translation(shift + glam::Vec3::new(0.0, 0.08, 0.05)) },
+                Instance {
+                    view,
+                    mesh: cube,
+                    id: 2,
+                    cam_T_mesh: glam::Affine3A::from_translation(shift + glam::Vec3::new(0.0, 0.08, 0.05)),
+                },
             ]
         })
         .collect();
@@ -401,8 +411,8 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
         for backend in backends {
             let adapter = backend.adapter_name();
             let software = backend.gpu().is_some_and(|ctx| ctx.is_software());
-            let row = |kernel: &str, m: &Measured, bytes: u64, floor_ms: Option<f64>, items: f64, unit: &str| {
-                BenchRow {
+            let row =
+                |kernel: &str, m: &Measured, bytes: u64, floor_ms: Option<f64>, items: f64, unit: &str| BenchRow {
                     kernel: kernel.into(),
                     shape: shape_name(shape),
                     backend: backend.kind().into(),
@@ -417,13 +427,13 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
                     items_per_s: Some(items / (m.ms * 1e-3)),
                     unit: Some(unit.into()),
                     vs_matrix: None,
-                }
-            };
+                };
 
             let matrix_floor = copy_floor(config, backend, matrix_bytes)?;
             if want_copy {
                 let m = Measured { ms: matrix_floor.0, runs: matrix_floor.1, timing: matrix_floor.2.clone() };
-                let mut copy_row = row("memcopy", &m, 2 * matrix_bytes, Some(matrix_floor.0), matrix_bytes as f64, "bytes");
+                let mut copy_row =
+                    row("memcopy", &m, 2 * matrix_bytes, Some(matrix_floor.0), matrix_bytes as f64, "bytes");
                 copy_row.shape = format!("{} MiB", matrix_bytes >> 20);
                 rows.push(copy_row);
             }
@@ -440,8 +450,10 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
                     }
                     Backend::Gpu(ctx) => {
                         let plan = distances::plan_matrix(&pairs, ctx.max_binding_bytes())?;
-                        let chunks =
-                            plan.iter().map(|c| dist_gpu::PreparedChunk::matrix(ctx, &pairs, c)).collect::<Result<Vec<_>>>()?;
+                        let chunks = plan
+                            .iter()
+                            .map(|c| dist_gpu::PreparedChunk::matrix(ctx, &pairs, c))
+                            .collect::<Result<Vec<_>>>()?;
                         measure_gpu_chunks(config, ctx, "distance_matrix", &chunks)?
                     }
                 };
@@ -465,9 +477,8 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
                 let m = match backend {
                     Backend::Cpu => {
                         let mut out = vec![distances::Nearest::default(); pairs.points().len()];
-                        let (ms, runs) = measure(config, || {
-                            Ok(wall_ms(|| dist_cpu::nearest_neighbors(&nearest_plan, &mut out)))
-                        })?;
+                        let (ms, runs) =
+                            measure(config, || Ok(wall_ms(|| dist_cpu::nearest_neighbors(&nearest_plan, &mut out))))?;
                         Measured { ms, runs, timing: "wall".into() }
                     }
                     Backend::Gpu(ctx) => {
@@ -508,10 +519,24 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
                 };
                 let matrix_api = api(&mut || distances::distance_matrix(backend, &pairs).map(drop))?;
                 let nearest_api = api(&mut || distances::nearest_neighbors(backend, &pairs).map(drop))?;
-                let mut r = row("distance_matrix.api", &matrix_api, matrix_bytes + input_bytes, Some(matrix_floor.0), pairs.matrix_len() as f64, "distances");
+                let mut r = row(
+                    "distance_matrix.api",
+                    &matrix_api,
+                    matrix_bytes + input_bytes,
+                    Some(matrix_floor.0),
+                    pairs.matrix_len() as f64,
+                    "distances",
+                );
                 r.timing = "wall".into();
                 rows.push(r);
-                let mut r = row("nearest_neighbors.api", &nearest_api, nearest_bytes + input_bytes, None, pairs.points().len() as f64, "points");
+                let mut r = row(
+                    "nearest_neighbors.api",
+                    &nearest_api,
+                    nearest_bytes + input_bytes,
+                    None,
+                    pairs.points().len() as f64,
+                    "points",
+                );
                 r.vs_matrix = Some(nearest_api.ms / matrix_api.ms);
                 rows.push(r);
             }
@@ -526,9 +551,8 @@ fn opt(value: Option<f64>, digits: usize) -> String {
 
 /// The rows as an aligned text table.
 pub fn format_table(rows: &[BenchRow]) -> String {
-    let header = [
-        "kernel", "shape", "backend", "adapter", "median ms", "GB/s", "x floor", "x plain loop", "items/s", "vs D",
-    ];
+    let header =
+        ["kernel", "shape", "backend", "adapter", "median ms", "GB/s", "x floor", "x plain loop", "items/s", "vs D"];
     let body: Vec<[String; 10]> = rows
         .iter()
         .map(|r| {

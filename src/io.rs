@@ -8,7 +8,9 @@ use crate::error::{Error, Result};
 
 /// Writes `bytes` to `path` atomically (temporary file in the same folder, synced, renamed).
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
-    let file_name = path.file_name().ok_or_else(|| Error::Format { path: path.to_path_buf(), message: "not a file path".into() })?;
+    let file_name = path
+        .file_name()
+        .ok_or_else(|| Error::Format { path: path.to_path_buf(), message: "not a file path".into() })?;
     let tmp = path.with_file_name(format!(".{}.tmp", file_name.to_string_lossy()));
     let result = (|| {
         let mut file = std::fs::File::create(&tmp)?;
@@ -26,7 +28,11 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
 /// Positions in metres. `positions` and `normals` are `[x, y, z, _]` and must have equal lengths.
 pub fn write_points_ply(path: &Path, positions: &[[f32; 4]], normals: &[[f32; 4]]) -> Result<()> {
     if positions.len() != normals.len() {
-        return Err(Error::ShapeMismatch { what: "normals (one per point)".into(), expected: positions.len(), got: normals.len() });
+        return Err(Error::ShapeMismatch {
+            what: "normals (one per point)".into(),
+            expected: positions.len(),
+            got: normals.len(),
+        });
     }
     let mut text = format!(
         "ply\nformat ascii 1.0\ncomment vm-engine points, metres\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty float nx\nproperty float ny\nproperty float nz\nend_header\n",
@@ -72,18 +78,31 @@ pub fn write_png(path: &Path, width: u32, height: u32, channels: u32, data: &[u8
         1 => png::ColorType::Grayscale,
         3 => png::ColorType::Rgb,
         4 => png::ColorType::Rgba,
-        _ => return Err(Error::InvalidValue { what: "PNG channels".into(), problem: format!("{channels} (expected 1, 3 or 4)") }),
+        _ => {
+            return Err(Error::InvalidValue {
+                what: "PNG channels".into(),
+                problem: format!("{channels} (expected 1, 3 or 4)"),
+            });
+        }
     };
     if data.len() != (width * height * channels) as usize {
-        return Err(Error::ShapeMismatch { what: format!("{}: PNG bytes", path.display()), expected: (width * height * channels) as usize, got: data.len() });
+        return Err(Error::ShapeMismatch {
+            what: format!("{}: PNG bytes", path.display()),
+            expected: (width * height * channels) as usize,
+            got: data.len(),
+        });
     }
     let mut bytes = Vec::new();
     {
         let mut encoder = png::Encoder::new(&mut bytes, width, height);
         encoder.set_color(color);
         encoder.set_depth(png::BitDepth::Eight);
-        let mut writer = encoder.write_header().map_err(|e| Error::Format { path: path.to_path_buf(), message: format!("PNG: {e}") })?;
-        writer.write_image_data(data).map_err(|e| Error::Format { path: path.to_path_buf(), message: format!("PNG: {e}") })?;
+        let mut writer = encoder
+            .write_header()
+            .map_err(|e| Error::Format { path: path.to_path_buf(), message: format!("PNG: {e}") })?;
+        writer
+            .write_image_data(data)
+            .map_err(|e| Error::Format { path: path.to_path_buf(), message: format!("PNG: {e}") })?;
     }
     write_atomically(path, &bytes)
 }
@@ -110,7 +129,11 @@ pub fn read_npy_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
 pub fn write_npy_f32(path: &Path, shape: &[usize], values: &[f32]) -> Result<()> {
     let count: usize = shape.iter().product();
     if count != values.len() {
-        return Err(Error::ShapeMismatch { what: format!("{}: values for shape {shape:?}", path.display()), expected: count, got: values.len() });
+        return Err(Error::ShapeMismatch {
+            what: format!("{}: values for shape {shape:?}", path.display()),
+            expected: count,
+            got: values.len(),
+        });
     }
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
     let shape_text = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };

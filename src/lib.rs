@@ -55,8 +55,8 @@
 
 pub mod bench;
 pub mod capture;
-pub mod geom;
 pub mod error;
+pub mod geom;
 pub mod gpu;
 pub mod human;
 pub mod io;
@@ -65,5 +65,5 @@ pub mod rng;
 pub mod robot;
 
 pub use error::{Error, Result};
-pub use gpu::{Backend, BackendChoice, GpuContext};
 pub use glam;
+pub use gpu::{Backend, BackendChoice, GpuContext};

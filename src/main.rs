@@ -8,7 +8,11 @@ use vm_engine::bench::{self, BenchConfig};
 use vm_engine::{Backend, BackendChoice};
 
 #[derive(Parser)]
-#[command(name = "vm-engine", version, about = "Dexterous robot hands from human RGB videos: the VideoManip pipeline as a GPU-compute engine")]
+#[command(
+    name = "vm-engine",
+    version,
+    about = "Dexterous robot hands from human RGB videos: the VideoManip pipeline as a GPU-compute engine"
+)]
 struct Cli {
     /// Where kernels run: auto (hardware GPU, else software Vulkan, else CPU), gpu, or cpu.
     #[arg(long, global = true, env = "VM_BACKEND", default_value = "auto")]
@@ -160,7 +164,10 @@ fn main() -> anyhow::Result<()> {
                 println!("wrote {} ({} triangles) to {}", object.name, object.mesh.triangles.len(), path.display());
             }
             _ => {
-                println!("{:<16} {:<16} {:>8} {:>22} {:>10}", "name", "category", "mass kg", "size m (x y z)", "triangles");
+                println!(
+                    "{:<16} {:<16} {:>8} {:>22} {:>10}",
+                    "name", "category", "mass kg", "size m (x y z)", "triangles"
+                );
                 for object in vm_engine::geom::objects::bundled_objects()? {
                     let (lo, hi) = object.mesh.bounds();
                     let size = hi - lo;
@@ -277,16 +284,21 @@ fn print_info(selection: &vm_engine::gpu::Selection) -> anyhow::Result<()> {
     println!("  max_compute_workgroup_storage_size: {} bytes", l.max_compute_workgroup_storage_size);
     println!("  max_compute_workgroups_per_dimension: {}", l.max_compute_workgroups_per_dimension);
     let adapter_limits = ctx.adapter.limits();
-    println!("adapter offers: max_storage_buffer_binding_size {} MiB, max_buffer_size {} MiB",
-        adapter_limits.max_storage_buffer_binding_size >> 20, adapter_limits.max_buffer_size >> 20);
+    println!(
+        "adapter offers: max_storage_buffer_binding_size {} MiB, max_buffer_size {} MiB",
+        adapter_limits.max_storage_buffer_binding_size >> 20,
+        adapter_limits.max_buffer_size >> 20
+    );
     let features = ctx.adapter.features();
     let has = |f: wgpu::Features| if features.contains(f) { "yes" } else { "no" };
-    println!("features: timestamp_query {} (in use: {}), shader_f16 {}, subgroup {}, shader_f64 {}",
+    println!(
+        "features: timestamp_query {} (in use: {}), shader_f16 {}, subgroup {}, shader_f64 {}",
         has(wgpu::Features::TIMESTAMP_QUERY),
         if ctx.has_timestamps() { "yes" } else { "no" },
         has(wgpu::Features::SHADER_F16),
         has(wgpu::Features::SUBGROUP),
-        has(wgpu::Features::SHADER_F64));
+        has(wgpu::Features::SHADER_F64)
+    );
     println!("subgroup size: {}..{}", info.subgroup_min_size, info.subgroup_max_size);
     Ok(())
 }

@@ -298,7 +298,8 @@ pub fn frame_path(dir: &Path, pattern: &str, frame: usize) -> PathBuf {
 pub fn read_manifest(dir: &Path) -> Result<Manifest> {
     let path = dir.join("capture.toml");
     let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-    let manifest: Manifest = toml::from_str(&text).map_err(|e| Error::Format { path: path.clone(), message: e.to_string() })?;
+    let manifest: Manifest =
+        toml::from_str(&text).map_err(|e| Error::Format { path: path.clone(), message: e.to_string() })?;
     let fail = |message: String| Err(Error::Format { path: path.clone(), message });
     if !(manifest.fps.is_finite() && manifest.fps > 0.0) {
         return fail(format!("fps {} must be positive", manifest.fps));
@@ -307,9 +308,10 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
         return fail("frames, width and height must be positive".into());
     }
     if let Some(k) = manifest.intrinsics
-        && (![k.fx, k.fy, k.cx, k.cy].iter().all(|v| v.is_finite()) || k.fx <= 0.0 || k.fy <= 0.0) {
-            return fail(format!("intrinsics {k:?} must be finite with fx, fy > 0"));
-        }
+        && (![k.fx, k.fy, k.cx, k.cy].iter().all(|v| v.is_finite()) || k.fx <= 0.0 || k.fy <= 0.0)
+    {
+        return fail(format!("intrinsics {k:?} must be finite with fx, fy > 0"));
+    }
     if let Some(g) = manifest.gravity_cam {
         let norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
         if !norm.is_finite() || (norm - 1.0).abs() > 1e-3 {
@@ -317,14 +319,16 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
         }
     }
     if let Some(t) = manifest.world_t_cam
-        && (t.iter().flatten().any(|v| !v.is_finite()) || t[3] != [0.0, 0.0, 0.0, 1.0]) {
-            return fail("world_T_cam must be a finite 4x4 rigid transform with last row 0 0 0 1".into());
-        }
+        && (t.iter().flatten().any(|v| !v.is_finite()) || t[3] != [0.0, 0.0, 0.0, 1.0])
+    {
+        return fail("world_T_cam must be a finite 4x4 rigid transform with last row 0 0 0 1".into());
+    }
     for (name, value) in [("size_hint", manifest.object.size_hint), ("mass", manifest.object.mass)] {
         if let Some(v) = value
-            && !(v.is_finite() && v > 0.0) {
-                return fail(format!("object.{name} {v} must be positive"));
-            }
+            && !(v.is_finite() && v > 0.0)
+        {
+            return fail(format!("object.{name} {v} must be positive"));
+        }
     }
     Ok(manifest)
 }
@@ -342,7 +346,11 @@ fn check_hamer(hand: &HamerHand) -> std::result::Result<(), String> {
         return Err(format!("betas has {} values, expected 10", hand.betas.len()));
     }
     if hand.keypoints_3d.len() != 21 || hand.keypoints_2d.len() != 21 {
-        return Err(format!("keypoints_3d/2d have {}/{} joints, expected 21", hand.keypoints_3d.len(), hand.keypoints_2d.len()));
+        return Err(format!(
+            "keypoints_3d/2d have {}/{} joints, expected 21",
+            hand.keypoints_3d.len(),
+            hand.keypoints_2d.len()
+        ));
     }
     let finite = finite_rows(&hand.global_orient)
         && hand.hand_pose.iter().all(|r| finite_rows(r))
@@ -367,7 +375,11 @@ fn check_mediapipe(hand: &MediapipeHand, mirrored: bool) -> std::result::Result<
         return Err(format!("handedness {:?} is neither Left nor Right", hand.handedness));
     }
     if hand.image_landmarks.len() != 21 || hand.world_landmarks.len() != 21 {
-        return Err(format!("{} image / {} world landmarks, expected 21", hand.image_landmarks.len(), hand.world_landmarks.len()));
+        return Err(format!(
+            "{} image / {} world landmarks, expected 21",
+            hand.image_landmarks.len(),
+            hand.world_landmarks.len()
+        ));
     }
     if !finite_rows(&hand.image_landmarks) || !finite_rows(&hand.world_landmarks) || !hand.score.is_finite() {
         return Err("a value is NaN or infinite".into());
@@ -390,7 +402,9 @@ fn message(error: &Error) -> String {
 pub fn check(dir: &Path) -> Result<CheckReport> {
     let manifest = read_manifest(dir)?;
     let mut problems = Vec::new();
-    let mut problem = |file: &Path, frame: Option<usize>, what: String| problems.push(Problem { file: file.to_path_buf(), frame, what });
+    let mut problem = |file: &Path, frame: Option<usize>, what: String| {
+        problems.push(Problem { file: file.to_path_buf(), frame, what })
+    };
     let mesh_path = dir.join(&manifest.object.mesh);
     let mesh_size = match TriMesh::load(&mesh_path) {
         Ok(mesh) => (mesh.vertices.len(), mesh.triangles.len()),
@@ -408,9 +422,14 @@ pub fn check(dir: &Path) -> Result<CheckReport> {
         match read_npy_f32(&depth_path) {
             Ok((shape, values)) if shape == [h, w] => {
                 if let Some(v) = values.iter().find(|v| v.is_infinite() || **v < 0.0) {
-                    problem(&depth_path, Some(frame), format!("depth {v} is negative or infinite (0 or NaN mark invalid pixels)"));
+                    problem(
+                        &depth_path,
+                        Some(frame),
+                        format!("depth {v} is negative or infinite (0 or NaN mark invalid pixels)"),
+                    );
                 }
-                valid_depth += values.iter().filter(|v| v.is_finite() && **v > 0.0).count() as f64 / values.len() as f64;
+                valid_depth +=
+                    values.iter().filter(|v| v.is_finite() && **v > 0.0).count() as f64 / values.len() as f64;
             }
             Ok((shape, _)) => problem(&depth_path, Some(frame), format!("depth shape {shape:?}, expected [{h}, {w}]")),
             Err(e) => problem(&depth_path, Some(frame), message(&e)),
@@ -426,11 +445,15 @@ pub fn check(dir: &Path) -> Result<CheckReport> {
                 continue;
             }
             match read_png(&path) {
-                Ok(image) if (image.width as usize, image.height as usize) != (w, h) => {
-                    problem(&path, Some(frame), format!("image is {} x {}, expected {w} x {h}", image.width, image.height))
-                }
+                Ok(image) if (image.width as usize, image.height as usize) != (w, h) => problem(
+                    &path,
+                    Some(frame),
+                    format!("image is {} x {}, expected {w} x {h}", image.width, image.height),
+                ),
                 Ok(image) => {
-                    if is_object_mask && !image.data.chunks(image.channels as usize).any(|p| p.iter().take(3).any(|&c| c > 0)) {
+                    if is_object_mask
+                        && !image.data.chunks(image.channels as usize).any(|p| p.iter().take(3).any(|&c| c > 0))
+                    {
                         empty_mask_frames.push(frame);
                     }
                 }
@@ -449,18 +472,26 @@ pub fn check(dir: &Path) -> Result<CheckReport> {
             }
         };
         let found = match manifest.hand.source {
-            HandSource::Hamer => serde_json::from_str::<HandFile<HamerHand>>(&text).map_err(|e| e.to_string()).and_then(|file| {
-                for (k, hand) in file.hands.iter().enumerate() {
-                    check_hamer(hand).map_err(|e| format!("hand {k}: {e}"))?;
-                }
-                Ok(file.hands.iter().any(|hand| hand.is_right == (manifest.hand.side == Side::Right)))
-            }),
-            HandSource::Mediapipe => serde_json::from_str::<HandFile<MediapipeHand>>(&text).map_err(|e| e.to_string()).and_then(|file| {
-                for (k, hand) in file.hands.iter().enumerate() {
-                    check_mediapipe(hand, manifest.hand.mediapipe_mirrored).map_err(|e| format!("hand {k}: {e}"))?;
-                }
-                Ok(file.hands.iter().any(|hand| hand.side(manifest.hand.mediapipe_mirrored) == Some(manifest.hand.side)))
-            }),
+            HandSource::Hamer => {
+                serde_json::from_str::<HandFile<HamerHand>>(&text).map_err(|e| e.to_string()).and_then(|file| {
+                    for (k, hand) in file.hands.iter().enumerate() {
+                        check_hamer(hand).map_err(|e| format!("hand {k}: {e}"))?;
+                    }
+                    Ok(file.hands.iter().any(|hand| hand.is_right == (manifest.hand.side == Side::Right)))
+                })
+            }
+            HandSource::Mediapipe => {
+                serde_json::from_str::<HandFile<MediapipeHand>>(&text).map_err(|e| e.to_string()).and_then(|file| {
+                    for (k, hand) in file.hands.iter().enumerate() {
+                        check_mediapipe(hand, manifest.hand.mediapipe_mirrored)
+                            .map_err(|e| format!("hand {k}: {e}"))?;
+                    }
+                    Ok(file
+                        .hands
+                        .iter()
+                        .any(|hand| hand.side(manifest.hand.mediapipe_mirrored) == Some(manifest.hand.side)))
+                })
+            }
         };
         match found {
             Ok(true) => hand_frames += 1,
@@ -468,7 +499,14 @@ pub fn check(dir: &Path) -> Result<CheckReport> {
             Err(e) => problem(&hand_path, Some(frame), e),
         }
     }
-    Ok(CheckReport { valid_depth: valid_depth / manifest.frames as f64, manifest, problems, empty_mask_frames, hand_frames, mesh_size })
+    Ok(CheckReport {
+        valid_depth: valid_depth / manifest.frames as f64,
+        manifest,
+        problems,
+        empty_mask_frames,
+        hand_frames,
+        mesh_size,
+    })
 }
 #[cfg(test)]
 mod tests;

@@ -9,8 +9,26 @@ use crate::io::{Image8, read_npy_f32, read_png};
 
 /// Bones of the 21-keypoint skeleton (MediaPipe / OpenPose order).
 pub const BONES: [(usize, usize); 20] = [
-    (0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (0, 9), (9, 10),
-    (10, 11), (11, 12), (0, 13), (13, 14), (14, 15), (15, 16), (0, 17), (17, 18), (18, 19), (19, 20),
+    (0, 1),
+    (1, 2),
+    (2, 3),
+    (3, 4),
+    (0, 5),
+    (5, 6),
+    (6, 7),
+    (7, 8),
+    (0, 9),
+    (9, 10),
+    (10, 11),
+    (11, 12),
+    (0, 13),
+    (13, 14),
+    (14, 15),
+    (15, 16),
+    (0, 17),
+    (17, 18),
+    (18, 19),
+    (19, 20),
 ];
 
 /// What the picture shows underneath the overlays.
@@ -50,7 +68,10 @@ fn line(image: &mut Image8, a: [f64; 2], b: [f64; 2], rgb: [u8; 3]) {
 pub fn render_frame(dir: &Path, frame: usize, base: Base) -> Result<Image8> {
     let manifest = read_manifest(dir)?;
     if frame >= manifest.frames {
-        return Err(Error::InvalidValue { what: format!("frame {frame}"), problem: format!("the capture has {} frames", manifest.frames) });
+        return Err(Error::InvalidValue {
+            what: format!("frame {frame}"),
+            problem: format!("the capture has {} frames", manifest.frames),
+        });
     }
     let (w, h) = (manifest.width, manifest.height);
     let mut image = Image8 { width: w, height: h, channels: 3, data: vec![0; (w * h * 3) as usize] };
@@ -59,7 +80,10 @@ pub fn render_frame(dir: &Path, frame: usize, base: Base) -> Result<Image8> {
         (Base::Rgb, Some(path)) => {
             let rgb = read_png(&path)?;
             if (rgb.width, rgb.height) != (w, h) {
-                return Err(Error::Format { path, message: format!("image is {} x {}, expected {w} x {h}", rgb.width, rgb.height) });
+                return Err(Error::Format {
+                    path,
+                    message: format!("image is {} x {}, expected {w} x {h}", rgb.width, rgb.height),
+                });
             }
             for (pixel, out) in rgb.data.chunks(rgb.channels as usize).zip(image.data.chunks_mut(3)) {
                 if rgb.channels >= 3 {
@@ -85,11 +109,16 @@ pub fn render_frame(dir: &Path, frame: usize, base: Base) -> Result<Image8> {
         }
     }
     // Masks as tints: object green, hand blue.
-    for (pattern, tint) in [(Some(&manifest.files.object_mask), [0u8, 255, 0]), (manifest.files.hand_mask.as_ref(), [0, 0, 255])] {
+    for (pattern, tint) in
+        [(Some(&manifest.files.object_mask), [0u8, 255, 0]), (manifest.files.hand_mask.as_ref(), [0, 0, 255])]
+    {
         let Some(path) = pattern.map(|p| frame_path(dir, p, frame)).filter(|p| p.exists()) else { continue };
         let mask = read_png(&path)?;
         if (mask.width, mask.height) != (w, h) {
-            return Err(Error::Format { path, message: format!("mask is {} x {}, expected {w} x {h}", mask.width, mask.height) });
+            return Err(Error::Format {
+                path,
+                message: format!("mask is {} x {}, expected {w} x {h}", mask.width, mask.height),
+            });
         }
         for (m, out) in mask.data.chunks(mask.channels as usize).zip(image.data.chunks_mut(3)) {
             if m.iter().take(3).any(|&c| c > 0) {

@@ -37,7 +37,10 @@ fn hamer_hand_with(is_right: bool, rotations: usize) -> String {
 
 fn mediapipe_hand(label: &str) -> String {
     let lm: Vec<String> = (0..21).map(|i| format!("[{},0.5,0.0]", 0.3 + i as f64 * 0.01)).collect();
-    format!(r#"{{"handedness": "{label}", "score": 0.97, "image_landmarks": [{0}], "world_landmarks": [{0}]}}"#, lm.join(","))
+    format!(
+        r#"{{"handedness": "{label}", "score": 0.97, "image_landmarks": [{0}], "world_landmarks": [{0}]}}"#,
+        lm.join(",")
+    )
 }
 
 fn fixture(name: &str, source: &str, hand: &str) -> PathBuf {
@@ -47,7 +50,8 @@ fn fixture(name: &str, source: &str, hand: &str) -> PathBuf {
         std::fs::create_dir_all(dir.join(sub)).unwrap();
     }
     std::fs::write(dir.join("capture.toml"), manifest(source, "")).unwrap();
-    std::fs::write(dir.join("object.obj"), "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n").unwrap();
+    std::fs::write(dir.join("object.obj"), "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+        .unwrap();
     for frame in 0..3 {
         let mut depth = vec![0.6f32; (W * H) as usize];
         depth[0] = 0.0; // invalid pixel
@@ -111,7 +115,9 @@ fn malformed_captures_are_reported_by_file_and_frame() {
     std::fs::write(frame_path(&dir, "hand/{frame}.json", 2), format!(r#"{{"hands": [{bad_hand}]}}"#)).unwrap();
     std::fs::write(dir.join("object.obj"), "v 0 0 0\n").unwrap();
     let problems = problems_of(&dir);
-    let expect = |needle: &str| assert!(problems.iter().any(|p| p.contains(needle)), "no problem containing {needle:?} in {problems:#?}");
+    let expect = |needle: &str| {
+        assert!(problems.iter().any(|p| p.contains(needle)), "no problem containing {needle:?} in {problems:#?}")
+    };
     expect("00000.npy (frame 0): depth shape [6, 3], expected [6, 8]");
     expect("00002.npy (frame 2): ");
     expect("00001.png (frame 1): image is 4 x 4, expected 8 x 6");

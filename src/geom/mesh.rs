@@ -85,15 +85,10 @@ impl TriMesh {
 
     /// This mesh with every vertex scaled per axis, then moved by `pose`.
     pub fn transformed(&self, scale: Vec3, pose: &DAffine3) -> TriMesh {
-        let vertices = self
-            .vertices
-            .iter()
-            .map(|&v| pose.transform_point3((v * scale).as_dvec3()).as_vec3())
-            .collect();
+        let vertices = self.vertices.iter().map(|&v| pose.transform_point3((v * scale).as_dvec3()).as_vec3()).collect();
         // A mirroring scale (odd number of negative axes) flips orientation: swap to keep it.
         let mirrored = scale.x * scale.y * scale.z < 0.0;
-        let triangles =
-            self.triangles.iter().map(|&[a, b, c]| if mirrored { [a, c, b] } else { [a, b, c] }).collect();
+        let triangles = self.triangles.iter().map(|&[a, b, c]| if mirrored { [a, c, b] } else { [a, b, c] }).collect();
         TriMesh { vertices, triangles }
     }
 
@@ -108,7 +103,13 @@ impl TriMesh {
     pub fn cuboid(size: Vec3) -> TriMesh {
         let h = size * 0.5;
         let vertices = (0..8)
-            .map(|i| Vec3::new(if i & 1 == 0 { -h.x } else { h.x }, if i & 2 == 0 { -h.y } else { h.y }, if i & 4 == 0 { -h.z } else { h.z }))
+            .map(|i| {
+                Vec3::new(
+                    if i & 1 == 0 { -h.x } else { h.x },
+                    if i & 2 == 0 { -h.y } else { h.y },
+                    if i & 4 == 0 { -h.z } else { h.z },
+                )
+            })
             .collect();
         // Faces as quads (outward, counter-clockwise), two triangles each.
         let quads = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
@@ -286,7 +287,8 @@ fn load_gltf(path: &Path) -> Result<TriMesh> {
             }
             gltf::buffer::Source::Uri(uri) => match uri.strip_prefix("data:") {
                 Some(data) => {
-                    let (_, payload) = data.split_once(";base64,").ok_or_else(|| format_error(path, "glTF data URI is not base64"))?;
+                    let (_, payload) =
+                        data.split_once(";base64,").ok_or_else(|| format_error(path, "glTF data URI is not base64"))?;
                     decode_base64(payload).ok_or_else(|| format_error(path, "glTF data URI has invalid base64"))?
                 }
                 None => {
@@ -296,7 +298,10 @@ fn load_gltf(path: &Path) -> Result<TriMesh> {
             },
         };
         if data.len() < buffer.length() {
-            return Err(format_error(path, format!("glTF buffer {} holds {} of {} bytes", buffer.index(), data.len(), buffer.length())));
+            return Err(format_error(
+                path,
+                format!("glTF buffer {} holds {} of {} bytes", buffer.index(), data.len(), buffer.length()),
+            ));
         }
         buffers.push(data);
     }
@@ -413,7 +418,12 @@ mod tests {
             "accessors":[{{"bufferView":0,"componentType":5126,"count":4,"type":"VEC3","min":[0,0,0],"max":[1,1,0]}},
                          {{"bufferView":1,"componentType":5123,"count":6,"type":"SCALAR"}}]}}"#
         );
-        for (name, text) in [("square.obj", obj.to_string()), ("square.stl", stl.to_string()), ("square.ply", ply.to_string()), ("square.gltf", gltf)] {
+        for (name, text) in [
+            ("square.obj", obj.to_string()),
+            ("square.stl", stl.to_string()),
+            ("square.ply", ply.to_string()),
+            ("square.gltf", gltf),
+        ] {
             let mesh = TriMesh::load(&temp_file(name, text.as_bytes())).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert_eq!(mesh.triangles.len(), 2, "{name}");
             assert!((mesh.total_area() - 1.0).abs() < 1e-6, "{name}: area {}", mesh.total_area());

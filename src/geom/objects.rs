@@ -90,14 +90,17 @@ pub fn bundled_objects() -> Result<Vec<BundledObject>> {
         .map(|entry| {
             let mut mesh = TriMesh::default();
             for (k, part) in entry.parts.iter().enumerate() {
-                let shape = match (&part.revolve, part.cuboid, &part.cylinder, &part.capsule, &part.sphere, &part.torus) {
+                let shape = match (&part.revolve, part.cuboid, &part.cylinder, &part.capsule, &part.sphere, &part.torus)
+                {
                     (Some(profile), None, None, None, None, None) => revolve(profile, SEGMENTS),
                     (None, Some(size), None, None, None, None) => TriMesh::cuboid(glam::Vec3::from_array(size)),
                     (None, None, Some(c), None, None, None) => TriMesh::cylinder(c.radius, c.length, SEGMENTS),
                     (None, None, None, Some(c), None, None) => TriMesh::capsule(c.radius, c.length, SEGMENTS),
                     (None, None, None, None, Some(s), None) => TriMesh::sphere(s.radius, SEGMENTS),
                     (None, None, None, None, None, Some(t)) => torus(t.major, t.minor, SEGMENTS, SEGMENTS / 2),
-                    _ => return Err(fail(format!("object {:?} part {k}: exactly one shape kind expected", entry.name))),
+                    _ => {
+                        return Err(fail(format!("object {:?} part {k}: exactly one shape kind expected", entry.name)));
+                    }
                 };
                 mesh.append(&shape.transformed(glam::Vec3::ONE, &pose_from_xyz_rpy(part.offset, part.rpy)));
             }
@@ -131,7 +134,22 @@ mod tests {
         assert!(objects.len() >= 20, "{} objects", objects.len());
         let mut categories: Vec<&str> = objects.iter().map(|o| o.category.as_str()).collect();
         categories.dedup();
-        for category in ["bottle", "spray bottle", "soap dispenser", "can", "bowl", "mug", "box", "apple", "pan", "hat", "glasses case", "bag", "bulb", "drawer"] {
+        for category in [
+            "bottle",
+            "spray bottle",
+            "soap dispenser",
+            "can",
+            "bowl",
+            "mug",
+            "box",
+            "apple",
+            "pan",
+            "hat",
+            "glasses case",
+            "bag",
+            "bulb",
+            "drawer",
+        ] {
             assert!(categories.contains(&category), "no {category}");
         }
         for object in &objects {

@@ -41,11 +41,7 @@ pub fn storage_from_slice<T: Pod>(ctx: &GpuContext, label: &str, data: &[T]) -> 
             usage,
         }));
     }
-    Ok(ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-        label: Some(label),
-        contents: bytes,
-        usage,
-    }))
+    Ok(ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents: bytes, usage }))
 }
 
 /// An uninitialised storage buffer of `bytes` that kernels write (`STORAGE | COPY_SRC | COPY_DST`).
@@ -132,19 +128,19 @@ pub fn read_staging_into<T: Pod>(
 }
 
 /// Copies `len_bytes` from `buffer` to a new staging buffer and reads them back as `T`s.
-pub fn read_back<T: Pod>(
-    ctx: &GpuContext,
-    kernel: &'static str,
-    buffer: &wgpu::Buffer,
-    len: usize,
-) -> Result<Vec<T>> {
+pub fn read_back<T: Pod>(ctx: &GpuContext, kernel: &'static str, buffer: &wgpu::Buffer, len: usize) -> Result<Vec<T>> {
     let mut out = vec![T::zeroed(); len];
     read_back_into(ctx, kernel, buffer, &mut out)?;
     Ok(out)
 }
 
 /// Copies `out.len()` elements from the start of `buffer` into `out`.
-pub fn read_back_into<T: Pod>(ctx: &GpuContext, kernel: &'static str, buffer: &wgpu::Buffer, out: &mut [T]) -> Result<()> {
+pub fn read_back_into<T: Pod>(
+    ctx: &GpuContext,
+    kernel: &'static str,
+    buffer: &wgpu::Buffer,
+    out: &mut [T],
+) -> Result<()> {
     let len_bytes = std::mem::size_of_val(out) as u64;
     let staging_buffer = staging(ctx, "read-back", len_bytes);
     ctx.scoped(kernel, || {
@@ -162,11 +158,7 @@ pub fn read_back_into<T: Pod>(ctx: &GpuContext, kernel: &'static str, buffer: &w
 /// dimension, and the shader skips the ids past `count` in the last row.
 pub fn workgroup_grid(count: u32) -> [u32; 3] {
     const MAX_PER_DIM: u32 = 65535;
-    if count <= MAX_PER_DIM {
-        [count.max(1), 1, 1]
-    } else {
-        [MAX_PER_DIM, count.div_ceil(MAX_PER_DIM), 1]
-    }
+    if count <= MAX_PER_DIM { [count.max(1), 1, 1] } else { [MAX_PER_DIM, count.div_ceil(MAX_PER_DIM), 1] }
 }
 
 /// `value` rounded up to a multiple of `align`.

@@ -20,10 +20,8 @@ impl Dispatch {
     /// Records this dispatch in its own compute pass, timed by `timer` if given.
     pub fn record(&self, encoder: &mut wgpu::CommandEncoder, timer: Option<&mut PassTimer>) {
         let timestamp_writes = timer.and_then(|t| t.next_pass());
-        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-            label: Some(self.label),
-            timestamp_writes,
-        });
+        let mut pass =
+            encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(self.label), timestamp_writes });
         pass.set_pipeline(&self.pipeline);
         pass.set_bind_group(0, &self.bind_group, &[]);
         pass.dispatch_workgroups(self.grid[0], self.grid[1], self.grid[2]);
@@ -44,8 +42,7 @@ pub fn run(
         if let Some(t) = timer.as_deref_mut() {
             t.reset();
         }
-        let mut encoder =
-            ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(kernel) });
+        let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(kernel) });
         for dispatch in dispatches {
             dispatch.record(&mut encoder, timer.as_deref_mut());
         }

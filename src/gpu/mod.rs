@@ -152,10 +152,9 @@ impl Backend {
     /// Selects a backend for `choice` and logs which one and why, in one line.
     pub fn select(choice: BackendChoice) -> Result<Selection> {
         let selection = match choice {
-            BackendChoice::Cpu => Selection {
-                backend: Backend::Cpu,
-                reason: "cpu: requested; kernels run as native CPU twins".into(),
-            },
+            BackendChoice::Cpu => {
+                Selection { backend: Backend::Cpu, reason: "cpu: requested; kernels run as native CPU twins".into() }
+            }
             BackendChoice::Gpu | BackendChoice::Auto => match GpuContext::new() {
                 Ok(ctx) => {
                     let kind = if ctx.is_software() {
@@ -166,18 +165,14 @@ impl Backend {
                     Selection {
                         reason: format!(
                             "{choice}: {kind} {:?} ({:?}, driver {} {})",
-                            ctx.info.name,
-                            ctx.info.device_type,
-                            ctx.info.driver,
-                            ctx.info.driver_info
+                            ctx.info.name, ctx.info.device_type, ctx.info.driver, ctx.info.driver_info
                         ),
                         backend: Backend::Gpu(Arc::new(ctx)),
                     }
                 }
-                Err(err) if choice == BackendChoice::Auto => Selection {
-                    backend: Backend::Cpu,
-                    reason: format!("auto: {err}; using the CPU backend"),
-                },
+                Err(err) if choice == BackendChoice::Auto => {
+                    Selection { backend: Backend::Cpu, reason: format!("auto: {err}; using the CPU backend") }
+                }
                 Err(err) => return Err(err),
             },
         };
@@ -367,24 +362,25 @@ impl GpuContext {
         if let Some(pipeline) = self.lock_pipelines().get(&key) {
             return Ok(pipeline.clone());
         }
-        let pipeline = self.scoped(shader.name, || {
-            let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(shader.name),
-                source: wgpu::ShaderSource::Wgsl(shader.wgsl.into()),
-            });
-            Ok(self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(entry),
-                layout: None,
-                module: &module,
-                entry_point: Some(entry),
-                compilation_options: wgpu::PipelineCompilationOptions::default(),
-                cache: None,
-            }))
-        })
-        .map_err(|err| match err {
-            Error::Gpu { message, .. } => Error::Shader { shader: shader.name, message },
-            other => other,
-        })?;
+        let pipeline = self
+            .scoped(shader.name, || {
+                let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                    label: Some(shader.name),
+                    source: wgpu::ShaderSource::Wgsl(shader.wgsl.into()),
+                });
+                Ok(self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(entry),
+                    layout: None,
+                    module: &module,
+                    entry_point: Some(entry),
+                    compilation_options: wgpu::PipelineCompilationOptions::default(),
+                    cache: None,
+                }))
+            })
+            .map_err(|err| match err {
+                Error::Gpu { message, .. } => Error::Shader { shader: shader.name, message },
+                other => other,
+            })?;
         self.lock_pipelines().insert(key, pipeline.clone());
         Ok(pipeline)
     }

@@ -23,8 +23,8 @@ use std::path::Path;
 use glam::DVec3;
 
 use crate::error::Result;
-use crate::robot::{LoadOptions, RobotModel, SurfaceOptions, SurfaceSource};
 use crate::kernels::kinematics::PointOnLink;
+use crate::robot::{LoadOptions, RobotModel, SurfaceOptions, SurfaceSource};
 
 /// Which hand.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -71,7 +71,13 @@ impl Default for HandShape {
                 [0.045, 0.027, 0.021],
                 [0.036, 0.020, 0.019],
             ],
-            radii: [[0.011, 0.010, 0.009], [0.0095, 0.0085, 0.0075], [0.0095, 0.0085, 0.0075], [0.009, 0.008, 0.0072], [0.008, 0.0072, 0.0065]],
+            radii: [
+                [0.011, 0.010, 0.009],
+                [0.0095, 0.0085, 0.0075],
+                [0.0095, 0.0085, 0.0075],
+                [0.009, 0.008, 0.0072],
+                [0.008, 0.0072, 0.0065],
+            ],
             palm: DVec3::new(0.095, 0.080, 0.028),
         }
     }
@@ -111,7 +117,12 @@ impl HumanHand {
     /// The hand of `shape` and `side`.
     pub fn new(shape: &HandShape, side: Side) -> Result<HumanHand> {
         let urdf = hand_urdf(shape, side);
-        let model = RobotModel::from_urdf_str(&urdf, Path::new("human-hand.urdf"), Path::new("."), &LoadOptions { floating_wrist: true, ..Default::default() })?;
+        let model = RobotModel::from_urdf_str(
+            &urdf,
+            Path::new("human-hand.urdf"),
+            Path::new("."),
+            &LoadOptions { floating_wrist: true, ..Default::default() },
+        )?;
         let mut keypoint_links = [0usize; 21];
         let link = |name: String| model.link_index(&name).expect("generated hand link");
         keypoint_links[0] = link("wrist".into());
@@ -169,7 +180,14 @@ fn hand_urdf(shape: &HandShape, side: Side) -> String {
             );
         }
         let _ = writeln!(out, "<link name=\"{finger}_tip\"/>");
-        let joint = |out: &mut String, name: &str, parent: &str, child: &str, xyz: [f64; 3], rpy: [f64; 3], axis: &str, (lo, hi): (f64, f64)| {
+        let joint = |out: &mut String,
+                     name: &str,
+                     parent: &str,
+                     child: &str,
+                     xyz: [f64; 3],
+                     rpy: [f64; 3],
+                     axis: &str,
+                     (lo, hi): (f64, f64)| {
             let _ = writeln!(
                 out,
                 "<joint name=\"{name}\" type=\"revolute\"><parent link=\"{parent}\"/><child link=\"{child}\"/><origin xyz=\"{} {} {}\" rpy=\"{} {} {}\"/><axis xyz=\"{axis}\"/><limit lower=\"{lo}\" upper=\"{hi}\" effort=\"1\" velocity=\"1\"/></joint>",
@@ -180,7 +198,16 @@ fn hand_urdf(shape: &HandShape, side: Side) -> String {
         // (the thumb strongly, and tilted towards the palm).
         let roll = if f == 0 { mirror * -0.6 } else { 0.0 };
         let abduction_axis = if side == Side::Left { "0 0 -1" } else { "0 0 1" };
-        joint(&mut out, &format!("{finger}_abduction"), "wrist", &format!("{finger}_abd"), [base.x, mirror * base.y, base.z], [roll, 0.0, mirror * rest_yaw], abduction_axis, limits[0]);
+        joint(
+            &mut out,
+            &format!("{finger}_abduction"),
+            "wrist",
+            &format!("{finger}_abd"),
+            [base.x, mirror * base.y, base.z],
+            [roll, 0.0, mirror * rest_yaw],
+            abduction_axis,
+            limits[0],
+        );
         let flex_names = if f == 0 { ["cmc", "mcp", "ip"] } else { ["mcp", "pip", "dip"] };
         let parents = [format!("{finger}_abd"), names[0].clone(), names[1].clone()];
         for b in 0..3 {
@@ -189,7 +216,16 @@ fn hand_urdf(shape: &HandShape, side: Side) -> String {
             // unchanged, so both sides use the same axis (abduction about z flips instead).
             let axis = "0 1 0";
             let child = &names[b];
-            joint(&mut out, &format!("{finger}_{}", flex_names[b]), &parents[b], child, [offset, 0.0, 0.0], [0.0; 3], axis, limits[b + 1]);
+            joint(
+                &mut out,
+                &format!("{finger}_{}", flex_names[b]),
+                &parents[b],
+                child,
+                [offset, 0.0, 0.0],
+                [0.0; 3],
+                axis,
+                limits[b + 1],
+            );
         }
         let _ = writeln!(
             out,
@@ -230,7 +266,11 @@ mod tests {
     fn flexion_curls_towards_the_palm_and_left_mirrors_right() {
         let right = HumanHand::new(&HandShape::default(), Side::Right).unwrap();
         let left = HumanHand::new(&HandShape::default(), Side::Left).unwrap();
-        let values = BTreeMap::from([("index_mcp".to_string(), 1.2), ("index_pip".to_string(), 1.0), ("thumb_cmc".to_string(), 0.5)]);
+        let values = BTreeMap::from([
+            ("index_mcp".to_string(), 1.2),
+            ("index_pip".to_string(), 1.0),
+            ("thumb_cmc".to_string(), 0.5),
+        ]);
         let (qr, ql) = (right.model.configuration(&values).unwrap(), left.model.configuration(&values).unwrap());
         let (kr, kl) = (right.keypoints(&qr), left.keypoints(&ql));
         assert!(kr[8].z < -0.03, "index tip curls to -z: {:?}", kr[8]);

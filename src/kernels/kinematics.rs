@@ -129,7 +129,9 @@ impl KinematicTable {
                 let (source, multiplier, offset) = match joint.source {
                     JointSource::Fixed => (0, 0.0, 0.0),
                     JointSource::Actuated(i) => (i as u32, 1.0, 0.0),
-                    JointSource::Mimic { actuated, multiplier, offset } => (actuated as u32, multiplier as f32, offset as f32),
+                    JointSource::Mimic { actuated, multiplier, offset } => {
+                        (actuated as u32, multiplier as f32, offset as f32)
+                    }
                 };
                 let rotation = glam::DQuat::from_mat3(&joint.origin.matrix3).normalize().as_quat();
                 KinematicJoint {
@@ -194,10 +196,16 @@ impl KinematicTable {
         }
         for (i, p) in points.iter().enumerate() {
             if p.link >= self.links {
-                return Err(Error::InvalidValue { what: format!("point {i}"), problem: format!("link {} of {}", p.link, self.links) });
+                return Err(Error::InvalidValue {
+                    what: format!("point {i}"),
+                    problem: format!("link {} of {}", p.link, self.links),
+                });
             }
             if !p.position.iter().chain(&p.normal).all(|v| v.is_finite()) {
-                return Err(Error::InvalidValue { what: format!("point {i}"), problem: "position or normal not finite".into() });
+                return Err(Error::InvalidValue {
+                    what: format!("point {i}"),
+                    problem: "position or normal not finite".into(),
+                });
             }
         }
         Ok(())
@@ -224,9 +232,19 @@ pub fn forward_kinematics(backend: &Backend, table: &KinematicTable, configurati
         Backend::Cpu => forward_cpu(table, configurations, &mut poses),
         Backend::Gpu(ctx) => {
             for range in plan(ctx, table, configs, 0)? {
-                let job = GpuJob::new(ctx, table, &configurations[range.start * table.actuated as usize..range.end * table.actuated as usize], &[])?;
+                let job = GpuJob::new(
+                    ctx,
+                    table,
+                    &configurations[range.start * table.actuated as usize..range.end * table.actuated as usize],
+                    &[],
+                )?;
                 let _ = job.run(ctx, None)?;
-                buffers::read_back_into(ctx, KERNEL, &job.poses, &mut poses[range.start * table.links as usize..range.end * table.links as usize])?;
+                buffers::read_back_into(
+                    ctx,
+                    KERNEL,
+                    &job.poses,
+                    &mut poses[range.start * table.links as usize..range.end * table.links as usize],
+                )?;
             }
         }
     }
@@ -234,14 +252,26 @@ pub fn forward_kinematics(backend: &Backend, table: &KinematicTable, configurati
 }
 
 /// `points` (fixed on links) placed by `poses` (from [`forward_kinematics`]).
-pub fn place_points(backend: &Backend, table: &KinematicTable, poses: &[LinkPose], points: &[PointOnLink]) -> Result<PlacedPoints> {
+pub fn place_points(
+    backend: &Backend,
+    table: &KinematicTable,
+    poses: &[LinkPose],
+    points: &[PointOnLink],
+) -> Result<PlacedPoints> {
     table.check_points(points)?;
     let links = table.links as usize;
     if poses.is_empty() || !poses.len().is_multiple_of(links) {
-        return Err(Error::ShapeMismatch { what: format!("link poses (a multiple of {links} links)"), expected: links, got: poses.len() });
+        return Err(Error::ShapeMismatch {
+            what: format!("link poses (a multiple of {links} links)"),
+            expected: links,
+            got: poses.len(),
+        });
     }
     let configs = poses.len() / links;
-    let mut placed = PlacedPoints { positions: vec![[0.0; 4]; configs * points.len()], normals: vec![[0.0; 4]; configs * points.len()] };
+    let mut placed = PlacedPoints {
+        positions: vec![[0.0; 4]; configs * points.len()],
+        normals: vec![[0.0; 4]; configs * points.len()],
+    };
     match backend {
         Backend::Cpu => place_cpu(table, poses, points, &mut placed),
         Backend::Gpu(ctx) => {
@@ -256,7 +286,12 @@ pub fn place_points(backend: &Backend, table: &KinematicTable, poses: &[LinkPose
 }
 
 /// Forward kinematics then point placement for B configurations: the robot point cloud of each.
-pub fn hand_points(backend: &Backend, table: &KinematicTable, configurations: &[f32], points: &[PointOnLink]) -> Result<PlacedPoints> {
+pub fn hand_points(
+    backend: &Backend,
+    table: &KinematicTable,
+    configurations: &[f32],
+    points: &[PointOnLink],
+) -> Result<PlacedPoints> {
     let configs = table.check_configurations(configurations)?;
     table.check_points(points)?;
     let n = points.len();
@@ -323,19 +358,23 @@ pub fn forward_cpu(table: &KinematicTable, configurations: &[f32], poses: &mut [
             let parent = config_poses[joint.parent as usize];
             let mut rotation = quat_mul(parent.rotation, joint.origin_rotation);
             let moved = quat_rotate(parent.rotation, joint.origin_translation);
-            let mut translation = [parent.translation[0] + moved[0], parent.translation[1] + moved[1], parent.translation[2] + moved[2]];
+            let mut translation =
+                [parent.translation[0] + moved[0], parent.translation[1] + moved[1], parent.translation[2] + moved[2]];
             if joint.kind != KIND_FIXED {
                 let value = joint.multiplier * q[joint.source as usize] + joint.offset;
                 if joint.kind == KIND_REVOLUTE {
                     let half = 0.5 * value;
                     let s = half.sin();
-                    rotation = quat_mul(rotation, [joint.axis[0] * s, joint.axis[1] * s, joint.axis[2] * s, half.cos()]);
+                    rotation =
+                        quat_mul(rotation, [joint.axis[0] * s, joint.axis[1] * s, joint.axis[2] * s, half.cos()]);
                 } else {
-                    let slide = quat_rotate(rotation, [joint.axis[0] * value, joint.axis[1] * value, joint.axis[2] * value]);
+                    let slide =
+                        quat_rotate(rotation, [joint.axis[0] * value, joint.axis[1] * value, joint.axis[2] * value]);
                     translation = [translation[0] + slide[0], translation[1] + slide[1], translation[2] + slide[2]];
                 }
             }
-            config_poses[joint.child as usize] = LinkPose { rotation, translation: [translation[0], translation[1], translation[2], 0.0] };
+            config_poses[joint.child as usize] =
+                LinkPose { rotation, translation: [translation[0], translation[1], translation[2], 0.0] };
         }
     });
 }
@@ -350,7 +389,8 @@ pub fn place_cpu(table: &KinematicTable, poses: &[LinkPose], points: &[PointOnLi
             for (i, point) in points.iter().enumerate() {
                 let pose = config_poses[point.link as usize];
                 let p = quat_rotate(pose.rotation, point.position);
-                positions[i] = [pose.translation[0] + p[0], pose.translation[1] + p[1], pose.translation[2] + p[2], 0.0];
+                positions[i] =
+                    [pose.translation[0] + p[0], pose.translation[1] + p[1], pose.translation[2] + p[2], 0.0];
                 let m = quat_rotate(pose.rotation, point.normal);
                 normals[i] = [m[0], m[1], m[2], 0.0];
             }
@@ -371,7 +411,12 @@ pub struct GpuJob {
 
 impl GpuJob {
     /// Uploads `configurations` (and `points`, if any).
-    pub fn new(ctx: &GpuContext, table: &KinematicTable, configurations: &[f32], points: &[PointOnLink]) -> Result<Self> {
+    pub fn new(
+        ctx: &GpuContext,
+        table: &KinematicTable,
+        configurations: &[f32],
+        points: &[PointOnLink],
+    ) -> Result<Self> {
         let configs = configurations.len() / table.actuated.max(1) as usize;
         let params = uniform(ctx, "kinematics params", &table.params(configs as u32, points.len() as u32));
         let joint_table = storage_from_slice(ctx, "kinematic joints", &table.joints)?;
@@ -381,7 +426,12 @@ impl GpuJob {
         let dispatches = vec![Dispatch {
             label: "forward_kinematics",
             bind_group: ctx.scoped(KERNEL, || {
-                Ok(bind_buffers(ctx, &forward, "forward_kinematics", &[(0, &params), (1, &joint_table), (2, &values), (3, &poses)]))
+                Ok(bind_buffers(
+                    ctx,
+                    &forward,
+                    "forward_kinematics",
+                    &[(0, &params), (1, &joint_table), (2, &values), (3, &poses)],
+                ))
             })?,
             pipeline: forward,
             grid: buffers::workgroup_grid(configs.div_ceil(WORKGROUP_SIZE as usize) as u32),
@@ -394,7 +444,12 @@ impl GpuJob {
     }
 
     /// A placement-only job on poses computed elsewhere.
-    pub fn from_poses(ctx: &GpuContext, table: &KinematicTable, poses: &[LinkPose], points: &[PointOnLink]) -> Result<Self> {
+    pub fn from_poses(
+        ctx: &GpuContext,
+        table: &KinematicTable,
+        poses: &[LinkPose],
+        points: &[PointOnLink],
+    ) -> Result<Self> {
         let configs = poses.len() / table.links.max(1) as usize;
         let params = uniform(ctx, "kinematics params", &table.params(configs as u32, points.len() as u32));
         let poses = storage_from_slice(ctx, "link poses", poses)?;

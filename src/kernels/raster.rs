@@ -86,7 +86,8 @@ impl MeshSet {
 
     /// Adds `mesh` (validated) and returns its index for [`Instance::mesh`].
     pub fn add(&mut self, mesh: &TriMesh) -> Result<usize> {
-        mesh.validate().map_err(|problem| Error::InvalidValue { what: format!("mesh {}", self.ranges.len()), problem })?;
+        mesh.validate()
+            .map_err(|problem| Error::InvalidValue { what: format!("mesh {}", self.ranges.len()), problem })?;
         let base = self.vertices.len() as u32;
         self.vertices.extend(mesh.vertices.iter().map(|v| [v.x, v.y, v.z, 0.0]));
         let first = self.triangles.len() as u32;
@@ -176,7 +177,13 @@ fn gpu_instance(instance: &Instance, meshes: &MeshSet) -> GpuInstance {
 ///
 /// Errors: invalid intrinsics, an instance naming a view or mesh that does not exist, an id of 0
 /// or `u32::MAX`, a non-finite pose; one view's images larger than a storage binding.
-pub fn rasterize(backend: &Backend, camera: &Camera, views: u32, meshes: &MeshSet, instances: &[Instance]) -> Result<Renders> {
+pub fn rasterize(
+    backend: &Backend,
+    camera: &Camera,
+    views: u32,
+    meshes: &MeshSet,
+    instances: &[Instance],
+) -> Result<Renders> {
     camera.validate()?;
     if views == 0 {
         return Err(Error::Empty { what: "batch of views".into() });
@@ -207,14 +214,16 @@ pub fn rasterize(backend: &Backend, camera: &Camera, views: u32, meshes: &MeshSe
     }
     match backend {
         Backend::Cpu => {
-            depth_bits.par_chunks_mut(pixels).zip(ids.par_chunks_mut(pixels)).zip(&by_view).for_each(|((depth, id), list)| {
-                for instance in list {
-                    for t in 0..instance.triangle_count {
-                        let triangle = meshes.triangles[(instance.first_triangle + t) as usize];
-                        rasterize_triangle(camera, &meshes.vertices, instance, triangle, depth, id);
+            depth_bits.par_chunks_mut(pixels).zip(ids.par_chunks_mut(pixels)).zip(&by_view).for_each(
+                |((depth, id), list)| {
+                    for instance in list {
+                        for t in 0..instance.triangle_count {
+                            let triangle = meshes.triangles[(instance.first_triangle + t) as usize];
+                            rasterize_triangle(camera, &meshes.vertices, instance, triangle, depth, id);
+                        }
                     }
-                }
-            });
+                },
+            );
         }
         Backend::Gpu(ctx) => {
             let costs = vec![(pixels * 8) as u64; views as usize];
@@ -256,7 +265,14 @@ fn project(camera: &Camera, instance: &GpuInstance, corner: [f32; 4]) -> [f32; 3
 }
 
 /// Mirrors WGSL `rasterize` (both passes at once: nearest depth, then the smallest id on ties).
-fn rasterize_triangle(camera: &Camera, vertices: &[[f32; 4]], instance: &GpuInstance, triangle: [u32; 4], depth: &mut [u32], ids: &mut [u32]) {
+fn rasterize_triangle(
+    camera: &Camera,
+    vertices: &[[f32; 4]],
+    instance: &GpuInstance,
+    triangle: [u32; 4],
+    depth: &mut [u32],
+    ids: &mut [u32],
+) {
     let a = project(camera, instance, vertices[triangle[0] as usize]);
     let b = project(camera, instance, vertices[triangle[1] as usize]);
     let c = project(camera, instance, vertices[triangle[2] as usize]);
@@ -316,7 +332,12 @@ fn rasterize_gpu(
     }
     item_starts.push(items as u32);
     if items > u64::from(u32::MAX) {
-        return Err(Error::LimitExceeded { what: "triangles in one batch".into(), limit: "u32 work items", requested: items, max: u64::from(u32::MAX) });
+        return Err(Error::LimitExceeded {
+            what: "triangles in one batch".into(),
+            limit: "u32 work items",
+            requested: items,
+            max: u64::from(u32::MAX),
+        });
     }
     let params = uniform(
         ctx,
@@ -353,7 +374,15 @@ fn rasterize_gpu(
     // Both entry points share the `rasterize` function, so both layouts hold all seven bindings.
     for entry in ["rasterize_depth", "rasterize_ids"] {
         let pipeline = ctx.pipeline(SHADER, entry)?;
-        let bindings = [(0, &params), (1, &vertices), (2, &triangles), (3, &instance_buffer), (4, &starts), (5, &depth_buffer), (6, &id_buffer)];
+        let bindings = [
+            (0, &params),
+            (1, &vertices),
+            (2, &triangles),
+            (3, &instance_buffer),
+            (4, &starts),
+            (5, &depth_buffer),
+            (6, &id_buffer),
+        ];
         let bind_group = ctx.scoped(KERNEL, || Ok(bind_buffers(ctx, &pipeline, entry, &bindings)))?;
         passes.push(Dispatch { label: entry, pipeline, bind_group, grid });
     }

@@ -22,7 +22,11 @@ pub const HUMAN_KEYPOINTS: usize = 21;
 
 /// The bundled hands: name, URDF text, hand description text.
 const BUNDLED: &[(&str, &str, &str)] = &[
-    ("leap", include_str!("../../datasets/hands/leap/leap_right.urdf"), include_str!("../../datasets/hands/leap/hand.toml")),
+    (
+        "leap",
+        include_str!("../../datasets/hands/leap/leap_right.urdf"),
+        include_str!("../../datasets/hands/leap/hand.toml"),
+    ),
     (
         "inspire",
         include_str!("../../datasets/hands/inspire/inspire_right.urdf"),
@@ -96,7 +100,8 @@ impl Hand {
     /// Loads a hand description file and the URDF it names (relative to the file).
     pub fn load(path: &Path, options: &LoadOptions) -> Result<Hand> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let file: HandFile = toml::from_str(&text).map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })?;
+        let file: HandFile =
+            toml::from_str(&text).map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })?;
         let urdf = path.parent().unwrap_or(Path::new(".")).join(&file.urdf);
         let model = RobotModel::load(&urdf, options)?;
         Hand::from_description(model, &text, path)
@@ -108,14 +113,17 @@ impl Hand {
         let mut keypoints: Vec<KeypointFrame> = Vec::new();
         for entry in file.keypoints {
             if entry.index >= HUMAN_KEYPOINTS {
-                return Err(fail(format!("keypoint {:?}: index {} is not 0..{HUMAN_KEYPOINTS}", entry.name, entry.index)));
+                return Err(fail(format!(
+                    "keypoint {:?}: index {} is not 0..{HUMAN_KEYPOINTS}",
+                    entry.name, entry.index
+                )));
             }
             if keypoints.iter().any(|k| k.index == entry.index) {
                 return Err(fail(format!("keypoint index {} is mapped twice", entry.index)));
             }
-            let link = model
-                .link_index(&entry.link)
-                .ok_or_else(|| fail(format!("keypoint {:?}: robot {:?} has no link {:?}", entry.name, model.name, entry.link)))?;
+            let link = model.link_index(&entry.link).ok_or_else(|| {
+                fail(format!("keypoint {:?}: robot {:?} has no link {:?}", entry.name, model.name, entry.link))
+            })?;
             let offset = DVec3::from_array(entry.offset);
             if !offset.is_finite() {
                 return Err(fail(format!("keypoint {:?}: offset is not finite", entry.name)));
@@ -124,7 +132,9 @@ impl Hand {
         }
         keypoints.sort_by_key(|k| k.index);
         for (joint, &target) in &file.closing {
-            let index = model.joint_index(joint).ok_or_else(|| fail(format!("closing: robot {:?} has no joint {joint:?}", model.name)))?;
+            let index = model
+                .joint_index(joint)
+                .ok_or_else(|| fail(format!("closing: robot {:?} has no joint {joint:?}", model.name)))?;
             if !matches!(model.joints[index].source, JointSource::Actuated(_)) {
                 return Err(fail(format!("closing: joint {joint:?} is not actuated")));
             }

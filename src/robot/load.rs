@@ -83,7 +83,10 @@ fn finite3(v: &[f64; 3]) -> bool {
 
 fn pose(origin: &urdf_rs::Pose, what: &str) -> std::result::Result<DAffine3, String> {
     if !finite3(&origin.xyz.0) || !finite3(&origin.rpy.0) {
-        return Err(format!("{what}: <origin> has a non-finite value (xyz {:?}, rpy {:?})", origin.xyz.0, origin.rpy.0));
+        return Err(format!(
+            "{what}: <origin> has a non-finite value (xyz {:?}, rpy {:?})",
+            origin.xyz.0, origin.rpy.0
+        ));
     }
     Ok(pose_from_xyz_rpy(origin.xyz.0, origin.rpy.0))
 }
@@ -145,7 +148,11 @@ fn build(urdf: &urdf_rs::Robot, base_dir: &Path, options: &LoadOptions) -> std::
             urdf_rs::JointType::Continuous => JointKind::Continuous,
             urdf_rs::JointType::Prismatic => JointKind::Prismatic,
             urdf_rs::JointType::Fixed => JointKind::Fixed,
-            ref other => return Err(format!("{what}: joint type {other:?} is not supported (revolute, continuous, prismatic, fixed)")),
+            ref other => {
+                return Err(format!(
+                    "{what}: joint type {other:?} is not supported (revolute, continuous, prismatic, fixed)"
+                ));
+            }
         };
         let find = |name: &str, role: &str| {
             link_index.get(name).copied().ok_or_else(|| format!("{what}: {role} link {name:?} is not defined"))
@@ -291,7 +298,9 @@ fn build(urdf: &urdf_rs::Robot, base_dir: &Path, options: &LoadOptions) -> std::
         }
     }
     for index in offset..joints.len() {
-        let Some((first, mut multiplier, mut offset_value)) = raw[order[index - offset]].mimic.clone() else { continue };
+        let Some((first, mut multiplier, mut offset_value)) = raw[order[index - offset]].mimic.clone() else {
+            continue;
+        };
         let mut target = first;
         let mut steps = 0;
         loop {
@@ -321,7 +330,15 @@ fn build(urdf: &urdf_rs::Robot, base_dir: &Path, options: &LoadOptions) -> std::
         }
     }
 
-    Ok(RobotModel { name: urdf.name.clone(), source: None, links, joints, root, actuated, surface_cache: Default::default() })
+    Ok(RobotModel {
+        name: urdf.name.clone(),
+        source: None,
+        links,
+        joints,
+        root,
+        actuated,
+        surface_cache: Default::default(),
+    })
 }
 
 fn virtual_link(name: &str) -> Link {
@@ -359,7 +376,11 @@ fn geometry(
         }
         urdf_rs::Geometry::Capsule { radius, length } => Shape::Capsule {
             radius: positive(*radius, what, "radius")?,
-            length: if length.is_finite() && *length >= 0.0 { *length } else { return Err(format!("{what}: capsule length {length} must be non-negative")) },
+            length: if length.is_finite() && *length >= 0.0 {
+                *length
+            } else {
+                return Err(format!("{what}: capsule length {length} must be non-negative"));
+            },
         },
         urdf_rs::Geometry::Sphere { radius } => Shape::Sphere { radius: positive(*radius, what, "radius")? },
         urdf_rs::Geometry::Mesh { filename, scale } => {
@@ -388,10 +409,7 @@ fn resolve_mesh(filename: &str, base: &Path, options: &LoadOptions) -> std::resu
         candidates.extend([base.join(relative), base.join(package).join(relative), base.join("..").join(relative)]);
         return candidates.iter().find(|c| c.is_file()).cloned().ok_or_else(|| {
             let tried: Vec<String> = candidates.iter().map(|c| c.display().to_string()).collect();
-            format!(
-                "mesh {filename:?} not found (give --package {package}=DIR; tried {})",
-                tried.join(", ")
-            )
+            format!("mesh {filename:?} not found (give --package {package}=DIR; tried {})", tried.join(", "))
         });
     }
     let path = filename.strip_prefix("file://").unwrap_or(filename);

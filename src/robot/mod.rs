@@ -21,8 +21,8 @@
 //! configurations at once.
 
 mod hand;
-mod load;
 pub mod kinematics;
+mod load;
 pub mod model;
 pub mod surface;
 #[cfg(test)]
@@ -30,5 +30,5 @@ mod tests;
 
 pub use hand::{HUMAN_KEYPOINTS, Hand, KeypointFrame};
 pub use load::{LoadOptions, WRIST_JOINTS, read_urdf_str};
-pub use surface::{SurfaceOptions, SurfaceSource};
 pub use model::{Geometry, Joint, JointKind, JointSource, Link, RobotModel, Shape};
+pub use surface::{SurfaceOptions, SurfaceSource};

@@ -168,7 +168,14 @@ pub struct RobotModel {
     /// Joint indices of the actuated joints, in configuration order.
     pub actuated: Vec<usize>,
     /// Surface points already sampled, by options (see [`RobotModel::surface_points`]).
-    pub(crate) surface_cache: Arc<std::sync::Mutex<std::collections::HashMap<super::surface::SurfaceOptions, Arc<Vec<crate::kernels::kinematics::PointOnLink>>>>>,
+    pub(crate) surface_cache: Arc<
+        std::sync::Mutex<
+            std::collections::HashMap<
+                super::surface::SurfaceOptions,
+                Arc<Vec<crate::kernels::kinematics::PointOnLink>>,
+            >,
+        >,
+    >,
 }
 
 impl RobotModel {
@@ -218,11 +225,18 @@ impl RobotModel {
             let Some(joint) = self.joint_index(name) else {
                 return Err(Error::InvalidValue {
                     what: format!("joint {name:?}"),
-                    problem: format!("robot {:?} has no such joint (actuated: {})", self.name, self.actuated_names().join(", ")),
+                    problem: format!(
+                        "robot {:?} has no such joint (actuated: {})",
+                        self.name,
+                        self.actuated_names().join(", ")
+                    ),
                 });
             };
             if !value.is_finite() {
-                return Err(Error::InvalidValue { what: format!("joint {name:?}"), problem: format!("{value} is not finite") });
+                return Err(Error::InvalidValue {
+                    what: format!("joint {name:?}"),
+                    problem: format!("{value} is not finite"),
+                });
             }
             match self.joints[joint].source {
                 JointSource::Actuated(index) => q[index] = value,
@@ -257,10 +271,7 @@ impl RobotModel {
 
     /// `(lower, upper)` of every actuated joint (±∞ for continuous ones).
     pub fn actuated_limits(&self) -> Vec<(f64, f64)> {
-        self.actuated
-            .iter()
-            .map(|&j| self.joints[j].limits.unwrap_or((f64::NEG_INFINITY, f64::INFINITY)))
-            .collect()
+        self.actuated.iter().map(|&j| self.joints[j].limits.unwrap_or((f64::NEG_INFINITY, f64::INFINITY))).collect()
     }
 
     /// The value of every joint (0 for fixed ones) for configuration `q`.
@@ -279,7 +290,10 @@ impl RobotModel {
 impl RobotModel {
     pub(crate) fn lock_surface_cache(
         &self,
-    ) -> std::sync::MutexGuard<'_, std::collections::HashMap<super::surface::SurfaceOptions, Arc<Vec<crate::kernels::kinematics::PointOnLink>>>> {
+    ) -> std::sync::MutexGuard<
+        '_,
+        std::collections::HashMap<super::surface::SurfaceOptions, Arc<Vec<crate::kernels::kinematics::PointOnLink>>>,
+    > {
         // Entries are inserted whole; a poisoned lock still holds a consistent map.
         self.surface_cache.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
     }
@@ -312,7 +326,9 @@ impl RobotModel {
             for joint in model.joints.iter().filter(|j| j.parent == link) {
                 let motion = match (joint.kind, joint.limits) {
                     (JointKind::Fixed, _) => "fixed".to_string(),
-                    (kind, Some((lo, hi))) => format!("{kind:?} [{lo:.4}, {hi:.4}] axis {:?}", joint.axis.to_array()).to_lowercase(),
+                    (kind, Some((lo, hi))) => {
+                        format!("{kind:?} [{lo:.4}, {hi:.4}] axis {:?}", joint.axis.to_array()).to_lowercase()
+                    }
                     (kind, None) => format!("{kind:?} axis {:?}", joint.axis.to_array()).to_lowercase(),
                 };
                 let source = match joint.source {

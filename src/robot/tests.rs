@@ -68,7 +68,11 @@ fn assert_jacobian_matches_finite_differences(model: &RobotModel, rng: &mut Rng,
             })
             .collect();
         for link in 0..model.links.len() {
-            let point = DVec3::new(f64::from(rng.uniform(-0.05, 0.05)), f64::from(rng.uniform(-0.05, 0.05)), f64::from(rng.uniform(-0.05, 0.05)));
+            let point = DVec3::new(
+                f64::from(rng.uniform(-0.05, 0.05)),
+                f64::from(rng.uniform(-0.05, 0.05)),
+                f64::from(rng.uniform(-0.05, 0.05)),
+            );
             let (p, columns) = model.point_jacobian(&q, link, point);
             let scale = columns.iter().map(|c| c.length()).fold(1e-3, f64::max);
             for (i, column) in columns.iter().enumerate() {
@@ -76,9 +80,17 @@ fn assert_jacobian_matches_finite_differences(model: &RobotModel, rng: &mut Rng,
                 let (mut plus, mut minus) = (q.clone(), q.clone());
                 plus[i] += h;
                 minus[i] -= h;
-                let fd = (model.forward(&plus)[link].transform_point3(point) - model.forward(&minus)[link].transform_point3(point)) / (2.0 * h);
+                let fd = (model.forward(&plus)[link].transform_point3(point)
+                    - model.forward(&minus)[link].transform_point3(point))
+                    / (2.0 * h);
                 let error = (fd - *column).length() / scale;
-                assert!(error <= 1e-4, "{}: link {} joint {}: {column} vs {fd} (relative {error:e})", model.name, model.links[link].name, model.actuated_names()[i]);
+                assert!(
+                    error <= 1e-4,
+                    "{}: link {} joint {}: {column} vs {fd} (relative {error:e})",
+                    model.name,
+                    model.links[link].name,
+                    model.actuated_names()[i]
+                );
             }
             assert!(p.is_finite());
         }
@@ -140,10 +152,23 @@ fn real_hands_load_with_their_meshes_and_degrees_of_freedom() {
         return;
     }
     let (leap, inspire) = (&hands[0], &hands[1]);
-    println!("LEAP: dof {}, actuated {}; Inspire: dof {}, actuated {}, mimic {}", leap.dof(), leap.actuated_len(), inspire.dof(), inspire.actuated_len(), inspire.mimic_len());
+    println!(
+        "LEAP: dof {}, actuated {}; Inspire: dof {}, actuated {}, mimic {}",
+        leap.dof(),
+        leap.actuated_len(),
+        inspire.dof(),
+        inspire.actuated_len(),
+        inspire.mimic_len()
+    );
     assert_eq!((leap.dof(), leap.actuated_len(), leap.mimic_len()), (16, 16, 0));
     assert_eq!((inspire.dof(), inspire.actuated_len(), inspire.mimic_len()), (12, 6, 6));
-    let meshes = |m: &RobotModel| m.links.iter().flat_map(|l| l.visuals.iter().chain(&l.collisions)).filter(|g| matches!(g.shape, Shape::Mesh { .. })).count();
+    let meshes = |m: &RobotModel| {
+        m.links
+            .iter()
+            .flat_map(|l| l.visuals.iter().chain(&l.collisions))
+            .filter(|g| matches!(g.shape, Shape::Mesh { .. }))
+            .count()
+    };
     assert_eq!(meshes(leap), 17 + 4); // a visual mesh on each of 17 links, 4 fingertip collision meshes
     assert!(meshes(inspire) >= 13);
 }
@@ -157,7 +182,10 @@ fn independent_fk(urdf: &urdf_rs::Robot, values: &BTreeMap<String, f64>, link: &
             Some(m) => {
                 let source = urdf.joints.iter().find(|j| j.name == m.joint).unwrap();
                 let source_value = match &source.mimic {
-                    Some(m2) => m2.multiplier.unwrap_or(1.0) * values.get(&m2.joint).copied().unwrap_or(0.0) + m2.offset.unwrap_or(0.0),
+                    Some(m2) => {
+                        m2.multiplier.unwrap_or(1.0) * values.get(&m2.joint).copied().unwrap_or(0.0)
+                            + m2.offset.unwrap_or(0.0)
+                    }
                     None => values.get(&source.name).copied().unwrap_or(0.0),
                 };
                 m.multiplier.unwrap_or(1.0) * source_value + m.offset.unwrap_or(0.0)
@@ -190,7 +218,11 @@ fn real_hands_fingertips_match_an_independent_forward_kinematics() {
     let Some(dir) = shared_hands() else { return };
     let mut rng = Rng::new(11);
     for (hand, file, tips) in [
-        (0, "leap_hand/leap_hand_right.urdf", &["index_tip_head", "middle_tip_head", "ring_tip_head", "thumb_tip_head"][..]),
+        (
+            0,
+            "leap_hand/leap_hand_right.urdf",
+            &["index_tip_head", "middle_tip_head", "ring_tip_head", "thumb_tip_head"][..],
+        ),
         (1, "inspire_hand/inspire_hand_right.urdf", &["R_FF_Tip", "R_MF_Tip", "R_TH_L4", "R_RF_L2", "R_LF_L2"][..]),
     ] {
         let model = &real_hands()[hand];
@@ -232,9 +264,12 @@ fn error_of(urdf: &str) -> String {
 #[test]
 fn malformed_urdfs_give_errors_naming_the_element() {
     let joint = |name: &str, parent: &str, child: &str, extra: &str| {
-        format!(r#"<joint name="{name}" type="revolute"><parent link="{parent}"/><child link="{child}"/><axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="1" velocity="1"/>{extra}</joint>"#)
+        format!(
+            r#"<joint name="{name}" type="revolute"><parent link="{parent}"/><child link="{child}"/><axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="1" velocity="1"/>{extra}</joint>"#
+        )
     };
-    let robot = |body: String| format!(r#"<robot name="bad"><link name="a"/><link name="b"/><link name="c"/>{body}</robot>"#);
+    let robot =
+        |body: String| format!(r#"<robot name="bad"><link name="a"/><link name="b"/><link name="c"/>{body}</robot>"#);
 
     let e = error_of(&robot(joint("j1", "nope", "b", "") + &joint("j2", "b", "c", "")));
     assert!(e.contains("joint \"j1\": parent link \"nope\" is not defined"), "{e}");
@@ -244,16 +279,27 @@ fn malformed_urdfs_give_errors_naming_the_element() {
     assert!(e.contains("more than one root link") && e.contains("a, c"), "{e}");
     let e = error_of(&robot(joint("j1", "a", "b", "") + &joint("j2", "b", "c", "") + &joint("j3", "c", "b", "")));
     assert!(e.contains("link \"b\" is the child of two joints"), "{e}");
-    let e = error_of(&format!(r#"<robot name="loop"><link name="a"/><link name="b"/>{}{}</robot>"#, joint("j1", "a", "b", ""), joint("j2", "b", "a", "")));
+    let e = error_of(&format!(
+        r#"<robot name="loop"><link name="a"/><link name="b"/>{}{}</robot>"#,
+        joint("j1", "a", "b", ""),
+        joint("j2", "b", "a", "")
+    ));
     assert!(e.contains("no root link") || e.contains("cycle"), "{e}");
     let e = error_of(&robot(joint("j1", "a", "b", r#"<mimic joint="phantom"/>"#) + &joint("j2", "b", "c", "")));
     assert!(e.contains("joint \"j1\": mimics joint \"phantom\", which is not defined"), "{e}");
     let e = error_of(&robot(joint("j1", "a", "b", r#"<origin xyz="0 nan 0"/>"#) + &joint("j2", "b", "c", "")));
     assert!(e.contains("joint \"j1\": <origin> has a non-finite value"), "{e}");
-    let e = error_of(r#"<robot name="m"><link name="a"><visual><geometry><mesh filename="missing/part.obj"/></geometry></visual></link></robot>"#);
+    let e = error_of(
+        r#"<robot name="m"><link name="a"><visual><geometry><mesh filename="missing/part.obj"/></geometry></visual></link></robot>"#,
+    );
     assert!(e.contains("link \"a\" visual 0: mesh file") && e.contains("does not exist"), "{e}");
-    let e = error_of(r#"<robot name="p"><link name="a"><collision><geometry><mesh filename="package://pkg/part.stl"/></geometry></collision></link></robot>"#);
-    assert!(e.contains("link \"a\" collision 0: mesh \"package://pkg/part.stl\" not found (give --package pkg=DIR"), "{e}");
+    let e = error_of(
+        r#"<robot name="p"><link name="a"><collision><geometry><mesh filename="package://pkg/part.stl"/></geometry></collision></link></robot>"#,
+    );
+    assert!(
+        e.contains("link \"a\" collision 0: mesh \"package://pkg/part.stl\" not found (give --package pkg=DIR"),
+        "{e}"
+    );
     let e = error_of("<robot name=\"x\"><link name=\"a\"></robot>");
     assert!(e.starts_with("test.urdf: not a valid URDF"), "{e}");
 
@@ -262,8 +308,12 @@ fn malformed_urdfs_give_errors_naming_the_element() {
     std::fs::create_dir_all(&dir).unwrap();
     std::fs::write(dir.join("empty.obj"), "v 0 0 0\nv 1 0 0\nv 0 1 0\n").unwrap();
     let urdf = r#"<robot name="e"><link name="a"><visual><geometry><mesh filename="empty.obj"/></geometry></visual></link></robot>"#;
-    let e = RobotModel::from_urdf_str(urdf, Path::new("e.urdf"), &dir, &LoadOptions::default()).unwrap_err().to_string();
-    assert!(e.contains("link \"a\" visual 0") && e.contains("empty.obj") && e.contains("no triangle of positive area"), "{e}");
+    let e =
+        RobotModel::from_urdf_str(urdf, Path::new("e.urdf"), &dir, &LoadOptions::default()).unwrap_err().to_string();
+    assert!(
+        e.contains("link \"a\" visual 0") && e.contains("empty.obj") && e.contains("no triangle of positive area"),
+        "{e}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -294,7 +344,10 @@ fn bundled_hands_load_with_their_keypoint_maps() {
 fn bundled_hand_descriptions_reject_bad_maps() {
     let model = Hand::bundled("leap", &LoadOptions::default()).unwrap().model;
     let check = |text: &str| Hand::from_description_for_tests(model.clone(), text).unwrap_err().to_string();
-    assert!(check("urdf = \"x\"\nkeypoints = [{ index = 3, name = \"a\", link = \"nope\" }]").contains("has no link \"nope\""));
+    assert!(
+        check("urdf = \"x\"\nkeypoints = [{ index = 3, name = \"a\", link = \"nope\" }]")
+            .contains("has no link \"nope\"")
+    );
     assert!(check("urdf = \"x\"\nkeypoints = [{ index = 30, name = \"a\", link = \"base\" }]").contains("index 30"));
     assert!(check("urdf = \"x\"\nkeypoints = []\n[closing]\nnope = 1.0").contains("no joint \"nope\""));
     assert!(check("urdf = \"x\"\nkeypoints = []\nextra = 1").contains("unknown field"));
@@ -327,8 +380,27 @@ fn bundled_fingertip_workspace_matches_the_real_hands_within_a_centimetre() {
     }
     let mut rng = Rng::new(5);
     for (real, bundled, fingers) in [
-        (&hands[0], "leap", &[("fingertip", "index_tip"), ("fingertip_2", "middle_tip"), ("fingertip_3", "ring_tip"), ("thumb_fingertip", "thumb_tip")][..]),
-        (&hands[1], "inspire", &[("R_FF_L2", "index_tip"), ("R_MF_L2", "middle_tip"), ("R_RF_L2", "ring_tip"), ("R_LF_L2", "little_tip"), ("R_TH_L4", "thumb_tip")][..]),
+        (
+            &hands[0],
+            "leap",
+            &[
+                ("fingertip", "index_tip"),
+                ("fingertip_2", "middle_tip"),
+                ("fingertip_3", "ring_tip"),
+                ("thumb_fingertip", "thumb_tip"),
+            ][..],
+        ),
+        (
+            &hands[1],
+            "inspire",
+            &[
+                ("R_FF_L2", "index_tip"),
+                ("R_MF_L2", "middle_tip"),
+                ("R_RF_L2", "ring_tip"),
+                ("R_LF_L2", "little_tip"),
+                ("R_TH_L4", "thumb_tip"),
+            ][..],
+        ),
     ] {
         let ours = Hand::bundled(bundled, &LoadOptions::default()).unwrap().model;
         assert_eq!(ours.actuated_names(), real.actuated_names());

@@ -76,10 +76,8 @@ pub fn nearest_neighbors(plan: &NearestPlan, out: &mut [Nearest]) {
         // Items' query blocks tile the chunk's points in order (robot blocks, then object blocks,
         // pair after pair), so the output splits into one slice per item.
         debug_assert!(chunk.items.windows(2).all(|w| w[0].query_start + w[0].query_count == w[1].query_start));
-        let item_out = split_per_item(
-            &mut out[chunk.output.clone()],
-            chunk.items.iter().map(|item| item.query_count as usize),
-        );
+        let item_out =
+            split_per_item(&mut out[chunk.output.clone()], chunk.items.iter().map(|item| item.query_count as usize));
         chunk.items.par_iter().zip(item_out).for_each(|(item, block)| nearest_item(&columns, tiles, item, block));
     }
 }
@@ -217,7 +215,6 @@ fn min_of(values: &[f32; LANES]) -> f32 {
 fn max_of(values: &[f32; LANES]) -> f32 {
     values.iter().fold(f32::NEG_INFINITY, |m, &v| max_plain(m, v))
 }
-
 
 /// `max` without NaN handling (inputs are finite): compiles to one `maxps`, like WGSL's `max`.
 #[inline(always)]

@@ -424,7 +424,8 @@ pub fn plan_matrix(pairs: &PointPairs, budget_bytes: u64) -> Result<Vec<Chunk<Ma
     };
     let mut chunks = Vec::new();
     let mut output_start = 0usize;
-    for range in chunks::split_by_budget(units.len(), budget_bytes, "one row block of a distance matrix", chunk_bytes)? {
+    for range in chunks::split_by_budget(units.len(), budget_bytes, "one row block of a distance matrix", chunk_bytes)?
+    {
         let points = points_of(&range);
         let base = points.start;
         let mut out_offset = 0usize;
@@ -498,8 +499,8 @@ pub fn plan_nearest(pairs: &PointPairs, budget_bytes: u64) -> Result<NearestPlan
     let mut chunks = Vec::new();
     for range in chunks::split_additive(&costs, budget_bytes, "the points of one pair")? {
         let points_range = pairs.span(range.start).robot_start..pairs.span(range.end - 1).points().end;
-        let tiles_range = first_tiles[range.start][0]..
-            (first_tiles[range.end - 1][1] + pairs.span(range.end - 1).object_len.div_ceil(tile));
+        let tiles_range = first_tiles[range.start][0]
+            ..(first_tiles[range.end - 1][1] + pairs.span(range.end - 1).object_len.div_ceil(tile));
         let base = points_range.start;
         let mut items = Vec::new();
         for pair in range {
