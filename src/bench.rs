@@ -519,7 +519,7 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
                 };
                 let matrix_api = api(&mut || distances::distance_matrix(backend, &pairs).map(drop))?;
                 let nearest_api = api(&mut || distances::nearest_neighbors(backend, &pairs).map(drop))?;
-                let mut r = row(
+                let r = row(
                     "distance_matrix.api",
                     &matrix_api,
                     matrix_bytes + input_bytes,
@@ -527,7 +527,6 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
                     pairs.matrix_len() as f64,
                     "distances",
                 );
-                r.timing = "wall".into();
                 rows.push(r);
                 let mut r = row(
                     "nearest_neighbors.api",

@@ -153,88 +153,89 @@ fn main() -> anyhow::Result<()> {
         .init();
     let cli = Cli::parse();
     let choice: BackendChoice = cli.backend.parse()?;
-    if let Command::Robot { command } = &cli.command {
-        return run_robot(command, choice);
-    }
-    if let Command::Objects { export, output } = &cli.command {
-        match (export, output) {
-            (Some(name), Some(path)) => {
-                let object = vm_engine::geom::objects::bundled_object(name)?;
-                vm_engine::io::write_obj(path, &object.mesh)?;
-                println!("wrote {} ({} triangles) to {}", object.name, object.mesh.triangles.len(), path.display());
-            }
-            _ => {
-                println!(
-                    "{:<16} {:<16} {:>8} {:>22} {:>10}",
-                    "name", "category", "mass kg", "size m (x y z)", "triangles"
-                );
-                for object in vm_engine::geom::objects::bundled_objects()? {
-                    let (lo, hi) = object.mesh.bounds();
-                    let size = hi - lo;
-                    println!(
-                        "{:<16} {:<16} {:>8.3} {:>22} {:>10}",
-                        object.name,
-                        object.category,
-                        object.mass,
-                        format!("{:.3} {:.3} {:.3}", size.x, size.y, size.z),
-                        object.mesh.triangles.len()
-                    );
-                }
-            }
-        }
-        return Ok(());
-    }
-    if let Command::Render { dir, frame, rgb, output } = &cli.command {
-        use vm_engine::capture::render::{Base, render_frame};
-        let image = render_frame(dir, *frame, if *rgb { Base::Rgb } else { Base::Depth })?;
-        vm_engine::io::write_png(output, image.width, image.height, 3, &image.data)?;
-        println!("wrote frame {frame} of {} to {}", dir.display(), output.display());
-        return Ok(());
-    }
-    if let Command::Capture { command: CaptureCommand::Check { dir } } = &cli.command {
-        let report = vm_engine::capture::check(dir)?;
-        println!("{}: {}", dir.display(), report.summary());
-        if !report.empty_mask_frames.is_empty() {
-            println!("flagged: empty object mask in frames {:?}", report.empty_mask_frames);
-        }
-        for problem in &report.problems {
-            println!("problem: {problem}");
-        }
-        if !report.problems.is_empty() {
-            anyhow::bail!("{} problems in {}", report.problems.len(), dir.display());
-        }
-        return Ok(());
-    }
-    let selection = Backend::select(choice)?;
     match cli.command {
-        Command::Robot { .. } | Command::Capture { .. } | Command::Objects { .. } | Command::Render { .. } => {
-            unreachable!("handled before backend selection")
-        }
-        Command::Info => print_info(&selection),
-        Command::Bench { json, output, filter, quick } => {
-            let mut config = BenchConfig { filter, ..BenchConfig::default() };
-            if quick {
-                config = BenchConfig { warmup: 1, min_runs: 3, target_seconds: 0.05, max_runs: 5, ..config };
-            }
-            // The CPU twin is always measured; the GPU beside it when one was chosen.
-            let mut backends = vec![Backend::Cpu];
-            if selection.backend.gpu().is_some() {
-                backends.push(selection.backend.clone());
-            }
-            let rows = bench::run(&backends, &config)?;
-            let records = serde_json::to_string_pretty(&rows)?;
-            if json {
-                println!("{records}");
-            } else {
-                println!("backend: {}", selection.reason);
-                print!("{}", bench::format_table(&rows));
-            }
-            if let Some(path) = output {
-                vm_engine::io::write_atomically(&path, records.as_bytes())?;
-            }
+        Command::Robot { command } => run_robot(&command, choice),
+        Command::Objects { export, output } => run_objects(export.as_deref(), output.as_deref()),
+        Command::Render { dir, frame, rgb, output } => {
+            use vm_engine::capture::render::{Base, render_frame};
+            let image = render_frame(&dir, frame, if rgb { Base::Rgb } else { Base::Depth })?;
+            vm_engine::io::write_png(&output, image.width, image.height, 3, &image.data)?;
+            println!("wrote frame {frame} of {} to {}", dir.display(), output.display());
             Ok(())
         }
+        Command::Capture { command: CaptureCommand::Check { dir } } => run_capture_check(&dir),
+        Command::Info => print_info(&Backend::select(choice)?),
+        Command::Bench { json, output, filter, quick } => run_bench(choice, json, output.as_deref(), filter, quick),
     }
+}
+
+fn run_objects(export: Option<&str>, output: Option<&std::path::Path>) -> anyhow::Result<()> {
+    if let (Some(name), Some(path)) = (export, output) {
+        let object = vm_engine::geom::objects::bundled_object(name)?;
+        vm_engine::io::write_obj(path, &object.mesh)?;
+        println!("wrote {} ({} triangles) to {}", object.name, object.mesh.triangles.len(), path.display());
+        return Ok(());
+    }
+    println!("{:<16} {:<16} {:>8} {:>22} {:>10}", "name", "category", "mass kg", "size m (x y z)", "triangles");
+    for object in vm_engine::geom::objects::bundled_objects()? {
+        let (lo, hi) = object.mesh.bounds();
+        let size = hi - lo;
+        println!(
+            "{:<16} {:<16} {:>8.3} {:>22} {:>10}",
+            object.name,
+            object.category,
+            object.mass,
+            format!("{:.3} {:.3} {:.3}", size.x, size.y, size.z),
+            object.mesh.triangles.len()
+        );
+    }
+    Ok(())
+}
+
+fn run_capture_check(dir: &std::path::Path) -> anyhow::Result<()> {
+    let report = vm_engine::capture::check(dir)?;
+    println!("{}: {}", dir.display(), report.summary());
+    if !report.empty_mask_frames.is_empty() {
+        println!("flagged: empty object mask in frames {:?}", report.empty_mask_frames);
+    }
+    for problem in &report.problems {
+        println!("problem: {problem}");
+    }
+    if !report.problems.is_empty() {
+        anyhow::bail!("{} problems in {}", report.problems.len(), dir.display());
+    }
+    Ok(())
+}
+
+fn run_bench(
+    choice: BackendChoice,
+    json: bool,
+    output: Option<&std::path::Path>,
+    filter: Option<String>,
+    quick: bool,
+) -> anyhow::Result<()> {
+    let selection = Backend::select(choice)?;
+    let mut config = BenchConfig { filter, ..BenchConfig::default() };
+    if quick {
+        config = BenchConfig { warmup: 1, min_runs: 3, target_seconds: 0.05, max_runs: 5, ..config };
+    }
+    // The CPU twin is always measured; the GPU beside it when one was chosen.
+    let mut backends = vec![Backend::Cpu];
+    if selection.backend.gpu().is_some() {
+        backends.push(selection.backend.clone());
+    }
+    let rows = bench::run(&backends, &config)?;
+    let records = serde_json::to_string_pretty(&rows)?;
+    if json {
+        println!("{records}");
+    } else {
+        println!("backend: {}", selection.reason);
+        print!("{}", bench::format_table(&rows));
+    }
+    if let Some(path) = output {
+        vm_engine::io::write_atomically(path, records.as_bytes())?;
+    }
+    Ok(())
 }
 
 fn run_robot(command: &RobotCommand, choice: BackendChoice) -> anyhow::Result<()> {

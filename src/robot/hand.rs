@@ -58,6 +58,11 @@ pub struct Hand {
     pub closing: BTreeMap<String, f64>,
 }
 
+/// Parses a hand description; errors name `path`.
+fn parse_description(text: &str, path: &Path) -> Result<HandFile> {
+    toml::from_str(text).map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })
+}
+
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct HandFile {
@@ -93,23 +98,23 @@ impl Hand {
             });
         };
         let origin = PathBuf::from(format!("datasets/hands/{name}/hand.toml"));
-        let model = RobotModel::from_urdf_str(urdf, &origin.with_file_name("urdf"), Path::new("."), options)?;
-        Hand::from_description(model, description, &origin)
+        let file = parse_description(description, &origin)?;
+        let model = RobotModel::from_urdf_str(urdf, &origin.with_file_name(&file.urdf), Path::new("."), options)?;
+        Hand::from_parsed(model, file, &origin)
     }
 
     /// Loads a hand description file and the URDF it names (relative to the file).
     pub fn load(path: &Path, options: &LoadOptions) -> Result<Hand> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let file: HandFile =
-            toml::from_str(&text).map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })?;
+        let file = parse_description(&text, path)?;
         let urdf = path.parent().unwrap_or(Path::new(".")).join(&file.urdf);
         let model = RobotModel::load(&urdf, options)?;
-        Hand::from_description(model, &text, path)
+        Hand::from_parsed(model, file, path)
     }
 
-    fn from_description(model: RobotModel, text: &str, path: &Path) -> Result<Hand> {
+    /// Checks a parsed description against `model`; errors name `path`.
+    fn from_parsed(model: RobotModel, file: HandFile, path: &Path) -> Result<Hand> {
         let fail = |message: String| Error::Format { path: path.to_path_buf(), message };
-        let file: HandFile = toml::from_str(text).map_err(|e| fail(e.to_string()))?;
         let mut keypoints: Vec<KeypointFrame> = Vec::new();
         for entry in file.keypoints {
             if entry.index >= HUMAN_KEYPOINTS {
@@ -145,10 +150,11 @@ impl Hand {
         Ok(Hand { model, keypoints, closing: file.closing })
     }
 
-    /// [`Hand::from_description`] for tests of malformed descriptions.
+    /// [`Hand::from_parsed`] on `text`, for tests of malformed descriptions.
     #[cfg(test)]
     pub(crate) fn from_description_for_tests(model: RobotModel, text: &str) -> Result<Hand> {
-        Hand::from_description(model, text, Path::new("test-hand.toml"))
+        let path = Path::new("test-hand.toml");
+        Hand::from_parsed(model, parse_description(text, path)?, path)
     }
 
     /// Root-frame positions of the mapped keypoints at configuration `q`, by human keypoint index
