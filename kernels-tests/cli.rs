@@ -1,4 +1,4 @@
-//! The `vm-engine robot` commands, as a user runs them.
+//! The `vm-engine` commands (robot, synth, capture check, render), as a user runs them.
 
 use std::path::Path;
 use std::process::Command;
@@ -80,5 +80,24 @@ fn cli_robot_points_writes_a_ply_atomically() {
     let (ok, _, stderr) = vm_engine(&["robot", "info", "/nonexistent/hand.urdf"]);
     assert!(!ok);
     assert!(stderr.contains("/nonexistent/hand.urdf"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn cli_synth_then_capture_check_and_render() {
+    let dir = std::env::temp_dir().join(format!("vm-engine-cli-synth-{}", std::process::id()));
+    let cap = dir.join("can");
+    let (ok, stdout, stderr) = vm_engine(&["synth", "can_grasp", "-o", cap.to_str().unwrap(), "--seed", "3"]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.contains("can_grasp: 47 frames (t1 24, t2 34)"), "{stdout}");
+    let (ok, stdout, stderr) = vm_engine(&["capture", "check", cap.to_str().unwrap()]);
+    assert!(ok, "{stdout}{stderr}");
+    assert!(stdout.contains("0 problems") && stdout.contains("hand Right (Mediapipe)"), "{stdout}");
+    let png = dir.join("frame.png");
+    let (ok, _, stderr) = vm_engine(&["render", cap.to_str().unwrap(), "--frame", "30", "-o", png.to_str().unwrap()]);
+    assert!(ok, "{stderr}");
+    assert!(std::fs::metadata(&png).unwrap().len() > 1000);
+    let (ok, _, stderr) = vm_engine(&["synth", "teapot_pour", "-o", cap.to_str().unwrap()]);
+    assert!(!ok && stderr.contains("teapot_pour") && stderr.contains("bottle_lift"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }

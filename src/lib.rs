@@ -63,6 +63,7 @@ pub mod io;
 pub mod kernels;
 pub mod rng;
 pub mod robot;
+pub mod synth;
 
 pub use error::{Error, Result};
 pub use glam;

@@ -46,6 +46,21 @@ enum Command {
         #[arg(short, long)]
         output: Option<PathBuf>,
     },
+    /// Make a synthetic capture bundle with ground truth (truth/) from a scene.
+    Synth {
+        /// Scene file (datasets/scenes/*.toml) or bundled scene name.
+        #[arg(required_unless_present = "all")]
+        scene: Option<String>,
+        /// Every bundled scene, each into OUTPUT/NAME.
+        #[arg(long, conflicts_with = "scene")]
+        all: bool,
+        /// Output folder (replaced if it is a capture bundle).
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Seed instead of the scene's own.
+        #[arg(long)]
+        seed: Option<u64>,
+    },
     /// Capture bundles: check one.
     Capture {
         #[command(subcommand)]
@@ -164,6 +179,7 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Capture { command: CaptureCommand::Check { dir } } => run_capture_check(&dir),
+        Command::Synth { scene, all, output, seed } => run_synth(choice, scene.as_deref(), all, &output, seed),
         Command::Info => print_info(&Backend::select(choice)?),
         Command::Bench { json, output, filter, quick } => run_bench(choice, json, output.as_deref(), filter, quick),
     }
@@ -187,6 +203,48 @@ fn run_objects(export: Option<&str>, output: Option<&std::path::Path>) -> anyhow
             object.mass,
             format!("{:.3} {:.3} {:.3}", size.x, size.y, size.z),
             object.mesh.triangles.len()
+        );
+    }
+    Ok(())
+}
+
+fn run_synth(
+    choice: BackendChoice,
+    scene: Option<&str>,
+    all: bool,
+    output: &std::path::Path,
+    seed: Option<u64>,
+) -> anyhow::Result<()> {
+    use vm_engine::synth::{Scene, synthesize};
+    let backend = Backend::select(choice)?.backend;
+    let jobs: Vec<(Scene, PathBuf)> = match scene {
+        Some(name) if !all => vec![(Scene::find(name)?, output.to_path_buf())],
+        _ => Scene::bundled()?
+            .into_iter()
+            .map(|s| {
+                let dir = output.join(&s.name);
+                (s, dir)
+            })
+            .collect(),
+    };
+    if all {
+        std::fs::create_dir_all(output).with_context(|| format!("creating {}", output.display()))?;
+    }
+    for (scene, dir) in jobs {
+        let started = std::time::Instant::now();
+        let s = synthesize(&backend, &scene, &dir, seed)?;
+        println!(
+            "{}: {} frames (t1 {}, t2 {}), mesh exported at {:.2}x, depth scale {:.3}, fingers touching: {}, least clearance {:.1} mm, {:.1} s -> {}",
+            s.scene,
+            s.frames,
+            s.t1,
+            s.t2,
+            s.export_scale,
+            s.depth_scale,
+            s.fingers_in_contact.join(" "),
+            1e3 * s.least_clearance,
+            started.elapsed().as_secs_f64(),
+            dir.display()
         );
     }
     Ok(())

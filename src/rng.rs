@@ -42,6 +42,26 @@ impl Rng {
         ((self.next_u64() >> 11) as f64 / (1u64 << 53) as f64 * n as f64) as usize
     }
 
+    /// Uniform in `[0, 1)` with 53 random bits.
+    pub fn next_f64(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    }
+
+    /// A standard normal draw (Box–Muller; one of the pair is discarded so that every draw costs
+    /// the same two words and streams stay aligned however they are consumed).
+    pub fn normal(&mut self) -> f64 {
+        let u = 1.0 - self.next_f64(); // (0, 1]: the logarithm stays finite
+        let v = self.next_f64();
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+    }
+
+    /// A generator for sub-stream `stream` of `seed`: independent draws for each frame or part, so
+    /// that results do not depend on the order (or the thread) in which parts are made.
+    pub fn stream(seed: u64, stream: u64) -> Self {
+        let mut mixer = Rng::new(seed ^ stream.wrapping_mul(0xD1B5_4A32_D192_ED03));
+        Rng::new(mixer.next_u64())
+    }
+
     /// A point uniform in the axis-aligned box `[-half, half]³` around `centre`.
     pub fn point_in_box(&mut self, centre: Vec3, half: f32) -> Vec3 {
         centre + Vec3::new(self.uniform(-half, half), self.uniform(-half, half), self.uniform(-half, half))
@@ -68,5 +88,17 @@ mod tests {
             let _ = (b.uniform(0.0, 1.0), b.below(5));
         }
         assert_ne!(Rng::new(1).next_u64(), Rng::new(2).next_u64());
+    }
+
+    #[test]
+    fn normal_draws_have_unit_variance_and_streams_differ() {
+        let mut rng = Rng::new(3);
+        let draws: Vec<f64> = (0..20_000).map(|_| rng.normal()).collect();
+        let mean = draws.iter().sum::<f64>() / draws.len() as f64;
+        let var = draws.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / draws.len() as f64;
+        assert!(mean.abs() < 0.03 && (var - 1.0).abs() < 0.05, "mean {mean} var {var}");
+        assert!(draws.iter().all(|x| x.is_finite()));
+        assert_ne!(Rng::stream(5, 0).next_u64(), Rng::stream(5, 1).next_u64());
+        assert_eq!(Rng::stream(5, 1).next_u64(), Rng::stream(5, 1).next_u64());
     }
 }

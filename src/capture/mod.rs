@@ -42,7 +42,7 @@
 
 use std::path::{Path, PathBuf};
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 pub mod render;
 
@@ -51,7 +51,7 @@ use crate::geom::TriMesh;
 use crate::io::{read_npy_f32, read_png};
 
 /// Pinhole intrinsics, pixels.
-#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct Intrinsics {
     /// Focal length x.
@@ -65,7 +65,7 @@ pub struct Intrinsics {
 }
 
 /// Where the hand comes from.
-#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum HandSource {
     /// HaMeR outputs (MANO parameters, weak-perspective camera, crop keypoints).
@@ -75,7 +75,7 @@ pub enum HandSource {
 }
 
 /// The person's hand.
-#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum Side {
     /// Right hand.
@@ -85,7 +85,7 @@ pub enum Side {
 }
 
 /// `[hand]` of the manifest.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct HandSpec {
     /// HaMeR or MediaPipe.
@@ -102,21 +102,24 @@ fn yes() -> bool {
 }
 
 /// `[object]` of the manifest.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ObjectSpec {
     /// Mesh file, relative to the capture folder.
     pub mesh: String,
     /// Largest extent, metres.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub size_hint: Option<f64>,
     /// Mass, kilograms.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub mass: Option<f64>,
     /// Category name (for a typical size when there is no hint).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub category: Option<String>,
 }
 
 /// `[files]` of the manifest: per-frame path patterns with `{frame}`.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct FileSpec {
     /// Metric depth `.npy`.
@@ -126,13 +129,15 @@ pub struct FileSpec {
     /// Hand outputs JSON.
     pub hand: String,
     /// RGB PNG.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub rgb: Option<String>,
     /// Hand mask PNG.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub hand_mask: Option<String>,
 }
 
 /// `capture.toml`.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct Manifest {
     /// Frames per second.
@@ -144,11 +149,14 @@ pub struct Manifest {
     /// Image height, pixels.
     pub height: u32,
     /// Camera intrinsics, if known.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub intrinsics: Option<Intrinsics>,
     /// `world_T_cam` (row-major 4×4) for in-scene videos.
     #[serde(rename = "world_T_cam")]
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub world_t_cam: Option<[[f64; 4]; 4]>,
     /// Gravity direction in the camera frame.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub gravity_cam: Option<[f64; 3]>,
     /// The hand.
     pub hand: HandSpec,
@@ -159,7 +167,7 @@ pub struct Manifest {
 }
 
 /// One HaMeR hand of one frame.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct HamerHand {
     /// Right hand (left hands were flipped before the network).
@@ -195,7 +203,7 @@ impl HamerHand {
 }
 
 /// One MediaPipe hand of one frame.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct MediapipeHand {
     /// `"Left"` or `"Right"` as MediaPipe labels it.
@@ -224,7 +232,7 @@ impl MediapipeHand {
     }
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, Serialize)]
 pub(crate) struct HandFile<T> {
     pub(crate) hands: Vec<T>,
 }

@@ -1,0 +1,261 @@
+//! A uniform-grid index over a point set for exact nearest-point and signed-distance queries.
+//!
+//! Points are bucketed into cubic cells of side `cell` over their bounding box (a dense grid,
+//! cells sorted so each cell's points are contiguous). A nearest query visits the cells in
+//! Chebyshev shells around the query's cell and stops once the best distance found is no larger
+//! than the distance to any cell not yet visited, so the answer is exact, not approximate. With a
+//! cell about the point spacing, a query near the surface touches a few dozen points instead of
+//! all of them: this is what makes contact detection and ICP correspondences cheap on the CPU.
+
+use glam::Vec3;
+
+use super::sampling::SurfacePoint;
+use crate::error::{Error, Result};
+
+/// Most cells a grid allocates; larger extents get coarser cells.
+const MAX_CELLS: usize = 1 << 21;
+
+/// Points bucketed in a uniform grid.
+#[derive(Clone, Debug)]
+pub struct PointGrid {
+    origin: Vec3,
+    cell: f32,
+    dims: [usize; 3],
+    /// `cell_start[c]..cell_start[c + 1]` index `order` for cell `c`.
+    cell_start: Vec<u32>,
+    /// Point indices sorted by cell.
+    order: Vec<u32>,
+    /// Points in cell order (a copy, for locality).
+    sorted: Vec<Vec3>,
+}
+
+impl PointGrid {
+    /// Indexes `points` with cells of side about `cell` metres (enlarged when the bounding box
+    /// would need more than 2²¹ cells). Errors: no points, a non-finite point or cell size.
+    pub fn new(points: &[Vec3], cell: f32) -> Result<PointGrid> {
+        if points.is_empty() {
+            return Err(Error::Empty { what: "point set to index".into() });
+        }
+        if !(cell.is_finite() && cell > 0.0) {
+            return Err(Error::InvalidValue {
+                what: "grid cell size".into(),
+                problem: format!("{cell} is not positive"),
+            });
+        }
+        if let Some(i) = points.iter().position(|p| !p.is_finite()) {
+            return Err(Error::InvalidValue { what: format!("point {i}"), problem: "is not finite".into() });
+        }
+        let (lo, hi) = points.iter().fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
+        let extent = (hi - lo).max(Vec3::splat(1e-6));
+        let mut cell = cell;
+        let dims = loop {
+            let dims = [0, 1, 2].map(|a| (extent[a] / cell).floor() as usize + 1);
+            if dims.iter().product::<usize>() <= MAX_CELLS {
+                break dims;
+            }
+            cell *= 1.5;
+        };
+        let mut grid = PointGrid {
+            origin: lo,
+            cell,
+            dims,
+            cell_start: vec![0; dims[0] * dims[1] * dims[2] + 1],
+            order: Vec::new(),
+            sorted: Vec::new(),
+        };
+        let keys: Vec<usize> = points.iter().map(|p| grid.key(grid.cell_of(*p))).collect();
+        for &k in &keys {
+            grid.cell_start[k + 1] += 1;
+        }
+        for c in 1..grid.cell_start.len() {
+            grid.cell_start[c] += grid.cell_start[c - 1];
+        }
+        let mut fill = grid.cell_start.clone();
+        grid.order = vec![0; points.len()];
+        for (i, &k) in keys.iter().enumerate() {
+            grid.order[fill[k] as usize] = i as u32;
+            fill[k] += 1;
+        }
+        grid.sorted = grid.order.iter().map(|&i| points[i as usize]).collect();
+        Ok(grid)
+    }
+
+    /// Number of indexed points.
+    pub fn len(&self) -> usize {
+        self.order.len()
+    }
+
+    /// Whether no points are indexed (never: construction refuses empty sets).
+    pub fn is_empty(&self) -> bool {
+        self.order.is_empty()
+    }
+
+    fn cell_of(&self, p: Vec3) -> [usize; 3] {
+        let rel = (p - self.origin) / self.cell;
+        [0, 1, 2].map(|a| (rel[a].max(0.0) as usize).min(self.dims[a] - 1))
+    }
+
+    fn key(&self, c: [usize; 3]) -> usize {
+        (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0]
+    }
+
+    /// The indexed point nearest to `p` within `max_distance` (use `f32::INFINITY` for no bound):
+    /// `(index into the original points, distance)`; `None` if none is that close. Exact.
+    pub fn nearest(&self, p: Vec3, max_distance: f32) -> Option<(usize, f32)> {
+        // Nothing can be nearer than the grid's bounding box.
+        let hi_corner = self.origin + Vec3::from_array(self.dims.map(|d| d as f32)) * self.cell;
+        let outside = (self.origin - p).max(p - hi_corner).max(Vec3::ZERO).length();
+        if outside > max_distance {
+            return None;
+        }
+        let centre = self.cell_of(p);
+        let mut best = (usize::MAX, max_distance * max_distance);
+        let mut found = false;
+        let max_ring = self.dims.iter().copied().max().unwrap_or(1);
+        let visit = |x: usize, y: usize, z: usize, best: &mut (usize, f32), found: &mut bool| {
+            let k = self.key([x, y, z]);
+            for s in self.cell_start[k] as usize..self.cell_start[k + 1] as usize {
+                let d2 = self.sorted[s].distance_squared(p);
+                if d2 < best.1 || (d2 == best.1 && !*found) {
+                    *best = (s, d2);
+                    *found = true;
+                }
+            }
+        };
+        for ring in 0..=max_ring {
+            let lo = centre.map(|c| c.saturating_sub(ring));
+            let hi = [0, 1, 2].map(|a| (centre[a] + ring).min(self.dims[a] - 1));
+            // Only the shell at Chebyshev distance `ring` (inner cells were visited): whole slabs
+            // where z is on the shell, else the rows where y is, else the two x ends.
+            for z in lo[2]..=hi[2] {
+                let z_on = z.abs_diff(centre[2]) == ring;
+                for y in lo[1]..=hi[1] {
+                    if z_on || y.abs_diff(centre[1]) == ring {
+                        for x in lo[0]..=hi[0] {
+                            visit(x, y, z, &mut best, &mut found);
+                        }
+                    } else {
+                        if centre[0] >= ring {
+                            visit(centre[0] - ring, y, z, &mut best, &mut found);
+                        }
+                        if ring > 0 && centre[0] + ring < self.dims[0] {
+                            visit(centre[0] + ring, y, z, &mut best, &mut found);
+                        }
+                    }
+                }
+            }
+            // Any point not yet visited lies beyond one of the visited box's open faces.
+            let mut bound = f32::INFINITY;
+            for a in 0..3 {
+                if lo[a] > 0 {
+                    bound = bound.min((p[a] - (self.origin[a] + lo[a] as f32 * self.cell)).max(0.0));
+                }
+                if hi[a] + 1 < self.dims[a] {
+                    bound = bound.min((self.origin[a] + (hi[a] + 1) as f32 * self.cell - p[a]).max(0.0));
+                }
+            }
+            if bound.is_infinite() || bound * bound >= best.1 {
+                break;
+            }
+        }
+        found.then(|| (self.order[best.0] as usize, best.1.sqrt()))
+    }
+}
+
+/// Surface samples with normals, indexed for nearest-point and signed-distance queries.
+#[derive(Clone, Debug)]
+pub struct SurfaceIndex {
+    /// The samples (positions and outward unit normals).
+    pub points: Vec<SurfacePoint>,
+    grid: PointGrid,
+    /// Mean sample spacing, metres.
+    spacing: f32,
+}
+
+impl SurfaceIndex {
+    /// Indexes `points` (cells of about four times the mean spacing for a surface of `area` m²:
+    /// a dozen samples per cell, few shells for queries a few centimetres out).
+    pub fn new(points: Vec<SurfacePoint>, area: f32) -> Result<SurfaceIndex> {
+        let positions: Vec<Vec3> = points.iter().map(|p| p.position).collect();
+        let spacing = (area.max(1e-12) / points.len().max(1) as f32).sqrt();
+        let grid = PointGrid::new(&positions, 4.0 * spacing)?;
+        Ok(SurfaceIndex { points, grid, spacing })
+    }
+
+    /// Signed distance of `p` to the surface, metres, positive outside.
+    ///
+    /// Within two sample spacings of the surface: the offset from the nearest sample along its
+    /// normal (exact for flat patches, second-order accurate on curved ones, and free of the
+    /// sampling gap). Farther out: the distance to the nearest sample, negative only if `p` lies
+    /// clearly behind that sample's tangent plane — a far point beside an edge (a cup's rim) must
+    /// not be taken for inside. Samples should be denser than the features that matter. `None` if
+    /// no sample is within `max_distance`.
+    pub fn signed_distance(&self, p: Vec3, max_distance: f32) -> Option<f32> {
+        self.grid.nearest(p, max_distance).map(|(i, distance)| {
+            let along = (p - self.points[i].position).dot(self.points[i].normal);
+            if distance <= 2.0 * self.spacing {
+                along
+            } else if along >= -0.5 * distance {
+                distance
+            } else {
+                -distance
+            }
+        })
+    }
+
+    /// The nearest sample within `max_distance`: `(index, distance)`.
+    pub fn nearest(&self, p: Vec3, max_distance: f32) -> Option<(usize, f32)> {
+        self.grid.nearest(p, max_distance)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geom::TriMesh;
+    use crate::geom::sampling::sample_surface;
+    use crate::rng::Rng;
+
+    #[test]
+    fn nearest_matches_brute_force_inside_and_far_outside() {
+        let mut rng = Rng::new(11);
+        let points = rng.points_in_box(3000, Vec3::new(0.1, -0.2, 0.05), 0.15);
+        let grid = PointGrid::new(&points, 0.01).unwrap();
+        let queries: Vec<Vec3> = (0..400)
+            .map(|k| {
+                if k % 4 == 0 {
+                    rng.point_in_box(Vec3::ZERO, 1.0)
+                } else {
+                    rng.point_in_box(Vec3::new(0.1, -0.2, 0.05), 0.2)
+                }
+            })
+            .collect();
+        for q in queries {
+            let (i, d) = grid.nearest(q, f32::INFINITY).unwrap();
+            let brute = points.iter().map(|p| p.distance(q)).fold(f32::INFINITY, f32::min);
+            assert!((d - brute).abs() < 1e-6 && (points[i].distance(q) - d).abs() < 1e-6, "{q}: {d} vs {brute}");
+            match grid.nearest(q, 0.5 * brute) {
+                None => {}
+                Some(found) => panic!("{found:?} within half the true distance {brute}"),
+            }
+        }
+        assert!(PointGrid::new(&[], 0.01).is_err());
+        assert!(PointGrid::new(&[Vec3::NAN], 0.01).is_err());
+    }
+
+    #[test]
+    fn signed_distance_of_a_sphere() {
+        let sphere = TriMesh::sphere(0.05, 64);
+        let samples = sample_surface(&sphere, 20_000, &mut Rng::new(2));
+        let index = SurfaceIndex::new(samples, sphere.total_area()).unwrap();
+        for (p, expected) in [
+            (Vec3::new(0.06, 0.0, 0.0), 0.01),
+            (Vec3::new(0.0, 0.0, -0.045), -0.005),
+            (Vec3::new(0.02, 0.03, 0.03), -0.003096),
+        ] {
+            let d = index.signed_distance(p, 0.1).unwrap();
+            assert!((d - expected).abs() < 7e-4, "{p}: {d} vs {expected}");
+        }
+        assert!(index.signed_distance(Vec3::new(1.0, 0.0, 0.0), 0.1).is_none());
+    }
+}
