@@ -61,6 +61,8 @@ pub mod gpu;
 pub mod human;
 pub mod io;
 pub mod kernels;
+pub mod linalg;
+pub mod recon;
 pub mod rng;
 pub mod robot;
 pub mod synth;

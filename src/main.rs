@@ -61,6 +61,22 @@ enum Command {
         #[arg(long)]
         seed: Option<u64>,
     },
+    /// Reconstruct a capture: hand and object trajectory, scale, gravity frame, grasp segment.
+    Reconstruct {
+        /// The capture folder.
+        capture: PathBuf,
+        /// Output trajectory folder.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// t1: the hand's surface this close to the object, metres.
+        #[arg(long, default_value_t = 0.008)]
+        t1_distance: f64,
+    },
+    /// Evaluate stages against ground truth.
+    Eval {
+        #[command(subcommand)]
+        command: EvalCommand,
+    },
     /// Capture bundles: check one.
     Capture {
         #[command(subcommand)]
@@ -87,6 +103,22 @@ enum Command {
         /// Shorter measurement (fewer repetitions), for smoke tests.
         #[arg(long)]
         quick: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum EvalCommand {
+    /// Synthesize every bundled scene (or those named), reconstruct it and print errors
+    /// against its truth, with medians over scenes.
+    Recon {
+        /// Only these scenes (bundled names or scene files).
+        scenes: Vec<String>,
+        /// Folder for the synthesized captures (kept).
+        #[arg(long, default_value = "target/eval-recon")]
+        work: PathBuf,
+        /// Also write the rows as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
 }
 
@@ -179,6 +211,41 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Capture { command: CaptureCommand::Check { dir } } => run_capture_check(&dir),
+        Command::Reconstruct { capture, output, t1_distance } => {
+            let backend = Backend::select(choice)?.backend;
+            let options = vm_engine::recon::ReconOptions { t1_distance, ..Default::default() };
+            let started = std::time::Instant::now();
+            let trajectory = vm_engine::recon::reconstruct(&backend, &capture, &options)?;
+            trajectory.write(&output)?;
+            let flagged = trajectory.per_frame.iter().filter(|r| !r.flags.is_empty()).count();
+            println!(
+                "{}: {} frames, scale {:.4} m/unit, t1 {} t2 {}, world from {}, {} frames flagged, {:.1} s -> {}",
+                capture.display(),
+                trajectory.frames,
+                trajectory.scale,
+                trajectory.t1,
+                trajectory.t2,
+                trajectory.world_source,
+                flagged,
+                started.elapsed().as_secs_f64(),
+                output.display()
+            );
+            Ok(())
+        }
+        Command::Eval { command: EvalCommand::Recon { scenes, work, json } } => {
+            let backend = Backend::select(choice)?.backend;
+            let scenes = if scenes.is_empty() {
+                vm_engine::synth::Scene::bundled()?
+            } else {
+                scenes.iter().map(|s| vm_engine::synth::Scene::find(s)).collect::<Result<_, _>>()?
+            };
+            let rows = vm_engine::recon::eval::eval_scenes(&backend, &scenes, &work, &Default::default())?;
+            print!("{}", vm_engine::recon::eval::format_table(&rows));
+            if let Some(path) = json {
+                vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&rows)?.as_bytes())?;
+            }
+            Ok(())
+        }
         Command::Synth { scene, all, output, seed } => run_synth(choice, scene.as_deref(), all, &output, seed),
         Command::Info => print_info(&Backend::select(choice)?),
         Command::Bench { json, output, filter, quick } => run_bench(choice, json, output.as_deref(), filter, quick),

@@ -12,6 +12,13 @@ pub mod shapes;
 
 pub use mesh::TriMesh;
 
+/// Min-jerk timing `s ∈ [0, 1] → [0, 1]`: zero velocity and acceleration at both ends (the
+/// profile of human reaching, Flash & Hogan 1985); clamped outside.
+pub fn min_jerk(s: f64) -> f64 {
+    let s = s.clamp(0.0, 1.0);
+    s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+}
+
 /// Angle of rotation `a` relative to `b`, radians (0…π).
 pub fn rotation_angle_between(a: DQuat, b: DQuat) -> f64 {
     let dot = a.dot(b).abs().min(1.0);

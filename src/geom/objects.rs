@@ -22,6 +22,62 @@ pub struct BundledObject {
     pub mass: f64,
     /// The closed mesh (several closed components where the object has parts).
     pub mesh: TriMesh,
+    /// Rotations that leave the object unchanged (pose errors are measured up to them).
+    pub symmetry: Symmetry,
+}
+
+/// The rotational symmetry of an object in its own frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Symmetry {
+    /// None: every rotation is observable.
+    None,
+    /// Any rotation about the object's z axis (bodies of revolution).
+    Axial,
+    /// Half turns about x, y and z (a box centred on its axes).
+    Box,
+    /// Any rotation (a ball).
+    Spherical,
+}
+
+impl Symmetry {
+    /// The least rotation angle (radians) between `a` and `b` over this symmetry: for axial
+    /// symmetry, the angle between the two z axes.
+    pub fn angle_between(self, a: glam::DQuat, b: glam::DQuat) -> f64 {
+        use glam::{DQuat, DVec3};
+        match self {
+            Symmetry::None => super::rotation_angle_between(a, b),
+            Symmetry::Spherical => 0.0,
+            Symmetry::Axial => (a * DVec3::Z).angle_between(b * DVec3::Z),
+            Symmetry::Box => [
+                DQuat::IDENTITY,
+                DQuat::from_rotation_x(std::f64::consts::PI),
+                DQuat::from_rotation_y(std::f64::consts::PI),
+                DQuat::from_rotation_z(std::f64::consts::PI),
+            ]
+            .iter()
+            .map(|&g| super::rotation_angle_between(a * g, b))
+            .fold(f64::INFINITY, f64::min),
+        }
+    }
+}
+
+fn symmetry_of(parts: &[Part]) -> Symmetry {
+    let on_axis = |p: &Part| p.offset[0] == 0.0 && p.offset[1] == 0.0 && p.rpy == [0.0; 3];
+    if parts.len() == 1 && parts[0].sphere.is_some() {
+        return Symmetry::Spherical;
+    }
+    if parts.len() == 1 && parts[0].cuboid.is_some() && on_axis(&parts[0]) {
+        return Symmetry::Box;
+    }
+    let axial = |p: &Part| {
+        on_axis(p)
+            && (p.revolve.is_some()
+                || p.cylinder.is_some()
+                || p.sphere.is_some()
+                || p.torus.is_some()
+                || p.capsule.is_some())
+    };
+    if parts.iter().all(axial) { Symmetry::Axial } else { Symmetry::None }
 }
 
 #[derive(Deserialize)]
@@ -107,7 +163,8 @@ pub fn bundled_objects() -> Result<Vec<BundledObject>> {
             if !(entry.mass.is_finite() && entry.mass > 0.0) {
                 return Err(fail(format!("object {:?}: mass {} must be positive", entry.name, entry.mass)));
             }
-            Ok(BundledObject { name: entry.name, category: entry.category, mass: entry.mass, mesh })
+            let symmetry = symmetry_of(&entry.parts);
+            Ok(BundledObject { name: entry.name, category: entry.category, mass: entry.mass, mesh, symmetry })
         })
         .collect()
 }
@@ -162,6 +219,15 @@ mod tests {
             let density = object.mass / f64::from(signed_volume(&object.mesh));
             assert!((20.0..5000.0).contains(&density), "{}: density {density} kg/m³", object.name);
         }
+        assert_eq!(bundled_object("water_bottle").unwrap().symmetry, Symmetry::Axial);
+        assert_eq!(bundled_object("mug").unwrap().symmetry, Symmetry::None);
+        assert_eq!(bundled_object("cracker_box").unwrap().symmetry, Symmetry::Box);
+        assert_eq!(bundled_object("tennis_ball").unwrap().symmetry, Symmetry::Spherical);
+        let tilt = glam::DQuat::from_rotation_x(0.3);
+        let spun = glam::DQuat::from_rotation_z(1.0);
+        assert!(Symmetry::Axial.angle_between(tilt * spun, tilt) < 1e-9);
+        assert!((Symmetry::None.angle_between(tilt * spun, tilt) - 1.0).abs() < 1e-9);
+        assert!(Symmetry::Box.angle_between(tilt * glam::DQuat::from_rotation_y(std::f64::consts::PI), tilt) < 1e-6);
         assert!(bundled_object("teapot").unwrap_err().to_string().contains("one of water_bottle"));
     }
 }

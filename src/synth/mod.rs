@@ -12,7 +12,8 @@
 //!
 //! * `truth/truth.json`: scene, seed, `world_T_cam`, gravity (world and camera frames), grasp
 //!   frames `t1` and `t2`, the mesh's true scale (`mesh_scale`: metres per exported mesh unit),
-//!   the depth scale error, per frame `world_T_mesh` and `cam_T_mesh` (rigid, row-major; apply
+//!   `object_T_mesh` (the bundled object's frame: z up, its symmetry axis), the depth scale
+//!   error, per frame `world_T_mesh` and `cam_T_mesh` (rigid, row-major; apply
 //!   after scaling the exported mesh by `mesh_scale`), the hand's joint values by name and its
 //!   least clearance from the object (metres, negative = penetration).
 //! * `truth/hand_joints.npy`: `frames × 21 × 3` float32, world frame, metres.
@@ -95,6 +96,9 @@ struct Truth {
     mass: f64,
     /// Metres per exported mesh unit.
     mesh_scale: f64,
+    /// The bundled object's own frame (z up, symmetry axis) from the (metric) mesh frame.
+    #[serde(rename = "object_T_mesh")]
+    object_t_mesh: [[f64; 4]; 4],
     depth_scale: f64,
     hand_size_ratio: f64,
     #[serde(rename = "world_T_cam")]
@@ -507,6 +511,7 @@ fn write_bundle(backend: &Backend, scene: &Scene, dir: &Path, seed: u64) -> Resu
         category: object.category.clone(),
         mass: object.mass,
         mesh_scale: 1.0 / export_scale,
+        object_t_mesh: pose_rows(&object_T_mesh),
         depth_scale: biases.depth_scale,
         hand_size_ratio: biases.hand_size_ratio,
         world_t_cam: pose_rows(&world_T_cam),

@@ -13,6 +13,7 @@ use glam::{DAffine3, DQuat, DVec3, EulerRot, Vec3};
 use super::scene::{GraspKind, Scene};
 use crate::error::{Error, Result};
 use crate::geom::grid::SurfaceIndex;
+use crate::geom::min_jerk;
 use crate::human::{FINGERS, HumanHand};
 use crate::kernels::kinematics::PointOnLink;
 
@@ -69,12 +70,6 @@ fn hand_configuration(hand: &HumanHand, world_T_wrist: &DAffine3, closure: [f64;
     let mut q = hand.model.configuration(&values)?;
     hand.model.clamp(&mut q);
     Ok(q)
-}
-
-/// Min-jerk timing: 0 at 0, 1 at 1, zero velocity and acceleration at both ends.
-pub fn min_jerk(s: f64) -> f64 {
-    let s = s.clamp(0.0, 1.0);
-    s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 }
 
 /// Signed clearance of world point `p` from the object (or the table top, whichever is nearer),

@@ -1,0 +1,581 @@
+//! Reconstruction: a capture bundle → one 3-D hand–object trajectory in a gravity-aligned frame.
+//!
+//! Stages, as in the paper's reconstruction section with classical geometry standing in for the
+//! networks we cannot run here:
+//!
+//! 1. **Depth scale** (in-scene captures): when the manifest's world plane z = 0 is the table the
+//!    depth sees, the ratio of the fitted plane's distance to the calibrated one corrects the
+//!    depth's global scale. In-the-wild captures keep the depth's scale (the paper's premise:
+//!    metric depth).
+//! 2. **Frame**: `world_T_cam` from the manifest, or a gravity-aligned frame from the support plane
+//!    ([`plane`]): z up, origin under the object, x along the camera's x.
+//! 3. **Hand** ([`hand`]): perception joints placed by their camera model, corrected in depth by
+//!    metric depth at the 2-D keypoints, smoothed with a zero-phase filter.
+//! 4. **Object** ([`object`]): scale by render-and-compare over candidates, pose by ICP, tracked
+//!    frame to frame; frames where the object cannot be fitted (hidden by the hand, empty mask,
+//!    missing depth) follow the hand's rigid motion and are flagged.
+//! 5. **Segments**: t1 (the hand within `t1_distance` of the object), t2 (the fingers have settled
+//!    on the object, just before it starts to move), and the manipulation [t2, T].
+//!
+//! The trajectory folder (`write`): `trajectory.json` (summary, conventions, segments, per-frame
+//! diagnostics and flags), `hand_joints.npy` (`F × 21 × 3`, world, metres; NaN where no hand),
+//! `hand_joints_cam.npy` (camera frame), `object_poses.npy` (`F × 4 × 4` row-major `world_T_mesh`;
+//! apply to the mesh scaled by `scale`), `object.obj` (the mesh in metres, its own frame).
+
+pub mod eval;
+pub mod frames;
+pub mod hand;
+pub mod object;
+pub mod plane;
+
+use std::path::Path;
+
+use glam::{DAffine3, DQuat, DVec3, Vec3};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::capture::{Intrinsics, read_manifest};
+use crate::error::{Error, Result};
+use crate::geom::{TriMesh, pose_from_rows, pose_rows};
+use crate::gpu::Backend;
+use crate::io::{write_atomically, write_npy_f32, write_obj};
+use crate::kernels::raster::Camera;
+use frames::{Frame, back_project, dilate};
+use object::{Agreement, ObjectModel};
+
+/// Thresholds of reconstruction (defaults suit table-top videos at 30 fps).
+#[derive(Clone, Debug, Serialize)]
+pub struct ReconOptions {
+    /// t1: the first frame with the hand's surface (a joint less its skin) this close to the
+    /// object surface, metres.
+    pub t1_distance: f64,
+    /// The object has started to move once displaced this far from its rest pose, metres.
+    pub onset_displacement: f64,
+}
+
+impl Default for ReconOptions {
+    fn default() -> Self {
+        ReconOptions { t1_distance: 0.008, onset_displacement: 0.01 }
+    }
+}
+
+/// One frame of the trajectory.
+#[derive(Clone, Debug, Serialize)]
+pub struct FrameResult {
+    /// Hand joints, camera frame, corrected and smoothed (None: no hand).
+    #[serde(skip)]
+    pub hand_cam: Option<[DVec3; 21]>,
+    /// Hand joints from the perception output alone (before depth correction).
+    #[serde(skip)]
+    pub hand_raw_cam: Option<[DVec3; 21]>,
+    /// Depth correction applied to the hand (smoothed λ).
+    pub hand_lambda: Option<f64>,
+    /// `cam_T_mesh` of the scaled mesh.
+    #[serde(skip)]
+    pub cam_T_mesh: DAffine3,
+    /// How the object pose was found: `icp`, `hand` (moved with the hand) or `held` (kept).
+    pub object_source: &'static str,
+    /// Object fit confidence 0…1 (matched fraction × coverage).
+    pub object_confidence: f64,
+    /// Silhouette IoU of the rendered object with the mask.
+    pub iou: f64,
+    /// Median depth residual on the object, metres.
+    pub depth_residual: f64,
+    /// Least distance of the hand's surface (joints less their skin) to the object surface, metres.
+    pub hand_object_distance: Option<f64>,
+    /// Problems of this frame.
+    pub flags: Vec<String>,
+}
+
+/// A reconstructed hand–object trajectory.
+#[derive(Clone, Debug, Serialize)]
+pub struct Trajectory {
+    /// Frames.
+    pub frames: usize,
+    /// Frames per second.
+    pub fps: f64,
+    /// Metres per mesh unit.
+    pub scale: f64,
+    /// Scales tried and their scores.
+    pub scale_candidates: Vec<(f64, f64)>,
+    /// `world_T_cam` (the world is z up, gravity −z).
+    #[serde(skip)]
+    pub world_T_cam: DAffine3,
+    /// Where the world frame came from.
+    pub world_source: String,
+    /// Gravity in the camera frame (unit).
+    pub gravity_cam: [f64; 3],
+    /// Factor the depth was divided by (1 if not corrected).
+    pub depth_scale_correction: f64,
+    /// Grasp start.
+    pub t1: usize,
+    /// Last frame before the object moves (stable grasp).
+    pub t2: usize,
+    /// Per-frame results.
+    pub per_frame: Vec<FrameResult>,
+    /// The options used.
+    pub options: ReconOptions,
+    #[serde(skip)]
+    mesh: TriMesh,
+}
+
+/// Rigid transform taking points `a` onto `b` in the least-squares sense (Horn's quaternion
+/// method: the quaternion is the top eigenvector of a symmetric 4 × 4 matrix).
+pub fn rigid_fit(a: &[DVec3], b: &[DVec3]) -> DAffine3 {
+    let n = a.len().min(b.len()).max(1) as f64;
+    let (ca, cb) = (a.iter().copied().sum::<DVec3>() / n, b.iter().copied().sum::<DVec3>() / n);
+    let mut s = [[0.0f64; 3]; 3];
+    for (p, q) in a.iter().zip(b) {
+        let (p, q) = (*p - ca, *q - cb);
+        for i in 0..3 {
+            for j in 0..3 {
+                s[i][j] += p[i] * q[j];
+            }
+        }
+    }
+    let (sxx, sxy, sxz, syx, syy, syz, szx, szy, szz) =
+        (s[0][0], s[0][1], s[0][2], s[1][0], s[1][1], s[1][2], s[2][0], s[2][1], s[2][2]);
+    let m = [
+        [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
+        [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
+        [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
+        [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
+    ];
+    let (_, vectors) = crate::linalg::symmetric_eigen(&m.concat(), 4);
+    let v = [vectors[0], vectors[4], vectors[8], vectors[12]];
+    let rotation = DQuat::from_xyzw(v[1], v[2], v[3], v[0]).normalize();
+    DAffine3::from_rotation_translation(rotation, cb - rotation * ca)
+}
+
+/// Joints that move rigidly with the palm (wrist and finger bases).
+const PALM: [usize; 6] = [0, 1, 5, 9, 13, 17];
+
+/// Reconstructs the capture in `dir`.
+///
+/// Errors: a malformed manifest or file (naming it), no intrinsics, an object never visible in
+/// the first quarter of the video, a hand never within `t1_distance` of the object. Frames with an
+/// empty mask, missing depth or no hand are flagged and bridged, not errors.
+pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Result<Trajectory> {
+    let manifest = read_manifest(dir)?;
+    let manifest_path = dir.join("capture.toml");
+    let k: Intrinsics = manifest.intrinsics.ok_or_else(|| Error::Format {
+        path: manifest_path.clone(),
+        message: "no intrinsics: reconstruction needs them (MoGe-2 gives them with the depth)".into(),
+    })?;
+    let (w, h) = (manifest.width as usize, manifest.height as usize);
+    let mesh_path = dir.join(&manifest.object.mesh);
+    let mesh = TriMesh::load(&mesh_path)?;
+    let model = ObjectModel::new(mesh.clone())?;
+    let mut frames: Vec<Frame> =
+        (0..manifest.frames).into_par_iter().map(|f| frames::read_frame(dir, &manifest, f)).collect::<Result<_>>()?;
+    let camera = Camera {
+        fx: k.fx as f32,
+        fy: k.fy as f32,
+        cx: k.cx as f32,
+        cy: k.cy as f32,
+        width: manifest.width,
+        height: manifest.height,
+        near: 0.02,
+    };
+
+    // Key frames: early frames where most of the object is visible (the object rests until the
+    // grasp; the hand is farther away early on).
+    let visible = |f: &Frame| {
+        f.object_mask
+            .iter()
+            .zip(0..)
+            .filter(|(m, at)| **m && f.hand_mask.as_ref().is_none_or(|h| !h[*at]) && f.depth[*at].is_finite())
+            .count()
+    };
+    let early = (manifest.frames / 4).max(3).min(manifest.frames);
+    let mut ranked: Vec<(usize, usize)> = (0..early).map(|f| (visible(&frames[f]), f)).collect();
+    ranked.sort_by(|a, b| b.cmp(a));
+    if ranked.first().is_none_or(|r| r.0 < 50) {
+        return Err(Error::InvalidValue {
+            what: format!("capture {}", dir.display()),
+            problem: format!("the object is not visible in any of the first {early} frames (empty masks or no depth)"),
+        });
+    }
+    // Several: single masks are biased (a one-pixel dilation alone changes a 6 cm object's
+    // apparent size by 3 %).
+    let keyframes: Vec<usize> = ranked.iter().take(6).filter(|r| r.0 >= 50).map(|r| r.1).collect();
+
+    // Support plane in the first key frame, from pixels away from object and hand.
+    let plane_points = |frame: &Frame, object_depth: f64| -> Vec<DVec3> {
+        let object = dilate(&frame.object_mask, w, h, 4);
+        let hand = frame.hand_mask.as_ref().map(|m| dilate(m, w, h, 4));
+        (0..w * h)
+            .step_by(3)
+            .filter(|&at| !object[at] && hand.as_ref().is_none_or(|m| !m[at]) && frame.depth[at].is_finite())
+            .map(|at| back_project(&k, (at % w) as f64 + 0.5, (at / w) as f64 + 0.5, f64::from(frame.depth[at])))
+            .filter(|p| p.z < 2.0 * object_depth + 0.3)
+            .collect()
+    };
+    let object_depth = {
+        let f = &frames[keyframes[0]];
+        let mut z: Vec<f64> = (0..w * h)
+            .filter(|&at| f.object_mask[at] && f.depth[at].is_finite())
+            .map(|at| f64::from(f.depth[at]))
+            .collect();
+        z.sort_by(f64::total_cmp);
+        z[z.len() / 2]
+    };
+    let known_up = manifest.gravity_cam.map(|g| -DVec3::from_array(g).normalize());
+    let plane = plane::support_plane(&plane_points(&frames[keyframes[0]], object_depth), 0.01, known_up, 7);
+
+    // Depth scale from a calibrated table.
+    let mut depth_scale_correction = 1.0;
+    if let (Some(rows), Some(plane)) = (manifest.world_t_cam, plane) {
+        let cam_T_world = pose_from_rows(&rows).inverse();
+        let mut normal = cam_T_world.transform_vector3(DVec3::Z);
+        let mut offset = normal.dot(cam_T_world.translation);
+        if offset > 0.0 {
+            (normal, offset) = (-normal, -offset);
+        }
+        let ratio = plane.offset / offset;
+        if normal.angle_between(plane.normal) < 3f64.to_radians() && (0.8..1.25).contains(&ratio) {
+            depth_scale_correction = ratio;
+            let factor = (1.0 / ratio) as f32;
+            frames.par_iter_mut().for_each(|f| f.depth.iter_mut().for_each(|z| *z *= factor));
+        }
+    }
+
+    // World frame.
+    let (world_T_cam, world_source) = match (manifest.world_t_cam, plane) {
+        (Some(rows), _) => (pose_from_rows(&rows), "manifest world_T_cam".to_string()),
+        (None, Some(p)) => {
+            let p = plane::Plane { offset: p.offset / depth_scale_correction, ..p };
+            let anchor = frames::back_project(&k, k.cx, k.cy, object_depth / depth_scale_correction);
+            let source = if known_up.is_some() {
+                "support plane with the manifest's gravity"
+            } else {
+                "support plane (RANSAC on depth)"
+            };
+            (plane::gravity_frame(&p, anchor), source.to_string())
+        }
+        (None, None) => {
+            return Err(Error::InvalidValue {
+                what: format!("capture {}", dir.display()),
+                problem: "no world_T_cam and no support plane found in the depth: cannot align gravity".into(),
+            });
+        }
+    };
+    let gravity_cam = world_T_cam.inverse().transform_vector3(DVec3::NEG_Z);
+
+    // Hand.
+    let estimates: Vec<Option<hand::HandEstimate>> =
+        frames.par_iter().map(|f| hand::estimate(f, &k, manifest.width, manifest.height)).collect();
+    let lambdas: Vec<f64> = estimates.iter().map(|e| e.as_ref().map_or(f64::NAN, |e| e.lambda)).collect();
+    let lambda_smooth = hand::smooth_series(&lambdas, 5);
+    let mut hand_cam: Vec<Option<[DVec3; 21]>> = estimates
+        .iter()
+        .zip(&lambda_smooth)
+        .map(|(e, l)| e.as_ref().filter(|_| l.is_finite()).map(|e| e.joints_raw.map(|p| p * *l)))
+        .collect();
+    // Zero-phase smoothing of each joint coordinate.
+    for j in 0..21 {
+        for axis in 0..3 {
+            let series: Vec<f64> = hand_cam.iter().map(|h| h.map_or(f64::NAN, |h| h[j][axis])).collect();
+            let smooth = hand::smooth_series(&series, 0);
+            for (hand, v) in hand_cam.iter_mut().zip(smooth) {
+                if let Some(hand) = hand {
+                    hand[j][axis] = v;
+                }
+            }
+        }
+    }
+
+    // Object scale and pose.
+    let hint = manifest.object.size_hint.unwrap_or_else(|| object::typical_size(manifest.object.category.as_deref()));
+    let coarse = hint / model.extent;
+    let key_refs: Vec<&Frame> = keyframes.iter().map(|&f| &frames[f]).collect();
+    let scale_fit =
+        object::fit_scale(backend, &camera, &k, &model, &key_refs, coarse)?.ok_or_else(|| Error::InvalidValue {
+            what: format!("capture {}", dir.display()),
+            problem: "too few object points in the key frames to fit the mesh".into(),
+        })?;
+    let scale = scale_fit.scale;
+
+    // Tracking, forwards and backwards from the first key frame.
+    let n = manifest.frames;
+    let mut poses = vec![scale_fit.cam_T_mesh; n];
+    let mut sources = vec!["icp"; n];
+    let mut confidence = vec![0.0; n];
+    let start = keyframes[0];
+    let order: Vec<(usize, usize)> =
+        (start + 1..n).map(|f| (f - 1, f)).chain((0..start).rev().map(|f| (f + 1, f))).collect();
+    {
+        let points = object::observed_points(&frames[start], &k, w, h, 800);
+        let fit = object::icp(&model, scale, &points, scale_fit.cam_T_mesh, 10, 0.02);
+        poses[start] = fit.cam_T_mesh;
+        confidence[start] = fit.inliers * (points.len() as f64 / 200.0).min(1.0);
+    }
+    for (previous, frame) in order {
+        let prior = poses[previous];
+        let points = object::observed_points(&frames[frame], &k, w, h, 800);
+        let fit = (points.len() >= 30).then(|| object::icp(&model, scale, &points, prior, 15, 0.02));
+        let plausible = fit.is_some_and(|f| {
+            let moved = (f.cam_T_mesh.translation - prior.translation).length();
+            let turned =
+                crate::geom::rotation_angle_between(DQuat::from_affine3(&f.cam_T_mesh), DQuat::from_affine3(&prior));
+            f.inliers > 0.3 && moved < 0.05 && turned < 30f64.to_radians()
+        });
+        if let (true, Some(fit)) = (plausible, fit) {
+            poses[frame] = fit.cam_T_mesh;
+            confidence[frame] = fit.inliers * (points.len() as f64 / 200.0).min(1.0);
+            continue;
+        }
+        // Follow the hand's rigid motion when it is at the object, else keep the pose.
+        let near = hand_cam[frame].zip(hand_cam[previous]).filter(|(a, _)| {
+            a.iter().any(|p| object::placed_distance(&model, scale, &prior, *p).is_some_and(|d| d < 0.03))
+        });
+        match near {
+            Some((now, before)) => {
+                let motion = rigid_fit(&PALM.map(|j| before[j]), &PALM.map(|j| now[j]));
+                poses[frame] = motion * prior;
+                sources[frame] = "hand";
+            }
+            None => {
+                poses[frame] = prior;
+                sources[frame] = "held";
+            }
+        }
+        frames[frame].flags.push("object pose not fitted (too few or inconsistent object points)".into());
+    }
+
+    // Diagnostics: every frame rendered at its pose.
+    let all: Vec<&Frame> = frames.iter().collect();
+    let views: Vec<(f64, DAffine3, usize)> = (0..n).map(|f| (scale, poses[f], f)).collect();
+    let agreement: Vec<Agreement> = object::agreements(backend, &camera, &model, &all, &views)?;
+
+    // Segments.
+    let distance: Vec<Option<f64>> = (0..n)
+        .map(|f| {
+            hand_cam[f].and_then(|joints| {
+                joints
+                    .iter()
+                    .zip(hand::SKIN)
+                    .filter_map(|(p, skin)| object::placed_distance(&model, scale, &poses[f], *p).map(|d| d - skin))
+                    .reduce(f64::min)
+            })
+        })
+        .collect();
+    let Some(t1) = distance.iter().position(|d| d.is_some_and(|d| d <= options.t1_distance)) else {
+        let closest =
+            distance.iter().enumerate().filter_map(|(f, d)| d.map(|d| (d, f))).min_by(|a, b| a.0.total_cmp(&b.0));
+        return Err(Error::InvalidValue {
+            what: format!("capture {}", dir.display()),
+            problem: match closest {
+                Some((d, f)) => format!(
+                    "the hand never comes within {:.0} mm of the object (closest {:.0} mm at frame {f}): no grasp to reconstruct",
+                    1e3 * options.t1_distance,
+                    1e3 * d
+                ),
+                None => "no frame has both a hand and an object pose: no grasp to reconstruct".into(),
+            },
+        });
+    };
+    let t2 = grasp_end(&model, scale, &poses, &hand_cam, t1, options);
+    tracing::debug!(t1, t2, scale, candidates = ?scale_fit.candidates, "segments and scale");
+
+    let per_frame = (0..n)
+        .map(|f| FrameResult {
+            hand_cam: hand_cam[f],
+            hand_raw_cam: estimates[f].as_ref().map(|e| e.joints_raw),
+            hand_lambda: lambda_smooth[f].is_finite().then_some(lambda_smooth[f]),
+            cam_T_mesh: poses[f],
+            object_source: sources[f],
+            object_confidence: confidence[f],
+            iou: agreement[f].iou,
+            depth_residual: agreement[f].depth_residual,
+            hand_object_distance: distance[f],
+            flags: std::mem::take(&mut frames[f].flags),
+        })
+        .collect();
+    Ok(Trajectory {
+        frames: n,
+        fps: manifest.fps,
+        scale,
+        scale_candidates: scale_fit.candidates,
+        world_T_cam,
+        world_source,
+        gravity_cam: gravity_cam.to_array(),
+        depth_scale_correction,
+        t1,
+        t2,
+        per_frame,
+        options: options.clone(),
+        mesh,
+    })
+}
+
+/// Least-squares line through `(x, y)` points: `(slope, intercept)`.
+fn line_fit(points: &[(f64, f64)]) -> Option<(f64, f64)> {
+    let n = points.len() as f64;
+    if points.len() < 2 {
+        return None;
+    }
+    let (mx, my) = (points.iter().map(|p| p.0).sum::<f64>() / n, points.iter().map(|p| p.1).sum::<f64>() / n);
+    let sxx: f64 = points.iter().map(|p| (p.0 - mx).powi(2)).sum();
+    let sxy: f64 = points.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+    (sxx > 0.0).then(|| (sxy / sxx, my - sxy / sxx * mx))
+}
+
+/// t2: the last frame of the stable grasp before the object moves.
+///
+/// If the object moves (displaced by more than `onset_displacement` from where it rested at t1),
+/// motion onsets are smooth (people accelerate gently), so the cube root of the displacement
+/// grows about linearly from the onset: a line through it over the first 2–30 mm, extrapolated
+/// to zero, gives the onset without the lag a threshold would have. Otherwise (a grasp-only
+/// video) t2 is where the fingers stop closing: the end of a min-jerk ramp (human reach and grasp
+/// movements are close to minimum-jerk) fitted to the fingertips' mean distance from the object.
+fn grasp_end(
+    model: &ObjectModel,
+    scale: f64,
+    poses: &[DAffine3],
+    hand_cam: &[Option<[DVec3; 21]>],
+    t1: usize,
+    options: &ReconOptions,
+) -> usize {
+    let n = poses.len();
+    let rest = poses[t1].translation;
+    let displacement: Vec<f64> =
+        hand::smooth_series(&poses.iter().map(|p| (p.translation - rest).length()).collect::<Vec<_>>(), 0);
+    tracing::debug!(?displacement, "object displacement from its pose at t1, metres");
+    if let Some(onset) = (t1 + 1..n).find(|&f| displacement[f] > options.onset_displacement) {
+        // d(f) ≈ floor + a · max(0, f − t0)³ up to the onset: the noise floor and a gentle start,
+        // fitted by least squares over t0 in quarter frames (floor and a are linear).
+        let window: Vec<(f64, f64)> = (t1..=onset).map(|f| (f as f64, displacement[f])).collect();
+        let mut best = (f64::INFINITY, onset as f64 - 1.0);
+        let mut t0 = t1 as f64;
+        while t0 < onset as f64 {
+            let basis: Vec<(f64, f64)> = window.iter().map(|(f, d)| ((f - t0).max(0.0).powi(3), *d)).collect();
+            if let Some((a, floor)) = line_fit(&basis).filter(|(a, _)| *a > 0.0) {
+                let sse: f64 = basis.iter().map(|(x, d)| (d - floor - a * x).powi(2)).sum();
+                if sse < best.0 {
+                    best = (sse, t0);
+                }
+            }
+            t0 += 0.25;
+        }
+        return (best.1.round() as usize).clamp(t1 + 1, onset - 1);
+    }
+    let tips = [4usize, 8, 12, 16, 20];
+    let closure: Vec<f64> = (0..n)
+        .map(|f| {
+            hand_cam[f].map_or(f64::NAN, |joints| {
+                let d: Vec<f64> =
+                    tips.iter().filter_map(|&j| object::placed_distance(model, scale, &poses[f], joints[j])).collect();
+                if d.is_empty() { f64::NAN } else { d.iter().map(|v| v.max(0.0)).sum::<f64>() / d.len() as f64 }
+            })
+        })
+        .collect();
+    // Closing follows a smooth (min-jerk) profile from a to b, then the fingers rest: fit
+    // c0 + (c1 − c0) · minjerk((f − a) / (b − a)) over half-frame grids of a and b.
+    let first = t1.saturating_sub(3);
+    let valid: Vec<(f64, f64)> =
+        (first..n).filter(|&f| closure[f].is_finite()).map(|f| (f as f64, closure[f])).collect();
+    let mut best = (f64::INFINITY, (n - 1) as f64);
+    let mut a = first as f64;
+    while a < (n - 2) as f64 {
+        let mut b = a + 2.0;
+        while b <= (n - 1) as f64 {
+            let basis: Vec<(f64, f64)> =
+                valid.iter().map(|(f, y)| (crate::geom::min_jerk((f - a) / (b - a)), *y)).collect();
+            if let Some((slope, intercept)) = line_fit(&basis) {
+                let sse: f64 = basis.iter().map(|(x, y)| (y - intercept - slope * x).powi(2)).sum();
+                if sse < best.0 {
+                    best = (sse, b);
+                }
+            }
+            b += 0.5;
+        }
+        a += 0.5;
+    }
+    (best.1.round() as usize).clamp(t1, n - 1)
+}
+
+#[derive(Serialize)]
+struct Summary<'a> {
+    format: &'static str,
+    conventions: &'static str,
+    #[serde(flatten)]
+    trajectory: &'a Trajectory,
+    #[serde(rename = "world_T_cam")]
+    world_t_cam: [[f64; 4]; 4],
+    manipulation: [usize; 2],
+}
+
+impl Trajectory {
+    /// `world_T_mesh` of frame `f` (apply to the mesh scaled by [`Trajectory::scale`]).
+    pub fn world_T_mesh(&self, f: usize) -> DAffine3 {
+        self.world_T_cam * self.per_frame[f].cam_T_mesh
+    }
+
+    /// Writes the trajectory folder `out` (assembled under `out.partial`, then renamed; an
+    /// existing trajectory folder is replaced).
+    pub fn write(&self, out: &Path) -> Result<()> {
+        let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "trajectory".into());
+        let staging = out.with_file_name(format!("{name}.partial"));
+        if staging.exists() {
+            std::fs::remove_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
+        }
+        std::fs::create_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
+        let result = (|| -> Result<()> {
+            let summary = Summary {
+                format: "vm-engine trajectory 1",
+                conventions: "metres; world z up (gravity -z); poses row-major 4x4 a_T_b mapping b to a; camera frame OpenCV (x right, y down, z forward); joints in MediaPipe/HaMeR order",
+                trajectory: self,
+                world_t_cam: pose_rows(&self.world_T_cam),
+                manipulation: [self.t2, self.frames - 1],
+            };
+            let json = serde_json::to_string_pretty(&summary)
+                .map_err(|e| Error::Format { path: staging.join("trajectory.json"), message: e.to_string() })?;
+            write_atomically(&staging.join("trajectory.json"), json.as_bytes())?;
+            let joints = |frame: &dyn Fn(&FrameResult) -> Option<[DVec3; 21]>| -> Vec<f32> {
+                self.per_frame
+                    .iter()
+                    .flat_map(|r| match frame(r) {
+                        Some(j) => j.iter().flat_map(|p| p.to_array()).map(|v| v as f32).collect::<Vec<_>>(),
+                        None => vec![f32::NAN; 63],
+                    })
+                    .collect()
+            };
+            let world = |r: &FrameResult| r.hand_cam.map(|j| j.map(|p| self.world_T_cam.transform_point3(p)));
+            write_npy_f32(&staging.join("hand_joints.npy"), &[self.frames, 21, 3], &joints(&world))?;
+            write_npy_f32(
+                &staging.join("hand_joints_cam.npy"),
+                &[self.frames, 21, 3],
+                &joints(&|r: &FrameResult| r.hand_cam),
+            )?;
+            let poses: Vec<f32> = (0..self.frames)
+                .flat_map(|f| {
+                    pose_rows(&self.world_T_mesh(f)).into_iter().flatten().map(|v| v as f32).collect::<Vec<_>>()
+                })
+                .collect();
+            write_npy_f32(&staging.join("object_poses.npy"), &[self.frames, 4, 4], &poses)?;
+            write_obj(
+                &staging.join("object.obj"),
+                &self.mesh.transformed(Vec3::splat(self.scale as f32), &DAffine3::IDENTITY),
+            )
+        })();
+        if let Err(e) = result {
+            let _ = std::fs::remove_dir_all(&staging);
+            return Err(e);
+        }
+        if out.exists() {
+            if !out.join("trajectory.json").exists() {
+                let _ = std::fs::remove_dir_all(&staging);
+                return Err(Error::InvalidValue {
+                    what: format!("output folder {}", out.display()),
+                    problem: "exists and is not a trajectory; refusing to replace it".into(),
+                });
+            }
+            std::fs::remove_dir_all(out).map_err(|e| Error::io(out, e))?;
+        }
+        std::fs::rename(&staging, out).map_err(|e| Error::io(out, e))
+    }
+}
+
+#[cfg(test)]
+mod tests;

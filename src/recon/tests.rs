@@ -1,0 +1,156 @@
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+use super::*;
+use crate::synth::{Scene, synthesize};
+
+/// Bundled scenes synthesized once per test run (in-scene and in-the-wild).
+fn capture(name: &str) -> PathBuf {
+    static MADE: OnceLock<std::sync::Mutex<Vec<String>>> = OnceLock::new();
+    let dir = std::env::temp_dir().join(format!("vm-engine-recon-{}-{name}", std::process::id()));
+    let made = MADE.get_or_init(Default::default);
+    let mut made = made.lock().unwrap();
+    if !made.iter().any(|m| m == name) {
+        synthesize(&Backend::Cpu, &Scene::find(name).unwrap(), &dir, None).unwrap();
+        made.push(name.to_string());
+    }
+    dir
+}
+
+/// A copy of a synthesized capture to damage.
+fn copy_of(name: &str, tag: &str) -> PathBuf {
+    let source = capture(name);
+    let dir = std::env::temp_dir().join(format!("vm-engine-recon-{}-{name}-{tag}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut stack = vec![PathBuf::new()];
+    while let Some(rel) = stack.pop() {
+        std::fs::create_dir_all(dir.join(&rel)).unwrap();
+        for entry in std::fs::read_dir(source.join(&rel)).unwrap() {
+            let entry = entry.unwrap();
+            let path = rel.join(entry.file_name());
+            if entry.file_type().unwrap().is_dir() {
+                stack.push(path);
+            } else {
+                std::fs::copy(source.join(&path), dir.join(&path)).unwrap();
+            }
+        }
+    }
+    dir
+}
+
+#[test]
+fn in_scene_and_in_the_wild_captures_reconstruct_within_the_targets() {
+    for name in ["bottle_lift", "jar_pour_wild"] {
+        let errors = eval::eval_capture(&Backend::Cpu, &capture(name), &ReconOptions::default()).unwrap();
+        // In-the-wild depth keeps its few-per-cent scale error (nothing in view calibrates it).
+        let wild = errors.in_the_wild;
+        assert!(errors.scale_error < if wild { 0.05 } else { 0.03 }, "{errors:?}");
+        assert!(errors.translation_error < if wild { 0.03 } else { 0.01 }, "{errors:?}");
+        assert!(errors.rotation_error_deg < 5.0, "{errors:?}");
+        assert!(
+            errors.hand_depth_after < 0.015 && errors.hand_depth_after * 3.0 < errors.hand_depth_before,
+            "{errors:?}"
+        );
+        assert!(errors.t1_error.abs() <= 3 && errors.t2_error.abs() <= 3, "{errors:?}");
+        assert_eq!(errors.gravity_error_deg.is_some(), wild);
+        assert!(errors.gravity_error_deg.is_none_or(|g| g < 2.0), "{errors:?}");
+    }
+}
+
+#[test]
+fn trajectory_files_have_their_documented_shapes_and_replace_only_trajectories() {
+    let trajectory = reconstruct(&Backend::Cpu, &capture("bottle_lift"), &ReconOptions::default()).unwrap();
+    let out = std::env::temp_dir().join(format!("vm-engine-traj-{}", std::process::id()));
+    trajectory.write(&out).unwrap();
+    trajectory.write(&out).unwrap();
+    let (shape, joints) = crate::io::read_npy_f32(&out.join("hand_joints.npy")).unwrap();
+    assert_eq!(shape, vec![trajectory.frames, 21, 3]);
+    assert!(joints.iter().filter(|v| v.is_finite()).count() > joints.len() / 2);
+    let (shape, poses) = crate::io::read_npy_f32(&out.join("object_poses.npy")).unwrap();
+    assert_eq!(shape, vec![trajectory.frames, 4, 4]);
+    assert_eq!(&poses[12..16], &[0.0, 0.0, 0.0, 1.0]);
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("trajectory.json")).unwrap()).unwrap();
+    assert_eq!(summary["t1"].as_u64().unwrap() as usize, trajectory.t1);
+    assert_eq!(summary["per_frame"].as_array().unwrap().len(), trajectory.frames);
+    assert!(summary["world_source"].as_str().unwrap().contains("manifest"));
+    // The mesh is written in metres: its size matches the bundled bottle's.
+    let mesh = TriMesh::load(&out.join("object.obj")).unwrap();
+    let diameter =
+        mesh.vertices.iter().flat_map(|a| mesh.vertices.iter().map(move |b| a.distance(*b))).fold(0.0, f32::max);
+    // Bottle: 7.2 cm across, 22.5 cm tall.
+    assert!((diameter - 0.2362).abs() < 0.01, "{diameter}");
+    let precious = out.with_file_name(format!("vm-engine-precious-{}", std::process::id()));
+    std::fs::create_dir_all(&precious).unwrap();
+    std::fs::write(precious.join("a.txt"), "mine").unwrap();
+    assert!(trajectory.write(&precious).unwrap_err().to_string().contains("not a trajectory"));
+    assert!(precious.join("a.txt").exists());
+    let _ = std::fs::remove_dir_all(&out);
+    let _ = std::fs::remove_dir_all(&precious);
+}
+
+#[test]
+fn empty_masks_and_missing_depth_are_flagged_and_bridged() {
+    let dir = copy_of("bottle_lift", "damaged");
+    let manifest = read_manifest(&dir).unwrap();
+    let blank = vec![0u8; (manifest.width * manifest.height) as usize];
+    for frame in [30, 31, 32] {
+        crate::io::write_png(
+            &crate::capture::frame_path(&dir, &manifest.files.object_mask, frame),
+            manifest.width,
+            manifest.height,
+            1,
+            &blank,
+        )
+        .unwrap();
+    }
+    std::fs::remove_file(crate::capture::frame_path(&dir, &manifest.files.depth, 45)).unwrap();
+    let trajectory = reconstruct(&Backend::Cpu, &dir, &ReconOptions::default()).unwrap();
+    for frame in [30, 31, 32] {
+        let r = &trajectory.per_frame[frame];
+        assert!(r.flags.iter().any(|f| f == "object mask empty"), "{:?}", r.flags);
+        assert_ne!(r.object_source, "icp");
+    }
+    assert!(trajectory.per_frame[45].flags.iter().any(|f| f == "depth missing"));
+    // The bridged frames stay near the truth.
+    let errors = eval::eval_capture(&Backend::Cpu, &dir, &ReconOptions::default()).unwrap();
+    assert!(errors.translation_error < 0.01, "{errors:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_hand_that_never_reaches_the_object_and_malformed_files_give_clear_errors() {
+    let dir = copy_of("bottle_lift", "far");
+    let text = std::fs::read_to_string(dir.join("capture.toml")).unwrap();
+    std::fs::write(dir.join("capture.toml"), text.replace("frames = 65", "frames = 14")).unwrap();
+    let err = reconstruct(&Backend::Cpu, &dir, &ReconOptions::default()).unwrap_err().to_string();
+    assert!(err.contains("never comes within 8 mm of the object"), "{err}");
+    std::fs::write(dir.join("capture.toml"), text.clone()).unwrap();
+    crate::io::write_png(&dir.join("mask/00003.png"), 10, 10, 1, &[0; 100]).unwrap();
+    let err = reconstruct(&Backend::Cpu, &dir, &ReconOptions::default()).unwrap_err().to_string();
+    assert!(err.contains("00003.png") && err.contains("expected 480 x 360"), "{err}");
+    std::fs::write(
+        dir.join("capture.toml"),
+        text.replace("[intrinsics]", "[ignored]")
+            .lines()
+            .filter(|l| !l.starts_with("fx") && !l.starts_with("fy") && !l.starts_with("cx") && !l.starts_with("cy"))
+            .collect::<Vec<_>>()
+            .join("\n"),
+    )
+    .unwrap();
+    let err = reconstruct(&Backend::Cpu, &dir, &ReconOptions::default()).unwrap_err().to_string();
+    assert!(err.contains("capture.toml"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn rigid_fit_recovers_a_motion() {
+    let motion = DAffine3::from_rotation_translation(
+        DQuat::from_euler(glam::EulerRot::XYZ, 0.3, -1.2, 2.5),
+        DVec3::new(0.1, 0.2, -0.3),
+    );
+    let a: Vec<DVec3> =
+        (0..6).map(|i| DVec3::new(i as f64 * 0.01, (i * i) as f64 * 0.003, (i % 3) as f64 * 0.02)).collect();
+    let b: Vec<DVec3> = a.iter().map(|p| motion.transform_point3(*p)).collect();
+    assert!(rigid_fit(&a, &b).abs_diff_eq(motion, 1e-9));
+}
