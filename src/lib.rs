@@ -63,6 +63,7 @@ pub mod io;
 pub mod kernels;
 pub mod linalg;
 pub mod recon;
+pub mod retarget;
 pub mod rng;
 pub mod robot;
 pub mod synth;

@@ -20,7 +20,10 @@
 //! The trajectory folder (`write`): `trajectory.json` (summary, conventions, segments, per-frame
 //! diagnostics and flags), `hand_joints.npy` (`F × 21 × 3`, world, metres; NaN where no hand),
 //! `hand_joints_cam.npy` (camera frame), `object_poses.npy` (`F × 4 × 4` row-major `world_T_mesh`;
-//! apply to the mesh scaled by `scale`), `object.obj` (the mesh in metres, its own frame).
+//! apply to the mesh scaled by `scale`), `object.obj` (the mesh in metres, its own frame),
+//! `hand_q.npy` (`F × 26`: the human hand model ([`crate::human`]) fitted to the joints, columns
+//! named by `hand_joint_names`, sized by `hand_scale`) and `hand_surface.npy` (`F × 800 × 6`:
+//! that model's surface points and normals in the world frame).
 
 pub mod eval;
 pub mod frames;
@@ -83,6 +86,8 @@ pub struct FrameResult {
     pub depth_residual: f64,
     /// Least distance of the hand's surface (joints less their skin) to the object surface, metres.
     pub hand_object_distance: Option<f64>,
+    /// Mean distance of the fitted hand model's joints from the reconstructed joints, metres.
+    pub hand_fit_error: Option<f64>,
     /// Problems of this frame.
     pub flags: Vec<String>,
 }
@@ -115,8 +120,25 @@ pub struct Trajectory {
     pub per_frame: Vec<FrameResult>,
     /// The options used.
     pub options: ReconOptions,
+    /// Size of the fitted human hand model relative to the default adult hand.
+    pub hand_scale: f64,
+    /// Joint names of the fitted hand model, in `hand_q.npy` column order.
+    pub hand_joint_names: Vec<String>,
+    /// Fitted hand model configuration per frame.
+    #[serde(skip)]
+    pub hand_q: Vec<Option<Vec<f64>>>,
+    /// The fitted human hand model.
+    #[serde(skip)]
+    pub human: crate::human::HumanHand,
     #[serde(skip)]
     mesh: TriMesh,
+}
+
+fn human_side(side: crate::capture::Side) -> crate::human::Side {
+    match side {
+        crate::capture::Side::Right => crate::human::Side::Right,
+        crate::capture::Side::Left => crate::human::Side::Left,
+    }
 }
 
 /// Rigid transform taking points `a` onto `b` in the least-squares sense (Horn's quaternion
@@ -378,6 +400,32 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
     let t2 = grasp_end(&model, scale, &poses, &hand_cam, t1, options);
     tracing::debug!(t1, t2, scale, candidates = ?scale_fit.candidates, "segments and scale");
 
+    // The human hand model fitted to the joints in the world frame: surface and joint values.
+    let bone_sum = |j: &[DVec3; 21]| -> f64 {
+        (0..5)
+            .map(|finger| {
+                (0..4)
+                    .map(|b| {
+                        let a = if b == 0 { 0 } else { 1 + 4 * finger + b - 1 };
+                        (j[1 + 4 * finger + b] - j[a]).length()
+                    })
+                    .sum::<f64>()
+            })
+            .sum()
+    };
+    let default_shape = crate::human::HandShape::default();
+    let default_hand = crate::human::HumanHand::new(&default_shape, human_side(manifest.hand.side))?;
+    let default_sum = bone_sum(&default_hand.keypoints(&default_hand.model.configuration(&Default::default())?));
+    let mut ratios: Vec<f64> = hand_cam.iter().flatten().map(|j| bone_sum(j) / default_sum).collect();
+    ratios.sort_by(f64::total_cmp);
+    let hand_scale = ratios.get(ratios.len() / 2).copied().unwrap_or(1.0).clamp(0.6, 1.5);
+    let human = crate::human::HumanHand::new(&default_shape.scaled(hand_scale), human_side(manifest.hand.side))?;
+    let fitter = crate::retarget::PositionRetargeter::for_human(&human, Default::default())?;
+    let world_targets: Vec<Option<[DVec3; 21]>> =
+        hand_cam.iter().map(|h| h.map(|j| j.map(|p| world_T_cam.transform_point3(p)))).collect();
+    let rest = human.model.configuration(&Default::default())?;
+    let fits = fitter.solve_sequence(&world_targets, &rest)?;
+
     let per_frame = (0..n)
         .map(|f| FrameResult {
             hand_cam: hand_cam[f],
@@ -389,6 +437,7 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
             iou: agreement[f].iou,
             depth_residual: agreement[f].depth_residual,
             hand_object_distance: distance[f],
+            hand_fit_error: fits[f].as_ref().map(|s| s.errors.iter().sum::<f64>() / s.errors.len() as f64),
             flags: std::mem::take(&mut frames[f].flags),
         })
         .collect();
@@ -406,6 +455,10 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
         per_frame,
         options: options.clone(),
         mesh,
+        hand_scale,
+        hand_joint_names: human.model.actuated_names().iter().map(|s| s.to_string()).collect(),
+        hand_q: fits.into_iter().map(|s| s.map(|s| s.q)).collect(),
+        human,
     })
 }
 
@@ -554,6 +607,33 @@ impl Trajectory {
                 })
                 .collect();
             write_npy_f32(&staging.join("object_poses.npy"), &[self.frames, 4, 4], &poses)?;
+            let dof = self.hand_joint_names.len();
+            let q: Vec<f32> = self
+                .hand_q
+                .iter()
+                .flat_map(|q| match q {
+                    Some(q) => q.iter().map(|v| *v as f32).collect::<Vec<_>>(),
+                    None => vec![f32::NAN; dof],
+                })
+                .collect();
+            write_npy_f32(&staging.join("hand_q.npy"), &[self.frames, dof], &q)?;
+            let surface = self.human.surface(800)?;
+            let mut values = Vec::with_capacity(self.frames * surface.len() * 6);
+            for q in &self.hand_q {
+                match q {
+                    Some(q) => {
+                        let poses = self.human.model.forward(q);
+                        for p in surface.iter() {
+                            let pose = poses[p.link as usize];
+                            let x = pose.transform_point3(Vec3::from(p.position).as_dvec3());
+                            let n = pose.transform_vector3(Vec3::from(p.normal).as_dvec3());
+                            values.extend(x.to_array().into_iter().chain(n.to_array()).map(|v| v as f32));
+                        }
+                    }
+                    None => values.extend(std::iter::repeat_n(f32::NAN, surface.len() * 6)),
+                }
+            }
+            write_npy_f32(&staging.join("hand_surface.npy"), &[self.frames, surface.len(), 6], &values)?;
             write_obj(
                 &staging.join("object.obj"),
                 &self.mesh.transformed(Vec3::splat(self.scale as f32), &DAffine3::IDENTITY),

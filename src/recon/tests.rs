@@ -69,6 +69,30 @@ fn trajectory_files_have_their_documented_shapes_and_replace_only_trajectories()
     let (shape, poses) = crate::io::read_npy_f32(&out.join("object_poses.npy")).unwrap();
     assert_eq!(shape, vec![trajectory.frames, 4, 4]);
     assert_eq!(&poses[12..16], &[0.0, 0.0, 0.0, 1.0]);
+    let (shape, _) = crate::io::read_npy_f32(&out.join("hand_q.npy")).unwrap();
+    assert_eq!(shape, vec![trajectory.frames, 26]);
+    let (shape, surface) = crate::io::read_npy_f32(&out.join("hand_surface.npy")).unwrap();
+    assert_eq!(shape, vec![trajectory.frames, 800, 6]);
+    // The fitted hand model follows the reconstructed joints closely.
+    let fit: Vec<f64> = trajectory.per_frame.iter().filter_map(|r| r.hand_fit_error).collect();
+    assert!(fit.len() > trajectory.frames / 2 && fit.iter().all(|e| *e < 0.01), "{fit:?}");
+    // At t2 the fitted surface touches the reconstructed object: within 1.5 cm of its mesh.
+    let t2 = trajectory.t2;
+    let object = TriMesh::load(&out.join("object.obj")).unwrap();
+    let world_T_mesh = trajectory.world_T_mesh(t2);
+    let object_points: Vec<DVec3> =
+        object.vertices.iter().map(|v| world_T_mesh.transform_point3(v.as_dvec3())).collect();
+    let nearest = (0..800)
+        .map(|i| {
+            DVec3::new(
+                surface[(t2 * 800 + i) * 6].into(),
+                surface[(t2 * 800 + i) * 6 + 1].into(),
+                surface[(t2 * 800 + i) * 6 + 2].into(),
+            )
+        })
+        .map(|p| object_points.iter().map(|q| q.distance(p)).fold(f64::INFINITY, f64::min))
+        .fold(f64::INFINITY, f64::min);
+    assert!(nearest < 0.015, "hand surface {nearest} m from the object at t2");
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("trajectory.json")).unwrap()).unwrap();
     assert_eq!(summary["t1"].as_u64().unwrap() as usize, trajectory.t1);

@@ -24,32 +24,49 @@ impl RobotModel {
     /// to the actuated joints: one column `∂p/∂q_i` per configuration entry (mimic joints add
     /// their multiplier times their own contribution to their source's column).
     pub fn point_jacobian(&self, q: &[f64], link: usize, point: DVec3) -> (DVec3, Vec<DVec3>) {
+        let (positions, jacobian) = self.points_jacobian(q, &[(link, point)]);
+        let n = self.actuated_len();
+        let columns = (0..n).map(|i| DVec3::new(jacobian[i], jacobian[n + i], jacobian[2 * n + i])).collect();
+        (positions[0], columns)
+    }
+
+    /// Root-frame positions of `points` (`(link, offset in the link frame)`) at `q` and their
+    /// Jacobian, row-major `3·P × actuated_len` (rows x, y, z of point 0, then point 1, …), from
+    /// one forward pass: what Gauss–Newton solvers need per iteration.
+    pub fn points_jacobian(&self, q: &[f64], points: &[(usize, DVec3)]) -> (Vec<DVec3>, Vec<f64>) {
         let poses = self.forward(q);
-        let p = poses[link].transform_point3(point);
-        let mut columns = vec![DVec3::ZERO; self.actuated_len()];
-        let mut current = link;
-        while let Some(j) = self.links[current].parent_joint {
-            let joint = &self.joints[j];
-            let (column, scale) = match joint.source {
-                JointSource::Fixed => (None, 0.0),
-                JointSource::Actuated(i) => (Some(i), 1.0),
-                JointSource::Mimic { actuated, multiplier, .. } => (Some(actuated), multiplier),
-            };
-            if let Some(i) = column {
-                // The joint frame in the root frame; the axis turns with it, the motion is about
-                // (or along) the axis through the joint frame's origin.
-                let frame = poses[joint.parent] * joint.origin;
-                let axis = frame.matrix3 * joint.axis;
-                let contribution = match joint.kind {
-                    JointKind::Revolute | JointKind::Continuous => axis.cross(p - frame.translation),
-                    JointKind::Prismatic => axis,
-                    JointKind::Fixed => DVec3::ZERO,
+        let n = self.actuated_len();
+        let mut jacobian = vec![0.0; 3 * points.len() * n];
+        let mut positions = Vec::with_capacity(points.len());
+        for (k, &(link, offset)) in points.iter().enumerate() {
+            let p = poses[link].transform_point3(offset);
+            positions.push(p);
+            let mut current = link;
+            while let Some(j) = self.links[current].parent_joint {
+                let joint = &self.joints[j];
+                let (column, scale) = match joint.source {
+                    JointSource::Fixed => (None, 0.0),
+                    JointSource::Actuated(i) => (Some(i), 1.0),
+                    JointSource::Mimic { actuated, multiplier, .. } => (Some(actuated), multiplier),
                 };
-                columns[i] += scale * contribution;
+                if let Some(i) = column {
+                    // The joint frame in the root frame; the axis turns with it, the motion is
+                    // about (or along) the axis through the joint frame's origin.
+                    let frame = poses[joint.parent] * joint.origin;
+                    let axis = frame.matrix3 * joint.axis;
+                    let contribution = match joint.kind {
+                        JointKind::Revolute | JointKind::Continuous => axis.cross(p - frame.translation),
+                        JointKind::Prismatic => axis,
+                        JointKind::Fixed => DVec3::ZERO,
+                    };
+                    for axis_row in 0..3 {
+                        jacobian[(3 * k + axis_row) * n + i] += scale * contribution[axis_row];
+                    }
+                }
+                current = joint.parent;
             }
-            current = joint.parent;
         }
-        (p, columns)
+        (positions, jacobian)
     }
 }
 
