@@ -97,6 +97,22 @@ fn cli_synth_then_capture_check_and_render() {
     let (ok, _, stderr) = vm_engine(&["render", cap.to_str().unwrap(), "--frame", "30", "-o", png.to_str().unwrap()]);
     assert!(ok, "{stderr}");
     assert!(std::fs::metadata(&png).unwrap().len() > 1000);
+    // The chain: reconstruct, then retarget onto LEAP.
+    let traj = dir.join("traj");
+    let (ok, stdout, stderr) = vm_engine(&["reconstruct", cap.to_str().unwrap(), "-o", traj.to_str().unwrap()]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.contains("47 frames") && stdout.contains("world from manifest world_T_cam"), "{stdout}");
+    let robot = dir.join("robot");
+    let (ok, stdout, stderr) =
+        vm_engine(&["retarget", traj.to_str().unwrap(), "--hand", "leap", "-o", robot.to_str().unwrap()]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.contains("onto \"leap_right\""), "{stdout}");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(robot.join("robot_trajectory.json")).unwrap()).unwrap();
+    assert_eq!(summary["frames"].as_array().unwrap().len(), 47);
+    assert!(summary["joint_names"].as_array().unwrap().iter().any(|n| n == "wrist_rz"));
+    let (ok, _, stderr) = vm_engine(&["retarget", cap.to_str().unwrap(), "-o", robot.to_str().unwrap()]);
+    assert!(!ok && stderr.contains("hand_joints.npy"), "not a trajectory: {stderr}");
     let (ok, _, stderr) = vm_engine(&["synth", "teapot_pour", "-o", cap.to_str().unwrap()]);
     assert!(!ok && stderr.contains("teapot_pour") && stderr.contains("bottle_lift"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);

@@ -368,9 +368,54 @@ fn raster_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRo
     Ok(rows)
 }
 
+/// Position retargeting of smooth synthetic human motion onto the bundled LEAP hand (CPU: the
+/// per-frame solve is a small dense problem): one sequence frame after frame, and eight
+/// sequences in parallel.
+fn retarget_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
+    use crate::retarget::{RetargetOptions, Retargeter, eval::synthetic_motion};
+    use crate::robot::{Hand, LoadOptions};
+    let hand = Hand::bundled("leap", &LoadOptions { floating_wrist: true, ..Default::default() })?;
+    let options = RetargetOptions { scaling_factor: Retargeter::suggested_scaling(&hand)?, ..Default::default() };
+    let solver = Retargeter::for_hand(&hand, options)?;
+    let rest = hand.model.configuration(&Default::default())?;
+    let frames = 300;
+    let sequences: Vec<Vec<Option<[glam::DVec3; 21]>>> = (0..8)
+        .map(|seed| synthetic_motion(frames, 1.0, seed).map(|m| m.into_iter().map(Some).collect()))
+        .collect::<Result<_>>()?;
+    let mut rows = Vec::new();
+    for (shape, batch) in [("leap 1x300 frames", &sequences[..1]), ("leap 8x300 frames", &sequences[..])] {
+        let (ms, runs) = measure(config, || {
+            let started = Instant::now();
+            let _ = solver.solve_batch(batch, &rest)?;
+            Ok(started.elapsed().as_secs_f64() * 1e3)
+        })?;
+        let solved = (batch.len() * frames) as f64;
+        rows.push(BenchRow {
+            kernel: "retarget_position".into(),
+            shape: shape.into(),
+            backend: "cpu".into(),
+            adapter: format!("{} threads", rayon::current_num_threads()),
+            software: false,
+            median_ms: ms,
+            runs,
+            timing: "wall".into(),
+            gbps: 0.0,
+            floor_ratio: None,
+            baseline_ratio: None,
+            items_per_s: Some(solved / (ms * 1e-3)),
+            unit: Some("frames".into()),
+            vs_matrix: None,
+        });
+    }
+    Ok(rows)
+}
+
 /// Every kernel on every backend in `backends`, in one run.
 pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
     let mut rows = Vec::new();
+    if config.wants("retarget_position") {
+        rows.extend(retarget_rows(config)?);
+    }
     if config.wants("rasterize") {
         rows.extend(raster_rows(backends, config)?);
     }

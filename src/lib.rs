@@ -32,7 +32,12 @@
 //! | [`geom`] | triangle meshes (OBJ, STL, PLY, glTF/GLB, primitives), surface sampling, SE(3) |
 //! | [`robot`] | URDF hands: kinematic model, FK, Jacobians, surface points, bundled hands |
 //! | [`human`] | the 21-keypoint human hand skeleton with a capsule surface |
-//! | [`io`] | atomic output files, PLY point clouds |
+//! | [`capture`] | capture bundles: manifest, perception-output loaders, checks, pictures |
+//! | [`synth`] | synthetic captures with ground truth from scene specs |
+//! | [`recon`] | capture → hand–object trajectory (hand depth, object scale and pose, gravity, segments) |
+//! | [`retarget`] | human keypoints → robot configurations (position, vector, DexPilot; dex-retargeting configs) |
+//! | [`linalg`] | small dense solvers (Cholesky, symmetric eigen) |
+//! | [`io`] | atomic output files, PLY point clouds, PNG, `.npy`, OBJ |
 //! | [`mod@bench`] | the measurements behind `vm-engine bench` |
 //! | [`rng`] | the seeded generator every random draw comes from |
 //!

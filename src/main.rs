@@ -72,6 +72,27 @@ enum Command {
         #[arg(long, default_value_t = 0.008)]
         t1_distance: f64,
     },
+    /// Retarget a trajectory's human hand onto a robot hand (position mode, or a dex-retargeting
+    /// YAML config).
+    Retarget {
+        /// Trajectory folder (from reconstruct; reads hand_joints.npy).
+        trajectory: PathBuf,
+        /// Bundled hand name (leap, inspire) or a hand.toml.
+        #[arg(long, default_value = "leap", conflicts_with = "config")]
+        hand: String,
+        /// A dex-retargeting YAML config instead of a hand.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Where the config's urdf_path is relative to (default: the config's folder).
+        #[arg(long, requires = "config")]
+        urdf_dir: Option<PathBuf>,
+        /// Scale the human hand by this about its wrist (default: robot size / human size).
+        #[arg(long)]
+        scaling: Option<f64>,
+        /// Output folder.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
     /// Evaluate stages against ground truth.
     Eval {
         #[command(subcommand)]
@@ -119,6 +140,20 @@ enum EvalCommand {
         /// Also write the rows as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+    },
+    /// Retarget smooth synthetic human motion (and the truth joints of synthesized captures in
+    /// --captures) onto the bundled hands; print per-finger keypoint errors, limit violations and
+    /// joint jumps.
+    Retarget {
+        /// Folders of synthesized captures (each with truth/hand_joints.npy).
+        #[arg(long)]
+        captures: Vec<PathBuf>,
+        /// Scaling factor (default: each hand's robot / human size).
+        #[arg(long)]
+        scaling: Option<f64>,
+        /// Temporal regulariser weight (default: the solver's).
+        #[arg(long)]
+        temporal_weight: Option<f64>,
     },
 }
 
@@ -246,6 +281,12 @@ fn main() -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::Retarget { trajectory, hand, config, urdf_dir, scaling, output } => {
+            run_retarget(&trajectory, &hand, config.as_deref(), urdf_dir.as_deref(), scaling, &output)
+        }
+        Command::Eval { command: EvalCommand::Retarget { captures, scaling, temporal_weight } } => {
+            run_eval_retarget(&captures, scaling, temporal_weight)
+        }
         Command::Synth { scene, all, output, seed } => run_synth(choice, scene.as_deref(), all, &output, seed),
         Command::Info => print_info(&Backend::select(choice)?),
         Command::Bench { json, output, filter, quick } => run_bench(choice, json, output.as_deref(), filter, quick),
@@ -272,6 +313,95 @@ fn run_objects(export: Option<&str>, output: Option<&std::path::Path>) -> anyhow
             object.mesh.triangles.len()
         );
     }
+    Ok(())
+}
+
+fn load_hand(hand: &str) -> anyhow::Result<vm_engine::robot::Hand> {
+    let options = vm_engine::robot::LoadOptions { floating_wrist: true, ..Default::default() };
+    Ok(if std::path::Path::new(hand).exists() {
+        vm_engine::robot::Hand::load(std::path::Path::new(hand), &options)?
+    } else {
+        vm_engine::robot::Hand::bundled(hand, &options)?
+    })
+}
+
+fn run_retarget(
+    trajectory: &std::path::Path,
+    hand: &str,
+    config: Option<&std::path::Path>,
+    urdf_dir: Option<&std::path::Path>,
+    scaling: Option<f64>,
+    output: &std::path::Path,
+) -> anyhow::Result<()> {
+    use vm_engine::retarget::{Retargeter, config::LoadedConfig};
+    let joints_path = trajectory.join("hand_joints.npy");
+    let frames = vm_engine::retarget::read_joint_frames(&joints_path)?;
+    let loaded_hand;
+    let loaded_config;
+    let mut solver = match config {
+        Some(path) => {
+            loaded_config = LoadedConfig::load(path, urdf_dir)?;
+            loaded_config.retargeter()?
+        }
+        None => {
+            loaded_hand = load_hand(hand)?;
+            let scale = match scaling {
+                Some(s) => s,
+                None => Retargeter::suggested_scaling(&loaded_hand)?,
+            };
+            Retargeter::for_hand(
+                &loaded_hand,
+                vm_engine::retarget::RetargetOptions { scaling_factor: scale, ..Default::default() },
+            )?
+        }
+    };
+    if let (Some(s), Some(_)) = (scaling, config) {
+        solver.options.scaling_factor = s;
+    }
+    let started = std::time::Instant::now();
+    let rest = solver.model().configuration(&Default::default())?;
+    let solutions = solver.solve_sequence(&frames, &rest)?;
+    let seconds = started.elapsed().as_secs_f64();
+    vm_engine::retarget::write_robot_trajectory(output, &solver, &solutions)?;
+    let solved = solutions.iter().flatten().count();
+    let mean_error = solutions.iter().flatten().flat_map(|s| s.errors.iter()).sum::<f64>()
+        / solutions.iter().flatten().map(|s| s.errors.len()).sum::<usize>().max(1) as f64;
+    println!(
+        "{}: {solved} of {} frames onto {:?} (scaling {:.3}), mean residual {:.1} mm, {:.0} frames/s -> {}",
+        trajectory.display(),
+        frames.len(),
+        solver.model().name,
+        solver.options.scaling_factor,
+        1e3 * mean_error,
+        solved as f64 / seconds,
+        output.display()
+    );
+    Ok(())
+}
+
+fn run_eval_retarget(captures: &[PathBuf], scaling: Option<f64>, temporal_weight: Option<f64>) -> anyhow::Result<()> {
+    use vm_engine::retarget::{Retargeter, eval};
+    let mut sequences: Vec<Vec<Option<[vm_engine::glam::DVec3; 21]>>> = (0..8)
+        .map(|seed| eval::synthetic_motion(300, 1.0, seed).map(|m| m.into_iter().map(Some).collect()))
+        .collect::<Result<_, _>>()?;
+    for dir in captures {
+        sequences.push(vm_engine::retarget::read_joint_frames(&dir.join("truth/hand_joints.npy"))?);
+    }
+    let mut reports = Vec::new();
+    for name in vm_engine::robot::Hand::bundled_names() {
+        let hand = load_hand(name)?;
+        let scale = match scaling {
+            Some(s) => s,
+            None => Retargeter::suggested_scaling(&hand)?,
+        };
+        println!("{name}: scaling {scale:.3}");
+        let mut options = vm_engine::retarget::RetargetOptions { scaling_factor: scale, ..Default::default() };
+        if let Some(w) = temporal_weight {
+            options.temporal_weight = w;
+        }
+        reports.push(eval::report(&hand, &sequences, &options)?);
+    }
+    print!("{}", eval::format_reports(&reports));
     Ok(())
 }
 

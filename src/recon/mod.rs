@@ -420,7 +420,7 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
     ratios.sort_by(f64::total_cmp);
     let hand_scale = ratios.get(ratios.len() / 2).copied().unwrap_or(1.0).clamp(0.6, 1.5);
     let human = crate::human::HumanHand::new(&default_shape.scaled(hand_scale), human_side(manifest.hand.side))?;
-    let fitter = crate::retarget::PositionRetargeter::for_human(&human, Default::default())?;
+    let fitter = crate::retarget::Retargeter::for_human(&human, Default::default())?;
     let world_targets: Vec<Option<[DVec3; 21]>> =
         hand_cam.iter().map(|h| h.map(|j| j.map(|p| world_T_cam.transform_point3(p)))).collect();
     let rest = human.model.configuration(&Default::default())?;

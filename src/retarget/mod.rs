@@ -1,19 +1,31 @@
 //! Retargeting: human hand keypoints → a hand model's configuration (robot or human), per frame.
 //!
-//! Position retargeting (AnyTeleop / dex-retargeting's position mode) minimises, over the 6-DoF
-//! floating wrist and the finger joints,
+//! The three objectives of dex-retargeting (components.md §2) share one form,
 //!
-//! `Σ_k w_k · huber_δ(‖p_k(q) − s · x_k‖) + λ ‖q − q_prev‖²`
+//! `Σ_k w_k · huber_δ(‖(p_task,k(q) − p_origin,k(q)) − t_k‖) + λ ‖q − q_prev‖²`
 //!
-//! where `p_k` are the model's keypoint frames, `x_k` their human keypoints, `s` a scaling factor
-//! and `q_prev` the previous frame's solution (a temporal regulariser). The solver is
+//! over the 6-DoF floating wrist and the finger joints, with `q_prev` the previous frame's
+//! solution (a temporal regulariser, `normal_delta` in dex-retargeting):
+//!
+//! * [`Mode::Position`] (what VideoManip uses): no origin; `t_k = s · x_k`, the human keypoint.
+//! * [`Mode::Vector`]: robot vectors between link pairs against `s ·` the human vectors.
+//! * [`Mode::DexPilot`]: fingertip pairs (thumb pairs first) and wrist→tip vectors; pairs whose
+//!   human distance falls under `project_dist` become "projected" (released above `escape_dist`):
+//!   their targets shrink to a tiny length along the human direction with a large weight, which
+//!   makes robot pinches close when human pinches do.
+//!
+//! [`config`] reads dex-retargeting's YAML configs, so its users bring theirs unchanged. The solver is
 //! Levenberg–Marquardt on the iteratively reweighted (Huber) least-squares problem, with analytic
 //! Jacobians from one forward pass per iteration ([`RobotModel::points_jacobian`]) and box limits
 //! by an active set: joints at a bound whose gradient pushes outward are frozen for the step, and
 //! every step is clamped into the limits, so limits are never violated. Mimic joints are folded
 //! into their sources by the Jacobian.
 
+pub mod config;
+pub mod eval;
+
 use glam::{DAffine3, DVec3};
+use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::human::HumanHand;
@@ -25,7 +37,8 @@ use crate::robot::{Hand, RobotModel, WRIST_JOINTS};
 pub struct RetargetOptions {
     /// Huber (smooth-L1) threshold, metres.
     pub huber_delta: f64,
-    /// Human keypoints are scaled by this before matching (robot size / human size).
+    /// Human keypoints are scaled by this before matching (robot size / human size): vectors in
+    /// vector and DexPilot modes, offsets from the human wrist in position mode.
     pub scaling_factor: f64,
     /// Weight of `‖q − q_prev‖²` (radians², metres² for the wrist translation).
     pub temporal_weight: f64,
@@ -33,6 +46,12 @@ pub struct RetargetOptions {
     pub max_iterations: usize,
     /// Stop when a step changes no joint by more than this.
     pub step_tolerance: f64,
+    /// Output low-pass filter per joint, `y ← y + α (x − y)` (1 = off).
+    pub low_pass_alpha: f64,
+    /// DexPilot: a pair is projected below this human distance, metres.
+    pub project_dist: f64,
+    /// DexPilot: … and released above this one, metres.
+    pub escape_dist: f64,
 }
 
 impl Default for RetargetOptions {
@@ -40,11 +59,43 @@ impl Default for RetargetOptions {
         RetargetOptions {
             huber_delta: 0.02,
             scaling_factor: 1.0,
-            temporal_weight: 1e-5,
+            temporal_weight: 1e-3,
             max_iterations: 40,
             step_tolerance: 1e-7,
+            low_pass_alpha: 1.0,
+            project_dist: 0.03,
+            escape_dist: 0.05,
         }
     }
+}
+
+/// The objective.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Mode {
+    /// Frame `k` to human keypoint `human[k]`.
+    Position {
+        /// Human keypoint index per frame.
+        human: Vec<usize>,
+    },
+    /// Robot vectors `frame task − frame origin` to human vectors.
+    Vector {
+        /// `(origin frame, task frame, human origin, human task)` per vector.
+        pairs: Vec<(usize, usize, usize, usize)>,
+    },
+    /// DexPilot: frame 0 is the wrist, then the fingertips, thumb first.
+    DexPilot {
+        /// Human keypoint of the wrist and of each fingertip, in the same order.
+        human: Vec<usize>,
+    },
+}
+
+/// One residual of a frame: `(p[task] − p[origin]) − target`, weighted.
+#[derive(Clone, Copy, Debug)]
+struct Term {
+    task: usize,
+    origin: Option<usize>,
+    target: DVec3,
+    weight: f64,
 }
 
 /// A solved frame.
@@ -52,31 +103,41 @@ impl Default for RetargetOptions {
 pub struct Solution {
     /// Configuration (actuated joints, model order), within limits.
     pub q: Vec<f64>,
-    /// Per matched keypoint, the distance `‖p_k(q) − s · x_k‖`, metres.
+    /// Per residual term, its length `‖(p_task − p_origin) − t‖`, metres: in position mode one
+    /// per robot frame, in the order of [`Retargeter::human_indices`].
     pub errors: Vec<f64>,
     /// Iterations used.
     pub iterations: usize,
 }
 
-/// Position retargeting onto one model: which frames match which human keypoints.
+/// Retargeting onto one model: its frames, the objective and the settings.
 #[derive(Clone, Debug)]
-pub struct PositionRetargeter<'a> {
+pub struct Retargeter<'a> {
     model: &'a RobotModel,
     points: Vec<(usize, DVec3)>,
+    /// Human keypoint per frame in position mode (the keypoint error report); empty otherwise.
     human: Vec<usize>,
-    weights: Vec<f64>,
+    mode: Mode,
     limits: Vec<(f64, f64)>,
+    /// Joints held at their start value (not optimised).
+    frozen: Vec<bool>,
     /// Settings.
     pub options: RetargetOptions,
+}
+
+/// DexPilot's per-pair projection state, carried from frame to frame (hysteresis).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PilotState {
+    projected: Vec<bool>,
 }
 
 fn huber(d: f64, delta: f64) -> f64 {
     if d <= delta { 0.5 * d * d } else { delta * (d - 0.5 * delta) }
 }
 
-impl<'a> PositionRetargeter<'a> {
-    /// Frames `points` (`(link, offset)`) matched to human keypoints `human`, weights 1.
-    /// Errors: mismatched lengths, no points, a link or keypoint index out of range.
+impl<'a> Retargeter<'a> {
+    /// Position retargeting: frames `points` (`(link, offset)`) matched to human keypoints
+    /// `human`. Errors: mismatched lengths, no points, a link or keypoint index out of range.
     pub fn new(
         model: &'a RobotModel,
         points: Vec<(usize, DVec3)>,
@@ -90,6 +151,17 @@ impl<'a> PositionRetargeter<'a> {
                 got: human.len(),
             });
         }
+        Self::with_mode(model, points, Mode::Position { human }, options)
+    }
+
+    /// Any objective over frames `points`. Errors: no points, a link, frame or keypoint index out
+    /// of range, DexPilot without the wrist and two fingertips.
+    pub fn with_mode(
+        model: &'a RobotModel,
+        points: Vec<(usize, DVec3)>,
+        mode: Mode,
+        options: RetargetOptions,
+    ) -> Result<Self> {
         if points.is_empty() {
             return Err(Error::Empty { what: "keypoint map for retargeting".into() });
         }
@@ -99,14 +171,47 @@ impl<'a> PositionRetargeter<'a> {
                 problem: format!("robot {:?} has {} links", model.name, model.links.len()),
             });
         }
-        if let Some(&k) = human.iter().find(|&&k| k >= 21) {
+        let (frames_used, humans): (Vec<usize>, Vec<usize>) = match &mode {
+            Mode::Position { human } => ((0..human.len()).collect(), human.clone()),
+            Mode::Vector { pairs } => {
+                (pairs.iter().flat_map(|p| [p.0, p.1]).collect(), pairs.iter().flat_map(|p| [p.2, p.3]).collect())
+            }
+            Mode::DexPilot { human } => {
+                if human.len() < 3 || human.len() != points.len() {
+                    return Err(Error::InvalidValue {
+                        what: "DexPilot frames".into(),
+                        problem: format!(
+                            "need the wrist and at least two fingertips, one human keypoint each; got {} frames and {} keypoints",
+                            points.len(),
+                            human.len()
+                        ),
+                    });
+                }
+                ((0..human.len()).collect(), human.clone())
+            }
+        };
+        if frames_used.is_empty() {
+            return Err(Error::Empty { what: "retargeting objective".into() });
+        }
+        if let Some(&f) = frames_used.iter().find(|&&f| f >= points.len()) {
+            return Err(Error::InvalidValue {
+                what: format!("robot frame {f}"),
+                problem: format!("only {} frames", points.len()),
+            });
+        }
+        if let Some(&k) = humans.iter().find(|&&k| k >= 21) {
             return Err(Error::InvalidValue { what: format!("human keypoint {k}"), problem: "is not 0..21".into() });
         }
         let limits = model.actuated_limits();
-        Ok(PositionRetargeter { model, weights: vec![1.0; points.len()], points, human, limits, options })
+        let human = match &mode {
+            Mode::Position { human } => human.clone(),
+            _ => Vec::new(),
+        };
+        let frozen = vec![false; model.actuated_len()];
+        Ok(Retargeter { model, points, human, mode, limits, frozen, options })
     }
 
-    /// Every mapped keypoint of a robot hand (its `hand.toml`).
+    /// Every mapped keypoint of a robot hand (its `hand.toml`), position mode.
     pub fn for_hand(hand: &'a Hand, options: RetargetOptions) -> Result<Self> {
         let points = hand.keypoints.iter().map(|k| (k.link, k.offset)).collect();
         let human = hand.keypoints.iter().map(|k| k.index).collect();
@@ -119,13 +224,148 @@ impl<'a> PositionRetargeter<'a> {
         Self::new(&hand.model, points, (0..21).collect(), options)
     }
 
+    /// Optimise only the joints named in `names` (dex-retargeting's `target_joint_names`) and the
+    /// floating wrist; the others keep their start values. Errors: a name the model lacks.
+    pub fn restrict_to(&mut self, names: &[String]) -> Result<()> {
+        let actuated = self.model.actuated_names();
+        for name in names {
+            if !actuated.contains(&name.as_str()) {
+                return Err(Error::InvalidValue {
+                    what: format!("target joint {name:?}"),
+                    problem: format!(
+                        "robot {:?} has no such actuated joint ({})",
+                        self.model.name,
+                        actuated.join(", ")
+                    ),
+                });
+            }
+        }
+        self.frozen = actuated.iter().map(|n| !names.iter().any(|m| m == n) && !n.starts_with("wrist_")).collect();
+        Ok(())
+    }
+
+    /// Drop the joint limits (dex-retargeting's `has_joint_limits: false`).
+    pub fn without_limits(&mut self) {
+        self.limits = vec![(f64::NEG_INFINITY, f64::INFINITY); self.limits.len()];
+    }
+
+    /// The objective.
+    pub fn mode(&self) -> &Mode {
+        &self.mode
+    }
+
     /// The model being solved for.
     pub fn model(&self) -> &RobotModel {
         self.model
     }
 
+    /// Human keypoint of each robot frame in position mode (empty in the other modes).
+    pub fn human_indices(&self) -> &[usize] {
+        &self.human
+    }
+
+    /// The residual terms of one frame for `targets`, updating DexPilot's projection `state`.
+    fn terms(&self, targets: &[DVec3; 21], state: &mut PilotState) -> Vec<Term> {
+        let s = self.options.scaling_factor;
+        match &self.mode {
+            // Scaled about the human wrist, so that s resizes the hand and does not move it.
+            Mode::Position { human } => human
+                .iter()
+                .enumerate()
+                .map(|(k, &h)| Term {
+                    task: k,
+                    origin: None,
+                    target: targets[0] + (targets[h] - targets[0]) * s,
+                    weight: 1.0,
+                })
+                .collect(),
+            Mode::Vector { pairs } => pairs
+                .iter()
+                .map(|&(o, t, ho, ht)| Term {
+                    task: t,
+                    origin: Some(o),
+                    target: (targets[ht] - targets[ho]) * s,
+                    weight: 1.0,
+                })
+                .collect(),
+            Mode::DexPilot { human } => {
+                let tips = human.len() - 1;
+                // Pairs of fingertip frames (frame 0 is the wrist, frame 1 the thumb): thumb
+                // pairs come first.
+                let mut pairs = Vec::new();
+                for i in 1..=tips {
+                    for j in i + 1..=tips {
+                        pairs.push((i, j));
+                    }
+                }
+                if state.projected.len() != pairs.len() {
+                    state.projected = vec![false; pairs.len()];
+                }
+                let distance = |(i, j): (usize, usize)| (targets[human[j]] - targets[human[i]]).length();
+                for k in 0..pairs.len() {
+                    let (pair, d) = (pairs[k], distance(pairs[k]));
+                    let mut projected =
+                        if state.projected[k] { d < self.options.escape_dist } else { d < self.options.project_dist };
+                    if pair.0 != 1 {
+                        // Finger pairs only while both fingers pinch the thumb too.
+                        let with_thumb =
+                            |f: usize| pairs.iter().position(|&p| p == (1, f)).is_some_and(|q| state.projected[q]);
+                        projected &= with_thumb(pair.0) && with_thumb(pair.1) && d <= self.options.project_dist;
+                    }
+                    state.projected[k] = projected;
+                }
+                let mut terms: Vec<Term> = pairs
+                    .iter()
+                    .zip(&state.projected)
+                    .map(|(&(i, j), &projected)| {
+                        let human_vector = targets[human[j]] - targets[human[i]];
+                        let thumb = i == 1;
+                        let (target, weight) = if projected {
+                            let eta = if thumb { 1e-4 } else { 3e-2 };
+                            (human_vector.normalize_or_zero() * eta, if thumb { 200.0 } else { 400.0 })
+                        } else {
+                            (human_vector * s, 1.0)
+                        };
+                        Term { task: j, origin: Some(i), target, weight }
+                    })
+                    .collect();
+                let wrist_weight = (pairs.len() + tips) as f64;
+                terms.extend((1..=tips).map(|f| Term {
+                    task: f,
+                    origin: Some(0),
+                    target: (targets[human[f]] - targets[human[0]]) * s,
+                    weight: wrist_weight,
+                }));
+                terms
+            }
+        }
+    }
+
+    fn residual(positions: &[DVec3], term: &Term) -> DVec3 {
+        positions[term.task] - term.origin.map_or(DVec3::ZERO, |o| positions[o]) - term.target
+    }
+
+    fn cost(&self, positions: &[DVec3], terms: &[Term], q: &[f64], previous: Option<&[f64]>) -> f64 {
+        let mut cost: f64 = terms
+            .iter()
+            .map(|t| t.weight * huber(Self::residual(positions, t).length(), self.options.huber_delta))
+            .sum();
+        if let Some(prev) = previous {
+            let rotation = self.wrist_rotation().unwrap_or([usize::MAX; 3]);
+            cost += self.options.temporal_weight
+                * q.iter()
+                    .zip(prev)
+                    .enumerate()
+                    .filter(|(i, _)| !rotation.contains(i))
+                    .map(|(_, (a, b))| (a - b).powi(2))
+                    .sum::<f64>();
+        }
+        cost
+    }
+
     /// A configuration with the wrist placed by a rigid fit of the model's palm frames (wrist and
-    /// finger bases that the map has) at `q_rest` to their targets: the first frame's start.
+    /// finger bases that a position map has) at `q_rest` to their targets: the first frame's
+    /// start. Other modes are wrist-relative and start at `q_rest`.
     pub fn initial(&self, targets: &[DVec3; 21], q_rest: &[f64]) -> Vec<f64> {
         let palm = [0usize, 1, 5, 9, 13, 17];
         let (positions, _) = self.model.points_jacobian(q_rest, &self.points);
@@ -134,7 +374,7 @@ impl<'a> PositionRetargeter<'a> {
             .iter()
             .zip(&positions)
             .filter(|(h, _)| palm.contains(h))
-            .map(|(&h, &p)| (p, targets[h] * self.options.scaling_factor))
+            .map(|(&h, &p)| (p, targets[0] + (targets[h] - targets[0]) * self.options.scaling_factor))
             .collect();
         let mut q = q_rest.to_vec();
         if pairs.len() >= 3 {
@@ -172,61 +412,50 @@ impl<'a> PositionRetargeter<'a> {
         }
     }
 
-    fn cost(&self, positions: &[DVec3], targets: &[DVec3; 21], q: &[f64], previous: Option<&[f64]>) -> f64 {
-        let s = self.options.scaling_factor;
-        let mut cost: f64 = positions
-            .iter()
-            .zip(&self.human)
-            .zip(&self.weights)
-            .map(|((p, &h), w)| w * huber((*p - targets[h] * s).length(), self.options.huber_delta))
-            .sum();
-        if let Some(prev) = previous {
-            let rotation = self.wrist_rotation().unwrap_or([usize::MAX; 3]);
-            cost += self.options.temporal_weight
-                * q.iter()
-                    .zip(prev)
-                    .enumerate()
-                    .filter(|(i, _)| !rotation.contains(i))
-                    .map(|(_, (a, b))| (a - b).powi(2))
-                    .sum::<f64>();
-        }
-        cost
-    }
-
     /// Solves one frame from `start` (the previous frame's solution, or [`Self::initial`]), with the
     /// temporal regulariser towards `previous` if given. Errors: a non-finite target or start.
     pub fn solve(&self, targets: &[DVec3; 21], start: &[f64], previous: Option<&[f64]>) -> Result<Solution> {
+        self.solve_with_state(targets, start, previous, &mut PilotState::default())
+    }
+
+    /// [`Self::solve`] carrying DexPilot's projection state from the previous frame.
+    pub fn solve_with_state(
+        &self,
+        targets: &[DVec3; 21],
+        start: &[f64],
+        previous: Option<&[f64]>,
+        state: &mut PilotState,
+    ) -> Result<Solution> {
         let n = self.model.actuated_len();
         if start.len() != n {
             return Err(Error::ShapeMismatch { what: "start configuration".into(), expected: n, got: start.len() });
         }
-        for &h in &self.human {
-            if !targets[h].is_finite() {
-                return Err(Error::InvalidValue {
-                    what: format!("human keypoint {h}"),
-                    problem: format!("{} is not finite", targets[h]),
-                });
-            }
+        let wrist_needed = matches!(self.mode, Mode::Position { .. }) && self.options.scaling_factor != 1.0;
+        if let Some(h) =
+            (0..21).find(|&h| !targets[h].is_finite() && (self.uses_keypoint(h) || (h == 0 && wrist_needed)))
+        {
+            return Err(Error::InvalidValue {
+                what: format!("human keypoint {h}"),
+                problem: format!("{} is not finite", targets[h]),
+            });
         }
         if start.iter().any(|v| !v.is_finite()) || previous.is_some_and(|p| p.iter().any(|v| !v.is_finite())) {
             return Err(Error::InvalidValue { what: "start configuration".into(), problem: "is not finite".into() });
         }
-        let s = self.options.scaling_factor;
+        let terms = self.terms(targets, state);
         let delta = self.options.huber_delta;
         let mut q: Vec<f64> = start.iter().zip(&self.limits).map(|(v, (lo, hi))| v.clamp(*lo, *hi)).collect();
         let (mut positions, mut jacobian) = self.model.points_jacobian(&q, &self.points);
-        let mut cost = self.cost(&positions, targets, &q, previous);
+        let mut cost = self.cost(&positions, &terms, &q, previous);
         let mut mu = 1e-3;
         let mut iterations = 0;
         let mut a = vec![0.0; n * n];
         let mut g = vec![0.0; n];
+        let mut row = vec![0.0; n];
         let rotation = self.wrist_rotation();
-        let origin = |q: &[f64]| match (
-            self.wrist_index("wrist_tx"),
-            self.wrist_index("wrist_ty"),
-            self.wrist_index("wrist_tz"),
-        ) {
-            (Some(x), Some(y), Some(z)) => DVec3::new(q[x], q[y], q[z]),
+        let translation = [self.wrist_index("wrist_tx"), self.wrist_index("wrist_ty"), self.wrist_index("wrist_tz")];
+        let origin = |q: &[f64]| match translation {
+            [Some(x), Some(y), Some(z)] => DVec3::new(q[x], q[y], q[z]),
             _ => DVec3::ZERO,
         };
         while iterations < self.options.max_iterations {
@@ -246,14 +475,19 @@ impl<'a> PositionRetargeter<'a> {
             }
             a.iter_mut().for_each(|v| *v = 0.0);
             g.iter_mut().for_each(|v| *v = 0.0);
-            for (k, (p, &h)) in positions.iter().zip(&self.human).enumerate() {
-                let e = *p - targets[h] * s;
+            for term in &terms {
+                let e = Self::residual(&positions, term);
                 let d = e.length();
                 // IRLS weight of the Huber loss.
-                let w = self.weights[k] * if d <= delta { 1.0 } else { delta / d };
-                let rows = &jacobian[3 * k * n..3 * (k + 1) * n];
+                let w = term.weight * if d <= delta { 1.0 } else { delta / d };
                 for r in 0..3 {
-                    let row = &rows[r * n..(r + 1) * n];
+                    let task = &jacobian[(3 * term.task + r) * n..(3 * term.task + r + 1) * n];
+                    row.copy_from_slice(task);
+                    if let Some(o) = term.origin {
+                        for (x, y) in row.iter_mut().zip(&jacobian[(3 * o + r) * n..(3 * o + r + 1) * n]) {
+                            *x -= y;
+                        }
+                    }
                     for i in 0..n {
                         if row[i] == 0.0 {
                             continue;
@@ -274,11 +508,11 @@ impl<'a> PositionRetargeter<'a> {
                     g[i] += self.options.temporal_weight * (q[i] - prev[i]);
                 }
             }
-            // Active set: joints at a bound whose descent direction leaves the box.
+            // Active set: frozen joints, and joints at a bound whose descent leaves the box.
             let free: Vec<usize> = (0..n)
                 .filter(|&i| {
                     let (lo, hi) = self.limits[i];
-                    !((q[i] <= lo && g[i] > 0.0) || (q[i] >= hi && g[i] < 0.0))
+                    !self.frozen[i] && !((q[i] <= lo && g[i] > 0.0) || (q[i] >= hi && g[i] < 0.0))
                 })
                 .collect();
             let m = free.len();
@@ -311,15 +545,13 @@ impl<'a> PositionRetargeter<'a> {
                         }
                     }
                 }
-                if let (Some(columns), true) = (rotation, omega.length() > 0.0) {
-                    let [rx, ry, rz] = columns;
+                if let (Some([rx, ry, rz]), true) = (rotation, omega.length() > 0.0) {
                     let current = glam::DQuat::from_euler(glam::EulerRot::XYZ, q[rx], q[ry], q[rz]);
-                    let turned = glam::DQuat::from_scaled_axis(omega) * current;
-                    let (x, y, z) = turned.normalize().to_euler(glam::EulerRot::XYZ);
-                    (candidate[rx], candidate[ry], candidate[rz]) = (x, y, z);
+                    let turned = (glam::DQuat::from_scaled_axis(omega) * current).normalize();
+                    (candidate[rx], candidate[ry], candidate[rz]) = turned.to_euler(glam::EulerRot::XYZ);
                 }
                 let (p_new, j_new) = self.model.points_jacobian(&candidate, &self.points);
-                let c_new = self.cost(&p_new, targets, &candidate, previous);
+                let c_new = self.cost(&p_new, &terms, &candidate, previous);
                 if c_new <= cost {
                     let moved = candidate.iter().zip(&q).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
                     let improvement = cost - c_new;
@@ -327,7 +559,7 @@ impl<'a> PositionRetargeter<'a> {
                     mu = (mu / 3.0).max(1e-9);
                     accepted = true;
                     if moved < self.options.step_tolerance || improvement < 1e-14 {
-                        return Ok(self.finish(q, &positions, targets, iterations));
+                        return Ok(self.finish(q, &positions, &terms, iterations));
                     }
                     break;
                 }
@@ -337,12 +569,18 @@ impl<'a> PositionRetargeter<'a> {
                 break;
             }
         }
-        Ok(self.finish(q, &positions, targets, iterations))
+        Ok(self.finish(q, &positions, &terms, iterations))
     }
 
-    fn finish(&self, q: Vec<f64>, positions: &[DVec3], targets: &[DVec3; 21], iterations: usize) -> Solution {
-        let s = self.options.scaling_factor;
-        let errors = positions.iter().zip(&self.human).map(|(p, &h)| (*p - targets[h] * s).length()).collect();
+    fn uses_keypoint(&self, h: usize) -> bool {
+        match &self.mode {
+            Mode::Position { human } | Mode::DexPilot { human } => human.contains(&h),
+            Mode::Vector { pairs } => pairs.iter().any(|p| p.2 == h || p.3 == h),
+        }
+    }
+
+    fn finish(&self, q: Vec<f64>, positions: &[DVec3], terms: &[Term], iterations: usize) -> Solution {
+        let errors = terms.iter().map(|t| Self::residual(positions, t).length()).collect();
         Solution { q, errors, iterations }
     }
 
@@ -351,9 +589,18 @@ impl<'a> PositionRetargeter<'a> {
     /// (fixed seeds), keeping the lowest cost: finger chains have local minima that warm starts
     /// avoid but a cold start can fall in.
     pub fn solve_first(&self, targets: &[DVec3; 21], q_rest: &[f64]) -> Result<Solution> {
+        self.solve_first_with_state(targets, q_rest, &mut PilotState::default())
+    }
+
+    fn solve_first_with_state(
+        &self,
+        targets: &[DVec3; 21],
+        q_rest: &[f64],
+        state: &mut PilotState,
+    ) -> Result<Solution> {
         let base = self.initial(targets, q_rest);
         let wrist: Vec<usize> = WRIST_JOINTS.iter().filter_map(|n| self.wrist_index(n)).collect();
-        let mut best: Option<(f64, Solution)> = None;
+        let mut best: Option<(f64, Solution, PilotState)> = None;
         for start_index in 0..8u64 {
             let mut start = base.clone();
             if start_index > 0 {
@@ -368,39 +615,159 @@ impl<'a> PositionRetargeter<'a> {
                 self.set_wrist(&mut start, &turned);
                 for (i, v) in start.iter_mut().enumerate() {
                     let (lo, hi) = self.limits[i];
-                    if !wrist.contains(&i) && lo.is_finite() && hi.is_finite() {
+                    if !wrist.contains(&i) && !self.frozen[i] && lo.is_finite() && hi.is_finite() {
                         *v = lo + (hi - lo) * rng.next_f64();
                     }
                 }
             }
-            let solution = self.solve(targets, &start, None)?;
+            let mut trial_state = state.clone();
+            let solution = self.solve_with_state(targets, &start, None, &mut trial_state)?;
             let (positions, _) = self.model.points_jacobian(&solution.q, &self.points);
-            let cost = self.cost(&positions, targets, &solution.q, None);
-            if best.as_ref().is_none_or(|(c, _)| cost < *c) {
-                best = Some((cost, solution));
+            let terms = self.terms(targets, &mut trial_state.clone());
+            let cost = self.cost(&positions, &terms, &solution.q, None);
+            if best.as_ref().is_none_or(|(c, _, _)| cost < *c) {
+                best = Some((cost, solution, trial_state));
             }
         }
-        Ok(best.expect("eight starts").1)
+        let (_, solution, final_state) = best.expect("eight starts");
+        *state = final_state;
+        Ok(solution)
     }
 
     /// Solves a sequence, each frame warm-started from the previous one (the first by
-    /// [`Self::solve_first`] from `q_rest`); frames without targets (`None`) keep the last
-    /// solution and give `None`.
+    /// [`Self::solve_first`] from `q_rest`), the low-pass filter applied to the output; frames
+    /// without targets (`None`) give `None` and the next frame goes on from the last solution.
     pub fn solve_sequence(&self, frames: &[Option<[DVec3; 21]>], q_rest: &[f64]) -> Result<Vec<Option<Solution>>> {
         let mut previous: Option<Vec<f64>> = None;
+        let mut filtered: Option<Vec<f64>> = None;
+        let mut state = PilotState::default();
+        let alpha = self.options.low_pass_alpha;
         frames
             .iter()
             .map(|targets| {
                 let Some(targets) = targets else { return Ok(None) };
-                let solution = match &previous {
-                    Some(q) => self.solve(targets, q, Some(q))?,
-                    None => self.solve_first(targets, q_rest)?,
+                let mut solution = match &previous {
+                    Some(q) => self.solve_with_state(targets, q, Some(q), &mut state)?,
+                    None => self.solve_first_with_state(targets, q_rest, &mut state)?,
                 };
                 previous = Some(solution.q.clone());
+                if alpha < 1.0 {
+                    let y = match filtered.take() {
+                        Some(y) => y.iter().zip(&solution.q).map(|(y, x)| y + alpha * (x - y)).collect(),
+                        None => solution.q.clone(),
+                    };
+                    solution.q = y.clone();
+                    filtered = Some(y);
+                }
                 Ok(Some(solution))
             })
             .collect()
     }
+
+    /// Robot hand size over human hand size for position mode: the mean wrist-to-keypoint
+    /// distance of the mapped fingertips at rest, robot over the default human hand.
+    pub fn suggested_scaling(hand: &Hand) -> Result<f64> {
+        let human = HumanHand::new(&crate::human::HandShape::default(), crate::human::Side::Right)?;
+        let human_points = human.keypoints(&human.model.configuration(&Default::default())?);
+        let robot_points = hand.keypoint_positions(&hand.model.configuration(&Default::default())?);
+        let Some(robot_wrist) = robot_points[0] else { return Ok(1.0) };
+        let (mut robot, mut person) = (0.0, 0.0);
+        for tip in [4, 8, 12, 16, 20] {
+            if let Some(p) = robot_points[tip] {
+                robot += (p - robot_wrist).length();
+                person += (human_points[tip] - human_points[0]).length();
+            }
+        }
+        Ok(if person > 0.0 { robot / person } else { 1.0 })
+    }
+
+    /// Many independent sequences at once, one thread per sequence (rayon): the per-frame solve
+    /// is a small dense problem, so sequences are the parallel grain.
+    pub fn solve_batch(
+        &self,
+        sequences: &[Vec<Option<[DVec3; 21]>>],
+        q_rest: &[f64],
+    ) -> Result<Vec<Vec<Option<Solution>>>> {
+        sequences.par_iter().map(|frames| self.solve_sequence(frames, q_rest)).collect()
+    }
+}
+
+/// Per-frame human joints from a `F × 21 × 3` `.npy` (a trajectory's `hand_joints.npy` or a
+/// capture's `truth/hand_joints.npy`); frames with any NaN are `None`. Errors: another shape.
+pub fn read_joint_frames(path: &std::path::Path) -> Result<Vec<Option<[DVec3; 21]>>> {
+    let (shape, values) = crate::io::read_npy_f32(path)?;
+    if shape.len() != 3 || shape[1] != 21 || shape[2] != 3 {
+        return Err(Error::Format {
+            path: path.to_path_buf(),
+            message: format!("shape {shape:?}, expected [frames, 21, 3]"),
+        });
+    }
+    Ok(values
+        .chunks(63)
+        .map(|f| {
+            let joints: [DVec3; 21] =
+                std::array::from_fn(|j| DVec3::new(f[3 * j].into(), f[3 * j + 1].into(), f[3 * j + 2].into()));
+            joints.iter().all(|p| p.is_finite()).then_some(joints)
+        })
+        .collect())
+}
+
+/// Writes a robot trajectory folder `out`: `robot_trajectory.json` (robot, joint names, per frame
+/// the joint values by name and the residuals, or null where no hand was seen) and `robot_q.npy`
+/// (`F × joints`, NaN where unsolved). Assembled under `out.partial` and renamed.
+pub fn write_robot_trajectory(
+    out: &std::path::Path,
+    solver: &Retargeter,
+    solutions: &[Option<Solution>],
+) -> Result<()> {
+    let model = solver.model();
+    let names: Vec<String> = model.actuated_names().iter().map(|s| s.to_string()).collect();
+    let frames: Vec<serde_json::Value> = solutions
+        .iter()
+        .map(|s| match s {
+            Some(s) => serde_json::json!({ "q": model.named(&s.q), "residuals": s.errors, "iterations": s.iterations }),
+            None => serde_json::Value::Null,
+        })
+        .collect();
+    let summary = serde_json::json!({
+        "format": "vm-engine robot trajectory 1",
+        "robot": model.name,
+        "joint_names": names,
+        "scaling_factor": solver.options.scaling_factor,
+        "frames": frames,
+    });
+    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "robot".into());
+    let staging = out.with_file_name(format!("{name}.partial"));
+    let _ = std::fs::remove_dir_all(&staging);
+    std::fs::create_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
+    let result = (|| -> Result<()> {
+        let json = serde_json::to_string_pretty(&summary)
+            .map_err(|e| Error::Format { path: staging.join("robot_trajectory.json"), message: e.to_string() })?;
+        crate::io::write_atomically(&staging.join("robot_trajectory.json"), json.as_bytes())?;
+        let q: Vec<f32> = solutions
+            .iter()
+            .flat_map(|s| match s {
+                Some(s) => s.q.iter().map(|v| *v as f32).collect::<Vec<_>>(),
+                None => vec![f32::NAN; names.len()],
+            })
+            .collect();
+        crate::io::write_npy_f32(&staging.join("robot_q.npy"), &[solutions.len(), names.len()], &q)
+    })();
+    if let Err(e) = result {
+        let _ = std::fs::remove_dir_all(&staging);
+        return Err(e);
+    }
+    if out.exists() {
+        if !out.join("robot_trajectory.json").exists() {
+            let _ = std::fs::remove_dir_all(&staging);
+            return Err(Error::InvalidValue {
+                what: format!("output folder {}", out.display()),
+                problem: "exists and is not a robot trajectory; refusing to replace it".into(),
+            });
+        }
+        std::fs::remove_dir_all(out).map_err(|e| Error::io(out, e))?;
+    }
+    std::fs::rename(&staging, out).map_err(|e| Error::io(out, e))
 }
 
 #[cfg(test)]

@@ -17,7 +17,7 @@ fn random_configuration(model: &RobotModel, rng: &mut Rng) -> Vec<f64> {
         .collect()
 }
 
-fn targets_of(retargeter: &PositionRetargeter, q: &[f64]) -> [DVec3; 21] {
+fn targets_of(retargeter: &Retargeter, q: &[f64]) -> [DVec3; 21] {
     let (positions, _) = retargeter.model().points_jacobian(q, &retargeter.points);
     let mut targets = [DVec3::ZERO; 21];
     for (p, &h) in positions.iter().zip(&retargeter.human) {
@@ -33,9 +33,9 @@ fn own_keypoints_at_random_configurations_are_reached_within_a_millimetre() {
     let inspire = Hand::bundled("inspire", &options).unwrap();
     let human = HumanHand::new(&HandShape::default(), Side::Right).unwrap();
     let solvers = [
-        PositionRetargeter::for_hand(&leap, RetargetOptions::default()).unwrap(),
-        PositionRetargeter::for_hand(&inspire, RetargetOptions::default()).unwrap(),
-        PositionRetargeter::for_human(&human, RetargetOptions::default()).unwrap(),
+        Retargeter::for_hand(&leap, RetargetOptions::default()).unwrap(),
+        Retargeter::for_hand(&inspire, RetargetOptions::default()).unwrap(),
+        Retargeter::for_human(&human, RetargetOptions::default()).unwrap(),
     ];
     let mut rng = Rng::new(5);
     for solver in &solvers {
@@ -60,7 +60,7 @@ fn own_keypoints_at_random_configurations_are_reached_within_a_millimetre() {
 #[test]
 fn sequences_are_warm_started_and_bad_targets_are_refused() {
     let leap = Hand::bundled("leap", &LoadOptions { floating_wrist: true, ..Default::default() }).unwrap();
-    let solver = PositionRetargeter::for_hand(&leap, RetargetOptions::default()).unwrap();
+    let solver = Retargeter::for_hand(&leap, RetargetOptions::default()).unwrap();
     let rest = leap.model.configuration(&Default::default()).unwrap();
     let mut rng = Rng::new(9);
     let (a, b) = (random_configuration(&leap.model, &mut rng), random_configuration(&leap.model, &mut rng));
@@ -86,4 +86,116 @@ fn sequences_are_warm_started_and_bad_targets_are_refused() {
     let err = solver.solve(&bad, &rest, None).unwrap_err().to_string();
     assert!(err.contains("human keypoint 8") && err.contains("not finite"), "{err}");
     assert!(solver.solve(&frames[0].unwrap(), &rest[..3], None).is_err());
+}
+
+fn leap_config(dir: &Path, name: &str, body: &str) -> PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let path = dir.join(name);
+    std::fs::write(&path, format!("retargeting:\n  urdf_path: leap_right.urdf\n{body}")).unwrap();
+    path
+}
+
+use std::path::{Path, PathBuf};
+
+fn leap_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/hands/leap")
+}
+
+#[test]
+fn dex_retargeting_configs_load_and_every_mode_solves() {
+    let dir = std::env::temp_dir().join(format!("vm-engine-dexcfg-{}", std::process::id()));
+    let vector = leap_config(
+        &dir,
+        "leap_vector.yml",
+        "  type: vector\n  target_joint_names: null\n  target_origin_link_names: [base, base, base, base]\n  target_task_link_names: [thumb_tip, index_tip, middle_tip, ring_tip]\n  scaling_factor: 1.0\n  target_link_human_indices: [[0, 0, 0, 0], [4, 8, 12, 16]]\n  low_pass_alpha: 1.0\n",
+    );
+    let loaded = config::LoadedConfig::load(&vector, Some(&leap_dir())).unwrap();
+    let solver = loaded.retargeter().unwrap();
+    assert!(matches!(solver.mode(), Mode::Vector { pairs } if pairs.len() == 4));
+    // The robot's own wrist→tip vectors at a random configuration are matched within 1 mm.
+    let model = solver.model();
+    let mut rng = Rng::new(21);
+    let truth: Vec<f64> = model.actuated_limits().iter().map(|(lo, hi)| lo + (hi - lo) * rng.next_f64()).collect();
+    let poses = model.forward(&truth);
+    let mut targets = [DVec3::ZERO; 21];
+    for (h, link) in [(0, "base"), (4, "thumb_tip"), (8, "index_tip"), (12, "middle_tip"), (16, "ring_tip")] {
+        targets[h] = poses[model.link_index(link).unwrap()].translation;
+    }
+    let rest = model.configuration(&Default::default()).unwrap();
+    let solution = solver.solve_first(&targets, &rest).unwrap();
+    assert!(solution.errors.iter().all(|e| *e < 1e-3), "{:?}", solution.errors);
+
+    // Position config: loads, links map, solves.
+    let position = leap_config(
+        &dir,
+        "leap_position.yml",
+        "  type: position\n  add_dummy_free_joint: true\n  target_link_names: [thumb_tip, index_tip, middle_tip, ring_tip, thumb_dip, dip, dip_2, dip_3]\n  target_link_human_indices: [4, 8, 12, 16, 2, 6, 10, 14]\n",
+    );
+    let loaded = config::LoadedConfig::load(&position, Some(&leap_dir())).unwrap();
+    let solver = loaded.retargeter().unwrap();
+    assert_eq!(solver.human_indices(), &[4, 8, 12, 16, 2, 6, 10, 14]);
+    assert_eq!(solver.options.low_pass_alpha, 0.1, "dex-retargeting's default");
+
+    // DexPilot: a human pinch (thumb and index tips 1 cm apart) closes the robot's pinch.
+    let pilot = leap_config(
+        &dir,
+        "leap_dexpilot.yml",
+        "  type: DexPilot\n  wrist_link_name: base\n  finger_tip_link_names: [thumb_tip, index_tip, middle_tip, ring_tip]\n  scaling_factor: 1.0\n",
+    );
+    let loaded = config::LoadedConfig::load(&pilot, Some(&leap_dir())).unwrap();
+    let solver = loaded.retargeter().unwrap();
+    let model = solver.model();
+    let rest = model.configuration(&Default::default()).unwrap();
+    let poses = model.forward(&rest);
+    let tip = |name: &str| poses[model.link_index(name).unwrap()].translation;
+    let mut human = [DVec3::ZERO; 21];
+    human[0] = tip("base");
+    human[8] = tip("index_tip") + DVec3::new(0.0, 0.0, -0.04);
+    human[4] = human[8] + DVec3::new(0.01, 0.0, 0.0);
+    human[12] = tip("middle_tip");
+    human[16] = tip("ring_tip");
+    let frames = vec![Some(human); 3];
+    let solutions = solver.solve_sequence(&frames, &rest).unwrap();
+    let q = &solutions[2].as_ref().unwrap().q;
+    let poses = model.forward(q);
+    let gap = (poses[model.link_index("thumb_tip").unwrap()].translation
+        - poses[model.link_index("index_tip").unwrap()].translation)
+        .length();
+    let open_gap = (tip("thumb_tip") - tip("index_tip")).length();
+    assert!(gap < 0.5 * open_gap && gap < 0.02, "pinch gap {gap} (open {open_gap})");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn malformed_configs_name_the_file_and_the_problem() {
+    let dir = std::env::temp_dir().join(format!("vm-engine-dexbad-{}", std::process::id()));
+    let missing = leap_config(
+        &dir,
+        "missing_link.yml",
+        "  type: position\n  target_link_names: [thumb_tip, pinky_tip]\n  target_link_human_indices: [4, 20]\n",
+    );
+    let err = config::LoadedConfig::load(&missing, Some(&leap_dir())).unwrap().retargeter().unwrap_err().to_string();
+    assert!(err.contains("missing_link.yml") && err.contains("\"pinky_tip\""), "{err}");
+    let unknown = leap_config(
+        &dir,
+        "unknown.yml",
+        "  type: position\n  target_link_names: [thumb_tip]\n  target_link_human_indices: [4]\n  gripper_speed: 3\n",
+    );
+    let err = config::LoadedConfig::load(&unknown, Some(&leap_dir())).unwrap_err().to_string();
+    assert!(err.contains("unknown.yml") && err.contains("gripper_speed"), "{err}");
+    let shape = leap_config(
+        &dir,
+        "shape.yml",
+        "  type: vector\n  target_origin_link_names: [base]\n  target_task_link_names: [index_tip]\n  target_link_human_indices: [0, 8]\n",
+    );
+    let err = config::LoadedConfig::load(&shape, Some(&leap_dir())).unwrap().retargeter().unwrap_err().to_string();
+    assert!(err.contains("shape.yml") && err.contains("target_link_human_indices"), "{err}");
+    let joints = leap_config(
+        &dir,
+        "joints.yml",
+        "  type: position\n  target_joint_names: [\"0\", \"99\"]\n  target_link_names: [thumb_tip]\n  target_link_human_indices: [4]\n",
+    );
+    let err = config::LoadedConfig::load(&joints, Some(&leap_dir())).unwrap().retargeter().unwrap_err().to_string();
+    assert!(err.contains("\"99\""), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
 }
