@@ -24,6 +24,37 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     })
 }
 
+/// Builds the folder `out` whole or not at all: `fill` writes into `OUT.partial` (cleared first);
+/// on success the result is renamed to `out`, replacing an earlier one. An existing `out` is
+/// replaced only if it holds the file `marker` (it is one of ours) or is empty — checked before
+/// `fill` runs, so nothing is computed for an output that would be refused. On failure the
+/// partial folder is removed and `out` is untouched.
+pub fn write_dir_atomically(out: &Path, marker: &str, fill: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    if out.exists() {
+        let empty = std::fs::read_dir(out).map_err(|e| Error::io(out, e))?.next().is_none();
+        if !empty && !out.join(marker).exists() {
+            return Err(Error::InvalidValue {
+                what: format!("output folder {}", out.display()),
+                problem: format!("exists and is not one of ours (no {marker}); refusing to replace it"),
+            });
+        }
+    }
+    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "output".into());
+    let staging = out.with_file_name(format!("{name}.partial"));
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
+    }
+    std::fs::create_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
+    if let Err(e) = fill(&staging) {
+        let _ = std::fs::remove_dir_all(&staging);
+        return Err(e);
+    }
+    if out.exists() {
+        std::fs::remove_dir_all(out).map_err(|e| Error::io(out, e))?;
+    }
+    std::fs::rename(&staging, out).map_err(|e| Error::io(out, e))
+}
+
 /// An ASCII PLY point cloud with normals (`x y z nx ny nz` per vertex), written atomically.
 /// Positions in metres. `positions` and `normals` are `[x, y, z, _]` and must have equal lengths.
 pub fn write_points_ply(path: &Path, positions: &[[f32; 4]], normals: &[[f32; 4]]) -> Result<()> {

@@ -568,13 +568,7 @@ impl Trajectory {
     /// Writes the trajectory folder `out` (assembled under `out.partial`, then renamed; an
     /// existing trajectory folder is replaced).
     pub fn write(&self, out: &Path) -> Result<()> {
-        let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "trajectory".into());
-        let staging = out.with_file_name(format!("{name}.partial"));
-        if staging.exists() {
-            std::fs::remove_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
-        }
-        std::fs::create_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
-        let result = (|| -> Result<()> {
+        crate::io::write_dir_atomically(out, "trajectory.json", |staging| {
             let summary = Summary {
                 format: "vm-engine trajectory 1",
                 conventions: "metres; world z up (gravity -z); poses row-major 4x4 a_T_b mapping b to a; camera frame OpenCV (x right, y down, z forward); joints in MediaPipe/HaMeR order",
@@ -638,22 +632,7 @@ impl Trajectory {
                 &staging.join("object.obj"),
                 &self.mesh.transformed(Vec3::splat(self.scale as f32), &DAffine3::IDENTITY),
             )
-        })();
-        if let Err(e) = result {
-            let _ = std::fs::remove_dir_all(&staging);
-            return Err(e);
-        }
-        if out.exists() {
-            if !out.join("trajectory.json").exists() {
-                let _ = std::fs::remove_dir_all(&staging);
-                return Err(Error::InvalidValue {
-                    what: format!("output folder {}", out.display()),
-                    problem: "exists and is not a trajectory; refusing to replace it".into(),
-                });
-            }
-            std::fs::remove_dir_all(out).map_err(|e| Error::io(out, e))?;
-        }
-        std::fs::rename(&staging, out).map_err(|e| Error::io(out, e))
+        })
     }
 }
 

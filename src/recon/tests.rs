@@ -107,7 +107,7 @@ fn trajectory_files_have_their_documented_shapes_and_replace_only_trajectories()
     let precious = out.with_file_name(format!("vm-engine-precious-{}", std::process::id()));
     std::fs::create_dir_all(&precious).unwrap();
     std::fs::write(precious.join("a.txt"), "mine").unwrap();
-    assert!(trajectory.write(&precious).unwrap_err().to_string().contains("not a trajectory"));
+    assert!(trajectory.write(&precious).unwrap_err().to_string().contains("no trajectory.json"));
     assert!(precious.join("a.txt").exists());
     let _ = std::fs::remove_dir_all(&out);
     let _ = std::fs::remove_dir_all(&precious);

@@ -736,11 +736,7 @@ pub fn write_robot_trajectory(
         "scaling_factor": solver.options.scaling_factor,
         "frames": frames,
     });
-    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "robot".into());
-    let staging = out.with_file_name(format!("{name}.partial"));
-    let _ = std::fs::remove_dir_all(&staging);
-    std::fs::create_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
-    let result = (|| -> Result<()> {
+    crate::io::write_dir_atomically(out, "robot_trajectory.json", |staging| {
         let json = serde_json::to_string_pretty(&summary)
             .map_err(|e| Error::Format { path: staging.join("robot_trajectory.json"), message: e.to_string() })?;
         crate::io::write_atomically(&staging.join("robot_trajectory.json"), json.as_bytes())?;
@@ -752,22 +748,7 @@ pub fn write_robot_trajectory(
             })
             .collect();
         crate::io::write_npy_f32(&staging.join("robot_q.npy"), &[solutions.len(), names.len()], &q)
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_dir_all(&staging);
-        return Err(e);
-    }
-    if out.exists() {
-        if !out.join("robot_trajectory.json").exists() {
-            let _ = std::fs::remove_dir_all(&staging);
-            return Err(Error::InvalidValue {
-                what: format!("output folder {}", out.display()),
-                problem: "exists and is not a robot trajectory; refusing to replace it".into(),
-            });
-        }
-        std::fs::remove_dir_all(out).map_err(|e| Error::io(out, e))?;
-    }
-    std::fs::rename(&staging, out).map_err(|e| Error::io(out, e))
+    })
 }
 
 #[cfg(test)]

@@ -154,45 +154,17 @@ fn human_side(side: Side) -> crate::human::Side {
     }
 }
 
-/// The folder a bundle is assembled in before it is renamed to `out`.
-fn partial_dir(out: &Path) -> PathBuf {
-    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "capture".into());
-    out.with_file_name(format!("{name}.partial"))
-}
-
 /// Renders `scene` (with `seed` instead of the scene's own, if given) into the capture bundle
 /// `out` with `truth/`. An existing `out` is replaced only if it is a capture bundle (has a
 /// `capture.toml`) or empty; the new bundle appears whole or not at all.
 pub fn synthesize(backend: &Backend, scene: &Scene, out: &Path, seed: Option<u64>) -> Result<SynthSummary> {
     let seed = seed.unwrap_or(scene.seed);
-    if out.exists() {
-        let replaceable = out.join("capture.toml").exists()
-            || std::fs::read_dir(out).map_err(|e| Error::io(out, e))?.next().is_none();
-        if !replaceable {
-            return Err(Error::InvalidValue {
-                what: format!("output folder {}", out.display()),
-                problem: "exists and is not a capture bundle; refusing to replace it".into(),
-            });
-        }
-    }
-    let staging = partial_dir(out);
-    if staging.exists() {
-        std::fs::remove_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
-    }
-    let result = write_bundle(backend, scene, &staging, seed);
-    match result {
-        Ok(summary) => {
-            if out.exists() {
-                std::fs::remove_dir_all(out).map_err(|e| Error::io(out, e))?;
-            }
-            std::fs::rename(&staging, out).map_err(|e| Error::io(out, e))?;
-            Ok(summary)
-        }
-        Err(e) => {
-            let _ = std::fs::remove_dir_all(&staging);
-            Err(e)
-        }
-    }
+    let mut summary = None;
+    crate::io::write_dir_atomically(out, "capture.toml", |staging| {
+        summary = Some(write_bundle(backend, scene, staging, seed)?);
+        Ok(())
+    })?;
+    Ok(summary.expect("filled"))
 }
 
 fn link_meshes(hand: &HumanHand) -> Vec<(usize, DAffine3, TriMesh)> {

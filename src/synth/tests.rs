@@ -63,7 +63,7 @@ fn same_seed_gives_byte_identical_bundles_and_another_seed_does_not() {
     assert_ne!(depth(&fa), depth(&fc), "another seed, other noise");
     // Synthesizing again over a bundle replaces it; nothing is left half-written beside it.
     synthesize(&Backend::Cpu, &scene, &a, Some(7)).unwrap();
-    assert!(!partial_dir(&a).exists());
+    assert!(!a.with_file_name(format!("{}.partial", a.file_name().unwrap().to_string_lossy())).exists());
     for d in [a, b, c] {
         let _ = std::fs::remove_dir_all(d);
     }
@@ -82,7 +82,7 @@ fn bad_scenes_and_outputs_give_clear_errors() {
     let scene = Scene::load(&file).unwrap();
     let err = synthesize(&Backend::Cpu, &scene, &dir.join("out"), None).unwrap_err().to_string();
     assert!(err.contains("teapot"), "{err}");
-    assert!(!dir.join("out").exists() && !partial_dir(&dir.join("out")).exists(), "no half-written bundle");
+    assert!(!dir.join("out").exists() && !dir.join("out.partial").exists(), "no half-written bundle");
     std::fs::write(&file, text.replace("focal = 430.0", "focal = \"wide\"")).unwrap();
     assert!(Scene::load(&file).unwrap_err().to_string().contains("focal"));
     // A folder that is not a capture bundle is never replaced.
@@ -90,7 +90,7 @@ fn bad_scenes_and_outputs_give_clear_errors() {
     std::fs::create_dir_all(&precious).unwrap();
     std::fs::write(precious.join("notes.txt"), "mine").unwrap();
     let err = synthesize(&Backend::Cpu, &small("bottle_lift"), &precious, None).unwrap_err().to_string();
-    assert!(err.contains("not a capture bundle"), "{err}");
+    assert!(err.contains("not one of ours (no capture.toml)"), "{err}");
     assert!(precious.join("notes.txt").exists());
     let err = Scene::find("no_such_scene").unwrap_err().to_string();
     assert!(err.contains("bottle_lift"), "lists the bundled scenes: {err}");
