@@ -199,3 +199,37 @@ fn malformed_configs_name_the_file_and_the_problem() {
     assert!(err.contains("\"99\""), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn smooth_motion_retargets_within_limits_without_jumps() {
+    let options = LoadOptions { floating_wrist: true, ..Default::default() };
+    let sequences: Vec<Vec<Option<[DVec3; 21]>>> =
+        (0..2).map(|seed| eval::synthetic_motion(90, 1.0, seed).unwrap().into_iter().map(Some).collect()).collect();
+    for name in ["leap", "inspire"] {
+        let hand = Hand::bundled(name, &options).unwrap();
+        let scale = Retargeter::suggested_scaling(&hand).unwrap();
+        let report =
+            eval::report(&hand, &sequences, &RetargetOptions { scaling_factor: scale, ..Default::default() }).unwrap();
+        assert_eq!(report.limit_violations, 0);
+        assert!(report.max_joint_jump < 0.5, "{report:?}");
+        for e in report.finger_error.iter().flatten() {
+            assert!(*e < 0.04, "{report:?}");
+        }
+    }
+}
+
+#[test]
+fn joint_files_of_the_wrong_shape_are_refused() {
+    let dir = std::env::temp_dir().join(format!("vm-engine-joints-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("hand_joints.npy");
+    crate::io::write_npy_f32(&path, &[4, 20, 3], &vec![0.0; 240]).unwrap();
+    let err = read_joint_frames(&path).unwrap_err().to_string();
+    assert!(err.contains("hand_joints.npy") && err.contains("[4, 20, 3]"), "{err}");
+    let mut values = vec![0.1f32; 2 * 63];
+    values[70] = f32::NAN;
+    crate::io::write_npy_f32(&path, &[2, 21, 3], &values).unwrap();
+    let frames = read_joint_frames(&path).unwrap();
+    assert!(frames[0].is_some() && frames[1].is_none(), "a NaN joint drops the frame");
+    let _ = std::fs::remove_dir_all(&dir);
+}
