@@ -9,6 +9,7 @@ mod common;
 
 mod backend;
 mod cli;
+mod contact;
 mod distances;
 mod kinematics;
 mod memcopy;

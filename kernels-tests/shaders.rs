@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use vm_engine::kernels::{self, distances, kinematics, memcopy, raster};
+use vm_engine::kernels::{self, contact, distances, kinematics, memcopy, raster};
 
 fn shader_dir() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders")
@@ -74,6 +74,8 @@ fn shaders_constants_match_their_cpu_twins() {
     assert_eq!(u32_constant(&module, "POINTS_PER_INVOCATION"), kinematics::POINTS_PER_INVOCATION);
     let module = parse("raster.wgsl", raster::SHADER.wgsl);
     assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), raster::WORKGROUP_SIZE);
+    let module = parse("contact.wgsl", contact::SHADER.wgsl);
+    assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), contact::WORKGROUP_SIZE);
     let module = parse("memcopy.wgsl", memcopy::SHADER.wgsl);
     assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), memcopy::WORKGROUP_SIZE);
     assert_eq!(u32_constant(&module, "VECTORS_PER_INVOCATION"), memcopy::VECTORS_PER_INVOCATION);
@@ -82,7 +84,15 @@ fn shaders_constants_match_their_cpu_twins() {
 #[test]
 fn shaders_struct_layouts_match_the_rust_mirrors() {
     use std::mem::size_of;
-    let cases: [(&vm_engine::gpu::ShaderSource, &[(&str, usize)]); 3] = [
+    let cases: [(&vm_engine::gpu::ShaderSource, &[(&str, usize)]); 4] = [
+        (
+            &contact::SHADER,
+            &[
+                ("Params", size_of::<contact::Params>()),
+                ("Span", size_of::<contact::Span>()),
+                ("Contact", size_of::<contact::PointContact>()),
+            ],
+        ),
         (
             &distances::gpu::SHADER,
             &[

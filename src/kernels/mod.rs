@@ -6,11 +6,13 @@
 //!
 //! | kernel | shader | what it computes |
 //! | --- | --- | --- |
+//! | [`contact`] | `contact.wgsl` | contact maps (linear, capsule) with gradients and penetration |
 //! | [`distances`] | `distances.wgsl` | distance matrices and nearest neighbours of point-set pairs |
 //! | [`kinematics`] | `kinematics.wgsl` | batched forward kinematics and robot point clouds |
 //! | [`raster`] | `raster.wgsl` | depth and instance-id images of posed meshes |
 //! | [`memcopy`] | `memcopy.wgsl` | a plain copy: the bandwidth floor benchmarks compare against |
 
+pub mod contact;
 pub mod distances;
 pub mod kinematics;
 pub mod memcopy;
@@ -19,4 +21,5 @@ pub mod raster;
 use crate::gpu::ShaderSource;
 
 /// Every shader compiled into the binary (tests validate each and check it is listed here).
-pub const SHADERS: &[ShaderSource] = &[distances::gpu::SHADER, kinematics::SHADER, memcopy::SHADER, raster::SHADER];
+pub const SHADERS: &[ShaderSource] =
+    &[contact::SHADER, distances::gpu::SHADER, kinematics::SHADER, memcopy::SHADER, raster::SHADER];
