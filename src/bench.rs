@@ -410,9 +410,58 @@ fn retarget_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
     Ok(rows)
 }
 
+/// Contact maps (ContactOpt's capsule model) of 16 grasp-like pairs of 800 hand and 2048 object
+/// points, brute force, on every backend.
+fn contact_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
+    use crate::kernels::contact::{ContactModel, ContactSet, contact_maps};
+    let (pairs, hand, object) = (16, 800, 2048);
+    let source = synthetic_pairs(pairs, hand, object, 43)?;
+    let mut set = ContactSet::new();
+    for pair in 0..pairs {
+        let span = source.span(pair);
+        let points = source.points();
+        let to_vec = |range: std::ops::Range<usize>| -> Vec<glam::Vec3> {
+            points[range].iter().map(|p| glam::Vec3::new(p[0], p[1], p[2])).collect()
+        };
+        let object_points = to_vec(span.object());
+        // The synthetic object points lie on a sphere about the origin: normals are radial.
+        let normals: Vec<glam::Vec3> = object_points.iter().map(|p| p.normalize()).collect();
+        set.push(&to_vec(span.robot()), &object_points, &normals)?;
+    }
+    let mut rows = Vec::new();
+    for backend in backends {
+        let (ms, runs) = measure(config, || {
+            let started = Instant::now();
+            let _ = contact_maps(backend, &set, &ContactModel::CONTACTOPT)?;
+            Ok(started.elapsed().as_secs_f64() * 1e3)
+        })?;
+        let distances = (2 * pairs * hand * object) as f64;
+        rows.push(BenchRow {
+            kernel: "contact_maps".into(),
+            shape: format!("{pairs}x{hand}x{object}"),
+            backend: backend.kind().into(),
+            adapter: backend.adapter_name(),
+            software: backend.gpu().is_some_and(|ctx| ctx.is_software()),
+            median_ms: ms,
+            runs,
+            timing: "wall".into(),
+            gbps: 0.0,
+            floor_ratio: None,
+            baseline_ratio: None,
+            items_per_s: Some(distances / (ms * 1e-3)),
+            unit: Some("distances".into()),
+            vs_matrix: None,
+        });
+    }
+    Ok(rows)
+}
+
 /// Every kernel on every backend in `backends`, in one run.
 pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
     let mut rows = Vec::new();
+    if config.wants("contact_maps") {
+        rows.extend(contact_rows(backends, config)?);
+    }
     if config.wants("retarget_position") {
         rows.extend(retarget_rows(config)?);
     }
