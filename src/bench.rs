@@ -456,9 +456,69 @@ fn contact_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchR
     Ok(rows)
 }
 
+/// ContactOpt on the CPU: the human hand model (800 surface points) against a 2048-sample ball of
+/// 3.3 cm radius, hand pushed 5 mm in. Times 40 iterations of one restart and reports the full
+/// schedule's rate (250 iterations × 8 restarts), `items_per_s` in grasps.
+fn contactopt_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
+    use crate::contactopt::{ContactOptOptions, ContactProblem, estimate_targets, optimize};
+    use crate::geom::grid::SurfaceIndex;
+    use crate::geom::sampling::sample_surface;
+    use crate::human::{HandShape, HumanHand, Side};
+    let hand = HumanHand::new(&HandShape::default(), Side::Right)?;
+    let surface = hand.surface(800)?;
+    let ball = crate::geom::TriMesh::sphere(0.033, 48);
+    let at = glam::DVec3::new(0.06, 0.0, -0.045);
+    let samples = sample_surface(&ball, 2048, &mut Rng::new(4))
+        .into_iter()
+        .map(|s| crate::geom::sampling::SurfacePoint { position: s.position + at.as_vec3(), normal: s.normal })
+        .collect();
+    let object = SurfaceIndex::new(samples, ball.total_area())?;
+    let values = std::collections::BTreeMap::from([
+        ("wrist_tz".to_string(), 0.005),
+        ("index_mcp".to_string(), 0.8),
+        ("middle_mcp".to_string(), 0.8),
+    ]);
+    let q0 = hand.model.configuration(&values)?;
+    let (object_targets, hand_targets) = estimate_targets(&hand.model, &surface, &object, &q0, 0.01)?;
+    let problem = ContactProblem {
+        model: &hand.model,
+        hand: &surface,
+        object: &object,
+        object_targets: &object_targets,
+        hand_targets: &hand_targets,
+    };
+    let iterations = 40;
+    let options = ContactOptOptions { iterations, restarts: 1, ..Default::default() };
+    let (ms, runs) = measure(&BenchConfig { warmup: 1, min_runs: 3, max_runs: 5, ..config.clone() }, || {
+        let started = Instant::now();
+        let _ = optimize(&problem, &q0, &options, 1)?;
+        Ok(started.elapsed().as_secs_f64() * 1e3)
+    })?;
+    let full = ms * (250.0 * 8.0) / iterations as f64;
+    Ok(vec![BenchRow {
+        kernel: "contactopt".into(),
+        shape: "800x2048 full schedule".into(),
+        backend: "cpu".into(),
+        adapter: "1 thread per grasp".into(),
+        software: false,
+        median_ms: full,
+        runs,
+        timing: "wall (40 iterations, scaled)".into(),
+        gbps: 0.0,
+        floor_ratio: None,
+        baseline_ratio: None,
+        items_per_s: Some(1e3 / full),
+        unit: Some("grasps".into()),
+        vs_matrix: None,
+    }])
+}
+
 /// Every kernel on every backend in `backends`, in one run.
 pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
     let mut rows = Vec::new();
+    if config.wants("contactopt") {
+        rows.extend(contactopt_rows(config)?);
+    }
     if config.wants("contact_maps") {
         rows.extend(contact_rows(backends, config)?);
     }

@@ -60,6 +60,7 @@
 
 pub mod bench;
 pub mod capture;
+pub mod contactopt;
 pub mod error;
 pub mod geom;
 pub mod gpu;

@@ -93,6 +93,21 @@ enum Command {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// Refine the grasp of every frame of [t1, t2] of a trajectory with ContactOpt (human hand
+    /// model, built-in contact targets); print before/after penetration and contact gaps.
+    Contactopt {
+        /// Trajectory folder (from reconstruct).
+        trajectory: PathBuf,
+        /// Output folder.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Adam iterations per restart.
+        #[arg(long, default_value_t = 250)]
+        iterations: usize,
+        /// Restarts.
+        #[arg(long, default_value_t = 8)]
+        restarts: usize,
+    },
     /// Evaluate stages against ground truth.
     Eval {
         #[command(subcommand)]
@@ -286,6 +301,27 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Eval { command: EvalCommand::Retarget { captures, scaling, temporal_weight } } => {
             run_eval_retarget(&captures, scaling, temporal_weight)
+        }
+        Command::Contactopt { trajectory, output, iterations, restarts } => {
+            let options = vm_engine::contactopt::ContactOptOptions { iterations, restarts, ..Default::default() };
+            let started = std::time::Instant::now();
+            let frames = vm_engine::contactopt::refine_trajectory(&trajectory, &output, &options)?;
+            let median = |f: &dyn Fn(&vm_engine::contactopt::FrameRefinement) -> f64| {
+                let mut v: Vec<f64> = frames.iter().map(f).collect();
+                v.sort_by(f64::total_cmp);
+                v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+            };
+            println!(
+                "{} frames refined in {:.1} s; median over frames: max penetration {:.1} -> {:.1} mm, contact gap {:.1} -> {:.1} mm -> {}",
+                frames.len(),
+                started.elapsed().as_secs_f64(),
+                median(&|r| r.before.max_penetration_mm),
+                median(&|r| r.after.max_penetration_mm),
+                median(&|r| r.before.median_contact_gap_mm),
+                median(&|r| r.after.median_contact_gap_mm),
+                output.display()
+            );
+            Ok(())
         }
         Command::Synth { scene, all, output, seed } => run_synth(choice, scene.as_deref(), all, &output, seed),
         Command::Info => print_info(&Backend::select(choice)?),

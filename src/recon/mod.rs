@@ -122,6 +122,8 @@ pub struct Trajectory {
     pub options: ReconOptions,
     /// Size of the fitted human hand model relative to the default adult hand.
     pub hand_scale: f64,
+    /// Which hand (`"right"` or `"left"`).
+    pub hand_side: String,
     /// Joint names of the fitted hand model, in `hand_q.npy` column order.
     pub hand_joint_names: Vec<String>,
     /// Fitted hand model configuration per frame.
@@ -456,6 +458,7 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
         options: options.clone(),
         mesh,
         hand_scale,
+        hand_side: if manifest.hand.side == crate::capture::Side::Right { "right" } else { "left" }.to_string(),
         hand_joint_names: human.model.actuated_names().iter().map(|s| s.to_string()).collect(),
         hand_q: fits.into_iter().map(|s| s.map(|s| s.q)).collect(),
         human,

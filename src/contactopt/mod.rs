@@ -1,0 +1,534 @@
+//! ContactOpt: refine a grasp so that it touches where it should and does not penetrate.
+//!
+//! The optimised variables are a hand model's configuration (the human hand model, or a robot
+//! hand: floating wrist plus fingers). Per iteration, for the hand's surface points placed by
+//! forward kinematics and the object's surface samples (components.md §3):
+//!
+//! * object term: for each object sample, Δ = target − contact, cost `|Δ + asym · ReLU(Δ)|` (missing
+//!   contact costs `1 + asym` times more than extra contact), mean over samples;
+//! * hand term: the same on the hand points, weight `w_hand`;
+//! * penetration: for each hand point, its signed distance `d` along the nearest object sample's
+//!   normal, cost `ReLU(−d − allowance)` mean over hand points, weight `w_penetration`.
+//!
+//! Contact values are ContactOpt's capsule model ([`crate::kernels::contact`]); the gradient with
+//! respect to every hand point is analytic (contact gradients, object-sample gradients scattered to
+//! their nearest hand point, penetration along the normal) and reaches the configuration through
+//! the surface points' Jacobians ([`RobotModel::points_jacobian`]). Adam (AMSGrad) steps the
+//! configuration, the wrist translation at `translation_scale` of the learning rate as ContactOpt
+//! scales it, joints clamped into their limits. Restarts perturb the wrist (σ translation and
+//! rotation) and keep the lowest final loss. Nearest points come from uniform grids (objects once,
+//! the hand every iteration), exact, so the CPU cost per iteration grows with the points near each
+//! other rather than with their product.
+
+use glam::{DAffine3, DQuat, DVec3, Vec3};
+
+use crate::error::{Error, Result};
+use crate::geom::grid::{PointGrid, SurfaceIndex};
+use crate::kernels::contact::ContactModel;
+use crate::kernels::kinematics::PointOnLink;
+use crate::rng::Rng;
+use crate::robot::{RobotModel, WRIST_JOINTS};
+
+/// Hand points farther than this from every object sample have no contact and no penetration
+/// (metres): their nearest-point search stops there.
+const REACH_HAND: f64 = 0.05;
+/// Object samples farther than this from the hand are treated as out of contact (the capsule
+/// contact there is under 1/30), so that searches stay local.
+const REACH_OBJECT: f64 = 0.03;
+
+/// ContactOpt's schedule and weights (its "image split" defaults).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ContactOptOptions {
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Iterations per restart.
+    pub iterations: usize,
+    /// Restarts (the first unperturbed).
+    pub restarts: usize,
+    /// Wrist translation perturbation σ, metres.
+    pub sigma_translation: f64,
+    /// Wrist rotation perturbation σ, radians.
+    pub sigma_rotation: f64,
+    /// Learning-rate factor of the wrist translation (ContactOpt's `w_opt_trans`).
+    pub translation_scale: f64,
+    /// Missing contact costs `1 + asym` times extra contact.
+    pub asymmetry: f64,
+    /// Object term weight.
+    pub w_object: f64,
+    /// Hand term weight.
+    pub w_hand: f64,
+    /// Penetration weight.
+    pub w_penetration: f64,
+    /// Penetration allowed without cost, metres.
+    pub allowance: f64,
+    /// The contact model.
+    pub model: ContactModel,
+}
+
+impl Default for ContactOptOptions {
+    fn default() -> Self {
+        ContactOptOptions {
+            learning_rate: 0.01,
+            iterations: 250,
+            restarts: 8,
+            sigma_translation: 0.02,
+            sigma_rotation: 5f64.to_radians(),
+            translation_scale: 0.3,
+            asymmetry: 2.0,
+            w_object: 1.0,
+            w_hand: 2.5,
+            w_penetration: 320.0,
+            allowance: 0.002,
+            model: ContactModel::CONTACTOPT,
+        }
+    }
+}
+
+/// One grasp to refine: the hand model and its surface points, the object's surface samples in
+/// the hand model's root (world) frame, and target contact values for both.
+#[derive(Clone, Debug)]
+pub struct ContactProblem<'a> {
+    /// The hand model (with a floating wrist).
+    pub model: &'a RobotModel,
+    /// Hand surface points on their links.
+    pub hand: &'a [PointOnLink],
+    /// Object surface samples (world frame) with outward normals.
+    pub object: &'a SurfaceIndex,
+    /// Target contact per object sample, 0…1.
+    pub object_targets: &'a [f32],
+    /// Target contact per hand point, 0…1.
+    pub hand_targets: &'a [f32],
+}
+
+/// Loss parts and grasp measures at one configuration.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GraspMeasures {
+    /// Total loss.
+    pub loss: f64,
+    /// Deepest penetration of a hand point, metres (0 if none).
+    pub max_penetration: f64,
+    /// Median penetration depth over penetrating hand points, metres (0 if none).
+    pub median_penetration: f64,
+    /// Median gap (along the nearest object normal, 0 if inside) of the hand points whose target
+    /// contact is ≥ 0.5, metres.
+    pub median_contact_gap: f64,
+}
+
+/// The result of [`optimize`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct ContactOptResult {
+    /// The refined configuration.
+    pub q: Vec<f64>,
+    /// Measures before.
+    pub before: GraspMeasures,
+    /// Measures after.
+    pub after: GraspMeasures,
+}
+
+impl ContactProblem<'_> {
+    fn validate(&self, q: &[f64]) -> Result<()> {
+        if self.hand.len() != self.hand_targets.len() {
+            return Err(Error::ShapeMismatch {
+                what: "hand contact targets".into(),
+                expected: self.hand.len(),
+                got: self.hand_targets.len(),
+            });
+        }
+        if self.object.points.len() != self.object_targets.len() {
+            return Err(Error::ShapeMismatch {
+                what: "object contact targets".into(),
+                expected: self.object.points.len(),
+                got: self.object_targets.len(),
+            });
+        }
+        if q.len() != self.model.actuated_len() {
+            return Err(Error::ShapeMismatch {
+                what: "hand configuration".into(),
+                expected: self.model.actuated_len(),
+                got: q.len(),
+            });
+        }
+        if let Some(i) = q.iter().position(|v| !v.is_finite()) {
+            return Err(Error::InvalidValue {
+                what: format!("hand configuration entry {i}"),
+                problem: "is not finite".into(),
+            });
+        }
+        for (what, targets) in [("object", self.object_targets), ("hand", self.hand_targets)] {
+            if let Some(i) = targets.iter().position(|t| !(0.0..=1.0).contains(t)) {
+                return Err(Error::InvalidValue {
+                    what: format!("{what} contact target {i}"),
+                    problem: format!("{} is not in 0..1", targets[i]),
+                });
+            }
+        }
+        if self.object_targets.iter().all(|t| *t == 0.0) && self.hand_targets.iter().all(|t| *t == 0.0) {
+            return Err(Error::InvalidValue {
+                what: "contact targets".into(),
+                problem: "are zero everywhere: nothing to attract the hand (only penetration would be optimised); give targets or use the built-in estimate".into(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Loss, its gradient with respect to `q` (if asked) and the measures at `q`.
+    fn evaluate(&self, q: &[f64], options: &ContactOptOptions, gradient: Option<&mut [f64]>) -> Result<GraspMeasures> {
+        let points: Vec<(usize, DVec3)> =
+            self.hand.iter().map(|p| (p.link as usize, Vec3::from(p.position).as_dvec3())).collect();
+        let (positions, jacobian) = self.model.points_jacobian(q, &points);
+        let n_hand = positions.len();
+        let n_object = self.object.points.len();
+        let (top, bottom, radius) = match options.model {
+            ContactModel::Capsule { top, bottom, radius } => (f64::from(top), f64::from(bottom), f64::from(radius)),
+            ContactModel::Linear { radius } => (0.0, 0.0, f64::from(radius)),
+        };
+        let linear = matches!(options.model, ContactModel::Linear { .. });
+        // Contact of hand point h against object sample (o, n) and d(contact)/dh.
+        let contact = |h: DVec3, o: DVec3, n: DVec3| -> (f64, DVec3) {
+            if linear {
+                let offset = h - o;
+                let d = offset.length();
+                if d >= radius || d <= 0.0 {
+                    return (if d <= 0.0 { 1.0 } else { 0.0 }, DVec3::ZERO);
+                }
+                return (1.0 - d / radius, -offset / (d * radius));
+            }
+            let (a, b) = (o + top * n, o + bottom * n);
+            let axis = b - a;
+            let t = ((h - a).dot(axis) / axis.dot(axis)).clamp(0.0, 1.0);
+            let offset = h - (a + t * axis);
+            let distance = offset.length();
+            let value = 1.0 / (distance / radius + 1e-4);
+            if value >= 1.0 || distance <= 0.0 {
+                return (1.0, DVec3::ZERO);
+            }
+            (value, -value * value * offset / (distance * radius))
+        };
+        // d cost / d contact for the asymmetric L1 term.
+        let term = |target: f64, value: f64| -> (f64, f64) {
+            let delta = target - value;
+            let weighted = delta + options.asymmetry * delta.max(0.0);
+            let slope = 1.0 + if delta > 0.0 { options.asymmetry } else { 0.0 };
+            (weighted.abs(), -weighted.signum() * slope)
+        };
+        let mut grad_points = vec![DVec3::ZERO; n_hand];
+        let (mut loss, mut penetrations, mut gaps) = (0.0, Vec::new(), Vec::new());
+        let sample = |i: usize| (self.object.points[i].position.as_dvec3(), self.object.points[i].normal.as_dvec3());
+        for (k, &h) in positions.iter().enumerate() {
+            let Some((i, _)) = self.object.nearest(h.as_vec3(), REACH_HAND as f32) else {
+                // Far from the object: no contact, no gradient.
+                loss += options.w_hand * term(f64::from(self.hand_targets[k]), 0.0).0 / n_hand as f64;
+                continue;
+            };
+            let (o, n) = sample(i);
+            let (value, dc_dh) = contact(h, o, n);
+            let (cost, dcost_dc) = term(f64::from(self.hand_targets[k]), value);
+            loss += options.w_hand * cost / n_hand as f64;
+            grad_points[k] += options.w_hand * dcost_dc / n_hand as f64 * dc_dh;
+            let depth = (h - o).dot(n);
+            let excess = -depth - options.allowance;
+            if excess > 0.0 {
+                loss += options.w_penetration * excess / n_hand as f64;
+                grad_points[k] += -options.w_penetration / n_hand as f64 * n;
+            }
+            if depth < 0.0 {
+                penetrations.push(-depth);
+            }
+            if self.hand_targets[k] >= 0.5 {
+                // The gap along the normal: the distance to the nearest sample also counts the
+                // spacing between samples.
+                gaps.push(depth.max(0.0));
+            }
+        }
+        let hand_positions: Vec<Vec3> = positions.iter().map(|p| p.as_vec3()).collect();
+        let hand_grid = PointGrid::new(&hand_positions, 0.01)?;
+        for i in 0..n_object {
+            let (o, n) = sample(i);
+            let Some((k, _)) = hand_grid.nearest(o.as_vec3(), REACH_OBJECT as f32) else {
+                loss += options.w_object * term(f64::from(self.object_targets[i]), 0.0).0 / n_object as f64;
+                continue;
+            };
+            let (value, dc_dh) = contact(positions[k], o, n);
+            let (cost, dcost_dc) = term(f64::from(self.object_targets[i]), value);
+            loss += options.w_object * cost / n_object as f64;
+            grad_points[k] += options.w_object * dcost_dc / n_object as f64 * dc_dh;
+        }
+        if let Some(gradient) = gradient {
+            let dof = q.len();
+            gradient.iter_mut().for_each(|g| *g = 0.0);
+            for (k, g) in grad_points.iter().enumerate() {
+                for r in 0..3 {
+                    let row = &jacobian[(3 * k + r) * dof..(3 * k + r + 1) * dof];
+                    for (out, j) in gradient.iter_mut().zip(row) {
+                        *out += g[r] * j;
+                    }
+                }
+            }
+        }
+        let median = |mut v: Vec<f64>| {
+            if v.is_empty() {
+                return 0.0;
+            }
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        Ok(GraspMeasures {
+            loss,
+            max_penetration: penetrations.iter().copied().fold(0.0, f64::max),
+            median_penetration: median(penetrations),
+            median_contact_gap: median(gaps),
+        })
+    }
+}
+
+/// ContactOpt's targets without DeepContact (documented estimate): the reconstructed grasp's own
+/// proximity at `q`, extended so that small gaps close. A hand point's target is 1 where its
+/// signed distance to the object (along the nearest sample's normal) is under `reach` (penetrating
+/// points included: they must end up touching, not inside), else 0; an object sample's target is 1
+/// where its nearest hand point is within `reach`, else 0. `reach` of about 1 cm closes the gaps a
+/// reconstruction leaves without inventing contact elsewhere.
+pub fn estimate_targets(
+    model: &RobotModel,
+    hand: &[PointOnLink],
+    object: &SurfaceIndex,
+    q: &[f64],
+    reach: f64,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let poses = model.forward(q);
+    let positions: Vec<Vec3> = hand
+        .iter()
+        .map(|p| poses[p.link as usize].transform_point3(Vec3::from(p.position).as_dvec3()).as_vec3())
+        .collect();
+    let hand_targets = positions
+        .iter()
+        .map(|h| match object.signed_distance(*h, (4.0 * reach) as f32) {
+            Some(d) if f64::from(d) < reach => 1.0,
+            _ => 0.0,
+        })
+        .collect();
+    let grid = PointGrid::new(&positions, 0.01)?;
+    let object_targets = object
+        .points
+        .iter()
+        .map(|s| if grid.nearest(s.position, reach as f32).is_some() { 1.0 } else { 0.0 })
+        .collect();
+    Ok((object_targets, hand_targets))
+}
+
+/// Refines `q0` for `problem`: `options.restarts` runs of Adam from `q0` (the first as given, the
+/// others with the wrist perturbed, seeded by `seed`), the lowest final loss kept.
+///
+/// Errors: shapes that disagree, a non-finite `q0`, targets outside 0…1 or zero everywhere, a
+/// model without a floating wrist; a loss that turns non-finite is an error, never a NaN result.
+pub fn optimize(
+    problem: &ContactProblem,
+    q0: &[f64],
+    options: &ContactOptOptions,
+    seed: u64,
+) -> Result<ContactOptResult> {
+    problem.validate(q0)?;
+    let names = problem.model.actuated_names();
+    let wrist: Vec<usize> =
+        WRIST_JOINTS.iter().map(|w| names.iter().position(|n| n == w)).collect::<Option<Vec<_>>>().ok_or_else(
+            || Error::InvalidValue {
+                what: format!("robot {:?}", problem.model.name),
+                problem: "has no floating wrist (load it with floating_wrist)".into(),
+            },
+        )?;
+    let limits = problem.model.actuated_limits();
+    let before = problem.evaluate(q0, options, None)?;
+    let mut rng = Rng::new(seed);
+    let mut best: Option<(f64, Vec<f64>)> = None;
+    let dof = q0.len();
+    for restart in 0..options.restarts.max(1) {
+        let mut q = q0.to_vec();
+        if restart > 0 {
+            // Perturb the wrist pose: rotation about the wrist origin, then translation.
+            let t = DVec3::new(q[wrist[0]], q[wrist[1]], q[wrist[2]]);
+            let r = DQuat::from_euler(glam::EulerRot::XYZ, q[wrist[3]], q[wrist[4]], q[wrist[5]]);
+            let turn = DQuat::from_euler(
+                glam::EulerRot::ZYX,
+                options.sigma_rotation * rng.normal(),
+                options.sigma_rotation * rng.normal(),
+                options.sigma_rotation * rng.normal(),
+            );
+            let shift = DVec3::new(rng.normal(), rng.normal(), rng.normal()) * options.sigma_translation;
+            let pose = DAffine3::from_rotation_translation(turn * r, t + shift);
+            let (_, rotation, translation) = pose.to_scale_rotation_translation();
+            let (rx, ry, rz) = rotation.to_euler(glam::EulerRot::XYZ);
+            for (i, v) in wrist.iter().zip([translation.x, translation.y, translation.z, rx, ry, rz]) {
+                q[*i] = v;
+            }
+        }
+        let (mut m, mut v, mut v_max) = (vec![0.0; dof], vec![0.0; dof], vec![0.0f64; dof]);
+        let (beta1, beta2, epsilon) = (0.9, 0.999, 1e-8);
+        let mut gradient = vec![0.0; dof];
+        for step in 1..=options.iterations {
+            let measures = problem.evaluate(&q, options, Some(&mut gradient))?;
+            if !measures.loss.is_finite() || gradient.iter().any(|g| !g.is_finite()) {
+                return Err(Error::InvalidValue {
+                    what: "ContactOpt loss".into(),
+                    problem: format!("became non-finite at restart {restart}, iteration {step}"),
+                });
+            }
+            for i in 0..dof {
+                m[i] = beta1 * m[i] + (1.0 - beta1) * gradient[i];
+                v[i] = beta2 * v[i] + (1.0 - beta2) * gradient[i] * gradient[i];
+                v_max[i] = v_max[i].max(v[i]);
+                let m_hat = m[i] / (1.0 - beta1.powi(step as i32));
+                let v_hat = v_max[i] / (1.0 - beta2.powi(step as i32));
+                let scale = if wrist[..3].contains(&i) { options.translation_scale } else { 1.0 };
+                let (lo, hi) = limits[i];
+                q[i] = (q[i] - options.learning_rate * scale * m_hat / (v_hat.sqrt() + epsilon)).clamp(lo, hi);
+            }
+        }
+        let loss = problem.evaluate(&q, options, None)?.loss;
+        if best.as_ref().is_none_or(|(b, _)| loss < *b) {
+            best = Some((loss, q));
+        }
+    }
+    let (_, q) = best.expect("at least one restart");
+    let after = problem.evaluate(&q, options, None)?;
+    Ok(ContactOptResult { q, before, after })
+}
+
+/// One refined frame of a trajectory.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct FrameRefinement {
+    /// Frame index.
+    pub frame: usize,
+    /// Penetration and gap before.
+    pub before: Measures,
+    /// … and after.
+    pub after: Measures,
+}
+
+/// Serializable [`GraspMeasures`] in millimetres.
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct Measures {
+    /// Loss.
+    pub loss: f64,
+    /// Deepest penetration, mm.
+    pub max_penetration_mm: f64,
+    /// Median penetration of penetrating points, mm.
+    pub median_penetration_mm: f64,
+    /// Median gap of contact points, mm.
+    pub median_contact_gap_mm: f64,
+}
+
+impl From<GraspMeasures> for Measures {
+    fn from(m: GraspMeasures) -> Self {
+        Measures {
+            loss: m.loss,
+            max_penetration_mm: 1e3 * m.max_penetration,
+            median_penetration_mm: 1e3 * m.median_penetration,
+            median_contact_gap_mm: 1e3 * m.median_contact_gap,
+        }
+    }
+}
+
+/// Refines every frame of [t1, t2] of the trajectory folder `dir` (from `vm-engine reconstruct`) on
+/// its fitted human hand model with the built-in target estimate, and writes `out/`:
+/// `contactopt.json` (per frame before/after) and `hand_q_opt.npy` (`(t2 − t1 + 1) × 26`).
+pub fn refine_trajectory(
+    dir: &std::path::Path,
+    out: &std::path::Path,
+    options: &ContactOptOptions,
+) -> Result<Vec<FrameRefinement>> {
+    use crate::geom::sampling::sample_surface;
+    let summary_path = dir.join("trajectory.json");
+    let text = std::fs::read_to_string(&summary_path).map_err(|e| Error::io(&summary_path, e))?;
+    let summary: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| Error::Format { path: summary_path.clone(), message: e.to_string() })?;
+    let field = |key: &str| {
+        summary
+            .get(key)
+            .cloned()
+            .ok_or_else(|| Error::Format { path: summary_path.clone(), message: format!("no {key}") })
+    };
+    let (t1, t2) = (field("t1")?.as_u64().unwrap_or(0) as usize, field("t2")?.as_u64().unwrap_or(0) as usize);
+    let scale = field("hand_scale")?.as_f64().unwrap_or(1.0);
+    let side =
+        if field("hand_side")?.as_str() == Some("left") { crate::human::Side::Left } else { crate::human::Side::Right };
+    let hand = crate::human::HumanHand::new(&crate::human::HandShape::default().scaled(scale), side)?;
+    let dof = hand.model.actuated_len();
+    let (shape, q_all) = crate::io::read_npy_f32(&dir.join("hand_q.npy"))?;
+    if shape.len() != 2 || shape[1] != dof || t2 >= shape[0] || t1 > t2 {
+        return Err(Error::Format {
+            path: dir.join("hand_q.npy"),
+            message: format!("shape {shape:?} does not fit {dof} joints and frames {t1}..={t2}"),
+        });
+    }
+    let (shape, poses) = crate::io::read_npy_f32(&dir.join("object_poses.npy"))?;
+    if shape != [q_all.len() / dof, 4, 4] {
+        return Err(Error::Format { path: dir.join("object_poses.npy"), message: format!("shape {shape:?}") });
+    }
+    let mesh = crate::geom::TriMesh::load(&dir.join("object.obj"))?;
+    if !crate::geom::shapes::is_watertight(&mesh) {
+        tracing::warn!(
+            "{}: the object mesh is not watertight; penetration is measured against its samples' normals, which may be wrong near holes",
+            dir.display()
+        );
+    }
+    let samples = sample_surface(&mesh, 2048, &mut Rng::new(3));
+    let surface = hand.surface(800)?;
+    // Frames are independent problems: one rayon task each.
+    use rayon::prelude::*;
+    let results: Vec<(Vec<f32>, Option<FrameRefinement>)> = (t1..=t2)
+        .into_par_iter()
+        .map(|frame| -> Result<(Vec<f32>, Option<FrameRefinement>)> {
+            let q0: Vec<f64> = q_all[frame * dof..(frame + 1) * dof].iter().map(|v| f64::from(*v)).collect();
+            if q0.iter().any(|v| !v.is_finite()) {
+                return Ok((vec![f32::NAN; dof], None));
+            }
+            let rows: [[f64; 4]; 4] =
+                std::array::from_fn(|r| std::array::from_fn(|c| f64::from(poses[frame * 16 + r * 4 + c])));
+            let world_T_mesh = crate::geom::pose_from_rows(&rows);
+            let placed = samples
+                .iter()
+                .map(|s| crate::geom::sampling::SurfacePoint {
+                    position: world_T_mesh.transform_point3(s.position.as_dvec3()).as_vec3(),
+                    normal: world_T_mesh.transform_vector3(s.normal.as_dvec3()).as_vec3(),
+                })
+                .collect();
+            let object = SurfaceIndex::new(placed, mesh.total_area())?;
+            let (object_targets, hand_targets) = estimate_targets(&hand.model, &surface, &object, &q0, 0.01)?;
+            let problem = ContactProblem {
+                model: &hand.model,
+                hand: &surface,
+                object: &object,
+                object_targets: &object_targets,
+                hand_targets: &hand_targets,
+            };
+            match optimize(&problem, &q0, options, frame as u64) {
+                Ok(result) => Ok((
+                    result.q.iter().map(|v| *v as f32).collect(),
+                    Some(FrameRefinement { frame, before: result.before.into(), after: result.after.into() }),
+                )),
+                // The hand is nowhere near the object in this frame: nothing to refine.
+                Err(Error::InvalidValue { what, .. }) if what == "contact targets" => {
+                    Ok((q0.iter().map(|v| *v as f32).collect(), None))
+                }
+                Err(e) => Err(e),
+            }
+        })
+        .collect::<Result<_>>()?;
+    let q_out: Vec<f32> = results.iter().flat_map(|(q, _)| q.iter().copied()).collect();
+    let refined: Vec<FrameRefinement> = results.into_iter().filter_map(|(_, r)| r).collect();
+    crate::io::write_dir_atomically(out, "contactopt.json", |staging| {
+        let json = serde_json::to_string_pretty(&serde_json::json!({
+            "format": "vm-engine contactopt 1",
+            "t1": t1,
+            "t2": t2,
+            "joint_names": hand.model.actuated_names(),
+            "frames": refined,
+        }))
+        .map_err(|e| Error::Format { path: staging.join("contactopt.json"), message: e.to_string() })?;
+        crate::io::write_atomically(&staging.join("contactopt.json"), json.as_bytes())?;
+        crate::io::write_npy_f32(&staging.join("hand_q_opt.npy"), &[t2 - t1 + 1, dof], &q_out)
+    })?;
+    Ok(refined)
+}
+
+#[cfg(test)]
+mod tests;
