@@ -36,6 +36,7 @@
 //! | [`synth`] | synthetic captures with ground truth from scene specs |
 //! | [`recon`] | capture → hand–object trajectory (hand depth, object scale and pose, gravity, segments) |
 //! | [`retarget`] | human keypoints → robot configurations (position, vector, DexPilot; dex-retargeting configs) |
+//! | [`contactopt`] | ContactOpt grasp refinement (contact and penetration terms, Adam, restarts) |
 //! | [`linalg`] | small dense solvers (Cholesky, symmetric eigen) |
 //! | [`io`] | atomic output files, PLY point clouds, PNG, `.npy`, OBJ |
 //! | [`mod@bench`] | the measurements behind `vm-engine bench` |
