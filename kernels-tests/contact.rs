@@ -142,6 +142,22 @@ fn contact_literal_cases() {
         assert!(close(maps.hand[3].contact, 1.0 / 4.0001), "{:?}", maps.hand[3]);
         // The object point's nearest hand point is the one 0.4 mm above it.
         assert_eq!((maps.object[0].nearest, maps.object[0].contact), (1, 1.0));
+        // The f64 formula optimisers use agrees with the kernel.
+        for (k, h) in hand.iter().enumerate() {
+            let (value, gradient) = vm_engine::kernels::contact::contact_value(
+                &ContactModel::CONTACTOPT,
+                h.as_dvec3(),
+                vm_engine::glam::DVec3::ZERO,
+                vm_engine::glam::DVec3::Z,
+            );
+            assert!(close(value as f32, maps.hand[k].contact));
+            for axis in 0..3 {
+                assert!(
+                    (gradient[axis] as f32 - maps.hand[k].gradient[axis]).abs()
+                        <= 1e-3 * (1.0 + gradient[axis].abs() as f32)
+                );
+            }
+        }
         let linear = contact_maps(&backend, &set, &ContactModel::Linear { radius: 0.005 }).unwrap();
         assert!(close(linear.hand[0].contact, 1.0 - 0.003 / 0.005));
         assert!(close(linear.hand[0].gradient[2], -1.0 / 0.005));

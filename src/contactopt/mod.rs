@@ -178,32 +178,7 @@ impl ContactProblem<'_> {
         let (positions, jacobian) = self.model.points_jacobian(q, &points);
         let n_hand = positions.len();
         let n_object = self.object.points.len();
-        let (top, bottom, radius) = match options.model {
-            ContactModel::Capsule { top, bottom, radius } => (f64::from(top), f64::from(bottom), f64::from(radius)),
-            ContactModel::Linear { radius } => (0.0, 0.0, f64::from(radius)),
-        };
-        let linear = matches!(options.model, ContactModel::Linear { .. });
-        // Contact of hand point h against object sample (o, n) and d(contact)/dh.
-        let contact = |h: DVec3, o: DVec3, n: DVec3| -> (f64, DVec3) {
-            if linear {
-                let offset = h - o;
-                let d = offset.length();
-                if d >= radius || d <= 0.0 {
-                    return (if d <= 0.0 { 1.0 } else { 0.0 }, DVec3::ZERO);
-                }
-                return (1.0 - d / radius, -offset / (d * radius));
-            }
-            let (a, b) = (o + top * n, o + bottom * n);
-            let axis = b - a;
-            let t = ((h - a).dot(axis) / axis.dot(axis)).clamp(0.0, 1.0);
-            let offset = h - (a + t * axis);
-            let distance = offset.length();
-            let value = 1.0 / (distance / radius + 1e-4);
-            if value >= 1.0 || distance <= 0.0 {
-                return (1.0, DVec3::ZERO);
-            }
-            (value, -value * value * offset / (distance * radius))
-        };
+        let contact = |h: DVec3, o: DVec3, n: DVec3| crate::kernels::contact::contact_value(&options.model, h, o, n);
         // d cost / d contact for the asymmetric L1 term.
         let term = |target: f64, value: f64| -> (f64, f64) {
             let delta = target - value;

@@ -21,7 +21,7 @@
 //! range.
 
 use bytemuck::{Pod, Zeroable};
-use glam::Vec3;
+use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
@@ -245,6 +245,36 @@ fn contact_of(p: &Params, h: Vec3, o: Vec3, n: Vec3) -> (Vec3, f32) {
         return (Vec3::ZERO, 1.0);
     }
     (-value * value * offset / (distance * p.capsule_radius), value)
+}
+
+/// The contact value of hand point `h` against object point `o` with unit normal `n` under
+/// `model`, and its gradient with respect to `h`, in `f64`: the formula of the shader, for
+/// optimisers that run on the CPU in double precision (ContactOpt).
+pub fn contact_value(model: &ContactModel, h: DVec3, o: DVec3, n: DVec3) -> (f64, DVec3) {
+    match *model {
+        ContactModel::Linear { radius } => {
+            let radius = f64::from(radius);
+            let offset = h - o;
+            let d = offset.length();
+            if d >= radius || d <= 0.0 {
+                return (if d <= 0.0 { 1.0 } else { 0.0 }, DVec3::ZERO);
+            }
+            (1.0 - d / radius, -offset / (d * radius))
+        }
+        ContactModel::Capsule { top, bottom, radius } => {
+            let radius = f64::from(radius);
+            let (a, b) = (o + f64::from(top) * n, o + f64::from(bottom) * n);
+            let axis = b - a;
+            let t = ((h - a).dot(axis) / axis.dot(axis)).clamp(0.0, 1.0);
+            let offset = h - (a + t * axis);
+            let distance = offset.length();
+            let value = 1.0 / (distance / radius + 1e-4);
+            if value >= 1.0 || distance <= 0.0 {
+                return (1.0, DVec3::ZERO);
+            }
+            (value, -value * value * offset / (distance * radius))
+        }
+    }
 }
 
 fn xyz(p: [f32; 4]) -> Vec3 {
