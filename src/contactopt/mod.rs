@@ -27,7 +27,7 @@ use crate::geom::grid::{PointGrid, SurfaceIndex};
 use crate::kernels::contact::ContactModel;
 use crate::kernels::kinematics::PointOnLink;
 use crate::rng::Rng;
-use crate::robot::{RobotModel, WRIST_JOINTS};
+use crate::robot::RobotModel;
 
 /// Hand points farther than this from every object sample have no contact and no penetration
 /// (metres): their nearest-point search stops there.
@@ -302,14 +302,10 @@ pub fn optimize(
     seed: u64,
 ) -> Result<ContactOptResult> {
     problem.validate(q0)?;
-    let names = problem.model.actuated_names();
-    let wrist: Vec<usize> =
-        WRIST_JOINTS.iter().map(|w| names.iter().position(|n| n == w)).collect::<Option<Vec<_>>>().ok_or_else(
-            || Error::InvalidValue {
-                what: format!("robot {:?}", problem.model.name),
-                problem: "has no floating wrist (load it with floating_wrist)".into(),
-            },
-        )?;
+    let wrist = problem.model.wrist_indices().ok_or_else(|| Error::InvalidValue {
+        what: format!("robot {:?}", problem.model.name),
+        problem: "has no floating wrist (load it with floating_wrist)".into(),
+    })?;
     let limits = problem.model.actuated_limits();
     let before = problem.evaluate(q0, options, None)?;
     let mut rng = Rng::new(seed);
@@ -319,8 +315,8 @@ pub fn optimize(
         let mut q = q0.to_vec();
         if restart > 0 {
             // Perturb the wrist pose: rotation about the wrist origin, then translation.
-            let t = DVec3::new(q[wrist[0]], q[wrist[1]], q[wrist[2]]);
-            let r = DQuat::from_euler(glam::EulerRot::XYZ, q[wrist[3]], q[wrist[4]], q[wrist[5]]);
+            let current = crate::robot::wrist_pose(wrist.map(|i| q[i]));
+            let (_, r, t) = current.to_scale_rotation_translation();
             let turn = DQuat::from_euler(
                 glam::EulerRot::ZYX,
                 options.sigma_rotation * rng.normal(),
@@ -329,10 +325,8 @@ pub fn optimize(
             );
             let shift = DVec3::new(rng.normal(), rng.normal(), rng.normal()) * options.sigma_translation;
             let pose = DAffine3::from_rotation_translation(turn * r, t + shift);
-            let (_, rotation, translation) = pose.to_scale_rotation_translation();
-            let (rx, ry, rz) = rotation.to_euler(glam::EulerRot::XYZ);
-            for (i, v) in wrist.iter().zip([translation.x, translation.y, translation.z, rx, ry, rz]) {
-                q[*i] = v;
+            for (i, v) in wrist.into_iter().zip(crate::robot::wrist_values(&pose)) {
+                q[i] = v;
             }
         }
         let (mut m, mut v, mut v_max) = (vec![0.0; dof], vec![0.0; dof], vec![0.0f64; dof]);

@@ -30,7 +30,7 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 use crate::human::HumanHand;
 use crate::linalg::solve_spd;
-use crate::robot::{Hand, RobotModel, WRIST_JOINTS};
+use crate::robot::{Hand, RobotModel};
 
 /// Solver settings (dex-retargeting's names where they exist).
 #[derive(Clone, Debug, PartialEq)]
@@ -121,6 +121,8 @@ pub struct Retargeter<'a> {
     limits: Vec<(f64, f64)>,
     /// Joints held at their start value (not optimised).
     frozen: Vec<bool>,
+    /// Configuration indices of the floating wrist's joints (`None` without one).
+    wrist: Option<[usize; 6]>,
     /// Settings.
     pub options: RetargetOptions,
 }
@@ -208,7 +210,8 @@ impl<'a> Retargeter<'a> {
             _ => Vec::new(),
         };
         let frozen = vec![false; model.actuated_len()];
-        Ok(Retargeter { model, points, human, mode, limits, frozen, options })
+        let wrist = model.wrist_indices();
+        Ok(Retargeter { model, points, human, mode, limits, frozen, wrist, options })
     }
 
     /// Every mapped keypoint of a robot hand (its `hand.toml`), position mode.
@@ -389,24 +392,17 @@ impl<'a> Retargeter<'a> {
     /// Configuration indices of the wrist's three rotation joints, if the model has a floating
     /// wrist.
     fn wrist_rotation(&self) -> Option<[usize; 3]> {
-        Some([self.wrist_index("wrist_rx")?, self.wrist_index("wrist_ry")?, self.wrist_index("wrist_rz")?])
+        self.wrist.map(|w| [w[3], w[4], w[5]])
     }
 
-    fn wrist_index(&self, name: &str) -> Option<usize> {
-        self.model.actuated_names().iter().position(|n| *n == name)
-    }
-
+    /// `world_T_root` of the floating wrist in `q` (identity without one).
     fn wrist_pose(&self, q: &[f64]) -> DAffine3 {
-        let v: Vec<f64> = WRIST_JOINTS.iter().map(|n| self.wrist_index(n).map_or(0.0, |i| q[i])).collect();
-        DAffine3::from_translation(DVec3::new(v[0], v[1], v[2]))
-            * DAffine3::from_quat(glam::DQuat::from_euler(glam::EulerRot::XYZ, v[3], v[4], v[5]))
+        self.wrist.map_or(DAffine3::IDENTITY, |w| crate::robot::wrist_pose(w.map(|i| q[i])))
     }
 
     fn set_wrist(&self, q: &mut [f64], pose: &DAffine3) {
-        let (_, rotation, t) = pose.to_scale_rotation_translation();
-        let (rx, ry, rz) = rotation.to_euler(glam::EulerRot::XYZ);
-        for (name, value) in WRIST_JOINTS.iter().zip([t.x, t.y, t.z, rx, ry, rz]) {
-            if let Some(i) = self.wrist_index(name) {
+        if let Some(w) = self.wrist {
+            for (i, value) in w.into_iter().zip(crate::robot::wrist_values(pose)) {
                 q[i] = value;
             }
         }
@@ -453,11 +449,7 @@ impl<'a> Retargeter<'a> {
         let mut g = vec![0.0; n];
         let mut row = vec![0.0; n];
         let rotation = self.wrist_rotation();
-        let translation = [self.wrist_index("wrist_tx"), self.wrist_index("wrist_ty"), self.wrist_index("wrist_tz")];
-        let origin = |q: &[f64]| match translation {
-            [Some(x), Some(y), Some(z)] => DVec3::new(q[x], q[y], q[z]),
-            _ => DVec3::ZERO,
-        };
+        let origin = |q: &[f64]| self.wrist.map_or(DVec3::ZERO, |w| DVec3::new(q[w[0]], q[w[1]], q[w[2]]));
         while iterations < self.options.max_iterations {
             iterations += 1;
             // The wrist's Euler joints are singular at gimbal lock; their three columns are
@@ -599,7 +591,7 @@ impl<'a> Retargeter<'a> {
         state: &mut PilotState,
     ) -> Result<Solution> {
         let base = self.initial(targets, q_rest);
-        let wrist: Vec<usize> = WRIST_JOINTS.iter().filter_map(|n| self.wrist_index(n)).collect();
+        let wrist: Vec<usize> = self.wrist.map_or(Vec::new(), |w| w.to_vec());
         let mut best: Option<(f64, Solution, PilotState)> = None;
         for start_index in 0..8u64 {
             let mut start = base.clone();

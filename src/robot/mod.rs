@@ -32,3 +32,38 @@ pub use hand::{HUMAN_KEYPOINTS, Hand, KeypointFrame};
 pub use load::{LoadOptions, WRIST_JOINTS, read_urdf_str};
 pub use model::{Geometry, Joint, JointKind, JointSource, Link, RobotModel, Shape};
 pub use surface::{SurfaceOptions, SurfaceSource};
+
+use glam::{DAffine3, DQuat, DVec3, EulerRot};
+
+/// The floating wrist's six values (`wrist_tx … wrist_rz`, in [`WRIST_JOINTS`] order) that put
+/// the root at `world_T_root`: translation, then rotations about x, y and z (`R = Rx · Ry · Rz`).
+pub fn wrist_values(world_T_root: &DAffine3) -> [f64; 6] {
+    let (_, rotation, t) = world_T_root.to_scale_rotation_translation();
+    let (rx, ry, rz) = rotation.to_euler(EulerRot::XYZ);
+    [t.x, t.y, t.z, rx, ry, rz]
+}
+
+/// `world_T_root` of the floating wrist's six values (the inverse of [`wrist_values`]).
+pub fn wrist_pose(values: [f64; 6]) -> DAffine3 {
+    DAffine3::from_rotation_translation(
+        DQuat::from_euler(EulerRot::XYZ, values[3], values[4], values[5]),
+        DVec3::new(values[0], values[1], values[2]),
+    )
+}
+
+impl RobotModel {
+    /// Configuration indices of the floating wrist's six joints, in [`WRIST_JOINTS`] order
+    /// (`None` for a model loaded without a floating wrist).
+    pub fn wrist_indices(&self) -> Option<[usize; 6]> {
+        let names = self.actuated_names();
+        let index = |w: &str| names.iter().position(|n| *n == w);
+        Some([
+            index(WRIST_JOINTS[0])?,
+            index(WRIST_JOINTS[1])?,
+            index(WRIST_JOINTS[2])?,
+            index(WRIST_JOINTS[3])?,
+            index(WRIST_JOINTS[4])?,
+            index(WRIST_JOINTS[5])?,
+        ])
+    }
+}

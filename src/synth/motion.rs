@@ -8,7 +8,7 @@
 
 use std::collections::BTreeMap;
 
-use glam::{DAffine3, DQuat, DVec3, EulerRot, Vec3};
+use glam::{DAffine3, DQuat, DVec3, Vec3};
 
 use super::scene::{GraspKind, Scene};
 use crate::error::{Error, Result};
@@ -43,18 +43,10 @@ pub struct Motion {
 const FINGER_CLOSED: [(&str, f64); 4] = [("abduction", 0.0), ("mcp", 1.35), ("pip", 1.55), ("dip", 1.0)];
 const THUMB_CLOSED: [(&str, f64); 4] = [("abduction", 0.7), ("cmc", 0.6), ("mcp", 0.5), ("ip", 0.9)];
 
-/// The wrist's six floating-joint values (`wrist_tx … wrist_rz`) for `world_T_wrist`: the chain is
-/// translation, then rotations about x, y and z in turn (`R = Rx · Ry · Rz`).
-pub fn wrist_values(world_T_wrist: &DAffine3) -> [f64; 6] {
-    let (_, rotation, t) = world_T_wrist.to_scale_rotation_translation();
-    let (rx, ry, rz) = rotation.to_euler(EulerRot::XYZ);
-    [t.x, t.y, t.z, rx, ry, rz]
-}
-
 /// The configuration of `hand` with the wrist at `world_T_wrist` and each finger at `closure`.
 fn hand_configuration(hand: &HumanHand, world_T_wrist: &DAffine3, closure: [f64; 5]) -> Result<Vec<f64>> {
     let mut values = BTreeMap::new();
-    for (name, v) in crate::robot::WRIST_JOINTS.iter().zip(wrist_values(world_T_wrist)) {
+    for (name, v) in crate::robot::WRIST_JOINTS.iter().zip(crate::robot::wrist_values(world_T_wrist)) {
         values.insert(name.to_string(), v);
     }
     for (f, finger) in FINGERS.iter().enumerate() {
@@ -258,6 +250,7 @@ pub fn script(
 mod tests {
     use super::*;
     use crate::human::{HandShape, Side};
+    use glam::EulerRot;
 
     #[test]
     fn wrist_values_reproduce_the_pose_through_the_chain() {
