@@ -462,6 +462,10 @@ pub fn refine_trajectory(
                 .collect();
             let object = SurfaceIndex::new(placed, mesh.total_area())?;
             let (object_targets, hand_targets) = estimate_targets(&hand.model, &surface, &object, &q0, 0.01)?;
+            if object_targets.iter().chain(&hand_targets).all(|t| *t == 0.0) {
+                // The hand is nowhere near the object in this frame: nothing to refine.
+                return Ok((q0.iter().map(|v| *v as f32).collect(), None));
+            }
             let problem = ContactProblem {
                 model: &hand.model,
                 hand: &surface,
@@ -469,17 +473,11 @@ pub fn refine_trajectory(
                 object_targets: &object_targets,
                 hand_targets: &hand_targets,
             };
-            match optimize(&problem, &q0, options, frame as u64) {
-                Ok(result) => Ok((
-                    result.q.iter().map(|v| *v as f32).collect(),
-                    Some(FrameRefinement { frame, before: result.before.into(), after: result.after.into() }),
-                )),
-                // The hand is nowhere near the object in this frame: nothing to refine.
-                Err(Error::InvalidValue { what, .. }) if what == "contact targets" => {
-                    Ok((q0.iter().map(|v| *v as f32).collect(), None))
-                }
-                Err(e) => Err(e),
-            }
+            let result = optimize(&problem, &q0, options, frame as u64)?;
+            Ok((
+                result.q.iter().map(|v| *v as f32).collect(),
+                Some(FrameRefinement { frame, before: result.before.into(), after: result.after.into() }),
+            ))
         })
         .collect::<Result<_>>()?;
     let q_out: Vec<f32> = results.iter().flat_map(|(q, _)| q.iter().copied()).collect();

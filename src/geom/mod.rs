@@ -19,6 +19,55 @@ pub fn min_jerk(s: f64) -> f64 {
     s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 }
 
+/// Centroid of `points` and their principal axes, by decreasing spread (unit, orthonormal): the
+/// last is the normal of the best-fitting plane. `None` for no points.
+pub fn principal_axes(points: &[DVec3]) -> Option<(DVec3, [DVec3; 3])> {
+    if points.is_empty() {
+        return None;
+    }
+    let centroid = points.iter().copied().sum::<DVec3>() / points.len() as f64;
+    let mut covariance = [0.0; 9];
+    for p in points {
+        let d = *p - centroid;
+        for i in 0..3 {
+            for j in 0..3 {
+                covariance[i * 3 + j] += d[i] * d[j];
+            }
+        }
+    }
+    let (_, vectors) = crate::linalg::symmetric_eigen(&covariance, 3);
+    let axes = [0, 1, 2].map(|c| DVec3::new(vectors[c], vectors[3 + c], vectors[6 + c]).normalize());
+    Some((centroid, axes))
+}
+
+/// Rigid transform taking points `a` onto `b` in the least-squares sense (Horn's quaternion
+/// method: the quaternion is the top eigenvector of a symmetric 4 × 4 matrix).
+pub fn rigid_fit(a: &[DVec3], b: &[DVec3]) -> DAffine3 {
+    let n = a.len().min(b.len()).max(1) as f64;
+    let (ca, cb) = (a.iter().copied().sum::<DVec3>() / n, b.iter().copied().sum::<DVec3>() / n);
+    let mut s = [[0.0f64; 3]; 3];
+    for (p, q) in a.iter().zip(b) {
+        let (p, q) = (*p - ca, *q - cb);
+        for i in 0..3 {
+            for j in 0..3 {
+                s[i][j] += p[i] * q[j];
+            }
+        }
+    }
+    let (sxx, sxy, sxz, syx, syy, syz, szx, szy, szz) =
+        (s[0][0], s[0][1], s[0][2], s[1][0], s[1][1], s[1][2], s[2][0], s[2][1], s[2][2]);
+    let m = [
+        [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
+        [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
+        [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
+        [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
+    ];
+    let (_, vectors) = crate::linalg::symmetric_eigen(&m.concat(), 4);
+    let v = [vectors[0], vectors[4], vectors[8], vectors[12]];
+    let rotation = DQuat::from_xyzw(v[1], v[2], v[3], v[0]).normalize();
+    DAffine3::from_rotation_translation(rotation, cb - rotation * ca)
+}
+
 /// Angle of rotation `a` relative to `b`, radians (0…π).
 pub fn rotation_angle_between(a: DQuat, b: DQuat) -> f64 {
     let dot = a.dot(b).abs().min(1.0);

@@ -26,14 +26,8 @@ use crate::error::Result;
 use crate::kernels::kinematics::PointOnLink;
 use crate::robot::{LoadOptions, RobotModel, SurfaceOptions, SurfaceSource};
 
-/// Which hand.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Side {
-    /// Right hand.
-    Right,
-    /// Left hand (the right hand mirrored in y).
-    Left,
-}
+/// Which hand: the capture's own type (a left hand is the right hand mirrored in y).
+pub use crate::capture::Side;
 
 /// Finger names in keypoint order.
 pub const FINGERS: [&str; 5] = ["thumb", "index", "middle", "ring", "little"];

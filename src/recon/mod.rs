@@ -136,41 +136,6 @@ pub struct Trajectory {
     mesh: TriMesh,
 }
 
-fn human_side(side: crate::capture::Side) -> crate::human::Side {
-    match side {
-        crate::capture::Side::Right => crate::human::Side::Right,
-        crate::capture::Side::Left => crate::human::Side::Left,
-    }
-}
-
-/// Rigid transform taking points `a` onto `b` in the least-squares sense (Horn's quaternion
-/// method: the quaternion is the top eigenvector of a symmetric 4 × 4 matrix).
-pub fn rigid_fit(a: &[DVec3], b: &[DVec3]) -> DAffine3 {
-    let n = a.len().min(b.len()).max(1) as f64;
-    let (ca, cb) = (a.iter().copied().sum::<DVec3>() / n, b.iter().copied().sum::<DVec3>() / n);
-    let mut s = [[0.0f64; 3]; 3];
-    for (p, q) in a.iter().zip(b) {
-        let (p, q) = (*p - ca, *q - cb);
-        for i in 0..3 {
-            for j in 0..3 {
-                s[i][j] += p[i] * q[j];
-            }
-        }
-    }
-    let (sxx, sxy, sxz, syx, syy, syz, szx, szy, szz) =
-        (s[0][0], s[0][1], s[0][2], s[1][0], s[1][1], s[1][2], s[2][0], s[2][1], s[2][2]);
-    let m = [
-        [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
-        [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
-        [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
-        [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
-    ];
-    let (_, vectors) = crate::linalg::symmetric_eigen(&m.concat(), 4);
-    let v = [vectors[0], vectors[4], vectors[8], vectors[12]];
-    let rotation = DQuat::from_xyzw(v[1], v[2], v[3], v[0]).normalize();
-    DAffine3::from_rotation_translation(rotation, cb - rotation * ca)
-}
-
 /// Joints that move rigidly with the palm (wrist and finger bases).
 const PALM: [usize; 6] = [0, 1, 5, 9, 13, 17];
 
@@ -355,7 +320,7 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
         });
         match near {
             Some((now, before)) => {
-                let motion = rigid_fit(&PALM.map(|j| before[j]), &PALM.map(|j| now[j]));
+                let motion = crate::geom::rigid_fit(&PALM.map(|j| before[j]), &PALM.map(|j| now[j]));
                 poses[frame] = motion * prior;
                 sources[frame] = "hand";
             }
@@ -416,12 +381,12 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
             .sum()
     };
     let default_shape = crate::human::HandShape::default();
-    let default_hand = crate::human::HumanHand::new(&default_shape, human_side(manifest.hand.side))?;
+    let default_hand = crate::human::HumanHand::new(&default_shape, manifest.hand.side)?;
     let default_sum = bone_sum(&default_hand.keypoints(&default_hand.model.configuration(&Default::default())?));
     let mut ratios: Vec<f64> = hand_cam.iter().flatten().map(|j| bone_sum(j) / default_sum).collect();
     ratios.sort_by(f64::total_cmp);
     let hand_scale = ratios.get(ratios.len() / 2).copied().unwrap_or(1.0).clamp(0.6, 1.5);
-    let human = crate::human::HumanHand::new(&default_shape.scaled(hand_scale), human_side(manifest.hand.side))?;
+    let human = crate::human::HumanHand::new(&default_shape.scaled(hand_scale), manifest.hand.side)?;
     let fitter = crate::retarget::Retargeter::for_human(&human, Default::default())?;
     let world_targets: Vec<Option<[DVec3; 21]>> =
         hand_cam.iter().map(|h| h.map(|j| j.map(|p| world_T_cam.transform_point3(p)))).collect();

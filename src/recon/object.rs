@@ -13,7 +13,7 @@ use glam::{DAffine3, DMat3, DQuat, DVec3};
 
 use super::frames::{Frame, back_project, dilate, erode};
 use crate::capture::Intrinsics;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::geom::TriMesh;
 use crate::geom::grid::SurfaceIndex;
 use crate::geom::sampling::sample_surface;
@@ -40,14 +40,9 @@ impl ObjectModel {
     pub fn new(mesh: TriMesh) -> Result<ObjectModel> {
         let samples = sample_surface(&mesh, 6000, &mut Rng::new(17));
         let positions: Vec<DVec3> = samples.iter().map(|s| s.position.as_dvec3()).collect();
-        let centroid = positions.iter().copied().sum::<DVec3>() / positions.len().max(1) as f64;
         // Principal axes of the samples; extent along each.
-        let mut covariance = DMat3::ZERO;
-        for p in &positions {
-            let d = *p - centroid;
-            covariance += DMat3::from_cols(d * d.x, d * d.y, d * d.z);
-        }
-        let axes = principal_axes(&covariance);
+        let (centroid, axes) = crate::geom::principal_axes(&positions)
+            .ok_or_else(|| Error::Empty { what: "object mesh surface (no area to sample)".into() })?;
         let extent = axes
             .iter()
             .map(|a| {
@@ -61,13 +56,6 @@ impl ObjectModel {
         let area = mesh.total_area();
         Ok(ObjectModel { index: SurfaceIndex::new(samples, area)?, mesh, extent, centroid })
     }
-}
-
-/// Orthonormal eigenvectors of a symmetric 3 × 3 matrix.
-fn principal_axes(m: &DMat3) -> [DVec3; 3] {
-    let rows = m.transpose().to_cols_array();
-    let (_, vectors) = crate::linalg::symmetric_eigen(&rows, 3);
-    [0, 1, 2].map(|c| DVec3::new(vectors[c], vectors[3 + c], vectors[6 + c]).normalize())
 }
 
 /// Camera-frame points of the object in `frame`: object-mask pixels eroded by 2 (boundary noise,

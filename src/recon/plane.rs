@@ -28,37 +28,13 @@ impl Plane {
     }
 }
 
-/// Least-squares plane through `points` (the smallest principal direction of their covariance).
+/// Least-squares plane through `points` (the smallest principal direction of their spread).
 fn fit(points: &[DVec3]) -> Option<(DVec3, f64)> {
     if points.len() < 3 {
         return None;
     }
-    let centroid = points.iter().copied().sum::<DVec3>() / points.len() as f64;
-    let mut covariance = DMat3::ZERO;
-    for p in points {
-        let d = *p - centroid;
-        covariance += DMat3::from_cols(d * d.x, d * d.y, d * d.z);
-    }
-    let normal = smallest_eigenvector(&covariance)?;
-    Some((normal, normal.dot(centroid)))
-}
-
-/// The eigenvector of the smallest eigenvalue of a symmetric 3 × 3 matrix (inverse iteration on
-/// the shifted matrix, enough for plane fitting).
-pub fn smallest_eigenvector(m: &DMat3) -> Option<DVec3> {
-    let trace = m.x_axis.x + m.y_axis.y + m.z_axis.z;
-    // Power iteration on (trace·I − m) converges to m's smallest eigenvector.
-    let shifted = DMat3::from_diagonal(DVec3::splat(trace)) - *m;
-    let mut v = DVec3::new(0.31, 0.57, 0.76).normalize();
-    for _ in 0..200 {
-        let next = shifted * v;
-        let length = next.length();
-        if !(length > 1e-300) {
-            return None;
-        }
-        v = next / length;
-    }
-    Some(v)
+    let (centroid, axes) = crate::geom::principal_axes(points)?;
+    Some((axes[2], axes[2].dot(centroid)))
 }
 
 /// RANSAC plane through `points` (inlier band `threshold` metres), optionally with a known

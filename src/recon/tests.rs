@@ -176,5 +176,5 @@ fn rigid_fit_recovers_a_motion() {
     let a: Vec<DVec3> =
         (0..6).map(|i| DVec3::new(i as f64 * 0.01, (i * i) as f64 * 0.003, (i % 3) as f64 * 0.02)).collect();
     let b: Vec<DVec3> = a.iter().map(|p| motion.transform_point3(*p)).collect();
-    assert!(rigid_fit(&a, &b).abs_diff_eq(motion, 1e-9));
+    assert!(crate::geom::rigid_fit(&a, &b).abs_diff_eq(motion, 1e-9));
 }

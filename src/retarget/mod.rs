@@ -383,7 +383,7 @@ impl<'a> Retargeter<'a> {
         if pairs.len() >= 3 {
             let (a, b): (Vec<DVec3>, Vec<DVec3>) = pairs.into_iter().unzip();
             let current = self.wrist_pose(q_rest);
-            let motion = crate::recon::rigid_fit(&a, &b);
+            let motion = crate::geom::rigid_fit(&a, &b);
             self.set_wrist(&mut q, &(motion * current));
         }
         q

@@ -38,7 +38,7 @@ use serde::Serialize;
 
 pub use scene::Scene;
 
-use crate::capture::{self, FileSpec, HandSource, HandSpec, Intrinsics, Manifest, ObjectSpec, Side};
+use crate::capture::{self, FileSpec, HandSource, HandSpec, Intrinsics, Manifest, ObjectSpec};
 use crate::error::{Error, Result};
 use crate::geom::grid::SurfaceIndex;
 use crate::geom::sampling::sample_surface;
@@ -147,13 +147,6 @@ fn random_rotation(rng: &mut Rng) -> DQuat {
     DQuat::from_xyzw(a * u2.sin(), a * u2.cos(), b * u3.sin(), b * u3.cos()).normalize()
 }
 
-fn human_side(side: Side) -> crate::human::Side {
-    match side {
-        Side::Right => crate::human::Side::Right,
-        Side::Left => crate::human::Side::Left,
-    }
-}
-
 /// Renders `scene` (with `seed` instead of the scene's own, if given) into the capture bundle
 /// `out` with `truth/`. An existing `out` is replaced only if it is a capture bundle (has a
 /// `capture.toml`) or empty; the new bundle appears whole or not at all.
@@ -238,7 +231,7 @@ fn write_bundle(backend: &Backend, scene: &Scene, dir: &Path, seed: u64) -> Resu
         })
         .collect();
     let surface_index = SurfaceIndex::new(samples, object.mesh.total_area())?;
-    let hand = HumanHand::new(&HandShape::default().scaled(scene.hand.scale), human_side(scene.hand.side))?;
+    let hand = HumanHand::new(&HandShape::default().scaled(scene.hand.scale), scene.hand.side)?;
     let motion = motion::script(scene, &hand, &surface_index, &world_T_rest, height)?;
     let frames = motion.hand_q.len();
 
