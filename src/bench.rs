@@ -70,6 +70,38 @@ pub struct BenchRow {
     pub vs_matrix: Option<f64>,
 }
 
+impl BenchRow {
+    /// A row measured by throughput alone (no bandwidth floor or plain-loop baseline): the
+    /// stage-level rows (contact maps, retargeting, ContactOpt).
+    fn throughput(
+        kernel: &str,
+        shape: String,
+        backend: &Backend,
+        adapter: String,
+        (median_ms, runs): (f64, usize),
+        timing: &str,
+        items: f64,
+        unit: &str,
+    ) -> BenchRow {
+        BenchRow {
+            kernel: kernel.into(),
+            shape,
+            backend: backend.kind().into(),
+            adapter,
+            software: backend.gpu().is_some_and(|ctx| ctx.is_software()),
+            median_ms,
+            runs,
+            timing: timing.into(),
+            gbps: 0.0,
+            floor_ratio: None,
+            baseline_ratio: None,
+            items_per_s: Some(items / (median_ms * 1e-3)),
+            unit: Some(unit.into()),
+            vs_matrix: None,
+        }
+    }
+}
+
 /// How long to measure.
 #[derive(Clone, Debug)]
 pub struct BenchConfig {
@@ -390,22 +422,17 @@ fn retarget_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
             Ok(started.elapsed().as_secs_f64() * 1e3)
         })?;
         let solved = (batch.len() * frames) as f64;
-        rows.push(BenchRow {
-            kernel: "retarget_position".into(),
-            shape: shape.into(),
-            backend: "cpu".into(),
-            adapter: format!("{} threads", rayon::current_num_threads()),
-            software: false,
-            median_ms: ms,
-            runs,
-            timing: "wall".into(),
-            gbps: 0.0,
-            floor_ratio: None,
-            baseline_ratio: None,
-            items_per_s: Some(solved / (ms * 1e-3)),
-            unit: Some("frames".into()),
-            vs_matrix: None,
-        });
+        let threads = format!("{} threads", rayon::current_num_threads());
+        rows.push(BenchRow::throughput(
+            "retarget_position",
+            shape.into(),
+            &Backend::Cpu,
+            threads,
+            (ms, runs),
+            "wall",
+            solved,
+            "frames",
+        ));
     }
     Ok(rows)
 }
@@ -436,22 +463,17 @@ fn contact_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchR
             Ok(started.elapsed().as_secs_f64() * 1e3)
         })?;
         let distances = (2 * pairs * hand * object) as f64;
-        rows.push(BenchRow {
-            kernel: "contact_maps".into(),
-            shape: format!("{pairs}x{hand}x{object}"),
-            backend: backend.kind().into(),
-            adapter: backend.adapter_name(),
-            software: backend.gpu().is_some_and(|ctx| ctx.is_software()),
-            median_ms: ms,
-            runs,
-            timing: "wall".into(),
-            gbps: 0.0,
-            floor_ratio: None,
-            baseline_ratio: None,
-            items_per_s: Some(distances / (ms * 1e-3)),
-            unit: Some("distances".into()),
-            vs_matrix: None,
-        });
+        let shape = format!("{pairs}x{hand}x{object}");
+        rows.push(BenchRow::throughput(
+            "contact_maps",
+            shape,
+            backend,
+            backend.adapter_name(),
+            (ms, runs),
+            "wall",
+            distances,
+            "distances",
+        ));
     }
     Ok(rows)
 }
@@ -470,7 +492,7 @@ fn contactopt_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
     let at = glam::DVec3::new(0.06, 0.0, -0.045);
     let samples = sample_surface(&ball, 2048, &mut Rng::new(4))
         .into_iter()
-        .map(|s| crate::geom::sampling::SurfacePoint { position: s.position + at.as_vec3(), normal: s.normal })
+        .map(|s| s.transformed(&glam::DAffine3::from_translation(at)))
         .collect();
     let object = SurfaceIndex::new(samples, ball.total_area())?;
     let values = std::collections::BTreeMap::from([
@@ -495,22 +517,18 @@ fn contactopt_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
         Ok(started.elapsed().as_secs_f64() * 1e3)
     })?;
     let full = ms * (250.0 * 8.0) / iterations as f64;
-    Ok(vec![BenchRow {
-        kernel: "contactopt".into(),
-        shape: "800x2048 full schedule".into(),
-        backend: "cpu".into(),
-        adapter: "1 thread per grasp".into(),
-        software: false,
-        median_ms: full,
-        runs,
-        timing: "wall (40 iterations, scaled)".into(),
-        gbps: 0.0,
-        floor_ratio: None,
-        baseline_ratio: None,
-        items_per_s: Some(1e3 / full),
-        unit: Some("grasps".into()),
-        vs_matrix: None,
-    }])
+    let shape = "800x2048 full schedule".to_string();
+    let timing = "wall (40 iterations, scaled)";
+    Ok(vec![BenchRow::throughput(
+        "contactopt",
+        shape,
+        &Backend::Cpu,
+        "1 thread per grasp".into(),
+        (full, runs),
+        timing,
+        1.0,
+        "grasps",
+    )])
 }
 
 /// Every kernel on every backend in `backends`, in one run.

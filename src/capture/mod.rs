@@ -64,6 +64,22 @@ pub struct Intrinsics {
     pub cy: f64,
 }
 
+impl Intrinsics {
+    /// The rasterizer's camera for these intrinsics, an image of `width × height` pixels and a
+    /// near plane of `near` metres.
+    pub fn camera(&self, width: u32, height: u32, near: f32) -> crate::kernels::raster::Camera {
+        crate::kernels::raster::Camera {
+            fx: self.fx as f32,
+            fy: self.fy as f32,
+            cx: self.cx as f32,
+            cy: self.cy as f32,
+            width,
+            height,
+            near,
+        }
+    }
+}
+
 /// Where the hand comes from.
 #[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]

@@ -453,13 +453,7 @@ pub fn refine_trajectory(
             let rows: [[f64; 4]; 4] =
                 std::array::from_fn(|r| std::array::from_fn(|c| f64::from(poses[frame * 16 + r * 4 + c])));
             let world_T_mesh = crate::geom::pose_from_rows(&rows);
-            let placed = samples
-                .iter()
-                .map(|s| crate::geom::sampling::SurfacePoint {
-                    position: world_T_mesh.transform_point3(s.position.as_dvec3()).as_vec3(),
-                    normal: world_T_mesh.transform_vector3(s.normal.as_dvec3()).as_vec3(),
-                })
-                .collect();
+            let placed = samples.iter().map(|s| s.transformed(&world_T_mesh)).collect();
             let object = SurfaceIndex::new(placed, mesh.total_area())?;
             let (object_targets, hand_targets) = estimate_targets(&hand.model, &surface, &object, &q0, 0.01)?;
             if object_targets.iter().chain(&hand_targets).all(|t| *t == 0.0) {

@@ -10,14 +10,8 @@ fn true_grasp(scene: &str) -> (HumanHand, Vec<f64>, SurfaceIndex, Vec<f32>, Vec<
     let scene = Scene::find(scene).unwrap();
     let object = crate::geom::objects::bundled_object(&scene.object.name).unwrap();
     let (lo, hi) = object.mesh.bounds();
-    let world_T_rest = DAffine3::from_rotation_translation(
-        DQuat::from_rotation_z(scene.object.yaw_deg.to_radians()),
-        DVec3::new(scene.object.xy[0], scene.object.xy[1], 0.0),
-    );
-    let place = |s: crate::geom::sampling::SurfacePoint| crate::geom::sampling::SurfacePoint {
-        position: world_T_rest.transform_point3(s.position.as_dvec3()).as_vec3(),
-        normal: world_T_rest.transform_vector3(s.normal.as_dvec3()).as_vec3(),
-    };
+    let world_T_rest = scene.object.world_T_rest();
+    let place = |s: crate::geom::sampling::SurfacePoint| s.transformed(&world_T_rest);
     let dense = SurfaceIndex::new(
         sample_surface(&object.mesh, 20_000, &mut Rng::new(1)).into_iter().map(place).collect(),
         object.mesh.total_area(),

@@ -14,6 +14,16 @@ pub struct SurfacePoint {
     pub normal: Vec3,
 }
 
+impl SurfacePoint {
+    /// This point moved by the rigid `pose` (position and normal).
+    pub fn transformed(&self, pose: &glam::DAffine3) -> SurfacePoint {
+        SurfacePoint {
+            position: pose.transform_point3(self.position.as_dvec3()).as_vec3(),
+            normal: pose.transform_vector3(self.normal.as_dvec3()).as_vec3(),
+        }
+    }
+}
+
 /// `count` points uniformly distributed over the surface of `mesh` (each triangle is chosen with
 /// probability proportional to its area, then a uniform point inside it). Degenerate triangles
 /// are never chosen. Returns nothing for a mesh without area.

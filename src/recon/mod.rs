@@ -42,7 +42,6 @@ use crate::error::{Error, Result};
 use crate::geom::{TriMesh, pose_from_rows, pose_rows};
 use crate::gpu::Backend;
 use crate::io::{write_atomically, write_npy_f32, write_obj};
-use crate::kernels::raster::Camera;
 use frames::{Frame, back_project, dilate};
 use object::{Agreement, ObjectModel};
 
@@ -157,15 +156,7 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
     let model = ObjectModel::new(mesh.clone())?;
     let mut frames: Vec<Frame> =
         (0..manifest.frames).into_par_iter().map(|f| frames::read_frame(dir, &manifest, f)).collect::<Result<_>>()?;
-    let camera = Camera {
-        fx: k.fx as f32,
-        fy: k.fy as f32,
-        cx: k.cx as f32,
-        cy: k.cy as f32,
-        width: manifest.width,
-        height: manifest.height,
-        near: 0.02,
-    };
+    let camera = k.camera(manifest.width, manifest.height, 0.02);
 
     // Key frames: early frames where most of the object is visible (the object rests until the
     // grasp; the hand is farther away early on).

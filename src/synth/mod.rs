@@ -46,7 +46,7 @@ use crate::geom::{TriMesh, objects, pose_rows};
 use crate::gpu::Backend;
 use crate::human::{FINGERS, HandShape, HumanHand};
 use crate::io::{write_atomically, write_npy_f32, write_obj, write_png};
-use crate::kernels::raster::{self, Camera, Instance, MeshSet};
+use crate::kernels::raster::{self, Instance, MeshSet};
 use crate::rng::Rng;
 use crate::robot::Shape;
 use sensors::{Biases, HAND_ID, HandView, OBJECT_ID, ROOM_ID, TABLE_ID};
@@ -219,16 +219,10 @@ fn write_bundle(backend: &Backend, scene: &Scene, dir: &Path, seed: u64) -> Resu
     let object = objects::bundled_object(&scene.object.name)?;
     let (lo, hi) = object.mesh.bounds();
     let height = f64::from(hi.z - lo.z);
-    let world_T_rest = DAffine3::from_rotation_translation(
-        DQuat::from_rotation_z(scene.object.yaw_deg.to_radians()),
-        DVec3::new(scene.object.xy[0], scene.object.xy[1], 0.0),
-    );
+    let world_T_rest = scene.object.world_T_rest();
     let samples = sample_surface(&object.mesh, 20_000, &mut Rng::stream(seed, 1))
         .into_iter()
-        .map(|s| crate::geom::sampling::SurfacePoint {
-            position: world_T_rest.transform_point3(s.position.as_dvec3()).as_vec3(),
-            normal: world_T_rest.transform_vector3(s.normal.as_dvec3()).as_vec3(),
-        })
+        .map(|s| s.transformed(&world_T_rest))
         .collect();
     let surface_index = SurfaceIndex::new(samples, object.mesh.total_area())?;
     let hand = HumanHand::new(&HandShape::default().scaled(scene.hand.scale), scene.hand.side)?;
@@ -241,15 +235,7 @@ fn write_bundle(backend: &Backend, scene: &Scene, dir: &Path, seed: u64) -> Resu
     let cam_T_world = world_T_cam.inverse();
     let intrinsics =
         Intrinsics { fx: c.focal, fy: c.focal, cx: 0.5 * f64::from(scene.width), cy: 0.5 * f64::from(scene.height) };
-    let camera = Camera {
-        fx: c.focal as f32,
-        fy: c.focal as f32,
-        cx: intrinsics.cx as f32,
-        cy: intrinsics.cy as f32,
-        width: scene.width,
-        height: scene.height,
-        near: 0.02,
-    };
+    let camera = intrinsics.camera(scene.width, scene.height, 0.02);
 
     // The exported mesh: centred on the object's bounding-box centre, turned at random, scaled.
     let export_scale = scene.object.export_scale.unwrap_or_else(|| {

@@ -67,6 +67,16 @@ fn yes() -> bool {
     true
 }
 
+impl SceneObject {
+    /// `world_T_object` where the object rests on the table (before the hand moves it).
+    pub fn world_T_rest(&self) -> glam::DAffine3 {
+        glam::DAffine3::from_rotation_translation(
+            glam::DQuat::from_rotation_z(self.yaw_deg.to_radians()),
+            glam::DVec3::new(self.xy[0], self.xy[1], 0.0),
+        )
+    }
+}
+
 /// How the video was filmed.
 #[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
 #[serde(rename_all = "kebab-case")]
