@@ -482,7 +482,7 @@ fn contact_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchR
 /// 3.3 cm radius, hand pushed 5 mm in. Times 40 iterations of one restart and reports the full
 /// schedule's rate (250 iterations × 8 restarts), `items_per_s` in grasps.
 fn contactopt_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
-    use crate::contactopt::{ContactOptOptions, ContactProblem, estimate_targets, optimize};
+    use crate::contactopt::{ContactOptOptions, ContactProblem, estimate_targets};
     use crate::geom::grid::SurfaceIndex;
     use crate::geom::sampling::sample_surface;
     use crate::human::{HandShape, HumanHand, Side};
@@ -509,24 +509,35 @@ fn contactopt_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
         object_targets: &object_targets,
         hand_targets: &hand_targets,
     };
-    let iterations = 40;
-    let options = ContactOptOptions { iterations, restarts: 1, ..Default::default() };
-    let (ms, runs) = measure(&BenchConfig { warmup: 1, min_runs: 3, max_runs: 5, ..config.clone() }, || {
+    // A batch of grasps (the wrist shifted a few millimetres each way) on the full schedule, one
+    // rayon task per grasp as a grasp-dataset run does it.
+    let grasps = 2 * rayon::current_num_threads().max(1);
+    let tx = hand.model.actuated_names().iter().position(|n| *n == "wrist_tx").unwrap_or(0);
+    let starts: Vec<Vec<f64>> = (0..grasps)
+        .map(|g| {
+            let mut q = q0.clone();
+            q[tx] += 0.004 * (g as f64 - 0.5 * grasps as f64);
+            q
+        })
+        .collect();
+    let problems = vec![problem; grasps];
+    let options = ContactOptOptions::default();
+    let (ms, runs) = measure(&BenchConfig { warmup: 0, min_runs: 1, max_runs: 3, ..config.clone() }, || {
         let started = Instant::now();
-        let _ = optimize(&problem, &q0, &options, 1)?;
+        for result in crate::contactopt::optimize_batch(&problems, &starts, &options, 1)? {
+            result?;
+        }
         Ok(started.elapsed().as_secs_f64() * 1e3)
     })?;
-    let full = ms * (250.0 * 8.0) / iterations as f64;
-    let shape = "800x2048 full schedule".to_string();
-    let timing = "wall (40 iterations, scaled)";
+    let shape = format!("{grasps} grasps 800x2048 250itx8");
     Ok(vec![BenchRow::throughput(
         "contactopt",
         shape,
         &Backend::Cpu,
-        "1 thread per grasp".into(),
-        (full, runs),
-        timing,
-        1.0,
+        format!("{} threads", rayon::current_num_threads()),
+        (ms, runs),
+        "wall (full schedule)",
+        grasps as f64,
         "grasps",
     )])
 }

@@ -21,20 +21,16 @@
 //! other rather than with their product.
 
 use glam::{DAffine3, DQuat, DVec3, Vec3};
+use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::geom::grid::{PointGrid, SurfaceIndex};
+
+mod loss;
 use crate::kernels::contact::ContactModel;
 use crate::kernels::kinematics::PointOnLink;
 use crate::rng::Rng;
 use crate::robot::RobotModel;
-
-/// Hand points farther than this from every object sample have no contact and no penetration
-/// (metres): their nearest-point search stops there.
-const REACH_HAND: f64 = 0.05;
-/// Object samples farther than this from the hand are treated as out of contact (the capsule
-/// contact there is under 1/30), so that searches stay local.
-const REACH_OBJECT: f64 = 0.03;
 
 /// ContactOpt's schedule and weights (its "image split" defaults).
 #[derive(Clone, Debug, PartialEq)]
@@ -170,90 +166,6 @@ impl ContactProblem<'_> {
         }
         Ok(())
     }
-
-    /// Loss, its gradient with respect to `q` (if asked) and the measures at `q`.
-    fn evaluate(&self, q: &[f64], options: &ContactOptOptions, gradient: Option<&mut [f64]>) -> Result<GraspMeasures> {
-        let points: Vec<(usize, DVec3)> =
-            self.hand.iter().map(|p| (p.link as usize, Vec3::from(p.position).as_dvec3())).collect();
-        let (positions, jacobian) = self.model.points_jacobian(q, &points);
-        let n_hand = positions.len();
-        let n_object = self.object.points.len();
-        let contact = |h: DVec3, o: DVec3, n: DVec3| crate::kernels::contact::contact_value(&options.model, h, o, n);
-        // d cost / d contact for the asymmetric L1 term.
-        let term = |target: f64, value: f64| -> (f64, f64) {
-            let delta = target - value;
-            let weighted = delta + options.asymmetry * delta.max(0.0);
-            let slope = 1.0 + if delta > 0.0 { options.asymmetry } else { 0.0 };
-            (weighted.abs(), -weighted.signum() * slope)
-        };
-        let mut grad_points = vec![DVec3::ZERO; n_hand];
-        let (mut loss, mut penetrations, mut gaps) = (0.0, Vec::new(), Vec::new());
-        let sample = |i: usize| (self.object.points[i].position.as_dvec3(), self.object.points[i].normal.as_dvec3());
-        for (k, &h) in positions.iter().enumerate() {
-            let Some((i, _)) = self.object.nearest(h.as_vec3(), REACH_HAND as f32) else {
-                // Far from the object: no contact, no gradient.
-                loss += options.w_hand * term(f64::from(self.hand_targets[k]), 0.0).0 / n_hand as f64;
-                continue;
-            };
-            let (o, n) = sample(i);
-            let (value, dc_dh) = contact(h, o, n);
-            let (cost, dcost_dc) = term(f64::from(self.hand_targets[k]), value);
-            loss += options.w_hand * cost / n_hand as f64;
-            grad_points[k] += options.w_hand * dcost_dc / n_hand as f64 * dc_dh;
-            let depth = (h - o).dot(n);
-            let excess = -depth - options.allowance;
-            if excess > 0.0 {
-                loss += options.w_penetration * excess / n_hand as f64;
-                grad_points[k] += -options.w_penetration / n_hand as f64 * n;
-            }
-            if depth < 0.0 {
-                penetrations.push(-depth);
-            }
-            if self.hand_targets[k] >= 0.5 {
-                // The gap along the normal: the distance to the nearest sample also counts the
-                // spacing between samples.
-                gaps.push(depth.max(0.0));
-            }
-        }
-        let hand_positions: Vec<Vec3> = positions.iter().map(|p| p.as_vec3()).collect();
-        let hand_grid = PointGrid::new(&hand_positions, 0.01)?;
-        for i in 0..n_object {
-            let (o, n) = sample(i);
-            let Some((k, _)) = hand_grid.nearest(o.as_vec3(), REACH_OBJECT as f32) else {
-                loss += options.w_object * term(f64::from(self.object_targets[i]), 0.0).0 / n_object as f64;
-                continue;
-            };
-            let (value, dc_dh) = contact(positions[k], o, n);
-            let (cost, dcost_dc) = term(f64::from(self.object_targets[i]), value);
-            loss += options.w_object * cost / n_object as f64;
-            grad_points[k] += options.w_object * dcost_dc / n_object as f64 * dc_dh;
-        }
-        if let Some(gradient) = gradient {
-            let dof = q.len();
-            gradient.iter_mut().for_each(|g| *g = 0.0);
-            for (k, g) in grad_points.iter().enumerate() {
-                for r in 0..3 {
-                    let row = &jacobian[(3 * k + r) * dof..(3 * k + r + 1) * dof];
-                    for (out, j) in gradient.iter_mut().zip(row) {
-                        *out += g[r] * j;
-                    }
-                }
-            }
-        }
-        let median = |mut v: Vec<f64>| {
-            if v.is_empty() {
-                return 0.0;
-            }
-            v.sort_by(f64::total_cmp);
-            v[v.len() / 2]
-        };
-        Ok(GraspMeasures {
-            loss,
-            max_penetration: penetrations.iter().copied().fold(0.0, f64::max),
-            median_penetration: median(penetrations),
-            median_contact_gap: median(gaps),
-        })
-    }
 }
 
 /// ContactOpt's targets without DeepContact (documented estimate): the reconstructed grasp's own
@@ -307,7 +219,8 @@ pub fn optimize(
         problem: "has no floating wrist (load it with floating_wrist)".into(),
     })?;
     let limits = problem.model.actuated_limits();
-    let before = problem.evaluate(q0, options, None)?;
+    let mut ws = loss::Workspace::new(problem)?;
+    let before = problem.evaluate(q0, options, None, true, &mut ws);
     let mut rng = Rng::new(seed);
     let mut best: Option<(f64, Vec<f64>)> = None;
     let dof = q0.len();
@@ -333,7 +246,7 @@ pub fn optimize(
         let (beta1, beta2, epsilon) = (0.9, 0.999, 1e-8);
         let mut gradient = vec![0.0; dof];
         for step in 1..=options.iterations {
-            let measures = problem.evaluate(&q, options, Some(&mut gradient))?;
+            let measures = problem.evaluate(&q, options, Some(&mut gradient), false, &mut ws);
             if !measures.loss.is_finite() || gradient.iter().any(|g| !g.is_finite()) {
                 return Err(Error::InvalidValue {
                     what: "ContactOpt loss".into(),
@@ -351,14 +264,33 @@ pub fn optimize(
                 q[i] = (q[i] - options.learning_rate * scale * m_hat / (v_hat.sqrt() + epsilon)).clamp(lo, hi);
             }
         }
-        let loss = problem.evaluate(&q, options, None)?.loss;
+        let loss = problem.evaluate(&q, options, None, false, &mut ws).loss;
         if best.as_ref().is_none_or(|(b, _)| loss < *b) {
             best = Some((loss, q));
         }
     }
     let (_, q) = best.expect("at least one restart");
-    let after = problem.evaluate(&q, options, None)?;
+    let after = problem.evaluate(&q, options, None, true, &mut ws);
     Ok(ContactOptResult { q, before, after })
+}
+
+/// [`optimize`] for many grasps at once, one rayon task per grasp (grasp `g` seeded `seed + g`):
+/// what a batched run over a grasp dataset calls. Results are in input order, each its own
+/// `Result` so that one bad grasp does not discard the others.
+pub fn optimize_batch(
+    problems: &[ContactProblem],
+    q0: &[Vec<f64>],
+    options: &ContactOptOptions,
+    seed: u64,
+) -> Result<Vec<Result<ContactOptResult>>> {
+    if problems.len() != q0.len() {
+        return Err(Error::ShapeMismatch {
+            what: "grasp configurations".into(),
+            expected: problems.len(),
+            got: q0.len(),
+        });
+    }
+    Ok(problems.par_iter().zip(q0).enumerate().map(|(g, (p, q))| optimize(p, q, options, seed + g as u64)).collect())
 }
 
 /// One refined frame of a trajectory.
@@ -442,7 +374,6 @@ pub fn refine_trajectory(
     let samples = sample_surface(&mesh, 2048, &mut Rng::new(3));
     let surface = hand.surface(800)?;
     // Frames are independent problems: one rayon task each.
-    use rayon::prelude::*;
     let results: Vec<(Vec<f32>, Option<FrameRefinement>)> = (t1..=t2)
         .into_par_iter()
         .map(|frame| -> Result<(Vec<f32>, Option<FrameRefinement>)> {

@@ -162,6 +162,160 @@ impl PointGrid {
     }
 }
 
+impl PointGrid {
+    /// Appends to `out` the indices (into the original points) of every point within `radius`
+    /// of `p` (inclusive), in no particular order.
+    pub fn within(&self, p: Vec3, radius: f32, out: &mut Vec<u32>) {
+        let r2 = radius * radius;
+        let lo = self.cell_of(p - Vec3::splat(radius));
+        let hi = self.cell_of(p + Vec3::splat(radius));
+        for z in lo[2]..=hi[2] {
+            for y in lo[1]..=hi[1] {
+                let row = self.key([0, y, z]);
+                let (first, last) = (self.cell_start[row + lo[0]] as usize, self.cell_start[row + hi[0] + 1] as usize);
+                for s in first..last {
+                    if self.sorted[s].distance_squared(p) <= r2 {
+                        out.push(self.order[s]);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Marks a voxel of a [`NearestField`] whose candidates are not computed yet.
+const UNFILLED: u32 = u32::MAX;
+
+/// Exact nearest-point queries within a fixed reach, answered from a voxel table of candidates
+/// that fills itself lazily: the structure for many queries that wander through the same region
+/// (an optimiser moving a hand near an object for thousands of iterations).
+///
+/// For a voxel with centre `c` and half-diagonal `h`, let `d` be the distance from `c` to its
+/// nearest point. Any query `p` in the voxel has its nearest point within `d + h` of `p`, hence
+/// within `d + 2h` of `c`, so the points within `d + 2h` of `c` are a complete candidate list;
+/// if `d − h` exceeds the reach, no query in the voxel has a point within reach. A voxel's list is
+/// computed (with a [`PointGrid`]) the first time a query lands in it; later queries scan only the
+/// list, a handful of points near the surface and a few dozen a few centimetres out, where a shell
+/// search would visit hundreds of empty cells. The table spans the points' bounding box grown by
+/// the reach; queries outside it have no point within reach.
+#[derive(Clone, Debug)]
+pub struct NearestField {
+    grid: PointGrid,
+    points: Vec<Vec3>,
+    reach: f32,
+    origin: Vec3,
+    cell: f32,
+    dims: [usize; 3],
+    /// Per voxel: [`UNFILLED`] or an index into `spans`.
+    slots: Vec<u32>,
+    /// `candidates[span[0]..span[1]]` per filled voxel.
+    spans: Vec<[u32; 2]>,
+    candidates: Vec<u32>,
+}
+
+impl NearestField {
+    /// A field over `points` answering queries within `reach` metres, voxels of side about
+    /// `cell` (enlarged when the table would pass 2²¹ voxels). Errors as [`PointGrid::new`], and
+    /// a reach that is not positive and finite.
+    pub fn new(points: &[Vec3], cell: f32, reach: f32) -> Result<NearestField> {
+        if !(reach.is_finite() && reach > 0.0) {
+            return Err(Error::InvalidValue {
+                what: "nearest-point reach".into(),
+                problem: format!("{reach} is not positive"),
+            });
+        }
+        let grid = PointGrid::new(points, cell)?;
+        let (lo, hi) = points.iter().fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
+        let origin = lo - Vec3::splat(reach);
+        let extent = hi - lo + Vec3::splat(2.0 * reach);
+        let mut cell = cell;
+        let dims = loop {
+            let dims = [0, 1, 2].map(|a| (extent[a] / cell).ceil().max(1.0) as usize);
+            if dims.iter().product::<usize>() <= MAX_CELLS {
+                break dims;
+            }
+            cell *= 1.5;
+        };
+        Ok(NearestField {
+            grid,
+            points: points.to_vec(),
+            reach,
+            origin,
+            cell,
+            dims,
+            slots: vec![UNFILLED; dims[0] * dims[1] * dims[2]],
+            spans: Vec::new(),
+            candidates: Vec::new(),
+        })
+    }
+
+    /// The reach given at construction, metres.
+    pub fn reach(&self) -> f32 {
+        self.reach
+    }
+
+    /// The point nearest to `p` if one lies within the reach: `(index, squared distance)`. Exact
+    /// (ties may resolve to another point at the same distance than [`PointGrid::nearest`]).
+    #[inline]
+    pub fn nearest(&mut self, p: Vec3) -> Option<(usize, f32)> {
+        let rel = (p - self.origin) / self.cell;
+        if !(rel.cmpge(Vec3::ZERO).all()) {
+            return None;
+        }
+        let c = [rel.x as usize, rel.y as usize, rel.z as usize];
+        if c[0] >= self.dims[0] || c[1] >= self.dims[1] || c[2] >= self.dims[2] {
+            return None;
+        }
+        let key = (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0];
+        if self.slots[key] == UNFILLED {
+            self.fill(key, c);
+        }
+        let [first, last] = self.spans[self.slots[key] as usize];
+        let mut best = (usize::MAX, self.reach * self.reach);
+        for &i in &self.candidates[first as usize..last as usize] {
+            let d2 = self.points[i as usize].distance_squared(p);
+            if d2 <= best.1 {
+                best = (i as usize, d2);
+            }
+        }
+        (best.0 != usize::MAX).then_some(best)
+    }
+
+    fn fill(&mut self, key: usize, c: [usize; 3]) {
+        let centre = self.origin + (Vec3::new(c[0] as f32, c[1] as f32, c[2] as f32) + 0.5) * self.cell;
+        let half_diagonal = 0.5 * 3f32.sqrt() * self.cell;
+        let first = self.candidates.len() as u32;
+        if let Some((nearest, d)) = self.grid.nearest(centre, self.reach + half_diagonal) {
+            // Every query in the box has a point within `bound` (the farthest corner from the
+            // centre's nearest point), so only points within `bound` of the box can be nearest.
+            let (lo, hi) = (centre - 0.5 * self.cell, centre + 0.5 * self.cell);
+            let far_corner = (self.points[nearest] - lo).abs().max((self.points[nearest] - hi).abs());
+            // Rounding margin: a candidate missed by one ulp would make the answer inexact.
+            let bound = far_corner.length().min(self.reach) * (1.0 + 1e-5) + 1e-7;
+            self.grid.within(
+                centre,
+                (d + 2.0 * half_diagonal).min(bound + half_diagonal) * (1.0 + 1e-5) + 1e-7,
+                &mut self.candidates,
+            );
+            let points = &self.points;
+            let keep_from = first as usize;
+            let mut write = keep_from;
+            for read in keep_from..self.candidates.len() {
+                let s = self.candidates[read];
+                let p = points[s as usize];
+                let outside = (lo - p).max(p - hi).max(Vec3::ZERO);
+                if outside.length_squared() <= bound * bound {
+                    self.candidates[write] = s;
+                    write += 1;
+                }
+            }
+            self.candidates.truncate(write);
+        }
+        self.slots[key] = self.spans.len() as u32;
+        self.spans.push([first, self.candidates.len() as u32]);
+    }
+}
+
 /// Surface samples with normals, indexed for nearest-point and signed-distance queries.
 #[derive(Clone, Debug)]
 pub struct SurfaceIndex {
@@ -201,6 +355,11 @@ impl SurfaceIndex {
                 -distance
             }
         })
+    }
+
+    /// Mean sample spacing, metres (from the area given at construction).
+    pub fn spacing(&self) -> f32 {
+        self.spacing
     }
 
     /// The nearest sample within `max_distance`: `(index, distance)`.
@@ -257,5 +416,47 @@ mod tests {
             assert!((d - expected).abs() < 7e-4, "{p}: {d} vs {expected}");
         }
         assert!(index.signed_distance(Vec3::new(1.0, 0.0, 0.0), 0.1).is_none());
+    }
+
+    #[test]
+    fn nearest_field_is_exact_within_its_reach() {
+        let mut rng = Rng::new(5);
+        let sphere = TriMesh::sphere(0.04, 32);
+        let points: Vec<Vec3> = sample_surface(&sphere, 2000, &mut rng).iter().map(|s| s.position).collect();
+        let reach = 0.03;
+        let mut field = NearestField::new(&points, 0.004, reach).unwrap();
+        let (mut inside, mut outside) = (0, 0);
+        for k in 0..4000 {
+            // Queries on and near the surface, and far out; twice each, the second from a filled voxel.
+            let q = if k % 2 == 0 {
+                rng.point_in_box(Vec3::ZERO, 0.09)
+            } else {
+                rng.point_in_box(Vec3::new(0.0, 0.0, 0.04), 0.01)
+            };
+            let brute = points.iter().map(|p| p.distance(q)).fold(f32::INFINITY, f32::min);
+            for _ in 0..2 {
+                match field.nearest(q) {
+                    Some((i, d2)) => {
+                        assert!(
+                            (d2.sqrt() - brute).abs() < 1e-6 && (points[i].distance(q) - brute).abs() < 1e-6,
+                            "{q}: {} vs {brute}",
+                            d2.sqrt()
+                        );
+                        inside += 1;
+                    }
+                    None => {
+                        assert!(brute > reach - 1e-6, "{q}: none within {reach} but {brute}");
+                        outside += 1;
+                    }
+                }
+            }
+        }
+        assert!(inside > 1000 && outside > 1000, "{inside} within reach, {outside} not");
+        assert!(NearestField::new(&points, 0.004, 0.0).is_err());
+        let mut out = Vec::new();
+        let grid = PointGrid::new(&points, 0.01).unwrap();
+        grid.within(points[7], 0.01, &mut out);
+        let brute = points.iter().filter(|p| p.distance(points[7]) <= 0.01).count();
+        assert_eq!(out.len(), brute);
     }
 }

@@ -70,6 +70,44 @@ impl RobotModel {
     }
 }
 
+impl RobotModel {
+    /// The gradient with respect to the actuated joints of a scalar whose gradient with respect
+    /// to points fixed on the links is known, given per link the sum of those point gradients
+    /// `force[l] = Σ g` and their moment about the root origin `moment[l] = Σ p × g` (root frame,
+    /// `poses` from [`RobotModel::forward`]).
+    ///
+    /// This is `Jᵀ g` without forming `J`: a revolute joint with axis `a` through `o` moves a point
+    /// by `a × (p − o)`, so its entry is `a · (M − o × F)` over the links below it, a prismatic
+    /// joint's is `a · F`. One pass over the joints, child before parent, sums the subtrees, so the
+    /// cost is the number of points plus the number of joints rather than their product.
+    pub fn gradient_from_link_forces(&self, poses: &[DAffine3], force: &[DVec3], moment: &[DVec3]) -> Vec<f64> {
+        let (mut force, mut moment) = (force.to_vec(), moment.to_vec());
+        let mut gradient = vec![0.0; self.actuated_len()];
+        // `forward` visits joints parent before child, so the reverse order sees every subtree whole.
+        for joint in self.joints.iter().rev() {
+            let (f, m) = (force[joint.child], moment[joint.child]);
+            let (column, scale) = match joint.source {
+                JointSource::Fixed => (None, 0.0),
+                JointSource::Actuated(i) => (Some(i), 1.0),
+                JointSource::Mimic { actuated, multiplier, .. } => (Some(actuated), multiplier),
+            };
+            if let Some(i) = column {
+                let frame = poses[joint.parent] * joint.origin;
+                let axis = frame.matrix3 * joint.axis;
+                gradient[i] += scale
+                    * match joint.kind {
+                        JointKind::Revolute | JointKind::Continuous => axis.dot(m - frame.translation.cross(f)),
+                        JointKind::Prismatic => axis.dot(f),
+                        JointKind::Fixed => 0.0,
+                    };
+            }
+            force[joint.parent] += f;
+            moment[joint.parent] += m;
+        }
+        gradient
+    }
+}
+
 /// `joint_T_child` of a joint of `kind` about/along unit `axis` at `value`.
 pub fn joint_motion(kind: JointKind, axis: DVec3, value: f64) -> DAffine3 {
     match kind {

@@ -109,6 +109,45 @@ fn jacobians_match_finite_differences_for_every_joint_kind_and_mimic() {
 }
 
 #[test]
+fn link_force_gradients_equal_the_jacobian_transpose() {
+    let mut rng = Rng::new(8);
+    let arm = from_str_with(ARM, &LoadOptions { floating_wrist: true, ..Default::default() }).unwrap();
+    for model in std::iter::once(arm).chain(real_hands()) {
+        let limits = model.actuated_limits();
+        let q: Vec<f64> = limits
+            .iter()
+            .map(|&(lo, hi)| lo.max(-2.0) + (hi.min(2.0) - lo.max(-2.0)) * f64::from(rng.next_f32()))
+            .collect();
+        let random = |rng: &mut Rng| DVec3::new(rng.normal(), rng.normal(), rng.normal());
+        let points: Vec<(usize, DVec3)> = (0..60).map(|k| (k % model.links.len(), 0.03 * random(&mut rng))).collect();
+        let gradients: Vec<DVec3> = points.iter().map(|_| random(&mut rng)).collect();
+        let (positions, jacobian) = model.points_jacobian(&q, &points);
+        let n = model.actuated_len();
+        let expected: Vec<f64> = (0..n)
+            .map(|i| {
+                (0..points.len())
+                    .map(|k| (0..3).map(|r| gradients[k][r] * jacobian[(3 * k + r) * n + i]).sum::<f64>())
+                    .sum()
+            })
+            .collect();
+        let (mut force, mut moment) = (vec![DVec3::ZERO; model.links.len()], vec![DVec3::ZERO; model.links.len()]);
+        for ((&(link, _), p), g) in points.iter().zip(&positions).zip(&gradients) {
+            force[link] += *g;
+            moment[link] += p.cross(*g);
+        }
+        let got = model.gradient_from_link_forces(&model.forward(&q), &force, &moment);
+        for (i, (a, b)) in got.iter().zip(&expected).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-9 * (1.0 + b.abs()),
+                "{} {}: {a} vs {b}",
+                model.name,
+                model.actuated_names()[i]
+            );
+        }
+    }
+}
+
+#[test]
 fn configurations_are_keyed_by_name_and_checked() {
     let arm = from_str(ARM).unwrap();
     let err = arm.configuration(&BTreeMap::from([("wrist".into(), 0.0)])).unwrap_err();
