@@ -482,30 +482,24 @@ fn contact_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchR
 /// 3.3 cm radius, hand pushed 5 mm in. Times 40 iterations of one restart and reports the full
 /// schedule's rate (250 iterations × 8 restarts), `items_per_s` in grasps.
 fn contactopt_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
-    use crate::contactopt::{ContactOptOptions, ContactProblem, estimate_targets};
-    use crate::geom::grid::SurfaceIndex;
-    use crate::geom::sampling::sample_surface;
+    use crate::contactopt::{ContactOptOptions, ContactProblem, HandGeometry, ObjectGeometry, estimate_targets};
     use crate::human::{HandShape, HumanHand, Side};
     let hand = HumanHand::new(&HandShape::default(), Side::Right)?;
-    let surface = hand.surface(800)?;
+    let hand_geometry = HandGeometry::new(&hand.model, hand.surface(800)?.as_ref().clone())?;
     let ball = crate::geom::TriMesh::sphere(0.033, 48);
-    let at = glam::DVec3::new(0.06, 0.0, -0.045);
-    let samples = sample_surface(&ball, 2048, &mut Rng::new(4))
-        .into_iter()
-        .map(|s| s.transformed(&glam::DAffine3::from_translation(at)))
-        .collect();
-    let object = SurfaceIndex::new(samples, ball.total_area())?;
+    let object = ObjectGeometry::from_mesh(&ball, 2048, 4, "bench ball")?;
+    let world_T_object = glam::DAffine3::from_translation(glam::DVec3::new(0.06, 0.0, -0.045));
     let values = std::collections::BTreeMap::from([
         ("wrist_tz".to_string(), 0.005),
         ("index_mcp".to_string(), 0.8),
         ("middle_mcp".to_string(), 0.8),
     ]);
     let q0 = hand.model.configuration(&values)?;
-    let (object_targets, hand_targets) = estimate_targets(&hand.model, &surface, &object, &q0, 0.01)?;
+    let (object_targets, hand_targets) = estimate_targets(&hand_geometry, &object, &world_T_object, &q0, 0.01)?;
     let problem = ContactProblem {
-        model: &hand.model,
-        hand: &surface,
+        hand: &hand_geometry,
         object: &object,
+        world_T_object,
         object_targets: &object_targets,
         hand_targets: &hand_targets,
     };

@@ -93,14 +93,29 @@ enum Command {
         #[arg(short, long)]
         output: PathBuf,
     },
-    /// Refine the grasp of every frame of [t1, t2] of a trajectory with ContactOpt (human hand
-    /// model, built-in contact targets); print before/after penetration and contact gaps.
+    /// Refine the grasp of every frame of [t1, t2] of a trajectory with ContactOpt (on the fitted
+    /// human hand, or with --robot on a retargeted robot hand's joints); print before/after
+    /// penetration and contact gaps.
     Contactopt {
         /// Trajectory folder (from reconstruct).
         trajectory: PathBuf,
         /// Output folder.
         #[arg(short, long)]
         output: PathBuf,
+        /// A retargeted robot trajectory folder (from retarget on the same trajectory): refine
+        /// the robot's joints instead of the human hand's.
+        #[arg(long)]
+        robot: Option<PathBuf>,
+        /// The robot hand (bundled name or hand.toml), with --robot.
+        #[arg(long, default_value = "leap", requires = "robot")]
+        hand: String,
+        /// Contact targets predicted elsewhere: a folder with object_points.npy, object_contact.npy
+        /// and optionally hand_contact.npy (see the README); default: the built-in estimate.
+        #[arg(long)]
+        targets: Option<PathBuf>,
+        /// Proximity (metres) the built-in estimate takes for contact.
+        #[arg(long, default_value_t = 0.01)]
+        reach: f64,
         /// Adam iterations per restart.
         #[arg(long, default_value_t = 250)]
         iterations: usize,
@@ -302,21 +317,38 @@ fn main() -> anyhow::Result<()> {
         Command::Eval { command: EvalCommand::Retarget { captures, scaling, temporal_weight } } => {
             run_eval_retarget(&captures, scaling, temporal_weight)
         }
-        Command::Contactopt { trajectory, output, iterations, restarts } => {
-            let options = vm_engine::contactopt::ContactOptOptions { iterations, restarts, ..Default::default() };
+        Command::Contactopt { trajectory, output, robot, hand, targets, reach, iterations, restarts } => {
+            use vm_engine::contactopt::{ContactOptOptions, FrameRefinement, TargetSource, TrajectoryHand};
+            let options = ContactOptOptions { iterations, restarts, ..Default::default() };
+            let targets = match targets {
+                Some(dir) => TargetSource::File(dir),
+                None => TargetSource::Estimate { reach },
+            };
+            let loaded;
+            let q_path;
+            let hand = match &robot {
+                Some(dir) => {
+                    loaded = load_hand(&hand)?;
+                    q_path = dir.join("robot_q.npy");
+                    TrajectoryHand::Robot { model: &loaded.model, q_path: &q_path }
+                }
+                None => TrajectoryHand::Human,
+            };
             let started = std::time::Instant::now();
-            let frames = vm_engine::contactopt::refine_trajectory(&trajectory, &output, &options)?;
-            let median = |f: &dyn Fn(&vm_engine::contactopt::FrameRefinement) -> f64| {
+            let frames = vm_engine::contactopt::refine_trajectory(&trajectory, &output, &options, hand, &targets)?;
+            let median = |f: &dyn Fn(&FrameRefinement) -> f64| {
                 let mut v: Vec<f64> = frames.iter().map(f).collect();
                 v.sort_by(f64::total_cmp);
                 v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
             };
             println!(
-                "{} frames refined in {:.1} s; median over frames: max penetration {:.1} -> {:.1} mm, contact gap {:.1} -> {:.1} mm -> {}",
+                "{} frames refined in {:.1} s; median over frames: max penetration {:.1} -> {:.1} mm, median penetration {:.1} -> {:.1} mm, contact gap {:.1} -> {:.1} mm -> {}",
                 frames.len(),
                 started.elapsed().as_secs_f64(),
                 median(&|r| r.before.max_penetration_mm),
                 median(&|r| r.after.max_penetration_mm),
+                median(&|r| r.before.median_penetration_mm),
+                median(&|r| r.after.median_penetration_mm),
                 median(&|r| r.before.median_contact_gap_mm),
                 median(&|r| r.after.median_contact_gap_mm),
                 output.display()

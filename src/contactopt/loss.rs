@@ -2,82 +2,116 @@
 //! make thousands of evaluations per grasp cheap.
 //!
 //! Every evaluation needs, for each hand point, its nearest object sample, and for each object
-//! sample, its nearest hand point. Both are exact and bounded by a reach (beyond it the contact
-//! value is under 1/30 and treated as zero):
+//! sample, its nearest hand point. Both are exact and bounded by a reach (beyond it the capsule
+//! contact value is under 1/30 and treated as zero):
 //!
-//! * hand → object: the object does not move during a refinement, so a [`NearestField`] over its
-//!   samples in the world frame answers each query by scanning one voxel's short candidate list;
+//! * hand → object: the object is rigid, so a [`NearestField`] over its samples in its own frame
+//!   answers each query by scanning one voxel's short candidate list; the hand is carried into
+//!   the object's frame (`object_T_world` times the link poses), where the whole loss is computed;
 //! * object → hand: the hand moves, but each link is rigid, so every link gets a [`NearestField`]
 //!   over its own points in its own frame, and an object sample is carried into the frames of the
 //!   links that can be within reach (bounding spheres, tested per cluster of nearby samples, then
-//!   per sample against the best distance so far).
+//!   per sample, nearest link first, against the best distance so far).
 //!
-//! The gradient reaches the configuration without a point Jacobian: point gradients are summed
-//! per link into a force and a moment ([`RobotModel::gradient_from_link_forces`]).
+//! The fields belong to a [`HandGeometry`] and an [`ObjectGeometry`], built once and shared by
+//! every grasp of a batch that uses that hand or object. The gradient reaches the configuration
+//! without a point Jacobian: point gradients are summed per link into a force and a moment
+//! ([`RobotModel::gradient_from_link_forces`]).
 
 use std::collections::BTreeMap;
 
 use glam::{DAffine3, DVec3, Vec3};
 
 use super::{ContactOptOptions, ContactProblem, GraspMeasures};
-use crate::error::Result;
-use crate::geom::grid::NearestField;
+use crate::error::{Error, Result};
+use crate::geom::grid::{NearestField, SurfaceIndex};
+use crate::kernels::kinematics::PointOnLink;
+use crate::robot::RobotModel;
 
 /// Hand points farther than this from every object sample have no contact and no penetration
-/// (metres).
+/// (metres; the capsule contact there is under 1/30).
 pub(super) const REACH_HAND: f32 = 0.03;
-/// Object samples farther than this from the hand are out of contact (the capsule contact there
-/// is under 1/30).
+/// Object samples farther than this from the hand are out of contact (metres).
 pub(super) const REACH_OBJECT: f32 = 0.03;
 /// Side of the cells object samples are clustered in for the link-sphere tests, metres.
 const CLUSTER_CELL: f64 = 0.02;
 
 /// The hand points of one link, in its frame, with their field and bounding sphere.
+#[derive(Clone, Debug)]
 struct LinkPoints {
     link: usize,
-    /// Indices into the problem's hand points.
+    /// Indices into the hand's points.
     members: Vec<u32>,
     field: NearestField,
     centre: DVec3,
     radius: f64,
 }
 
+/// A hand prepared for ContactOpt: its model, its surface points on their links, and one
+/// nearest-point field per link. Build once per hand and point set and share it across grasps.
+#[derive(Clone, Debug)]
+pub struct HandGeometry<'a> {
+    /// The hand model (with a floating wrist, for [`super::optimize`]).
+    pub model: &'a RobotModel,
+    /// Surface points on their links (link frames).
+    pub points: Vec<PointOnLink>,
+    links: Vec<LinkPoints>,
+}
+
+impl<'a> HandGeometry<'a> {
+    /// Prepares `points` of `model`. Errors: no points, a point on a link the model lacks, a
+    /// non-finite point.
+    pub fn new(model: &'a RobotModel, points: Vec<PointOnLink>) -> Result<HandGeometry<'a>> {
+        if points.is_empty() {
+            return Err(Error::Empty { what: format!("surface points of hand {:?}", model.name) });
+        }
+        let mut by_link: BTreeMap<usize, Vec<u32>> = BTreeMap::new();
+        for (k, p) in points.iter().enumerate() {
+            if p.link as usize >= model.links.len() {
+                return Err(Error::InvalidValue {
+                    what: format!("hand point {k}"),
+                    problem: format!("is on link {} but {:?} has {} links", p.link, model.name, model.links.len()),
+                });
+            }
+            by_link.entry(p.link as usize).or_default().push(k as u32);
+        }
+        let links = by_link
+            .into_iter()
+            .map(|(link, members)| {
+                let local: Vec<Vec3> = members.iter().map(|&k| Vec3::from(points[k as usize].position)).collect();
+                let (centre, radius) = bounding_sphere(local.iter().map(|p| p.as_dvec3()));
+                Ok(LinkPoints { link, field: NearestField::new(&local, 0.004, REACH_OBJECT)?, members, centre, radius })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(HandGeometry { model, points, links })
+    }
+}
+
 /// Object samples near each other, with their bounding sphere.
+#[derive(Clone, Debug)]
 struct Cluster {
     members: Vec<u32>,
     centre: DVec3,
     radius: f64,
 }
 
-/// Per-refinement state: the fields (filled as the optimiser explores) and scratch buffers.
-pub(super) struct Workspace {
-    object_field: NearestField,
-    links: Vec<LinkPoints>,
+/// An object prepared for ContactOpt: surface samples with outward normals in the object's own
+/// frame, their nearest-point field and spatial clusters. Build once per object and share it
+/// across grasps; each grasp places it with its own `world_T_object`.
+#[derive(Clone, Debug)]
+pub struct ObjectGeometry {
+    /// The samples (object frame).
+    pub surface: SurfaceIndex,
+    field: NearestField,
     clusters: Vec<Cluster>,
-    positions: Vec<DVec3>,
-    grad_points: Vec<DVec3>,
-    active: Vec<(usize, DVec3)>,
 }
 
-impl Workspace {
-    /// Structures for `problem` (validated shapes).
-    pub(super) fn new(problem: &ContactProblem) -> Result<Workspace> {
-        let samples: Vec<Vec3> = problem.object.points.iter().map(|s| s.position).collect();
+impl ObjectGeometry {
+    /// Prepares `surface`. Errors: as [`NearestField::new`].
+    pub fn new(surface: SurfaceIndex) -> Result<ObjectGeometry> {
+        let samples: Vec<Vec3> = surface.points.iter().map(|s| s.position).collect();
         // Cells about 1.5 sample spacings: candidate lists of a few samples at the surface.
-        let spacing = problem.object.spacing();
-        let object_field = NearestField::new(&samples, (1.5 * spacing).clamp(0.002, 0.008), REACH_HAND)?;
-        let mut by_link: BTreeMap<usize, Vec<u32>> = BTreeMap::new();
-        for (k, p) in problem.hand.iter().enumerate() {
-            by_link.entry(p.link as usize).or_default().push(k as u32);
-        }
-        let links = by_link
-            .into_iter()
-            .map(|(link, members)| {
-                let local: Vec<Vec3> = members.iter().map(|&k| Vec3::from(problem.hand[k as usize].position)).collect();
-                let (centre, radius) = bounding_sphere(local.iter().map(|p| p.as_dvec3()));
-                Ok(LinkPoints { link, field: NearestField::new(&local, 0.004, REACH_OBJECT)?, members, centre, radius })
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let field = NearestField::new(&samples, (1.5 * surface.spacing()).clamp(0.002, 0.008), REACH_HAND)?;
         let mut cells: BTreeMap<[i64; 3], Vec<u32>> = BTreeMap::new();
         for (i, p) in samples.iter().enumerate() {
             let key = p.as_dvec3().to_array().map(|c| (c / CLUSTER_CELL).floor() as i64);
@@ -90,14 +124,23 @@ impl Workspace {
                 Cluster { members, centre, radius }
             })
             .collect();
-        Ok(Workspace {
-            object_field,
-            links,
-            clusters,
-            positions: Vec::new(),
-            grad_points: Vec::new(),
-            active: Vec::new(),
-        })
+        Ok(ObjectGeometry { surface, field, clusters })
+    }
+
+    /// `n` area-uniform samples of `mesh` (object frame), prepared. Penetration is measured along
+    /// the samples' normals, so a mesh that is not watertight is accepted with a warning naming
+    /// `what`: its normals near holes may point the wrong way. Errors: a mesh without triangles.
+    pub fn from_mesh(mesh: &crate::geom::TriMesh, n: usize, seed: u64, what: &str) -> Result<ObjectGeometry> {
+        if mesh.triangles.is_empty() || !(mesh.total_area() > 0.0) {
+            return Err(Error::Empty { what: format!("{what}: object mesh surface") });
+        }
+        if !crate::geom::shapes::is_watertight(mesh) {
+            tracing::warn!(
+                "{what}: the object mesh is not watertight; penetration is measured along its samples' normals, which may be wrong near holes"
+            );
+        }
+        let samples = crate::geom::sampling::sample_surface(mesh, n, &mut crate::rng::Rng::new(seed));
+        ObjectGeometry::new(SurfaceIndex::new(samples, mesh.total_area())?)
     }
 }
 
@@ -106,6 +149,19 @@ fn bounding_sphere(points: impl Iterator<Item = DVec3> + Clone) -> (DVec3, f64) 
     let (sum, count) = points.clone().fold((DVec3::ZERO, 0usize), |(s, n), p| (s + p, n + 1));
     let centre = sum / count.max(1) as f64;
     (centre, points.map(|p| p.distance(centre)).fold(0.0, f64::max))
+}
+
+/// Scratch buffers reused across the evaluations of one refinement.
+#[derive(Default)]
+pub(super) struct Workspace {
+    poses: Vec<DAffine3>,
+    positions: Vec<DVec3>,
+    grad_points: Vec<DVec3>,
+    link_frames: Vec<(DAffine3, DVec3)>,
+    active: Vec<(f64, usize)>,
+    /// Per object sample, the link its nearest hand point was on at the last evaluation: tried
+    /// first, it usually still holds the nearest point and rules the other links out.
+    last_link: Vec<u16>,
 }
 
 /// `|Δ + asym · ReLU(Δ)|` with `Δ = target − value`, and its derivative with respect to `value`.
@@ -128,24 +184,29 @@ impl ContactProblem<'_> {
         measure: bool,
         ws: &mut Workspace,
     ) -> GraspMeasures {
-        let poses = self.model.forward(q);
-        let n_hand = self.hand.len();
-        let n_object = self.object.points.len();
+        let (hand, object) = (self.hand, self.object);
+        let object_T_world = self.world_T_object.inverse();
+        ws.poses.clear();
+        ws.poses.extend(hand.model.forward(q).into_iter().map(|p| object_T_world * p));
+        let n_hand = hand.points.len();
+        let n_object = object.surface.points.len();
+        let poses = &ws.poses;
         ws.positions.clear();
         ws.positions.extend(
-            self.hand.iter().map(|p| poses[p.link as usize].transform_point3(Vec3::from(p.position).as_dvec3())),
+            hand.points.iter().map(|p| poses[p.link as usize].transform_point3(Vec3::from(p.position).as_dvec3())),
         );
         ws.grad_points.clear();
         ws.grad_points.resize(n_hand, DVec3::ZERO);
         let contact = |h: DVec3, o: DVec3, n: DVec3| crate::kernels::contact::contact_value(&options.model, h, o, n);
-        let sample = |i: usize| (self.object.points[i].position.as_dvec3(), self.object.points[i].normal.as_dvec3());
+        let sample =
+            |i: usize| (object.surface.points[i].position.as_dvec3(), object.surface.points[i].normal.as_dvec3());
         let (w_hand, w_object) = (options.w_hand / n_hand as f64, options.w_object / n_object as f64);
         let w_penetration = options.w_penetration / n_hand as f64;
         let (mut loss, mut penetrations, mut gaps) = (0.0, Vec::new(), Vec::new());
         for k in 0..n_hand {
             let h = ws.positions[k];
             let target = f64::from(self.hand_targets[k]);
-            let Some((i, _)) = ws.object_field.nearest(h.as_vec3()) else {
+            let Some((i, _)) = object.field.nearest(h.as_vec3()) else {
                 // Out of reach: no contact, no gradient.
                 loss += w_hand * asymmetric_l1(options.asymmetry, target, 0.0).0;
                 continue;
@@ -174,40 +235,51 @@ impl ContactProblem<'_> {
             }
         }
         // Object → hand, link by link in link frames.
-        let link_frames: Vec<(DAffine3, DVec3)> =
-            ws.links.iter().map(|l| (poses[l.link].inverse(), poses[l.link].transform_point3(l.centre))).collect();
+        ws.link_frames.clear();
+        ws.link_frames.extend(
+            hand.links.iter().map(|l| (ws.poses[l.link].inverse(), ws.poses[l.link].transform_point3(l.centre))),
+        );
         let reach = f64::from(REACH_OBJECT);
-        for cluster in &ws.clusters {
+        ws.last_link.resize(n_object, u16::MAX);
+        for cluster in &object.clusters {
+            // Links that can reach the cluster, nearest first, so that the best distance found
+            // early rules the farther links out.
             ws.active.clear();
-            for (l, link) in ws.links.iter().enumerate() {
-                if link_frames[l].1.distance(cluster.centre) - link.radius - cluster.radius <= reach {
-                    ws.active.push((l, link_frames[l].1));
+            for (l, link) in hand.links.iter().enumerate() {
+                let gap = ws.link_frames[l].1.distance(cluster.centre) - link.radius - cluster.radius;
+                if gap <= reach {
+                    ws.active.push((gap, l));
                 }
             }
+            ws.active.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
             for &i in &cluster.members {
                 let i = i as usize;
                 let (o, n) = sample(i);
                 let target = f64::from(self.object_targets[i]);
-                let mut best: Option<(usize, f32)> = None;
+                let mut best: Option<(usize, u16)> = None;
                 let mut best_d2 = REACH_OBJECT * REACH_OBJECT;
-                for &(l, centre) in &ws.active {
-                    let link = &mut ws.links[l];
-                    let lower = (o.distance(centre) - link.radius).max(0.0) as f32;
+                let hint = ws.last_link[i] as usize;
+                let hinted = (hint < hand.links.len()).then_some(hint).into_iter();
+                for l in hinted.chain(ws.active.iter().map(|a| a.1).filter(|l| *l != hint)) {
+                    let link = &hand.links[l];
+                    let (link_T_object, centre) = &ws.link_frames[l];
+                    let lower = (o.distance(*centre) - link.radius).max(0.0) as f32;
                     if lower * lower > best_d2 {
                         continue;
                     }
-                    let local = link_frames[l].0.transform_point3(o).as_vec3();
-                    if let Some((j, d2)) = link.field.nearest(local)
+                    if let Some((j, d2)) = link.field.nearest(link_T_object.transform_point3(o).as_vec3())
                         && d2 < best_d2
                     {
                         best_d2 = d2;
-                        best = Some((link.members[j] as usize, d2));
+                        best = Some((link.members[j] as usize, l as u16));
                     }
                 }
-                let Some((k, _)) = best else {
+                let Some((k, l)) = best else {
+                    ws.last_link[i] = u16::MAX;
                     loss += w_object * asymmetric_l1(options.asymmetry, target, 0.0).0;
                     continue;
                 };
+                ws.last_link[i] = l;
                 let (value, dc_dh) = contact(ws.positions[k], o, n);
                 let (cost, dcost_dc) = asymmetric_l1(options.asymmetry, target, value);
                 loss += w_object * cost;
@@ -215,13 +287,14 @@ impl ContactProblem<'_> {
             }
         }
         if let Some(gradient) = gradient {
-            let links = self.model.links.len();
+            // Forces, moments and poses share the object frame; the gradient does not depend on it.
+            let links = hand.model.links.len();
             let (mut force, mut moment) = (vec![DVec3::ZERO; links], vec![DVec3::ZERO; links]);
-            for ((p, g), point) in ws.positions.iter().zip(&ws.grad_points).zip(self.hand) {
+            for ((p, g), point) in ws.positions.iter().zip(&ws.grad_points).zip(&hand.points) {
                 force[point.link as usize] += *g;
                 moment[point.link as usize] += p.cross(*g);
             }
-            gradient.copy_from_slice(&self.model.gradient_from_link_forces(&poses, &force, &moment));
+            gradient.copy_from_slice(&hand.model.gradient_from_link_forces(&ws.poses, &force, &moment));
         }
         let median = |mut v: Vec<f64>| {
             if v.is_empty() {

@@ -24,13 +24,14 @@ use glam::{DAffine3, DQuat, DVec3, Vec3};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
-use crate::geom::grid::{PointGrid, SurfaceIndex};
+use crate::geom::grid::PointGrid;
 
 mod loss;
+mod trajectory;
 use crate::kernels::contact::ContactModel;
-use crate::kernels::kinematics::PointOnLink;
 use crate::rng::Rng;
-use crate::robot::RobotModel;
+pub use loss::{HandGeometry, ObjectGeometry};
+pub use trajectory::{FrameRefinement, HAND_POINTS, OBJECT_POINTS, TargetSource, TrajectoryHand, refine_trajectory};
 
 /// ContactOpt's schedule and weights (its "image split" defaults).
 #[derive(Clone, Debug, PartialEq)]
@@ -80,16 +81,27 @@ impl Default for ContactOptOptions {
     }
 }
 
-/// One grasp to refine: the hand model and its surface points, the object's surface samples in
-/// the hand model's root (world) frame, and target contact values for both.
-#[derive(Clone, Debug)]
+impl ContactOptOptions {
+    /// The defaults for a rigid robot hand: ContactOpt's 2 mm allowance stands for the soft tissue
+    /// of a human hand, which robot links lack, so 0.5 mm is allowed and penetration weighs 1000.
+    /// On the bottle grasp retargeted onto LEAP this takes the deepest point from 11 to 3.5 mm
+    /// further out than the soft defaults do, at the cost of wider gaps where the robot's fingers
+    /// cannot all touch.
+    pub fn rigid_hand() -> ContactOptOptions {
+        ContactOptOptions { w_penetration: 1000.0, allowance: 0.0005, ..Default::default() }
+    }
+}
+
+/// One grasp to refine: a prepared hand, a prepared object placed in the hand model's root
+/// (world) frame, and target contact values for both.
+#[derive(Clone, Copy, Debug)]
 pub struct ContactProblem<'a> {
-    /// The hand model (with a floating wrist).
-    pub model: &'a RobotModel,
-    /// Hand surface points on their links.
-    pub hand: &'a [PointOnLink],
-    /// Object surface samples (world frame) with outward normals.
-    pub object: &'a SurfaceIndex,
+    /// The hand (model with a floating wrist, surface points, fields).
+    pub hand: &'a HandGeometry<'a>,
+    /// The object (samples in its own frame, fields).
+    pub object: &'a ObjectGeometry,
+    /// The object's pose in the hand model's root frame.
+    pub world_T_object: DAffine3,
     /// Target contact per object sample, 0…1.
     pub object_targets: &'a [f32],
     /// Target contact per hand point, 0…1.
@@ -123,26 +135,29 @@ pub struct ContactOptResult {
 
 impl ContactProblem<'_> {
     fn validate(&self, q: &[f64]) -> Result<()> {
-        if self.hand.len() != self.hand_targets.len() {
+        if self.hand.points.len() != self.hand_targets.len() {
             return Err(Error::ShapeMismatch {
                 what: "hand contact targets".into(),
-                expected: self.hand.len(),
+                expected: self.hand.points.len(),
                 got: self.hand_targets.len(),
             });
         }
-        if self.object.points.len() != self.object_targets.len() {
+        if self.object.surface.points.len() != self.object_targets.len() {
             return Err(Error::ShapeMismatch {
                 what: "object contact targets".into(),
-                expected: self.object.points.len(),
+                expected: self.object.surface.points.len(),
                 got: self.object_targets.len(),
             });
         }
-        if q.len() != self.model.actuated_len() {
+        if q.len() != self.hand.model.actuated_len() {
             return Err(Error::ShapeMismatch {
                 what: "hand configuration".into(),
-                expected: self.model.actuated_len(),
+                expected: self.hand.model.actuated_len(),
                 got: q.len(),
             });
+        }
+        if !self.world_T_object.is_finite() {
+            return Err(Error::InvalidValue { what: "object pose".into(), problem: "is not finite".into() });
         }
         if let Some(i) = q.iter().position(|v| !v.is_finite()) {
             return Err(Error::InvalidValue {
@@ -175,26 +190,37 @@ impl ContactProblem<'_> {
 /// where its nearest hand point is within `reach`, else 0. `reach` of about 1 cm closes the gaps a
 /// reconstruction leaves without inventing contact elsewhere.
 pub fn estimate_targets(
-    model: &RobotModel,
-    hand: &[PointOnLink],
-    object: &SurfaceIndex,
+    hand: &HandGeometry,
+    object: &ObjectGeometry,
+    world_T_object: &DAffine3,
     q: &[f64],
     reach: f64,
 ) -> Result<(Vec<f32>, Vec<f32>)> {
-    let poses = model.forward(q);
+    if q.len() != hand.model.actuated_len() || q.iter().any(|v| !v.is_finite()) {
+        return Err(Error::InvalidValue {
+            what: "hand configuration for the target estimate".into(),
+            problem: format!("needs {} finite values, got {} ({q:?})", hand.model.actuated_len(), q.len()),
+        });
+    }
+    let object_T_world = world_T_object.inverse();
+    let poses = hand.model.forward(q);
     let positions: Vec<Vec3> = hand
+        .points
         .iter()
-        .map(|p| poses[p.link as usize].transform_point3(Vec3::from(p.position).as_dvec3()).as_vec3())
+        .map(|p| {
+            (object_T_world * poses[p.link as usize]).transform_point3(Vec3::from(p.position).as_dvec3()).as_vec3()
+        })
         .collect();
     let hand_targets = positions
         .iter()
-        .map(|h| match object.signed_distance(*h, (4.0 * reach) as f32) {
+        .map(|h| match object.surface.signed_distance(*h, (4.0 * reach) as f32) {
             Some(d) if f64::from(d) < reach => 1.0,
             _ => 0.0,
         })
         .collect();
     let grid = PointGrid::new(&positions, 0.01)?;
     let object_targets = object
+        .surface
         .points
         .iter()
         .map(|s| if grid.nearest(s.position, reach as f32).is_some() { 1.0 } else { 0.0 })
@@ -214,12 +240,13 @@ pub fn optimize(
     seed: u64,
 ) -> Result<ContactOptResult> {
     problem.validate(q0)?;
-    let wrist = problem.model.wrist_indices().ok_or_else(|| Error::InvalidValue {
-        what: format!("robot {:?}", problem.model.name),
+    let model = problem.hand.model;
+    let wrist = model.wrist_indices().ok_or_else(|| Error::InvalidValue {
+        what: format!("robot {:?}", model.name),
         problem: "has no floating wrist (load it with floating_wrist)".into(),
     })?;
-    let limits = problem.model.actuated_limits();
-    let mut ws = loss::Workspace::new(problem)?;
+    let limits = model.actuated_limits();
+    let mut ws = loss::Workspace::default();
     let before = problem.evaluate(q0, options, None, true, &mut ws);
     let mut rng = Rng::new(seed);
     let mut best: Option<(f64, Vec<f64>)> = None;
@@ -293,17 +320,6 @@ pub fn optimize_batch(
     Ok(problems.par_iter().zip(q0).enumerate().map(|(g, (p, q))| optimize(p, q, options, seed + g as u64)).collect())
 }
 
-/// One refined frame of a trajectory.
-#[derive(Clone, Debug, serde::Serialize)]
-pub struct FrameRefinement {
-    /// Frame index.
-    pub frame: usize,
-    /// Penetration and gap before.
-    pub before: Measures,
-    /// … and after.
-    pub after: Measures,
-}
-
 /// Serializable [`GraspMeasures`] in millimetres.
 #[derive(Clone, Copy, Debug, serde::Serialize)]
 pub struct Measures {
@@ -326,100 +342,6 @@ impl From<GraspMeasures> for Measures {
             median_contact_gap_mm: 1e3 * m.median_contact_gap,
         }
     }
-}
-
-/// Refines every frame of [t1, t2] of the trajectory folder `dir` (from `vm-engine reconstruct`) on
-/// its fitted human hand model with the built-in target estimate, and writes `out/`:
-/// `contactopt.json` (per frame before/after) and `hand_q_opt.npy` (`(t2 − t1 + 1) × 26`).
-pub fn refine_trajectory(
-    dir: &std::path::Path,
-    out: &std::path::Path,
-    options: &ContactOptOptions,
-) -> Result<Vec<FrameRefinement>> {
-    use crate::geom::sampling::sample_surface;
-    let summary_path = dir.join("trajectory.json");
-    let text = std::fs::read_to_string(&summary_path).map_err(|e| Error::io(&summary_path, e))?;
-    let summary: serde_json::Value = serde_json::from_str(&text)
-        .map_err(|e| Error::Format { path: summary_path.clone(), message: e.to_string() })?;
-    let field = |key: &str| {
-        summary
-            .get(key)
-            .cloned()
-            .ok_or_else(|| Error::Format { path: summary_path.clone(), message: format!("no {key}") })
-    };
-    let (t1, t2) = (field("t1")?.as_u64().unwrap_or(0) as usize, field("t2")?.as_u64().unwrap_or(0) as usize);
-    let scale = field("hand_scale")?.as_f64().unwrap_or(1.0);
-    let side =
-        if field("hand_side")?.as_str() == Some("left") { crate::human::Side::Left } else { crate::human::Side::Right };
-    let hand = crate::human::HumanHand::new(&crate::human::HandShape::default().scaled(scale), side)?;
-    let dof = hand.model.actuated_len();
-    let (shape, q_all) = crate::io::read_npy_f32(&dir.join("hand_q.npy"))?;
-    if shape.len() != 2 || shape[1] != dof || t2 >= shape[0] || t1 > t2 {
-        return Err(Error::Format {
-            path: dir.join("hand_q.npy"),
-            message: format!("shape {shape:?} does not fit {dof} joints and frames {t1}..={t2}"),
-        });
-    }
-    let (shape, poses) = crate::io::read_npy_f32(&dir.join("object_poses.npy"))?;
-    if shape != [q_all.len() / dof, 4, 4] {
-        return Err(Error::Format { path: dir.join("object_poses.npy"), message: format!("shape {shape:?}") });
-    }
-    let mesh = crate::geom::TriMesh::load(&dir.join("object.obj"))?;
-    if !crate::geom::shapes::is_watertight(&mesh) {
-        tracing::warn!(
-            "{}: the object mesh is not watertight; penetration is measured against its samples' normals, which may be wrong near holes",
-            dir.display()
-        );
-    }
-    let samples = sample_surface(&mesh, 2048, &mut Rng::new(3));
-    let surface = hand.surface(800)?;
-    // Frames are independent problems: one rayon task each.
-    let results: Vec<(Vec<f32>, Option<FrameRefinement>)> = (t1..=t2)
-        .into_par_iter()
-        .map(|frame| -> Result<(Vec<f32>, Option<FrameRefinement>)> {
-            let q0: Vec<f64> = q_all[frame * dof..(frame + 1) * dof].iter().map(|v| f64::from(*v)).collect();
-            if q0.iter().any(|v| !v.is_finite()) {
-                return Ok((vec![f32::NAN; dof], None));
-            }
-            let rows: [[f64; 4]; 4] =
-                std::array::from_fn(|r| std::array::from_fn(|c| f64::from(poses[frame * 16 + r * 4 + c])));
-            let world_T_mesh = crate::geom::pose_from_rows(&rows);
-            let placed = samples.iter().map(|s| s.transformed(&world_T_mesh)).collect();
-            let object = SurfaceIndex::new(placed, mesh.total_area())?;
-            let (object_targets, hand_targets) = estimate_targets(&hand.model, &surface, &object, &q0, 0.01)?;
-            if object_targets.iter().chain(&hand_targets).all(|t| *t == 0.0) {
-                // The hand is nowhere near the object in this frame: nothing to refine.
-                return Ok((q0.iter().map(|v| *v as f32).collect(), None));
-            }
-            let problem = ContactProblem {
-                model: &hand.model,
-                hand: &surface,
-                object: &object,
-                object_targets: &object_targets,
-                hand_targets: &hand_targets,
-            };
-            let result = optimize(&problem, &q0, options, frame as u64)?;
-            Ok((
-                result.q.iter().map(|v| *v as f32).collect(),
-                Some(FrameRefinement { frame, before: result.before.into(), after: result.after.into() }),
-            ))
-        })
-        .collect::<Result<_>>()?;
-    let q_out: Vec<f32> = results.iter().flat_map(|(q, _)| q.iter().copied()).collect();
-    let refined: Vec<FrameRefinement> = results.into_iter().filter_map(|(_, r)| r).collect();
-    crate::io::write_dir_atomically(out, "contactopt.json", |staging| {
-        let json = serde_json::to_string_pretty(&serde_json::json!({
-            "format": "vm-engine contactopt 1",
-            "t1": t1,
-            "t2": t2,
-            "joint_names": hand.model.actuated_names(),
-            "frames": refined,
-        }))
-        .map_err(|e| Error::Format { path: staging.join("contactopt.json"), message: e.to_string() })?;
-        crate::io::write_atomically(&staging.join("contactopt.json"), json.as_bytes())?;
-        crate::io::write_npy_f32(&staging.join("hand_q_opt.npy"), &[t2 - t1 + 1, dof], &q_out)
-    })?;
-    Ok(refined)
 }
 
 #[cfg(test)]

@@ -1,12 +1,25 @@
 use super::*;
+use crate::geom::grid::SurfaceIndex;
 use crate::geom::sampling::sample_surface;
 use crate::human::{HandShape, HumanHand, Side};
 use crate::kernels::contact::{ContactSet, contact_maps};
+use crate::rng::Rng;
 use crate::synth::Scene;
+use glam::{DAffine3, Vec3};
 
-/// The true grasp of a bundled scene at t2 (human hand touching the object), the object's samples
-/// in the world, and the contact maps of that grasp as targets.
-fn true_grasp(scene: &str) -> (HumanHand, Vec<f64>, SurfaceIndex, Vec<f32>, Vec<f32>) {
+/// The true grasp of a bundled scene at t2 (human hand touching the object): the hand, its
+/// configuration, the object (prepared, in its rest frame) and its world pose, and the contact maps
+/// of that grasp as targets.
+struct TrueGrasp {
+    hand: HumanHand,
+    q: Vec<f64>,
+    object: ObjectGeometry,
+    world_T_object: DAffine3,
+    object_targets: Vec<f32>,
+    hand_targets: Vec<f32>,
+}
+
+fn true_grasp(scene: &str) -> TrueGrasp {
     let scene = Scene::find(scene).unwrap();
     let object = crate::geom::objects::bundled_object(&scene.object.name).unwrap();
     let (lo, hi) = object.mesh.bounds();
@@ -20,11 +33,7 @@ fn true_grasp(scene: &str) -> (HumanHand, Vec<f64>, SurfaceIndex, Vec<f32>, Vec<
     let hand = HumanHand::new(&HandShape::default().scaled(scene.hand.scale), Side::Right).unwrap();
     let motion = crate::synth::motion::script(&scene, &hand, &dense, &world_T_rest, f64::from(hi.z - lo.z)).unwrap();
     let q = motion.hand_q[motion.t2].clone();
-    let samples = SurfaceIndex::new(
-        sample_surface(&object.mesh, 2048, &mut Rng::new(2)).into_iter().map(place).collect(),
-        object.mesh.total_area(),
-    )
-    .unwrap();
+    let object_geometry = ObjectGeometry::from_mesh(&object.mesh, 2048, 2, &scene.object.name).unwrap();
     let surface = hand.surface(800).unwrap();
     let poses = hand.model.forward(&q);
     let hand_points: Vec<Vec3> = surface
@@ -32,25 +41,36 @@ fn true_grasp(scene: &str) -> (HumanHand, Vec<f64>, SurfaceIndex, Vec<f32>, Vec<
         .map(|p| poses[p.link as usize].transform_point3(Vec3::from(p.position).as_dvec3()).as_vec3())
         .collect();
     let mut set = ContactSet::new();
-    let positions: Vec<Vec3> = samples.points.iter().map(|s| s.position).collect();
-    let normals: Vec<Vec3> = samples.points.iter().map(|s| s.normal).collect();
+    let placed: Vec<_> = object_geometry.surface.points.iter().map(|s| s.transformed(&world_T_rest)).collect();
+    let positions: Vec<Vec3> = placed.iter().map(|s| s.position).collect();
+    let normals: Vec<Vec3> = placed.iter().map(|s| s.normal).collect();
     set.push(&hand_points, &positions, &normals).unwrap();
     let maps = contact_maps(&crate::gpu::Backend::Cpu, &set, &ContactModel::CONTACTOPT).unwrap();
-    let object_targets = maps.object.iter().map(|c| c.contact).collect();
-    let hand_targets = maps.hand.iter().map(|c| c.contact).collect();
-    (hand, q, samples, object_targets, hand_targets)
+    TrueGrasp {
+        hand,
+        q,
+        object: object_geometry,
+        world_T_object: world_T_rest,
+        object_targets: maps.object.iter().map(|c| c.contact).collect(),
+        hand_targets: maps.hand.iter().map(|c| c.contact).collect(),
+    }
+}
+
+fn human_geometry(hand: &HumanHand) -> HandGeometry<'_> {
+    HandGeometry::new(&hand.model, hand.surface(800).unwrap().as_ref().clone()).unwrap()
 }
 
 #[test]
 fn injected_offsets_are_pushed_out_and_gaps_closed() {
-    let (hand, truth, object, object_targets, hand_targets) = true_grasp("bottle_lift");
-    let surface = hand.surface(800).unwrap();
+    let grasp = true_grasp("bottle_lift");
+    let (hand, truth) = (&grasp.hand, &grasp.q);
+    let geometry = human_geometry(hand);
     let problem = ContactProblem {
-        model: &hand.model,
-        hand: &surface,
-        object: &object,
-        object_targets: &object_targets,
-        hand_targets: &hand_targets,
+        hand: &geometry,
+        object: &grasp.object,
+        world_T_object: grasp.world_T_object,
+        object_targets: &grasp.object_targets,
+        hand_targets: &grasp.hand_targets,
     };
     let options = ContactOptOptions { iterations: 150, restarts: 2, ..Default::default() };
     let names = hand.model.actuated_names();
@@ -69,18 +89,20 @@ fn injected_offsets_are_pushed_out_and_gaps_closed() {
 
 #[test]
 fn the_built_in_target_estimate_closes_a_floating_grasp() {
-    let (hand, truth, object, _, _) = true_grasp("can_grasp");
-    let surface = hand.surface(800).unwrap();
+    let grasp = true_grasp("can_grasp");
+    let (hand, truth) = (&grasp.hand, &grasp.q);
+    let geometry = human_geometry(hand);
     let tx = hand.model.actuated_names().iter().position(|n| *n == "wrist_tx").unwrap();
     let mut q0 = truth.clone();
     // can_grasp approaches at −10° yaw: −x pulls the hand 8 mm off the can.
     q0[tx] -= 0.008;
-    let (object_targets, hand_targets) = estimate_targets(&hand.model, &surface, &object, &q0, 0.012).unwrap();
+    let (object_targets, hand_targets) =
+        estimate_targets(&geometry, &grasp.object, &grasp.world_T_object, &q0, 0.012).unwrap();
     assert!(hand_targets.iter().filter(|t| **t > 0.0).count() > 20);
     let problem = ContactProblem {
-        model: &hand.model,
-        hand: &surface,
-        object: &object,
+        hand: &geometry,
+        object: &grasp.object,
+        world_T_object: grasp.world_T_object,
         object_targets: &object_targets,
         hand_targets: &hand_targets,
     };
@@ -93,28 +115,187 @@ fn the_built_in_target_estimate_closes_a_floating_grasp() {
 
 #[test]
 fn degenerate_input_gives_clear_errors() {
-    let (hand, q, object, object_targets, hand_targets) = true_grasp("can_grasp");
-    let surface = hand.surface(800).unwrap();
-    let zeros_o = vec![0.0; object_targets.len()];
-    let zeros_h = vec![0.0; hand_targets.len()];
-    let problem = ContactProblem {
-        model: &hand.model,
-        hand: &surface,
-        object: &object,
+    let grasp = true_grasp("can_grasp");
+    let q = &grasp.q;
+    let geometry = human_geometry(&grasp.hand);
+    let zeros_o = vec![0.0; grasp.object_targets.len()];
+    let zeros_h = vec![0.0; grasp.hand_targets.len()];
+    let mut problem = ContactProblem {
+        hand: &geometry,
+        object: &grasp.object,
+        world_T_object: grasp.world_T_object,
         object_targets: &zeros_o,
         hand_targets: &zeros_h,
     };
-    let err = optimize(&problem, &q, &ContactOptOptions::default(), 1).unwrap_err().to_string();
+    let err = optimize(&problem, q, &ContactOptOptions::default(), 1).unwrap_err().to_string();
     assert!(err.contains("zero everywhere"), "{err}");
-    let problem = ContactProblem {
-        model: &hand.model,
-        hand: &surface,
-        object: &object,
-        object_targets: &object_targets,
-        hand_targets: &hand_targets,
-    };
+    problem.object_targets = &grasp.object_targets;
+    problem.hand_targets = &grasp.hand_targets;
     let mut bad = q.clone();
     bad[7] = f64::NAN;
     assert!(optimize(&problem, &bad, &ContactOptOptions::default(), 1).unwrap_err().to_string().contains("not finite"));
     assert!(optimize(&problem, &q[..5], &ContactOptOptions::default(), 1).is_err());
+}
+
+/// The bottle grasp retargeted onto LEAP: the penetration retargeting adds, then ContactOpt on
+/// the robot's own joints.
+#[test]
+fn refines_a_retargeted_robot_grasp_on_its_own_joints() {
+    let grasp = true_grasp("bottle_lift");
+    let options = crate::robot::LoadOptions { floating_wrist: true, ..Default::default() };
+    let leap = crate::robot::Hand::bundled("leap", &options).unwrap();
+    let scaling = crate::retarget::Retargeter::suggested_scaling(&leap).unwrap();
+    let solver = crate::retarget::Retargeter::for_hand(
+        &leap,
+        crate::retarget::RetargetOptions { scaling_factor: scaling, ..Default::default() },
+    )
+    .unwrap();
+    let rest = leap.model.configuration(&Default::default()).unwrap();
+    let q0 = solver.solve_first(&grasp.hand.keypoints(&grasp.q), &rest).unwrap().q;
+    let points = leap.model.surface_points(&crate::robot::SurfaceOptions { count: 800, ..Default::default() }).unwrap();
+    let geometry = HandGeometry::new(&leap.model, points.as_ref().clone()).unwrap();
+    let (object_targets, hand_targets) =
+        estimate_targets(&geometry, &grasp.object, &grasp.world_T_object, &q0, 0.01).unwrap();
+    let problem = ContactProblem {
+        hand: &geometry,
+        object: &grasp.object,
+        world_T_object: grasp.world_T_object,
+        object_targets: &object_targets,
+        hand_targets: &hand_targets,
+    };
+    let options = ContactOptOptions { iterations: 150, restarts: 2, ..ContactOptOptions::rigid_hand() };
+    let result = optimize(&problem, &q0, &options, 3).unwrap();
+    eprintln!("LEAP on the bottle: before {:?}\n after {:?}", result.before, result.after);
+    // Retargeting a human grasp onto the larger LEAP hand sinks its fingers centimetres deep.
+    assert!(result.before.max_penetration > 0.015 && result.before.median_penetration > 0.005, "{result:?}");
+    assert!(result.after.loss < result.before.loss);
+    assert!(result.after.max_penetration < 0.3 * result.before.max_penetration, "{result:?}");
+    assert!(result.after.median_penetration <= 0.002, "{result:?}");
+    let limits = leap.model.actuated_limits();
+    assert!(result.q.iter().zip(&limits).all(|(v, (lo, hi))| (*lo..=*hi).contains(v)));
+}
+
+/// Loss gradient against central differences of the loss, on a perturbed true grasp (the nearest
+/// points are piecewise constant, so a step of 1e-7 rarely crosses a switch).
+#[test]
+fn loss_gradient_matches_finite_differences() {
+    let grasp = true_grasp("bottle_lift");
+    let geometry = human_geometry(&grasp.hand);
+    let problem = ContactProblem {
+        hand: &geometry,
+        object: &grasp.object,
+        world_T_object: grasp.world_T_object,
+        object_targets: &grasp.object_targets,
+        hand_targets: &grasp.hand_targets,
+    };
+    let options = ContactOptOptions::default();
+    let mut rng = Rng::new(9);
+    let mut ws = loss::Workspace::default();
+    let (mut checked, mut agree) = (0, 0);
+    for _ in 0..4 {
+        let q: Vec<f64> = grasp.q.iter().map(|v| v + 0.01 * rng.normal()).collect();
+        let mut gradient = vec![0.0; q.len()];
+        let _ = problem.evaluate(&q, &options, Some(&mut gradient), false, &mut ws);
+        let scale = gradient.iter().map(|g| g.abs()).fold(0.0, f64::max);
+        for i in 0..q.len() {
+            let h = 1e-7;
+            let (mut plus, mut minus) = (q.clone(), q.clone());
+            plus[i] += h;
+            minus[i] -= h;
+            let fd = (problem.evaluate(&plus, &options, None, false, &mut ws).loss
+                - problem.evaluate(&minus, &options, None, false, &mut ws).loss)
+                / (2.0 * h);
+            checked += 1;
+            if (fd - gradient[i]).abs() <= 1e-3 * scale + 1e-6 {
+                agree += 1;
+            } else {
+                eprintln!("joint {i}: analytic {} vs finite difference {fd}", gradient[i]);
+            }
+        }
+    }
+    assert!(agree as f64 >= 0.95 * checked as f64, "{agree} of {checked} entries agree");
+}
+
+/// The CLI's path: a synthesized capture, reconstructed, refined on the human hand, retargeted
+/// to LEAP and refined on the robot's joints, then with targets from a file; bad target files
+/// are refused with the file named.
+#[test]
+fn refines_reconstructed_trajectories_on_human_and_robot_hands() {
+    let root = std::env::temp_dir().join(format!("vm-engine-contactopt-{}", std::process::id()));
+    let (capture, traj, robot) = (root.join("capture"), root.join("traj"), root.join("robot"));
+    let backend = crate::gpu::Backend::Cpu;
+    crate::synth::synthesize(&backend, &Scene::find("bottle_lift").unwrap(), &capture, None).unwrap();
+    crate::recon::reconstruct(&backend, &capture, &Default::default()).unwrap().write(&traj).unwrap();
+    let options = ContactOptOptions { iterations: 40, restarts: 1, ..Default::default() };
+    let estimate = TargetSource::Estimate { reach: 0.01 };
+    let human = refine_trajectory(&traj, &root.join("human_opt"), &options, TrajectoryHand::Human, &estimate).unwrap();
+    assert!(!human.is_empty());
+    let median = |v: Vec<f64>| {
+        let mut v = v;
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let before = median(human.iter().map(|f| f.before.loss).collect());
+    let after = median(human.iter().map(|f| f.after.loss).collect());
+    assert!(after < before, "{before} -> {after}");
+    let (shape, _) = crate::io::read_npy_f32(&root.join("human_opt/hand_q_opt.npy")).unwrap();
+    assert_eq!(shape[0], human.len().max(shape[0]));
+
+    let load = crate::robot::LoadOptions { floating_wrist: true, ..Default::default() };
+    let leap = crate::robot::Hand::bundled("leap", &load).unwrap();
+    let frames = crate::retarget::read_joint_frames(&traj.join("hand_joints.npy")).unwrap();
+    let scaling = crate::retarget::Retargeter::suggested_scaling(&leap).unwrap();
+    let solver = crate::retarget::Retargeter::for_hand(
+        &leap,
+        crate::retarget::RetargetOptions { scaling_factor: scaling, ..Default::default() },
+    )
+    .unwrap();
+    let rest = leap.model.configuration(&Default::default()).unwrap();
+    crate::retarget::write_robot_trajectory(&robot, &solver, &solver.solve_sequence(&frames, &rest).unwrap()).unwrap();
+    let q_path = robot.join("robot_q.npy");
+    let on_robot = TrajectoryHand::Robot { model: &leap.model, q_path: &q_path };
+    let rigid = ContactOptOptions { iterations: 40, restarts: 1, ..ContactOptOptions::rigid_hand() };
+    let refined = refine_trajectory(&traj, &root.join("robot_opt"), &rigid, on_robot, &estimate).unwrap();
+    let deepest = |r: &[FrameRefinement], after: bool| {
+        median(r.iter().map(|f| if after { f.after.max_penetration_mm } else { f.before.max_penetration_mm }).collect())
+    };
+    assert!(deepest(&refined, true) < deepest(&refined, false), "{refined:?}");
+    assert!(root.join("robot_opt/robot_q_opt.npy").exists());
+
+    // Targets from a file: contact 1 on the object samples nearest the hand's in the estimate, 0
+    // elsewhere, given once for every frame.
+    let mesh = crate::geom::TriMesh::load(&traj.join("object.obj")).unwrap();
+    let object = ObjectGeometry::from_mesh(&mesh, 500, 7, "test").unwrap();
+    let targets = root.join("targets");
+    std::fs::create_dir_all(&targets).unwrap();
+    let flat: Vec<f32> = object.surface.points.iter().flat_map(|s| s.position.to_array()).collect();
+    crate::io::write_npy_f32(&targets.join("object_points.npy"), &[500, 3], &flat).unwrap();
+    let contact: Vec<f32> = object.surface.points.iter().map(|s| if s.position.z > 0.0 { 1.0 } else { 0.0 }).collect();
+    crate::io::write_npy_f32(&targets.join("object_contact.npy"), &[500], &contact).unwrap();
+    let from_file = TargetSource::File(targets.clone());
+    let given = refine_trajectory(&traj, &root.join("file_opt"), &options, TrajectoryHand::Human, &from_file).unwrap();
+    assert_eq!(given.len(), human.len());
+    // Wrong shapes, values and frames name the file.
+    crate::io::write_npy_f32(&targets.join("object_contact.npy"), &[499], &contact[..499]).unwrap();
+    let err = refine_trajectory(&traj, &root.join("bad"), &options, TrajectoryHand::Human, &from_file).unwrap_err();
+    assert!(err.to_string().contains("object_contact.npy"), "{err}");
+    let shifted: Vec<f32> = flat.iter().map(|v| v + 0.05).collect();
+    crate::io::write_npy_f32(&targets.join("object_points.npy"), &[500, 3], &shifted).unwrap();
+    crate::io::write_npy_f32(&targets.join("object_contact.npy"), &[500], &contact).unwrap();
+    let err = refine_trajectory(&traj, &root.join("bad"), &options, TrajectoryHand::Human, &from_file).unwrap_err();
+    assert!(err.to_string().contains("object_points.npy") && err.to_string().contains("frame"), "{err}");
+    assert!(!root.join("bad").exists(), "no half-written output");
+    let narrow = vec![0.0f32; 7 * 26];
+    crate::io::write_npy_f32(&root.join("narrow.npy"), &[7, 26], &narrow).unwrap();
+    let narrow_path = root.join("narrow.npy");
+    let err = refine_trajectory(
+        &traj,
+        &root.join("bad"),
+        &options,
+        TrajectoryHand::Robot { model: &leap.model, q_path: &narrow_path },
+        &estimate,
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("narrow.npy"), "{err}");
+    let _ = std::fs::remove_dir_all(&root);
 }

@@ -183,33 +183,28 @@ impl PointGrid {
     }
 }
 
-/// Marks a voxel of a [`NearestField`] whose candidates are not computed yet.
-const UNFILLED: u32 = u32::MAX;
-
-/// Exact nearest-point queries within a fixed reach, answered from a voxel table of candidates
-/// that fills itself lazily: the structure for many queries that wander through the same region
-/// (an optimiser moving a hand near an object for thousands of iterations).
+/// Exact nearest-point queries within a fixed reach, answered from a voxel table of candidates:
+/// the structure for many queries that wander through the same region (an optimiser moving a hand
+/// near an object for thousands of iterations).
 ///
-/// For a voxel with centre `c` and half-diagonal `h`, let `d` be the distance from `c` to its
-/// nearest point. Any query `p` in the voxel has its nearest point within `d + h` of `p`, hence
-/// within `d + 2h` of `c`, so the points within `d + 2h` of `c` are a complete candidate list;
-/// if `d − h` exceeds the reach, no query in the voxel has a point within reach. A voxel's list is
-/// computed (with a [`PointGrid`]) the first time a query lands in it; later queries scan only the
-/// list, a handful of points near the surface and a few dozen a few centimetres out, where a shell
-/// search would visit hundreds of empty cells. The table spans the points' bounding box grown by
-/// the reach; queries outside it have no point within reach.
+/// For a voxel with centre `c`, let `s*` be the point nearest to `c` and `U` the distance from
+/// `s*` to the voxel's farthest corner. Every query `p` in the voxel has a point (`s*`) within
+/// `U`, so its nearest point lies within `U` of the voxel box: those points are a complete
+/// candidate list. If no point is within the reach plus the half-diagonal of `c`, no query in the
+/// voxel has a point within reach and the list is empty. Lists are computed once, with a
+/// [`PointGrid`], in parallel; a query scans one list: a handful of points near the surface, a
+/// few dozen a few centimetres out, where a shell search visits hundreds of empty cells. The table
+/// spans the points' bounding box grown by the reach; queries outside it have no point within
+/// reach.
 #[derive(Clone, Debug)]
 pub struct NearestField {
-    grid: PointGrid,
     points: Vec<Vec3>,
     reach: f32,
     origin: Vec3,
     cell: f32,
     dims: [usize; 3],
-    /// Per voxel: [`UNFILLED`] or an index into `spans`.
-    slots: Vec<u32>,
-    /// `candidates[span[0]..span[1]]` per filled voxel.
-    spans: Vec<[u32; 2]>,
+    /// `candidates[starts[v]..starts[v + 1]]` for voxel `v`.
+    starts: Vec<u32>,
     candidates: Vec<u32>,
 }
 
@@ -218,6 +213,7 @@ impl NearestField {
     /// `cell` (enlarged when the table would pass 2²¹ voxels). Errors as [`PointGrid::new`], and
     /// a reach that is not positive and finite.
     pub fn new(points: &[Vec3], cell: f32, reach: f32) -> Result<NearestField> {
+        use rayon::prelude::*;
         if !(reach.is_finite() && reach > 0.0) {
             return Err(Error::InvalidValue {
                 what: "nearest-point reach".into(),
@@ -236,17 +232,44 @@ impl NearestField {
             }
             cell *= 1.5;
         };
-        Ok(NearestField {
-            grid,
-            points: points.to_vec(),
-            reach,
-            origin,
-            cell,
-            dims,
-            slots: vec![UNFILLED; dims[0] * dims[1] * dims[2]],
-            spans: Vec::new(),
-            candidates: Vec::new(),
-        })
+        let half_diagonal = 0.5 * 3f32.sqrt() * cell;
+        // One z-slab per task: each returns its voxels' list lengths and concatenated lists.
+        let slabs: Vec<(Vec<u32>, Vec<u32>)> = (0..dims[2])
+            .into_par_iter()
+            .map(|z| {
+                let (mut lengths, mut lists, mut found) = (Vec::new(), Vec::new(), Vec::new());
+                for y in 0..dims[1] {
+                    for x in 0..dims[0] {
+                        let centre = origin + (Vec3::new(x as f32, y as f32, z as f32) + 0.5) * cell;
+                        let before = lists.len();
+                        if let Some((nearest, _)) = grid.nearest(centre, reach + half_diagonal) {
+                            let (box_lo, box_hi) = (centre - 0.5 * cell, centre + 0.5 * cell);
+                            let corner = (points[nearest] - box_lo).abs().max((points[nearest] - box_hi).abs());
+                            // Rounding margin: a candidate missed by one ulp would make answers inexact.
+                            let bound = corner.length().min(reach) * (1.0 + 1e-5) + 1e-7;
+                            found.clear();
+                            grid.within(centre, bound + half_diagonal * (1.0 + 1e-5), &mut found);
+                            lists.extend(found.iter().copied().filter(|&s| {
+                                let p = points[s as usize];
+                                (box_lo - p).max(p - box_hi).max(Vec3::ZERO).length_squared() <= bound * bound
+                            }));
+                        }
+                        lengths.push((lists.len() - before) as u32);
+                    }
+                }
+                (lengths, lists)
+            })
+            .collect();
+        let mut starts = Vec::with_capacity(dims[0] * dims[1] * dims[2] + 1);
+        let mut candidates = Vec::with_capacity(slabs.iter().map(|s| s.1.len()).sum());
+        starts.push(0u32);
+        for (lengths, lists) in slabs {
+            for length in lengths {
+                starts.push(starts.last().copied().unwrap_or(0) + length);
+            }
+            candidates.extend(lists);
+        }
+        Ok(NearestField { points: points.to_vec(), reach, origin, cell, dims, starts, candidates })
     }
 
     /// The reach given at construction, metres.
@@ -257,9 +280,9 @@ impl NearestField {
     /// The point nearest to `p` if one lies within the reach: `(index, squared distance)`. Exact
     /// (ties may resolve to another point at the same distance than [`PointGrid::nearest`]).
     #[inline]
-    pub fn nearest(&mut self, p: Vec3) -> Option<(usize, f32)> {
+    pub fn nearest(&self, p: Vec3) -> Option<(usize, f32)> {
         let rel = (p - self.origin) / self.cell;
-        if !(rel.cmpge(Vec3::ZERO).all()) {
+        if !rel.cmpge(Vec3::ZERO).all() {
             return None;
         }
         let c = [rel.x as usize, rel.y as usize, rel.z as usize];
@@ -267,52 +290,15 @@ impl NearestField {
             return None;
         }
         let key = (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0];
-        if self.slots[key] == UNFILLED {
-            self.fill(key, c);
-        }
-        let [first, last] = self.spans[self.slots[key] as usize];
+        let (first, last) = (self.starts[key] as usize, self.starts[key + 1] as usize);
         let mut best = (usize::MAX, self.reach * self.reach);
-        for &i in &self.candidates[first as usize..last as usize] {
+        for &i in &self.candidates[first..last] {
             let d2 = self.points[i as usize].distance_squared(p);
             if d2 <= best.1 {
                 best = (i as usize, d2);
             }
         }
         (best.0 != usize::MAX).then_some(best)
-    }
-
-    fn fill(&mut self, key: usize, c: [usize; 3]) {
-        let centre = self.origin + (Vec3::new(c[0] as f32, c[1] as f32, c[2] as f32) + 0.5) * self.cell;
-        let half_diagonal = 0.5 * 3f32.sqrt() * self.cell;
-        let first = self.candidates.len() as u32;
-        if let Some((nearest, d)) = self.grid.nearest(centre, self.reach + half_diagonal) {
-            // Every query in the box has a point within `bound` (the farthest corner from the
-            // centre's nearest point), so only points within `bound` of the box can be nearest.
-            let (lo, hi) = (centre - 0.5 * self.cell, centre + 0.5 * self.cell);
-            let far_corner = (self.points[nearest] - lo).abs().max((self.points[nearest] - hi).abs());
-            // Rounding margin: a candidate missed by one ulp would make the answer inexact.
-            let bound = far_corner.length().min(self.reach) * (1.0 + 1e-5) + 1e-7;
-            self.grid.within(
-                centre,
-                (d + 2.0 * half_diagonal).min(bound + half_diagonal) * (1.0 + 1e-5) + 1e-7,
-                &mut self.candidates,
-            );
-            let points = &self.points;
-            let keep_from = first as usize;
-            let mut write = keep_from;
-            for read in keep_from..self.candidates.len() {
-                let s = self.candidates[read];
-                let p = points[s as usize];
-                let outside = (lo - p).max(p - hi).max(Vec3::ZERO);
-                if outside.length_squared() <= bound * bound {
-                    self.candidates[write] = s;
-                    write += 1;
-                }
-            }
-            self.candidates.truncate(write);
-        }
-        self.slots[key] = self.spans.len() as u32;
-        self.spans.push([first, self.candidates.len() as u32]);
     }
 }
 
@@ -424,7 +410,7 @@ mod tests {
         let sphere = TriMesh::sphere(0.04, 32);
         let points: Vec<Vec3> = sample_surface(&sphere, 2000, &mut rng).iter().map(|s| s.position).collect();
         let reach = 0.03;
-        let mut field = NearestField::new(&points, 0.004, reach).unwrap();
+        let field = NearestField::new(&points, 0.004, reach).unwrap();
         let (mut inside, mut outside) = (0, 0);
         for k in 0..4000 {
             // Queries on and near the surface, and far out; twice each, the second from a filled voxel.
