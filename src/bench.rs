@@ -485,9 +485,12 @@ fn contactopt_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
     use crate::contactopt::{ContactOptOptions, ContactProblem, HandGeometry, ObjectGeometry, estimate_targets};
     use crate::human::{HandShape, HumanHand, Side};
     let hand = HumanHand::new(&HandShape::default(), Side::Right)?;
-    let hand_geometry = HandGeometry::new(&hand.model, hand.surface(800)?.as_ref().clone())?;
     let ball = crate::geom::TriMesh::sphere(0.033, 48);
+    // Setup, once per hand and per object (shared by every grasp of a batch).
+    let setup_started = Instant::now();
+    let hand_geometry = HandGeometry::new(&hand.model, hand.surface(800)?.as_ref().clone())?;
     let object = ObjectGeometry::from_mesh(&ball, 2048, 4, "bench ball")?;
+    let setup_ms = setup_started.elapsed().as_secs_f64() * 1e3;
     let world_T_object = glam::DAffine3::from_translation(glam::DVec3::new(0.06, 0.0, -0.045));
     let values = std::collections::BTreeMap::from([
         ("wrist_tz".to_string(), 0.005),
@@ -524,16 +527,29 @@ fn contactopt_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
         Ok(started.elapsed().as_secs_f64() * 1e3)
     })?;
     let shape = format!("{grasps} grasps 800x2048 250itx8");
-    Ok(vec![BenchRow::throughput(
-        "contactopt",
-        shape,
-        &Backend::Cpu,
-        format!("{} threads", rayon::current_num_threads()),
-        (ms, runs),
-        "wall (full schedule)",
-        grasps as f64,
-        "grasps",
-    )])
+    let threads = format!("{} threads", rayon::current_num_threads());
+    Ok(vec![
+        BenchRow::throughput(
+            "contactopt",
+            shape,
+            &Backend::Cpu,
+            threads.clone(),
+            (ms, runs),
+            "wall (full schedule)",
+            grasps as f64,
+            "grasps",
+        ),
+        BenchRow::throughput(
+            "contactopt_setup",
+            "hand 800 + object 2048 fields".into(),
+            &Backend::Cpu,
+            threads,
+            (setup_ms, 1),
+            "wall (once per hand and object)",
+            1.0,
+            "setups",
+        ),
+    ])
 }
 
 /// Every kernel on every backend in `backends`, in one run.

@@ -185,6 +185,25 @@ enum EvalCommand {
         #[arg(long)]
         temporal_weight: Option<f64>,
     },
+    /// Damage every bundled scene's true grasp (1–2 cm wrist offsets; pushes 5–10 mm into the
+    /// object), refine it with ContactOpt (true and estimated targets) and print before/after
+    /// penetration and contact gaps.
+    Contactopt {
+        /// Only these scenes (bundled names or scene files).
+        scenes: Vec<String>,
+        /// Damaged grasps of each kind per scene.
+        #[arg(long, default_value_t = 2)]
+        cases: usize,
+        /// Adam iterations per restart.
+        #[arg(long, default_value_t = 250)]
+        iterations: usize,
+        /// Restarts.
+        #[arg(long, default_value_t = 8)]
+        restarts: usize,
+        /// Also write the cases as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -306,6 +325,22 @@ fn main() -> anyhow::Result<()> {
             };
             let rows = vm_engine::recon::eval::eval_scenes(&backend, &scenes, &work, &Default::default())?;
             print!("{}", vm_engine::recon::eval::format_table(&rows));
+            if let Some(path) = json {
+                vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&rows)?.as_bytes())?;
+            }
+            Ok(())
+        }
+        Command::Eval { command: EvalCommand::Contactopt { scenes, cases, iterations, restarts, json } } => {
+            let scenes = if scenes.is_empty() {
+                vm_engine::synth::Scene::bundled()?
+            } else {
+                scenes.iter().map(|s| vm_engine::synth::Scene::find(s)).collect::<Result<_, _>>()?
+            };
+            let options = vm_engine::contactopt::ContactOptOptions { iterations, restarts, ..Default::default() };
+            let started = std::time::Instant::now();
+            let rows = vm_engine::contactopt::eval::eval_grasps(&scenes, &options, cases, 17)?;
+            print!("{}", vm_engine::contactopt::eval::table(&rows));
+            println!("{} refinements in {:.1} s", rows.len(), started.elapsed().as_secs_f64());
             if let Some(path) = json {
                 vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&rows)?.as_bytes())?;
             }

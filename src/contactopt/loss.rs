@@ -296,13 +296,8 @@ impl ContactProblem<'_> {
             }
             gradient.copy_from_slice(&hand.model.gradient_from_link_forces(&ws.poses, &force, &moment));
         }
-        let median = |mut v: Vec<f64>| {
-            if v.is_empty() {
-                return 0.0;
-            }
-            v.sort_by(f64::total_cmp);
-            v[v.len() / 2]
-        };
+        // No penetrating (or no contact) points: 0, not NaN.
+        let median = |v: Vec<f64>| if v.is_empty() { 0.0 } else { crate::linalg::median(v) };
         GraspMeasures {
             loss,
             max_penetration: penetrations.iter().copied().fold(0.0, f64::max),

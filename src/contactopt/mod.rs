@@ -10,15 +10,23 @@
 //! * penetration: for each hand point, its signed distance `d` along the nearest object sample's
 //!   normal, cost `ReLU(−d − allowance)` mean over hand points, weight `w_penetration`.
 //!
-//! Contact values are ContactOpt's capsule model ([`crate::kernels::contact`]); the gradient with
-//! respect to every hand point is analytic (contact gradients, object-sample gradients scattered to
-//! their nearest hand point, penetration along the normal) and reaches the configuration through
-//! the surface points' Jacobians ([`RobotModel::points_jacobian`]). Adam (AMSGrad) steps the
-//! configuration, the wrist translation at `translation_scale` of the learning rate as ContactOpt
-//! scales it, joints clamped into their limits. Restarts perturb the wrist (σ translation and
-//! rotation) and keep the lowest final loss. Nearest points come from uniform grids (objects once,
-//! the hand every iteration), exact, so the CPU cost per iteration grows with the points near each
-//! other rather than with their product.
+//! Contact values are ContactOpt's capsule model ([`crate::kernels::contact`]). The gradient with
+//! respect to every hand point is analytic (contact gradients, object-sample gradients scattered
+//! to their nearest hand point, penetration along the normal) and reaches the configuration
+//! through per-link forces and moments ([`crate::robot::RobotModel::gradient_from_link_forces`]),
+//! so it works on any model with a floating wrist: the human hand model or a robot hand. Adam
+//! (AMSGrad) steps the configuration, the wrist translation at `translation_scale` of the
+//! learning rate as ContactOpt scales it, joints clamped into their limits. Restarts perturb the
+//! wrist (σ translation and rotation) and keep the lowest final loss.
+//!
+//! Nearest points are exact within a reach of 3 cm (the capsule contact beyond is under 1/30):
+//! [`ObjectGeometry`] and [`HandGeometry`] hold voxel tables of candidates
+//! ([`crate::geom::grid::NearestField`]) built once per object and per hand, so an evaluation
+//! costs a short list scan per point rather than a search (see `loss.rs`).
+//!
+//! Entry points: [`optimize`] (one grasp), [`optimize_batch`] (many, in parallel),
+//! [`refine_trajectory`] (every frame of a trajectory's [t1, t2], human or robot hand, built-in or
+//! file targets) and [`eval::eval_grasps`] (damaged true grasps, before/after).
 
 use glam::{DAffine3, DQuat, DVec3, Vec3};
 use rayon::prelude::*;
@@ -26,6 +34,7 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 use crate::geom::grid::PointGrid;
 
+pub mod eval;
 mod loss;
 mod trajectory;
 use crate::kernels::contact::ContactModel;
@@ -134,6 +143,13 @@ pub struct ContactOptResult {
 }
 
 impl ContactProblem<'_> {
+    /// Loss under `options` and measures (penetration, contact gap) at `q`, without optimising.
+    /// Errors as [`optimize`].
+    pub fn measure(&self, q: &[f64], options: &ContactOptOptions) -> Result<GraspMeasures> {
+        self.validate(q)?;
+        Ok(self.evaluate(q, options, None, true, &mut loss::Workspace::default()))
+    }
+
     fn validate(&self, q: &[f64]) -> Result<()> {
         if self.hand.points.len() != self.hand_targets.len() {
             return Err(Error::ShapeMismatch {

@@ -1,59 +1,12 @@
+use super::eval::TrueGrasp;
 use super::*;
-use crate::geom::grid::SurfaceIndex;
-use crate::geom::sampling::sample_surface;
-use crate::human::{HandShape, HumanHand, Side};
-use crate::kernels::contact::{ContactSet, contact_maps};
+use crate::human::HumanHand;
 use crate::rng::Rng;
 use crate::synth::Scene;
-use glam::{DAffine3, Vec3};
 
-/// The true grasp of a bundled scene at t2 (human hand touching the object): the hand, its
-/// configuration, the object (prepared, in its rest frame) and its world pose, and the contact maps
-/// of that grasp as targets.
-struct TrueGrasp {
-    hand: HumanHand,
-    q: Vec<f64>,
-    object: ObjectGeometry,
-    world_T_object: DAffine3,
-    object_targets: Vec<f32>,
-    hand_targets: Vec<f32>,
-}
-
+/// The true grasp of a bundled scene, its contact maps as targets.
 fn true_grasp(scene: &str) -> TrueGrasp {
-    let scene = Scene::find(scene).unwrap();
-    let object = crate::geom::objects::bundled_object(&scene.object.name).unwrap();
-    let (lo, hi) = object.mesh.bounds();
-    let world_T_rest = scene.object.world_T_rest();
-    let place = |s: crate::geom::sampling::SurfacePoint| s.transformed(&world_T_rest);
-    let dense = SurfaceIndex::new(
-        sample_surface(&object.mesh, 20_000, &mut Rng::new(1)).into_iter().map(place).collect(),
-        object.mesh.total_area(),
-    )
-    .unwrap();
-    let hand = HumanHand::new(&HandShape::default().scaled(scene.hand.scale), Side::Right).unwrap();
-    let motion = crate::synth::motion::script(&scene, &hand, &dense, &world_T_rest, f64::from(hi.z - lo.z)).unwrap();
-    let q = motion.hand_q[motion.t2].clone();
-    let object_geometry = ObjectGeometry::from_mesh(&object.mesh, 2048, 2, &scene.object.name).unwrap();
-    let surface = hand.surface(800).unwrap();
-    let poses = hand.model.forward(&q);
-    let hand_points: Vec<Vec3> = surface
-        .iter()
-        .map(|p| poses[p.link as usize].transform_point3(Vec3::from(p.position).as_dvec3()).as_vec3())
-        .collect();
-    let mut set = ContactSet::new();
-    let placed: Vec<_> = object_geometry.surface.points.iter().map(|s| s.transformed(&world_T_rest)).collect();
-    let positions: Vec<Vec3> = placed.iter().map(|s| s.position).collect();
-    let normals: Vec<Vec3> = placed.iter().map(|s| s.normal).collect();
-    set.push(&hand_points, &positions, &normals).unwrap();
-    let maps = contact_maps(&crate::gpu::Backend::Cpu, &set, &ContactModel::CONTACTOPT).unwrap();
-    TrueGrasp {
-        hand,
-        q,
-        object: object_geometry,
-        world_T_object: world_T_rest,
-        object_targets: maps.object.iter().map(|c| c.contact).collect(),
-        hand_targets: maps.hand.iter().map(|c| c.contact).collect(),
-    }
+    eval::true_grasp(&Scene::find(scene).unwrap()).unwrap()
 }
 
 fn human_geometry(hand: &HumanHand) -> HandGeometry<'_> {
@@ -69,8 +22,8 @@ fn injected_offsets_are_pushed_out_and_gaps_closed() {
         hand: &geometry,
         object: &grasp.object,
         world_T_object: grasp.world_T_object,
-        object_targets: &grasp.object_targets,
-        hand_targets: &grasp.hand_targets,
+        object_targets: &grasp.object_contact,
+        hand_targets: &grasp.hand_contact,
     };
     let options = ContactOptOptions { iterations: 150, restarts: 2, ..Default::default() };
     let names = hand.model.actuated_names();
@@ -118,8 +71,8 @@ fn degenerate_input_gives_clear_errors() {
     let grasp = true_grasp("can_grasp");
     let q = &grasp.q;
     let geometry = human_geometry(&grasp.hand);
-    let zeros_o = vec![0.0; grasp.object_targets.len()];
-    let zeros_h = vec![0.0; grasp.hand_targets.len()];
+    let zeros_o = vec![0.0; grasp.object_contact.len()];
+    let zeros_h = vec![0.0; grasp.hand_contact.len()];
     let mut problem = ContactProblem {
         hand: &geometry,
         object: &grasp.object,
@@ -129,8 +82,8 @@ fn degenerate_input_gives_clear_errors() {
     };
     let err = optimize(&problem, q, &ContactOptOptions::default(), 1).unwrap_err().to_string();
     assert!(err.contains("zero everywhere"), "{err}");
-    problem.object_targets = &grasp.object_targets;
-    problem.hand_targets = &grasp.hand_targets;
+    problem.object_targets = &grasp.object_contact;
+    problem.hand_targets = &grasp.hand_contact;
     let mut bad = q.clone();
     bad[7] = f64::NAN;
     assert!(optimize(&problem, &bad, &ContactOptOptions::default(), 1).unwrap_err().to_string().contains("not finite"));
@@ -185,8 +138,8 @@ fn loss_gradient_matches_finite_differences() {
         hand: &geometry,
         object: &grasp.object,
         world_T_object: grasp.world_T_object,
-        object_targets: &grasp.object_targets,
-        hand_targets: &grasp.hand_targets,
+        object_targets: &grasp.object_contact,
+        hand_targets: &grasp.hand_contact,
     };
     let options = ContactOptOptions::default();
     let mut rng = Rng::new(9);
@@ -298,4 +251,20 @@ fn refines_reconstructed_trajectories_on_human_and_robot_hands() {
     .unwrap_err();
     assert!(err.to_string().contains("narrow.npy"), "{err}");
     let _ = std::fs::remove_dir_all(&root);
+}
+
+/// The eval's damage on two scenes, shortened schedule: with the true grasp's contact maps as
+/// targets, penetration and contact gaps come back under 2 mm.
+#[test]
+fn damaged_true_grasps_are_repaired() {
+    let scenes = [Scene::find("bottle_lift").unwrap(), Scene::find("box_push").unwrap()];
+    let options = ContactOptOptions { iterations: 120, restarts: 2, ..Default::default() };
+    let cases = eval::eval_grasps(&scenes, &options, 1, 5).unwrap();
+    eprintln!("{}", eval::table(&cases));
+    let repaired: Vec<_> = cases.iter().filter(|c| c.targets == "true").collect();
+    assert_eq!(repaired.len(), 4);
+    for case in repaired {
+        assert!(case.max_penetration_before_mm > 2.0 || case.gap_before_mm > 5.0, "{case:?}");
+        assert!(case.penetration_after_mm <= 2.0 && case.gap_after_mm <= 2.0, "{case:?}");
+    }
 }

@@ -17,6 +17,7 @@ use crate::geom::objects::bundled_object;
 use crate::geom::pose_from_rows;
 use crate::gpu::Backend;
 use crate::io::read_npy_f32;
+use crate::linalg::median;
 use crate::synth::{Scene, synthesize};
 
 /// Errors of one reconstructed capture (medians over frames).
@@ -44,16 +45,6 @@ pub struct ReconErrors {
     pub t2_error: i64,
     /// Frames flagged.
     pub flagged_frames: usize,
-}
-
-fn median(mut values: Vec<f64>) -> f64 {
-    values.retain(|v| v.is_finite());
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    values.sort_by(f64::total_cmp);
-    let n = values.len();
-    if n % 2 == 1 { values[n / 2] } else { 0.5 * (values[n / 2 - 1] + values[n / 2]) }
 }
 
 /// Reconstructs the synthetic capture in `dir` and compares it with its `truth/`.
