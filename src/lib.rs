@@ -37,6 +37,7 @@
 //! | [`recon`] | capture → hand–object trajectory (hand depth, object scale and pose, gravity, segments) |
 //! | [`retarget`] | human keypoints → robot configurations (position, vector, DexPilot; dex-retargeting configs) |
 //! | [`contactopt`] | ContactOpt grasp refinement (contact and penetration terms, Adam, restarts) |
+//! | [`sim`] | batched grasp disturbance checks (hand holds object, pushes, protocols as data) |
 //! | [`linalg`] | small dense solvers (Cholesky, symmetric eigen) |
 //! | [`io`] | atomic output files, PLY point clouds, PNG, `.npy`, OBJ |
 //! | [`mod@bench`] | the measurements behind `vm-engine bench` |
@@ -73,6 +74,7 @@ pub mod recon;
 pub mod retarget;
 pub mod rng;
 pub mod robot;
+pub mod sim;
 pub mod synth;
 
 pub use error::{Error, Result};

@@ -8,6 +8,7 @@ pub mod grid;
 pub mod mesh;
 pub mod objects;
 pub mod sampling;
+pub mod sdf;
 pub mod shapes;
 
 pub use mesh::TriMesh;

@@ -86,6 +86,41 @@ pub fn signed_volume(mesh: &TriMesh) -> f32 {
         .sum()
 }
 
+/// Volume, centre of mass and inertia of a solid bounded by a closed, outward-oriented mesh of
+/// uniform density.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MassProperties {
+    /// Volume, m³.
+    pub volume: f64,
+    /// Centre of mass (the mesh frame), m.
+    pub centre: glam::DVec3,
+    /// Inertia tensor about the centre of mass per unit density (the mesh frame's axes), m⁵;
+    /// multiply by the density (kg/m³) for kg·m².
+    pub inertia_per_density: glam::DMat3,
+}
+
+/// [`MassProperties`] of `mesh`: each triangle spans a tetrahedron with the origin, whose signed
+/// volume, centroid and second moment (`V/20 · (Σ vᵢvᵢᵀ + (Σ vᵢ)(Σ vᵢ)ᵀ)`) add up to the solid's,
+/// then the parallel-axis theorem moves the inertia to the centre of mass. Exact for closed
+/// meshes (overlapping closed parts count twice where they overlap).
+pub fn mass_properties(mesh: &TriMesh) -> MassProperties {
+    use glam::{DMat3, DVec3};
+    let (mut volume, mut first, mut second) = (0.0, DVec3::ZERO, DMat3::ZERO);
+    for t in 0..mesh.triangles.len() {
+        let [a, b, c] = mesh.corners(t).map(|v| v.as_dvec3());
+        let v = a.dot(b.cross(c)) / 6.0;
+        volume += v;
+        first += v * (a + b + c) / 4.0;
+        let s = a + b + c;
+        let outer = |x: DVec3, y: DVec3| DMat3::from_cols(x * y.x, x * y.y, x * y.z);
+        second += (outer(a, a) + outer(b, b) + outer(c, c) + outer(s, s)) * (v / 20.0);
+    }
+    let centre = if volume.abs() > 0.0 { first / volume } else { DVec3::ZERO };
+    let covariance = second - DMat3::from_cols(centre * centre.x, centre * centre.y, centre * centre.z) * volume;
+    let trace = covariance.x_axis.x + covariance.y_axis.y + covariance.z_axis.z;
+    MassProperties { volume, centre, inertia_per_density: DMat3::from_diagonal(DVec3::splat(trace)) - covariance }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -105,5 +140,27 @@ mod tests {
         let mut open = TriMesh::cuboid(Vec3::ONE);
         let _ = open.triangles.pop();
         assert!(!is_watertight(&open));
+    }
+
+    #[test]
+    fn mass_properties_of_a_box_and_a_shifted_cylinder() {
+        let cuboid = TriMesh::cuboid(glam::Vec3::new(0.1, 0.2, 0.3));
+        let m = mass_properties(&cuboid);
+        assert!((m.volume - 0.006).abs() < 1e-9 && m.centre.length() < 1e-9);
+        // I_xx = V (b² + c²) / 12.
+        let expected =
+            [0.2f64 * 0.2 + 0.3 * 0.3, 0.1 * 0.1 + 0.3 * 0.3, 0.1 * 0.1 + 0.2 * 0.2].map(|s| 0.006 * s / 12.0);
+        let diagonal = [m.inertia_per_density.x_axis.x, m.inertia_per_density.y_axis.y, m.inertia_per_density.z_axis.z];
+        for (got, want) in diagonal.iter().zip(expected) {
+            assert!((got - want).abs() < 1e-6 * want.max(1e-9) + 1e-12, "{got} vs {want}");
+        }
+        let cylinder = revolve(&[[0.0, 0.0], [1.0, 0.0], [1.0, 2.0], [0.0, 2.0]], 512);
+        let shifted =
+            cylinder.transformed(glam::Vec3::ONE, &glam::DAffine3::from_translation(glam::DVec3::new(3.0, 0.0, 0.0)));
+        let m = mass_properties(&shifted);
+        assert!((m.centre - glam::DVec3::new(3.0, 0.0, 1.0)).length() < 1e-4, "{}", m.centre);
+        // About its own axis: V r² / 2.
+        let want = std::f64::consts::PI * 2.0 / 2.0;
+        assert!((m.inertia_per_density.z_axis.z - want).abs() / want < 2e-3, "{}", m.inertia_per_density.z_axis.z);
     }
 }

@@ -198,6 +198,8 @@ fn build(urdf: &urdf_rs::Robot, base_dir: &Path, options: &LoadOptions) -> std::
                 origin: pose(&j.origin, &what)?,
                 axis: if kind.is_moving() { axis.normalize() } else { DVec3::X },
                 limits,
+                effort: (kind.is_moving() && j.limit.effort.is_finite() && j.limit.effort > 0.0)
+                    .then_some(j.limit.effort),
                 source: JointSource::Fixed,
                 mimics: mimic.as_ref().map(|m| m.0.clone()),
             },
@@ -268,6 +270,7 @@ fn build(urdf: &urdf_rs::Robot, base_dir: &Path, options: &LoadOptions) -> std::
                 origin: DAffine3::IDENTITY,
                 axis: axes[k],
                 limits: if k < 3 { Some((-10.0, 10.0)) } else { None },
+                effort: None,
                 source: JointSource::Fixed,
                 mimics: None,
             });

@@ -64,6 +64,9 @@ pub struct Joint {
     pub axis: DVec3,
     /// `(lower, upper)` limits for revolute and prismatic joints; `None` for continuous and fixed.
     pub limits: Option<(f64, f64)>,
+    /// The URDF `<limit effort>`: the most force (N) or torque (N·m) the actuator gives; `None`
+    /// where the URDF gives none or 0 (the floating wrist, fixed joints).
+    pub effort: Option<f64>,
     /// Where the value comes from.
     pub source: JointSource,
     /// The joint this one mimics in the URDF (before chains are composed), if any.

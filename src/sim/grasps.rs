@@ -1,0 +1,113 @@
+//! The grasp-set file: what DRO, ContactOpt, `eval-grasps` and users read and write.
+//!
+//! JSON, one file per hand:
+//!
+//! ```json
+//! {
+//!   "format": "vm-engine grasps 1",
+//!   "hand": "leap",
+//!   "grasps": [
+//!     { "object": "mustard_bottle",
+//!       "object_pose": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]],
+//!       "joints": { "wrist_tx": -0.09, "wrist_ty": 0.0, "wrist_tz": 0.05,
+//!                   "wrist_rx": 0.0, "wrist_ry": 1.57, "wrist_rz": 0.0, "1": 0.6 },
+//!       "label": "good" }
+//!   ]
+//! }
+//! ```
+//!
+//! * `hand`: a bundled hand name or a `hand.toml` path, as `--hand` takes it.
+//! * `object`: a name the evaluation resolves (a bundled object, or a key of `--objects`).
+//! * `object_pose`: `world_T_object`, row-major 4 × 4 (metres); the identity if absent.
+//! * `joints`: joint values by name (radians or metres); the floating wrist's `wrist_tx … wrist_rz`
+//!   place the hand (translation, then roll–pitch–yaw about the wrist's own axes as the model's
+//!   chain applies them); joints not named take 0 clamped into their limits.
+//! * `label`: free text (`good`, `marginal`, `bad` in our test sets), carried into results.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::robot::RobotModel;
+
+/// The format tag of grasp-set files.
+pub const FORMAT: &str = "vm-engine grasps 1";
+
+/// One grasp.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GraspRecord {
+    /// The object's name.
+    pub object: String,
+    /// `world_T_object`, row-major.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub object_pose: Option<[[f64; 4]; 4]>,
+    /// Joint values by name.
+    pub joints: BTreeMap<String, f64>,
+    /// Free-text label.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub label: Option<String>,
+}
+
+/// A grasp-set file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GraspSet {
+    /// [`FORMAT`].
+    pub format: String,
+    /// The hand.
+    pub hand: String,
+    /// The grasps.
+    pub grasps: Vec<GraspRecord>,
+}
+
+impl GraspSet {
+    /// Reads and checks `path`: the format tag, finite values. Errors name the file and grasp.
+    pub fn load(path: &Path) -> Result<GraspSet> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let set: GraspSet = serde_json::from_str(&text)
+            .map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })?;
+        let fail = |message: String| Error::Format { path: path.to_path_buf(), message };
+        if set.format != FORMAT {
+            return Err(fail(format!("format {:?}, expected {FORMAT:?}", set.format)));
+        }
+        for (g, grasp) in set.grasps.iter().enumerate() {
+            if let Some((name, v)) = grasp.joints.iter().find(|(_, v)| !v.is_finite()) {
+                return Err(fail(format!("grasp {g}: joint {name:?} = {v} is not finite")));
+            }
+            if grasp.object_pose.is_some_and(|rows| rows.iter().flatten().any(|v| !v.is_finite())) {
+                return Err(fail(format!("grasp {g}: object_pose is not finite")));
+            }
+        }
+        Ok(set)
+    }
+
+    /// Writes the set to `path` (atomically).
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let json = serde_json::to_string_pretty(self)
+            .map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })?;
+        crate::io::write_atomically(path, json.as_bytes())
+    }
+}
+
+impl GraspRecord {
+    /// The configuration of `model` this grasp names. Errors: a joint `model` lacks (named with
+    /// the grasp's index `g` and `path`).
+    pub fn configuration(&self, model: &RobotModel, g: usize, path: &Path) -> Result<Vec<f64>> {
+        let names = model.actuated_names();
+        if let Some(missing) = self.joints.keys().find(|k| !names.contains(&k.as_str())) {
+            return Err(Error::Format {
+                path: path.to_path_buf(),
+                message: format!("grasp {g}: hand {:?} has no actuated joint {missing:?}", model.name),
+            });
+        }
+        model.configuration(&self.joints)
+    }
+
+    /// `world_T_object`.
+    pub fn world_T_object(&self) -> glam::DAffine3 {
+        self.object_pose.as_ref().map_or(glam::DAffine3::IDENTITY, crate::geom::pose_from_rows)
+    }
+}

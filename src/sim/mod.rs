@@ -1,0 +1,641 @@
+//! Batched grasp disturbance checks: a hand holds an object, forces push the object from several
+//! directions, and the grasp succeeds if the object stays close (components.md §6).
+//!
+//! # The model
+//!
+//! * **Object**: one free rigid body, mass from its own data or the protocol's density, centre of
+//!   mass and inertia from its closed mesh ([`crate::geom::shapes::mass_properties`]), collision
+//!   through a signed distance grid of the mesh ([`SdfGrid`]; a convex decomposition such as YCB's
+//!   `collision_vhacd.obj` is a union of closed parts and works as is).
+//! * **Hand**: the wrist is fixed at the grasp pose. Contacts are tested at surface points of the
+//!   hand's collision geometry (each carrying its share of its link's area) against the object's
+//!   grid. Finger joints are position-driven: stiffness `k`, damping `d`, torque limited to the
+//!   effort; the links are taken as massless (PhysX drives with damping 200 on 10 g links are
+//!   heavily overdamped), so a joint moves at the velocity where drive and contact torques
+//!   balance: `q̇ = (k·e + τ_contact)/d` while the contact torque is within the effort, slowing to
+//!   a stall as it reaches it (the drive can push no harder), backing off beyond.
+//! * **Contacts**: compliant, per hand point inside the object: normal force `A·(k_c δ + c_c δ̇)`
+//!   over the point's area `A`, and Coulomb friction through a tangential spring–damper anchored
+//!   where the contact started, capped at `μ·F_n` (a capped contact slides, with the full `μ·F_n`
+//!   against the slip).
+//! * **Integration**: the object steps with linearly implicit Euler: the contact forces'
+//!   dependence on the object's new velocity (normal and sticking tangential springs and dampers)
+//!   enters a 6 × 6 system, so steps as long as the protocols' (1/60 s, 2 substeps) stay stable
+//!   with stiff contacts. Sticking or sliding is decided per contact by re-solving until no
+//!   sticking contact leaves its friction cone. The fingers then step explicitly (their
+//!   stiffness-to-damping ratio keeps that stable).
+//!
+//! Trials are independent: [`simulate_batch`] runs them in parallel on the CPU.
+
+pub mod grasps;
+pub mod protocol;
+
+use std::collections::BTreeMap;
+
+use glam::{DAffine3, DMat3, DQuat, DVec3, Vec3};
+
+pub use protocol::{Criterion, Protocol, Push, Squeeze};
+
+use crate::error::{Error, Result};
+use crate::geom::TriMesh;
+use crate::geom::sdf::SdfGrid;
+use crate::robot::{RobotModel, SurfaceOptions, SurfaceSource};
+
+/// A hand point that can touch the object.
+#[derive(Clone, Copy, Debug)]
+struct ContactPoint {
+    link: usize,
+    local: DVec3,
+    /// Share of its link's surface, m².
+    area: f64,
+}
+
+/// A link's contact points (a range of [`SimHand::points`]) and bounding sphere.
+#[derive(Clone, Copy, Debug)]
+struct LinkPoints {
+    link: usize,
+    range: (usize, usize),
+    centre: DVec3,
+    radius: f64,
+}
+
+/// A hand prepared for simulation: model (with a floating wrist), contact points and the closing
+/// direction of each squeezed joint. Build once per hand.
+#[derive(Clone, Debug)]
+pub struct SimHand<'a> {
+    /// The hand model.
+    pub model: &'a RobotModel,
+    points: Vec<ContactPoint>,
+    links: Vec<LinkPoints>,
+    /// Per actuated joint: +1 or −1 if increasing it closes the hand, `None` if it is not squeezed.
+    closing: Vec<Option<f64>>,
+    /// Per actuated joint: the URDF effort.
+    effort: Vec<Option<f64>>,
+    wrist: [usize; 6],
+}
+
+impl<'a> SimHand<'a> {
+    /// `model` (loaded with a floating wrist) with `count` contact points on its collision
+    /// geometry. `closing` maps joint names to closed-grasp targets (a hand description's
+    /// `closing` table): a joint closes in the direction from its open value (0, clamped into its
+    /// limits) towards the target; joints not listed are held, not squeezed.
+    ///
+    /// Errors: no floating wrist, a closing joint the model lacks or that is not actuated, no
+    /// collision or visual geometry with area.
+    pub fn new(model: &'a RobotModel, closing: &BTreeMap<String, f64>, count: usize) -> Result<SimHand<'a>> {
+        let wrist = model.wrist_indices().ok_or_else(|| Error::InvalidValue {
+            what: format!("robot {:?}", model.name),
+            problem: "has no floating wrist (load it with floating_wrist)".into(),
+        })?;
+        let names = model.actuated_names();
+        let limits = model.actuated_limits();
+        let mut closing_sign = vec![None; names.len()];
+        for (joint, target) in closing {
+            let i = names.iter().position(|n| n == joint).ok_or_else(|| Error::InvalidValue {
+                what: format!("closing joint {joint:?}"),
+                problem: format!("robot {:?} has no actuated joint of that name", model.name),
+            })?;
+            let open = 0f64.clamp(limits[i].0, limits[i].1);
+            closing_sign[i] = (target - open).abs().gt(&1e-9).then(|| (target - open).signum());
+        }
+        let mut effort = vec![None; names.len()];
+        for joint in &model.joints {
+            if let crate::robot::JointSource::Actuated(i) = joint.source {
+                effort[i] = joint.effort;
+            }
+        }
+        let mut sampled = model
+            .surface_points(&SurfaceOptions { count, source: SurfaceSource::Collision, seed: 0 })?
+            .as_ref()
+            .clone();
+        sampled.sort_by_key(|p| p.link);
+        // Each link's area (collision geometry, else visual, as the sampler chose) shared by its points.
+        let link_area = |l: usize| -> f64 {
+            let link = &model.links[l];
+            let shapes = if link.collisions.is_empty() { &link.visuals } else { &link.collisions };
+            shapes.iter().map(|g| f64::from(g.shape.to_mesh().total_area())).sum()
+        };
+        let mut points = Vec::with_capacity(sampled.len());
+        let mut links = Vec::new();
+        let mut start = 0;
+        while start < sampled.len() {
+            let link = sampled[start].link as usize;
+            let end = start + sampled[start..].iter().take_while(|p| p.link as usize == link).count();
+            let area = link_area(link) / (end - start) as f64;
+            let local: Vec<DVec3> = sampled[start..end].iter().map(|p| Vec3::from(p.position).as_dvec3()).collect();
+            let centre = local.iter().sum::<DVec3>() / local.len() as f64;
+            let radius = local.iter().map(|p| p.distance(centre)).fold(0.0, f64::max);
+            links.push(LinkPoints { link, range: (points.len(), points.len() + local.len()), centre, radius });
+            points.extend(local.into_iter().map(|local| ContactPoint { link, local, area }));
+            start = end;
+        }
+        Ok(SimHand { model, points, links, closing: closing_sign, effort, wrist })
+    }
+
+    /// Contact points in all.
+    pub fn point_count(&self) -> usize {
+        self.points.len()
+    }
+}
+
+/// An object prepared for simulation. Build once per object and share it across trials.
+#[derive(Clone, Debug)]
+pub struct SimObject {
+    /// Name (in results and errors).
+    pub name: String,
+    sdf: SdfGrid,
+    /// Mass, kg; `None`: the protocol's density times the volume.
+    pub mass: Option<f64>,
+    volume: f64,
+    /// Centre of mass, mesh frame, m.
+    pub centre: DVec3,
+    inertia_per_density: DMat3,
+    /// Radius of a sphere about the centre of mass holding the mesh, m.
+    radius: f64,
+}
+
+/// Grid spacing of object distance fields, m.
+const SDF_CELL: f32 = 0.002;
+/// Distance fields are exact this far from the surface, m.
+const SDF_BAND: f32 = 0.01;
+
+impl SimObject {
+    /// `mesh` (closed, outward-oriented; its own frame) with mass `mass` (kg) or none (the
+    /// protocol's density then gives it). Errors name `name`: a mesh that is not watertight, a
+    /// mass that is not positive.
+    pub fn from_mesh(mesh: &TriMesh, mass: Option<f64>, name: &str) -> Result<SimObject> {
+        if let Some(m) = mass
+            && !(m.is_finite() && m > 0.0)
+        {
+            return Err(Error::InvalidValue {
+                what: format!("object {name:?} mass"),
+                problem: format!("{m} kg is not positive"),
+            });
+        }
+        let sdf = SdfGrid::from_mesh(mesh, SDF_CELL, SDF_BAND, &format!("object {name:?}"))?;
+        let properties = crate::geom::shapes::mass_properties(mesh);
+        let radius = mesh.vertices.iter().map(|v| v.as_dvec3().distance(properties.centre)).fold(0.0, f64::max);
+        Ok(SimObject {
+            name: name.into(),
+            sdf,
+            mass,
+            volume: properties.volume,
+            centre: properties.centre,
+            inertia_per_density: properties.inertia_per_density,
+            radius,
+        })
+    }
+
+    /// Mass under `protocol`, kg.
+    pub fn mass_under(&self, protocol: &Protocol) -> f64 {
+        self.mass.unwrap_or(protocol.density * self.volume)
+    }
+}
+
+/// One grasp to test: the hand's configuration (actuated joints, floating wrist included) and the
+/// object's pose, both in the world frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Trial {
+    /// Hand configuration.
+    pub q: Vec<f64>,
+    /// `world_T_object` (the mesh frame).
+    pub world_T_object: DAffine3,
+}
+
+/// The outcome of one trial.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct TrialResult {
+    /// Whether the object stayed within the threshold under the protocol's criterion.
+    pub success: bool,
+    /// The displacement the criterion judged, m.
+    pub displacement: f64,
+    /// Each push's own displacement (end − start), m.
+    pub push_displacements: Vec<f64>,
+    /// Hand points in contact after the squeeze.
+    pub contacts_after_squeeze: usize,
+    /// Deepest hand point after the squeeze, m.
+    pub max_penetration: f64,
+    /// Object centre-of-mass positions (world), one per control step, when recorded.
+    pub curve: Option<Vec<[f32; 3]>>,
+}
+
+/// Per contact, what the implicit solve needs.
+struct Contact {
+    point: usize,
+    /// Lever from the centre of mass, world.
+    lever: DVec3,
+    normal: DVec3,
+    /// Contact force on the object at zero object velocity change (spring plus hand-motion damping).
+    force0: DVec3,
+    /// Force on the object per unit object-point velocity (`force = force0 − b · v_point`).
+    b: DMat3,
+    /// Normal part of `force0` and `b`, for the friction cone.
+    normal0: f64,
+    normal_b: DVec3,
+    /// Stick part (tangential) separately, to replace it by sliding friction.
+    tangent0: DVec3,
+    tangent_b: DMat3,
+    /// Penetration depth, m.
+    depth: f64,
+    /// The hand point's velocity and the tangent-plane projection, for the anchor's update.
+    hand_velocity: DVec3,
+    tangent_projection: DMat3,
+    sliding: bool,
+    /// Direction of the sliding friction force on the object.
+    slide_direction: DVec3,
+}
+
+/// `[r]×`.
+fn cross_matrix(r: DVec3) -> DMat3 {
+    DMat3::from_cols(DVec3::new(0.0, r.z, -r.y), DVec3::new(-r.z, 0.0, r.x), DVec3::new(r.y, -r.x, 0.0))
+}
+
+/// Runs `trial` under `protocol`; records the object's path if `record`.
+///
+/// Errors: a configuration of the wrong length or not finite, a protocol that does not validate.
+pub fn simulate(
+    hand: &SimHand,
+    object: &SimObject,
+    trial: &Trial,
+    protocol: &Protocol,
+    record: bool,
+) -> Result<TrialResult> {
+    protocol
+        .validate()
+        .map_err(|problem| Error::InvalidValue { what: format!("protocol {:?}", protocol.name), problem })?;
+    let model = hand.model;
+    let n = model.actuated_len();
+    if trial.q.len() != n {
+        return Err(Error::ShapeMismatch { what: "grasp configuration".into(), expected: n, got: trial.q.len() });
+    }
+    if let Some(i) = trial.q.iter().position(|v| !v.is_finite()) {
+        return Err(Error::InvalidValue {
+            what: format!("grasp configuration entry {i} ({})", model.actuated_names()[i]),
+            problem: "is not finite".into(),
+        });
+    }
+    if !trial.world_T_object.is_finite() {
+        return Err(Error::InvalidValue { what: "object pose".into(), problem: "is not finite".into() });
+    }
+    let limits = model.actuated_limits();
+    let mass = object.mass_under(protocol);
+    let inertia_body = object.inertia_per_density * (mass / object.volume);
+    // Squeeze: start and target per joint.
+    let grasp = &trial.q;
+    let mut q = grasp.clone();
+    let mut target = grasp.clone();
+    for i in 0..n {
+        let Some(sign) = hand.closing[i] else { continue };
+        let (lo, hi) = limits[i];
+        let (open_limit, close_limit) = if sign > 0.0 { (lo, hi) } else { (hi, lo) };
+        q[i] = grasp[i] + protocol.squeeze.start_open_fraction * (open_limit - grasp[i]);
+        target[i] = (grasp[i]
+            + protocol.squeeze.target_close_fraction * (close_limit - grasp[i])
+            + sign * protocol.squeeze.target_close_offset)
+            .clamp(lo, hi);
+    }
+    let effort: Vec<f64> = (0..n).map(|i| protocol.effort.or(hand.effort[i]).unwrap_or(f64::INFINITY)).collect();
+    // Object state: pose of the mesh frame and velocities of the centre of mass.
+    let (_, mut rotation, mut translation) = trial.world_T_object.to_scale_rotation_translation();
+    let (mut velocity, mut spin) = (DVec3::ZERO, DVec3::ZERO);
+    let com = |rotation: DQuat, translation: DVec3| translation + rotation * object.centre;
+    let h = protocol.dt / protocol.substeps as f64;
+    let (k_c, c_c, mu) = (protocol.contact_stiffness, protocol.contact_damping, protocol.friction);
+    let mut previous: Vec<Option<DVec3>> = vec![None; hand.points.len()];
+    let mut bristle = vec![DVec3::ZERO; hand.points.len()];
+    let mut contacts: Vec<Contact> = Vec::new();
+    let mut curve = record.then(Vec::new);
+    let mut path_start = DVec3::ZERO;
+    let (mut push_displacements, mut max_distance) = (Vec::new(), 0.0f64);
+    let (mut contacts_after_squeeze, mut max_penetration) = (0, 0.0f64);
+    // Phases: the squeeze (no force), then each push.
+    let phases: Vec<(usize, DVec3)> = std::iter::once((protocol.squeeze.steps, DVec3::ZERO))
+        .chain(
+            protocol.pushes.iter().map(|p| (p.steps, DVec3::from_array(p.direction) * protocol.force_per_mass * mass)),
+        )
+        .collect();
+    for (phase, &(steps, push)) in phases.iter().enumerate() {
+        if phase == 1 {
+            path_start = com(rotation, translation);
+        }
+        let phase_start = com(rotation, translation);
+        for _ in 0..steps {
+            for _ in 0..protocol.substeps {
+                let poses = model.forward(&q);
+                let x = com(rotation, translation);
+                let mesh_T_world = DAffine3::from_rotation_translation(rotation, translation).inverse();
+                contacts.clear();
+                let mut deepest = 0.0f64;
+                for link in &hand.links {
+                    let pose = poses[link.link];
+                    let near = pose.transform_point3(link.centre).distance(x) <= link.radius + object.radius + 0.005;
+                    for i in link.range.0..link.range.1 {
+                        let point = &hand.points[i];
+                        if !near {
+                            previous[i] = None;
+                            bristle[i] = DVec3::ZERO;
+                            continue;
+                        }
+                        let p = pose.transform_point3(point.local);
+                        let u = previous[i].map_or(DVec3::ZERO, |prev| (p - prev) / h);
+                        previous[i] = Some(p);
+                        let sample = object.sdf.sample(mesh_T_world.transform_point3(p).as_vec3());
+                        let Some((d, g)) = sample.filter(|(d, _)| *d < 0.0) else {
+                            bristle[i] = DVec3::ZERO;
+                            continue;
+                        };
+                        let depth = -f64::from(d);
+                        deepest = deepest.max(depth);
+                        let normal = (rotation * g.as_dvec3()).normalize_or_zero();
+                        if normal == DVec3::ZERO {
+                            continue;
+                        }
+                        let a = point.area;
+                        let nn = DMat3::from_cols(normal * normal.x, normal * normal.y, normal * normal.z);
+                        let tangent_projection = DMat3::IDENTITY - nn;
+                        // Force on the object: normal push-away and the tangential spring's pull,
+                        // each linear in the object point's velocity over the step.
+                        let normal0 = -a * k_c * depth + a * c_c * u.dot(normal);
+                        let normal_b = (a * k_c * h + a * c_c) * normal;
+                        let anchored = tangent_projection * bristle[i];
+                        let tangent0 = a * k_c * anchored + a * c_c * (tangent_projection * u);
+                        let tangent_b = tangent_projection * (a * k_c * h + a * c_c);
+                        contacts.push(Contact {
+                            point: i,
+                            lever: p - x,
+                            normal,
+                            force0: normal0 * normal + tangent0,
+                            b: nn * (a * k_c * h + a * c_c) + tangent_b,
+                            normal0,
+                            normal_b,
+                            tangent0,
+                            tangent_b,
+                            depth,
+                            hand_velocity: u,
+                            tangent_projection,
+                            sliding: false,
+                            slide_direction: DVec3::ZERO,
+                        });
+                        bristle[i] = anchored;
+                    }
+                }
+                // Linearly implicit step of the object, re-solved while sticking contacts leave
+                // their friction cones.
+                let rotation_matrix = DMat3::from_quat(rotation);
+                let inertia = rotation_matrix * inertia_body * rotation_matrix.transpose();
+                let gravity = DVec3::from_array(protocol.gravity) * mass;
+                let mut solution = [0.0; 6];
+                for _ in 0..4 {
+                    let mut a6 = [0.0; 36];
+                    let mut rhs = [0.0; 6];
+                    for r in 0..3 {
+                        a6[r * 6 + r] = mass * (1.0 + h * protocol.object_linear_damping);
+                        for c in 0..3 {
+                            a6[(3 + r) * 6 + 3 + c] = inertia.col(c)[r] * (1.0 + h * protocol.object_angular_damping);
+                        }
+                    }
+                    let momentum = inertia * spin;
+                    let external = push + gravity;
+                    for r in 0..3 {
+                        rhs[r] = mass * velocity[r] + h * external[r];
+                        rhs[3 + r] = momentum[r];
+                    }
+                    for contact in &contacts {
+                        let (force0, b) = if contact.sliding {
+                            // Sliding: the full cone against the trial direction, no tangential stiffness.
+                            let normal_force = -contact.normal0.min(0.0);
+                            let direction = contact.slide_direction;
+                            (
+                                contact.normal0 * contact.normal + mu * normal_force * direction,
+                                contact.b - contact.tangent_b,
+                            )
+                        } else {
+                            (contact.force0, contact.b)
+                        };
+                        // J = [I | −[r]×]: point velocity = v + ω × r; Jᵀ F = (F, r × F).
+                        let rx = cross_matrix(contact.lever);
+                        let j_angular = -rx;
+                        let torque0 = contact.lever.cross(force0);
+                        for r in 0..3 {
+                            rhs[r] += h * force0[r];
+                            rhs[3 + r] += h * torque0[r];
+                        }
+                        // Blocks: Jᵀ B J = [[B, B·(−[r]×)], [[r]× B, [r]× B (−[r]×)]].
+                        let blocks = [(b, 0, 0), (b * j_angular, 0, 3), (rx * b, 3, 0), (rx * b * j_angular, 3, 3)];
+                        for (block, row, col) in blocks {
+                            for r in 0..3 {
+                                for c in 0..3 {
+                                    a6[(row + r) * 6 + col + c] += h * block.col(c)[r];
+                                }
+                            }
+                        }
+                    }
+                    solution = match crate::linalg::solve_spd(&a6, &rhs, 0.0) {
+                        Some(s) => s.try_into().unwrap_or([0.0; 6]),
+                        None => solve_general(&a6, &rhs).unwrap_or([0.0; 6]),
+                    };
+                    let (v_new, w_new) = (
+                        DVec3::new(solution[0], solution[1], solution[2]),
+                        DVec3::new(solution[3], solution[4], solution[5]),
+                    );
+                    let mut changed = false;
+                    for contact in contacts.iter_mut().filter(|c| !c.sliding) {
+                        let point_velocity = v_new + w_new.cross(contact.lever);
+                        let normal_force = -(contact.normal0 - contact.normal_b.dot(point_velocity)).min(0.0);
+                        let tangential = contact.tangent0 - contact.tangent_b * point_velocity;
+                        if tangential.length() > mu * normal_force + 1e-12 {
+                            // Slides, with friction along the force sticking would have needed.
+                            contact.sliding = true;
+                            contact.slide_direction = tangential.normalize_or_zero();
+                            changed = true;
+                        }
+                    }
+                    if !changed {
+                        break;
+                    }
+                }
+                let (v_new, w_new) = (
+                    DVec3::new(solution[0], solution[1], solution[2]),
+                    DVec3::new(solution[3], solution[4], solution[5]),
+                );
+                // Contact forces at the new velocity: the hand feels their opposite.
+                let links = model.links.len();
+                let (mut force, mut moment) = (vec![DVec3::ZERO; links], vec![DVec3::ZERO; links]);
+                for contact in &contacts {
+                    let point_velocity = v_new + w_new.cross(contact.lever);
+                    let normal_force = (contact.normal0 - contact.normal_b.dot(point_velocity)).min(0.0);
+                    let mut tangential = contact.tangent0 - contact.tangent_b * point_velocity;
+                    let cap = -mu * normal_force;
+                    if contact.sliding || tangential.length() > cap {
+                        tangential = tangential.normalize_or_zero() * cap;
+                    }
+                    // The hand feels the springs at the object's new pose; the dampers act on the
+                    // finger's own new rate, implicitly, below.
+                    let a = hand.points[contact.point].area;
+                    let spring_normal = (-a * k_c * (contact.depth + h * contact.normal.dot(point_velocity))).min(0.0);
+                    let on_object = spring_normal * contact.normal + tangential.clamp_length_max(-mu * spring_normal);
+                    // The spring stretches by the slip over the step; a sliding contact's anchor is
+                    // dragged along so that the spring holds no more than the cone allows.
+                    let slip = contact.tangent_projection * (contact.hand_velocity - point_velocity);
+                    let mut stretch = bristle[contact.point] + h * slip;
+                    if stretch.length() * a * k_c > cap {
+                        stretch = stretch.normalize_or_zero() * (cap / (a * k_c));
+                    }
+                    bristle[contact.point] = stretch;
+                    let link = hand.points[contact.point].link;
+                    let p = x + contact.lever;
+                    force[link] -= on_object;
+                    moment[link] -= p.cross(on_object);
+                }
+                velocity = v_new;
+                spin = w_new;
+                let x_new = x + h * velocity;
+                rotation = (DQuat::from_scaled_axis(spin * h) * rotation).normalize();
+                translation = x_new - rotation * object.centre;
+                // Fingers: massless, overdamped drives, effort-limited; each joint's rate is
+                // implicit in its own contact stiffness (Σ over its contacts of the point's
+                // stiffness times the squared motion per unit joint rate), or stiff contacts on a
+                // weakly damped joint would overshoot.
+                let tau_contact = model.gradient_from_link_forces(&poses, &force, &moment);
+                let mut joint_stiffness = vec![0.0; n];
+                if !contacts.is_empty() {
+                    let frames: Vec<(DVec3, DVec3)> = model
+                        .joints
+                        .iter()
+                        .map(|j| {
+                            let frame = poses[j.parent] * j.origin;
+                            (frame.matrix3 * j.axis, frame.translation)
+                        })
+                        .collect();
+                    for contact in &contacts {
+                        let point = &hand.points[contact.point];
+                        let weight = point.area * (h * k_c + c_c);
+                        let p = x + contact.lever;
+                        let mut current = point.link;
+                        while let Some(j) = model.links[current].parent_joint {
+                            let joint = &model.joints[j];
+                            let (column, scale) = match joint.source {
+                                crate::robot::JointSource::Actuated(i) => (Some(i), 1.0),
+                                crate::robot::JointSource::Mimic { actuated, multiplier, .. } => {
+                                    (Some(actuated), multiplier)
+                                }
+                                crate::robot::JointSource::Fixed => (None, 0.0),
+                            };
+                            if let Some(i) = column {
+                                let (axis, origin) = frames[j];
+                                let motion = match joint.kind {
+                                    crate::robot::JointKind::Prismatic => axis,
+                                    crate::robot::JointKind::Fixed => DVec3::ZERO,
+                                    _ => axis.cross(p - origin),
+                                };
+                                joint_stiffness[i] += weight * (scale * motion).length_squared();
+                            }
+                            current = joint.parent;
+                        }
+                    }
+                }
+                for i in 0..n {
+                    if hand.wrist.contains(&i) {
+                        continue;
+                    }
+                    // Massless link: the drive torque clamp(k·e − d·q̇, ±E) balances the contact
+                    // torque at the new position, τ_c − K·h·q̇. The left side falls with q̇, so
+                    // the root is in the linear region or on one of the two saturated branches.
+                    let (k, d, e) = (protocol.stiffness, protocol.damping, effort[i]);
+                    let drive = k * (target[i] - q[i]);
+                    let stiffness_h = joint_stiffness[i];
+                    let linear = (drive + tau_contact[i]) / (d + stiffness_h);
+                    let torque = drive - d * linear;
+                    let rate = if torque > e && stiffness_h > 0.0 {
+                        (e + tau_contact[i]) / stiffness_h
+                    } else if torque < -e && stiffness_h > 0.0 {
+                        (-e + tau_contact[i]) / stiffness_h
+                    } else {
+                        linear
+                    };
+                    q[i] = (q[i] + h * rate).clamp(limits[i].0, limits[i].1);
+                }
+                if phase == 0 {
+                    max_penetration = deepest;
+                    contacts_after_squeeze = contacts.len();
+                }
+            }
+            let x = com(rotation, translation);
+            if phase >= 1 {
+                max_distance = max_distance.max(x.distance(path_start));
+            }
+            if let Some(curve) = curve.as_mut() {
+                curve.push(x.as_vec3().to_array());
+            }
+        }
+        if phase >= 1 {
+            push_displacements.push(com(rotation, translation).distance(phase_start));
+        }
+    }
+    let final_distance = com(rotation, translation).distance(path_start);
+    let displacement = match protocol.criterion {
+        Criterion::Final => final_distance,
+        Criterion::EachPush => push_displacements.iter().copied().fold(0.0, f64::max),
+        Criterion::Max => max_distance,
+    };
+    if !displacement.is_finite() {
+        return Err(Error::InvalidValue {
+            what: format!("trial on {:?}", object.name),
+            problem: "the simulation diverged (non-finite object position)".into(),
+        });
+    }
+    Ok(TrialResult {
+        success: displacement <= protocol.threshold,
+        displacement,
+        push_displacements,
+        contacts_after_squeeze,
+        max_penetration,
+        curve,
+    })
+}
+
+/// Gaussian elimination with partial pivoting for the 6 × 6 systems that are not positive
+/// definite (sliding contacts make them unsymmetric).
+fn solve_general(a: &[f64; 36], b: &[f64; 6]) -> Option<[f64; 6]> {
+    let (mut m, mut x) = (*a, *b);
+    for col in 0..6 {
+        let pivot = (col..6).max_by(|&i, &j| m[i * 6 + col].abs().total_cmp(&m[j * 6 + col].abs()))?;
+        if m[pivot * 6 + col].abs() < 1e-300 {
+            return None;
+        }
+        for k in 0..6 {
+            m.swap(col * 6 + k, pivot * 6 + k);
+        }
+        x.swap(col, pivot);
+        for row in col + 1..6 {
+            let f = m[row * 6 + col] / m[col * 6 + col];
+            for k in col..6 {
+                m[row * 6 + k] -= f * m[col * 6 + k];
+            }
+            x[row] -= f * x[col];
+        }
+    }
+    for col in (0..6).rev() {
+        let mut s = x[col];
+        for k in col + 1..6 {
+            s -= m[col * 6 + k] * x[k];
+        }
+        x[col] = s / m[col * 6 + col];
+    }
+    x.iter().all(|v| v.is_finite()).then_some(x)
+}
+
+/// [`simulate`] for many trials, in parallel; results in input order, each its own `Result`.
+pub fn simulate_batch(
+    hand: &SimHand,
+    object: &SimObject,
+    trials: &[Trial],
+    protocol: &Protocol,
+    record: bool,
+) -> Vec<Result<TrialResult>> {
+    use rayon::prelude::*;
+    trials.par_iter().map(|t| simulate(hand, object, t, protocol, record)).collect()
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,127 @@
+//! Analytic checks of the simulator: free flight, a resting pinch, the friction threshold; and
+//! bad input.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use glam::{DAffine3, DVec3, Vec3};
+
+use super::*;
+use crate::robot::LoadOptions;
+
+/// Two box pads 6 × 6 cm on prismatic joints along x, closing towards the origin; their inner
+/// faces are 3 cm out at zero. `effort` (N) bounds the pinch force.
+fn pads(effort: f64) -> RobotModel {
+    let pad = |name: &str, x: f64, axis: f64| {
+        format!(
+            r#"<link name="{name}_pad"><collision><geometry><box size="0.02 0.06 0.06"/></geometry></collision></link>
+            <joint name="{name}" type="prismatic"><parent link="palm"/><child link="{name}_pad"/><origin xyz="{x} 0 0"/>
+            <axis xyz="{axis} 0 0"/><limit lower="-0.02" upper="0.03" effort="{effort}" velocity="1"/></joint>"#
+        )
+    };
+    let urdf = format!(
+        r#"<robot name="pads"><link name="palm"/>{}{}</robot>"#,
+        pad("left", -0.04, 1.0),
+        pad("right", 0.04, -1.0)
+    );
+    let options = LoadOptions { floating_wrist: true, ..Default::default() };
+    RobotModel::from_urdf_str(&urdf, Path::new("pads.urdf"), Path::new("."), &options).unwrap()
+}
+
+fn closing() -> BTreeMap<String, f64> {
+    BTreeMap::from([("left".to_string(), 0.03), ("right".to_string(), 0.03)])
+}
+
+/// A 4 cm cube of 100 g between the pads, both touching.
+fn pinch(model: &RobotModel) -> (SimObject, Trial) {
+    let cube = SimObject::from_mesh(&TriMesh::cuboid(Vec3::splat(0.04)), Some(0.1), "cube").unwrap();
+    let q = model.configuration(&BTreeMap::from([("left".to_string(), 0.01), ("right".to_string(), 0.01)])).unwrap();
+    (cube, Trial { q, world_T_object: DAffine3::IDENTITY })
+}
+
+/// A protocol with one push along `direction` of `force_per_mass` after a short squeeze.
+fn one_push(direction: [f64; 3], force_per_mass: f64, friction: f64, steps: usize) -> Protocol {
+    Protocol {
+        name: "test".into(),
+        friction,
+        stiffness: 1e5,
+        damping: 200.0,
+        squeeze: Squeeze { steps: 30, start_open_fraction: 0.0, target_close_fraction: 0.15, target_close_offset: 0.0 },
+        pushes: vec![Push { direction, steps }],
+        force_per_mass,
+        criterion: Criterion::Final,
+        ..Protocol::videomanip()
+    }
+}
+
+#[test]
+fn a_free_object_under_constant_force_moves_f_over_m_t_squared_over_two() {
+    let model = pads(5.0);
+    let hand = SimHand::new(&model, &closing(), 400).unwrap();
+    let (cube, mut trial) = pinch(&model);
+    // The cube a metre away from the pads: nothing touches it.
+    trial.world_T_object = DAffine3::from_translation(DVec3::new(0.0, 0.0, 1.0));
+    let protocol = Protocol {
+        squeeze: Squeeze { steps: 0, ..one_push([1.0, 0.0, 0.0], 2.0, 1.0, 60).squeeze },
+        ..one_push([1.0, 0.0, 0.0], 2.0, 1.0, 60)
+    };
+    let result = simulate(&hand, &cube, &trial, &protocol, true).unwrap();
+    // One second at a = 2 m/s²: 1 m.
+    let expected = 0.5 * 2.0 * 1.0f64.powi(2);
+    assert!((result.displacement - expected).abs() / expected < 0.02, "{} vs {expected}", result.displacement);
+    assert_eq!(result.contacts_after_squeeze, 0);
+    assert_eq!(result.curve.as_ref().map(Vec::len), Some(60));
+}
+
+#[test]
+fn a_pinched_object_rests_and_holds_below_the_friction_threshold_only() {
+    let effort = 5.0;
+    let model = pads(effort);
+    let hand = SimHand::new(&model, &closing(), 600).unwrap();
+    let (cube, trial) = pinch(&model);
+    let mu = 0.5;
+    // At rest, no push: no drift.
+    let rest = simulate(&hand, &cube, &trial, &one_push([0.0, 1.0, 0.0], 0.0, mu, 120), false).unwrap();
+    assert!(rest.displacement < 1e-3, "{rest:?}");
+    assert!(rest.contacts_after_squeeze > 10 && rest.max_penetration < 5e-4, "{rest:?}");
+    // Held against gravity (μ·2N = 5 N against m·g = 0.98 N): still no drift.
+    let hanging = Protocol { gravity: [0.0, 0.0, -9.81], ..one_push([0.0, 1.0, 0.0], 0.0, mu, 300) };
+    let rest = simulate(&hand, &cube, &trial, &hanging, false).unwrap();
+    assert!(rest.displacement < 1e-3, "{rest:?}");
+    // Both pads press with the drive's effort: friction holds up to 2 μ N.
+    let threshold = 2.0 * mu * effort / 0.1;
+    for (factor, holds) in [(0.9, true), (0.97, true), (1.03, false), (1.1, false)] {
+        for direction in [[0.0, 1.0, 0.0], [0.0, 0.0, -1.0]] {
+            let result =
+                simulate(&hand, &cube, &trial, &one_push(direction, factor * threshold, mu, 60), false).unwrap();
+            eprintln!("push {factor} x threshold along {direction:?}: moved {:.4} m", result.displacement);
+            assert_eq!(result.displacement < 0.005, holds, "{factor} x threshold along {direction:?}: {result:?}");
+        }
+    }
+}
+
+#[test]
+fn bad_trials_and_objects_give_clear_errors() {
+    let model = pads(5.0);
+    let hand = SimHand::new(&model, &closing(), 200).unwrap();
+    let (cube, trial) = pinch(&model);
+    let mut bad = trial.clone();
+    bad.q[7] = f64::NAN;
+    let err = simulate(&hand, &cube, &bad, &Protocol::videomanip(), false).unwrap_err().to_string();
+    assert!(err.contains("not finite") && err.contains("right"), "{err}");
+    let short = Trial { q: trial.q[..3].to_vec(), ..trial.clone() };
+    assert!(simulate(&hand, &cube, &short, &Protocol::videomanip(), false).is_err());
+    let mut open = TriMesh::cuboid(Vec3::splat(0.04));
+    open.triangles.pop();
+    let err = SimObject::from_mesh(&open, Some(0.1), "open box").unwrap_err().to_string();
+    assert!(err.contains("open box") && err.contains("watertight"), "{err}");
+    let err =
+        SimObject::from_mesh(&TriMesh::cuboid(Vec3::splat(0.04)), Some(0.0), "weightless").unwrap_err().to_string();
+    assert!(err.contains("weightless"), "{err}");
+    let err = SimHand::new(&model, &BTreeMap::from([("thumb".to_string(), 1.0)]), 100).unwrap_err().to_string();
+    assert!(err.contains("thumb"), "{err}");
+    let mut protocol = Protocol::dro();
+    protocol.pushes.clear();
+    assert!(simulate(&hand, &cube, &trial, &protocol, false).unwrap_err().to_string().contains("no pushes"));
+    assert!(Protocol::find("isaac").unwrap_err().to_string().contains("videomanip"));
+}
