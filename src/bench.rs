@@ -552,11 +552,75 @@ fn contactopt_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
     ])
 }
 
+/// The `videomanip` disturbance protocol with LEAP on the YCB mustard bottle (its convex parts;
+/// the bundled mustard bottle where `../shared/assets` is absent): trials per second over a batch
+/// of generated grasps, one rayon task per trial, plus the one-off setup (distance grid, points).
+fn sim_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
+    use crate::sim::{Protocol, SimHand, generate, objects::load_object, simulate_batch};
+    let hand =
+        crate::robot::Hand::bundled("leap", &crate::robot::LoadOptions { floating_wrist: true, ..Default::default() })?;
+    let ycb = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/assets/objects/ycb/YcbMustardBottle");
+    let spec = if ycb.is_dir() { ycb.display().to_string() } else { "mustard_bottle".to_string() };
+    let setup_started = Instant::now();
+    let object = load_object(&spec)?;
+    let sim_hand = SimHand::new(&hand.model, &hand.closing, 1024)?;
+    let setup_ms = setup_started.elapsed().as_secs_f64() * 1e3;
+    let closed = hand.model.configuration(&hand.closing)?;
+    let trials_n = if config.target_seconds < 0.5 { 32 } else { 96 };
+    let set = generate::grasp_set(&sim_hand, "leap", &closed, &[("mustard".into(), &object)], trials_n, 7)?;
+    let trials: Vec<crate::sim::Trial> = set
+        .grasps
+        .iter()
+        .enumerate()
+        .map(|(g, r)| {
+            Ok(crate::sim::Trial {
+                q: r.configuration(&hand.model, g, std::path::Path::new("bench"))?,
+                world_T_object: r.world_T_object(),
+            })
+        })
+        .collect::<Result<_>>()?;
+    let protocol = Protocol::videomanip();
+    let (ms, runs) = measure(&BenchConfig { warmup: 1, min_runs: 3, max_runs: 10, ..config.clone() }, || {
+        let started = Instant::now();
+        for result in simulate_batch(&sim_hand, &object, &trials, &protocol, false) {
+            result?;
+        }
+        Ok(started.elapsed().as_secs_f64() * 1e3)
+    })?;
+    let object_name = if ycb.is_dir() { "YCB mustard (vhacd)" } else { "bundled mustard" };
+    let threads = format!("{} threads", rayon::current_num_threads());
+    Ok(vec![
+        BenchRow::throughput(
+            "sim_videomanip",
+            format!("leap 1024 pts, {object_name}, {} trials x {} steps", trials.len(), protocol.total_steps()),
+            &Backend::Cpu,
+            threads.clone(),
+            (ms, runs),
+            "wall",
+            trials.len() as f64,
+            "trials",
+        ),
+        BenchRow::throughput(
+            "sim_setup",
+            format!("{object_name} distance grid + leap points"),
+            &Backend::Cpu,
+            threads,
+            (setup_ms, 1),
+            "wall (once per hand and object)",
+            1.0,
+            "setups",
+        ),
+    ])
+}
+
 /// Every kernel on every backend in `backends`, in one run.
 pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
     let mut rows = Vec::new();
     if config.wants("contactopt") {
         rows.extend(contactopt_rows(config)?);
+    }
+    if config.wants("sim_videomanip") || config.wants("sim_setup") {
+        rows.extend(sim_rows(config)?);
     }
     if config.wants("contact_maps") {
         rows.extend(contact_rows(backends, config)?);

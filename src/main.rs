@@ -23,6 +23,37 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Grasp sets: generate a labelled test set.
+    Grasps {
+        #[command(subcommand)]
+        command: GraspsCommand,
+    },
+    /// Run every grasp of a grasp-set file through a disturbance protocol (the hand holds the
+    /// object, forces push it); print per-object success rates and trials per second.
+    EvalGrasps {
+        /// Bundled hand name or hand.toml (must match the grasp file's joints).
+        #[arg(long, default_value = "leap")]
+        hand: String,
+        /// Objects the grasps name: bundled names, YCB folders (model.urdf + collision_vhacd.obj)
+        /// or mesh files; a grasp's `object` is the bundled name or the folder's or file's stem.
+        #[arg(long, num_args = 1.., required = true)]
+        objects: Vec<String>,
+        /// The grasp-set file (format in the README).
+        #[arg(long)]
+        grasps: PathBuf,
+        /// videomanip, dro, gendexgrasp, or a protocol TOML file.
+        #[arg(long, default_value = "videomanip")]
+        protocol: String,
+        /// Contact points on the hand.
+        #[arg(long, default_value_t = 1024)]
+        points: usize,
+        /// Write per-grasp results (and rates) as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Also record each trial's object path (one position per control step) in the JSON.
+        #[arg(long, requires = "json")]
+        curves: bool,
+    },
     /// Write a PNG of one capture frame: depth colour map (or RGB), mask tints, hand keypoints.
     Render {
         /// The capture folder.
@@ -203,6 +234,29 @@ enum EvalCommand {
         /// Also write the cases as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+enum GraspsCommand {
+    /// A labelled test set (good, marginal, bad) of palm approaches with fingers closed to
+    /// contact, on each object.
+    Generate {
+        /// Bundled hand name or hand.toml.
+        #[arg(long, default_value = "leap")]
+        hand: String,
+        /// Objects (as eval-grasps takes them).
+        #[arg(long, num_args = 1.., required = true)]
+        objects: Vec<String>,
+        /// Grasps per object.
+        #[arg(long, default_value_t = 40)]
+        count: usize,
+        /// Seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output grasp-set file.
+        #[arg(short, long)]
+        output: PathBuf,
     },
 }
 
@@ -390,6 +444,44 @@ fn main() -> anyhow::Result<()> {
             );
             Ok(())
         }
+        Command::Grasps { command: GraspsCommand::Generate { hand, objects, count, seed, output } } => {
+            let hand_file = load_hand(&hand)?;
+            let sim_hand = vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, 1024)?;
+            let loaded = load_sim_objects(&objects)?;
+            let named: Vec<(String, &vm_engine::sim::SimObject)> = loaded.iter().map(|(k, o)| (k.clone(), o)).collect();
+            let closed = hand_file.model.configuration(&hand_file.closing)?;
+            let set = vm_engine::sim::generate::grasp_set(&sim_hand, &hand, &closed, &named, count, seed)?;
+            set.save(&output)?;
+            println!("{} grasps on {} objects -> {}", set.grasps.len(), named.len(), output.display());
+            Ok(())
+        }
+        Command::EvalGrasps { hand, objects, grasps, protocol, points, json, curves } => {
+            let hand_file = load_hand(&hand)?;
+            let sim_hand = vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, points)?;
+            let protocol = vm_engine::sim::Protocol::find(&protocol)?;
+            let loaded = load_sim_objects(&objects)?;
+            let set = vm_engine::sim::grasps::GraspSet::load(&grasps)?;
+            let started = std::time::Instant::now();
+            let (outcomes, rates) =
+                vm_engine::sim::eval::evaluate(&sim_hand, &loaded, &set, &grasps, &protocol, curves)?;
+            let seconds = started.elapsed().as_secs_f64();
+            print!("{}", vm_engine::sim::eval::table(&rates));
+            let total: usize = rates.iter().map(|r| r.trials).sum();
+            let successes: usize = rates.iter().map(|r| r.successes).sum();
+            println!(
+                "{total} trials ({} protocol, {} steps each), {:.1} % success, {:.1} s, {:.1} trials/s",
+                protocol.name,
+                protocol.total_steps(),
+                100.0 * successes as f64 / total.max(1) as f64,
+                seconds,
+                total as f64 / seconds
+            );
+            if let Some(path) = json {
+                let value = serde_json::json!({ "protocol": protocol, "rates": rates, "grasps": outcomes });
+                vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&value)?.as_bytes())?;
+            }
+            Ok(())
+        }
         Command::Synth { scene, all, output, seed } => run_synth(choice, scene.as_deref(), all, &output, seed),
         Command::Info => print_info(&Backend::select(choice)?),
         Command::Bench { json, output, filter, quick } => run_bench(choice, json, output.as_deref(), filter, quick),
@@ -417,6 +509,16 @@ fn run_objects(export: Option<&str>, output: Option<&std::path::Path>) -> anyhow
         );
     }
     Ok(())
+}
+
+/// Simulator objects keyed by the names grasp files use.
+fn load_sim_objects(specs: &[String]) -> anyhow::Result<std::collections::BTreeMap<String, vm_engine::sim::SimObject>> {
+    use rayon::prelude::*;
+    let loaded: Vec<(String, vm_engine::sim::SimObject)> = specs
+        .par_iter()
+        .map(|spec| Ok((vm_engine::sim::eval::object_key(spec), vm_engine::sim::objects::load_object(spec)?)))
+        .collect::<vm_engine::Result<_>>()?;
+    Ok(loaded.into_iter().collect())
 }
 
 fn load_hand(hand: &str) -> anyhow::Result<vm_engine::robot::Hand> {

@@ -199,7 +199,9 @@ fn format_error(path: &Path, message: impl Into<String>) -> Error {
 fn load_obj(path: &Path) -> Result<TriMesh> {
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let mut reader = std::io::BufReader::new(file);
-    let options = tobj::LoadOptions { single_index: true, triangulate: true, ignore_points: true, ignore_lines: true };
+    // Position indices as written (not one index per position/uv/normal combination), so that
+    // triangles sharing a corner share its vertex and closed meshes stay closed.
+    let options = tobj::LoadOptions { single_index: false, triangulate: true, ignore_points: true, ignore_lines: true };
     // Materials are irrelevant to geometry: never open .mtl files.
     let (models, _) = tobj::load_obj_buf(&mut reader, &options, |_| Ok(Default::default()))
         .map_err(|e| format_error(path, format!("OBJ: {e}")))?;

@@ -61,6 +61,66 @@ pub fn closest_point_on_triangle(p: Vec3, a: Vec3, b: Vec3, c: Vec3) -> Vec3 {
     a + ab * (vb * denom) + ac * (vc * denom)
 }
 
+/// Inside the solid, nodes farther than the band from the surface were clamped to −band, which
+/// has no gradient: a hand point pushed that deep would feel no force out. Two chamfer sweeps
+/// (26 neighbours, weights of the cell times 1, √2, √3) carry the distance inwards from the
+/// band's exact values, so depth keeps growing towards the middle (within a few per cent of the
+/// true distance) and the gradient points out.
+fn deepen_interior(values: &mut [f32], dims: [usize; 3], cell: f32, band: f32) {
+    let index = |x: usize, y: usize, z: usize| (z * dims[1] + y) * dims[0] + x;
+    let mut depth: Vec<f32> =
+        values.iter().map(|&v| if v <= -band * (1.0 - 1e-6) { f32::INFINITY } else { -v }).collect();
+    let deep: Vec<bool> = depth.iter().map(|d| d.is_infinite()).collect();
+    if !deep.iter().any(|&d| d) {
+        return;
+    }
+    let offsets: Vec<(isize, isize, isize, f32)> = (-1..=1)
+        .flat_map(|dz| (-1..=1).flat_map(move |dy| (-1..=1).map(move |dx| (dx, dy, dz))))
+        .filter(|&(dx, dy, dz): &(isize, isize, isize)| (dz, dy, dx) < (0, 0, 0))
+        .map(|(dx, dy, dz)| (dx, dy, dz, cell * ((dx * dx + dy * dy + dz * dz) as f32).sqrt()))
+        .collect();
+    for backward in [false, true] {
+        for zi in 0..dims[2] {
+            let z = if backward { dims[2] - 1 - zi } else { zi };
+            for yi in 0..dims[1] {
+                let y = if backward { dims[1] - 1 - yi } else { yi };
+                for xi in 0..dims[0] {
+                    let x = if backward { dims[0] - 1 - xi } else { xi };
+                    let here = index(x, y, z);
+                    if !deep[here] {
+                        continue;
+                    }
+                    let mut best = depth[here];
+                    for &(dx, dy, dz, w) in &offsets {
+                        let sign = if backward { -1 } else { 1 };
+                        let (nx, ny, nz) = (x as isize + sign * dx, y as isize + sign * dy, z as isize + sign * dz);
+                        if nx < 0
+                            || ny < 0
+                            || nz < 0
+                            || nx >= dims[0] as isize
+                            || ny >= dims[1] as isize
+                            || nz >= dims[2] as isize
+                        {
+                            continue;
+                        }
+                        let neighbour = depth[index(nx as usize, ny as usize, nz as usize)];
+                        // Only interior neighbours (positive depth) carry distance inwards.
+                        if neighbour > 0.0 {
+                            best = best.min(neighbour + w);
+                        }
+                    }
+                    depth[here] = best;
+                }
+            }
+        }
+    }
+    for (v, (d, is_deep)) in values.iter_mut().zip(depth.iter().zip(&deep)) {
+        if *is_deep && d.is_finite() {
+            *v = -d;
+        }
+    }
+}
+
 impl SdfGrid {
     /// The grid of `mesh` with nodes `cell` metres apart (coarsened past 2²³ nodes), exact within
     /// `band` of the surface, over the bounding box grown by `band`.
@@ -167,6 +227,7 @@ impl SdfGrid {
                 values[z * dims[0] * dims[1] + column] = *v;
             }
         }
+        deepen_interior(&mut values, dims, cell, band);
         Ok(SdfGrid { origin, cell, dims, band, values })
     }
 
@@ -233,6 +294,11 @@ mod tests {
                 assert_eq!(d > 0.0, truth > 0.0, "{p}: {d} vs {truth}");
             }
         }
+        // Deeper than the band, depth keeps growing towards the centre.
+        let ball = TriMesh::sphere(0.05, 48);
+        let grid = SdfGrid::from_mesh(&ball, 0.002, 0.01, "ball").unwrap();
+        let (d, g) = grid.sample(Vec3::new(0.021, 0.0, 0.0)).unwrap();
+        assert!((d + 0.029).abs() < 0.0015 && g.x > 0.5, "{d} {g}");
         // Two overlapping closed boxes (a convex decomposition): inside the overlap is inside.
         let mut parts = TriMesh::cuboid(Vec3::new(0.04, 0.02, 0.02));
         parts.append(&TriMesh::cuboid(Vec3::new(0.02, 0.04, 0.02)));

@@ -27,7 +27,10 @@
 //!
 //! Trials are independent: [`simulate_batch`] runs them in parallel on the CPU.
 
+pub mod eval;
+pub mod generate;
 pub mod grasps;
+pub mod objects;
 pub mod protocol;
 
 use std::collections::BTreeMap;
@@ -301,8 +304,14 @@ pub fn simulate(
     let com = |rotation: DQuat, translation: DVec3| translation + rotation * object.centre;
     let h = protocol.dt / protocol.substeps as f64;
     let (k_c, c_c, mu) = (protocol.contact_stiffness, protocol.contact_damping, protocol.friction);
-    let mut previous: Vec<Option<DVec3>> = vec![None; hand.points.len()];
+    // Link poses at the previous substep: hand point velocities by differences.
+    let mut last_poses = model.forward(&q);
     let mut bristle = vec![DVec3::ZERO; hand.points.len()];
+    // Per point: a lower bound on its distance to the object when last sampled, and its link's
+    // accumulated motion then; points farther than the motion since are not sampled again.
+    let (mut clearance, mut clearance_stamp) = (vec![0.0f64; hand.points.len()], vec![0.0f64; hand.points.len()]);
+    let mut link_motion = vec![0.0f64; hand.links.len()];
+    let mut link_last: Vec<Option<(DVec3, DQuat)>> = vec![None; hand.links.len()];
     let mut contacts: Vec<Contact> = Vec::new();
     let mut curve = record.then(Vec::new);
     let mut path_start = DVec3::ZERO;
@@ -326,20 +335,36 @@ pub fn simulate(
                 let mesh_T_world = DAffine3::from_rotation_translation(rotation, translation).inverse();
                 contacts.clear();
                 let mut deepest = 0.0f64;
-                for link in &hand.links {
+                for (l, link) in hand.links.iter().enumerate() {
                     let pose = poses[link.link];
-                    let near = pose.transform_point3(link.centre).distance(x) <= link.radius + object.radius + 0.005;
+                    let centre = pose.transform_point3(link.centre);
+                    // How far any point of this link can have moved relative to the object since
+                    // the last substep: the link's own motion plus the object's.
+                    let orientation = DQuat::from_mat3(&pose.matrix3.into());
+                    if let Some((last_centre, last_rotation)) = link_last[l] {
+                        // The angle between unit quaternions at chord c is 4·asin(c/2) ≤ (π/√2)·c.
+                        let chord = (orientation - last_rotation).length().min((orientation + last_rotation).length());
+                        let turn = std::f64::consts::FRAC_PI_2 * std::f64::consts::SQRT_2 * chord;
+                        link_motion[l] += centre.distance(last_centre)
+                            + turn * link.radius
+                            + h * (velocity.length() + spin.length() * (centre.distance(x) + link.radius));
+                    }
+                    link_last[l] = Some((centre, orientation));
+                    let near = centre.distance(x) <= link.radius + object.radius + 0.005;
                     for i in link.range.0..link.range.1 {
                         let point = &hand.points[i];
-                        if !near {
-                            previous[i] = None;
+                        // A point whose last distance exceeds all motion since cannot touch yet.
+                        if !near || clearance[i] - (link_motion[l] - clearance_stamp[i]) > 0.0 {
                             bristle[i] = DVec3::ZERO;
                             continue;
                         }
                         let p = pose.transform_point3(point.local);
-                        let u = previous[i].map_or(DVec3::ZERO, |prev| (p - prev) / h);
-                        previous[i] = Some(p);
+                        let u = (p - last_poses[link.link].transform_point3(point.local)) / h;
                         let sample = object.sdf.sample(mesh_T_world.transform_point3(p).as_vec3());
+                        // Outside the grid the distance is at least the band (a safe budget).
+                        let d_here = sample.map_or(object.sdf.band(), |(d, _)| d);
+                        clearance[i] = 0.95 * f64::from(d_here.max(0.0));
+                        clearance_stamp[i] = link_motion[l];
                         let Some((d, g)) = sample.filter(|(d, _)| *d < 0.0) else {
                             bristle[i] = DVec3::ZERO;
                             continue;
@@ -489,6 +514,7 @@ pub fn simulate(
                 }
                 velocity = v_new;
                 spin = w_new;
+                last_poses.copy_from_slice(&poses);
                 let x_new = x + h * velocity;
                 rotation = (DQuat::from_scaled_axis(spin * h) * rotation).normalize();
                 translation = x_new - rotation * object.centre;

@@ -125,3 +125,70 @@ fn bad_trials_and_objects_give_clear_errors() {
     assert!(simulate(&hand, &cube, &trial, &protocol, false).unwrap_err().to_string().contains("no pushes"));
     assert!(Protocol::find("isaac").unwrap_err().to_string().contains("videomanip"));
 }
+
+fn shared_ycb(name: &str) -> Option<String> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/assets/objects/ycb").join(name);
+    if dir.is_dir() {
+        Some(dir.display().to_string())
+    } else {
+        eprintln!("skipped: {} is absent", dir.display());
+        None
+    }
+}
+
+/// A generated LEAP test set on a YCB object (its convex parts) and a bundled one, through the
+/// grasp file and the evaluation: good grasps hold far more often than bad ones, results repeat
+/// exactly, and the errors name the file and the problem.
+#[test]
+fn generated_leap_grasps_on_ycb_and_bundled_objects() {
+    let options = LoadOptions { floating_wrist: true, ..Default::default() };
+    let leap = crate::robot::Hand::bundled("leap", &options).unwrap();
+    let hand = SimHand::new(&leap.model, &leap.closing, 1024).unwrap();
+    let mut specs = vec!["soup_can".to_string()];
+    specs.extend(shared_ycb("YcbMustardBottle"));
+    let objects: BTreeMap<String, SimObject> =
+        specs.iter().map(|s| (eval::object_key(s), objects::load_object(s).unwrap())).collect();
+    if let Some(ycb) = objects.get("YcbMustardBottle") {
+        // model.urdf's mass, not the protocol's density.
+        assert!((ycb.mass_under(&Protocol::videomanip()) - 0.603).abs() < 1e-9);
+    }
+    let named: Vec<(String, &SimObject)> = objects.iter().map(|(k, o)| (k.clone(), o)).collect();
+    let closed = leap.model.configuration(&leap.closing).unwrap();
+    let set = generate::grasp_set(&hand, "leap", &closed, &named, 16, 3).unwrap();
+    let dir = std::env::temp_dir().join(format!("vm-engine-sim-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("grasps.json");
+    set.save(&path).unwrap();
+    let loaded = grasps::GraspSet::load(&path).unwrap();
+    assert_eq!(loaded, set);
+    let protocol = Protocol::videomanip();
+    let (outcomes, rates) = eval::evaluate(&hand, &objects, &loaded, &path, &protocol, false).unwrap();
+    eprintln!("{}", eval::table(&rates));
+    let rate = |label: &str| {
+        let picked: Vec<_> = outcomes.iter().filter(|o| o.label.as_deref() == Some(label)).collect();
+        picked.iter().filter(|o| o.result.success).count() as f64 / picked.len() as f64
+    };
+    assert!(rate("good") >= rate("bad") + 0.3, "good {} bad {}", rate("good"), rate("bad"));
+    let (again, _) = eval::evaluate(&hand, &objects, &loaded, &path, &protocol, false).unwrap();
+    assert!(outcomes.iter().zip(&again).all(|(a, b)| a.result == b.result), "not deterministic");
+
+    // A joint the hand lacks, an object not given, a NaN: errors naming the file.
+    let mut bad = set.clone();
+    let _ = bad.grasps[0].joints.insert("thumb_roll".into(), 0.1);
+    bad.save(&path).unwrap();
+    let err = eval::evaluate(&hand, &objects, &grasps::GraspSet::load(&path).unwrap(), &path, &protocol, false)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("grasps.json") && err.contains("thumb_roll"), "{err}");
+    let mut bad = set.clone();
+    bad.grasps[1].object = "teapot".into();
+    bad.save(&path).unwrap();
+    let err = eval::evaluate(&hand, &objects, &grasps::GraspSet::load(&path).unwrap(), &path, &protocol, false)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("teapot") && err.contains("grasp 1"), "{err}");
+    let text = std::fs::read_to_string(&path).unwrap().replacen("\"wrist_tx\": ", "\"wrist_tx\": NaN, \"x\": ", 1);
+    std::fs::write(&path, text).unwrap();
+    assert!(grasps::GraspSet::load(&path).unwrap_err().to_string().contains("grasps.json"));
+    let _ = std::fs::remove_dir_all(&dir);
+}

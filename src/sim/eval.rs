@@ -1,0 +1,125 @@
+//! `vm-engine eval-grasps`: a grasp set under a protocol, success rates per object.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::Serialize;
+
+use super::grasps::{GraspRecord, GraspSet};
+use super::{Protocol, SimHand, SimObject, Trial, TrialResult, simulate_batch};
+use crate::error::{Error, Result};
+
+/// One evaluated grasp.
+#[derive(Clone, Debug, Serialize)]
+pub struct GraspOutcome {
+    /// Index in the grasp file.
+    pub grasp: usize,
+    /// Object name.
+    pub object: String,
+    /// The grasp's label.
+    pub label: Option<String>,
+    /// The trial.
+    pub result: TrialResult,
+}
+
+/// Success rate of one object (and per label).
+#[derive(Clone, Debug, Serialize)]
+pub struct ObjectRate {
+    /// Object name.
+    pub object: String,
+    /// Trials.
+    pub trials: usize,
+    /// Successful trials.
+    pub successes: usize,
+    /// successes / trials.
+    pub rate: f64,
+    /// `(trials, successes)` per label.
+    pub by_label: BTreeMap<String, (usize, usize)>,
+}
+
+/// The name a `--objects` spec is known by in grasp files: a folder's or file's stem, or the
+/// bundled name itself.
+pub fn object_key(spec: &str) -> String {
+    let path = Path::new(spec);
+    if path.exists() { path.file_stem().and_then(|s| s.to_str()).unwrap_or(spec).to_string() } else { spec.to_string() }
+}
+
+/// Builds the trials of `set` (read from `path`) for `hand`, runs them under `protocol` in
+/// parallel and sums them up per object. Errors name the grasp file: an object not among
+/// `objects`, a joint the hand lacks; a failing trial's error names its grasp.
+pub fn evaluate(
+    hand: &SimHand,
+    objects: &BTreeMap<String, SimObject>,
+    set: &GraspSet,
+    path: &Path,
+    protocol: &Protocol,
+    record: bool,
+) -> Result<(Vec<GraspOutcome>, Vec<ObjectRate>)> {
+    let mut by_object: BTreeMap<&str, Vec<(usize, &GraspRecord, Trial)>> = BTreeMap::new();
+    for (g, grasp) in set.grasps.iter().enumerate() {
+        if !objects.contains_key(&grasp.object) {
+            return Err(Error::Format {
+                path: path.to_path_buf(),
+                message: format!(
+                    "grasp {g}: object {:?} is not among the objects given ({})",
+                    grasp.object,
+                    objects.keys().cloned().collect::<Vec<_>>().join(", ")
+                ),
+            });
+        }
+        let q = grasp.configuration(hand.model, g, path)?;
+        by_object.entry(&grasp.object).or_default().push((
+            g,
+            grasp,
+            Trial { q, world_T_object: grasp.world_T_object() },
+        ));
+    }
+    let mut outcomes = Vec::new();
+    let mut rates = Vec::new();
+    for (name, entries) in by_object {
+        let object = &objects[name];
+        let trials: Vec<Trial> = entries.iter().map(|e| e.2.clone()).collect();
+        let results = simulate_batch(hand, object, &trials, protocol, record);
+        let mut rate =
+            ObjectRate { object: name.into(), trials: 0, successes: 0, rate: 0.0, by_label: BTreeMap::new() };
+        for ((g, grasp, _), result) in entries.into_iter().zip(results) {
+            let result = result.map_err(|e| Error::InvalidValue {
+                what: format!("grasp {g} of {}", path.display()),
+                problem: e.to_string(),
+            })?;
+            rate.trials += 1;
+            rate.successes += usize::from(result.success);
+            let label = rate.by_label.entry(grasp.label.clone().unwrap_or_else(|| "-".into())).or_default();
+            label.0 += 1;
+            label.1 += usize::from(result.success);
+            outcomes.push(GraspOutcome { grasp: g, object: name.into(), label: grasp.label.clone(), result });
+        }
+        rate.rate = rate.successes as f64 / rate.trials.max(1) as f64;
+        rates.push(rate);
+    }
+    outcomes.sort_by_key(|o| o.grasp);
+    Ok((outcomes, rates))
+}
+
+/// The Markdown table of `rates`.
+pub fn table(rates: &[ObjectRate]) -> String {
+    let mut labels: Vec<&String> = rates.iter().flat_map(|r| r.by_label.keys()).collect();
+    labels.sort();
+    labels.dedup();
+    let mut out = String::from("| object | trials | success % |");
+    for label in &labels {
+        out.push_str(&format!(" {label} |"));
+    }
+    out.push_str(&format!("\n|---|---|---|{}\n", "---|".repeat(labels.len())));
+    for r in rates {
+        out.push_str(&format!("| {} | {} | {:.1} |", r.object, r.trials, 100.0 * r.rate));
+        for label in &labels {
+            match r.by_label.get(*label) {
+                Some((n, s)) => out.push_str(&format!(" {s}/{n} |")),
+                None => out.push_str(" - |"),
+            }
+        }
+        out.push('\n');
+    }
+    out
+}

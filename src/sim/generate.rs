@@ -1,0 +1,222 @@
+//! Grasps for test sets and benchmarks: the palm brought towards the object along a direction
+//! until it is about to touch, then the fingers closed until they touch.
+//!
+//! The hand's own frame tells where its palm is and which way it closes: points that do not move
+//! between the open configuration (0, clamped into the limits) and the closing targets are the
+//! palm, and the mean displacement of the others is the closing direction. The generator turns
+//! that direction onto the approach direction, rolls the hand about it, and aims the palm at the
+//! object's centre of mass plus an optional lateral offset (off-centre grasps are the marginal
+//! ones). Closing advances every squeezed joint together from open to closed in small steps;
+//! a joint stops, with every joint between it and the palm, when a point below it touches.
+
+use glam::{DAffine3, DQuat, DVec3};
+
+use super::{SimHand, SimObject, Trial};
+use crate::error::{Error, Result};
+
+/// How to place one grasp.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Placement {
+    /// Unit approach direction (from the hand towards the object), world frame.
+    pub direction: DVec3,
+    /// Roll of the hand about the approach direction, radians.
+    pub roll: f64,
+    /// Aim point minus the object's centre of mass (world, m; perpendicular to the direction).
+    pub offset: DVec3,
+    /// Gap the palm stops at, m.
+    pub standoff: f64,
+    /// Close the fingers (false leaves the hand open: a grasp that holds nothing).
+    pub close: bool,
+}
+
+impl SimHand<'_> {
+    /// The smallest signed distance of any hand point to the object, and which links have points
+    /// within `touch` (m) of it, at `q`.
+    pub(crate) fn clearance(
+        &self,
+        object: &SimObject,
+        world_T_object: &DAffine3,
+        q: &[f64],
+        touch: f32,
+    ) -> (f32, Vec<usize>) {
+        let poses = self.model.forward(q);
+        let object_T_world = world_T_object.inverse();
+        let mut nearest = f32::INFINITY;
+        let mut touching = Vec::new();
+        for link in &self.links {
+            let mut touched = false;
+            for point in &self.points[link.range.0..link.range.1] {
+                let p = object_T_world.transform_point3(poses[link.link].transform_point3(point.local));
+                if let Some((d, _)) = object.sdf.sample(p.as_vec3()) {
+                    nearest = nearest.min(d);
+                    touched |= d < touch;
+                }
+            }
+            if touched {
+                touching.push(link.link);
+            }
+        }
+        (nearest, touching)
+    }
+
+    /// The palm centre and the closing direction, in the wrist frame.
+    fn palm_frame(&self, closed: &[f64], open: &[f64]) -> Result<(DVec3, DVec3)> {
+        let (open_poses, closed_poses) = (self.model.forward(open), self.model.forward(closed));
+        let (mut palm, mut palm_count, mut closing) = (DVec3::ZERO, 0usize, DVec3::ZERO);
+        for point in &self.points {
+            let a = open_poses[point.link].transform_point3(point.local);
+            let b = closed_poses[point.link].transform_point3(point.local);
+            if a.distance(b) < 0.01 {
+                palm += a;
+                palm_count += 1;
+            } else {
+                closing += b - a;
+            }
+        }
+        let closing = closing.normalize_or_zero();
+        if palm_count == 0 || closing == DVec3::ZERO {
+            return Err(Error::InvalidValue {
+                what: format!("hand {:?}", self.model.name),
+                problem: "its closing targets move no point (or every point): no palm or closing direction".into(),
+            });
+        }
+        Ok((palm / palm_count as f64, closing))
+    }
+}
+
+/// A grasp of `object` (at `world_T_object`) by `hand` placed as `placement` says, with the
+/// closing targets `closed` (actuated configuration, wrist ignored). Errors: a hand whose closing
+/// targets move nothing.
+pub fn place_grasp(
+    hand: &SimHand,
+    object: &SimObject,
+    world_T_object: &DAffine3,
+    closed: &[f64],
+    placement: &Placement,
+) -> Result<Trial> {
+    let model = hand.model;
+    let mut open = model.configuration(&Default::default())?;
+    for &i in &hand.wrist {
+        open[i] = 0.0;
+    }
+    let mut closed_q = closed.to_vec();
+    for &i in &hand.wrist {
+        closed_q[i] = 0.0;
+    }
+    let (palm, closing) = hand.palm_frame(&closed_q, &open)?;
+    let direction = placement.direction.normalize_or(DVec3::X);
+    let rotation = DQuat::from_axis_angle(direction, placement.roll) * DQuat::from_rotation_arc(closing, direction);
+    let aim = world_T_object.transform_point3(object.centre) + placement.offset;
+    let with_wrist = |q: &[f64], s: f64| -> Vec<f64> {
+        let pose = DAffine3::from_rotation_translation(rotation, aim - rotation * (palm + closing * s));
+        let mut q = q.to_vec();
+        for (i, v) in hand.wrist.into_iter().zip(crate::robot::wrist_values(&pose)) {
+            q[i] = v;
+        }
+        q
+    };
+    // Approach: from well outside until the open hand is within the standoff.
+    let mut s = object.radius + 0.1;
+    while s > -object.radius {
+        let (nearest, _) = hand.clearance(object, world_T_object, &with_wrist(&open, s - 0.002), 0.0);
+        if f64::from(nearest) < placement.standoff {
+            break;
+        }
+        s -= 0.002;
+    }
+    let mut q = with_wrist(&open, s);
+    if !placement.close {
+        return Ok(Trial { q, world_T_object: *world_T_object });
+    }
+    // Close every squeezed joint together; freeze the chains that touch.
+    let squeezed: Vec<usize> = (0..q.len()).filter(|&i| hand.closing[i].is_some()).collect();
+    let mut frozen = vec![false; q.len()];
+    let steps = 80;
+    for step in 1..=steps {
+        let t = step as f64 / steps as f64;
+        let mut next = q.clone();
+        for &i in squeezed.iter().filter(|&&i| !frozen[i]) {
+            next[i] = open[i] + t * (closed_q[i] - open[i]);
+        }
+        let (_, touching) = hand.clearance(object, world_T_object, &next, 0.0005);
+        if touching.is_empty() {
+            q = next;
+            continue;
+        }
+        for link in touching {
+            let mut current = link;
+            while let Some(j) = model.links[current].parent_joint {
+                match model.joints[j].source {
+                    crate::robot::JointSource::Actuated(i) => frozen[i] = true,
+                    crate::robot::JointSource::Mimic { actuated, .. } => frozen[actuated] = true,
+                    crate::robot::JointSource::Fixed => {}
+                }
+                current = model.joints[j].parent;
+            }
+        }
+        for &i in squeezed.iter().filter(|&&i| !frozen[i]) {
+            q[i] = next[i];
+        }
+        if squeezed.iter().all(|&i| frozen[i]) {
+            break;
+        }
+    }
+    Ok(Trial { q, world_T_object: *world_T_object })
+}
+
+/// A labelled test set of `per_object` grasps on each of `objects` (`(name, object)`, each at
+/// the origin): half `good` (palm at the centre of mass from a random horizontal-ish direction,
+/// fingers closed to contact), a quarter `marginal` (aimed off-centre by half the object's
+/// radius), a quarter `bad` (an open hand at the object, or a closed one pulled 3 cm back).
+/// Seeded by `seed`; `hand_name` is recorded in the set.
+pub fn grasp_set(
+    hand: &SimHand,
+    hand_name: &str,
+    closed: &[f64],
+    objects: &[(String, &SimObject)],
+    per_object: usize,
+    seed: u64,
+) -> Result<super::grasps::GraspSet> {
+    use rayon::prelude::*;
+    let jobs: Vec<(usize, usize)> = (0..objects.len()).flat_map(|o| (0..per_object).map(move |k| (o, k))).collect();
+    let grasps = jobs
+        .par_iter()
+        .map(|&(o, k)| -> Result<super::grasps::GraspRecord> {
+            let (name, object) = &objects[o];
+            let mut rng = crate::rng::Rng::new(seed ^ ((o as u64) << 32) ^ k as u64);
+            let yaw = std::f64::consts::TAU * f64::from(rng.next_f32());
+            let pitch = 0.3 * (f64::from(rng.next_f32()) - 0.5);
+            let direction = DVec3::new(yaw.cos() * pitch.cos(), yaw.sin() * pitch.cos(), pitch.sin());
+            let roll = std::f64::consts::PI * (f64::from(rng.next_f32()) - 0.5);
+            let side = direction.cross(DVec3::Z).normalize_or(DVec3::Y);
+            let kind = match k % 4 {
+                0 | 1 => "good",
+                2 => "marginal",
+                _ => "bad",
+            };
+            let offset = if kind == "marginal" {
+                side * (0.5 * object.radius) * if k % 8 < 4 { 1.0 } else { -1.0 }
+            } else {
+                DVec3::ZERO
+            };
+            let open_hand = kind == "bad" && k % 8 < 4;
+            let placement = Placement { direction, roll, offset, standoff: 0.003, close: !open_hand };
+            let mut trial = place_grasp(hand, object, &DAffine3::IDENTITY, closed, &placement)?;
+            if kind == "bad" && !open_hand {
+                // Pull the closed hand back: its fingers hold air.
+                let pose = crate::robot::wrist_pose(hand.wrist.map(|i| trial.q[i]));
+                let back = DAffine3::from_translation(-0.03 * direction) * pose;
+                for (i, v) in hand.wrist.into_iter().zip(crate::robot::wrist_values(&back)) {
+                    trial.q[i] = v;
+                }
+            }
+            Ok(super::grasps::GraspRecord {
+                object: name.clone(),
+                object_pose: None,
+                joints: hand.model.named(&trial.q),
+                label: Some(kind.into()),
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(super::grasps::GraspSet { format: super::grasps::FORMAT.into(), hand: hand_name.into(), grasps })
+}

@@ -1,0 +1,39 @@
+//! Objects for the simulator, by name or path: a bundled object (mass from its catalog), a YCB
+//! object folder (`model.urdf` with its mass and `collision_vhacd.obj` placed by the collision
+//! origin, as pybullet-object-models packages them), or a mesh file (mass from the protocol's
+//! density).
+
+use std::path::Path;
+
+use super::SimObject;
+use crate::error::{Error, Result};
+use crate::geom::TriMesh;
+
+/// Loads `spec`: a bundled object name, a folder with `model.urdf` (YCB), or a mesh file.
+/// Errors name the file: no such object, a URDF without a collision mesh, a mesh that is not
+/// watertight.
+pub fn load_object(spec: &str) -> Result<SimObject> {
+    let path = Path::new(spec);
+    if path.is_dir() {
+        let urdf = path.join("model.urdf");
+        let model = crate::robot::RobotModel::load(&urdf, &Default::default())?;
+        let link = model
+            .links
+            .iter()
+            .find(|l| !l.collisions.is_empty())
+            .ok_or_else(|| Error::Format { path: urdf.clone(), message: "no link with collision geometry".into() })?;
+        let mut mesh = TriMesh::default();
+        for geometry in &link.collisions {
+            mesh.append(&geometry.shape.to_mesh().transformed(glam::Vec3::ONE, &geometry.origin));
+        }
+        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or(spec);
+        let mass = (link.mass > 0.0).then_some(link.mass);
+        return SimObject::from_mesh(&mesh, mass, &format!("{name} ({})", urdf.display()));
+    }
+    if path.is_file() {
+        let mesh = TriMesh::load(path)?;
+        return SimObject::from_mesh(&mesh, None, &path.display().to_string());
+    }
+    let object = crate::geom::objects::bundled_object(spec)?;
+    SimObject::from_mesh(&object.mesh, Some(object.mass), &object.name)
+}
