@@ -135,6 +135,30 @@ impl<'a> SimHand<'a> {
         Ok(SimHand { model, points, links, closing: closing_sign, effort, wrist })
     }
 
+    /// The squeeze of `grasp` under `protocol`: the starting configuration (squeezed joints moved
+    /// towards opening) and the drive targets (towards closing), both within the limits.
+    pub fn squeeze(&self, grasp: &[f64], protocol: &Protocol) -> (Vec<f64>, Vec<f64>) {
+        let limits = self.model.actuated_limits();
+        let (mut start, mut target) = (grasp.to_vec(), grasp.to_vec());
+        for (i, sign) in self.closing.iter().enumerate() {
+            let Some(sign) = *sign else { continue };
+            let (lo, hi) = limits[i];
+            let (open_limit, close_limit) = if sign > 0.0 { (lo, hi) } else { (hi, lo) };
+            start[i] = (grasp[i] + protocol.squeeze.start_open_fraction * (open_limit - grasp[i])).clamp(lo, hi);
+            target[i] = (grasp[i]
+                + protocol.squeeze.target_close_fraction * (close_limit - grasp[i])
+                + sign * protocol.squeeze.target_close_offset)
+                .clamp(lo, hi);
+        }
+        (start, target)
+    }
+
+    /// The effort of actuated joint `i` under `protocol`: the protocol's, else the URDF's, else
+    /// unlimited.
+    pub fn effort(&self, i: usize, protocol: &Protocol) -> f64 {
+        protocol.effort.or(self.effort[i]).unwrap_or(f64::INFINITY)
+    }
+
     /// Contact points in all.
     pub fn point_count(&self) -> usize {
         self.points.len()
@@ -283,21 +307,8 @@ pub fn simulate(
     let limits = model.actuated_limits();
     let mass = object.mass_under(protocol);
     let inertia_body = object.inertia_per_density * (mass / object.volume);
-    // Squeeze: start and target per joint.
-    let grasp = &trial.q;
-    let mut q = grasp.clone();
-    let mut target = grasp.clone();
-    for i in 0..n {
-        let Some(sign) = hand.closing[i] else { continue };
-        let (lo, hi) = limits[i];
-        let (open_limit, close_limit) = if sign > 0.0 { (lo, hi) } else { (hi, lo) };
-        q[i] = grasp[i] + protocol.squeeze.start_open_fraction * (open_limit - grasp[i]);
-        target[i] = (grasp[i]
-            + protocol.squeeze.target_close_fraction * (close_limit - grasp[i])
-            + sign * protocol.squeeze.target_close_offset)
-            .clamp(lo, hi);
-    }
-    let effort: Vec<f64> = (0..n).map(|i| protocol.effort.or(hand.effort[i]).unwrap_or(f64::INFINITY)).collect();
+    let (mut q, target) = hand.squeeze(&trial.q, protocol);
+    let effort: Vec<f64> = (0..n).map(|i| hand.effort(i, protocol)).collect();
     // Object state: pose of the mesh frame and velocities of the centre of mass.
     let (_, mut rotation, mut translation) = trial.world_T_object.to_scale_rotation_translation();
     let (mut velocity, mut spin) = (DVec3::ZERO, DVec3::ZERO);
@@ -663,5 +674,7 @@ pub fn simulate_batch(
     trials.par_iter().map(|t| simulate(hand, object, t, protocol, record)).collect()
 }
 
+#[cfg(test)]
+mod rapier_check;
 #[cfg(test)]
 mod tests;

@@ -192,3 +192,102 @@ fn generated_leap_grasps_on_ycb_and_bundled_objects() {
     assert!(grasps::GraspSet::load(&path).unwrap_err().to_string().contains("grasps.json"));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Ours against rapier on generated LEAP grasps: verdict agreement per label and success rates
+/// per object. `VM_RAPIER_GRASPS` grasps per object (default 12).
+fn cross_check(per_object: usize, specs: &[String]) -> Vec<(String, String, bool, bool, f64, f64)> {
+    let options = LoadOptions { floating_wrist: true, ..Default::default() };
+    let leap = crate::robot::Hand::bundled("leap", &options).unwrap();
+    let hand = SimHand::new(&leap.model, &leap.closing, 1024).unwrap();
+    let protocol = Protocol::videomanip();
+    let closed = leap.model.configuration(&leap.closing).unwrap();
+    let mut rows = Vec::new();
+    for spec in specs {
+        let object = objects::load_object(spec).unwrap();
+        let mesh = objects::load_mesh(spec).unwrap();
+        let key = eval::object_key(spec);
+        let set = generate::grasp_set(&hand, "leap", &closed, &[(key.clone(), &object)], per_object, 11).unwrap();
+        let trials: Vec<Trial> = set
+            .grasps
+            .iter()
+            .enumerate()
+            .map(|(g, r)| Trial {
+                q: r.configuration(&leap.model, g, Path::new("set")).unwrap(),
+                world_T_object: r.world_T_object(),
+            })
+            .collect();
+        let ours = simulate_batch(&hand, &object, &trials, &protocol, false);
+        use rayon::prelude::*;
+        let mass = object.mass_under(&protocol);
+        let theirs: Vec<(bool, f64)> =
+            trials.par_iter().map(|t| rapier_check::simulate_rapier(&hand, &mesh, mass, t, &protocol)).collect();
+        for ((record, ours), theirs) in set.grasps.iter().zip(ours).zip(theirs) {
+            let ours = ours.unwrap();
+            rows.push((
+                key.clone(),
+                record.label.clone().unwrap_or_default(),
+                ours.success,
+                theirs.0,
+                ours.displacement,
+                theirs.1,
+            ));
+        }
+    }
+    rows
+}
+
+#[test]
+#[ignore]
+fn rapier_cross_check_report() {
+    let per_object: usize = std::env::var("VM_RAPIER_GRASPS").ok().and_then(|v| v.parse().ok()).unwrap_or(12);
+    let mut specs = vec!["soup_can".to_string(), "tennis_ball".to_string()];
+    for name in ["YcbMustardBottle", "YcbTomatoSoupCan", "YcbMasterChefCan", "YcbBanana"] {
+        specs.extend(shared_ycb(name));
+    }
+    let rows = cross_check(per_object, &specs);
+    for r in &rows {
+        eprintln!("{} {} ours {} rapier {} ({:.4} / {:.4})", r.0, r.1, r.2, r.3, r.4, r.5);
+    }
+    for label in ["good", "marginal", "bad"] {
+        let picked: Vec<_> = rows.iter().filter(|r| r.1 == label).collect();
+        let agree = picked.iter().filter(|r| r.2 == r.3).count();
+        eprintln!("{label}: agree {agree}/{}", picked.len());
+    }
+    for spec in &specs {
+        let key = eval::object_key(spec);
+        let picked: Vec<_> = rows.iter().filter(|r| r.0 == key).collect();
+        let ours = picked.iter().filter(|r| r.2).count() as f64 / picked.len() as f64;
+        let theirs = picked.iter().filter(|r| r.3).count() as f64 / picked.len() as f64;
+        eprintln!("{key}: ours {:.1} % rapier {:.1} %", 100.0 * ours, 100.0 * theirs);
+    }
+}
+
+/// Rapier on the analytic cases: the free object and the pinch threshold agree with ours and
+/// with the formulas (rapier's contacts stiffened as PhysX's are rigid).
+#[test]
+fn rapier_agrees_on_free_flight_and_the_pinch_threshold() {
+    let effort = 5.0;
+    let model = pads(effort);
+    let hand = SimHand::new(&model, &closing(), 600).unwrap();
+    let (_, trial) = pinch(&model);
+    let mesh = TriMesh::cuboid(Vec3::splat(0.04));
+    let mu = 0.5;
+    let threshold = 2.0 * mu * effort / 0.1;
+    for (factor, holds) in [(0.9, true), (1.1, false)] {
+        let (_, moved) = rapier_check::simulate_rapier(
+            &hand,
+            &mesh,
+            0.1,
+            &trial,
+            &one_push([0.0, 1.0, 0.0], factor * threshold, mu, 60),
+        );
+        assert_eq!(moved < 0.005, holds, "rapier at {factor} x threshold moved {moved}");
+    }
+    let far = Trial { world_T_object: DAffine3::from_translation(DVec3::new(0.0, 0.0, 1.0)), ..trial };
+    let protocol = Protocol {
+        squeeze: Squeeze { steps: 0, ..one_push([1.0, 0.0, 0.0], 2.0, 1.0, 60).squeeze },
+        ..one_push([1.0, 0.0, 0.0], 2.0, 1.0, 60)
+    };
+    let (_, moved) = rapier_check::simulate_rapier(&hand, &mesh, 0.1, &far, &protocol);
+    assert!((moved - 1.0).abs() < 0.02, "{moved}");
+}

@@ -1,0 +1,244 @@
+//! The same disturbance trials in rapier (a trusted rigid-body engine), to cross-check our
+//! verdicts: the hand as rigid links on motorised impulse joints (position targets, stiffness,
+//! damping, the URDF effort as the motor's force limit) under a fixed root at the grasp's wrist
+//! pose; the object as one dynamic body made of the convex hulls of its mesh's closed parts,
+//! with the same mass; the protocol's time step, substeps, friction, pushes and criterion.
+//!
+//! The two engines model different things on purpose (rapier: rigid contacts, link masses,
+//! constraint solver; ours: compliant contacts, massless overdamped fingers), so verdicts are
+//! compared, not trajectories.
+
+use glam::{DAffine3, DQuat, DVec3, Vec3};
+use rapier3d::prelude::*;
+
+use super::{Criterion, Protocol, SimHand, Trial};
+use crate::geom::TriMesh;
+use crate::robot::{JointKind, JointSource, Shape};
+
+fn pose(a: &DAffine3) -> Pose {
+    let (_, r, t) = a.to_scale_rotation_translation();
+    Pose::from_parts(t.as_vec3(), r.as_quat())
+}
+
+/// The closed parts of `mesh` (triangles connected through shared vertices).
+pub fn parts(mesh: &TriMesh) -> Vec<Vec<Vec3>> {
+    let mut parent: Vec<usize> = (0..mesh.vertices.len()).collect();
+    fn find(parent: &mut [usize], mut i: usize) -> usize {
+        while parent[i] != i {
+            parent[i] = parent[parent[i]];
+            i = parent[i];
+        }
+        i
+    }
+    for t in &mesh.triangles {
+        for k in 1..3 {
+            let (a, b) = (find(&mut parent, t[0] as usize), find(&mut parent, t[k] as usize));
+            parent[a] = b;
+        }
+    }
+    let mut groups: std::collections::BTreeMap<usize, Vec<Vec3>> = Default::default();
+    for i in 0..mesh.vertices.len() {
+        let root = find(&mut parent, i);
+        groups.entry(root).or_default().push(mesh.vertices[i]);
+    }
+    groups.into_values().filter(|g| g.len() >= 4).collect()
+}
+
+/// Runs `trial` in rapier: `object_mesh` (closed parts) of `mass` kg. Returns (success,
+/// displacement judged).
+pub fn simulate_rapier(
+    hand: &SimHand,
+    object_mesh: &TriMesh,
+    mass: f64,
+    trial: &Trial,
+    protocol: &Protocol,
+) -> (bool, f64) {
+    let model = hand.model;
+    let h = (protocol.dt / protocol.substeps as f64) as f32;
+    let (start, target) = hand.squeeze(&trial.q, protocol);
+    let poses = model.forward(&start);
+    let mut bodies = RigidBodySet::new();
+    let mut colliders = ColliderSet::new();
+    let mut joints = ImpulseJointSet::new();
+    let hand_groups = InteractionGroups::new(Group::GROUP_1, Group::GROUP_2, InteractionTestMode::And);
+    let object_groups = InteractionGroups::new(Group::GROUP_2, Group::GROUP_1, InteractionTestMode::And);
+    // Links below the floating wrist; the hand's root is fixed.
+    let wrist_links: Vec<usize> = model
+        .joints
+        .iter()
+        .filter(|j| crate::robot::WRIST_JOINTS.contains(&j.name.as_str()))
+        .map(|j| j.parent)
+        .collect();
+    let mut handles = vec![None; model.links.len()];
+    for (l, link) in model.links.iter().enumerate() {
+        if wrist_links.contains(&l) {
+            continue;
+        }
+        let is_root =
+            link.parent_joint.is_none_or(|j| crate::robot::WRIST_JOINTS.contains(&model.joints[j].name.as_str()));
+        let builder = if is_root { RigidBodyBuilder::fixed() } else { RigidBodyBuilder::dynamic() };
+        let body = bodies.insert(builder.pose(pose(&poses[l])).build());
+        handles[l] = Some(body);
+        let shapes = if link.collisions.is_empty() { &link.visuals } else { &link.collisions };
+        let share = (link.mass.max(0.01) / shapes.len().max(1) as f64) as f32;
+        for geometry in shapes {
+            let collider = match &geometry.shape {
+                Shape::Box { size } => {
+                    ColliderBuilder::cuboid(0.5 * size.x as f32, 0.5 * size.y as f32, 0.5 * size.z as f32)
+                }
+                Shape::Sphere { radius } => ColliderBuilder::ball(*radius as f32),
+                _ => {
+                    let mesh = geometry.shape.to_mesh();
+                    match ColliderBuilder::convex_hull(&mesh.vertices) {
+                        Some(c) => c,
+                        None => continue,
+                    }
+                }
+            };
+            let collider = collider
+                .position(pose(&geometry.origin))
+                .mass(share)
+                .friction(protocol.friction as f32)
+                .restitution(0.0)
+                .collision_groups(hand_groups)
+                .build();
+            colliders.insert_with_parent(collider, body, &mut bodies);
+        }
+        if link.collisions.is_empty() && link.visuals.is_empty() && !is_root {
+            // Massless virtual links still need mass for the solver.
+            colliders.insert_with_parent(
+                ColliderBuilder::ball(0.001).mass(0.001).sensor(true).build(),
+                body,
+                &mut bodies,
+            );
+        }
+    }
+    for joint in &model.joints {
+        let (Some(parent), Some(child)) = (handles[joint.parent], handles[joint.child]) else { continue };
+        // Rapier's free axis is the joint frame's x: rotate x onto the URDF axis on both sides.
+        let onto_axis = DQuat::from_rotation_arc(DVec3::X, joint.axis);
+        let frame1 = joint.origin * DAffine3::from_quat(onto_axis);
+        let frame2 = DAffine3::from_quat(onto_axis);
+        let (mask, axis) = match joint.kind {
+            JointKind::Revolute | JointKind::Continuous => (JointAxesMask::LOCKED_REVOLUTE_AXES, JointAxis::AngX),
+            JointKind::Prismatic => (JointAxesMask::LOCKED_PRISMATIC_AXES, JointAxis::LinX),
+            JointKind::Fixed => (JointAxesMask::LOCKED_FIXED_AXES, JointAxis::AngX),
+        };
+        let mut data = GenericJointBuilder::new(mask)
+            .local_frame1(pose(&frame1))
+            .local_frame2(pose(&frame2))
+            .contacts_enabled(false)
+            .build();
+        if let JointSource::Actuated(i) = joint.source {
+            data.set_motor_model(axis, MotorModel::ForceBased);
+            data.set_motor_position(axis, target[i] as f32, protocol.stiffness as f32, protocol.damping as f32);
+            let effort = hand.effort(i, protocol);
+            if effort.is_finite() {
+                data.set_motor_max_force(axis, effort as f32);
+            }
+            if let Some((lo, hi)) = joint.limits {
+                data.set_limits(axis, [lo as f32, hi as f32]);
+            }
+        }
+        joints.insert(parent, child, data, true);
+    }
+    // The object: one body of convex parts, the given mass spread by hull volume.
+    let hulls: Vec<ColliderBuilder> =
+        parts(object_mesh).iter().filter_map(|p| ColliderBuilder::convex_hull(p)).collect();
+    let total: f32 = hulls.iter().map(|c| c.shape.mass_properties(1.0).mass()).sum();
+    let object = bodies.insert(RigidBodyBuilder::dynamic().pose(pose(&trial.world_T_object)).build());
+    for hull in hulls {
+        let collider = hull
+            .density(mass as f32 / total)
+            .friction(protocol.friction as f32)
+            .restitution(0.0)
+            .collision_groups(object_groups)
+            .build();
+        colliders.insert_with_parent(collider, object, &mut bodies);
+    }
+    let mut parameters = IntegrationParameters { dt: h, ..Default::default() };
+    parameters.num_solver_iterations = 8;
+    // PhysX's contacts in the published protocols are rigid; rapier's default softness (30 Hz, on
+    // each pair's effective mass) lets 10 g finger links sink millimetres under their motors.
+    parameters.contact_softness = SpringCoefficients { natural_frequency: 600.0, damping_ratio: 1.0 };
+    parameters.static_contact_softness = parameters.contact_softness;
+    parameters.normalized_allowed_linear_error = 2e-4;
+    let gravity = Vec3::from_array(protocol.gravity.map(|g| g as f32));
+    let mut world = World {
+        pipeline: PhysicsPipeline::new(),
+        islands: IslandManager::new(),
+        broad_phase: DefaultBroadPhase::default(),
+        narrow_phase: NarrowPhase::new(),
+        bodies,
+        colliders,
+        joints,
+        multibody: MultibodyJointSet::new(),
+        soft: SoftBodySet::new(),
+        ccd: CCDSolver::new(),
+        parameters,
+        gravity,
+    };
+    let mass_f = world.bodies[object].mass();
+    let com = |bodies: &RigidBodySet| bodies[object].center_of_mass().as_dvec3();
+    for _ in 0..protocol.squeeze.steps * protocol.substeps {
+        world.step();
+    }
+    let bodies = &world.bodies;
+    let path_start = com(bodies);
+    let (mut max_distance, mut each) = (0.0f64, 0.0f64);
+    for push in &protocol.pushes {
+        let push_start = com(&world.bodies);
+        let force = Vec3::from_array(push.direction.map(|d| d as f32)) * (protocol.force_per_mass as f32 * mass_f);
+        for _ in 0..push.steps {
+            for _ in 0..protocol.substeps {
+                world.bodies[object].reset_forces(true);
+                world.bodies[object].add_force(force, true);
+                world.step();
+            }
+            max_distance = max_distance.max(com(&world.bodies).distance(path_start));
+        }
+        each = each.max(com(&world.bodies).distance(push_start));
+    }
+    let displacement = match protocol.criterion {
+        Criterion::Final => com(&world.bodies).distance(path_start),
+        Criterion::EachPush => each,
+        Criterion::Max => max_distance,
+    };
+    (displacement.is_finite() && displacement <= protocol.threshold, displacement)
+}
+
+/// A rapier world and its stepping state.
+struct World {
+    pipeline: PhysicsPipeline,
+    islands: IslandManager,
+    broad_phase: DefaultBroadPhase,
+    narrow_phase: NarrowPhase,
+    bodies: RigidBodySet,
+    colliders: ColliderSet,
+    joints: ImpulseJointSet,
+    multibody: MultibodyJointSet,
+    soft: SoftBodySet,
+    ccd: CCDSolver,
+    parameters: IntegrationParameters,
+    gravity: Vec3,
+}
+
+impl World {
+    fn step(&mut self) {
+        self.pipeline.step(
+            self.gravity,
+            &self.parameters,
+            &mut self.islands,
+            &mut self.broad_phase,
+            &mut self.narrow_phase,
+            &mut self.bodies,
+            &mut self.colliders,
+            &mut self.joints,
+            &mut self.multibody,
+            &mut self.soft,
+            &mut self.ccd,
+            &(),
+            &(),
+        );
+    }
+}
