@@ -73,6 +73,20 @@ pub struct BenchRow {
 impl BenchRow {
     /// A row measured by throughput alone (no bandwidth floor or plain-loop baseline): the
     /// stage-level rows (contact maps, retargeting, ContactOpt).
+    /// A one-off setup cost (timed once) as a row beside the throughput it serves.
+    fn setup(kernel: &str, shape: String, adapter: String, ms: f64) -> BenchRow {
+        BenchRow::throughput(
+            kernel,
+            shape,
+            &Backend::Cpu,
+            adapter,
+            (ms, 1),
+            "wall (once per hand and object)",
+            1.0,
+            "setups",
+        )
+    }
+
     fn throughput(
         kernel: &str,
         shape: String,
@@ -539,16 +553,7 @@ fn contactopt_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
             grasps as f64,
             "grasps",
         ),
-        BenchRow::throughput(
-            "contactopt_setup",
-            "hand 800 + object 2048 fields".into(),
-            &Backend::Cpu,
-            threads,
-            (setup_ms, 1),
-            "wall (once per hand and object)",
-            1.0,
-            "setups",
-        ),
+        BenchRow::setup("contactopt_setup", "hand 800 + object 2048 fields".into(), threads, setup_ms),
     ])
 }
 
@@ -600,16 +605,7 @@ fn sim_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
             trials.len() as f64,
             "trials",
         ),
-        BenchRow::throughput(
-            "sim_setup",
-            format!("{object_name} distance grid + leap points"),
-            &Backend::Cpu,
-            threads,
-            (setup_ms, 1),
-            "wall (once per hand and object)",
-            1.0,
-            "setups",
-        ),
+        BenchRow::setup("sim_setup", format!("{object_name} distance grid + leap points"), threads, setup_ms),
     ])
 }
 

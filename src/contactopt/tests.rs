@@ -9,6 +9,18 @@ fn true_grasp(scene: &str) -> TrueGrasp {
     eval::true_grasp(&Scene::find(scene).unwrap()).unwrap()
 }
 
+fn leap() -> crate::robot::Hand {
+    crate::robot::Hand::bundled("leap", &crate::robot::LoadOptions { floating_wrist: true, ..Default::default() })
+        .unwrap()
+}
+
+/// Position retargeting onto LEAP at its suggested scaling.
+fn leap_retargeter(leap: &crate::robot::Hand) -> crate::retarget::Retargeter<'_> {
+    let scaling = crate::retarget::Retargeter::suggested_scaling(leap).unwrap();
+    let options = crate::retarget::RetargetOptions { scaling_factor: scaling, ..Default::default() };
+    crate::retarget::Retargeter::for_hand(leap, options).unwrap()
+}
+
 fn human_geometry(hand: &HumanHand) -> HandGeometry<'_> {
     HandGeometry::new(&hand.model, hand.surface(800).unwrap().as_ref().clone()).unwrap()
 }
@@ -95,14 +107,8 @@ fn degenerate_input_gives_clear_errors() {
 #[test]
 fn refines_a_retargeted_robot_grasp_on_its_own_joints() {
     let grasp = true_grasp("bottle_lift");
-    let options = crate::robot::LoadOptions { floating_wrist: true, ..Default::default() };
-    let leap = crate::robot::Hand::bundled("leap", &options).unwrap();
-    let scaling = crate::retarget::Retargeter::suggested_scaling(&leap).unwrap();
-    let solver = crate::retarget::Retargeter::for_hand(
-        &leap,
-        crate::retarget::RetargetOptions { scaling_factor: scaling, ..Default::default() },
-    )
-    .unwrap();
+    let leap = leap();
+    let solver = leap_retargeter(&leap);
     let rest = leap.model.configuration(&Default::default()).unwrap();
     let q0 = solver.solve_first(&grasp.hand.keypoints(&grasp.q), &rest).unwrap().q;
     let points = leap.model.surface_points(&crate::robot::SurfaceOptions { count: 800, ..Default::default() }).unwrap();
@@ -194,15 +200,9 @@ fn refines_reconstructed_trajectories_on_human_and_robot_hands() {
     let (shape, _) = crate::io::read_npy_f32(&root.join("human_opt/hand_q_opt.npy")).unwrap();
     assert_eq!(shape[0], human.len().max(shape[0]));
 
-    let load = crate::robot::LoadOptions { floating_wrist: true, ..Default::default() };
-    let leap = crate::robot::Hand::bundled("leap", &load).unwrap();
+    let leap = leap();
     let frames = crate::retarget::read_joint_frames(&traj.join("hand_joints.npy")).unwrap();
-    let scaling = crate::retarget::Retargeter::suggested_scaling(&leap).unwrap();
-    let solver = crate::retarget::Retargeter::for_hand(
-        &leap,
-        crate::retarget::RetargetOptions { scaling_factor: scaling, ..Default::default() },
-    )
-    .unwrap();
+    let solver = leap_retargeter(&leap);
     let rest = leap.model.configuration(&Default::default()).unwrap();
     crate::retarget::write_robot_trajectory(&robot, &solver, &solver.solve_sequence(&frames, &rest).unwrap()).unwrap();
     let q_path = robot.join("robot_q.npy");

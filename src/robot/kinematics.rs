@@ -2,7 +2,7 @@
 
 use glam::{DAffine3, DQuat, DVec3};
 
-use super::model::{JointKind, JointSource, RobotModel};
+use super::model::{JointKind, RobotModel};
 
 impl RobotModel {
     /// `root_T_link` for every link at configuration `q` (actuated values; with a floating wrist
@@ -44,21 +44,10 @@ impl RobotModel {
             let mut current = link;
             while let Some(j) = self.links[current].parent_joint {
                 let joint = &self.joints[j];
-                let (column, scale) = match joint.source {
-                    JointSource::Fixed => (None, 0.0),
-                    JointSource::Actuated(i) => (Some(i), 1.0),
-                    JointSource::Mimic { actuated, multiplier, .. } => (Some(actuated), multiplier),
-                };
-                if let Some(i) = column {
-                    // The joint frame in the root frame; the axis turns with it, the motion is
-                    // about (or along) the axis through the joint frame's origin.
-                    let frame = poses[joint.parent] * joint.origin;
-                    let axis = frame.matrix3 * joint.axis;
-                    let contribution = match joint.kind {
-                        JointKind::Revolute | JointKind::Continuous => axis.cross(p - frame.translation),
-                        JointKind::Prismatic => axis,
-                        JointKind::Fixed => DVec3::ZERO,
-                    };
+                if let Some((i, scale)) = joint.column() {
+                    // The axis turns with the joint frame; the motion is about (or along) the axis
+                    // through the joint frame's origin.
+                    let contribution = joint.point_motion(&poses, p);
                     for axis_row in 0..3 {
                         jacobian[(3 * k + axis_row) * n + i] += scale * contribution[axis_row];
                     }
@@ -86,17 +75,11 @@ impl RobotModel {
         // `forward` visits joints parent before child, so the reverse order sees every subtree whole.
         for joint in self.joints.iter().rev() {
             let (f, m) = (force[joint.child], moment[joint.child]);
-            let (column, scale) = match joint.source {
-                JointSource::Fixed => (None, 0.0),
-                JointSource::Actuated(i) => (Some(i), 1.0),
-                JointSource::Mimic { actuated, multiplier, .. } => (Some(actuated), multiplier),
-            };
-            if let Some(i) = column {
-                let frame = poses[joint.parent] * joint.origin;
-                let axis = frame.matrix3 * joint.axis;
+            if let Some((i, scale)) = joint.column() {
+                let (axis, origin) = joint.world_axis(poses);
                 gradient[i] += scale
                     * match joint.kind {
-                        JointKind::Revolute | JointKind::Continuous => axis.dot(m - frame.translation.cross(f)),
+                        JointKind::Revolute | JointKind::Continuous => axis.dot(m - origin.cross(f)),
                         JointKind::Prismatic => axis.dot(f),
                         JointKind::Fixed => 0.0,
                     };

@@ -47,6 +47,36 @@ pub enum JointSource {
     },
 }
 
+impl Joint {
+    /// Which configuration entry drives this joint and how much: `(actuated index, multiplier)`
+    /// for an actuated (1) or mimic joint, `None` for a fixed one. A joint's motion per unit of
+    /// that entry is its multiplier times its own axis motion.
+    pub fn column(&self) -> Option<(usize, f64)> {
+        match self.source {
+            JointSource::Fixed => None,
+            JointSource::Actuated(i) => Some((i, 1.0)),
+            JointSource::Mimic { actuated, multiplier, .. } => Some((actuated, multiplier)),
+        }
+    }
+
+    /// The joint's unit axis and origin in the root frame, given the link poses of
+    /// [`RobotModel::forward`].
+    pub fn world_axis(&self, poses: &[DAffine3]) -> (DVec3, DVec3) {
+        let frame = poses[self.parent] * self.origin;
+        (frame.matrix3 * self.axis, frame.translation)
+    }
+
+    /// How a point `p` (root frame) on a link below this joint moves per unit joint value.
+    pub fn point_motion(&self, poses: &[DAffine3], p: DVec3) -> DVec3 {
+        let (axis, origin) = self.world_axis(poses);
+        match self.kind {
+            JointKind::Revolute | JointKind::Continuous => axis.cross(p - origin),
+            JointKind::Prismatic => axis,
+            JointKind::Fixed => DVec3::ZERO,
+        }
+    }
+}
+
 /// A joint, with its frames resolved to link indices.
 #[derive(Clone, Debug)]
 pub struct Joint {

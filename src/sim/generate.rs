@@ -146,10 +146,8 @@ pub fn place_grasp(
         for link in touching {
             let mut current = link;
             while let Some(j) = model.links[current].parent_joint {
-                match model.joints[j].source {
-                    crate::robot::JointSource::Actuated(i) => frozen[i] = true,
-                    crate::robot::JointSource::Mimic { actuated, .. } => frozen[actuated] = true,
-                    crate::robot::JointSource::Fixed => {}
+                if let Some((i, _)) = model.joints[j].column() {
+                    frozen[i] = true;
                 }
                 current = model.joints[j].parent;
             }

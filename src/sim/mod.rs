@@ -535,40 +535,17 @@ pub fn simulate(
                 // weakly damped joint would overshoot.
                 let tau_contact = model.gradient_from_link_forces(&poses, &force, &moment);
                 let mut joint_stiffness = vec![0.0; n];
-                if !contacts.is_empty() {
-                    let frames: Vec<(DVec3, DVec3)> = model
-                        .joints
-                        .iter()
-                        .map(|j| {
-                            let frame = poses[j.parent] * j.origin;
-                            (frame.matrix3 * j.axis, frame.translation)
-                        })
-                        .collect();
-                    for contact in &contacts {
-                        let point = &hand.points[contact.point];
-                        let weight = point.area * (h * k_c + c_c);
-                        let p = x + contact.lever;
-                        let mut current = point.link;
-                        while let Some(j) = model.links[current].parent_joint {
-                            let joint = &model.joints[j];
-                            let (column, scale) = match joint.source {
-                                crate::robot::JointSource::Actuated(i) => (Some(i), 1.0),
-                                crate::robot::JointSource::Mimic { actuated, multiplier, .. } => {
-                                    (Some(actuated), multiplier)
-                                }
-                                crate::robot::JointSource::Fixed => (None, 0.0),
-                            };
-                            if let Some(i) = column {
-                                let (axis, origin) = frames[j];
-                                let motion = match joint.kind {
-                                    crate::robot::JointKind::Prismatic => axis,
-                                    crate::robot::JointKind::Fixed => DVec3::ZERO,
-                                    _ => axis.cross(p - origin),
-                                };
-                                joint_stiffness[i] += weight * (scale * motion).length_squared();
-                            }
-                            current = joint.parent;
+                for contact in &contacts {
+                    let point = &hand.points[contact.point];
+                    let weight = point.area * (h * k_c + c_c);
+                    let p = x + contact.lever;
+                    let mut current = point.link;
+                    while let Some(j) = model.links[current].parent_joint {
+                        let joint = &model.joints[j];
+                        if let Some((i, scale)) = joint.column() {
+                            joint_stiffness[i] += weight * (scale * joint.point_motion(&poses, p)).length_squared();
                         }
+                        current = joint.parent;
                     }
                 }
                 for i in 0..n {
