@@ -42,6 +42,20 @@ pub struct TrueGrasp {
     pub hand_contact: Vec<f32>,
 }
 
+impl TrueGrasp {
+    /// The refinement problem of this grasp on `hand` (points of this grasp's hand model) with
+    /// the grasp's own contact maps as targets.
+    pub fn problem<'a>(&'a self, hand: &'a HandGeometry<'a>) -> ContactProblem<'a> {
+        ContactProblem {
+            hand,
+            object: &self.object,
+            world_T_object: self.world_T_object,
+            object_targets: &self.object_contact,
+            hand_targets: &self.hand_contact,
+        }
+    }
+}
+
 /// The grasp `scene`'s script closes at t2 (solved as `synth` solves it).
 pub fn true_grasp(scene: &Scene) -> Result<TrueGrasp> {
     let object = crate::geom::objects::bundled_object(&scene.object.name)?;
@@ -137,13 +151,7 @@ pub fn eval_grasps(
                 what: "human hand model".into(),
                 problem: "has no floating wrist".into(),
             })?;
-            let true_problem = ContactProblem {
-                hand: &hand,
-                object: &grasp.object,
-                world_T_object: grasp.world_T_object,
-                object_targets: &grasp.object_contact,
-                hand_targets: &grasp.hand_contact,
-            };
+            let true_problem = grasp.problem(&hand);
             let mut rng = Rng::new(seed.wrapping_add(1000 * s as u64));
             // Towards the object: from the wrist to the object's centre.
             let palm = crate::robot::wrist_pose(wrist.map(|i| grasp.q[i])).translation;

@@ -30,13 +30,7 @@ fn injected_offsets_are_pushed_out_and_gaps_closed() {
     let grasp = true_grasp("bottle_lift");
     let (hand, truth) = (&grasp.hand, &grasp.q);
     let geometry = human_geometry(hand);
-    let problem = ContactProblem {
-        hand: &geometry,
-        object: &grasp.object,
-        world_T_object: grasp.world_T_object,
-        object_targets: &grasp.object_contact,
-        hand_targets: &grasp.hand_contact,
-    };
+    let problem = grasp.problem(&geometry);
     let options = ContactOptOptions { iterations: 150, restarts: 2, ..Default::default() };
     let names = hand.model.actuated_names();
     let tx = names.iter().position(|n| *n == "wrist_tx").unwrap();
@@ -64,13 +58,8 @@ fn the_built_in_target_estimate_closes_a_floating_grasp() {
     let (object_targets, hand_targets) =
         estimate_targets(&geometry, &grasp.object, &grasp.world_T_object, &q0, 0.012).unwrap();
     assert!(hand_targets.iter().filter(|t| **t > 0.0).count() > 20);
-    let problem = ContactProblem {
-        hand: &geometry,
-        object: &grasp.object,
-        world_T_object: grasp.world_T_object,
-        object_targets: &object_targets,
-        hand_targets: &hand_targets,
-    };
+    let problem =
+        ContactProblem { object_targets: &object_targets, hand_targets: &hand_targets, ..grasp.problem(&geometry) };
     let result =
         optimize(&problem, &q0, &ContactOptOptions { iterations: 120, restarts: 1, ..Default::default() }, 2).unwrap();
     assert!(result.after.median_contact_gap < 0.5 * result.before.median_contact_gap, "{result:?}");
@@ -85,13 +74,7 @@ fn degenerate_input_gives_clear_errors() {
     let geometry = human_geometry(&grasp.hand);
     let zeros_o = vec![0.0; grasp.object_contact.len()];
     let zeros_h = vec![0.0; grasp.hand_contact.len()];
-    let mut problem = ContactProblem {
-        hand: &geometry,
-        object: &grasp.object,
-        world_T_object: grasp.world_T_object,
-        object_targets: &zeros_o,
-        hand_targets: &zeros_h,
-    };
+    let mut problem = ContactProblem { object_targets: &zeros_o, hand_targets: &zeros_h, ..grasp.problem(&geometry) };
     let err = optimize(&problem, q, &ContactOptOptions::default(), 1).unwrap_err().to_string();
     assert!(err.contains("zero everywhere"), "{err}");
     problem.object_targets = &grasp.object_contact;
@@ -115,13 +98,8 @@ fn refines_a_retargeted_robot_grasp_on_its_own_joints() {
     let geometry = HandGeometry::new(&leap.model, points.as_ref().clone()).unwrap();
     let (object_targets, hand_targets) =
         estimate_targets(&geometry, &grasp.object, &grasp.world_T_object, &q0, 0.01).unwrap();
-    let problem = ContactProblem {
-        hand: &geometry,
-        object: &grasp.object,
-        world_T_object: grasp.world_T_object,
-        object_targets: &object_targets,
-        hand_targets: &hand_targets,
-    };
+    let problem =
+        ContactProblem { object_targets: &object_targets, hand_targets: &hand_targets, ..grasp.problem(&geometry) };
     let options = ContactOptOptions { iterations: 150, restarts: 2, ..ContactOptOptions::rigid_hand() };
     let result = optimize(&problem, &q0, &options, 3).unwrap();
     eprintln!("LEAP on the bottle: before {:?}\n after {:?}", result.before, result.after);
@@ -140,13 +118,7 @@ fn refines_a_retargeted_robot_grasp_on_its_own_joints() {
 fn loss_gradient_matches_finite_differences() {
     let grasp = true_grasp("bottle_lift");
     let geometry = human_geometry(&grasp.hand);
-    let problem = ContactProblem {
-        hand: &geometry,
-        object: &grasp.object,
-        world_T_object: grasp.world_T_object,
-        object_targets: &grasp.object_contact,
-        hand_targets: &grasp.hand_contact,
-    };
+    let problem = grasp.problem(&geometry);
     let options = ContactOptOptions::default();
     let mut rng = Rng::new(9);
     let mut ws = loss::Workspace::default();

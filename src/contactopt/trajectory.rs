@@ -211,14 +211,17 @@ pub fn refine_trajectory(
                 // No hand (or no object pose) in this frame: nothing to refine.
                 return Ok((q0.iter().map(|v| *v as f32).collect(), None));
             }
-            let (mut object_targets, mut hand_targets) =
-                estimate_targets(&hand_geometry, &object, &world_T_object, &q0, reach)?;
-            if let Some(given) = &given {
-                object_targets.clone_from(&given.object[frame - t1]);
-                if let Some(hand) = &given.hand {
-                    hand_targets.clone_from(&hand[frame - t1]);
+            // The estimate fills in whatever the file does not give.
+            let (object_targets, hand_targets) = match &given {
+                Some(FileTargets { object: rows, hand: Some(hand) }) => {
+                    (rows[frame - t1].clone(), hand[frame - t1].clone())
                 }
-            }
+                Some(FileTargets { object: rows, hand: None }) => (
+                    rows[frame - t1].clone(),
+                    estimate_targets(&hand_geometry, &object, &world_T_object, &q0, reach)?.1,
+                ),
+                None => estimate_targets(&hand_geometry, &object, &world_T_object, &q0, reach)?,
+            };
             if object_targets.iter().chain(&hand_targets).all(|t| *t == 0.0) {
                 // The hand is nowhere near the object in this frame: nothing to refine.
                 return Ok((q0.iter().map(|v| *v as f32).collect(), None));

@@ -252,24 +252,38 @@ struct Contact {
     /// Lever from the centre of mass, world.
     lever: DVec3,
     normal: DVec3,
-    /// Contact force on the object at zero object velocity change (spring plus hand-motion damping).
-    force0: DVec3,
-    /// Force on the object per unit object-point velocity (`force = force0 − b · v_point`).
-    b: DMat3,
-    /// Normal part of `force0` and `b`, for the friction cone.
-    normal0: f64,
-    normal_b: DVec3,
-    /// Stick part (tangential) separately, to replace it by sliding friction.
-    tangent0: DVec3,
-    tangent_b: DMat3,
     /// Penetration depth, m.
     depth: f64,
-    /// The hand point's velocity and the tangent-plane projection, for the anchor's update.
+    /// Normal force on the object (along `normal`) at zero object velocity: the spring and the
+    /// damper against the hand point's motion.
+    normal0: f64,
+    /// Tangential force on the object at zero object velocity: the anchored spring and damper.
+    tangent0: DVec3,
+    /// Force on the object per unit object-point velocity, `A·(k·h + c)`: the same normally and
+    /// tangentially, so a sticking contact's force is `normal0·n + tangent0 − coefficient·v`.
+    coefficient: f64,
+    /// The hand point's velocity, for the anchor's update.
     hand_velocity: DVec3,
-    tangent_projection: DMat3,
     sliding: bool,
     /// Direction of the sliding friction force on the object.
     slide_direction: DVec3,
+}
+
+impl Contact {
+    /// `v` without its component along the normal.
+    fn tangential(&self, v: DVec3) -> DVec3 {
+        v - self.normal * self.normal.dot(v)
+    }
+
+    /// The normal force on the object (signed along `normal`) when its contact point moves at `v`.
+    fn normal_force(&self, v: DVec3) -> f64 {
+        self.normal0 - self.coefficient * self.normal.dot(v)
+    }
+
+    /// The sticking tangential force on the object when its contact point moves at `v`.
+    fn tangential_force(&self, v: DVec3) -> DVec3 {
+        self.tangent0 - self.coefficient * self.tangential(v)
+    }
 }
 
 /// `[r]×`.
@@ -387,28 +401,19 @@ pub fn simulate(
                             continue;
                         }
                         let a = point.area;
-                        let nn = DMat3::from_cols(normal * normal.x, normal * normal.y, normal * normal.z);
-                        let tangent_projection = DMat3::IDENTITY - nn;
                         // Force on the object: normal push-away and the tangential spring's pull,
                         // each linear in the object point's velocity over the step.
-                        let normal0 = -a * k_c * depth + a * c_c * u.dot(normal);
-                        let normal_b = (a * k_c * h + a * c_c) * normal;
-                        let anchored = tangent_projection * bristle[i];
-                        let tangent0 = a * k_c * anchored + a * c_c * (tangent_projection * u);
-                        let tangent_b = tangent_projection * (a * k_c * h + a * c_c);
+                        let tangential = |v: DVec3| v - normal * normal.dot(v);
+                        let anchored = tangential(bristle[i]);
                         contacts.push(Contact {
                             point: i,
                             lever: p - x,
                             normal,
-                            force0: normal0 * normal + tangent0,
-                            b: nn * (a * k_c * h + a * c_c) + tangent_b,
-                            normal0,
-                            normal_b,
-                            tangent0,
-                            tangent_b,
                             depth,
+                            normal0: -a * k_c * depth + a * c_c * u.dot(normal),
+                            tangent0: a * k_c * anchored + a * c_c * tangential(u),
+                            coefficient: a * k_c * h + a * c_c,
                             hand_velocity: u,
-                            tangent_projection,
                             sliding: false,
                             slide_direction: DVec3::ZERO,
                         });
@@ -437,16 +442,19 @@ pub fn simulate(
                         rhs[3 + r] = momentum[r];
                     }
                     for contact in &contacts {
+                        let n = contact.normal;
                         let (force0, b) = if contact.sliding {
                             // Sliding: the full cone against the trial direction, no tangential stiffness.
                             let normal_force = -contact.normal0.min(0.0);
-                            let direction = contact.slide_direction;
                             (
-                                contact.normal0 * contact.normal + mu * normal_force * direction,
-                                contact.b - contact.tangent_b,
+                                contact.normal0 * n + mu * normal_force * contact.slide_direction,
+                                DMat3::from_cols(n * n.x, n * n.y, n * n.z) * contact.coefficient,
                             )
                         } else {
-                            (contact.force0, contact.b)
+                            (
+                                contact.normal0 * n + contact.tangent0,
+                                DMat3::from_diagonal(DVec3::splat(contact.coefficient)),
+                            )
                         };
                         // J = [I | −[r]×]: point velocity = v + ω × r; Jᵀ F = (F, r × F).
                         let rx = cross_matrix(contact.lever);
@@ -477,8 +485,8 @@ pub fn simulate(
                     let mut changed = false;
                     for contact in contacts.iter_mut().filter(|c| !c.sliding) {
                         let point_velocity = v_new + w_new.cross(contact.lever);
-                        let normal_force = -(contact.normal0 - contact.normal_b.dot(point_velocity)).min(0.0);
-                        let tangential = contact.tangent0 - contact.tangent_b * point_velocity;
+                        let normal_force = -contact.normal_force(point_velocity).min(0.0);
+                        let tangential = contact.tangential_force(point_velocity);
                         if tangential.length() > mu * normal_force + 1e-12 {
                             // Slides, with friction along the force sticking would have needed.
                             contact.sliding = true;
@@ -499,8 +507,8 @@ pub fn simulate(
                 let (mut force, mut moment) = (vec![DVec3::ZERO; links], vec![DVec3::ZERO; links]);
                 for contact in &contacts {
                     let point_velocity = v_new + w_new.cross(contact.lever);
-                    let normal_force = (contact.normal0 - contact.normal_b.dot(point_velocity)).min(0.0);
-                    let mut tangential = contact.tangent0 - contact.tangent_b * point_velocity;
+                    let normal_force = contact.normal_force(point_velocity).min(0.0);
+                    let mut tangential = contact.tangential_force(point_velocity);
                     let cap = -mu * normal_force;
                     if contact.sliding || tangential.length() > cap {
                         tangential = tangential.normalize_or_zero() * cap;
@@ -512,7 +520,7 @@ pub fn simulate(
                     let on_object = spring_normal * contact.normal + tangential.clamp_length_max(-mu * spring_normal);
                     // The spring stretches by the slip over the step; a sliding contact's anchor is
                     // dragged along so that the spring holds no more than the cone allows.
-                    let slip = contact.tangent_projection * (contact.hand_velocity - point_velocity);
+                    let slip = contact.tangential(contact.hand_velocity - point_velocity);
                     let mut stretch = bristle[contact.point] + h * slip;
                     if stretch.length() * a * k_c > cap {
                         stretch = stretch.normalize_or_zero() * (cap / (a * k_c));

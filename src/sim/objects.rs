@@ -13,6 +13,17 @@ use crate::geom::TriMesh;
 /// Errors name the file: no such object, a URDF without a collision mesh, a mesh that is not
 /// watertight.
 pub fn load_object(spec: &str) -> Result<SimObject> {
+    let (mesh, mass, name) = read(spec)?;
+    SimObject::from_mesh(&mesh, mass, &name)
+}
+
+/// The mesh `spec` names (as [`load_object`] reads it), in the object's frame.
+pub fn load_mesh(spec: &str) -> Result<TriMesh> {
+    Ok(read(spec)?.0)
+}
+
+/// The mesh, mass (if `spec` gives one) and display name of `spec`, each file read once.
+fn read(spec: &str) -> Result<(TriMesh, Option<f64>, String)> {
     let path = Path::new(spec);
     if path.is_dir() {
         let urdf = path.join("model.urdf");
@@ -22,34 +33,16 @@ pub fn load_object(spec: &str) -> Result<SimObject> {
             .iter()
             .find(|l| !l.collisions.is_empty())
             .ok_or_else(|| Error::Format { path: urdf.clone(), message: "no link with collision geometry".into() })?;
+        let mut mesh = TriMesh::default();
+        for geometry in &link.collisions {
+            mesh.append(&geometry.shape.to_mesh().transformed(glam::Vec3::ONE, &geometry.origin));
+        }
         let name = path.file_name().and_then(|n| n.to_str()).unwrap_or(spec);
-        let mass = (link.mass > 0.0).then_some(link.mass);
-        return SimObject::from_mesh(&load_mesh(spec)?, mass, &format!("{name} ({})", urdf.display()));
+        return Ok((mesh, (link.mass > 0.0).then_some(link.mass), format!("{name} ({})", urdf.display())));
     }
     if path.is_file() {
-        let mesh = TriMesh::load(path)?;
-        return SimObject::from_mesh(&mesh, None, &path.display().to_string());
+        return Ok((TriMesh::load(path)?, None, path.display().to_string()));
     }
     let object = crate::geom::objects::bundled_object(spec)?;
-    SimObject::from_mesh(&object.mesh, Some(object.mass), &object.name)
-}
-
-/// The mesh `spec` names (as [`load_object`] reads it), in the object's frame.
-pub fn load_mesh(spec: &str) -> Result<TriMesh> {
-    let path = Path::new(spec);
-    if path.is_dir() {
-        let urdf = path.join("model.urdf");
-        let model = crate::robot::RobotModel::load(&urdf, &Default::default())?;
-        let mut mesh = TriMesh::default();
-        for link in &model.links {
-            for geometry in &link.collisions {
-                mesh.append(&geometry.shape.to_mesh().transformed(glam::Vec3::ONE, &geometry.origin));
-            }
-        }
-        return Ok(mesh);
-    }
-    if path.is_file() {
-        return TriMesh::load(path);
-    }
-    Ok(crate::geom::objects::bundled_object(spec)?.mesh)
+    Ok((object.mesh, Some(object.mass), object.name))
 }
