@@ -14,4 +14,6 @@ mod distances;
 mod kinematics;
 mod memcopy;
 mod raster;
+mod sdf;
 mod shaders;
+mod sim;

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use vm_engine::kernels::{self, contact, distances, kinematics, memcopy, raster};
+use vm_engine::kernels::{self, contact, distances, kinematics, memcopy, raster, sdf};
 
 fn shader_dir() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders")
@@ -79,6 +79,8 @@ fn shaders_constants_match_their_cpu_twins() {
     let module = parse("memcopy.wgsl", memcopy::SHADER.wgsl);
     assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), memcopy::WORKGROUP_SIZE);
     assert_eq!(u32_constant(&module, "VECTORS_PER_INVOCATION"), memcopy::VECTORS_PER_INVOCATION);
+    let module = parse("sdf_sample.wgsl", sdf::SHADER.wgsl);
+    assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), sdf::WORKGROUP_SIZE);
 }
 
 #[test]

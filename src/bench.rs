@@ -560,8 +560,12 @@ fn contactopt_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
 /// The `videomanip` disturbance protocol with LEAP on the YCB mustard bottle (its convex parts;
 /// the bundled mustard bottle where `../shared/assets` is absent): trials per second over a batch
 /// of generated grasps, one rayon task per trial, plus the one-off setup (distance grid, points).
-fn sim_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
-    use crate::sim::{Protocol, SimHand, generate, objects::load_object, simulate_batch};
+///
+/// On each hardware GPU in `backends` the same batch runs again through the lockstep GPU path
+/// (one `sdf_sample` dispatch per substep for all trials); software adapters are skipped, their
+/// timings mean nothing.
+fn sim_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
+    use crate::sim::{Protocol, SimHand, generate, objects::load_object, simulate_batch, simulate_batch_on};
     let hand =
         crate::robot::Hand::bundled("leap", &crate::robot::LoadOptions { floating_wrist: true, ..Default::default() })?;
     let ycb = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/assets/objects/ycb/YcbMustardBottle");
@@ -594,10 +598,11 @@ fn sim_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
     })?;
     let object_name = if ycb.is_dir() { "YCB mustard (vhacd)" } else { "bundled mustard" };
     let threads = format!("{} threads", rayon::current_num_threads());
-    Ok(vec![
+    let shape = format!("leap 1024 pts, {object_name}, {} trials x {} steps", trials.len(), protocol.total_steps());
+    let mut rows = vec![
         BenchRow::throughput(
             "sim_videomanip",
-            format!("leap 1024 pts, {object_name}, {} trials x {} steps", trials.len(), protocol.total_steps()),
+            shape.clone(),
             &Backend::Cpu,
             threads.clone(),
             (ms, runs),
@@ -606,7 +611,27 @@ fn sim_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
             "trials",
         ),
         BenchRow::setup("sim_setup", format!("{object_name} distance grid + leap points"), threads, setup_ms),
-    ])
+    ];
+    for backend in backends.iter().filter(|b| b.gpu().is_some_and(|ctx| !ctx.is_software())) {
+        let (ms, runs) = measure(&BenchConfig { warmup: 1, min_runs: 3, max_runs: 10, ..config.clone() }, || {
+            let started = Instant::now();
+            for result in simulate_batch_on(backend, &sim_hand, &object, &trials, &protocol, false)? {
+                result?;
+            }
+            Ok(started.elapsed().as_secs_f64() * 1e3)
+        })?;
+        rows.push(BenchRow::throughput(
+            "sim_videomanip",
+            shape.clone(),
+            backend,
+            backend.adapter_name(),
+            (ms, runs),
+            "wall",
+            trials.len() as f64,
+            "trials",
+        ));
+    }
+    Ok(rows)
 }
 
 /// Every kernel on every backend in `backends`, in one run.
@@ -616,7 +641,7 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
         rows.extend(contactopt_rows(config)?);
     }
     if config.wants("sim_videomanip") || config.wants("sim_setup") {
-        rows.extend(sim_rows(config)?);
+        rows.extend(sim_rows(backends, config)?);
     }
     if config.wants("contact_maps") {
         rows.extend(contact_rows(backends, config)?);

@@ -461,9 +461,17 @@ fn main() -> anyhow::Result<()> {
             let protocol = vm_engine::sim::Protocol::find(&protocol)?;
             let loaded = load_sim_objects(&objects)?;
             let set = vm_engine::sim::grasps::GraspSet::load(&grasps)?;
+            // The simulator's GPU path pays a dispatch per substep; on a software adapter that
+            // is slower than the CPU twin, so `auto` keeps it for hardware GPUs.
+            let selection = Backend::select(choice)?;
+            let backend = match selection.backend.gpu() {
+                Some(ctx) if ctx.is_software() && choice == BackendChoice::Auto => Backend::Cpu,
+                _ => selection.backend.clone(),
+            };
+            println!("simulating on: {}", if backend.gpu().is_some() { selection.reason.as_str() } else { "cpu" });
             let started = std::time::Instant::now();
             let (outcomes, rates) =
-                vm_engine::sim::eval::evaluate(&sim_hand, &loaded, &set, &grasps, &protocol, curves)?;
+                vm_engine::sim::eval::evaluate(&backend, &sim_hand, &loaded, &set, &grasps, &protocol, curves)?;
             let seconds = started.elapsed().as_secs_f64();
             print!("{}", vm_engine::sim::eval::table(&rates));
             let total: usize = rates.iter().map(|r| r.trials).sum();

@@ -241,9 +241,27 @@ impl SdfGrid {
         self.cell
     }
 
+    /// The grid corner (node 0) in the mesh frame, metres.
+    pub fn origin(&self) -> Vec3 {
+        self.origin
+    }
+
+    /// Nodes along x, y and z.
+    pub fn dims(&self) -> [usize; 3] {
+        self.dims
+    }
+
+    /// Node values, x fastest (node (x, y, z) at `(z·dims[1] + y)·dims[0] + x`), metres.
+    pub fn values(&self) -> &[f32] {
+        &self.values
+    }
+
     /// Signed distance at `p` (mesh frame) and its gradient (the outward normal near the
     /// surface, not normalised), trilinearly interpolated; `None` outside the grid (farther than
     /// the band from the mesh's bounding box, so never in contact).
+    ///
+    /// This is the CPU twin of `shaders/sdf_sample.wgsl` ([`crate::kernels::sdf`]): keep the two
+    /// in step.
     #[inline]
     pub fn sample(&self, p: Vec3) -> Option<(f32, Vec3)> {
         let rel = (p - self.origin) / self.cell;

@@ -6,7 +6,7 @@ use std::path::Path;
 use serde::Serialize;
 
 use super::grasps::{GraspRecord, GraspSet};
-use super::{Protocol, SimHand, SimObject, Trial, TrialResult, simulate_batch};
+use super::{Protocol, SimHand, SimObject, Trial, TrialResult};
 use crate::error::{Error, Result};
 
 /// One evaluated grasp.
@@ -48,6 +48,7 @@ pub fn object_key(spec: &str) -> String {
 /// parallel and sums them up per object. Errors name the grasp file: an object not among
 /// `objects`, a joint the hand lacks; a failing trial's error names its grasp.
 pub fn evaluate(
+    backend: &crate::Backend,
     hand: &SimHand,
     objects: &BTreeMap<String, SimObject>,
     set: &GraspSet,
@@ -79,7 +80,7 @@ pub fn evaluate(
     for (name, entries) in by_object {
         let object = &objects[name];
         let trials: Vec<Trial> = entries.iter().map(|e| e.2.clone()).collect();
-        let results = simulate_batch(hand, object, &trials, protocol, record);
+        let results = super::simulate_batch_on(backend, hand, object, &trials, protocol, record)?;
         let mut rate =
             ObjectRate { object: name.into(), trials: 0, successes: 0, rate: 0.0, by_label: BTreeMap::new() };
         for ((g, grasp, _), result) in entries.into_iter().zip(results) {

@@ -7,7 +7,8 @@
 //!   mass and inertia from its closed mesh ([`crate::geom::shapes::mass_properties`]), collision
 //!   through a signed distance grid of the mesh ([`SdfGrid`]; a convex decomposition such as YCB's
 //!   `collision_vhacd.obj` is a union of closed parts and works as is).
-//! * **Hand**: the wrist is fixed at the grasp pose. Contacts are tested at surface points of the
+//! * **Hand**: the wrist is fixed at the grasp pose, or held there by PD drives on its six
+//!   virtual joints ([`Protocol::wrist_pd`], as DRO's validator does; no effort limit). Contacts are tested at surface points of the
 //!   hand's collision geometry (each carrying its share of its link's area) against the object's
 //!   grid. Finger joints are position-driven: stiffness `k`, damping `d`, torque limited to the
 //!   effort; the links are taken as massless (PhysX drives with damping 200 on 10 g links are
@@ -42,6 +43,7 @@ pub use protocol::{Criterion, Protocol, Push, Squeeze};
 use crate::error::{Error, Result};
 use crate::geom::TriMesh;
 use crate::geom::sdf::SdfGrid;
+pub use crate::kernels::sdf::Sample;
 use crate::robot::{RobotModel, SurfaceOptions, SurfaceSource};
 
 /// A hand point that can touch the object.
@@ -107,31 +109,7 @@ impl<'a> SimHand<'a> {
                 effort[i] = joint.effort;
             }
         }
-        let mut sampled = model
-            .surface_points(&SurfaceOptions { count, source: SurfaceSource::Collision, seed: 0 })?
-            .as_ref()
-            .clone();
-        sampled.sort_by_key(|p| p.link);
-        // Each link's area (collision geometry, else visual, as the sampler chose) shared by its points.
-        let link_area = |l: usize| -> f64 {
-            let link = &model.links[l];
-            let shapes = if link.collisions.is_empty() { &link.visuals } else { &link.collisions };
-            shapes.iter().map(|g| f64::from(g.shape.to_mesh().total_area())).sum()
-        };
-        let mut points = Vec::with_capacity(sampled.len());
-        let mut links = Vec::new();
-        let mut start = 0;
-        while start < sampled.len() {
-            let link = sampled[start].link as usize;
-            let end = start + sampled[start..].iter().take_while(|p| p.link as usize == link).count();
-            let area = link_area(link) / (end - start) as f64;
-            let local: Vec<DVec3> = sampled[start..end].iter().map(|p| Vec3::from(p.position).as_dvec3()).collect();
-            let centre = local.iter().sum::<DVec3>() / local.len() as f64;
-            let radius = local.iter().map(|p| p.distance(centre)).fold(0.0, f64::max);
-            links.push(LinkPoints { link, range: (points.len(), points.len() + local.len()), centre, radius });
-            points.extend(local.into_iter().map(|local| ContactPoint { link, local, area }));
-            start = end;
-        }
+        let (points, links) = sample_points(model, count)?;
         Ok(SimHand { model, points, links, closing: closing_sign, effort, wrist })
     }
 
@@ -159,10 +137,45 @@ impl<'a> SimHand<'a> {
         protocol.effort.or(self.effort[i]).unwrap_or(f64::INFINITY)
     }
 
+    /// The same hand with `count` contact points (a denser sampling for placement checks).
+    pub fn resampled(&self, count: usize) -> Result<SimHand<'a>> {
+        let (points, links) = sample_points(self.model, count)?;
+        Ok(SimHand { points, links, ..self.clone() })
+    }
+
     /// Contact points in all.
     pub fn point_count(&self) -> usize {
         self.points.len()
     }
+}
+
+/// `count` contact points on `model`'s collision geometry (else its visual geometry), grouped
+/// by link, each carrying its share of its link's area.
+fn sample_points(model: &RobotModel, count: usize) -> Result<(Vec<ContactPoint>, Vec<LinkPoints>)> {
+    let mut sampled =
+        model.surface_points(&SurfaceOptions { count, source: SurfaceSource::Collision, seed: 0 })?.as_ref().clone();
+    sampled.sort_by_key(|p| p.link);
+    // Each link's area (collision geometry, else visual, as the sampler chose) shared by its points.
+    let link_area = |l: usize| -> f64 {
+        let link = &model.links[l];
+        let shapes = if link.collisions.is_empty() { &link.visuals } else { &link.collisions };
+        shapes.iter().map(|g| f64::from(g.shape.to_mesh().total_area())).sum()
+    };
+    let mut points = Vec::with_capacity(sampled.len());
+    let mut links = Vec::new();
+    let mut start = 0;
+    while start < sampled.len() {
+        let link = sampled[start].link as usize;
+        let end = start + sampled[start..].iter().take_while(|p| p.link as usize == link).count();
+        let area = link_area(link) / (end - start) as f64;
+        let local: Vec<DVec3> = sampled[start..end].iter().map(|p| Vec3::from(p.position).as_dvec3()).collect();
+        let centre = local.iter().sum::<DVec3>() / local.len() as f64;
+        let radius = local.iter().map(|p| p.distance(centre)).fold(0.0, f64::max);
+        links.push(LinkPoints { link, range: (points.len(), points.len() + local.len()), centre, radius });
+        points.extend(local.into_iter().map(|local| ContactPoint { link, local, area }));
+        start = end;
+    }
+    Ok((points, links))
 }
 
 /// An object prepared for simulation. Build once per object and share it across trials.
@@ -265,8 +278,18 @@ struct Contact {
     /// The hand point's velocity, for the anchor's update.
     hand_velocity: DVec3,
     sliding: bool,
-    /// Direction of the sliding friction force on the object.
+    /// The contact pulls at the solved velocity (the object leaves the hand point faster than
+    /// the spring relaxes): it carries no force this substep. A compliant contact's implicit
+    /// damper would otherwise glue the object to a finger that slows down.
+    separating: bool,
+    /// A sliding contact's friction force on the object, unit direction (explicit, `μ·F_n`).
     slide_direction: DVec3,
+    /// The normal force magnitude the explicit friction uses (the latest iterate's).
+    slide_normal: f64,
+    /// Where explicit friction overshot (it would drive the object past the hand point, which
+    /// friction cannot do): friction instead as an implicit tangential damper on the slip, N·s/m
+    /// (force on the object per unit slip velocity).
+    slide_coefficient: f64,
 }
 
 impl Contact {
@@ -284,6 +307,16 @@ impl Contact {
     fn tangential_force(&self, v: DVec3) -> DVec3 {
         self.tangent0 - self.coefficient * self.tangential(v)
     }
+
+    /// The sliding friction force on the object when its contact point moves at `v`, friction
+    /// `mu`.
+    fn sliding_force(&self, v: DVec3, mu: f64) -> DVec3 {
+        if self.slide_coefficient > 0.0 {
+            self.slide_coefficient * self.tangential(self.hand_velocity - v)
+        } else {
+            mu * self.slide_normal * self.slide_direction
+        }
+    }
 }
 
 /// `[r]×`.
@@ -300,6 +333,27 @@ pub fn simulate(
     trial: &Trial,
     protocol: &Protocol,
     record: bool,
+) -> Result<TrialResult> {
+    let mut on_cpu = |points: &[Vec3], out: &mut Vec<Sample>| {
+        out.extend(points.iter().map(|p| object.sdf.sample(*p)));
+        Ok(())
+    };
+    simulate_with(hand, object, trial, protocol, record, &mut on_cpu)
+}
+
+/// Where a trial's contact samples come from: given hand points in the object's mesh frame,
+/// append one [`Sample`] per point to `out` (the grid's [`SdfGrid::sample`] on the CPU, the
+/// `sdf_sample` kernel on the GPU).
+pub type Sampler<'s> = dyn FnMut(&[Vec3], &mut Vec<Sample>) -> Result<()> + 's;
+
+/// [`simulate`] with contact samples from `sampler`.
+pub fn simulate_with(
+    hand: &SimHand,
+    object: &SimObject,
+    trial: &Trial,
+    protocol: &Protocol,
+    record: bool,
+    sampler: &mut Sampler<'_>,
 ) -> Result<TrialResult> {
     protocol
         .validate()
@@ -338,6 +392,9 @@ pub fn simulate(
     let mut link_motion = vec![0.0f64; hand.links.len()];
     let mut link_last: Vec<Option<(DVec3, DQuat)>> = vec![None; hand.links.len()];
     let mut contacts: Vec<Contact> = Vec::new();
+    // Per substep: the points to sample (point index, world position) and their mesh-frame
+    // positions, then the samples.
+    let (mut queries, mut query_positions, mut samples) = (Vec::new(), Vec::new(), Vec::new());
     let mut curve = record.then(Vec::new);
     let mut path_start = DVec3::ZERO;
     let (mut push_displacements, mut max_distance) = (Vec::new(), 0.0f64);
@@ -359,6 +416,8 @@ pub fn simulate(
                 let x = com(rotation, translation);
                 let mesh_T_world = DAffine3::from_rotation_translation(rotation, translation).inverse();
                 contacts.clear();
+                queries.clear();
+                query_positions.clear();
                 let mut deepest = 0.0f64;
                 for (l, link) in hand.links.iter().enumerate() {
                     let pose = poses[link.link];
@@ -377,48 +436,64 @@ pub fn simulate(
                     link_last[l] = Some((centre, orientation));
                     let near = centre.distance(x) <= link.radius + object.radius + 0.005;
                     for i in link.range.0..link.range.1 {
-                        let point = &hand.points[i];
                         // A point whose last distance exceeds all motion since cannot touch yet.
                         if !near || clearance[i] - (link_motion[l] - clearance_stamp[i]) > 0.0 {
                             bristle[i] = DVec3::ZERO;
                             continue;
                         }
-                        let p = pose.transform_point3(point.local);
-                        let u = (p - last_poses[link.link].transform_point3(point.local)) / h;
-                        let sample = object.sdf.sample(mesh_T_world.transform_point3(p).as_vec3());
-                        // Outside the grid the distance is at least the band (a safe budget).
-                        let d_here = sample.map_or(object.sdf.band(), |(d, _)| d);
-                        clearance[i] = 0.95 * f64::from(d_here.max(0.0));
-                        clearance_stamp[i] = link_motion[l];
-                        let Some((d, g)) = sample.filter(|(d, _)| *d < 0.0) else {
-                            bristle[i] = DVec3::ZERO;
-                            continue;
-                        };
-                        let depth = -f64::from(d);
-                        deepest = deepest.max(depth);
-                        let normal = (rotation * g.as_dvec3()).normalize_or_zero();
-                        if normal == DVec3::ZERO {
-                            continue;
-                        }
-                        let a = point.area;
-                        // Force on the object: normal push-away and the tangential spring's pull,
-                        // each linear in the object point's velocity over the step.
-                        let tangential = |v: DVec3| v - normal * normal.dot(v);
-                        let anchored = tangential(bristle[i]);
-                        contacts.push(Contact {
-                            point: i,
-                            lever: p - x,
-                            normal,
-                            depth,
-                            normal0: -a * k_c * depth + a * c_c * u.dot(normal),
-                            tangent0: a * k_c * anchored + a * c_c * tangential(u),
-                            coefficient: a * k_c * h + a * c_c,
-                            hand_velocity: u,
-                            sliding: false,
-                            slide_direction: DVec3::ZERO,
-                        });
-                        bristle[i] = anchored;
+                        let p = pose.transform_point3(hand.points[i].local);
+                        queries.push((i, l, p));
+                        query_positions.push(mesh_T_world.transform_point3(p).as_vec3());
                     }
+                }
+                samples.clear();
+                sampler(&query_positions, &mut samples)?;
+                if samples.len() != queries.len() {
+                    return Err(Error::ShapeMismatch {
+                        what: "contact samples".into(),
+                        expected: queries.len(),
+                        got: samples.len(),
+                    });
+                }
+                for (&(i, l, p), &sample) in queries.iter().zip(&samples) {
+                    let point = &hand.points[i];
+                    let link = &hand.links[l];
+                    let u = (p - last_poses[link.link].transform_point3(point.local)) / h;
+                    // Outside the grid the distance is at least the band (a safe budget).
+                    let d_here = sample.map_or(object.sdf.band(), |(d, _)| d);
+                    clearance[i] = 0.95 * f64::from(d_here.max(0.0));
+                    clearance_stamp[i] = link_motion[l];
+                    let Some((d, g)) = sample.filter(|(d, _)| *d < 0.0) else {
+                        bristle[i] = DVec3::ZERO;
+                        continue;
+                    };
+                    let depth = -f64::from(d);
+                    deepest = deepest.max(depth);
+                    let normal = (rotation * g.as_dvec3()).normalize_or_zero();
+                    if normal == DVec3::ZERO {
+                        continue;
+                    }
+                    let a = point.area;
+                    // Force on the object: normal push-away and the tangential spring's pull,
+                    // each linear in the object point's velocity over the step.
+                    let tangential = |v: DVec3| v - normal * normal.dot(v);
+                    let anchored = tangential(bristle[i]);
+                    contacts.push(Contact {
+                        point: i,
+                        lever: p - x,
+                        normal,
+                        depth,
+                        normal0: -a * k_c * depth + a * c_c * u.dot(normal),
+                        tangent0: a * k_c * anchored + a * c_c * tangential(u),
+                        coefficient: a * k_c * h + a * c_c,
+                        hand_velocity: u,
+                        sliding: false,
+                        separating: false,
+                        slide_direction: DVec3::ZERO,
+                        slide_normal: 0.0,
+                        slide_coefficient: 0.0,
+                    });
+                    bristle[i] = anchored;
                 }
                 // Linearly implicit step of the object, re-solved while sticking contacts leave
                 // their friction cones.
@@ -426,7 +501,7 @@ pub fn simulate(
                 let inertia = rotation_matrix * inertia_body * rotation_matrix.transpose();
                 let gravity = DVec3::from_array(protocol.gravity) * mass;
                 let mut solution = [0.0; 6];
-                for _ in 0..4 {
+                for _ in 0..8 {
                     let mut a6 = [0.0; 36];
                     let mut rhs = [0.0; 6];
                     for r in 0..3 {
@@ -441,14 +516,22 @@ pub fn simulate(
                         rhs[r] = mass * velocity[r] + h * external[r];
                         rhs[3 + r] = momentum[r];
                     }
-                    for contact in &contacts {
+                    for contact in contacts.iter().filter(|c| !c.separating) {
                         let n = contact.normal;
-                        let (force0, b) = if contact.sliding {
-                            // Sliding: the full cone against the trial direction, no tangential stiffness.
-                            let normal_force = -contact.normal0.min(0.0);
+                        let normal_block = DMat3::from_cols(n * n.x, n * n.y, n * n.z);
+                        let (force0, b) = if contact.sliding && contact.slide_coefficient > 0.0 {
+                            // Friction as an implicit damper on the slip: it can slow the slip to
+                            // zero but never reverse it.
+                            let b_t = contact.slide_coefficient;
                             (
-                                contact.normal0 * n + mu * normal_force * contact.slide_direction,
-                                DMat3::from_cols(n * n.x, n * n.y, n * n.z) * contact.coefficient,
+                                contact.normal0 * n + b_t * contact.tangential(contact.hand_velocity),
+                                normal_block * contact.coefficient + (DMat3::IDENTITY - normal_block) * b_t,
+                            )
+                        } else if contact.sliding {
+                            // Sliding: the full cone against the trial direction, no tangential stiffness.
+                            (
+                                contact.normal0 * n + mu * contact.slide_normal * contact.slide_direction,
+                                normal_block * contact.coefficient,
                             )
                         } else {
                             (
@@ -483,15 +566,37 @@ pub fn simulate(
                         DVec3::new(solution[3], solution[4], solution[5]),
                     );
                     let mut changed = false;
-                    for contact in contacts.iter_mut().filter(|c| !c.sliding) {
+                    for contact in contacts.iter_mut().filter(|c| !c.separating) {
                         let point_velocity = v_new + w_new.cross(contact.lever);
-                        let normal_force = -contact.normal_force(point_velocity).min(0.0);
-                        let tangential = contact.tangential_force(point_velocity);
-                        if tangential.length() > mu * normal_force + 1e-12 {
-                            // Slides, with friction along the force sticking would have needed.
-                            contact.sliding = true;
-                            contact.slide_direction = tangential.normalize_or_zero();
+                        if contact.normal_force(point_velocity) > 0.0 {
+                            contact.separating = true;
                             changed = true;
+                            continue;
+                        }
+                        let normal_force = -contact.normal_force(point_velocity).min(0.0);
+                        if !contact.sliding {
+                            let tangential = contact.tangential_force(point_velocity);
+                            if tangential.length() > mu * normal_force + 1e-12 {
+                                // Slides, with friction along the force sticking would have needed.
+                                contact.sliding = true;
+                                contact.slide_direction = tangential.normalize_or_zero();
+                                contact.slide_normal = normal_force;
+                                changed = true;
+                            }
+                        } else if contact.slide_coefficient == 0.0 {
+                            let slip = contact.tangential(point_velocity - contact.hand_velocity);
+                            if slip.dot(contact.slide_direction) > 0.0 {
+                                // Overshoot: the explicit force carried the object past the hand
+                                // point. Damp the slip instead, as firmly as sticking would but
+                                // scaled to the cone.
+                                let sticking = contact.tangential_force(point_velocity).length().max(1e-12);
+                                contact.slide_coefficient =
+                                    contact.coefficient * (mu * contact.slide_normal / sticking).min(1.0);
+                                changed = true;
+                            } else if (normal_force - contact.slide_normal).abs() > 0.05 * contact.slide_normal {
+                                contact.slide_normal = normal_force;
+                                changed = true;
+                            }
                         }
                     }
                     if !changed {
@@ -505,14 +610,16 @@ pub fn simulate(
                 // Contact forces at the new velocity: the hand feels their opposite.
                 let links = model.links.len();
                 let (mut force, mut moment) = (vec![DVec3::ZERO; links], vec![DVec3::ZERO; links]);
-                for contact in &contacts {
+                for contact in contacts.iter().filter(|c| !c.separating) {
                     let point_velocity = v_new + w_new.cross(contact.lever);
                     let normal_force = contact.normal_force(point_velocity).min(0.0);
-                    let mut tangential = contact.tangential_force(point_velocity);
                     let cap = -mu * normal_force;
-                    if contact.sliding || tangential.length() > cap {
-                        tangential = tangential.normalize_or_zero() * cap;
+                    let tangential = if contact.sliding {
+                        contact.sliding_force(point_velocity, mu)
+                    } else {
+                        contact.tangential_force(point_velocity)
                     }
+                    .clamp_length_max(cap);
                     // The hand feels the springs at the object's new pose; the dampers act on the
                     // finger's own new rate, implicitly, below.
                     let a = hand.points[contact.point].area;
@@ -543,7 +650,7 @@ pub fn simulate(
                 // weakly damped joint would overshoot.
                 let tau_contact = model.gradient_from_link_forces(&poses, &force, &moment);
                 let mut joint_stiffness = vec![0.0; n];
-                for contact in &contacts {
+                for contact in contacts.iter().filter(|c| !c.separating) {
                     let point = &hand.points[contact.point];
                     let weight = point.area * (h * k_c + c_c);
                     let p = x + contact.lever;
@@ -557,13 +664,15 @@ pub fn simulate(
                     }
                 }
                 for i in 0..n {
-                    if hand.wrist.contains(&i) {
+                    let wrist = hand.wrist.contains(&i);
+                    if wrist && !protocol.wrist_pd {
                         continue;
                     }
                     // Massless link: the drive torque clamp(k·e − d·q̇, ±E) balances the contact
                     // torque at the new position, τ_c − K·h·q̇. The left side falls with q̇, so
                     // the root is in the linear region or on one of the two saturated branches.
-                    let (k, d, e) = (protocol.stiffness, protocol.damping, effort[i]);
+                    let (k, d) = (protocol.stiffness, protocol.damping);
+                    let e = if wrist { f64::INFINITY } else { effort[i] };
                     let drive = k * (target[i] - q[i]);
                     let stiffness_h = joint_stiffness[i];
                     let linear = (drive + tau_contact[i]) / (d + stiffness_h);
@@ -657,6 +766,143 @@ pub fn simulate_batch(
 ) -> Vec<Result<TrialResult>> {
     use rayon::prelude::*;
     trials.par_iter().map(|t| simulate(hand, object, t, protocol, record)).collect()
+}
+
+/// Most trials one GPU batch steps together (one thread each, in lockstep).
+pub const GPU_BATCH: usize = 256;
+
+/// [`simulate_batch`] on `backend`. On the GPU, up to [`GPU_BATCH`] trials step in lockstep:
+/// at every substep each trial hands its hand points (mesh frame) to a shared batch, and one
+/// `sdf_sample` dispatch samples all of them against the object's grid, resident on the device.
+/// Everything else (the 6 × 6 object step, the finger drives) stays on the CPU, per trial. The
+/// verdicts match the CPU path's; the samples can differ from it in the last bits (the GPU may
+/// fuse multiply-adds), so displacements agree to a tolerance (see `kernels-tests/sim.rs`).
+pub fn simulate_batch_on(
+    backend: &crate::Backend,
+    hand: &SimHand,
+    object: &SimObject,
+    trials: &[Trial],
+    protocol: &Protocol,
+    record: bool,
+) -> Result<Vec<Result<TrialResult>>> {
+    let ctx = match backend {
+        crate::Backend::Cpu => return Ok(simulate_batch(hand, object, trials, protocol, record)),
+        crate::Backend::Gpu(ctx) => ctx,
+    };
+    let grid = crate::kernels::sdf::GpuSdf::new(ctx, &object.sdf)?;
+    let mut results = Vec::with_capacity(trials.len());
+    for wave in trials.chunks(GPU_BATCH) {
+        let batch = Batch::new(ctx, &grid, wave.len());
+        let wave_results: Vec<Result<TrialResult>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = wave
+                .iter()
+                .enumerate()
+                .map(|(slot, trial)| {
+                    let batch = &batch;
+                    scope.spawn(move || {
+                        let mut sampler = |points: &[Vec3], out: &mut Vec<Sample>| batch.sample(slot, points, out);
+                        let result = simulate_with(hand, object, trial, protocol, record, &mut sampler);
+                        batch.leave();
+                        result
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("a trial thread panicked")).collect()
+        });
+        results.extend(wave_results);
+    }
+    Ok(results)
+}
+
+/// Trials stepping in lockstep around one GPU dispatch per substep: each submits its points
+/// and waits; the last to arrive runs the dispatch for all and wakes the others. A finished
+/// trial leaves, and the rest no longer wait for it.
+struct Batch<'a> {
+    ctx: &'a crate::gpu::GpuContext,
+    grid: &'a crate::kernels::sdf::GpuSdf,
+    state: std::sync::Mutex<BatchState>,
+    done: std::sync::Condvar,
+}
+
+struct BatchState {
+    active: usize,
+    waiting: usize,
+    round: u64,
+    requests: Vec<Option<Vec<Vec3>>>,
+    results: Vec<Option<Result<Vec<Sample>>>>,
+}
+
+impl<'a> Batch<'a> {
+    fn new(ctx: &'a crate::gpu::GpuContext, grid: &'a crate::kernels::sdf::GpuSdf, slots: usize) -> Self {
+        Batch {
+            ctx,
+            grid,
+            state: std::sync::Mutex::new(BatchState {
+                active: slots,
+                waiting: 0,
+                round: 0,
+                requests: vec![None; slots],
+                results: (0..slots).map(|_| None).collect(),
+            }),
+            done: std::sync::Condvar::new(),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, BatchState> {
+        self.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    fn sample(&self, slot: usize, points: &[Vec3], out: &mut Vec<Sample>) -> Result<()> {
+        let mut state = self.lock();
+        state.requests[slot] = Some(points.to_vec());
+        state.waiting += 1;
+        let round = state.round;
+        if state.waiting == state.active {
+            self.run(&mut state);
+        } else {
+            while state.round == round {
+                state = self.done.wait(state).unwrap_or_else(std::sync::PoisonError::into_inner);
+            }
+        }
+        let samples = state.results[slot].take().expect("each waiting slot gets a result")?;
+        out.extend(samples);
+        Ok(())
+    }
+
+    fn leave(&self) {
+        let mut state = self.lock();
+        state.active -= 1;
+        if state.waiting > 0 && state.waiting == state.active {
+            self.run(&mut state);
+        }
+    }
+
+    /// One dispatch for every waiting slot's points; wakes them.
+    fn run(&self, state: &mut BatchState) {
+        let slots: Vec<(usize, Vec<Vec3>)> =
+            state.requests.iter_mut().enumerate().filter_map(|(i, r)| r.take().map(|r| (i, r))).collect();
+        let all: Vec<Vec3> = slots.iter().flat_map(|(_, r)| r.iter().copied()).collect();
+        match self.grid.sample(self.ctx, &all) {
+            Ok(samples) => {
+                let mut rest = &samples[..];
+                for (slot, request) in &slots {
+                    let (mine, tail) = rest.split_at(request.len());
+                    state.results[*slot] = Some(Ok(mine.to_vec()));
+                    rest = tail;
+                }
+            }
+            Err(err) => {
+                let message = err.to_string();
+                for (slot, _) in &slots {
+                    state.results[*slot] =
+                        Some(Err(Error::Gpu { kernel: "sim::contact samples", message: message.clone() }));
+                }
+            }
+        }
+        state.waiting = 0;
+        state.round += 1;
+        self.done.notify_all();
+    }
 }
 
 #[cfg(test)]

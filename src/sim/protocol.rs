@@ -68,6 +68,13 @@ pub struct Protocol {
     pub stiffness: f64,
     /// Finger joint PD damping.
     pub damping: f64,
+    /// The wrist held by PD drives (the same stiffness and damping, no effort limit) at the
+    /// grasp's pose, as DRO's validator drives its six virtual root joints; `false`: fixed.
+    /// Like the fingers' drives these are massless and count the contacts as if the object stood
+    /// still, so the wrist gives more slowly than PhysX's (see the module docs); the rapier
+    /// cross-check supports only a fixed wrist.
+    #[serde(default)]
+    pub wrist_pd: bool,
     /// Most torque a finger drive gives; `None`: each joint's URDF effort (unlimited where the
     /// URDF gives none).
     #[serde(default)]
@@ -128,6 +135,7 @@ impl Protocol {
             stiffness: 1000.0,
             damping: 200.0,
             effort: None,
+            wrist_pd: false,
             density: 500.0,
             object_linear_damping: 0.0,
             object_angular_damping: 0.0,
@@ -166,6 +174,7 @@ impl Protocol {
             pushes: order.iter().map(|d| Push { direction: *d, steps: 100 }).collect(),
             threshold: 0.02,
             criterion: Criterion::Final,
+            wrist_pd: true,
             ..Protocol::videomanip()
         }
     }

@@ -1,7 +1,7 @@
 //! The same disturbance trials in rapier (a trusted rigid-body engine), to cross-check our
-//! verdicts: the hand as rigid links on motorised impulse joints (position targets, stiffness,
-//! damping, the URDF effort as the motor's force limit) under a fixed root at the grasp's wrist
-//! pose; the object as one dynamic body made of the convex hulls of its mesh's closed parts,
+//! verdicts: the hand as rigid links on motorised multibody (reduced-coordinate) joints (position
+//! targets, stiffness, damping, the URDF effort as the motor's force limit) under a fixed root at
+//! the grasp's wrist pose; the object as one dynamic body made of the convex hulls of its mesh's closed parts,
 //! with the same mass; the protocol's time step, substeps, friction, pushes and criterion.
 //!
 //! The two engines model different things on purpose (rapier: rigid contacts, link masses,
@@ -44,6 +44,199 @@ pub fn parts(mesh: &TriMesh) -> Vec<Vec<Vec3>> {
     groups.into_values().filter(|g| g.len() >= 4).collect()
 }
 
+/// A hand (and optionally an object) built in rapier: the world, each model link's body (`None`
+/// for the virtual wrist links), and the object's body.
+pub struct Scene {
+    world: World,
+    /// Per model link: its rapier body.
+    pub links: Vec<Option<RigidBodyHandle>>,
+    /// The object's body, if one was given.
+    pub object: Option<RigidBodyHandle>,
+}
+
+impl Scene {
+    /// Builds `hand` at configuration `start`, its finger motors aiming at `target`, and
+    /// `object` (mesh in its own frame, mass kg, world_T_object) under `protocol`.
+    pub fn new(
+        hand: &SimHand,
+        start: &[f64],
+        target: &[f64],
+        object: Option<(&TriMesh, f64, DAffine3)>,
+        protocol: &Protocol,
+    ) -> Scene {
+        let model = hand.model;
+        let h = (protocol.dt / protocol.substeps as f64) as f32;
+        let poses = model.forward(start);
+        let mut bodies = RigidBodySet::new();
+        let mut colliders = ColliderSet::new();
+        let joints = ImpulseJointSet::new();
+        let mut coordinates = Vec::new();
+        let mut multibody = MultibodyJointSet::new();
+        let hand_groups = InteractionGroups::new(Group::GROUP_1, Group::GROUP_2, InteractionTestMode::And);
+        let object_groups = InteractionGroups::new(Group::GROUP_2, Group::GROUP_1, InteractionTestMode::And);
+        // Links below the floating wrist; the hand's root is fixed.
+        let wrist_links: Vec<usize> = model
+            .joints
+            .iter()
+            .filter(|j| crate::robot::WRIST_JOINTS.contains(&j.name.as_str()))
+            .map(|j| j.parent)
+            .collect();
+        let mut handles = vec![None; model.links.len()];
+        for (l, link) in model.links.iter().enumerate() {
+            if wrist_links.contains(&l) {
+                continue;
+            }
+            let is_root =
+                link.parent_joint.is_none_or(|j| crate::robot::WRIST_JOINTS.contains(&model.joints[j].name.as_str()));
+            let builder = if is_root { RigidBodyBuilder::fixed() } else { RigidBodyBuilder::dynamic() };
+            let body = bodies.insert(builder.pose(pose(&poses[l])).build());
+            handles[l] = Some(body);
+            let shapes = if link.collisions.is_empty() { &link.visuals } else { &link.collisions };
+            let share = (link.mass.max(0.01) / shapes.len().max(1) as f64) as f32;
+            for geometry in shapes {
+                let collider = match &geometry.shape {
+                    Shape::Box { size } => {
+                        ColliderBuilder::cuboid(0.5 * size.x as f32, 0.5 * size.y as f32, 0.5 * size.z as f32)
+                    }
+                    Shape::Sphere { radius } => ColliderBuilder::ball(*radius as f32),
+                    _ => {
+                        let mesh = geometry.shape.to_mesh();
+                        match ColliderBuilder::convex_hull(&mesh.vertices) {
+                            Some(c) => c,
+                            None => continue,
+                        }
+                    }
+                };
+                let collider = collider
+                    .position(pose(&geometry.origin))
+                    .mass(share)
+                    .friction(protocol.friction as f32)
+                    .restitution(0.0)
+                    .collision_groups(hand_groups)
+                    .build();
+                colliders.insert_with_parent(collider, body, &mut bodies);
+            }
+            if link.collisions.is_empty() && link.visuals.is_empty() && !is_root {
+                // Massless virtual links still need mass for the solver.
+                colliders.insert_with_parent(
+                    ColliderBuilder::ball(0.001).mass(0.001).sensor(true).build(),
+                    body,
+                    &mut bodies,
+                );
+            }
+        }
+        for joint in &model.joints {
+            let (Some(parent), Some(child)) = (handles[joint.parent], handles[joint.child]) else { continue };
+            // Rapier's free axis is the joint frame's x: rotate x onto the URDF axis on both sides.
+            let onto_axis = DQuat::from_rotation_arc(DVec3::X, joint.axis);
+            let frame1 = joint.origin * DAffine3::from_quat(onto_axis);
+            let frame2 = DAffine3::from_quat(onto_axis);
+            let (mask, axis) = match joint.kind {
+                JointKind::Revolute | JointKind::Continuous => (JointAxesMask::LOCKED_REVOLUTE_AXES, JointAxis::AngX),
+                JointKind::Prismatic => (JointAxesMask::LOCKED_PRISMATIC_AXES, JointAxis::LinX),
+                JointKind::Fixed => (JointAxesMask::LOCKED_FIXED_AXES, JointAxis::AngX),
+            };
+            let mut data = GenericJointBuilder::new(mask)
+                .local_frame1(pose(&frame1))
+                .local_frame2(pose(&frame2))
+                .contacts_enabled(false)
+                .build();
+            if let JointSource::Actuated(i) = joint.source {
+                data.set_motor_model(axis, MotorModel::ForceBased);
+                data.set_motor_position(axis, target[i] as f32, protocol.stiffness as f32, protocol.damping as f32);
+                let effort = hand.effort(i, protocol);
+                if effort.is_finite() {
+                    data.set_motor_max_force(axis, effort as f32);
+                }
+                if let Some((lo, hi)) = joint.limits {
+                    data.set_limits(axis, [lo as f32, hi as f32]);
+                }
+            }
+            // Reduced coordinates: impulse joints let LEAP's four-link thumb chain flail under
+            // its motors (centimetres off target with no contact at all).
+            let handle = multibody.insert(parent, child, data, true).expect("a URDF is a tree");
+            if let JointSource::Actuated(i) = joint.source {
+                coordinates.push((handle, start[i] as f32));
+            }
+        }
+        // A new multibody starts at zero coordinates, whatever its bodies' poses: set them to
+        // `start` and move the bodies there.
+        for (handle, value) in coordinates {
+            let (body, link) = multibody.get_mut(handle).expect("inserted");
+            body.link_mut(link).expect("inserted").joint.apply_displacement(&[value]);
+        }
+        let mut trees = Vec::new();
+        for tree in handles.iter().flatten().filter_map(|h| multibody.rigid_body_link(*h).map(|l| l.multibody)) {
+            if !trees.contains(&tree) {
+                trees.push(tree);
+            }
+        }
+        for root in trees {
+            let body = multibody.get_multibody_mut(root).expect("listed");
+            body.forward_kinematics(&bodies, true);
+            body.update_rigid_bodies(&mut bodies, true);
+        }
+        // The object: one body of convex parts, the given mass spread by hull volume.
+        let object = object.map(|(object_mesh, mass, world_T_object)| {
+            let hulls: Vec<ColliderBuilder> =
+                parts(object_mesh).iter().filter_map(|p| ColliderBuilder::convex_hull(p)).collect();
+            let total: f32 = hulls.iter().map(|c| c.shape.mass_properties(1.0).mass()).sum();
+            let object = bodies.insert(RigidBodyBuilder::dynamic().pose(pose(&world_T_object)).build());
+            for hull in hulls {
+                let collider = hull
+                    .density(mass as f32 / total)
+                    .friction(protocol.friction as f32)
+                    .restitution(0.0)
+                    .collision_groups(object_groups)
+                    .build();
+                colliders.insert_with_parent(collider, object, &mut bodies);
+            }
+            object
+        });
+        let mut parameters = IntegrationParameters { dt: h, ..Default::default() };
+        // Converged rather than fast: at rapier's 4 (or 8) iterations a squeezed object creeps
+        // centimetres under a 0.5 m/s² push that friction 3 holds many times over.
+        parameters.num_solver_iterations = 16;
+        // PhysX's contacts in the published protocols are rigid; rapier's default softness (30 Hz, on
+        // each pair's effective mass) lets 10 g finger links sink millimetres under their motors.
+        parameters.contact_softness = SpringCoefficients { natural_frequency: 600.0, damping_ratio: 1.0 };
+        parameters.static_contact_softness = parameters.contact_softness;
+        parameters.normalized_allowed_linear_error = 2e-4;
+        // Recycling keeps a slowly moving pair's contact points for up to 5 cm of drift: far too
+        // stale for millimetre grasps.
+        parameters.contact_recycling = false;
+        let gravity = Vec3::from_array(protocol.gravity.map(|g| g as f32));
+        let world = World {
+            pipeline: PhysicsPipeline::new(),
+            islands: IslandManager::new(),
+            broad_phase: DefaultBroadPhase::default(),
+            narrow_phase: NarrowPhase::new(),
+            bodies,
+            colliders,
+            joints,
+            multibody,
+            soft: SoftBodySet::new(),
+            ccd: CCDSolver::new(),
+            parameters,
+            gravity,
+        };
+        Scene { world, links: handles, object }
+    }
+
+    /// Advances one substep.
+    pub fn step(&mut self) {
+        self.world.step();
+    }
+
+    /// The world pose of model link `l`'s body.
+    pub fn link_pose(&self, l: usize) -> Option<DAffine3> {
+        self.links[l].map(|b| {
+            let p = self.world.bodies[b].position();
+            DAffine3::from_rotation_translation(p.rotation.as_dquat(), p.translation.as_dvec3())
+        })
+    }
+}
+
 /// Runs `trial` in rapier: `object_mesh` (closed parts) of `mass` kg. Returns (success,
 /// displacement judged).
 pub fn simulate_rapier(
@@ -53,131 +246,11 @@ pub fn simulate_rapier(
     trial: &Trial,
     protocol: &Protocol,
 ) -> (bool, f64) {
-    let model = hand.model;
-    let h = (protocol.dt / protocol.substeps as f64) as f32;
+    assert!(!protocol.wrist_pd, "the rapier harness holds the wrist fixed; protocol {:?} drives it", protocol.name);
     let (start, target) = hand.squeeze(&trial.q, protocol);
-    let poses = model.forward(&start);
-    let mut bodies = RigidBodySet::new();
-    let mut colliders = ColliderSet::new();
-    let mut joints = ImpulseJointSet::new();
-    let hand_groups = InteractionGroups::new(Group::GROUP_1, Group::GROUP_2, InteractionTestMode::And);
-    let object_groups = InteractionGroups::new(Group::GROUP_2, Group::GROUP_1, InteractionTestMode::And);
-    // Links below the floating wrist; the hand's root is fixed.
-    let wrist_links: Vec<usize> = model
-        .joints
-        .iter()
-        .filter(|j| crate::robot::WRIST_JOINTS.contains(&j.name.as_str()))
-        .map(|j| j.parent)
-        .collect();
-    let mut handles = vec![None; model.links.len()];
-    for (l, link) in model.links.iter().enumerate() {
-        if wrist_links.contains(&l) {
-            continue;
-        }
-        let is_root =
-            link.parent_joint.is_none_or(|j| crate::robot::WRIST_JOINTS.contains(&model.joints[j].name.as_str()));
-        let builder = if is_root { RigidBodyBuilder::fixed() } else { RigidBodyBuilder::dynamic() };
-        let body = bodies.insert(builder.pose(pose(&poses[l])).build());
-        handles[l] = Some(body);
-        let shapes = if link.collisions.is_empty() { &link.visuals } else { &link.collisions };
-        let share = (link.mass.max(0.01) / shapes.len().max(1) as f64) as f32;
-        for geometry in shapes {
-            let collider = match &geometry.shape {
-                Shape::Box { size } => {
-                    ColliderBuilder::cuboid(0.5 * size.x as f32, 0.5 * size.y as f32, 0.5 * size.z as f32)
-                }
-                Shape::Sphere { radius } => ColliderBuilder::ball(*radius as f32),
-                _ => {
-                    let mesh = geometry.shape.to_mesh();
-                    match ColliderBuilder::convex_hull(&mesh.vertices) {
-                        Some(c) => c,
-                        None => continue,
-                    }
-                }
-            };
-            let collider = collider
-                .position(pose(&geometry.origin))
-                .mass(share)
-                .friction(protocol.friction as f32)
-                .restitution(0.0)
-                .collision_groups(hand_groups)
-                .build();
-            colliders.insert_with_parent(collider, body, &mut bodies);
-        }
-        if link.collisions.is_empty() && link.visuals.is_empty() && !is_root {
-            // Massless virtual links still need mass for the solver.
-            colliders.insert_with_parent(
-                ColliderBuilder::ball(0.001).mass(0.001).sensor(true).build(),
-                body,
-                &mut bodies,
-            );
-        }
-    }
-    for joint in &model.joints {
-        let (Some(parent), Some(child)) = (handles[joint.parent], handles[joint.child]) else { continue };
-        // Rapier's free axis is the joint frame's x: rotate x onto the URDF axis on both sides.
-        let onto_axis = DQuat::from_rotation_arc(DVec3::X, joint.axis);
-        let frame1 = joint.origin * DAffine3::from_quat(onto_axis);
-        let frame2 = DAffine3::from_quat(onto_axis);
-        let (mask, axis) = match joint.kind {
-            JointKind::Revolute | JointKind::Continuous => (JointAxesMask::LOCKED_REVOLUTE_AXES, JointAxis::AngX),
-            JointKind::Prismatic => (JointAxesMask::LOCKED_PRISMATIC_AXES, JointAxis::LinX),
-            JointKind::Fixed => (JointAxesMask::LOCKED_FIXED_AXES, JointAxis::AngX),
-        };
-        let mut data = GenericJointBuilder::new(mask)
-            .local_frame1(pose(&frame1))
-            .local_frame2(pose(&frame2))
-            .contacts_enabled(false)
-            .build();
-        if let JointSource::Actuated(i) = joint.source {
-            data.set_motor_model(axis, MotorModel::ForceBased);
-            data.set_motor_position(axis, target[i] as f32, protocol.stiffness as f32, protocol.damping as f32);
-            let effort = hand.effort(i, protocol);
-            if effort.is_finite() {
-                data.set_motor_max_force(axis, effort as f32);
-            }
-            if let Some((lo, hi)) = joint.limits {
-                data.set_limits(axis, [lo as f32, hi as f32]);
-            }
-        }
-        joints.insert(parent, child, data, true);
-    }
-    // The object: one body of convex parts, the given mass spread by hull volume.
-    let hulls: Vec<ColliderBuilder> =
-        parts(object_mesh).iter().filter_map(|p| ColliderBuilder::convex_hull(p)).collect();
-    let total: f32 = hulls.iter().map(|c| c.shape.mass_properties(1.0).mass()).sum();
-    let object = bodies.insert(RigidBodyBuilder::dynamic().pose(pose(&trial.world_T_object)).build());
-    for hull in hulls {
-        let collider = hull
-            .density(mass as f32 / total)
-            .friction(protocol.friction as f32)
-            .restitution(0.0)
-            .collision_groups(object_groups)
-            .build();
-        colliders.insert_with_parent(collider, object, &mut bodies);
-    }
-    let mut parameters = IntegrationParameters { dt: h, ..Default::default() };
-    parameters.num_solver_iterations = 8;
-    // PhysX's contacts in the published protocols are rigid; rapier's default softness (30 Hz, on
-    // each pair's effective mass) lets 10 g finger links sink millimetres under their motors.
-    parameters.contact_softness = SpringCoefficients { natural_frequency: 600.0, damping_ratio: 1.0 };
-    parameters.static_contact_softness = parameters.contact_softness;
-    parameters.normalized_allowed_linear_error = 2e-4;
-    let gravity = Vec3::from_array(protocol.gravity.map(|g| g as f32));
-    let mut world = World {
-        pipeline: PhysicsPipeline::new(),
-        islands: IslandManager::new(),
-        broad_phase: DefaultBroadPhase::default(),
-        narrow_phase: NarrowPhase::new(),
-        bodies,
-        colliders,
-        joints,
-        multibody: MultibodyJointSet::new(),
-        soft: SoftBodySet::new(),
-        ccd: CCDSolver::new(),
-        parameters,
-        gravity,
-    };
+    let mut scene = Scene::new(hand, &start, &target, Some((object_mesh, mass, trial.world_T_object)), protocol);
+    let object = scene.object.expect("object built");
+    let world = &mut scene.world;
     let mass_f = world.bodies[object].mass();
     let com = |bodies: &RigidBodySet| bodies[object].center_of_mass().as_dvec3();
     for _ in 0..protocol.squeeze.steps * protocol.substeps {

@@ -162,30 +162,47 @@ fn generated_leap_grasps_on_ycb_and_bundled_objects() {
     let loaded = grasps::GraspSet::load(&path).unwrap();
     assert_eq!(loaded, set);
     let protocol = Protocol::videomanip();
-    let (outcomes, rates) = eval::evaluate(&hand, &objects, &loaded, &path, &protocol, false).unwrap();
+    let (outcomes, rates) =
+        eval::evaluate(&crate::Backend::Cpu, &hand, &objects, &loaded, &path, &protocol, false).unwrap();
     eprintln!("{}", eval::table(&rates));
     let rate = |label: &str| {
         let picked: Vec<_> = outcomes.iter().filter(|o| o.label.as_deref() == Some(label)).collect();
         picked.iter().filter(|o| o.result.success).count() as f64 / picked.len() as f64
     };
     assert!(rate("good") >= rate("bad") + 0.3, "good {} bad {}", rate("good"), rate("bad"));
-    let (again, _) = eval::evaluate(&hand, &objects, &loaded, &path, &protocol, false).unwrap();
+    let (again, _) = eval::evaluate(&crate::Backend::Cpu, &hand, &objects, &loaded, &path, &protocol, false).unwrap();
     assert!(outcomes.iter().zip(&again).all(|(a, b)| a.result == b.result), "not deterministic");
 
     // A joint the hand lacks, an object not given, a NaN: errors naming the file.
     let mut bad = set.clone();
     let _ = bad.grasps[0].joints.insert("thumb_roll".into(), 0.1);
     bad.save(&path).unwrap();
-    let err = eval::evaluate(&hand, &objects, &grasps::GraspSet::load(&path).unwrap(), &path, &protocol, false)
-        .unwrap_err()
-        .to_string();
+    let err = eval::evaluate(
+        &crate::Backend::Cpu,
+        &hand,
+        &objects,
+        &grasps::GraspSet::load(&path).unwrap(),
+        &path,
+        &protocol,
+        false,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("grasps.json") && err.contains("thumb_roll"), "{err}");
     let mut bad = set.clone();
     bad.grasps[1].object = "teapot".into();
     bad.save(&path).unwrap();
-    let err = eval::evaluate(&hand, &objects, &grasps::GraspSet::load(&path).unwrap(), &path, &protocol, false)
-        .unwrap_err()
-        .to_string();
+    let err = eval::evaluate(
+        &crate::Backend::Cpu,
+        &hand,
+        &objects,
+        &grasps::GraspSet::load(&path).unwrap(),
+        &path,
+        &protocol,
+        false,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("teapot") && err.contains("grasp 1"), "{err}");
     let text = std::fs::read_to_string(&path).unwrap().replacen("\"wrist_tx\": ", "\"wrist_tx\": NaN, \"x\": ", 1);
     std::fs::write(&path, text).unwrap();
@@ -290,4 +307,96 @@ fn rapier_agrees_on_free_flight_and_the_pinch_threshold() {
     };
     let (_, moved) = rapier_check::simulate_rapier(&hand, &mesh, 0.1, &far, &protocol);
     assert!((moved - 1.0).abs() < 0.02, "{moved}");
+}
+
+/// The rapier hand starts where it is placed (a new multibody sits at zero coordinates unless
+/// told otherwise, which once snapped LEAP's fingers 20 cm through the object on the first
+/// substep) and its motors bring every link to the closing targets.
+#[test]
+fn rapier_hand_starts_where_placed_and_tracks_its_targets() {
+    let options = LoadOptions { floating_wrist: true, ..Default::default() };
+    let leap = crate::robot::Hand::bundled("leap", &options).unwrap();
+    let hand = SimHand::new(&leap.model, &leap.closing, 256).unwrap();
+    let closed = leap.model.configuration(&leap.closing).unwrap();
+    let half: Vec<f64> = closed.iter().map(|v| 0.5 * v).collect();
+    let protocol = Protocol { gravity: [0.0; 3], ..Protocol::videomanip() };
+    let worst = |scene: &rapier_check::Scene, q: &[f64]| {
+        let fk = leap.model.forward(q);
+        (0..leap.model.links.len())
+            .filter_map(|l| scene.link_pose(l).map(|p| p.translation.distance(fk[l].translation)))
+            .fold(0.0, f64::max)
+    };
+    let mut scene = rapier_check::Scene::new(&hand, &half, &half, None, &protocol);
+    for _ in 0..10 {
+        scene.step();
+    }
+    assert!(worst(&scene, &half) < 1e-3, "held still, moved {} m", worst(&scene, &half));
+    let mut scene = rapier_check::Scene::new(&hand, &half, &closed, None, &protocol);
+    for _ in 0..600 {
+        scene.step();
+    }
+    assert!(worst(&scene, &closed) < 0.003, "{} m off the targets", worst(&scene, &closed));
+}
+
+/// One pad presses a free cube (no gravity, nothing opposite) while sliding along it. The
+/// contacts are passive: the cube's kinetic energy never exceeds the work the two drives can do
+/// over their travel (effort × distance). An explicit friction force once threw light objects at
+/// metres per second from a 0.6 mm contact.
+#[test]
+fn contacts_are_passive() {
+    let urdf = r#"<robot name="rub"><link name="palm"/><link name="slider"/>
+        <link name="pad"><collision><geometry><box size="0.02 0.06 0.06"/></geometry></collision></link>
+        <joint name="press" type="prismatic"><parent link="palm"/><child link="slider"/><origin xyz="-0.04 0 0"/>
+        <axis xyz="1 0 0"/><limit lower="-0.02" upper="0.03" effort="5" velocity="1"/></joint>
+        <joint name="rub" type="prismatic"><parent link="slider"/><child link="pad"/>
+        <axis xyz="0 1 0"/><limit lower="-0.05" upper="0.05" effort="5" velocity="1"/></joint></robot>"#;
+    let options = LoadOptions { floating_wrist: true, ..Default::default() };
+    let model = RobotModel::from_urdf_str(urdf, Path::new("rub.urdf"), Path::new("."), &options).unwrap();
+    let closing = BTreeMap::from([("press".to_string(), 0.03), ("rub".to_string(), 0.05)]);
+    let hand = SimHand::new(&model, &closing, 400).unwrap();
+    let cube = SimObject::from_mesh(&TriMesh::cuboid(Vec3::splat(0.04)), Some(0.1), "cube").unwrap();
+    let q = model.configuration(&BTreeMap::from([("press".to_string(), 0.0199)])).unwrap();
+    let protocol = Protocol {
+        gravity: [0.0; 3],
+        stiffness: 1000.0,
+        squeeze: Squeeze { steps: 60, start_open_fraction: 0.0, target_close_fraction: 0.5, target_close_offset: 0.0 },
+        ..one_push([0.0, 1.0, 0.0], 0.0, 3.0, 60)
+    };
+    let result =
+        simulate(&hand, &cube, &Trial { q: q.clone(), world_T_object: DAffine3::IDENTITY }, &protocol, true).unwrap();
+    let curve = result.curve.unwrap();
+    let (_, target) = hand.squeeze(&q, &protocol);
+    let work: f64 = (0..q.len()).map(|i| hand.effort(i, &protocol).min(1e3) * (target[i] - q[i]).abs()).sum();
+    let fastest = curve.windows(2).map(|w| (w[1][1] - w[0][1]).abs() as f64 / protocol.dt).fold(0.0, f64::max);
+    let fastest = curve
+        .windows(2)
+        .map(|w| Vec3::from_array(w[1]).distance(Vec3::from_array(w[0])) as f64 / protocol.dt)
+        .fold(fastest, f64::max);
+    let energy = 0.5 * 0.1 * fastest * fastest;
+    assert!(energy <= work, "cube energy {energy} J from at most {work} J of drive work");
+}
+
+/// A PD-held wrist gives under a steady push like a spring of the drives' stiffness: the pinched
+/// cube, hand and all, heads for F/k (k = 1000 N/m on the wrist's translation joints); a fixed
+/// wrist does not give. The massless drives count the contacts' stiffness as if the object stood
+/// still, so the approach is slow (time constant (d + K_contact·h)/k, about 10 s here, where
+/// PhysX's massive links take d/k = 0.2 s): after 15 s of pushing the wrist has given about 3/4
+/// of F/k and never more than F/k.
+#[test]
+fn a_pd_held_wrist_gives_by_force_over_stiffness() {
+    let model = pads(5.0);
+    let hand = SimHand::new(&model, &closing(), 600).unwrap();
+    let (cube, trial) = pinch(&model);
+    let force_per_mass = 20.0;
+    let push = one_push([0.0, 0.0, 1.0], force_per_mass, 0.5, 900);
+    let fixed = simulate(&hand, &cube, &trial, &push, false).unwrap();
+    let held = Protocol { stiffness: 1000.0, wrist_pd: true, ..push };
+    let held = simulate(&hand, &cube, &trial, &held, false).unwrap();
+    let expected = force_per_mass * 0.1 / 1000.0;
+    assert!(fixed.displacement < 0.05 * expected, "fixed wrist moved {}", fixed.displacement);
+    assert!(
+        held.displacement > 0.6 * expected && held.displacement < 1.05 * expected,
+        "{} vs {expected}",
+        held.displacement
+    );
 }
