@@ -238,14 +238,14 @@ impl Scene {
 }
 
 /// Runs `trial` in rapier: `object_mesh` (closed parts) of `mass` kg. Returns (success,
-/// displacement judged).
+/// displacement judged, how far the squeeze moved the object's centre of mass).
 pub fn simulate_rapier(
     hand: &SimHand,
     object_mesh: &TriMesh,
     mass: f64,
     trial: &Trial,
     protocol: &Protocol,
-) -> (bool, f64) {
+) -> (bool, f64, f64) {
     assert!(!protocol.wrist_pd, "the rapier harness holds the wrist fixed; protocol {:?} drives it", protocol.name);
     let (start, target) = hand.squeeze(&trial.q, protocol);
     let mut scene = Scene::new(hand, &start, &target, Some((object_mesh, mass, trial.world_T_object)), protocol);
@@ -253,6 +253,7 @@ pub fn simulate_rapier(
     let world = &mut scene.world;
     let mass_f = world.bodies[object].mass();
     let com = |bodies: &RigidBodySet| bodies[object].center_of_mass().as_dvec3();
+    let placed = com(&world.bodies);
     for _ in 0..protocol.squeeze.steps * protocol.substeps {
         world.step();
     }
@@ -277,7 +278,7 @@ pub fn simulate_rapier(
         Criterion::EachPush => each,
         Criterion::Max => max_distance,
     };
-    (displacement.is_finite() && displacement <= protocol.threshold, displacement)
+    (displacement.is_finite() && displacement <= protocol.threshold, displacement, path_start.distance(placed))
 }
 
 /// A rapier world and its stepping state.

@@ -212,7 +212,7 @@ fn generated_leap_grasps_on_ycb_and_bundled_objects() {
 
 /// Ours against rapier on generated LEAP grasps: verdict agreement per label and success rates
 /// per object. `VM_RAPIER_GRASPS` grasps per object (default 12).
-fn cross_check(per_object: usize, specs: &[String]) -> Vec<(String, String, bool, bool, f64, f64)> {
+fn cross_check(per_object: usize, specs: &[String]) -> Vec<(String, String, bool, bool, f64, f64, f64, f64)> {
     let options = LoadOptions { floating_wrist: true, ..Default::default() };
     let leap = crate::robot::Hand::bundled("leap", &options).unwrap();
     let hand = SimHand::new(&leap.model, &leap.closing, 1024).unwrap();
@@ -233,13 +233,16 @@ fn cross_check(per_object: usize, specs: &[String]) -> Vec<(String, String, bool
                 world_T_object: r.world_T_object(),
             })
             .collect();
-        let ours = simulate_batch(&hand, &object, &trials, &protocol, false);
+        let ours = simulate_batch(&hand, &object, &trials, &protocol, true);
         use rayon::prelude::*;
         let mass = object.mass_under(&protocol);
-        let theirs: Vec<(bool, f64)> =
+        let theirs: Vec<(bool, f64, f64)> =
             trials.par_iter().map(|t| rapier_check::simulate_rapier(&hand, &mesh, mass, t, &protocol)).collect();
-        for ((record, ours), theirs) in set.grasps.iter().zip(ours).zip(theirs) {
+        for (((record, ours), theirs), trial) in set.grasps.iter().zip(ours).zip(theirs).zip(&trials) {
             let ours = ours.unwrap();
+            let curve = ours.curve.as_ref().unwrap();
+            let placed = trial.world_T_object.transform_point3(object.centre);
+            let squeezed = Vec3::from_array(curve[protocol.squeeze.steps - 1]).as_dvec3();
             rows.push((
                 key.clone(),
                 record.label.clone().unwrap_or_default(),
@@ -247,6 +250,8 @@ fn cross_check(per_object: usize, specs: &[String]) -> Vec<(String, String, bool
                 theirs.0,
                 ours.displacement,
                 theirs.1,
+                squeezed.distance(placed),
+                theirs.2,
             ));
         }
     }
@@ -263,13 +268,26 @@ fn rapier_cross_check_report() {
     }
     let rows = cross_check(per_object, &specs);
     for r in &rows {
-        eprintln!("{} {} ours {} rapier {} ({:.4} / {:.4})", r.0, r.1, r.2, r.3, r.4, r.5);
+        eprintln!(
+            "{} {} ours {} rapier {} ({:.4} / {:.4}; squeeze moved {:.4} / {:.4})",
+            r.0, r.1, r.2, r.3, r.4, r.5, r.6, r.7
+        );
     }
     for label in ["good", "marginal", "bad"] {
         let picked: Vec<_> = rows.iter().filter(|r| r.1 == label).collect();
         let agree = picked.iter().filter(|r| r.2 == r.3).count();
         eprintln!("{label}: agree {agree}/{}", picked.len());
     }
+    // Where the disagreements start: the squeeze (the object already 3 cm off) or the pushes.
+    let split = |ours: bool| {
+        let picked: Vec<_> = rows.iter().filter(|r| r.2 == ours && r.3 != ours).collect();
+        let in_squeeze = picked.iter().filter(|r| if ours { r.7 > 0.03 } else { r.6 > 0.03 }).count();
+        (picked.len(), in_squeeze)
+    };
+    let (n, squeeze) = split(true);
+    eprintln!("ours holds, rapier drops: {n} ({squeeze} lost by rapier in the squeeze)");
+    let (n, squeeze) = split(false);
+    eprintln!("rapier holds, ours drops: {n} ({squeeze} lost by ours in the squeeze)");
     for spec in &specs {
         let key = eval::object_key(spec);
         let picked: Vec<_> = rows.iter().filter(|r| r.0 == key).collect();
@@ -291,7 +309,7 @@ fn rapier_agrees_on_free_flight_and_the_pinch_threshold() {
     let mu = 0.5;
     let threshold = 2.0 * mu * effort / 0.1;
     for (factor, holds) in [(0.9, true), (1.1, false)] {
-        let (_, moved) = rapier_check::simulate_rapier(
+        let (_, moved, _) = rapier_check::simulate_rapier(
             &hand,
             &mesh,
             0.1,
@@ -305,7 +323,7 @@ fn rapier_agrees_on_free_flight_and_the_pinch_threshold() {
         squeeze: Squeeze { steps: 0, ..one_push([1.0, 0.0, 0.0], 2.0, 1.0, 60).squeeze },
         ..one_push([1.0, 0.0, 0.0], 2.0, 1.0, 60)
     };
-    let (_, moved) = rapier_check::simulate_rapier(&hand, &mesh, 0.1, &far, &protocol);
+    let (_, moved, _) = rapier_check::simulate_rapier(&hand, &mesh, 0.1, &far, &protocol);
     assert!((moved - 1.0).abs() < 0.02, "{moved}");
 }
 
