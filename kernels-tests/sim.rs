@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use vm_engine::robot::{Hand, LoadOptions};
-use vm_engine::sim::{self, Protocol, SimHand, Trial, generate, objects};
+use vm_engine::sim::{self, Protocol, SimHand, generate, objects};
 
 use crate::common::gpu;
 
@@ -24,15 +24,7 @@ fn sim_gpu_matches_the_cpu_twin_on_leap_grasps() {
     let object = objects::load_object("soup_can").unwrap();
     let closed = leap.model.configuration(&leap.closing).unwrap();
     let set = generate::grasp_set(&hand, "leap", &closed, &[("soup_can".into(), &object)], 12, 5).unwrap();
-    let trials: Vec<Trial> = set
-        .grasps
-        .iter()
-        .enumerate()
-        .map(|(g, r)| Trial {
-            q: r.configuration(&leap.model, g, Path::new("set")).unwrap(),
-            world_T_object: r.world_T_object(),
-        })
-        .collect();
+    let trials = set.trials(&leap.model, Path::new("set")).unwrap();
     let protocol = Protocol::videomanip();
     let cpu = sim::simulate_batch(&hand, &object, &trials, &protocol, false);
     let gpu = sim::simulate_batch_on(&backend, &hand, &object, &trials, &protocol, false).unwrap();

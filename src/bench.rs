@@ -577,17 +577,7 @@ fn sim_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>>
     let closed = hand.model.configuration(&hand.closing)?;
     let trials_n = if config.target_seconds < 0.5 { 32 } else { 96 };
     let set = generate::grasp_set(&sim_hand, "leap", &closed, &[("mustard".into(), &object)], trials_n, 7)?;
-    let trials: Vec<crate::sim::Trial> = set
-        .grasps
-        .iter()
-        .enumerate()
-        .map(|(g, r)| {
-            Ok(crate::sim::Trial {
-                q: r.configuration(&hand.model, g, std::path::Path::new("bench"))?,
-                world_T_object: r.world_T_object(),
-            })
-        })
-        .collect::<Result<_>>()?;
+    let trials = set.trials(&hand.model, std::path::Path::new("bench"))?;
     let protocol = Protocol::videomanip();
     let (ms, runs) = measure(&BenchConfig { warmup: 1, min_runs: 3, max_runs: 10, ..config.clone() }, || {
         let started = Instant::now();

@@ -84,6 +84,16 @@ impl GraspSet {
         Ok(set)
     }
 
+    /// Every grasp as a [`super::Trial`] of `model`, in order. Errors: a joint `model` lacks
+    /// (naming the grasp and `path`, the file the set came from).
+    pub fn trials(&self, model: &RobotModel, path: &Path) -> Result<Vec<super::Trial>> {
+        self.grasps
+            .iter()
+            .enumerate()
+            .map(|(g, r)| Ok(super::Trial { q: r.configuration(model, g, path)?, world_T_object: r.world_T_object() }))
+            .collect()
+    }
+
     /// Writes the set to `path` (atomically).
     pub fn save(&self, path: &Path) -> Result<()> {
         let json = serde_json::to_string_pretty(self)

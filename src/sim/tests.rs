@@ -174,35 +174,18 @@ fn generated_leap_grasps_on_ycb_and_bundled_objects() {
     assert!(outcomes.iter().zip(&again).all(|(a, b)| a.result == b.result), "not deterministic");
 
     // A joint the hand lacks, an object not given, a NaN: errors naming the file.
+    let evaluate_saved = |bad: &grasps::GraspSet| {
+        bad.save(&path).unwrap();
+        let loaded = grasps::GraspSet::load(&path).unwrap();
+        eval::evaluate(&crate::Backend::Cpu, &hand, &objects, &loaded, &path, &protocol, false).unwrap_err().to_string()
+    };
     let mut bad = set.clone();
     let _ = bad.grasps[0].joints.insert("thumb_roll".into(), 0.1);
-    bad.save(&path).unwrap();
-    let err = eval::evaluate(
-        &crate::Backend::Cpu,
-        &hand,
-        &objects,
-        &grasps::GraspSet::load(&path).unwrap(),
-        &path,
-        &protocol,
-        false,
-    )
-    .unwrap_err()
-    .to_string();
+    let err = evaluate_saved(&bad);
     assert!(err.contains("grasps.json") && err.contains("thumb_roll"), "{err}");
     let mut bad = set.clone();
     bad.grasps[1].object = "teapot".into();
-    bad.save(&path).unwrap();
-    let err = eval::evaluate(
-        &crate::Backend::Cpu,
-        &hand,
-        &objects,
-        &grasps::GraspSet::load(&path).unwrap(),
-        &path,
-        &protocol,
-        false,
-    )
-    .unwrap_err()
-    .to_string();
+    let err = evaluate_saved(&bad);
     assert!(err.contains("teapot") && err.contains("grasp 1"), "{err}");
     let text = std::fs::read_to_string(&path).unwrap().replacen("\"wrist_tx\": ", "\"wrist_tx\": NaN, \"x\": ", 1);
     std::fs::write(&path, text).unwrap();
@@ -224,15 +207,7 @@ fn cross_check(per_object: usize, specs: &[String]) -> Vec<(String, String, bool
         let mesh = objects::load_mesh(spec).unwrap();
         let key = eval::object_key(spec);
         let set = generate::grasp_set(&hand, "leap", &closed, &[(key.clone(), &object)], per_object, 11).unwrap();
-        let trials: Vec<Trial> = set
-            .grasps
-            .iter()
-            .enumerate()
-            .map(|(g, r)| Trial {
-                q: r.configuration(&leap.model, g, Path::new("set")).unwrap(),
-                world_T_object: r.world_T_object(),
-            })
-            .collect();
+        let trials = set.trials(&leap.model, Path::new("set")).unwrap();
         let ours = simulate_batch(&hand, &object, &trials, &protocol, true);
         use rayon::prelude::*;
         let mass = object.mass_under(&protocol);
