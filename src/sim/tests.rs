@@ -144,7 +144,7 @@ fn generated_leap_grasps_on_ycb_and_bundled_objects() {
     let options = LoadOptions { floating_wrist: true, ..Default::default() };
     let leap = crate::robot::Hand::bundled("leap", &options).unwrap();
     let hand = SimHand::new(&leap.model, &leap.closing, 1024).unwrap();
-    let mut specs = vec!["soup_can".to_string()];
+    let mut specs = vec!["soup_can".to_string(), "mustard_bottle".to_string()];
     specs.extend(shared_ycb("YcbMustardBottle"));
     let objects: BTreeMap<String, SimObject> =
         specs.iter().map(|s| (eval::object_key(s), objects::load_object(s).unwrap())).collect();
