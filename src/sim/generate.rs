@@ -14,6 +14,10 @@ use glam::{DAffine3, DQuat, DVec3};
 use super::{SimHand, SimObject, Trial};
 use crate::error::{Error, Result};
 
+/// How far (m) [`SimHand::clearance`] looks: beyond the standoff, the closing gap and
+/// [`ENCLOSURE_TOUCH`].
+const CLEARANCE_REACH: f64 = 0.01;
+
 /// How to place one grasp.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Placement {
@@ -31,7 +35,9 @@ pub struct Placement {
 
 impl SimHand<'_> {
     /// The smallest signed distance of any hand point to the object, and which links have points
-    /// within `touch` (m) of it, at `q`.
+    /// within `touch` (m) of it, at `q`. Links whose bounding sphere stays more than
+    /// [`CLEARANCE_REACH`] from the object's are not sampled: distances beyond it may come back
+    /// as infinity (callers compare with millimetres).
     pub(crate) fn clearance(
         &self,
         object: &SimObject,
@@ -43,7 +49,12 @@ impl SimHand<'_> {
         let object_T_world = world_T_object.inverse();
         let mut nearest = f32::INFINITY;
         let mut touching = Vec::new();
+        let centre = world_T_object.transform_point3(object.centre);
         for link in &self.links {
+            let link_centre = poses[link.link].transform_point3(link.centre);
+            if link_centre.distance(centre) > link.radius + object.radius + CLEARANCE_REACH {
+                continue;
+            }
             let mut touched = false;
             for point in &self.points[link.range.0..link.range.1] {
                 let p = object_T_world.transform_point3(poses[link.link].transform_point3(point.local));
