@@ -8,17 +8,21 @@
 //!   through a signed distance grid of the mesh ([`SdfGrid`]; a convex decomposition such as YCB's
 //!   `collision_vhacd.obj` is a union of closed parts and works as is).
 //! * **Hand**: the wrist is fixed at the grasp pose, or held there by PD drives on its six
-//!   virtual joints ([`Protocol::wrist_pd`], as DRO's validator does; no effort limit). Contacts are tested at surface points of the
-//!   hand's collision geometry (each carrying its share of its link's area) against the object's
+//!   virtual joints ([`Protocol::wrist_pd`], as DRO's validator does; no effort limit). Contacts
+//!   are tested at surface points of the hand's collision geometry (each carrying its share of its link's area) against the object's
 //!   grid. Finger joints are position-driven: stiffness `k`, damping `d`, torque limited to the
 //!   effort; the links are taken as massless (PhysX drives with damping 200 on 10 g links are
 //!   heavily overdamped), so a joint moves at the velocity where drive and contact torques
 //!   balance: `q̇ = (k·e + τ_contact)/d` while the contact torque is within the effort, slowing to
 //!   a stall as it reaches it (the drive can push no harder), backing off beyond.
 //! * **Contacts**: compliant, per hand point inside the object: normal force `A·(k_c δ + c_c δ̇)`
-//!   over the point's area `A`, and Coulomb friction through a tangential spring–damper anchored
-//!   where the contact started, capped at `μ·F_n` (a capped contact slides, with the full `μ·F_n`
-//!   against the slip).
+//!   over the point's area `A`, push-only (a contact whose solved force would pull, as the
+//!   damper does when the object leaves a slowing finger, carries nothing that substep), and
+//!   Coulomb friction through a tangential spring–damper anchored where the contact started,
+//!   capped at `μ·F_n`. A capped contact slides with the full `μ·F_n` against the slip while
+//!   that force opposes the slip; where it would carry the object past the hand point (a light
+//!   object under high friction), it becomes an implicit damper on the slip instead, which can
+//!   stop the slip but not reverse it.
 //! * **Integration**: the object steps with linearly implicit Euler: the contact forces'
 //!   dependence on the object's new velocity (normal and sticking tangential springs and dampers)
 //!   enters a 6 × 6 system, so steps as long as the protocols' (1/60 s, 2 substeps) stay stable
@@ -26,7 +30,9 @@
 //!   sticking contact leaves its friction cone. The fingers then step explicitly (their
 //!   stiffness-to-damping ratio keeps that stable).
 //!
-//! Trials are independent: [`simulate_batch`] runs them in parallel on the CPU.
+//! Trials are independent: [`simulate_batch`] runs them in parallel on the CPU;
+//! [`simulate_batch_on`] steps them in lockstep around one GPU dispatch of the `sdf_sample`
+//! kernel per substep.
 
 pub mod eval;
 pub mod generate;
