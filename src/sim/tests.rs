@@ -393,3 +393,43 @@ fn a_pd_held_wrist_gives_by_force_over_stiffness() {
         held.displacement
     );
 }
+
+/// Four pads cage a free cube (no gravity) from ±x and ±y, starting 0.2–0.8 mm clear, squeeze it
+/// with their effort and hold it through the videomanip pushes: both engines must hold a grasp
+/// this plain (a rapier setup that ejects objects in the squeeze would fail here).
+#[test]
+fn both_engines_hold_a_caged_cube_through_the_squeeze() {
+    let pad = |name: &str, xyz: [f64; 3], axis: [f64; 3]| {
+        format!(
+            r#"<link name="{name}_pad"><collision><geometry><box size="0.02 0.02 0.06"/></geometry></collision></link>
+            <joint name="{name}" type="prismatic"><parent link="palm"/><child link="{name}_pad"/>
+            <origin xyz="{} {} {}"/><axis xyz="{} {} {}"/>
+            <limit lower="-0.02" upper="0.03" effort="5" velocity="1"/></joint>"#,
+            xyz[0], xyz[1], xyz[2], axis[0], axis[1], axis[2]
+        )
+    };
+    let urdf = format!(
+        r#"<robot name="cage"><link name="palm"/>{}{}{}{}</robot>"#,
+        pad("left", [-0.0315, 0.0, 0.0], [1.0, 0.0, 0.0]),
+        pad("right", [0.0315, 0.0, 0.0], [-1.0, 0.0, 0.0]),
+        pad("back", [0.0, -0.0315, 0.0], [0.0, 1.0, 0.0]),
+        pad("front", [0.0, 0.0315, 0.0], [0.0, -1.0, 0.0])
+    );
+    let options = LoadOptions { floating_wrist: true, ..Default::default() };
+    let model = RobotModel::from_urdf_str(&urdf, Path::new("cage.urdf"), Path::new("."), &options).unwrap();
+    let closing: BTreeMap<String, f64> =
+        ["left", "right", "back", "front"].iter().map(|n| (n.to_string(), 0.03)).collect();
+    let hand = SimHand::new(&model, &closing, 800).unwrap();
+    let mesh = TriMesh::cuboid(Vec3::splat(0.04));
+    let cube = SimObject::from_mesh(&mesh, Some(0.1), "cube").unwrap();
+    // Off-centre and turned, so that one pad arrives first and shoves the cube into the others.
+    let world_T_object =
+        DAffine3::from_rotation_translation(glam::DQuat::from_rotation_z(0.05), DVec3::new(0.0003, -0.0003, 0.002));
+    let trial = Trial { q: model.configuration(&Default::default()).unwrap(), world_T_object };
+    let protocol = Protocol::videomanip();
+    let ours = simulate(&hand, &cube, &trial, &protocol, false).unwrap();
+    let (theirs, moved, squeezed) = rapier_check::simulate_rapier(&hand, &mesh, 0.1, &trial, &protocol);
+    eprintln!("ours {:.4} m; rapier {moved:.4} m (squeeze moved it {squeezed:.4} m)", ours.displacement);
+    assert!(ours.success, "{ours:?}");
+    assert!(theirs, "rapier lost the caged cube: {moved} m, {squeezed} m in the squeeze");
+}
