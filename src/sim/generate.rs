@@ -140,36 +140,46 @@ pub fn enclosure(contacts: &[(DVec3, DVec3)], centre: DVec3, radius: f64, mu: f6
     if wrenches.is_empty() {
         return -1.0;
     }
-    let mut directions: Vec<[f64; 6]> = Vec::new();
-    for x in -1i32..=1 {
-        for y in -1i32..=1 {
-            for z in -1i32..=1 {
-                if (x, y, z) == (0, 0, 0) {
-                    continue;
+    let dot = |a: &[f64; 6], b: &[f64; 6]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+    for w in &mut wrenches {
+        let norm = dot(w, w).sqrt().max(1e-12);
+        *w = w.map(|v| v / norm);
+    }
+    wrench_directions()
+        .iter()
+        .map(|d| wrenches.iter().map(|w| -dot(w, d)).fold(f64::NEG_INFINITY, f64::max))
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// The unit 6-D directions [`enclosure`] tests: 26 pure forces, 26 pure torques and 128 fixed
+/// random mixes; built once.
+fn wrench_directions() -> &'static [[f64; 6]] {
+    static DIRECTIONS: std::sync::OnceLock<Vec<[f64; 6]>> = std::sync::OnceLock::new();
+    DIRECTIONS.get_or_init(|| {
+        let mut directions: Vec<[f64; 6]> = Vec::new();
+        for x in -1i32..=1 {
+            for y in -1i32..=1 {
+                for z in -1i32..=1 {
+                    if (x, y, z) == (0, 0, 0) {
+                        continue;
+                    }
+                    let d = DVec3::new(x as f64, y as f64, z as f64).normalize();
+                    directions.push([d.x, d.y, d.z, 0.0, 0.0, 0.0]);
+                    directions.push([0.0, 0.0, 0.0, d.x, d.y, d.z]);
                 }
-                let d = DVec3::new(x as f64, y as f64, z as f64).normalize();
-                directions.push([d.x, d.y, d.z, 0.0, 0.0, 0.0]);
-                directions.push([0.0, 0.0, 0.0, d.x, d.y, d.z]);
             }
         }
-    }
-    let mut rng = crate::rng::Rng::new(0x5eed);
-    for _ in 0..128 {
-        let mut d = [0.0f64; 6];
-        for v in &mut d {
-            *v = rng.normal();
+        let mut rng = crate::rng::Rng::new(0x5eed);
+        for _ in 0..128 {
+            let mut d = [0.0f64; 6];
+            for v in &mut d {
+                *v = rng.normal();
+            }
+            let norm = d.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
+            directions.push(d.map(|v| v / norm));
         }
-        let norm = d.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
-        directions.push(d.map(|v| v / norm));
-    }
-    let dot = |a: &[f64; 6], b: &[f64; 6]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
-    directions
-        .iter()
-        .map(|d| {
-            let norm_best = wrenches.iter().map(|w| -dot(w, d) / dot(w, w).sqrt()).fold(f64::NEG_INFINITY, f64::max);
-            norm_best
-        })
-        .fold(f64::INFINITY, f64::min)
+        directions
+    })
 }
 
 /// The gap (m) each finger stops at when closing: the object's distance grid and the sampled
