@@ -9,9 +9,10 @@
 //!   answers each query by scanning one voxel's short candidate list; the hand is carried into
 //!   the object's frame (`object_T_world` times the link poses), where the whole loss is computed;
 //! * object → hand: the hand moves, but each link is rigid, so every link gets a [`NearestField`]
-//!   over its own points in its own frame, and an object sample is carried into the frames of the
-//!   links that can be within reach (bounding spheres, tested per cluster of nearby samples, then
-//!   per sample, nearest link first, against the best distance so far).
+//!   over its own points in its own frame. Object samples are taken a cluster of nearby samples
+//!   at a time: the links whose bounding spheres can reach the cluster, nearest first, and for each
+//!   sample the link's sphere, then its box in the link frame, against the best distance so far,
+//!   before the sample is carried into the link frame and the field is asked.
 //!
 //! The fields belong to a [`HandGeometry`] and an [`ObjectGeometry`], built once and shared by
 //! every grasp of a batch that uses that hand or object. The gradient reaches the configuration
@@ -20,7 +21,7 @@
 
 use std::collections::BTreeMap;
 
-use glam::{DAffine3, DVec3, Vec3};
+use glam::{Affine3A, DAffine3, DMat4, DVec3, Vec3};
 
 use super::{ContactOptOptions, ContactProblem, GraspMeasures};
 use crate::error::{Error, Result};
@@ -45,6 +46,9 @@ struct LinkPoints {
     field: NearestField,
     centre: DVec3,
     radius: f64,
+    /// The points' bounding box, link frame.
+    box_lo: Vec3,
+    box_hi: Vec3,
 }
 
 /// A hand prepared for ContactOpt: its model, its surface points on their links, and one
@@ -80,7 +84,13 @@ impl<'a> HandGeometry<'a> {
             .map(|(link, members)| {
                 let local: Vec<Vec3> = members.iter().map(|&k| Vec3::from(points[k as usize].position)).collect();
                 let (centre, radius) = bounding_sphere(local.iter().map(|p| p.as_dvec3()));
-                Ok(LinkPoints { link, field: NearestField::new(&local, 0.004, REACH_OBJECT)?, members, centre, radius })
+                // Grown by a micrometre: the single-precision tests must never rule out a point
+                // that rounding puts on the boundary.
+                let (box_lo, box_hi) =
+                    local.iter().fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
+                let (box_lo, box_hi) = (box_lo - 1e-6, box_hi + 1e-6);
+                let field = NearestField::new(&local, 0.008, REACH_OBJECT)?;
+                Ok(LinkPoints { link, field, members, centre, radius, box_lo, box_hi })
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(HandGeometry { model, points, links })
@@ -151,17 +161,23 @@ fn bounding_sphere(points: impl Iterator<Item = DVec3> + Clone) -> (DVec3, f64) 
     (centre, points.map(|p| p.distance(centre)).fold(0.0, f64::max))
 }
 
+/// A link's pose for one evaluation: the object-to-link transform and its bounding sphere in the
+/// object frame.
+struct LinkFrame {
+    link_T_object: Affine3A,
+    centre: Vec3,
+    radius: f32,
+}
+
 /// Scratch buffers reused across the evaluations of one refinement.
 #[derive(Default)]
 pub(super) struct Workspace {
     poses: Vec<DAffine3>,
     positions: Vec<DVec3>,
     grad_points: Vec<DVec3>,
-    link_frames: Vec<(DAffine3, DVec3)>,
+    link_frames: Vec<LinkFrame>,
     active: Vec<(f64, usize)>,
-    /// Per object sample, the link its nearest hand point was on at the last evaluation: tried
-    /// first, it usually still holds the nearest point and rules the other links out.
-    last_link: Vec<u16>,
+    best: Vec<(f32, f32, u32)>,
 }
 
 /// `|Δ + asym · ReLU(Δ)|` with `Δ = target − value`, and its derivative with respect to `value`.
@@ -234,52 +250,63 @@ impl ContactProblem<'_> {
                 }
             }
         }
-        // Object → hand, link by link in link frames.
+        // Object → hand, cluster by cluster, link by link in link frames (single precision: the
+        // nearest-point search only picks the hand point; its contact is computed in f64 below).
         ws.link_frames.clear();
-        ws.link_frames.extend(
-            hand.links.iter().map(|l| (ws.poses[l.link].inverse(), ws.poses[l.link].transform_point3(l.centre))),
-        );
+        ws.link_frames.extend(hand.links.iter().map(|l| {
+            let pose = ws.poses[l.link];
+            LinkFrame {
+                link_T_object: Affine3A::from_mat4(DMat4::from(pose.inverse()).as_mat4()),
+                centre: pose.transform_point3(l.centre).as_vec3(),
+                radius: l.radius as f32 * (1.0 + 1e-5) + 1e-6,
+            }
+        }));
         let reach = f64::from(REACH_OBJECT);
-        ws.last_link.resize(n_object, u16::MAX);
         for cluster in &object.clusters {
             // Links that can reach the cluster, nearest first, so that the best distance found
             // early rules the farther links out.
             ws.active.clear();
-            for (l, link) in hand.links.iter().enumerate() {
-                let gap = ws.link_frames[l].1.distance(cluster.centre) - link.radius - cluster.radius;
+            for (l, frame) in ws.link_frames.iter().enumerate() {
+                let gap = frame.centre.as_dvec3().distance(cluster.centre) - f64::from(frame.radius) - cluster.radius;
                 if gap <= reach {
                     ws.active.push((gap, l));
                 }
             }
             ws.active.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-            for &i in &cluster.members {
-                let i = i as usize;
-                let (o, n) = sample(i);
-                let target = f64::from(self.object_targets[i]);
-                let mut best: Option<(usize, u16)> = None;
-                let mut best_d2 = REACH_OBJECT * REACH_OBJECT;
-                let hint = ws.last_link[i] as usize;
-                let hinted = (hint < hand.links.len()).then_some(hint).into_iter();
-                for l in hinted.chain(ws.active.iter().map(|a| a.1).filter(|l| *l != hint)) {
-                    let link = &hand.links[l];
-                    let (link_T_object, centre) = &ws.link_frames[l];
-                    let lower = (o.distance(*centre) - link.radius).max(0.0) as f32;
-                    if lower * lower > best_d2 {
+            // Per member: the best squared distance so far, its square root, the hand point.
+            ws.best.clear();
+            ws.best.resize(cluster.members.len(), (REACH_OBJECT * REACH_OBJECT, REACH_OBJECT, u32::MAX));
+            for &(_, l) in &ws.active {
+                let (link, frame) = (&hand.links[l], &ws.link_frames[l]);
+                for (best, &i) in ws.best.iter_mut().zip(&cluster.members) {
+                    let o = object.surface.points[i as usize].position;
+                    // The link's points are at least |o − centre| − radius away: skip the link
+                    // when that exceeds the best distance so far (squared, no root).
+                    let limit = frame.radius + best.1;
+                    if o.distance_squared(frame.centre) > limit * limit {
                         continue;
                     }
-                    if let Some((j, d2)) = link.field.nearest(link_T_object.transform_point3(o).as_vec3())
-                        && d2 < best_d2
+                    // Then the link's box in its own frame, tighter for long phalanges.
+                    let local = frame.link_T_object.transform_point3(o);
+                    if (link.box_lo - local).max(local - link.box_hi).max(Vec3::ZERO).length_squared() > best.0 {
+                        continue;
+                    }
+                    if let Some((j, d2)) = link.field.nearest(local)
+                        && d2 < best.0
                     {
-                        best_d2 = d2;
-                        best = Some((link.members[j] as usize, l as u16));
+                        *best = (d2, d2.sqrt(), link.members[j]);
                     }
                 }
-                let Some((k, l)) = best else {
-                    ws.last_link[i] = u16::MAX;
+            }
+            for (best, &i) in ws.best.iter().zip(&cluster.members) {
+                let i = i as usize;
+                let target = f64::from(self.object_targets[i]);
+                if best.2 == u32::MAX {
                     loss += w_object * asymmetric_l1(options.asymmetry, target, 0.0).0;
                     continue;
-                };
-                ws.last_link[i] = l;
+                }
+                let k = best.2 as usize;
+                let (o, n) = sample(i);
                 let (value, dc_dh) = contact(ws.positions[k], o, n);
                 let (cost, dcost_dc) = asymmetric_l1(options.asymmetry, target, value);
                 loss += w_object * cost;

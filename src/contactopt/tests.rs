@@ -147,6 +147,75 @@ fn loss_gradient_matches_finite_differences() {
     assert!(agree as f64 >= 0.95 * checked as f64, "{agree} of {checked} entries agree");
 }
 
+/// The loss of `problem` at `q` from every hand–object pair (no fields, spheres or boxes), the
+/// nearest points cut at the same reaches: what the fast path must reproduce.
+fn brute_force_loss(problem: &ContactProblem, q: &[f64], options: &ContactOptOptions) -> f64 {
+    use crate::kernels::contact::contact_value;
+    let object_T_world = problem.world_T_object.inverse();
+    let poses = problem.hand.model.forward(q);
+    let hand: Vec<glam::DVec3> = problem
+        .hand
+        .points
+        .iter()
+        .map(|p| (object_T_world * poses[p.link as usize]).transform_point3(Vec3::from(p.position).as_dvec3()))
+        .collect();
+    let samples = &problem.object.surface.points;
+    let asymmetric = |target: f64, value: f64| {
+        let delta = target - value;
+        (delta + options.asymmetry * delta.max(0.0)).abs()
+    };
+    let nearest = |from: Vec3, to: &mut dyn Iterator<Item = Vec3>, reach: f32| {
+        to.enumerate()
+            .map(|(i, p)| (i, p.distance_squared(from)))
+            .filter(|(_, d2)| *d2 <= reach * reach)
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(i, _)| i)
+    };
+    let (n_hand, n_object) = (hand.len() as f64, samples.len() as f64);
+    let mut loss = 0.0;
+    for (k, h) in hand.iter().enumerate() {
+        let target = f64::from(problem.hand_targets[k]);
+        let Some(i) = nearest(h.as_vec3(), &mut samples.iter().map(|s| s.position), loss::REACH_HAND) else {
+            loss += options.w_hand / n_hand * asymmetric(target, 0.0);
+            continue;
+        };
+        let (o, n) = (samples[i].position.as_dvec3(), samples[i].normal.as_dvec3());
+        loss += options.w_hand / n_hand * asymmetric(target, contact_value(&options.model, *h, o, n).0);
+        loss += options.w_penetration / n_hand * (-(*h - o).dot(n) - options.allowance).max(0.0);
+    }
+    for (i, s) in samples.iter().enumerate() {
+        let target = f64::from(problem.object_targets[i]);
+        let value = nearest(s.position, &mut hand.iter().map(|h| h.as_vec3()), loss::REACH_OBJECT)
+            .map_or(0.0, |k| contact_value(&options.model, hand[k], s.position.as_dvec3(), s.normal.as_dvec3()).0);
+        loss += options.w_object / n_object * asymmetric(target, value);
+    }
+    loss
+}
+
+/// The nearest-point structures (fields with pruned lists, link spheres and boxes, clusters)
+/// change the cost of an evaluation, not its value: the loss equals the all-pairs one at the true
+/// grasp, near it and a few centimetres off, where most points are out of reach.
+#[test]
+fn loss_matches_the_all_pairs_evaluation() {
+    let grasp = true_grasp("bottle_lift");
+    let geometry = human_geometry(&grasp.hand);
+    let problem = grasp.problem(&geometry);
+    let options = ContactOptOptions::default();
+    let names = grasp.hand.model.actuated_names();
+    let tx = names.iter().position(|n| *n == "wrist_tx").unwrap();
+    let mut rng = Rng::new(21);
+    let mut ws = loss::Workspace::default();
+    for (trial, spread) in [0.0, 0.02, 0.05, 0.05].into_iter().enumerate() {
+        let mut q: Vec<f64> = grasp.q.iter().map(|v| v + spread * rng.normal()).collect();
+        if trial == 3 {
+            q[tx] -= 0.03;
+        }
+        let fast = problem.evaluate(&q, &options, None, false, &mut ws).loss;
+        let brute = brute_force_loss(&problem, &q, &options);
+        assert!((fast - brute).abs() <= 1e-9 * brute.abs().max(1.0), "trial {trial}: {fast} vs all pairs {brute}");
+    }
+}
+
 /// The CLI's path: a synthesized capture, reconstructed, refined on the human hand, retargeted
 /// to LEAP and refined on the robot's joints, then with targets from a file; bad target files
 /// are refused with the file named.

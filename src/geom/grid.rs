@@ -7,7 +7,7 @@
 //! cell about the point spacing, a query near the surface touches a few dozen points instead of
 //! all of them: this is what makes contact detection and ICP correspondences cheap on the CPU.
 
-use glam::Vec3;
+use glam::{DVec3, Vec3, Vec4};
 
 use super::sampling::SurfacePoint;
 use crate::error::{Error, Result};
@@ -196,16 +196,77 @@ impl PointGrid {
 /// few dozen a few centimetres out, where a shell search visits hundreds of empty cells. The table
 /// spans the points' bounding box grown by the reach; queries outside it have no point within
 /// reach.
+///
+/// Lists are stored as runs of 4 (padded with points at infinity) holding the candidates'
+/// coordinates inline, structure-of-arrays: a query streams through its run four distances at a
+/// time (one SSE/NEON register each), with no indirection to the point array.
 #[derive(Clone, Debug)]
 pub struct NearestField {
-    points: Vec<Vec3>,
     reach: f32,
     origin: Vec3,
     cell: f32,
     dims: [usize; 3],
-    /// `candidates[starts[v]..starts[v + 1]]` for voxel `v`.
+    /// `lanes[starts[v]..starts[v + 1]]` for voxel `v`, in units of 4 candidates.
     starts: Vec<u32>,
-    candidates: Vec<u32>,
+    /// Per group of 4 candidates: their x, y and z coordinates and their indices (`u32::MAX`
+    /// and infinite coordinates in the padding).
+    lanes: Vec<CandidateLanes>,
+}
+
+/// How many of a voxel's candidates nearest its centre serve as competitors in
+/// [`prune_dominated`].
+const COMPETITORS: usize = 8;
+
+/// Drops from `candidates` the points that cannot be the nearest point of any query in the cube of
+/// half-side `half` around `centre`: `s` is dropped when one competitor `t` (of the
+/// [`COMPETITORS`] candidates nearest the centre) is nearer than `s` everywhere in the cube.
+///
+/// Why it is exact: `s` is at least as near as `t` on the half-space `|p − s|² ≤ |p − t|²`, that
+/// is (relative to the centre) `2 p·(t − s) ≤ |t|² − |s|²`, whose left side is smallest on the cube
+/// at `−2 · half · ‖t − s‖₁`. If even that exceeds the right side, the half-space misses the cube;
+/// a point that is the nearest somewhere in the cube beats every other point there. Far from the
+/// points this shrinks a list from every point within the distance bound (a cap a centimetre or
+/// two across on a surface) to the few whose Voronoi cells reach the voxel.
+fn prune_dominated(
+    points: &[Vec3],
+    centre: Vec3,
+    half: f32,
+    candidates: &mut Vec<u32>,
+    competitors: &mut Vec<(f64, DVec3)>,
+) {
+    let centre = centre.as_dvec3();
+    let relative = |i: u32| points[i as usize].as_dvec3() - centre;
+    competitors.clear();
+    competitors.extend(candidates.iter().map(|&i| {
+        let r = relative(i);
+        (r.length_squared(), r)
+    }));
+    if competitors.len() <= 1 {
+        return;
+    }
+    let count = COMPETITORS.min(competitors.len());
+    competitors.select_nth_unstable_by(count - 1, |a, b| a.0.total_cmp(&b.0));
+    competitors.truncate(count);
+    let half = f64::from(half);
+    candidates.retain(|&i| {
+        let s = relative(i);
+        let s2 = s.length_squared();
+        // Margin: the queries compare f32 distances, so a point beaten by less than their
+        // rounding is kept (it may tie).
+        competitors.iter().all(|&(t2, t)| {
+            let margin = 1e-6 * (s2 + t2) + 1e-12;
+            s2 - t2 <= 2.0 * half * (t - s).abs().element_sum() + margin
+        })
+    });
+}
+
+/// Four candidates of a [`NearestField`] list, structure-of-arrays.
+#[derive(Clone, Copy, Debug)]
+struct CandidateLanes {
+    x: Vec4,
+    y: Vec4,
+    z: Vec4,
+    index: [u32; 4],
 }
 
 impl NearestField {
@@ -237,7 +298,8 @@ impl NearestField {
         let slabs: Vec<(Vec<u32>, Vec<u32>)> = (0..dims[2])
             .into_par_iter()
             .map(|z| {
-                let (mut lengths, mut lists, mut found) = (Vec::new(), Vec::new(), Vec::new());
+                let (mut lengths, mut lists, mut found, mut competitors) =
+                    (Vec::new(), Vec::new(), Vec::new(), Vec::new());
                 for y in 0..dims[1] {
                     for x in 0..dims[0] {
                         let centre = origin + (Vec3::new(x as f32, y as f32, z as f32) + 0.5) * cell;
@@ -249,10 +311,12 @@ impl NearestField {
                             let bound = corner.length().min(reach) * (1.0 + 1e-5) + 1e-7;
                             found.clear();
                             grid.within(centre, bound + half_diagonal * (1.0 + 1e-5), &mut found);
-                            lists.extend(found.iter().copied().filter(|&s| {
+                            found.retain(|&s| {
                                 let p = points[s as usize];
                                 (box_lo - p).max(p - box_hi).max(Vec3::ZERO).length_squared() <= bound * bound
-                            }));
+                            });
+                            prune_dominated(points, centre, 0.5 * cell, &mut found, &mut competitors);
+                            lists.extend_from_slice(&found);
                         }
                         lengths.push((lists.len() - before) as u32);
                     }
@@ -261,15 +325,32 @@ impl NearestField {
             })
             .collect();
         let mut starts = Vec::with_capacity(dims[0] * dims[1] * dims[2] + 1);
-        let mut candidates = Vec::with_capacity(slabs.iter().map(|s| s.1.len()).sum());
+        let mut lanes = Vec::with_capacity(slabs.iter().map(|s| s.1.len().div_ceil(4)).sum());
         starts.push(0u32);
         for (lengths, lists) in slabs {
+            let mut first = 0;
             for length in lengths {
-                starts.push(starts.last().copied().unwrap_or(0) + length);
+                let list = &lists[first..first + length as usize];
+                first += length as usize;
+                for group in list.chunks(4) {
+                    let mut group_lanes = CandidateLanes {
+                        x: Vec4::INFINITY,
+                        y: Vec4::INFINITY,
+                        z: Vec4::INFINITY,
+                        index: [u32::MAX; 4],
+                    };
+                    for (lane, &i) in group.iter().enumerate() {
+                        let p = points[i as usize];
+                        (group_lanes.x[lane], group_lanes.y[lane], group_lanes.z[lane]) = (p.x, p.y, p.z);
+                        group_lanes.index[lane] = i;
+                    }
+                    lanes.push(group_lanes);
+                }
+                starts.push(lanes.len() as u32);
             }
-            candidates.extend(lists);
         }
-        Ok(NearestField { points: points.to_vec(), reach, origin, cell, dims, starts, candidates })
+        eprintln!("field dims {:?} cell {} lanes {} ({} KB)", dims, cell, lanes.len(), lanes.len() * 64 / 1024);
+        Ok(NearestField { reach, origin, cell, dims, starts, lanes })
     }
 
     /// The reach given at construction, metres.
@@ -291,14 +372,23 @@ impl NearestField {
         }
         let key = (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0];
         let (first, last) = (self.starts[key] as usize, self.starts[key + 1] as usize);
-        let mut best = (usize::MAX, self.reach * self.reach);
-        for &i in &self.candidates[first..last] {
-            let d2 = self.points[i as usize].distance_squared(p);
-            if d2 <= best.1 {
-                best = (i as usize, d2);
-            }
+        // Per lane, the best distance so far and the group it came from; the padding's infinite
+        // coordinates give infinite distances, never chosen.
+        let (px, py, pz) = (Vec4::splat(p.x), Vec4::splat(p.y), Vec4::splat(p.z));
+        let mut best_d2 = Vec4::splat(self.reach * self.reach);
+        let mut best_group = Vec4::splat(-1.0);
+        for (g, group) in self.lanes[first..last].iter().enumerate() {
+            let (dx, dy, dz) = (group.x - px, group.y - py, group.z - pz);
+            let d2 = dx * dx + dy * dy + dz * dz;
+            let closer = d2.cmple(best_d2);
+            best_d2 = Vec4::select(closer, d2, best_d2);
+            best_group = Vec4::select(closer, Vec4::splat(g as f32), best_group);
         }
-        (best.0 != usize::MAX).then_some(best)
+        let d2 = best_d2.min_element();
+        (0..4).find(|&lane| best_group[lane] >= 0.0 && best_d2[lane] == d2).map(|lane| {
+            let group = &self.lanes[first + best_group[lane] as usize];
+            (group.index[lane] as usize, d2)
+        })
     }
 }
 
