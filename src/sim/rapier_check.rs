@@ -181,7 +181,14 @@ impl Scene {
             let hulls: Vec<ColliderBuilder> =
                 parts(object_mesh).iter().filter_map(|p| ColliderBuilder::convex_hull(p)).collect();
             let total: f32 = hulls.iter().map(|c| c.shape.mass_properties(1.0).mass()).sum();
-            let object = bodies.insert(RigidBodyBuilder::dynamic().pose(pose(&world_T_object)).build());
+            // Damping as PhysX's (and ours): velocities scaled by 1 / (1 + h · damping) per substep.
+            let object = bodies.insert(
+                RigidBodyBuilder::dynamic()
+                    .pose(pose(&world_T_object))
+                    .linear_damping(protocol.object_linear_damping as f32)
+                    .angular_damping(protocol.object_angular_damping as f32)
+                    .build(),
+            );
             for hull in hulls {
                 let collider = hull
                     .density(mass as f32 / total)

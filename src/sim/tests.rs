@@ -198,8 +198,11 @@ fn generated_leap_grasps_on_ycb_and_bundled_objects() {
 fn cross_check(per_object: usize, specs: &[String]) -> Vec<(String, String, bool, bool, f64, f64, f64, f64)> {
     let options = LoadOptions { floating_wrist: true, ..Default::default() };
     let leap = crate::robot::Hand::bundled("leap", &options).unwrap();
-    let hand = SimHand::new(&leap.model, &leap.closing, 1024).unwrap();
-    let protocol = Protocol::videomanip();
+    let points = std::env::var("VM_SIM_POINTS").ok().and_then(|v| v.parse().ok()).unwrap_or(1024);
+    let hand = SimHand::new(&leap.model, &leap.closing, points).unwrap();
+    // `VM_RAPIER_PROTOCOL` picks another protocol with a fixed wrist (gendexgrasp).
+    let protocol =
+        Protocol::find(&std::env::var("VM_RAPIER_PROTOCOL").unwrap_or_else(|_| "videomanip".into())).unwrap();
     let closed = leap.model.configuration(&leap.closing).unwrap();
     let mut rows = Vec::new();
     for spec in specs {
