@@ -349,7 +349,6 @@ impl NearestField {
                 starts.push(lanes.len() as u32);
             }
         }
-        eprintln!("field dims {:?} cell {} lanes {} ({} KB)", dims, cell, lanes.len(), lanes.len() * 64 / 1024);
         Ok(NearestField { reach, origin, cell, dims, starts, lanes })
     }
 
