@@ -192,10 +192,10 @@ impl PointGrid {
 /// `U`, so its nearest point lies within `U` of the voxel box: those points are a complete
 /// candidate list. If no point is within the reach plus the half-diagonal of `c`, no query in the
 /// voxel has a point within reach and the list is empty. Lists are computed once, with a
-/// [`PointGrid`], in parallel; a query scans one list: a handful of points near the surface, a
-/// few dozen a few centimetres out, where a shell search visits hundreds of empty cells. The table
-/// spans the points' bounding box grown by the reach; queries outside it have no point within
-/// reach.
+/// [`PointGrid`], in parallel, then pruned of the points another candidate beats everywhere in
+/// the voxel (`prune_dominated`): a query scans a handful of points, near the surface or a few
+/// centimetres out, where a shell search visits hundreds of empty cells. The table spans the
+/// points' bounding box grown by the reach; queries outside it have no point within reach.
 ///
 /// Lists are stored as runs of 4 (padded with points at infinity) holding the candidates'
 /// coordinates inline, structure-of-arrays: a query streams through its run four distances at a
