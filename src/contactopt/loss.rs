@@ -180,9 +180,47 @@ pub(super) struct Workspace {
     best: Vec<(f32, f32, u32)>,
 }
 
+/// The gradient with respect to the configuration of a loss whose gradient with respect to each
+/// hand point is `grad_points` (`positions` and link `poses` in one frame; the result does not
+/// depend on which): point gradients summed per link into a force and a moment, carried through
+/// the kinematic tree.
+pub(super) fn configuration_gradient(
+    hand: &HandGeometry,
+    poses: &[DAffine3],
+    positions: &[DVec3],
+    grad_points: &[DVec3],
+    gradient: &mut [f64],
+) {
+    let links = hand.model.links.len();
+    let (mut force, mut moment) = (vec![DVec3::ZERO; links], vec![DVec3::ZERO; links]);
+    for ((p, g), point) in positions.iter().zip(grad_points).zip(&hand.points) {
+        force[point.link as usize] += *g;
+        moment[point.link as usize] += p.cross(*g);
+    }
+    gradient.copy_from_slice(&hand.model.gradient_from_link_forces(poses, &force, &moment));
+}
+
+/// The loss weights per hand point and per object sample (the terms are means).
+pub(super) struct TermWeights {
+    hand: f64,
+    object: f64,
+    penetration: f64,
+}
+
+impl TermWeights {
+    pub(super) fn new(problem: &ContactProblem, options: &ContactOptOptions) -> TermWeights {
+        let (n_hand, n_object) = (problem.hand.points.len() as f64, problem.object.surface.points.len() as f64);
+        TermWeights {
+            hand: options.w_hand / n_hand,
+            object: options.w_object / n_object,
+            penetration: options.w_penetration / n_hand,
+        }
+    }
+}
+
 /// `|Δ + asym · ReLU(Δ)|` with `Δ = target − value`, and its derivative with respect to `value`.
 #[inline]
-fn asymmetric_l1(asymmetry: f64, target: f64, value: f64) -> (f64, f64) {
+pub(super) fn asymmetric_l1(asymmetry: f64, target: f64, value: f64) -> (f64, f64) {
     let delta = target - value;
     let weighted = delta + asymmetry * delta.max(0.0);
     let slope = 1.0 + if delta > 0.0 { asymmetry } else { 0.0 };
@@ -190,6 +228,63 @@ fn asymmetric_l1(asymmetry: f64, target: f64, value: f64) -> (f64, f64) {
 }
 
 impl ContactProblem<'_> {
+    /// Hand point `k` at `h` (object frame) against its nearest object sample (`None`: none within
+    /// reach): its contact and penetration loss, added gradient with respect to `h` in `grad`,
+    /// and its signed depth along the sample's normal (`None` out of reach).
+    pub(super) fn hand_term(
+        &self,
+        options: &ContactOptOptions,
+        weights: &TermWeights,
+        k: usize,
+        h: DVec3,
+        nearest: Option<usize>,
+        grad: &mut DVec3,
+    ) -> (f64, Option<f64>) {
+        let (w_hand, w_penetration) = (weights.hand, weights.penetration);
+        let target = f64::from(self.hand_targets[k]);
+        let Some(i) = nearest else {
+            // Out of reach: no contact, no gradient.
+            return (w_hand * asymmetric_l1(options.asymmetry, target, 0.0).0, None);
+        };
+        let sample = &self.object.surface.points[i];
+        let (o, n) = (sample.position.as_dvec3(), sample.normal.as_dvec3());
+        let (value, dc_dh) = crate::kernels::contact::contact_value(&options.model, h, o, n);
+        let (cost, dcost_dc) = asymmetric_l1(options.asymmetry, target, value);
+        let mut loss = w_hand * cost;
+        *grad += w_hand * dcost_dc * dc_dh;
+        let depth = (h - o).dot(n);
+        let excess = -depth - options.allowance;
+        if excess > 0.0 {
+            loss += w_penetration * excess;
+            *grad -= w_penetration * n;
+        }
+        (loss, Some(depth))
+    }
+
+    /// Object sample `i` against its nearest hand point (`None`: none within reach; `positions`
+    /// in the object frame): its contact loss, the gradient scattered onto that hand point.
+    pub(super) fn object_term(
+        &self,
+        options: &ContactOptOptions,
+        weights: &TermWeights,
+        i: usize,
+        nearest: Option<usize>,
+        positions: &[DVec3],
+        grad_points: &mut [DVec3],
+    ) -> f64 {
+        let w_object = weights.object;
+        let target = f64::from(self.object_targets[i]);
+        let Some(k) = nearest else {
+            return w_object * asymmetric_l1(options.asymmetry, target, 0.0).0;
+        };
+        let sample = &self.object.surface.points[i];
+        let (o, n) = (sample.position.as_dvec3(), sample.normal.as_dvec3());
+        let (value, dc_dh) = crate::kernels::contact::contact_value(&options.model, positions[k], o, n);
+        let (cost, dcost_dc) = asymmetric_l1(options.asymmetry, target, value);
+        grad_points[k] += w_object * dcost_dc * dc_dh;
+        w_object * cost
+    }
+
     /// Loss, its gradient with respect to `q` (if asked) and, if `measure`, the penetration and
     /// gap measures at `q` (else those fields are 0).
     pub(super) fn evaluate(
@@ -205,7 +300,6 @@ impl ContactProblem<'_> {
         ws.poses.clear();
         ws.poses.extend(hand.model.forward(q).into_iter().map(|p| object_T_world * p));
         let n_hand = hand.points.len();
-        let n_object = object.surface.points.len();
         let poses = &ws.poses;
         ws.positions.clear();
         ws.positions.extend(
@@ -213,32 +307,15 @@ impl ContactProblem<'_> {
         );
         ws.grad_points.clear();
         ws.grad_points.resize(n_hand, DVec3::ZERO);
-        let contact = |h: DVec3, o: DVec3, n: DVec3| crate::kernels::contact::contact_value(&options.model, h, o, n);
-        let sample =
-            |i: usize| (object.surface.points[i].position.as_dvec3(), object.surface.points[i].normal.as_dvec3());
-        let (w_hand, w_object) = (options.w_hand / n_hand as f64, options.w_object / n_object as f64);
-        let w_penetration = options.w_penetration / n_hand as f64;
+        let weights = TermWeights::new(self, options);
         let (mut loss, mut penetrations, mut gaps) = (0.0, Vec::new(), Vec::new());
         for k in 0..n_hand {
             let h = ws.positions[k];
             let target = f64::from(self.hand_targets[k]);
-            let Some((i, _)) = object.field.nearest(h.as_vec3()) else {
-                // Out of reach: no contact, no gradient.
-                loss += w_hand * asymmetric_l1(options.asymmetry, target, 0.0).0;
-                continue;
-            };
-            let (o, n) = sample(i);
-            let (value, dc_dh) = contact(h, o, n);
-            let (cost, dcost_dc) = asymmetric_l1(options.asymmetry, target, value);
-            loss += w_hand * cost;
-            let mut g = w_hand * dcost_dc * dc_dh;
-            let depth = (h - o).dot(n);
-            let excess = -depth - options.allowance;
-            if excess > 0.0 {
-                loss += w_penetration * excess;
-                g -= w_penetration * n;
-            }
-            ws.grad_points[k] += g;
+            let nearest = object.field.nearest(h.as_vec3()).map(|(i, _)| i);
+            let (cost, depth) = self.hand_term(options, &weights, k, h, nearest, &mut ws.grad_points[k]);
+            loss += cost;
+            let Some(depth) = depth else { continue };
             if measure {
                 if depth < 0.0 {
                     penetrations.push(-depth);
@@ -299,29 +376,12 @@ impl ContactProblem<'_> {
                 }
             }
             for (best, &i) in ws.best.iter().zip(&cluster.members) {
-                let i = i as usize;
-                let target = f64::from(self.object_targets[i]);
-                if best.2 == u32::MAX {
-                    loss += w_object * asymmetric_l1(options.asymmetry, target, 0.0).0;
-                    continue;
-                }
-                let k = best.2 as usize;
-                let (o, n) = sample(i);
-                let (value, dc_dh) = contact(ws.positions[k], o, n);
-                let (cost, dcost_dc) = asymmetric_l1(options.asymmetry, target, value);
-                loss += w_object * cost;
-                ws.grad_points[k] += w_object * dcost_dc * dc_dh;
+                let nearest = (best.2 != u32::MAX).then_some(best.2 as usize);
+                loss += self.object_term(options, &weights, i as usize, nearest, &ws.positions, &mut ws.grad_points);
             }
         }
         if let Some(gradient) = gradient {
-            // Forces, moments and poses share the object frame; the gradient does not depend on it.
-            let links = hand.model.links.len();
-            let (mut force, mut moment) = (vec![DVec3::ZERO; links], vec![DVec3::ZERO; links]);
-            for ((p, g), point) in ws.positions.iter().zip(&ws.grad_points).zip(&hand.points) {
-                force[point.link as usize] += *g;
-                moment[point.link as usize] += p.cross(*g);
-            }
-            gradient.copy_from_slice(&hand.model.gradient_from_link_forces(&ws.poses, &force, &moment));
+            configuration_gradient(hand, &ws.poses, &ws.positions, &ws.grad_points, gradient);
         }
         // No penetrating (or no contact) points: 0, not NaN.
         let median = |v: Vec<f64>| if v.is_empty() { 0.0 } else { crate::linalg::median(v) };

@@ -255,66 +255,133 @@ pub fn optimize(
     options: &ContactOptOptions,
     seed: u64,
 ) -> Result<ContactOptResult> {
-    problem.validate(q0)?;
-    let model = problem.hand.model;
-    let wrist = model.wrist_indices().ok_or_else(|| Error::InvalidValue {
-        what: format!("robot {:?}", model.name),
-        problem: "has no floating wrist (load it with floating_wrist)".into(),
-    })?;
-    let limits = model.actuated_limits();
+    let wrist = problem.prepare(q0)?;
+    let limits = problem.hand.model.actuated_limits();
     let mut ws = loss::Workspace::default();
     let before = problem.evaluate(q0, options, None, true, &mut ws);
     let mut rng = Rng::new(seed);
-    let mut best: Option<(f64, Vec<f64>)> = None;
-    let dof = q0.len();
+    let mut finals = Vec::with_capacity(options.restarts.max(1));
     for restart in 0..options.restarts.max(1) {
-        let mut q = q0.to_vec();
-        if restart > 0 {
-            // Perturb the wrist pose: rotation about the wrist origin, then translation.
-            let current = crate::robot::wrist_pose(wrist.map(|i| q[i]));
-            let (_, r, t) = current.to_scale_rotation_translation();
-            let turn = DQuat::from_euler(
-                glam::EulerRot::ZYX,
-                options.sigma_rotation * rng.normal(),
-                options.sigma_rotation * rng.normal(),
-                options.sigma_rotation * rng.normal(),
-            );
-            let shift = DVec3::new(rng.normal(), rng.normal(), rng.normal()) * options.sigma_translation;
-            let pose = DAffine3::from_rotation_translation(turn * r, t + shift);
-            for (i, v) in wrist.into_iter().zip(crate::robot::wrist_values(&pose)) {
-                q[i] = v;
-            }
-        }
-        let (mut m, mut v, mut v_max) = (vec![0.0; dof], vec![0.0; dof], vec![0.0f64; dof]);
-        let (beta1, beta2, epsilon) = (0.9, 0.999, 1e-8);
-        let mut gradient = vec![0.0; dof];
+        let mut q = restart_start(q0, wrist, restart, options, &mut rng);
+        let mut adam = Adam::new(q.len());
+        let mut gradient = vec![0.0; q.len()];
         for step in 1..=options.iterations {
             let measures = problem.evaluate(&q, options, Some(&mut gradient), false, &mut ws);
-            if !measures.loss.is_finite() || gradient.iter().any(|g| !g.is_finite()) {
-                return Err(Error::InvalidValue {
-                    what: "ContactOpt loss".into(),
-                    problem: format!("became non-finite at restart {restart}, iteration {step}"),
-                });
-            }
-            for i in 0..dof {
-                m[i] = beta1 * m[i] + (1.0 - beta1) * gradient[i];
-                v[i] = beta2 * v[i] + (1.0 - beta2) * gradient[i] * gradient[i];
-                v_max[i] = v_max[i].max(v[i]);
-                let m_hat = m[i] / (1.0 - beta1.powi(step as i32));
-                let v_hat = v_max[i] / (1.0 - beta2.powi(step as i32));
-                let scale = if wrist[..3].contains(&i) { options.translation_scale } else { 1.0 };
-                let (lo, hi) = limits[i];
-                q[i] = (q[i] - options.learning_rate * scale * m_hat / (v_hat.sqrt() + epsilon)).clamp(lo, hi);
+            check_finite(measures.loss, &gradient, restart, step)?;
+            adam.step(&mut q, &gradient, options, wrist, &limits);
+        }
+        finals.push(q);
+    }
+    Ok(problem.best_of(finals, before, options, &mut ws))
+}
+
+impl ContactProblem<'_> {
+    /// Validates the problem at `q0` and returns the hand's wrist indices.
+    fn prepare(&self, q0: &[f64]) -> Result<[usize; 6]> {
+        self.validate(q0)?;
+        let model = self.hand.model;
+        model.wrist_indices().ok_or_else(|| Error::InvalidValue {
+            what: format!("robot {:?}", model.name),
+            problem: "has no floating wrist (load it with floating_wrist)".into(),
+        })
+    }
+
+    /// The restart with the lowest final loss (the first of equals), with measures before and
+    /// after.
+    fn best_of(
+        &self,
+        finals: Vec<Vec<f64>>,
+        before: GraspMeasures,
+        options: &ContactOptOptions,
+        ws: &mut loss::Workspace,
+    ) -> ContactOptResult {
+        let mut best: Option<(f64, Vec<f64>)> = None;
+        for q in finals {
+            let loss = self.evaluate(&q, options, None, false, ws).loss;
+            if best.as_ref().is_none_or(|(b, _)| loss < *b) {
+                best = Some((loss, q));
             }
         }
-        let loss = problem.evaluate(&q, options, None, false, &mut ws).loss;
-        if best.as_ref().is_none_or(|(b, _)| loss < *b) {
-            best = Some((loss, q));
+        let (_, q) = best.expect("at least one restart");
+        let after = self.evaluate(&q, options, None, true, ws);
+        ContactOptResult { q, before, after }
+    }
+}
+
+/// Where restart `restart` starts: `q0` itself for the first, else with the wrist turned about
+/// its origin (σ `sigma_rotation` per axis) and shifted (σ `sigma_translation`).
+fn restart_start(
+    q0: &[f64],
+    wrist: [usize; 6],
+    restart: usize,
+    options: &ContactOptOptions,
+    rng: &mut Rng,
+) -> Vec<f64> {
+    let mut q = q0.to_vec();
+    if restart > 0 {
+        let current = crate::robot::wrist_pose(wrist.map(|i| q[i]));
+        let (_, r, t) = current.to_scale_rotation_translation();
+        let turn = DQuat::from_euler(
+            glam::EulerRot::ZYX,
+            options.sigma_rotation * rng.normal(),
+            options.sigma_rotation * rng.normal(),
+            options.sigma_rotation * rng.normal(),
+        );
+        let shift = DVec3::new(rng.normal(), rng.normal(), rng.normal()) * options.sigma_translation;
+        let pose = DAffine3::from_rotation_translation(turn * r, t + shift);
+        for (i, v) in wrist.into_iter().zip(crate::robot::wrist_values(&pose)) {
+            q[i] = v;
         }
     }
-    let (_, q) = best.expect("at least one restart");
-    let after = problem.evaluate(&q, options, None, true, &mut ws);
-    Ok(ContactOptResult { q, before, after })
+    q
+}
+
+/// A non-finite loss or gradient ends the refinement with an error naming where.
+fn check_finite(loss: f64, gradient: &[f64], restart: usize, step: usize) -> Result<()> {
+    if !loss.is_finite() || gradient.iter().any(|g| !g.is_finite()) {
+        return Err(Error::InvalidValue {
+            what: "ContactOpt loss".into(),
+            problem: format!("became non-finite at restart {restart}, iteration {step}"),
+        });
+    }
+    Ok(())
+}
+
+/// Adam with AMSGrad's running maximum of the second moment, as ContactOpt steps: the wrist
+/// translation at `translation_scale` of the learning rate, every entry clamped into its limits.
+struct Adam {
+    m: Vec<f64>,
+    v: Vec<f64>,
+    v_max: Vec<f64>,
+    steps: i32,
+}
+
+impl Adam {
+    fn new(dof: usize) -> Adam {
+        Adam { m: vec![0.0; dof], v: vec![0.0; dof], v_max: vec![0.0; dof], steps: 0 }
+    }
+
+    fn step(
+        &mut self,
+        q: &mut [f64],
+        gradient: &[f64],
+        options: &ContactOptOptions,
+        wrist: [usize; 6],
+        limits: &[(f64, f64)],
+    ) {
+        let (beta1, beta2, epsilon) = (0.9, 0.999, 1e-8);
+        self.steps += 1;
+        for i in 0..q.len() {
+            self.m[i] = beta1 * self.m[i] + (1.0 - beta1) * gradient[i];
+            self.v[i] = beta2 * self.v[i] + (1.0 - beta2) * gradient[i] * gradient[i];
+            self.v_max[i] = self.v_max[i].max(self.v[i]);
+            let m_hat = self.m[i] / (1.0 - beta1.powi(self.steps));
+            let v_hat = self.v_max[i] / (1.0 - beta2.powi(self.steps));
+            let scale = if wrist[..3].contains(&i) { options.translation_scale } else { 1.0 };
+            let (lo, hi) = limits[i];
+            q[i] = (q[i] - options.learning_rate * scale * m_hat / (v_hat.sqrt() + epsilon)).clamp(lo, hi);
+        }
+    }
 }
 
 /// [`optimize`] for many grasps at once, one rayon task per grasp (grasp `g` seeded `seed + g`):
