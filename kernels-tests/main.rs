@@ -10,6 +10,7 @@ mod common;
 mod backend;
 mod cli;
 mod contact;
+mod contactopt;
 mod distances;
 mod kinematics;
 mod memcopy;

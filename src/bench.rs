@@ -493,9 +493,13 @@ fn contact_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchR
 }
 
 /// ContactOpt on the CPU: the human hand model (800 surface points) against a 2048-sample ball of
-/// 3.3 cm radius, hand pushed 5 mm in. Times 40 iterations of one restart and reports the full
-/// schedule's rate (250 iterations × 8 restarts), `items_per_s` in grasps.
-fn contactopt_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
+/// 3.3 cm radius, hand pushed 5 mm in, on the full schedule (250 iterations × 8 restarts) for a
+/// batch of grasps, `items_per_s` in grasps.
+///
+/// On each hardware GPU in `backends` a larger batch (64 grasps: the lockstep path's throughput
+/// grows with the batch) runs through [`crate::contactopt::optimize_batch_on`], one contact-kernel
+/// dispatch per iteration; software adapters are skipped, their timings mean nothing.
+fn contactopt_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
     use crate::contactopt::{ContactOptOptions, ContactProblem, HandGeometry, ObjectGeometry, estimate_targets};
     use crate::human::{HandShape, HumanHand, Side};
     let hand = HumanHand::new(&HandShape::default(), Side::Right)?;
@@ -542,7 +546,7 @@ fn contactopt_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
     })?;
     let shape = format!("{grasps} grasps 800x2048 250itx8");
     let threads = format!("{} threads", rayon::current_num_threads());
-    Ok(vec![
+    let mut rows = vec![
         BenchRow::throughput(
             "contactopt",
             shape,
@@ -554,7 +558,36 @@ fn contactopt_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
             "grasps",
         ),
         BenchRow::setup("contactopt_setup", "hand 800 + object 2048 fields".into(), threads, setup_ms),
-    ])
+    ];
+    for backend in backends.iter().filter(|b| b.gpu().is_some_and(|ctx| !ctx.is_software())) {
+        let grasps = 64;
+        let starts: Vec<Vec<f64>> = (0..grasps)
+            .map(|g| {
+                let mut q = q0.clone();
+                q[tx] += 0.0005 * (g as f64 - 0.5 * grasps as f64);
+                q
+            })
+            .collect();
+        let problems = vec![problem; grasps];
+        let (ms, runs) = measure(&BenchConfig { warmup: 0, min_runs: 1, max_runs: 3, ..config.clone() }, || {
+            let started = Instant::now();
+            for result in crate::contactopt::optimize_batch_on(backend, &problems, &starts, &options, 1)? {
+                result?;
+            }
+            Ok(started.elapsed().as_secs_f64() * 1e3)
+        })?;
+        rows.push(BenchRow::throughput(
+            "contactopt",
+            format!("{grasps} grasps 800x2048 250itx8"),
+            backend,
+            backend.adapter_name(),
+            (ms, runs),
+            "wall (full schedule)",
+            grasps as f64,
+            "grasps",
+        ));
+    }
+    Ok(rows)
 }
 
 /// The `videomanip` disturbance protocol with LEAP on the YCB mustard bottle (its convex parts;
@@ -628,7 +661,7 @@ fn sim_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>>
 pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
     let mut rows = Vec::new();
     if config.wants("contactopt") {
-        rows.extend(contactopt_rows(config)?);
+        rows.extend(contactopt_rows(backends, config)?);
     }
     if config.wants("sim_videomanip") || config.wants("sim_setup") {
         rows.extend(sim_rows(backends, config)?);

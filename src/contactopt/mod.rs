@@ -25,6 +25,8 @@
 //! costs a short list scan per point rather than a search (see `loss.rs`).
 //!
 //! Entry points: [`optimize`] (one grasp), [`optimize_batch`] (many, in parallel),
+//! [`optimize_batch_on`] (many, every restart in lockstep around one contact-kernel dispatch per
+//! iteration: the GPU path),
 //! [`refine_trajectory`] (every frame of a trajectory's [t1, t2], human or robot hand, built-in or
 //! file targets) and [`eval::eval_grasps`] (damaged true grasps, before/after).
 
@@ -35,10 +37,12 @@ use crate::error::{Error, Result};
 use crate::geom::grid::PointGrid;
 
 pub mod eval;
+mod lockstep;
 mod loss;
 mod trajectory;
 use crate::kernels::contact::ContactModel;
 use crate::rng::Rng;
+pub use lockstep::{evaluate_batch_on, optimize_batch_on};
 pub use loss::{HandGeometry, ObjectGeometry};
 pub use trajectory::{FrameRefinement, HAND_POINTS, OBJECT_POINTS, TargetSource, TrajectoryHand, refine_trajectory};
 
