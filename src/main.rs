@@ -126,7 +126,8 @@ enum Command {
     },
     /// Refine the grasp of every frame of [t1, t2] of a trajectory with ContactOpt (on the fitted
     /// human hand, or with --robot on a retargeted robot hand's joints); print before/after
-    /// penetration and contact gaps.
+    /// penetration and contact gaps. On a hardware GPU (or with --backend gpu) all frames step in
+    /// one lockstep batch.
     Contactopt {
         /// Trajectory folder (from reconstruct).
         trajectory: PathBuf,
@@ -423,8 +424,11 @@ fn main() -> anyhow::Result<()> {
                 }
                 None => TrajectoryHand::Human,
             };
+            let (backend, reason) = lockstep_backend(choice)?;
+            println!("refining on: {reason}");
             let started = std::time::Instant::now();
-            let frames = vm_engine::contactopt::refine_trajectory(&trajectory, &output, &options, hand, &targets)?;
+            let frames =
+                vm_engine::contactopt::refine_trajectory_on(&backend, &trajectory, &output, &options, hand, &targets)?;
             let median = |f: &dyn Fn(&FrameRefinement) -> f64| {
                 let mut v: Vec<f64> = frames.iter().map(f).collect();
                 v.sort_by(f64::total_cmp);
@@ -461,14 +465,8 @@ fn main() -> anyhow::Result<()> {
             let protocol = vm_engine::sim::Protocol::find(&protocol)?;
             let loaded = load_sim_objects(&objects)?;
             let set = vm_engine::sim::grasps::GraspSet::load(&grasps)?;
-            // The simulator's GPU path pays a dispatch per substep; on a software adapter that
-            // is slower than the CPU twin, so `auto` keeps it for hardware GPUs.
-            let selection = Backend::select(choice)?;
-            let backend = match selection.backend.gpu() {
-                Some(ctx) if ctx.is_software() && choice == BackendChoice::Auto => Backend::Cpu,
-                _ => selection.backend.clone(),
-            };
-            println!("simulating on: {}", if backend.gpu().is_some() { selection.reason.as_str() } else { "cpu" });
+            let (backend, reason) = lockstep_backend(choice)?;
+            println!("simulating on: {reason}");
             let started = std::time::Instant::now();
             let (outcomes, rates) =
                 vm_engine::sim::eval::evaluate(&backend, &sim_hand, &loaded, &set, &grasps, &protocol, curves)?;
@@ -770,4 +768,16 @@ fn print_info(selection: &vm_engine::gpu::Selection) -> anyhow::Result<()> {
     );
     println!("subgroup size: {}..{}", info.subgroup_min_size, info.subgroup_max_size);
     Ok(())
+}
+
+/// The backend for the lockstep batch paths (the simulator, ContactOpt), and why: they pay a
+/// dispatch per step, which on a software adapter is slower than the CPU twin, so `auto` keeps
+/// them on the CPU unless the adapter is a hardware GPU; `--backend gpu` forces the GPU.
+fn lockstep_backend(choice: BackendChoice) -> anyhow::Result<(Backend, String)> {
+    let selection = Backend::select(choice)?;
+    Ok(match selection.backend.gpu() {
+        Some(ctx) if ctx.is_software() && choice == BackendChoice::Auto => (Backend::Cpu, "cpu".to_string()),
+        Some(_) => (selection.backend.clone(), selection.reason),
+        None => (Backend::Cpu, "cpu".to_string()),
+    })
 }

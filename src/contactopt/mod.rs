@@ -44,7 +44,9 @@ use crate::kernels::contact::ContactModel;
 use crate::rng::Rng;
 pub use lockstep::{evaluate_batch_on, optimize_batch_on};
 pub use loss::{HandGeometry, ObjectGeometry};
-pub use trajectory::{FrameRefinement, HAND_POINTS, OBJECT_POINTS, TargetSource, TrajectoryHand, refine_trajectory};
+pub use trajectory::{
+    FrameRefinement, HAND_POINTS, OBJECT_POINTS, TargetSource, TrajectoryHand, refine_trajectory, refine_trajectory_on,
+};
 
 /// ContactOpt's schedule and weights (its "image split" defaults).
 #[derive(Clone, Debug, PartialEq)]

@@ -7,6 +7,7 @@ use glam::{DAffine3, Vec3};
 use rayon::prelude::*;
 
 use super::{ContactOptOptions, ContactProblem, HandGeometry, Measures, ObjectGeometry, estimate_targets, optimize};
+use crate::Backend;
 use crate::error::{Error, Result};
 use crate::geom::grid::PointGrid;
 use crate::robot::RobotModel;
@@ -144,6 +145,28 @@ pub fn refine_trajectory(
     hand: TrajectoryHand,
     targets: &TargetSource,
 ) -> Result<Vec<FrameRefinement>> {
+    refine_trajectory_on(&Backend::Cpu, dir, out, options, hand, targets)
+}
+
+/// One frame of [t1, t2]: its starting configuration and, if it is refined, the object pose and
+/// the targets.
+struct FramePlan {
+    frame: usize,
+    q0: Vec<f64>,
+    refine: Option<(DAffine3, Vec<f32>, Vec<f32>)>,
+}
+
+/// [`refine_trajectory`] on `backend`: on the CPU frame by frame in parallel, on a GPU every
+/// frame's restarts in one lockstep batch ([`super::optimize_batch_on`]). Errors as
+/// [`refine_trajectory`].
+pub fn refine_trajectory_on(
+    backend: &Backend,
+    dir: &Path,
+    out: &Path,
+    options: &ContactOptOptions,
+    hand: TrajectoryHand,
+    targets: &TargetSource,
+) -> Result<Vec<FrameRefinement>> {
     let summary_path = dir.join("trajectory.json");
     let text = std::fs::read_to_string(&summary_path).map_err(|e| Error::io(&summary_path, e))?;
     let summary: serde_json::Value = serde_json::from_str(&text)
@@ -200,16 +223,17 @@ pub fn refine_trajectory(
         TargetSource::Estimate { reach } => *reach,
         TargetSource::File(_) => 0.01,
     };
-    let results: Vec<(Vec<f32>, Option<FrameRefinement>)> = (t1..=t2)
+    // Per frame: the start and targets, or nothing to refine (kept as it is).
+    let plans: Vec<FramePlan> = (t1..=t2)
         .into_par_iter()
-        .map(|frame| -> Result<(Vec<f32>, Option<FrameRefinement>)> {
+        .map(|frame| -> Result<FramePlan> {
             let q0: Vec<f64> = q_all[frame * dof..(frame + 1) * dof].iter().map(|v| f64::from(*v)).collect();
             let rows: [[f64; 4]; 4] =
                 std::array::from_fn(|r| std::array::from_fn(|c| f64::from(poses[frame * 16 + r * 4 + c])));
             let world_T_object: DAffine3 = crate::geom::pose_from_rows(&rows);
             if q0.iter().any(|v| !v.is_finite()) || !world_T_object.is_finite() {
                 // No hand (or no object pose) in this frame: nothing to refine.
-                return Ok((q0.iter().map(|v| *v as f32).collect(), None));
+                return Ok(FramePlan { frame, q0, refine: None });
             }
             // The estimate fills in whatever the file does not give.
             let (object_targets, hand_targets) = match &given {
@@ -224,22 +248,56 @@ pub fn refine_trajectory(
             };
             if object_targets.iter().chain(&hand_targets).all(|t| *t == 0.0) {
                 // The hand is nowhere near the object in this frame: nothing to refine.
-                return Ok((q0.iter().map(|v| *v as f32).collect(), None));
+                return Ok(FramePlan { frame, q0, refine: None });
             }
-            let problem = ContactProblem {
-                hand: &hand_geometry,
-                object: &object,
-                world_T_object,
-                object_targets: &object_targets,
-                hand_targets: &hand_targets,
-            };
-            let result = optimize(&problem, &q0, options, frame as u64)?;
-            Ok((
-                result.q.iter().map(|v| *v as f32).collect(),
-                Some(FrameRefinement { frame, before: result.before.into(), after: result.after.into() }),
-            ))
+            Ok(FramePlan { frame, q0, refine: Some((world_T_object, object_targets, hand_targets)) })
         })
         .collect::<Result<_>>()?;
+    let refined_plans: Vec<&FramePlan> = plans.iter().filter(|p| p.refine.is_some()).collect();
+    let problems: Vec<ContactProblem> = refined_plans
+        .iter()
+        .filter_map(|plan| plan.refine.as_ref())
+        .map(|(world_T_object, object_targets, hand_targets)| ContactProblem {
+            hand: &hand_geometry,
+            object: &object,
+            world_T_object: *world_T_object,
+            object_targets,
+            hand_targets,
+        })
+        .collect();
+    let outcomes: Vec<super::ContactOptResult> = match backend {
+        // Frames in parallel, frame `f` seeded `f`.
+        Backend::Cpu => problems
+            .par_iter()
+            .zip(&refined_plans)
+            .map(|(problem, plan)| optimize(problem, &plan.q0, options, plan.frame as u64))
+            .collect::<Result<_>>()?,
+        // Every frame's restarts in one lockstep batch, the k-th refined frame seeded t1 + k.
+        Backend::Gpu(_) => {
+            let starts: Vec<Vec<f64>> = refined_plans.iter().map(|plan| plan.q0.clone()).collect();
+            super::optimize_batch_on(backend, &problems, &starts, options, t1 as u64)?
+                .into_iter()
+                .collect::<Result<_>>()?
+        }
+    };
+    let mut outcomes = outcomes.into_iter();
+    let results: Vec<(Vec<f32>, Option<FrameRefinement>)> = plans
+        .iter()
+        .map(|plan| match plan.refine {
+            None => (plan.q0.iter().map(|v| *v as f32).collect(), None),
+            Some(_) => {
+                let result = outcomes.next().expect("one outcome per refined frame");
+                (
+                    result.q.iter().map(|v| *v as f32).collect(),
+                    Some(FrameRefinement {
+                        frame: plan.frame,
+                        before: result.before.into(),
+                        after: result.after.into(),
+                    }),
+                )
+            }
+        })
+        .collect();
     let q_out: Vec<f32> = results.iter().flat_map(|(q, _)| q.iter().copied()).collect();
     let refined: Vec<FrameRefinement> = results.into_iter().filter_map(|(_, r)| r).collect();
     crate::io::write_dir_atomically(out, "contactopt.json", |staging| {
