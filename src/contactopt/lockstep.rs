@@ -34,6 +34,16 @@ pub fn evaluate_batch_on(
     for (problem, q) in problems.iter().zip(qs) {
         problem.prepare(q)?;
     }
+    evaluate_prepared(backend, problems, qs, options)
+}
+
+/// [`evaluate_batch_on`] on problems already validated (the optimiser's runs, every iteration).
+fn evaluate_prepared(
+    backend: &Backend,
+    problems: &[ContactProblem],
+    qs: &[Vec<f64>],
+    options: &ContactOptOptions,
+) -> Result<Vec<(f64, Vec<f64>)>> {
     use rayon::prelude::*;
     if matches!(backend, Backend::Cpu) {
         return Ok(problems
@@ -171,7 +181,7 @@ pub fn optimize_batch_on(
         }
         let batch: Vec<ContactProblem> = runs.iter().map(|run| problems[run.grasp]).collect();
         let qs: Vec<Vec<f64>> = runs.iter().map(|run| run.q.clone()).collect();
-        let evaluated = evaluate_batch_on(backend, &batch, &qs, options)?;
+        let evaluated = evaluate_prepared(backend, &batch, &qs, options)?;
         for (run, (loss, gradient)) in runs.iter_mut().zip(evaluated) {
             if failed[run.grasp].is_some() {
                 continue;
