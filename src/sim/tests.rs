@@ -305,6 +305,37 @@ fn rapier_agrees_on_free_flight_and_the_pinch_threshold() {
     assert!((moved - 1.0).abs() < 0.02, "{moved}");
 }
 
+/// Object damping (GenDexGrasp's 10 /s) acts alike in both engines: a free object under a
+/// constant push approaches the terminal speed a/d. Over one second (60 steps of 1/60 s) it
+/// travels (a/d)·(t − (1 − e^{−d·t})/d) in continuous time. Ours (damped velocity, then the
+/// move) lands within 1 % of that; rapier's integration order (where in a substep it damps)
+/// lands it 4 % further, within 5 %.
+#[test]
+fn both_engines_damp_a_free_object_alike() {
+    let model = pads(5.0);
+    let hand = SimHand::new(&model, &closing(), 200).unwrap();
+    let (cube, mut trial) = pinch(&model);
+    trial.world_T_object = DAffine3::from_translation(DVec3::new(0.0, 0.0, 1.0));
+    let (a, d) = (2.0, 10.0);
+    let protocol = Protocol {
+        squeeze: Squeeze { steps: 0, ..one_push([1.0, 0.0, 0.0], a, 1.0, 60).squeeze },
+        object_linear_damping: d,
+        object_angular_damping: 100.0,
+        ..one_push([1.0, 0.0, 0.0], a, 1.0, 60)
+    };
+    let ours = simulate(&hand, &cube, &trial, &protocol, false).unwrap().displacement;
+    let mesh = TriMesh::cuboid(Vec3::splat(0.04));
+    let (_, theirs, _) = rapier_check::simulate_rapier(&hand, &mesh, 0.1, &trial, &protocol);
+    let t = 1.0;
+    let expected = a / d * (t - (1.0 - (-d * t).exp()) / d);
+    assert!((ours - expected).abs() < 0.01 * expected, "ours {ours} vs {expected}");
+    assert!((theirs - expected).abs() < 0.05 * expected, "rapier {theirs} vs {expected}");
+    // Undamped, the same push goes more than twice as far: the damping is really applied.
+    let free = Protocol { object_linear_damping: 0.0, ..protocol.clone() };
+    let (_, undamped, _) = rapier_check::simulate_rapier(&hand, &mesh, 0.1, &trial, &free);
+    assert!(undamped > 2.0 * theirs, "{undamped} vs {theirs}");
+}
+
 /// The rapier hand starts where it is placed (a new multibody sits at zero coordinates unless
 /// told otherwise, which once snapped LEAP's fingers 20 cm through the object on the first
 /// substep) and its motors bring every link to the closing targets.
