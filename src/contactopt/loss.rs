@@ -231,6 +231,7 @@ impl ContactProblem<'_> {
     /// Hand point `k` at `h` (object frame) against its nearest object sample (`None`: none within
     /// reach): its contact and penetration loss, added gradient with respect to `h` in `grad`,
     /// and its signed depth along the sample's normal (`None` out of reach).
+    #[inline(always)]
     pub(super) fn hand_term(
         &self,
         options: &ContactOptOptions,
@@ -263,6 +264,7 @@ impl ContactProblem<'_> {
 
     /// Object sample `i` against its nearest hand point (`None`: none within reach; `positions`
     /// in the object frame): its contact loss, the gradient scattered onto that hand point.
+    #[inline(always)]
     pub(super) fn object_term(
         &self,
         options: &ContactOptOptions,
