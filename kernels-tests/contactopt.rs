@@ -11,11 +11,16 @@ use vm_engine::synth::Scene;
 
 use crate::common::gpu;
 
+/// The true grasp's human hand with ContactOpt's 800 surface points.
+fn hand_geometry(grasp: &eval::TrueGrasp) -> HandGeometry<'_> {
+    HandGeometry::new(&grasp.hand.model, grasp.hand.surface(800).unwrap().as_ref().clone()).unwrap()
+}
+
 #[test]
 fn contactopt_gpu_losses_and_gradients_match_the_cpu_fields() {
     let Some(backend) = gpu() else { return };
     let grasp = eval::true_grasp(&Scene::find("bottle_lift").unwrap()).unwrap();
-    let geometry = HandGeometry::new(&grasp.hand.model, grasp.hand.surface(800).unwrap().as_ref().clone()).unwrap();
+    let geometry = hand_geometry(&grasp);
     let problem = grasp.problem(&geometry);
     let options = ContactOptOptions::default();
     // The true grasp, a few near it, and one pulled 3 cm off (most points out of reach).
@@ -46,7 +51,7 @@ fn contactopt_gpu_losses_and_gradients_match_the_cpu_fields() {
 fn contactopt_gpu_batch_refines_like_the_cpu() {
     let Some(backend) = gpu() else { return };
     let grasp = eval::true_grasp(&Scene::find("bottle_lift").unwrap()).unwrap();
-    let geometry = HandGeometry::new(&grasp.hand.model, grasp.hand.surface(800).unwrap().as_ref().clone()).unwrap();
+    let geometry = hand_geometry(&grasp);
     let problem = grasp.problem(&geometry);
     let tx = grasp.hand.model.actuated_names().iter().position(|n| *n == "wrist_tx").unwrap();
     // Pushed 1.2 cm into the bottle, and pulled 1.5 cm off it.

@@ -524,68 +524,48 @@ fn contactopt_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<Ben
         object_targets: &object_targets,
         hand_targets: &hand_targets,
     };
-    // A batch of grasps (the wrist shifted a few millimetres each way) on the full schedule, one
-    // rayon task per grasp as a grasp-dataset run does it.
-    let grasps = 2 * rayon::current_num_threads().max(1);
     let tx = hand.model.actuated_names().iter().position(|n| *n == "wrist_tx").unwrap_or(0);
-    let starts: Vec<Vec<f64>> = (0..grasps)
-        .map(|g| {
-            let mut q = q0.clone();
-            q[tx] += 0.004 * (g as f64 - 0.5 * grasps as f64);
-            q
-        })
-        .collect();
-    let problems = vec![problem; grasps];
     let options = ContactOptOptions::default();
-    let (ms, runs) = measure(&BenchConfig { warmup: 0, min_runs: 1, max_runs: 3, ..config.clone() }, || {
-        let started = Instant::now();
-        for result in crate::contactopt::optimize_batch(&problems, &starts, &options, 1)? {
-            result?;
-        }
-        Ok(started.elapsed().as_secs_f64() * 1e3)
-    })?;
-    let shape = format!("{grasps} grasps 800x2048 250itx8");
-    let threads = format!("{} threads", rayon::current_num_threads());
-    let mut rows = vec![
-        BenchRow::throughput(
-            "contactopt",
-            shape,
-            &Backend::Cpu,
-            threads.clone(),
-            (ms, runs),
-            "wall (full schedule)",
-            grasps as f64,
-            "grasps",
-        ),
-        BenchRow::setup("contactopt_setup", "hand 800 + object 2048 fields".into(), threads, setup_ms),
-    ];
-    for backend in backends.iter().filter(|b| b.gpu().is_some_and(|ctx| !ctx.is_software())) {
-        let grasps = 64;
+    // `grasps` copies of the problem, the wrist shifted by `spacing` metres from one to the next,
+    // refined on the full schedule on `backend`.
+    let time_batch = |backend: &Backend, grasps: usize, spacing: f64| -> Result<(f64, usize)> {
         let starts: Vec<Vec<f64>> = (0..grasps)
             .map(|g| {
                 let mut q = q0.clone();
-                q[tx] += 0.0005 * (g as f64 - 0.5 * grasps as f64);
+                q[tx] += spacing * (g as f64 - 0.5 * grasps as f64);
                 q
             })
             .collect();
         let problems = vec![problem; grasps];
-        let (ms, runs) = measure(&BenchConfig { warmup: 0, min_runs: 1, max_runs: 3, ..config.clone() }, || {
+        measure(&BenchConfig { warmup: 0, min_runs: 1, max_runs: 3, ..config.clone() }, || {
             let started = Instant::now();
             for result in crate::contactopt::optimize_batch_on(backend, &problems, &starts, &options, 1)? {
                 result?;
             }
             Ok(started.elapsed().as_secs_f64() * 1e3)
-        })?;
-        rows.push(BenchRow::throughput(
+        })
+    };
+    // On the CPU, a few grasps per thread, one rayon task per grasp as a grasp-dataset run does it.
+    let grasps = 2 * rayon::current_num_threads().max(1);
+    let threads = format!("{} threads", rayon::current_num_threads());
+    let row = |backend: &Backend, adapter: String, grasps: usize, measured: (f64, usize)| {
+        BenchRow::throughput(
             "contactopt",
             format!("{grasps} grasps 800x2048 250itx8"),
             backend,
-            backend.adapter_name(),
-            (ms, runs),
+            adapter,
+            measured,
             "wall (full schedule)",
             grasps as f64,
             "grasps",
-        ));
+        )
+    };
+    let mut rows = vec![
+        row(&Backend::Cpu, threads.clone(), grasps, time_batch(&Backend::Cpu, grasps, 0.004)?),
+        BenchRow::setup("contactopt_setup", "hand 800 + object 2048 fields".into(), threads, setup_ms),
+    ];
+    for backend in backends.iter().filter(|b| b.gpu().is_some_and(|ctx| !ctx.is_software())) {
+        rows.push(row(backend, backend.adapter_name(), 64, time_batch(backend, 64, 0.0005)?));
     }
     Ok(rows)
 }
