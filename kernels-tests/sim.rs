@@ -25,7 +25,9 @@ fn sim_gpu_matches_the_cpu_twin_on_leap_grasps() {
     let closed = leap.model.configuration(&leap.closing).unwrap();
     let set = generate::grasp_set(&hand, "leap", &closed, &[("soup_can".into(), &object)], 12, 5).unwrap();
     let trials = set.trials(&leap.model, Path::new("set")).unwrap();
-    let protocol = Protocol::videomanip();
+    // GenDexGrasp's damped protocol: most of these grasps hold there, so displacements of held
+    // objects are compared too (under videomanip the squeeze sends most of them off).
+    let protocol = Protocol::gendexgrasp();
     let cpu = sim::simulate_batch(&hand, &object, &trials, &protocol, false);
     let gpu = sim::simulate_batch_on(&backend, &hand, &object, &trials, &protocol, false).unwrap();
     let (mut held, mut worst) = (0, 0.0f64);

@@ -9,26 +9,32 @@
 //!   `collision_vhacd.obj` is a union of closed parts and works as is).
 //! * **Hand**: the wrist is fixed at the grasp pose, or held there by PD drives on its six
 //!   virtual joints ([`Protocol::wrist_pd`], as DRO's validator does; no effort limit). Contacts
-//!   are tested at surface points of the hand's collision geometry (each carrying its share of its link's area) against the object's
-//!   grid. Finger joints are position-driven: stiffness `k`, damping `d`, torque limited to the
-//!   effort; the links are taken as massless (PhysX drives with damping 200 on 10 g links are
-//!   heavily overdamped), so a joint moves at the velocity where drive and contact torques
-//!   balance: `q̇ = (k·e + τ_contact)/d` while the contact torque is within the effort, slowing to
-//!   a stall as it reaches it (the drive can push no harder), backing off beyond.
+//!   are tested at surface points of the hand's collision geometry (each carrying its share of
+//!   its link's area) against the object's grid. Joints are position-driven: stiffness `k`,
+//!   damping `d`, torque `clamp(k·e − d·q̇, ±effort)`. The links are taken as massless (PhysX
+//!   drives with damping 200 on 10 g links are heavily overdamped: their inertia matters for
+//!   microseconds), so each joint moves at the rate where its drive torque balances the torque
+//!   of the contacts below it, and a finger that loses its contacts runs at `k·e/d`.
 //! * **Contacts**: compliant, per hand point inside the object: normal force `A·(k_c δ + c_c δ̇)`
-//!   over the point's area `A`, push-only (a contact whose solved force would pull, as the
-//!   damper does when the object leaves a slowing finger, carries nothing that substep), and
-//!   Coulomb friction through a tangential spring–damper anchored where the contact started,
-//!   capped at `μ·F_n`. A capped contact slides with the full `μ·F_n` against the slip while
-//!   that force opposes the slip; where it would carry the object past the hand point (a light
-//!   object under high friction), it becomes an implicit damper on the slip instead, which can
-//!   stop the slip but not reverse it.
-//! * **Integration**: the object steps with linearly implicit Euler: the contact forces'
-//!   dependence on the object's new velocity (normal and sticking tangential springs and dampers)
-//!   enters a 6 × 6 system, so steps as long as the protocols' (1/60 s, 2 substeps) stay stable
-//!   with stiff contacts. Sticking or sliding is decided per contact by re-solving until no
-//!   sticking contact leaves its friction cone. The fingers then step explicitly (their
-//!   stiffness-to-damping ratio keeps that stable).
+//!   over the point's area `A`, push-only (a contact whose solved force would pull carries
+//!   nothing that substep), and Coulomb friction through a tangential spring–damper anchored
+//!   where the contact started, capped at `μ·F_n`. A capped contact slides with the full
+//!   `μ·F_n` against the slip while that force opposes the slip; where it would carry the object
+//!   past the hand point (a light object under high friction), it becomes an implicit damper on
+//!   the slip instead, which can stop the slip but not reverse it. The default stiffness puts a
+//!   1 cm² contact on a 0.3 kg object near 500 Hz, as stiff as the rapier cross-check's contacts
+//!   (600 Hz); PhysX's are rigid.
+//! * **Integration**: one linearly implicit Euler step per substep for the object's six
+//!   velocities and the rates of every joint that a touching point hangs below, together: each
+//!   contact's force depends on the slip between the object point and the hand point, and the
+//!   slip on both bodies' new velocities, so the object's momentum balance and each massless
+//!   joint's torque balance form one symmetric system (6 + joints unknowns, 10 to 22 on LEAP).
+//!   Solving them together is what lets a finger push an object at the finger's own speed, and a
+//!   PD-held wrist give with the drives' time constant `d/k`, as in a rigid engine; stepping the
+//!   object and then the fingers (as this engine first did) let each see the other as standing
+//!   still. Re-solving decides per contact sticking, sliding or separating, and per joint
+//!   whether its drive saturates at its effort (then it holds the effort at whatever rate the
+//!   contacts allow), until nothing changes (at most 12 times).
 //!
 //! Trials are independent: [`simulate_batch`] runs them in parallel on the CPU;
 //! [`simulate_batch_on`] steps them in lockstep around one GPU dispatch of the `sdf_sample`
@@ -265,24 +271,27 @@ pub struct TrialResult {
     pub curve: Option<Vec<[f32; 3]>>,
 }
 
+/// Solves per substep that may change contact and drive states; one more follows if they still
+/// change (see [`simulate_with`]).
+const MAX_SOLVES: usize = 12;
+
 /// Per contact, what the implicit solve needs.
 struct Contact {
     point: usize,
     /// Lever from the centre of mass, world.
     lever: DVec3,
     normal: DVec3,
-    /// Penetration depth, m.
-    depth: f64,
-    /// Normal force on the object (along `normal`) at zero object velocity: the spring and the
-    /// damper against the hand point's motion.
+    /// Normal force on the object (along `normal`) at zero slip: the spring at its depth.
     normal0: f64,
-    /// Tangential force on the object at zero object velocity: the anchored spring and damper.
+    /// Tangential force on the object at zero slip: the anchored spring.
     tangent0: DVec3,
-    /// Force on the object per unit object-point velocity, `A·(k·h + c)`: the same normally and
-    /// tangentially, so a sticking contact's force is `normal0·n + tangent0 − coefficient·v`.
+    /// Force on the object per unit slip (object point's velocity relative to the hand point's),
+    /// `A·(k·h + c)`: the same normally and tangentially, so a sticking contact's force is
+    /// `normal0·n + tangent0 − coefficient·slip`.
     coefficient: f64,
-    /// The hand point's velocity, for the anchor's update.
-    hand_velocity: DVec3,
+    /// This contact's range of the substep's hand-motion terms: (system joint, how the hand
+    /// point moves per unit rate of it).
+    terms: (usize, usize),
     sliding: bool,
     /// The contact pulls at the solved velocity (the object leaves the hand point faster than
     /// the spring relaxes): it carries no force this substep. A compliant contact's implicit
@@ -304,24 +313,22 @@ impl Contact {
         v - self.normal * self.normal.dot(v)
     }
 
-    /// The normal force on the object (signed along `normal`) when its contact point moves at `v`.
+    /// The object point's velocity relative to the hand point at the solve's unknowns `x`
+    /// (object velocity, spin, then the system joints' rates).
+    fn slip(&self, x: &[f64], terms: &[(usize, DVec3)]) -> DVec3 {
+        let (v, w) = (DVec3::new(x[0], x[1], x[2]), DVec3::new(x[3], x[4], x[5]));
+        let hand = terms[self.terms.0..self.terms.1].iter().map(|&(c, motion)| motion * x[6 + c]).sum::<DVec3>();
+        v + w.cross(self.lever) - hand
+    }
+
+    /// The normal force on the object (signed along `normal`) at slip `v`.
     fn normal_force(&self, v: DVec3) -> f64 {
         self.normal0 - self.coefficient * self.normal.dot(v)
     }
 
-    /// The sticking tangential force on the object when its contact point moves at `v`.
+    /// The sticking tangential force on the object at slip `v`.
     fn tangential_force(&self, v: DVec3) -> DVec3 {
         self.tangent0 - self.coefficient * self.tangential(v)
-    }
-
-    /// The sliding friction force on the object when its contact point moves at `v`, friction
-    /// `mu`.
-    fn sliding_force(&self, v: DVec3, mu: f64) -> DVec3 {
-        if self.slide_coefficient > 0.0 {
-            self.slide_coefficient * self.tangential(self.hand_velocity - v)
-        } else {
-            mu * self.slide_normal * self.slide_direction
-        }
     }
 }
 
@@ -389,8 +396,12 @@ pub fn simulate_with(
     let com = |rotation: DQuat, translation: DVec3| translation + rotation * object.centre;
     let h = protocol.dt / protocol.substeps as f64;
     let (k_c, c_c, mu) = (protocol.contact_stiffness, protocol.contact_damping, protocol.friction);
-    // Link poses at the previous substep: hand point velocities by differences.
-    let mut last_poses = model.forward(&q);
+    // The substep solve's joints (actuated index per system column, and back), each contact's
+    // hand-motion terms, the drives' saturation and one contact's columns of the slip map.
+    let (mut system_joints, mut column_of) = (Vec::<usize>::new(), vec![None::<usize>; n]);
+    let (mut chain_terms, mut saturation) = (Vec::<(usize, DVec3)>::new(), Vec::<f64>::new());
+    let (mut a_columns, mut bearing) = (Vec::<(usize, DVec3)>::new(), Vec::<bool>::new());
+    let mut flips: Vec<u8> = Vec::new();
     let mut bristle = vec![DVec3::ZERO; hand.points.len()];
     // Per point: a lower bound on its distance to the object when last sampled, and its link's
     // accumulated motion then; points farther than the motion since are not sampled again.
@@ -461,10 +472,15 @@ pub fn simulate_with(
                         got: samples.len(),
                     });
                 }
+                // The unknowns of this substep's solve: the object's 6 velocities, then the rate of
+                // every driven joint that some touching point hangs below (`column_of`).
+                for &s in &system_joints {
+                    column_of[s] = None;
+                }
+                system_joints.clear();
+                chain_terms.clear();
                 for (&(i, l, p), &sample) in queries.iter().zip(&samples) {
                     let point = &hand.points[i];
-                    let link = &hand.links[l];
-                    let u = (p - last_poses[link.link].transform_point3(point.local)) / h;
                     // Outside the grid the distance is at least the band (a safe budget).
                     let d_here = sample.map_or(object.sdf.band(), |(d, _)| d);
                     clearance[i] = 0.95 * f64::from(d_here.max(0.0));
@@ -479,20 +495,38 @@ pub fn simulate_with(
                     if normal == DVec3::ZERO {
                         continue;
                     }
+                    // How the hand point moves per unit rate of each driven joint above it.
+                    let first_term = chain_terms.len();
+                    let mut current = point.link;
+                    while let Some(j) = model.links[current].parent_joint {
+                        let joint = &model.joints[j];
+                        current = joint.parent;
+                        let Some((a, scale)) = joint.column() else { continue };
+                        if hand.wrist.contains(&a) && !protocol.wrist_pd {
+                            continue;
+                        }
+                        let column = *column_of[a].get_or_insert_with(|| {
+                            system_joints.push(a);
+                            system_joints.len() - 1
+                        });
+                        let motion = scale * joint.point_motion(&poses, p);
+                        match chain_terms[first_term..].iter_mut().find(|(c, _)| *c == column) {
+                            // A mimic joint moves the point through its leader's column too.
+                            Some(term) => term.1 += motion,
+                            None => chain_terms.push((column, motion)),
+                        }
+                    }
                     let a = point.area;
-                    // Force on the object: normal push-away and the tangential spring's pull,
-                    // each linear in the object point's velocity over the step.
                     let tangential = |v: DVec3| v - normal * normal.dot(v);
                     let anchored = tangential(bristle[i]);
                     contacts.push(Contact {
                         point: i,
                         lever: p - x,
                         normal,
-                        depth,
-                        normal0: -a * k_c * depth + a * c_c * u.dot(normal),
-                        tangent0: a * k_c * anchored + a * c_c * tangential(u),
+                        normal0: -a * k_c * depth,
+                        tangent0: a * k_c * anchored,
                         coefficient: a * k_c * h + a * c_c,
-                        hand_velocity: u,
+                        terms: (first_term, chain_terms.len()),
                         sliding: false,
                         separating: false,
                         slide_direction: DVec3::ZERO,
@@ -501,19 +535,31 @@ pub fn simulate_with(
                     });
                     bristle[i] = anchored;
                 }
-                // Linearly implicit step of the object, re-solved while sticking contacts leave
-                // their friction cones.
+                // One linearly implicit step of the object and the touching fingers together,
+                // re-solved while sticking contacts leave their friction cones, contacts would
+                // pull, or drives pass their effort.
+                let m = system_joints.len();
+                let size = 6 + m;
                 let rotation_matrix = DMat3::from_quat(rotation);
                 let inertia = rotation_matrix * inertia_body * rotation_matrix.transpose();
                 let gravity = DVec3::from_array(protocol.gravity) * mass;
-                let mut solution = [0.0; 6];
-                for _ in 0..8 {
-                    let mut a6 = [0.0; 36];
-                    let mut rhs = [0.0; 6];
+                let (k_drive, d_drive) = (protocol.stiffness, protocol.damping);
+                let effort_of = |a: usize| if hand.wrist.contains(&a) { f64::INFINITY } else { effort[a] };
+                // Per system joint: 0 in the drive's linear range, ±1 saturated at ±effort.
+                saturation.clear();
+                saturation.resize(m, 0.0);
+                let mut solution = vec![0.0; size];
+                let mut matrix = vec![0.0; size * size];
+                let mut rhs = vec![0.0; size];
+                flips.clear();
+                flips.resize(m, 0u8);
+                for iteration in 0..=MAX_SOLVES {
+                    matrix.iter_mut().for_each(|v| *v = 0.0);
                     for r in 0..3 {
-                        a6[r * 6 + r] = mass * (1.0 + h * protocol.object_linear_damping);
+                        matrix[r * size + r] = mass * (1.0 + h * protocol.object_linear_damping);
                         for c in 0..3 {
-                            a6[(3 + r) * 6 + 3 + c] = inertia.col(c)[r] * (1.0 + h * protocol.object_angular_damping);
+                            matrix[(3 + r) * size + 3 + c] =
+                                inertia.col(c)[r] * (1.0 + h * protocol.object_angular_damping);
                         }
                     }
                     let momentum = inertia * spin;
@@ -521,6 +567,18 @@ pub fn simulate_with(
                     for r in 0..3 {
                         rhs[r] = mass * velocity[r] + h * external[r];
                         rhs[3 + r] = momentum[r];
+                    }
+                    for (s, &a) in system_joints.iter().enumerate() {
+                        if saturation[s] == 0.0 {
+                            matrix[(6 + s) * size + 6 + s] = h * d_drive;
+                            rhs[6 + s] = h * k_drive * (target[a] - q[a]);
+                        } else {
+                            // A saturated drive gives its effort whatever the rate; a thousandth
+                            // of its damping keeps the system definite where the contacts barely
+                            // constrain the joint.
+                            matrix[(6 + s) * size + 6 + s] = 1e-3 * h * d_drive;
+                            rhs[6 + s] = h * saturation[s] * effort_of(a);
+                        }
                     }
                     for contact in contacts.iter().filter(|c| !c.separating) {
                         let n = contact.normal;
@@ -530,7 +588,7 @@ pub fn simulate_with(
                             // zero but never reverse it.
                             let b_t = contact.slide_coefficient;
                             (
-                                contact.normal0 * n + b_t * contact.tangential(contact.hand_velocity),
+                                contact.normal0 * n,
                                 normal_block * contact.coefficient + (DMat3::IDENTITY - normal_block) * b_t,
                             )
                         } else if contact.sliding {
@@ -545,43 +603,48 @@ pub fn simulate_with(
                                 DMat3::from_diagonal(DVec3::splat(contact.coefficient)),
                             )
                         };
-                        // J = [I | −[r]×]: point velocity = v + ω × r; Jᵀ F = (F, r × F).
-                        let rx = cross_matrix(contact.lever);
-                        let j_angular = -rx;
-                        let torque0 = contact.lever.cross(force0);
-                        for r in 0..3 {
-                            rhs[r] += h * force0[r];
-                            rhs[3 + r] += h * torque0[r];
-                        }
-                        // Blocks: Jᵀ B J = [[B, B·(−[r]×)], [[r]× B, [r]× B (−[r]×)]].
-                        let blocks = [(b, 0, 0), (b * j_angular, 0, 3), (rx * b, 3, 0), (rx * b * j_angular, 3, 3)];
-                        for (block, row, col) in blocks {
-                            for r in 0..3 {
-                                for c in 0..3 {
-                                    a6[(row + r) * 6 + col + c] += h * block.col(c)[r];
+                        // The slip (object point relative to hand point) is A·x, with
+                        // A = [I | −[r]× | −(hand point motion per joint rate)]; the force on the
+                        // object is force0 − B·A·x. Every row gets h·Aᵀ(force0 − B·A·x): the
+                        // object's momentum, and each massless joint's torque balance (the hand
+                        // feels the opposite force through its own column, −motionᵀ).
+                        a_columns.clear();
+                        let lever_block = -cross_matrix(contact.lever);
+                        a_columns.extend([(0, DVec3::X), (1, DVec3::Y), (2, DVec3::Z)]);
+                        a_columns.extend((0..3).map(|k| (3 + k, lever_block.col(k))));
+                        a_columns.extend(
+                            chain_terms[contact.terms.0..contact.terms.1].iter().map(|&(c, motion)| (6 + c, -motion)),
+                        );
+                        for (ci, &(col_i, a_i)) in a_columns.iter().enumerate() {
+                            let b_a = b * a_i;
+                            rhs[col_i] += h * a_i.dot(force0);
+                            for &(col_j, a_j) in &a_columns[..=ci] {
+                                let value = h * a_j.dot(b_a);
+                                matrix[col_j * size + col_i] += value;
+                                if col_j != col_i {
+                                    matrix[col_i * size + col_j] += value;
                                 }
                             }
                         }
                     }
-                    solution = match crate::linalg::solve_spd(&a6, &rhs, 0.0) {
-                        Some(s) => s.try_into().unwrap_or([0.0; 6]),
-                        None => solve_general(&a6, &rhs).unwrap_or([0.0; 6]),
+                    solution = match crate::linalg::solve_spd(&matrix, &rhs, 0.0) {
+                        Some(s) => s,
+                        None => solve_general(&matrix, &rhs, size).unwrap_or_else(|| vec![0.0; size]),
                     };
-                    let (v_new, w_new) = (
-                        DVec3::new(solution[0], solution[1], solution[2]),
-                        DVec3::new(solution[3], solution[4], solution[5]),
-                    );
+                    if iteration == MAX_SOLVES {
+                        break;
+                    }
                     let mut changed = false;
                     for contact in contacts.iter_mut().filter(|c| !c.separating) {
-                        let point_velocity = v_new + w_new.cross(contact.lever);
-                        if contact.normal_force(point_velocity) > 0.0 {
+                        let slip = contact.slip(&solution, &chain_terms);
+                        if contact.normal_force(slip) > 0.0 {
                             contact.separating = true;
                             changed = true;
                             continue;
                         }
-                        let normal_force = -contact.normal_force(point_velocity).min(0.0);
+                        let normal_force = -contact.normal_force(slip).min(0.0);
                         if !contact.sliding {
-                            let tangential = contact.tangential_force(point_velocity);
+                            let tangential = contact.tangential_force(slip);
                             if tangential.length() > mu * normal_force + 1e-12 {
                                 // Slides, with friction along the force sticking would have needed.
                                 contact.sliding = true;
@@ -590,12 +653,11 @@ pub fn simulate_with(
                                 changed = true;
                             }
                         } else if contact.slide_coefficient == 0.0 {
-                            let slip = contact.tangential(point_velocity - contact.hand_velocity);
-                            if slip.dot(contact.slide_direction) > 0.0 {
+                            if contact.tangential(slip).dot(contact.slide_direction) > 0.0 {
                                 // Overshoot: the explicit force carried the object past the hand
                                 // point. Damp the slip instead, as firmly as sticking would but
                                 // scaled to the cone.
-                                let sticking = contact.tangential_force(point_velocity).length().max(1e-12);
+                                let sticking = contact.tangential_force(slip).length().max(1e-12);
                                 contact.slide_coefficient =
                                     contact.coefficient * (mu * contact.slide_normal / sticking).min(1.0);
                                 changed = true;
@@ -605,90 +667,88 @@ pub fn simulate_with(
                             }
                         }
                     }
+                    // Drives: the torque k·e − d·q̇ stays within ±effort; a saturated drive
+                    // holds its effort while the linear one would exceed it, and only against a
+                    // contact that bears on it (with none, a massless link would fly).
+                    bearing.clear();
+                    bearing.resize(m, false);
+                    for contact in contacts.iter().filter(|c| !c.separating) {
+                        for &(column, _) in &chain_terms[contact.terms.0..contact.terms.1] {
+                            bearing[column] = true;
+                        }
+                    }
+                    for (s, &a) in system_joints.iter().enumerate() {
+                        let e = effort_of(a);
+                        let torque = k_drive * (target[a] - q[a]) - d_drive * solution[6 + s];
+                        let next = if !bearing[s] {
+                            0.0
+                        } else if saturation[s] == 0.0 {
+                            if torque > e {
+                                1.0
+                            } else if torque < -e {
+                                -1.0
+                            } else {
+                                0.0
+                            }
+                        } else if saturation[s] * torque < e {
+                            0.0
+                        } else {
+                            saturation[s]
+                        };
+                        // A drive may switch twice per substep: more would be the iteration
+                        // cycling, not the physics.
+                        if next != saturation[s] && flips[s] < 2 {
+                            saturation[s] = next;
+                            flips[s] += 1;
+                            changed = true;
+                        }
+                    }
                     if !changed {
                         break;
+                    }
+                    if iteration + 1 == MAX_SOLVES {
+                        // Still changing: the last solve takes every explicitly sliding contact
+                        // as its implicit damper, which dissipates whatever the states were.
+                        for contact in contacts.iter_mut().filter(|c| !c.separating && c.sliding) {
+                            if contact.slide_coefficient == 0.0 {
+                                let slip = contact.slip(&solution, &chain_terms);
+                                let sticking = contact.tangential_force(slip).length().max(1e-12);
+                                contact.slide_coefficient =
+                                    contact.coefficient * (mu * contact.slide_normal / sticking).min(1.0);
+                            }
+                        }
                     }
                 }
                 let (v_new, w_new) = (
                     DVec3::new(solution[0], solution[1], solution[2]),
                     DVec3::new(solution[3], solution[4], solution[5]),
                 );
-                // Contact forces at the new velocity: the hand feels their opposite.
-                let links = model.links.len();
-                let (mut force, mut moment) = (vec![DVec3::ZERO; links], vec![DVec3::ZERO; links]);
+                // The tangential springs stretch by the slip over the step; a sliding contact's
+                // anchor is dragged along so that the spring holds no more than the cone allows.
                 for contact in contacts.iter().filter(|c| !c.separating) {
-                    let point_velocity = v_new + w_new.cross(contact.lever);
-                    let normal_force = contact.normal_force(point_velocity).min(0.0);
-                    let cap = -mu * normal_force;
-                    let tangential = if contact.sliding {
-                        contact.sliding_force(point_velocity, mu)
-                    } else {
-                        contact.tangential_force(point_velocity)
-                    }
-                    .clamp_length_max(cap);
-                    // The hand feels the springs at the object's new pose; the dampers act on the
-                    // finger's own new rate, implicitly, below.
+                    let slip = contact.slip(&solution, &chain_terms);
+                    let cap = -mu * contact.normal_force(slip).min(0.0);
                     let a = hand.points[contact.point].area;
-                    let spring_normal = (-a * k_c * (contact.depth + h * contact.normal.dot(point_velocity))).min(0.0);
-                    let on_object = spring_normal * contact.normal + tangential.clamp_length_max(-mu * spring_normal);
-                    // The spring stretches by the slip over the step; a sliding contact's anchor is
-                    // dragged along so that the spring holds no more than the cone allows.
-                    let slip = contact.tangential(contact.hand_velocity - point_velocity);
-                    let mut stretch = bristle[contact.point] + h * slip;
+                    let mut stretch = bristle[contact.point] - h * contact.tangential(slip);
                     if stretch.length() * a * k_c > cap {
                         stretch = stretch.normalize_or_zero() * (cap / (a * k_c));
                     }
                     bristle[contact.point] = stretch;
-                    let link = hand.points[contact.point].link;
-                    let p = x + contact.lever;
-                    force[link] -= on_object;
-                    moment[link] -= p.cross(on_object);
                 }
                 velocity = v_new;
                 spin = w_new;
-                last_poses.copy_from_slice(&poses);
                 let x_new = x + h * velocity;
                 rotation = (DQuat::from_scaled_axis(spin * h) * rotation).normalize();
                 translation = x_new - rotation * object.centre;
-                // Fingers: massless, overdamped drives, effort-limited; each joint's rate is
-                // implicit in its own contact stiffness (Σ over its contacts of the point's
-                // stiffness times the squared motion per unit joint rate), or stiff contacts on a
-                // weakly damped joint would overshoot.
-                let tau_contact = model.gradient_from_link_forces(&poses, &force, &moment);
-                let mut joint_stiffness = vec![0.0; n];
-                for contact in contacts.iter().filter(|c| !c.separating) {
-                    let point = &hand.points[contact.point];
-                    let weight = point.area * (h * k_c + c_c);
-                    let p = x + contact.lever;
-                    let mut current = point.link;
-                    while let Some(j) = model.links[current].parent_joint {
-                        let joint = &model.joints[j];
-                        if let Some((i, scale)) = joint.column() {
-                            joint_stiffness[i] += weight * (scale * joint.point_motion(&poses, p)).length_squared();
-                        }
-                        current = joint.parent;
-                    }
-                }
+                // Joints that no touching point hangs below feel no contact torque: their
+                // massless drives run at k·e/d.
                 for i in 0..n {
-                    let wrist = hand.wrist.contains(&i);
-                    if wrist && !protocol.wrist_pd {
+                    if hand.wrist.contains(&i) && !protocol.wrist_pd {
                         continue;
                     }
-                    // Massless link: the drive torque clamp(k·e − d·q̇, ±E) balances the contact
-                    // torque at the new position, τ_c − K·h·q̇. The left side falls with q̇, so
-                    // the root is in the linear region or on one of the two saturated branches.
-                    let (k, d) = (protocol.stiffness, protocol.damping);
-                    let e = if wrist { f64::INFINITY } else { effort[i] };
-                    let drive = k * (target[i] - q[i]);
-                    let stiffness_h = joint_stiffness[i];
-                    let linear = (drive + tau_contact[i]) / (d + stiffness_h);
-                    let torque = drive - d * linear;
-                    let rate = if torque > e && stiffness_h > 0.0 {
-                        (e + tau_contact[i]) / stiffness_h
-                    } else if torque < -e && stiffness_h > 0.0 {
-                        (-e + tau_contact[i]) / stiffness_h
-                    } else {
-                        linear
+                    let rate = match column_of[i] {
+                        Some(s) => solution[6 + s],
+                        None => k_drive * (target[i] - q[i]) / d_drive,
                     };
                     q[i] = (q[i] + h * rate).clamp(limits[i].0, limits[i].1);
                 }
@@ -731,33 +791,34 @@ pub fn simulate_with(
     })
 }
 
-/// Gaussian elimination with partial pivoting for the 6 × 6 systems that are not positive
-/// definite (sliding contacts make them unsymmetric).
-fn solve_general(a: &[f64; 36], b: &[f64; 6]) -> Option<[f64; 6]> {
-    let (mut m, mut x) = (*a, *b);
-    for col in 0..6 {
-        let pivot = (col..6).max_by(|&i, &j| m[i * 6 + col].abs().total_cmp(&m[j * 6 + col].abs()))?;
-        if m[pivot * 6 + col].abs() < 1e-300 {
+/// Gaussian elimination with partial pivoting for an `n × n` system (row-major `a`) that the
+/// Cholesky solve refuses (a drive saturated on contacts that barely constrain it leaves the
+/// matrix only semi-definite).
+fn solve_general(a: &[f64], b: &[f64], n: usize) -> Option<Vec<f64>> {
+    let (mut m, mut x) = (a.to_vec(), b.to_vec());
+    for col in 0..n {
+        let pivot = (col..n).max_by(|&i, &j| m[i * n + col].abs().total_cmp(&m[j * n + col].abs()))?;
+        if m[pivot * n + col].abs() < 1e-300 {
             return None;
         }
-        for k in 0..6 {
-            m.swap(col * 6 + k, pivot * 6 + k);
+        for k in 0..n {
+            m.swap(col * n + k, pivot * n + k);
         }
         x.swap(col, pivot);
-        for row in col + 1..6 {
-            let f = m[row * 6 + col] / m[col * 6 + col];
-            for k in col..6 {
-                m[row * 6 + k] -= f * m[col * 6 + k];
+        for row in col + 1..n {
+            let f = m[row * n + col] / m[col * n + col];
+            for k in col..n {
+                m[row * n + k] -= f * m[col * n + k];
             }
             x[row] -= f * x[col];
         }
     }
-    for col in (0..6).rev() {
+    for col in (0..n).rev() {
         let mut s = x[col];
-        for k in col + 1..6 {
-            s -= m[col * 6 + k] * x[k];
+        for k in col + 1..n {
+            s -= m[col * n + k] * x[k];
         }
-        x[col] = s / m[col * 6 + col];
+        x[col] = s / m[col * n + col];
     }
     x.iter().all(|v| v.is_finite()).then_some(x)
 }

@@ -70,9 +70,9 @@ pub struct Protocol {
     pub damping: f64,
     /// The wrist held by PD drives (the same stiffness and damping, no effort limit) at the
     /// grasp's pose, as DRO's validator drives its six virtual root joints; `false`: fixed.
-    /// Like the fingers' drives these are massless and count the contacts as if the object stood
-    /// still, so the wrist gives more slowly than PhysX's (see the module docs); the rapier
-    /// cross-check supports only a fixed wrist.
+    /// Like the fingers' drives these are massless and solved with the object, so the wrist gives
+    /// under a push with the drives' time constant `d/k`; the rapier cross-check supports only a
+    /// fixed wrist.
     #[serde(default)]
     pub wrist_pd: bool,
     /// Most torque a finger drive gives; `None`: each joint's URDF effort (unlimited where the
@@ -88,10 +88,13 @@ pub struct Protocol {
     #[serde(default)]
     pub object_angular_damping: f64,
     /// Contact stiffness per unit of hand surface in contact, N/m per m² (the protocols' PhysX
-    /// contacts are rigid; this is ours: 10 N on a 1 cm² pad sinks 0.3 mm).
+    /// contacts are rigid; this is ours: 10 N on a 1 cm² pad sinks 3 µm, and a 1 cm² contact on
+    /// a 0.3 kg object rings near 500 Hz, like the rapier cross-check's 600 Hz contacts; 100×
+    /// softer contacts let the fingers sink, kick objects late and hold more than rapier does).
     #[serde(default = "default_contact_stiffness")]
     pub contact_stiffness: f64,
-    /// Contact damping per unit of hand surface, N·s/m per m².
+    /// Contact damping per unit of hand surface, N·s/m per m² (1 ms of the stiffness: a 1 cm²
+    /// contact on a 0.3 kg object is overdamped, as the protocols' contacts do not bounce).
     #[serde(default = "default_contact_damping")]
     pub contact_damping: f64,
     /// The squeeze before the pushes.
@@ -107,11 +110,11 @@ pub struct Protocol {
 }
 
 fn default_contact_stiffness() -> f64 {
-    3.3e8
+    3.3e10
 }
 
 fn default_contact_damping() -> f64 {
-    3.3e5
+    3.3e7
 }
 
 const SIX: [[f64; 3]; 6] =

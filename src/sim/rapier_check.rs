@@ -15,6 +15,12 @@ use super::{Criterion, Protocol, SimHand, Trial};
 use crate::geom::TriMesh;
 use crate::robot::{JointKind, JointSource, Shape};
 
+/// Rapier steps per protocol substep. At the protocols' own step (1/120 s) a light object between
+/// motor-driven fingers is poorly converged in rapier: on the 66 g YCB banana a fingertip sank
+/// 8.7 mm into it and shot it out at 1.7 m/s, and of 36 grasps rapier held 5 at 1 step, 10 at 4
+/// and 13 at 8 (ours: 14). Eight steps of 1/960 s make the reference a converged one.
+pub const REFINE: usize = 8;
+
 fn pose(a: &DAffine3) -> Pose {
     let (_, r, t) = a.to_scale_rotation_translation();
     Pose::from_parts(t.as_vec3(), r.as_quat())
@@ -200,7 +206,8 @@ impl Scene {
             }
             object
         });
-        let mut parameters = IntegrationParameters { dt: h, ..Default::default() };
+        let refine = REFINE;
+        let mut parameters = IntegrationParameters { dt: h / refine as f32, ..Default::default() };
         // Converged rather than fast: at rapier's 4 (or 8) iterations a squeezed object creeps
         // centimetres under a 0.5 m/s² push that friction 3 holds many times over.
         parameters.num_solver_iterations = 16;
@@ -226,11 +233,12 @@ impl Scene {
             ccd: CCDSolver::new(),
             parameters,
             gravity,
+            refine,
         };
         Scene { world, links: handles, object }
     }
 
-    /// Advances one substep.
+    /// Advances one protocol substep ([`REFINE`] rapier steps).
     pub fn step(&mut self) {
         self.world.step();
     }
@@ -302,10 +310,18 @@ struct World {
     ccd: CCDSolver,
     parameters: IntegrationParameters,
     gravity: Vec3,
+    /// Rapier steps per [`World::step`] ([`REFINE`]).
+    refine: usize,
 }
 
 impl World {
     fn step(&mut self) {
+        for _ in 0..self.refine {
+            self.step_once();
+        }
+    }
+
+    fn step_once(&mut self) {
         self.pipeline.step(
             self.gravity,
             &self.parameters,

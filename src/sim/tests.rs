@@ -138,7 +138,10 @@ fn shared_ycb(name: &str) -> Option<String> {
 
 /// A generated LEAP test set on a YCB object (its convex parts) and a bundled one, through the
 /// grasp file and the evaluation: good grasps hold far more often than bad ones, results repeat
-/// exactly, and the errors name the file and the problem.
+/// exactly, and the errors name the file and the problem. Under GenDexGrasp's protocol: its
+/// object damping stops what the squeeze's first touches give the object, where under
+/// videomanip's (no gravity, no damping) most objects, good grasps or not, drift out of the hand
+/// in rapier as in ours.
 #[test]
 fn generated_leap_grasps_on_ycb_and_bundled_objects() {
     let options = LoadOptions { floating_wrist: true, ..Default::default() };
@@ -161,7 +164,7 @@ fn generated_leap_grasps_on_ycb_and_bundled_objects() {
     set.save(&path).unwrap();
     let loaded = grasps::GraspSet::load(&path).unwrap();
     assert_eq!(loaded, set);
-    let protocol = Protocol::videomanip();
+    let protocol = Protocol::gendexgrasp();
     let (outcomes, rates) =
         eval::evaluate(&crate::Backend::Cpu, &hand, &objects, &loaded, &path, &protocol, false).unwrap();
     eprintln!("{}", eval::table(&rates));
@@ -404,25 +407,24 @@ fn contacts_are_passive() {
 }
 
 /// A PD-held wrist gives under a steady push like a spring of the drives' stiffness: the pinched
-/// cube, hand and all, heads for F/k (k = 1000 N/m on the wrist's translation joints); a fixed
-/// wrist does not give. The massless drives count the contacts' stiffness as if the object stood
-/// still, so the approach is slow (time constant (d + K_contact·h)/k, about 10 s here, where
-/// PhysX's massive links take d/k = 0.2 s): after 15 s of pushing the wrist has given about 3/4
-/// of F/k and never more than F/k.
+/// cube, hand and all, heads for F/k (k = 1000 N/m on the wrist's translation joints) with the
+/// drives' time constant d/k = 0.2 s, as PhysX's overdamped links do, so after 1 s it has given
+/// F/k within a few per cent; a fixed wrist does not give. (Before the hand and object were
+/// solved together, the drives took the contacts as standing still and needed about 10 s.)
 #[test]
 fn a_pd_held_wrist_gives_by_force_over_stiffness() {
     let model = pads(5.0);
     let hand = SimHand::new(&model, &closing(), 600).unwrap();
     let (cube, trial) = pinch(&model);
     let force_per_mass = 20.0;
-    let push = one_push([0.0, 0.0, 1.0], force_per_mass, 0.5, 900);
+    let push = one_push([0.0, 0.0, 1.0], force_per_mass, 0.5, 60);
     let fixed = simulate(&hand, &cube, &trial, &push, false).unwrap();
     let held = Protocol { stiffness: 1000.0, wrist_pd: true, ..push };
     let held = simulate(&hand, &cube, &trial, &held, false).unwrap();
     let expected = force_per_mass * 0.1 / 1000.0;
     assert!(fixed.displacement < 0.05 * expected, "fixed wrist moved {}", fixed.displacement);
     assert!(
-        held.displacement > 0.6 * expected && held.displacement < 1.05 * expected,
+        held.displacement > 0.95 * expected && held.displacement < 1.02 * expected,
         "{} vs {expected}",
         held.displacement
     );
