@@ -17,8 +17,9 @@ use crate::robot::{JointKind, JointSource, Shape};
 
 /// Rapier steps per protocol substep. At the protocols' own step (1/120 s) a light object between
 /// motor-driven fingers is poorly converged in rapier: on the 66 g YCB banana a fingertip sank
-/// 8.7 mm into it and shot it out at 1.7 m/s, and of 36 grasps rapier held 5 at 1 step, 10 at 4
-/// and 13 at 8 (ours: 14). Eight steps of 1/960 s make the reference a converged one.
+/// 8.7 mm into it and shot it out at 1.7 m/s, and of 36 grasps rapier held 5 at 1 step, 10 at 4,
+/// 13 at 8 and 14 at 16 (ours: 14). Eight steps of 1/960 s come close to converged at half the
+/// cost of 16 (at 16 rapier holds a few more on the other objects: issue 8's notes).
 pub const REFINE: usize = 8;
 
 fn pose(a: &DAffine3) -> Pose {

@@ -247,6 +247,10 @@ fn rapier_cross_check_report() {
     for name in ["YcbMustardBottle", "YcbTomatoSoupCan", "YcbMasterChefCan", "YcbBanana"] {
         specs.extend(shared_ycb(name));
     }
+    // `VM_RAPIER_ONLY` keeps the objects whose name contains it.
+    if let Ok(only) = std::env::var("VM_RAPIER_ONLY") {
+        specs.retain(|s| s.contains(&only));
+    }
     let rows = cross_check(per_object, &specs);
     for r in &rows {
         eprintln!(
