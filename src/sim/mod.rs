@@ -326,6 +326,14 @@ impl Contact {
         self.normal0 - self.coefficient * self.normal.dot(v)
     }
 
+    /// Turns this sliding contact's friction into an implicit damper on the slip, as firm as
+    /// sticking would be at slip `v` but scaled to the cone of friction `mu`: it can stop the
+    /// slip but not reverse it.
+    fn damp_slip(&mut self, v: DVec3, mu: f64) {
+        let sticking = self.tangential_force(v).length().max(1e-12);
+        self.slide_coefficient = self.coefficient * (mu * self.slide_normal / sticking).min(1.0);
+    }
+
     /// The sticking tangential force on the object at slip `v`.
     fn tangential_force(&self, v: DVec3) -> DVec3 {
         self.tangent0 - self.coefficient * self.tangential(v)
@@ -655,11 +663,8 @@ pub fn simulate_with(
                         } else if contact.slide_coefficient == 0.0 {
                             if contact.tangential(slip).dot(contact.slide_direction) > 0.0 {
                                 // Overshoot: the explicit force carried the object past the hand
-                                // point. Damp the slip instead, as firmly as sticking would but
-                                // scaled to the cone.
-                                let sticking = contact.tangential_force(slip).length().max(1e-12);
-                                contact.slide_coefficient =
-                                    contact.coefficient * (mu * contact.slide_normal / sticking).min(1.0);
+                                // point.
+                                contact.damp_slip(slip, mu);
                                 changed = true;
                             } else if (normal_force - contact.slide_normal).abs() > 0.05 * contact.slide_normal {
                                 contact.slide_normal = normal_force;
@@ -712,9 +717,7 @@ pub fn simulate_with(
                         for contact in contacts.iter_mut().filter(|c| !c.separating && c.sliding) {
                             if contact.slide_coefficient == 0.0 {
                                 let slip = contact.slip(&solution, &chain_terms);
-                                let sticking = contact.tangential_force(slip).length().max(1e-12);
-                                contact.slide_coefficient =
-                                    contact.coefficient * (mu * contact.slide_normal / sticking).min(1.0);
+                                contact.damp_slip(slip, mu);
                             }
                         }
                     }
