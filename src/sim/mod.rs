@@ -410,6 +410,8 @@ pub fn simulate_with(
     let (mut chain_terms, mut saturation) = (Vec::<(usize, DVec3)>::new(), Vec::<f64>::new());
     let (mut a_columns, mut bearing) = (Vec::<(usize, DVec3)>::new(), Vec::<bool>::new());
     let mut flips: Vec<u8> = Vec::new();
+    // The solve's matrix (row-major), right-hand side and solution, sized per substep.
+    let (mut matrix, mut rhs, mut solution) = (Vec::<f64>::new(), Vec::<f64>::new(), Vec::<f64>::new());
     let mut bristle = vec![DVec3::ZERO; hand.points.len()];
     // Per point: a lower bound on its distance to the object when last sampled, and its link's
     // accumulated motion then; points farther than the motion since are not sampled again.
@@ -556,13 +558,14 @@ pub fn simulate_with(
                 // Per system joint: 0 in the drive's linear range, ±1 saturated at ±effort.
                 saturation.clear();
                 saturation.resize(m, 0.0);
-                let mut solution = vec![0.0; size];
-                let mut matrix = vec![0.0; size * size];
-                let mut rhs = vec![0.0; size];
+                solution.clear();
+                solution.resize(size, 0.0);
+                matrix.resize(size * size, 0.0);
+                rhs.resize(size, 0.0);
                 flips.clear();
                 flips.resize(m, 0u8);
                 for iteration in 0..=MAX_SOLVES {
-                    matrix.iter_mut().for_each(|v| *v = 0.0);
+                    matrix.fill(0.0);
                     for r in 0..3 {
                         matrix[r * size + r] = mass * (1.0 + h * protocol.object_linear_damping);
                         for c in 0..3 {

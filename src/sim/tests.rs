@@ -54,6 +54,13 @@ fn one_push(direction: [f64; 3], force_per_mass: f64, friction: f64, steps: usiz
     }
 }
 
+/// One second (60 steps) of `force_per_mass` along +x with no squeeze first: a free object's
+/// flight.
+fn free_push(force_per_mass: f64) -> Protocol {
+    let push = one_push([1.0, 0.0, 0.0], force_per_mass, 1.0, 60);
+    Protocol { squeeze: Squeeze { steps: 0, ..push.squeeze.clone() }, ..push }
+}
+
 #[test]
 fn a_free_object_under_constant_force_moves_f_over_m_t_squared_over_two() {
     let model = pads(5.0);
@@ -61,10 +68,7 @@ fn a_free_object_under_constant_force_moves_f_over_m_t_squared_over_two() {
     let (cube, mut trial) = pinch(&model);
     // The cube a metre away from the pads: nothing touches it.
     trial.world_T_object = DAffine3::from_translation(DVec3::new(0.0, 0.0, 1.0));
-    let protocol = Protocol {
-        squeeze: Squeeze { steps: 0, ..one_push([1.0, 0.0, 0.0], 2.0, 1.0, 60).squeeze },
-        ..one_push([1.0, 0.0, 0.0], 2.0, 1.0, 60)
-    };
+    let protocol = free_push(2.0);
     let result = simulate(&hand, &cube, &trial, &protocol, true).unwrap();
     // One second at a = 2 m/s²: 1 m.
     let expected = 0.5 * 2.0 * 1.0f64.powi(2);
@@ -304,10 +308,7 @@ fn rapier_agrees_on_free_flight_and_the_pinch_threshold() {
         assert_eq!(moved < 0.005, holds, "rapier at {factor} x threshold moved {moved}");
     }
     let far = Trial { world_T_object: DAffine3::from_translation(DVec3::new(0.0, 0.0, 1.0)), ..trial };
-    let protocol = Protocol {
-        squeeze: Squeeze { steps: 0, ..one_push([1.0, 0.0, 0.0], 2.0, 1.0, 60).squeeze },
-        ..one_push([1.0, 0.0, 0.0], 2.0, 1.0, 60)
-    };
+    let protocol = free_push(2.0);
     let (_, moved, _) = rapier_check::simulate_rapier(&hand, &mesh, 0.1, &far, &protocol);
     assert!((moved - 1.0).abs() < 0.02, "{moved}");
 }
@@ -324,12 +325,7 @@ fn both_engines_damp_a_free_object_alike() {
     let (cube, mut trial) = pinch(&model);
     trial.world_T_object = DAffine3::from_translation(DVec3::new(0.0, 0.0, 1.0));
     let (a, d) = (2.0, 10.0);
-    let protocol = Protocol {
-        squeeze: Squeeze { steps: 0, ..one_push([1.0, 0.0, 0.0], a, 1.0, 60).squeeze },
-        object_linear_damping: d,
-        object_angular_damping: 100.0,
-        ..one_push([1.0, 0.0, 0.0], a, 1.0, 60)
-    };
+    let protocol = Protocol { object_linear_damping: d, object_angular_damping: 100.0, ..free_push(a) };
     let ours = simulate(&hand, &cube, &trial, &protocol, false).unwrap().displacement;
     let mesh = TriMesh::cuboid(Vec3::splat(0.04));
     let (_, theirs, _) = rapier_check::simulate_rapier(&hand, &mesh, 0.1, &trial, &protocol);
