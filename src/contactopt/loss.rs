@@ -21,7 +21,7 @@
 
 use std::collections::BTreeMap;
 
-use glam::{Affine3A, DAffine3, DMat4, DVec3, Vec3};
+use glam::{Affine3A, DAffine3, DMat4, DVec3, Vec3, Vec3A};
 
 use super::{ContactOptOptions, ContactProblem, GraspMeasures};
 use crate::error::{Error, Result};
@@ -47,8 +47,8 @@ struct LinkPoints {
     centre: DVec3,
     radius: f64,
     /// The points' bounding box, link frame.
-    box_lo: Vec3,
-    box_hi: Vec3,
+    box_lo: Vec3A,
+    box_hi: Vec3A,
 }
 
 /// A hand prepared for ContactOpt: its model, its surface points on their links, and one
@@ -88,7 +88,7 @@ impl<'a> HandGeometry<'a> {
                 // that rounding puts on the boundary.
                 let (box_lo, box_hi) =
                     local.iter().fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
-                let (box_lo, box_hi) = (box_lo - 1e-6, box_hi + 1e-6);
+                let (box_lo, box_hi) = (Vec3A::from(box_lo - 1e-6), Vec3A::from(box_hi + 1e-6));
                 let field = NearestField::new(&local, 0.008, REACH_OBJECT)?;
                 Ok(LinkPoints { link, field, members, centre, radius, box_lo, box_hi })
             })
@@ -101,6 +101,8 @@ impl<'a> HandGeometry<'a> {
 #[derive(Clone, Debug)]
 struct Cluster {
     members: Vec<u32>,
+    /// The members' positions, in member order (contiguous for the scan).
+    positions: Vec<Vec3A>,
     centre: DVec3,
     radius: f64,
 }
@@ -131,7 +133,8 @@ impl ObjectGeometry {
             .into_values()
             .map(|members| {
                 let (centre, radius) = bounding_sphere(members.iter().map(|&i| samples[i as usize].as_dvec3()));
-                Cluster { members, centre, radius }
+                let positions = members.iter().map(|&i| Vec3A::from(samples[i as usize])).collect();
+                Cluster { members, positions, centre, radius }
             })
             .collect();
         Ok(ObjectGeometry { surface, field, clusters })
@@ -165,7 +168,7 @@ fn bounding_sphere(points: impl Iterator<Item = DVec3> + Clone) -> (DVec3, f64) 
 /// object frame.
 struct LinkFrame {
     link_T_object: Affine3A,
-    centre: Vec3,
+    centre: Vec3A,
     radius: f32,
 }
 
@@ -336,7 +339,7 @@ impl ContactProblem<'_> {
             let pose = ws.poses[l.link];
             LinkFrame {
                 link_T_object: Affine3A::from_mat4(DMat4::from(pose.inverse()).as_mat4()),
-                centre: pose.transform_point3(l.centre).as_vec3(),
+                centre: Vec3A::from(pose.transform_point3(l.centre).as_vec3()),
                 radius: l.radius as f32 * (1.0 + 1e-5) + 1e-6,
             }
         }));
@@ -346,7 +349,9 @@ impl ContactProblem<'_> {
             // early rules the farther links out.
             ws.active.clear();
             for (l, frame) in ws.link_frames.iter().enumerate() {
-                let gap = frame.centre.as_dvec3().distance(cluster.centre) - f64::from(frame.radius) - cluster.radius;
+                let gap = Vec3::from(frame.centre).as_dvec3().distance(cluster.centre)
+                    - f64::from(frame.radius)
+                    - cluster.radius;
                 if gap <= reach {
                     ws.active.push((gap, l));
                 }
@@ -357,8 +362,7 @@ impl ContactProblem<'_> {
             ws.best.resize(cluster.members.len(), (REACH_OBJECT * REACH_OBJECT, REACH_OBJECT, u32::MAX));
             for &(_, l) in &ws.active {
                 let (link, frame) = (&hand.links[l], &ws.link_frames[l]);
-                for (best, &i) in ws.best.iter_mut().zip(&cluster.members) {
-                    let o = object.surface.points[i as usize].position;
+                for (best, &o) in ws.best.iter_mut().zip(&cluster.positions) {
                     // The link's points are at least |o − centre| − radius away: skip the link
                     // when that exceeds the best distance so far (squared, no root).
                     let limit = frame.radius + best.1;
@@ -366,11 +370,11 @@ impl ContactProblem<'_> {
                         continue;
                     }
                     // Then the link's box in its own frame, tighter for long phalanges.
-                    let local = frame.link_T_object.transform_point3(o);
-                    if (link.box_lo - local).max(local - link.box_hi).max(Vec3::ZERO).length_squared() > best.0 {
+                    let local = frame.link_T_object.transform_point3a(o);
+                    if (link.box_lo - local).max(local - link.box_hi).max(Vec3A::ZERO).length_squared() > best.0 {
                         continue;
                     }
-                    if let Some((j, d2)) = link.field.nearest(local)
+                    if let Some((j, d2)) = link.field.nearest(local.into())
                         && d2 < best.0
                     {
                         *best = (d2, d2.sqrt(), link.members[j]);

@@ -205,6 +205,8 @@ pub struct NearestField {
     reach: f32,
     origin: Vec3,
     cell: f32,
+    /// `1 / cell`: queries multiply rather than divide.
+    inv_cell: f32,
     dims: [usize; 3],
     /// `lanes[starts[v]..starts[v + 1]]` for voxel `v`, in units of 4 candidates.
     starts: Vec<u32>,
@@ -349,7 +351,7 @@ impl NearestField {
                 starts.push(lanes.len() as u32);
             }
         }
-        Ok(NearestField { reach, origin, cell, dims, starts, lanes })
+        Ok(NearestField { reach, origin, cell, inv_cell: 1.0 / cell, dims, starts, lanes })
     }
 
     /// The reach given at construction, metres.
@@ -361,7 +363,7 @@ impl NearestField {
     /// (ties may resolve to another point at the same distance than [`PointGrid::nearest`]).
     #[inline]
     pub fn nearest(&self, p: Vec3) -> Option<(usize, f32)> {
-        let rel = (p - self.origin) / self.cell;
+        let rel = (p - self.origin) * self.inv_cell;
         if !rel.cmpge(Vec3::ZERO).all() {
             return None;
         }
@@ -384,7 +386,10 @@ impl NearestField {
             best_group = Vec4::select(closer, Vec4::splat(g as f32), best_group);
         }
         let d2 = best_d2.min_element();
-        (0..4).find(|&lane| best_group[lane] >= 0.0 && best_d2[lane] == d2).map(|lane| {
+        // The first lane holding the minimum that came from a real candidate.
+        let lanes = (best_d2.cmpeq(Vec4::splat(d2)) & best_group.cmpge(Vec4::ZERO)).bitmask();
+        (lanes != 0).then(|| {
+            let lane = lanes.trailing_zeros() as usize;
             let group = &self.lanes[first + best_group[lane] as usize];
             (group.index[lane] as usize, d2)
         })

@@ -263,17 +263,17 @@ pub fn contact_value(model: &ContactModel, h: DVec3, o: DVec3, n: DVec3) -> (f64
             (1.0 - d / radius, -offset / (d * radius))
         }
         ContactModel::Capsule { top, bottom, radius } => {
-            let radius = f64::from(radius);
-            let (a, b) = (o + f64::from(top) * n, o + f64::from(bottom) * n);
-            let axis = b - a;
-            let t = ((h - a).dot(axis) / axis.dot(axis)).clamp(0.0, 1.0);
-            let offset = h - (a + t * axis);
+            // The closest axis point is `o + s·n` with the axial coordinate `s` clamped into the
+            // axis (`n` is unit, so this is the shader's segment projection without its divide).
+            let (lo, hi) = (f64::from(top.min(bottom)), f64::from(top.max(bottom)));
+            let inv_radius = 1.0 / f64::from(radius);
+            let offset = h - (o + (h - o).dot(n).clamp(lo, hi) * n);
             let distance = offset.length();
-            let value = 1.0 / (distance / radius + 1e-4);
+            let value = 1.0 / (distance * inv_radius + 1e-4);
             if value >= 1.0 || distance <= 0.0 {
                 return (1.0, DVec3::ZERO);
             }
-            (value, -value * value * offset / (distance * radius))
+            (value, (-value * value * inv_radius / distance) * offset)
         }
     }
 }
