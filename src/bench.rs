@@ -585,7 +585,7 @@ fn sim_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>>
     let spec = if ycb.is_dir() { ycb.display().to_string() } else { "mustard_bottle".to_string() };
     let setup_started = Instant::now();
     let object = load_object(&spec)?;
-    let sim_hand = SimHand::new(&hand.model, &hand.closing, 1024)?;
+    let sim_hand = SimHand::new(&hand.model, &hand.closing, crate::sim::CONTACT_POINTS)?;
     let setup_ms = setup_started.elapsed().as_secs_f64() * 1e3;
     let closed = hand.model.configuration(&hand.closing)?;
     let trials_n = if config.target_seconds < 0.5 { 32 } else { 96 };
@@ -601,7 +601,12 @@ fn sim_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>>
     })?;
     let object_name = if ycb.is_dir() { "YCB mustard (vhacd)" } else { "bundled mustard" };
     let threads = format!("{} threads", rayon::current_num_threads());
-    let shape = format!("leap 1024 pts, {object_name}, {} trials x {} steps", trials.len(), protocol.total_steps());
+    let shape = format!(
+        "leap {} pts, {object_name}, {} trials x {} steps",
+        crate::sim::CONTACT_POINTS,
+        trials.len(),
+        protocol.total_steps()
+    );
     let mut rows = vec![
         BenchRow::throughput(
             "sim_videomanip",

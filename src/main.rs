@@ -45,7 +45,7 @@ enum Command {
         #[arg(long, default_value = "videomanip")]
         protocol: String,
         /// Contact points on the hand.
-        #[arg(long, default_value_t = 1024)]
+        #[arg(long, default_value_t = vm_engine::sim::CONTACT_POINTS)]
         points: usize,
         /// Write per-grasp results (and rates) as JSON here.
         #[arg(long)]
@@ -450,7 +450,8 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Grasps { command: GraspsCommand::Generate { hand, objects, count, seed, output } } => {
             let hand_file = load_hand(&hand)?;
-            let sim_hand = vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, 1024)?;
+            let sim_hand =
+                vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, vm_engine::sim::CONTACT_POINTS)?;
             let loaded = load_sim_objects(&objects)?;
             let named: Vec<(String, &vm_engine::sim::SimObject)> = loaded.iter().map(|(k, o)| (k.clone(), o)).collect();
             let closed = hand_file.model.configuration(&hand_file.closing)?;

@@ -204,8 +204,7 @@ impl PointGrid {
 pub struct NearestField {
     reach: f32,
     origin: Vec3,
-    cell: f32,
-    /// `1 / cell`: queries multiply rather than divide.
+    /// `1 / cell side`: queries multiply rather than divide.
     inv_cell: f32,
     dims: [usize; 3],
     /// `lanes[starts[v]..starts[v + 1]]` for voxel `v`, in units of 4 candidates.
@@ -351,7 +350,7 @@ impl NearestField {
                 starts.push(lanes.len() as u32);
             }
         }
-        Ok(NearestField { reach, origin, cell, inv_cell: 1.0 / cell, dims, starts, lanes })
+        Ok(NearestField { reach, origin, inv_cell: 1.0 / cell, dims, starts, lanes })
     }
 
     /// The reach given at construction, metres.

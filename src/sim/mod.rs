@@ -161,6 +161,15 @@ impl<'a> SimHand<'a> {
     }
 }
 
+/// Contact points on the hand that `eval-grasps`, `grasps generate` and the bench use by default.
+/// On LEAP (71 collision boxes) 1024 points lie about 8 mm apart, so a fingertip pad carries a few
+/// points and a box edge touches late. Against rapier on 216 generated LEAP grasps (videomanip,
+/// rapier at 8 steps per substep, issue 8's notes) verdicts on good and bad grasps agreed 87.9 %
+/// at 1024 points, 92.4 % at 1536 and 90.9 % at 2048; at 1536 every object's success rate is
+/// within 6 points of rapier's (at 2048 the mustard bottle's is 11 points off). Cost: about a third
+/// more time per trial than 1024.
+pub const CONTACT_POINTS: usize = 1536;
+
 /// `count` contact points on `model`'s collision geometry (else its visual geometry), grouped
 /// by link, each carrying its share of its link's area.
 fn sample_points(model: &RobotModel, count: usize) -> Result<(Vec<ContactPoint>, Vec<LinkPoints>)> {

@@ -205,7 +205,7 @@ fn generated_leap_grasps_on_ycb_and_bundled_objects() {
 fn cross_check(per_object: usize, specs: &[String]) -> Vec<(String, String, bool, bool, f64, f64, f64, f64)> {
     let options = LoadOptions { floating_wrist: true, ..Default::default() };
     let leap = crate::robot::Hand::bundled("leap", &options).unwrap();
-    let points = std::env::var("VM_SIM_POINTS").ok().and_then(|v| v.parse().ok()).unwrap_or(1024);
+    let points = std::env::var("VM_SIM_POINTS").ok().and_then(|v| v.parse().ok()).unwrap_or(CONTACT_POINTS);
     let hand = SimHand::new(&leap.model, &leap.closing, points).unwrap();
     // `VM_RAPIER_PROTOCOL` picks another protocol with a fixed wrist (gendexgrasp).
     let protocol =
