@@ -248,8 +248,9 @@ fn contact_of(p: &Params, h: Vec3, o: Vec3, n: Vec3) -> (Vec3, f32) {
 }
 
 /// The contact value of hand point `h` against object point `o` with unit normal `n` under
-/// `model`, and its gradient with respect to `h`, in `f64`: the formula of the shader, for
-/// optimisers that run on the CPU in double precision (ContactOpt).
+/// `model`, and its gradient with respect to `h`, in `f64`: the shader's formula (its capsule
+/// projection written without the divide, equal for a unit `n`), for optimisers that run on the
+/// CPU in double precision (ContactOpt).
 #[inline(always)]
 pub fn contact_value(model: &ContactModel, h: DVec3, o: DVec3, n: DVec3) -> (f64, DVec3) {
     match *model {

@@ -166,8 +166,9 @@ impl<'a> SimHand<'a> {
 /// points and a box edge touches late. Against rapier on 216 generated LEAP grasps (videomanip,
 /// rapier at 8 steps per substep, issue 8's notes) verdicts on good and bad grasps agreed 87.9 %
 /// at 1024 points, 92.4 % at 1536 and 90.9 % at 2048; at 1536 every object's success rate is
-/// within 6 points of rapier's (at 2048 the mustard bottle's is 11 points off). Cost: about a third
-/// more time per trial than 1024.
+/// within 6 points of rapier's (at 2048 the mustard bottle's is 11 points off). Against rapier at
+/// 16 steps per substep 1536 points still agree on 91.7 %, but rapier then holds the mustard bottle
+/// in 30.6 % of grasps and ours in 16.7 %. Cost: about a third more time per trial than 1024.
 pub const CONTACT_POINTS: usize = 1536;
 
 /// `count` contact points on `model`'s collision geometry (else its visual geometry), grouped
