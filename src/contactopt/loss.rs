@@ -349,9 +349,7 @@ impl ContactProblem<'_> {
             // early rules the farther links out.
             ws.active.clear();
             for (l, frame) in ws.link_frames.iter().enumerate() {
-                let gap = Vec3::from(frame.centre).as_dvec3().distance(cluster.centre)
-                    - f64::from(frame.radius)
-                    - cluster.radius;
+                let gap = frame.centre.as_dvec3().distance(cluster.centre) - f64::from(frame.radius) - cluster.radius;
                 if gap <= reach {
                     ws.active.push((gap, l));
                 }
