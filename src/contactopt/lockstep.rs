@@ -11,7 +11,8 @@
 
 use glam::{DVec3, Vec3};
 
-use super::loss::{TermWeights, configuration_gradient};
+use super::loss::configuration_gradient;
+use super::terms::{PairTerms, TermWeights, no_contact_cost};
 use super::{Adam, ContactOptOptions, ContactOptResult, ContactProblem, check_finite, restart_start};
 use crate::Backend;
 use crate::error::{Error, Result};
@@ -110,15 +111,23 @@ impl ContactProblem<'_> {
         let object = &maps.object[span.object_first as usize..(span.object_first + span.object_count) as usize];
         let weights = TermWeights::new(self, options);
         let mut grad_points = vec![DVec3::ZERO; placed.positions.len()];
+        let mut terms = PairTerms::default();
         let mut loss = 0.0;
         for (k, result) in hand.iter().enumerate() {
-            let nearest = (result.distance <= super::loss::REACH_HAND).then_some(result.nearest as usize);
-            loss += self.hand_term(options, &weights, k, placed.positions[k], nearest, &mut grad_points[k]).0;
+            if result.distance <= super::loss::REACH_HAND {
+                terms.push_hand(k, result.nearest as usize, self.hand_targets[k]);
+            } else {
+                loss += weights.hand * no_contact_cost(options, self.hand_targets[k]);
+            }
         }
         for (i, result) in object.iter().enumerate() {
-            let nearest = (result.distance <= super::loss::REACH_OBJECT).then_some(result.nearest as usize);
-            loss += self.object_term(options, &weights, i, nearest, &placed.positions, &mut grad_points);
+            if result.distance <= super::loss::REACH_OBJECT {
+                terms.push_object(i, result.nearest as usize, self.object_targets[i]);
+            } else {
+                loss += weights.object * no_contact_cost(options, self.object_targets[i]);
+            }
         }
+        loss += terms.evaluate(self, options, &placed.positions, &mut grad_points);
         let mut gradient = vec![0.0; self.hand.model.actuated_len()];
         configuration_gradient(self.hand, &placed.poses, &placed.positions, &grad_points, &mut gradient);
         (loss, gradient)

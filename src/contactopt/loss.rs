@@ -21,8 +21,9 @@
 
 use std::collections::BTreeMap;
 
-use glam::{Affine3A, DAffine3, DMat4, DVec3, Vec3, Vec3A};
+use glam::{Affine3A, DAffine3, DMat4, DVec3, Vec3, Vec3A, Vec4};
 
+use super::terms::{PairTerms, TermWeights, no_contact_cost};
 use super::{ContactOptOptions, ContactProblem, GraspMeasures};
 use crate::error::{Error, Result};
 use crate::geom::grid::{NearestField, SurfaceIndex};
@@ -101,11 +102,16 @@ impl<'a> HandGeometry<'a> {
 #[derive(Clone, Debug)]
 struct Cluster {
     members: Vec<u32>,
-    /// The members' positions, in member order (contiguous for the scan).
-    positions: Vec<Vec3A>,
+    /// The members' positions, four per group in member order (structure of arrays; the last
+    /// group padded with [`FAR`] points), for the scan's four-at-a-time box tests.
+    lanes: Vec<[Vec4; 3]>,
     centre: DVec3,
     radius: f64,
 }
+
+/// Where a cluster's padding lanes sit (metres): far enough that no link box is ever near, finite
+/// so that transforming them gives no NaN.
+const FAR: f32 = 1e6;
 
 /// An object prepared for ContactOpt: surface samples with outward normals in the object's own
 /// frame, their nearest-point field and spatial clusters. Build once per object and share it
@@ -133,8 +139,19 @@ impl ObjectGeometry {
             .into_values()
             .map(|members| {
                 let (centre, radius) = bounding_sphere(members.iter().map(|&i| samples[i as usize].as_dvec3()));
-                let positions = members.iter().map(|&i| Vec3A::from(samples[i as usize])).collect();
-                Cluster { members, positions, centre, radius }
+                let lanes = members
+                    .chunks(4)
+                    .map(|group| {
+                        let mut lanes = [Vec4::splat(FAR); 3];
+                        for (lane, &i) in group.iter().enumerate() {
+                            for (axis, column) in lanes.iter_mut().enumerate() {
+                                column[lane] = samples[i as usize][axis];
+                            }
+                        }
+                        lanes
+                    })
+                    .collect();
+                Cluster { members, lanes, centre, radius }
             })
             .collect();
         Ok(ObjectGeometry { surface, field, clusters })
@@ -180,7 +197,10 @@ pub(super) struct Workspace {
     grad_points: Vec<DVec3>,
     link_frames: Vec<LinkFrame>,
     active: Vec<(f64, usize)>,
-    best: Vec<(f32, f32, u32)>,
+    /// Per group of a cluster's members: the best squared distance so far and its hand point
+    /// (`u32::MAX`: none yet).
+    best: Vec<(Vec4, [u32; 4])>,
+    terms: PairTerms,
 }
 
 /// The gradient with respect to the configuration of a loss whose gradient with respect to each
@@ -203,93 +223,7 @@ pub(super) fn configuration_gradient(
     gradient.copy_from_slice(&hand.model.gradient_from_link_forces(poses, &force, &moment));
 }
 
-/// The loss weights per hand point and per object sample (the terms are means).
-pub(super) struct TermWeights {
-    hand: f64,
-    object: f64,
-    penetration: f64,
-}
-
-impl TermWeights {
-    pub(super) fn new(problem: &ContactProblem, options: &ContactOptOptions) -> TermWeights {
-        let (n_hand, n_object) = (problem.hand.points.len() as f64, problem.object.surface.points.len() as f64);
-        TermWeights {
-            hand: options.w_hand / n_hand,
-            object: options.w_object / n_object,
-            penetration: options.w_penetration / n_hand,
-        }
-    }
-}
-
-/// `|Δ + asym · ReLU(Δ)|` with `Δ = target − value`, and its derivative with respect to `value`.
-#[inline]
-pub(super) fn asymmetric_l1(asymmetry: f64, target: f64, value: f64) -> (f64, f64) {
-    let delta = target - value;
-    let weighted = delta + asymmetry * delta.max(0.0);
-    let slope = 1.0 + if delta > 0.0 { asymmetry } else { 0.0 };
-    (weighted.abs(), -weighted.signum() * slope)
-}
-
 impl ContactProblem<'_> {
-    /// Hand point `k` at `h` (object frame) against its nearest object sample (`None`: none within
-    /// reach): its contact and penetration loss, added gradient with respect to `h` in `grad`,
-    /// and its signed depth along the sample's normal (`None` out of reach).
-    #[inline(always)]
-    pub(super) fn hand_term(
-        &self,
-        options: &ContactOptOptions,
-        weights: &TermWeights,
-        k: usize,
-        h: DVec3,
-        nearest: Option<usize>,
-        grad: &mut DVec3,
-    ) -> (f64, Option<f64>) {
-        let (w_hand, w_penetration) = (weights.hand, weights.penetration);
-        let target = f64::from(self.hand_targets[k]);
-        let Some(i) = nearest else {
-            // Out of reach: no contact, no gradient.
-            return (w_hand * asymmetric_l1(options.asymmetry, target, 0.0).0, None);
-        };
-        let sample = &self.object.surface.points[i];
-        let (o, n) = (sample.position.as_dvec3(), sample.normal.as_dvec3());
-        let (value, dc_dh) = crate::kernels::contact::contact_value(&options.model, h, o, n);
-        let (cost, dcost_dc) = asymmetric_l1(options.asymmetry, target, value);
-        let mut loss = w_hand * cost;
-        *grad += w_hand * dcost_dc * dc_dh;
-        let depth = (h - o).dot(n);
-        let excess = -depth - options.allowance;
-        if excess > 0.0 {
-            loss += w_penetration * excess;
-            *grad -= w_penetration * n;
-        }
-        (loss, Some(depth))
-    }
-
-    /// Object sample `i` against its nearest hand point (`None`: none within reach; `positions`
-    /// in the object frame): its contact loss, the gradient scattered onto that hand point.
-    #[inline(always)]
-    pub(super) fn object_term(
-        &self,
-        options: &ContactOptOptions,
-        weights: &TermWeights,
-        i: usize,
-        nearest: Option<usize>,
-        positions: &[DVec3],
-        grad_points: &mut [DVec3],
-    ) -> f64 {
-        let w_object = weights.object;
-        let target = f64::from(self.object_targets[i]);
-        let Some(k) = nearest else {
-            return w_object * asymmetric_l1(options.asymmetry, target, 0.0).0;
-        };
-        let sample = &self.object.surface.points[i];
-        let (o, n) = (sample.position.as_dvec3(), sample.normal.as_dvec3());
-        let (value, dc_dh) = crate::kernels::contact::contact_value(&options.model, positions[k], o, n);
-        let (cost, dcost_dc) = asymmetric_l1(options.asymmetry, target, value);
-        grad_points[k] += w_object * dcost_dc * dc_dh;
-        w_object * cost
-    }
-
     /// Loss, its gradient with respect to `q` (if asked) and, if `measure`, the penetration and
     /// gap measures at `q` (else those fields are 0).
     pub(super) fn evaluate(
@@ -312,28 +246,19 @@ impl ContactProblem<'_> {
         );
         ws.grad_points.clear();
         ws.grad_points.resize(n_hand, DVec3::ZERO);
+        ws.terms.clear();
         let weights = TermWeights::new(self, options);
-        let (mut loss, mut penetrations, mut gaps) = (0.0, Vec::new(), Vec::new());
-        for k in 0..n_hand {
-            let h = ws.positions[k];
-            let target = f64::from(self.hand_targets[k]);
-            let nearest = object.field.nearest(h.as_vec3()).map(|(i, _)| i);
-            let (cost, depth) = self.hand_term(options, &weights, k, h, nearest, &mut ws.grad_points[k]);
-            loss += cost;
-            let Some(depth) = depth else { continue };
-            if measure {
-                if depth < 0.0 {
-                    penetrations.push(-depth);
-                }
-                if target >= 0.5 {
-                    // The gap along the normal: the distance to the nearest sample would also
-                    // count the spacing between samples.
-                    gaps.push(depth.max(0.0));
-                }
+        // Points with nothing in reach cost a constant; the others become pairs, their terms
+        // computed together at the end.
+        let mut loss = 0.0;
+        for (k, h) in ws.positions.iter().enumerate() {
+            match object.field.nearest(h.as_vec3()) {
+                Some((i, _)) => ws.terms.push_hand(k, i, self.hand_targets[k]),
+                None => loss += weights.hand * no_contact_cost(options, self.hand_targets[k]),
             }
         }
         // Object → hand, cluster by cluster, link by link in link frames (single precision: the
-        // nearest-point search only picks the hand point; its contact is computed in f64 below).
+        // nearest-point search only picks the hand point; its term is computed in f64).
         ws.link_frames.clear();
         ws.link_frames.extend(hand.links.iter().map(|l| {
             let pose = ws.poses[l.link];
@@ -354,34 +279,68 @@ impl ContactProblem<'_> {
                     ws.active.push((gap, l));
                 }
             }
+            if ws.active.is_empty() {
+                for &i in &cluster.members {
+                    loss += weights.object * no_contact_cost(options, self.object_targets[i as usize]);
+                }
+                continue;
+            }
             ws.active.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-            // Per member: the best squared distance so far, its square root, the hand point.
             ws.best.clear();
-            ws.best.resize(cluster.members.len(), (REACH_OBJECT * REACH_OBJECT, REACH_OBJECT, u32::MAX));
+            ws.best.resize(cluster.lanes.len(), (Vec4::splat(REACH_OBJECT * REACH_OBJECT), [u32::MAX; 4]));
             for &(_, l) in &ws.active {
                 let (link, frame) = (&hand.links[l], &ws.link_frames[l]);
-                for (best, &o) in ws.best.iter_mut().zip(&cluster.positions) {
-                    // The link's points are at least |o − centre| − radius away: skip the link
-                    // when that exceeds the best distance so far (squared, no root).
-                    let limit = frame.radius + best.1;
-                    if o.distance_squared(frame.centre) > limit * limit {
-                        continue;
-                    }
-                    // Then the link's box in its own frame, tighter for long phalanges.
-                    let local = frame.link_T_object.transform_point3a(o);
-                    if (link.box_lo - local).max(local - link.box_hi).max(Vec3A::ZERO).length_squared() > best.0 {
-                        continue;
-                    }
-                    if let Some((j, d2)) = link.field.nearest(local.into())
-                        && d2 < best.0
-                    {
-                        *best = (d2, d2.sqrt(), link.members[j]);
+                let matrix = frame.link_T_object.matrix3;
+                let (x_axis, y_axis, z_axis, t) =
+                    (matrix.x_axis, matrix.y_axis, matrix.z_axis, frame.link_T_object.translation);
+                let (box_lo, box_hi) = (link.box_lo, link.box_hi);
+                for (best, [x, y, z]) in ws.best.iter_mut().zip(&cluster.lanes) {
+                    // Four members into the link frame (the sums in `transform_point3a`'s order),
+                    // then their squared distances to the link's box: the link's points are at
+                    // least that far, so only members whose box distance is within their best
+                    // distance so far ask the link's field.
+                    let lx = *x * x_axis.x + *y * y_axis.x + *z * z_axis.x + t.x;
+                    let ly = *x * x_axis.y + *y * y_axis.y + *z * z_axis.y + t.y;
+                    let lz = *x * x_axis.z + *y * y_axis.z + *z * z_axis.z + t.z;
+                    let ex = (box_lo.x - lx).max(lx - box_hi.x).max(Vec4::ZERO);
+                    let ey = (box_lo.y - ly).max(ly - box_hi.y).max(Vec4::ZERO);
+                    let ez = (box_lo.z - lz).max(lz - box_hi.z).max(Vec4::ZERO);
+                    let box_d2 = ex * ex + ey * ey + ez * ez;
+                    let mut lanes = box_d2.cmple(best.0).bitmask();
+                    while lanes != 0 {
+                        let lane = lanes.trailing_zeros() as usize;
+                        lanes &= lanes - 1;
+                        let point = Vec3::new(lx[lane], ly[lane], lz[lane]);
+                        if let Some((j, d2)) = link.field.nearest(point)
+                            && d2 < best.0[lane]
+                        {
+                            best.0[lane] = d2;
+                            best.1[lane] = link.members[j];
+                        }
                     }
                 }
             }
-            for (best, &i) in ws.best.iter().zip(&cluster.members) {
-                let nearest = (best.2 != u32::MAX).then_some(best.2 as usize);
-                loss += self.object_term(options, &weights, i as usize, nearest, &ws.positions, &mut ws.grad_points);
+            for (group, best) in cluster.members.chunks(4).zip(&ws.best) {
+                for (&i, &k) in group.iter().zip(&best.1) {
+                    match k {
+                        u32::MAX => loss += weights.object * no_contact_cost(options, self.object_targets[i as usize]),
+                        k => ws.terms.push_object(i as usize, k as usize, self.object_targets[i as usize]),
+                    }
+                }
+            }
+        }
+        loss += ws.terms.evaluate(self, options, &ws.positions, &mut ws.grad_points);
+        let (mut penetrations, mut gaps) = (Vec::new(), Vec::new());
+        if measure {
+            for (k, depth) in ws.terms.hand_depths() {
+                if depth < 0.0 {
+                    penetrations.push(-depth);
+                }
+                if self.hand_targets[k] >= 0.5 {
+                    // The gap along the normal: the distance to the nearest sample would also
+                    // count the spacing between samples.
+                    gaps.push(depth.max(0.0));
+                }
             }
         }
         if let Some(gradient) = gradient {

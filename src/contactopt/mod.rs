@@ -39,6 +39,7 @@ use crate::geom::grid::PointGrid;
 pub mod eval;
 mod lockstep;
 mod loss;
+mod terms;
 mod trajectory;
 use crate::kernels::contact::ContactModel;
 use crate::rng::Rng;

@@ -207,6 +207,8 @@ pub struct NearestField {
     /// `1 / cell side`: queries multiply rather than divide.
     inv_cell: f32,
     dims: [usize; 3],
+    /// `dims` as floats (exact), for the range check before the float-to-integer conversion.
+    upper: Vec3,
     /// `lanes[starts[v]..starts[v + 1]]` for voxel `v`, in units of 4 candidates.
     starts: Vec<u32>,
     /// Per group of 4 candidates: their x, y and z coordinates and their indices (`u32::MAX`
@@ -350,7 +352,8 @@ impl NearestField {
                 starts.push(lanes.len() as u32);
             }
         }
-        Ok(NearestField { reach, origin, inv_cell: 1.0 / cell, dims, starts, lanes })
+        let upper = Vec3::from_array(dims.map(|d| d as f32));
+        Ok(NearestField { reach, origin, inv_cell: 1.0 / cell, dims, upper, starts, lanes })
     }
 
     /// The reach given at construction, metres.
@@ -363,13 +366,17 @@ impl NearestField {
     #[inline]
     pub fn nearest(&self, p: Vec3) -> Option<(usize, f32)> {
         let rel = (p - self.origin) * self.inv_cell;
-        if !rel.cmpge(Vec3::ZERO).all() {
+        // Outside the table (NaN included): nothing within reach.
+        if !(rel.cmpge(Vec3::ZERO) & rel.cmplt(self.upper)).all() {
             return None;
         }
-        let c = [rel.x as usize, rel.y as usize, rel.z as usize];
-        if c[0] >= self.dims[0] || c[1] >= self.dims[1] || c[2] >= self.dims[2] {
-            return None;
+        // The saturating `as` casts cost a dozen instructions each, a fifth of a query; the check
+        // above makes the plain truncation exact.
+        // SAFETY: every coordinate is finite and in [0, dims), so it truncates to a valid u32.
+        let c: [usize; 3] = unsafe {
+            [rel.x.to_int_unchecked::<u32>(), rel.y.to_int_unchecked::<u32>(), rel.z.to_int_unchecked::<u32>()]
         }
+        .map(|c| c as usize);
         let key = (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0];
         let (first, last) = (self.starts[key] as usize, self.starts[key + 1] as usize);
         // Per lane, the best distance so far and the group it came from; the padding's infinite
@@ -389,7 +396,9 @@ impl NearestField {
         let lanes = (best_d2.cmpeq(Vec4::splat(d2)) & best_group.cmpge(Vec4::ZERO)).bitmask();
         (lanes != 0).then(|| {
             let lane = lanes.trailing_zeros() as usize;
-            let group = &self.lanes[first + best_group[lane] as usize];
+            // SAFETY: a lane with a real candidate holds its group's number, a small non-negative
+            // integer stored exactly.
+            let group = &self.lanes[first + unsafe { best_group[lane].to_int_unchecked::<u32>() } as usize];
             (group.index[lane] as usize, d2)
         })
     }

@@ -1,0 +1,321 @@
+//! The contact and penetration terms of one evaluation, computed for all its nearest pairs at
+//! once.
+//!
+//! The searches (the fields of `loss.rs`, or the contact kernel in `lockstep.rs`) only pick pairs:
+//! a hand point and its nearest object sample, an object sample and its nearest hand point. Each
+//! pair's term is then the same short formula in `f64` (a projection onto the sample's capsule
+//! axis, a square root, two divides, the asymmetric L1 cost and, for hand points, the
+//! penetration). Evaluated pair by pair with its gathers and scatters interleaved, that formula
+//! cost a third of an evaluation. Here the pairs' coordinates are first gathered into columns
+//! (structure of arrays), the formula then runs down the columns in one branch-free loop the
+//! compiler vectorises (four pairs per instruction where the processor has AVX2, chosen at run
+//! time; two with SSE2), and the gradients are scattered back to the hand points last.
+//!
+//! A point without a pair (nothing within reach) has no contact: its cost is a constant,
+//! [`no_contact_cost`], and it has no gradient.
+
+use glam::DVec3;
+
+use super::{ContactOptOptions, ContactProblem};
+use crate::geom::sampling::SurfacePoint;
+use crate::kernels::contact::ContactModel;
+
+/// `|Δ + asym · ReLU(Δ)|` with `Δ = target − value`, and its derivative with respect to `value`
+/// (branch-free: `copysign` for the sign, selects for the slope).
+#[inline(always)]
+fn asymmetric_l1(asymmetry: f64, target: f64, value: f64) -> (f64, f64) {
+    let delta = target - value;
+    let weighted = delta + asymmetry * delta.max(0.0);
+    let slope = 1.0 + if delta > 0.0 { asymmetry } else { 0.0 };
+    (weighted.abs(), -1f64.copysign(weighted) * slope)
+}
+
+/// The cost of a point with target `target` and no contact (nothing within reach), unweighted.
+#[inline]
+pub(super) fn no_contact_cost(options: &ContactOptOptions, target: f32) -> f64 {
+    asymmetric_l1(options.asymmetry, f64::from(target), 0.0).0
+}
+
+/// The loss weights per hand point and per object sample (the terms are means).
+pub(super) struct TermWeights {
+    pub(super) hand: f64,
+    pub(super) object: f64,
+    pub(super) penetration: f64,
+}
+
+impl TermWeights {
+    pub(super) fn new(problem: &ContactProblem, options: &ContactOptOptions) -> TermWeights {
+        let (n_hand, n_object) = (problem.hand.points.len() as f64, problem.object.surface.points.len() as f64);
+        TermWeights {
+            hand: options.w_hand / n_hand,
+            object: options.w_object / n_object,
+            penetration: options.w_penetration / n_hand,
+        }
+    }
+}
+
+/// The columns of the gathered pairs: hand point `h`, object sample `o` and its unit normal `n`
+/// (object frame, metres), the target; out, the weighted cost, its gradient with respect to `h`
+/// and the signed depth `(h − o)·n`.
+#[derive(Default)]
+struct Columns {
+    h: [Vec<f64>; 3],
+    o: [Vec<f64>; 3],
+    n: [Vec<f64>; 3],
+    target: Vec<f64>,
+    cost: Vec<f64>,
+    gradient: [Vec<f64>; 3],
+    depth: Vec<f64>,
+}
+
+impl Columns {
+    /// The columns of `pairs`, each `(hand point, object sample, target)`.
+    fn gather(&mut self, pairs: &[(u32, u32, f32)], positions: &[DVec3], samples: &[SurfacePoint]) {
+        let columns = self.h.iter_mut().chain(&mut self.o).chain(&mut self.n).chain(&mut self.gradient);
+        for column in columns.chain([&mut self.target, &mut self.cost, &mut self.depth]) {
+            column.resize(pairs.len(), 0.0);
+        }
+        for (j, &(k, i, target)) in pairs.iter().enumerate() {
+            let (h, sample) = (positions[k as usize], &samples[i as usize]);
+            for a in 0..3 {
+                self.h[a][j] = h[a];
+                self.o[a][j] = f64::from(sample.position[a]);
+                self.n[a][j] = f64::from(sample.normal[a]);
+            }
+            self.target[j] = f64::from(target);
+        }
+    }
+}
+
+/// The terms of one term kind over a range of pairs.
+#[derive(Clone, Copy)]
+struct Kind {
+    model: ContactModel,
+    asymmetry: f64,
+    weight: f64,
+    /// Penetration weight (0 for object samples, which have no penetration term) and allowance.
+    penetration: f64,
+    allowance: f64,
+}
+
+/// The nearest pairs of one evaluation: hand points with their nearest object sample, then object
+/// samples with their nearest hand point. Reused across evaluations (its columns keep their
+/// capacity).
+#[derive(Default)]
+pub(super) struct PairTerms {
+    /// `(hand point, object sample, target)` per pair: the hand pairs first.
+    pairs: Vec<(u32, u32, f32)>,
+    /// How many of `pairs` are hand pairs.
+    hand_pairs: usize,
+    columns: Columns,
+}
+
+impl PairTerms {
+    /// Forgets the previous evaluation's pairs.
+    pub(super) fn clear(&mut self) {
+        self.pairs.clear();
+        self.hand_pairs = 0;
+    }
+
+    /// Hand point `k`, of target `target`, has object sample `i` as its nearest. Every hand pair
+    /// comes before the object pairs.
+    #[inline]
+    pub(super) fn push_hand(&mut self, k: usize, i: usize, target: f32) {
+        debug_assert_eq!(self.pairs.len(), self.hand_pairs, "a hand pair after object pairs");
+        self.pairs.push((k as u32, i as u32, target));
+        self.hand_pairs += 1;
+    }
+
+    /// Object sample `i`, of target `target`, has hand point `k` as its nearest.
+    #[inline]
+    pub(super) fn push_object(&mut self, i: usize, k: usize, target: f32) {
+        self.pairs.push((k as u32, i as u32, target));
+    }
+
+    /// The pairs' summed loss (hand contact and penetration, object contact); their gradients
+    /// with respect to the hand points added into `grad_points`. `positions`: the hand points in
+    /// the object frame.
+    pub(super) fn evaluate(
+        &mut self,
+        problem: &ContactProblem,
+        options: &ContactOptOptions,
+        positions: &[DVec3],
+        grad_points: &mut [DVec3],
+    ) -> f64 {
+        let weights = TermWeights::new(problem, options);
+        let columns = &mut self.columns;
+        columns.gather(&self.pairs, positions, &problem.object.surface.points);
+        let base = Kind {
+            model: options.model,
+            asymmetry: options.asymmetry,
+            weight: weights.hand,
+            penetration: weights.penetration,
+            allowance: options.allowance,
+        };
+        run_terms(columns, 0..self.hand_pairs, base);
+        run_terms(
+            columns,
+            self.hand_pairs..self.pairs.len(),
+            Kind { weight: weights.object, penetration: 0.0, ..base },
+        );
+        let [gx, gy, gz] = &columns.gradient;
+        for (j, &(k, _, _)) in self.pairs.iter().enumerate() {
+            grad_points[k as usize] += DVec3::new(gx[j], gy[j], gz[j]);
+        }
+        columns.cost.iter().sum()
+    }
+
+    /// The hand pairs of the last [`PairTerms::evaluate`]: hand point and its signed depth along
+    /// its nearest sample's normal (metres, negative inside).
+    pub(super) fn hand_depths(&self) -> impl Iterator<Item = (usize, f64)> + '_ {
+        self.pairs[..self.hand_pairs].iter().zip(&self.columns.depth).map(|(p, d)| (p.0 as usize, *d))
+    }
+}
+
+/// The terms of pairs `range` of `columns`, of one kind.
+fn run_terms(columns: &mut Columns, range: std::ops::Range<usize>, kind: Kind) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the processor supports AVX2, checked just above.
+        return unsafe { run_terms_avx2(columns, range, kind) };
+    }
+    run_terms_body(columns, range, kind)
+}
+
+/// [`run_terms_body`] compiled for AVX2 (no FMA: the results are the same bits as without).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn run_terms_avx2(columns: &mut Columns, range: std::ops::Range<usize>, kind: Kind) {
+    run_terms_body(columns, range, kind)
+}
+
+/// One loop per contact model, so that the loop body has no branch left: the contact value and its
+/// gradient (`crate::kernels::contact::contact_value`, written with selects), the asymmetric cost,
+/// and the penetration `ReLU(−depth − allowance)` with gradient `−n`.
+#[inline(always)]
+fn run_terms_body(columns: &mut Columns, range: std::ops::Range<usize>, kind: Kind) {
+    match kind.model {
+        ContactModel::Capsule { top, bottom, radius } => {
+            let (lo, hi) = (f64::from(top.min(bottom)), f64::from(top.max(bottom)));
+            let inv_radius = 1.0 / f64::from(radius);
+            terms_loop(columns, range, kind, |h, o, n| {
+                // The closest axis point is `o + s·n`, the axial coordinate `s` clamped into the
+                // axis; every operation in `contact_value`'s order, so the bits are the same.
+                let d = [h[0] - o[0], h[1] - o[1], h[2] - o[2]];
+                let s = (d[0] * n[0] + d[1] * n[1] + d[2] * n[2]).max(lo).min(hi);
+                let offset = [0, 1, 2].map(|a| h[a] - (o[a] + s * n[a]));
+                let distance = (offset[0] * offset[0] + offset[1] * offset[1] + offset[2] * offset[2]).sqrt();
+                let value = 1.0 / (distance * inv_radius + 1e-4);
+                let saturated = value >= 1.0 || distance <= 0.0;
+                let slope = if saturated { 0.0 } else { -value * value * inv_radius / distance };
+                (if saturated { 1.0 } else { value }, offset.map(|c| slope * c))
+            })
+        }
+        ContactModel::Linear { radius } => {
+            let radius = f64::from(radius);
+            terms_loop(columns, range, kind, |h, o, _| {
+                let d = [h[0] - o[0], h[1] - o[1], h[2] - o[2]];
+                let distance = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                let inside = distance < radius && distance > 0.0;
+                let value = if distance <= 0.0 {
+                    1.0
+                } else if inside {
+                    1.0 - distance / radius
+                } else {
+                    0.0
+                };
+                let scale = distance * radius;
+                (value, d.map(|c| if inside { -c / scale } else { 0.0 }))
+            })
+        }
+    }
+}
+
+/// Runs `contact(h, o, n) → (value, ∂value/∂h)` and the costs down pairs `range` of `columns`.
+#[inline(always)]
+fn terms_loop(
+    columns: &mut Columns,
+    range: std::ops::Range<usize>,
+    kind: Kind,
+    contact: impl Fn([f64; 3], [f64; 3], [f64; 3]) -> (f64, [f64; 3]),
+) {
+    let Columns { h, o, n, target, cost, gradient, depth } = columns;
+    let (start, end) = (range.start, range.end);
+    // Slices of one length: the loop runs without bounds checks, so it vectorises.
+    let (hx, hy, hz) = (&h[0][start..end], &h[1][start..end], &h[2][start..end]);
+    let (ox, oy, oz) = (&o[0][start..end], &o[1][start..end], &o[2][start..end]);
+    let (nx, ny, nz) = (&n[0][start..end], &n[1][start..end], &n[2][start..end]);
+    let target = &target[start..end];
+    let cost = &mut cost[start..end];
+    let depth = &mut depth[start..end];
+    let [gx, gy, gz] = gradient;
+    let (gx, gy, gz) = (&mut gx[start..end], &mut gy[start..end], &mut gz[start..end]);
+    for j in 0..end - start {
+        let (point, sample) = ([hx[j], hy[j], hz[j]], [ox[j], oy[j], oz[j]]);
+        let normal = [nx[j], ny[j], nz[j]];
+        let (value, dvalue_dh) = contact(point, sample, normal);
+        let d = [point[0] - sample[0], point[1] - sample[1], point[2] - sample[2]];
+        let (contact_cost, dcost_dvalue) = asymmetric_l1(kind.asymmetry, target[j], value);
+        let scale = kind.weight * dcost_dvalue;
+        let signed_depth = d[0] * normal[0] + d[1] * normal[1] + d[2] * normal[2];
+        let excess = -signed_depth - kind.allowance;
+        let pushed = if excess > 0.0 { kind.penetration } else { 0.0 };
+        cost[j] = kind.weight * contact_cost + pushed * excess;
+        gx[j] = scale * dvalue_dh[0] - pushed * normal[0];
+        gy[j] = scale * dvalue_dh[1] - pushed * normal[1];
+        gz[j] = scale * dvalue_dh[2] - pushed * normal[2];
+        depth[j] = signed_depth;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::contact::contact_value;
+    use crate::rng::Rng;
+
+    /// The column loop reproduces the scalar contact formula of the kernels' CPU twin for both
+    /// models, saturated, zero-distance and out-of-range pairs included.
+    #[test]
+    fn column_terms_match_the_scalar_contact_value() {
+        let mut rng = Rng::new(3);
+        for model in [ContactModel::CONTACTOPT, ContactModel::Linear { radius: 0.01 }] {
+            let mut cases = Vec::new();
+            for j in 0..203 {
+                let o = DVec3::new(rng.normal(), rng.normal(), rng.normal()) * 0.05;
+                let n = DVec3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+                // Mostly within a few millimetres; one exactly on the sample.
+                let h = if j == 7 { o } else { o + DVec3::new(rng.normal(), rng.normal(), rng.normal()) * 0.004 };
+                cases.push((h, o.as_vec3().as_dvec3(), n.as_vec3().as_dvec3(), (j % 3) as f32 * 0.5));
+            }
+            // One hand point and one sample per pair.
+            let positions: Vec<DVec3> = cases.iter().map(|c| c.0).collect();
+            let samples: Vec<SurfacePoint> =
+                cases.iter().map(|c| SurfacePoint { position: c.1.as_vec3(), normal: c.2.as_vec3() }).collect();
+            let pairs: Vec<(u32, u32, f32)> = (0..cases.len() as u32).map(|j| (j, j, cases[j as usize].3)).collect();
+            let mut columns = Columns::default();
+            columns.gather(&pairs, &positions, &samples);
+            let pairs = cases.len();
+            let kind = Kind { model, asymmetry: 2.0, weight: 0.7, penetration: 3.0, allowance: 0.002 };
+            run_terms(&mut columns, 0..pairs, kind);
+            for (j, &(h, o, n, target)) in cases.iter().enumerate() {
+                let target = f64::from(target);
+                let (value, dc_dh) = contact_value(&model, h, o, n);
+                let delta = target - value;
+                let weighted = delta + 2.0 * delta.max(0.0);
+                let dcost = -weighted.signum() * if delta > 0.0 { 3.0 } else { 1.0 };
+                let depth = (h - o).dot(n);
+                let excess = (-depth - 0.002).max(0.0);
+                let expected_cost = 0.7 * weighted.abs() + 3.0 * excess;
+                let expected_gradient = 0.7 * dcost * dc_dh - if excess > 0.0 { 3.0 * n } else { DVec3::ZERO };
+                let gradient = DVec3::new(columns.gradient[0][j], columns.gradient[1][j], columns.gradient[2][j]);
+                assert!((columns.cost[j] - expected_cost).abs() <= 1e-12 * expected_cost.max(1.0), "{model:?} {j}");
+                assert!(
+                    (gradient - expected_gradient).length() <= 1e-9 * expected_gradient.length().max(1.0),
+                    "{model:?} {j}: {gradient} vs {expected_gradient}"
+                );
+                assert_eq!(columns.depth[j], depth);
+            }
+        }
+    }
+}
