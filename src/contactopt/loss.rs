@@ -45,8 +45,6 @@ struct LinkPoints {
     /// Indices into the hand's points.
     members: Vec<u32>,
     field: NearestField,
-    centre: DVec3,
-    radius: f64,
     /// The points' bounding box, link frame.
     box_lo: Vec3A,
     box_hi: Vec3A,
@@ -84,14 +82,13 @@ impl<'a> HandGeometry<'a> {
             .into_iter()
             .map(|(link, members)| {
                 let local: Vec<Vec3> = members.iter().map(|&k| Vec3::from(points[k as usize].position)).collect();
-                let (centre, radius) = bounding_sphere(local.iter().map(|p| p.as_dvec3()));
                 // Grown by a micrometre: the single-precision tests must never rule out a point
                 // that rounding puts on the boundary.
                 let (box_lo, box_hi) =
                     local.iter().fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
                 let (box_lo, box_hi) = (Vec3A::from(box_lo - 1e-6), Vec3A::from(box_hi + 1e-6));
                 let field = NearestField::new(&local, 0.008, REACH_OBJECT)?;
-                Ok(LinkPoints { link, field, members, centre, radius, box_lo, box_hi })
+                Ok(LinkPoints { link, field, members, box_lo, box_hi })
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(HandGeometry { model, points, links })
@@ -105,8 +102,10 @@ struct Cluster {
     /// The members' positions, four per group in member order (structure of arrays; the last
     /// group padded with [`FAR`] points), for the scan's four-at-a-time box tests.
     lanes: Vec<[Vec4; 3]>,
-    centre: DVec3,
-    radius: f64,
+    /// The members' bounding sphere, grown by a rounding margin (single precision: the tests
+    /// against link boxes must never rule out a member that rounding puts on the boundary).
+    centre: Vec3A,
+    radius: f32,
 }
 
 /// Where a cluster's padding lanes sit (metres): far enough that no link box is ever near, finite
@@ -151,7 +150,8 @@ impl ObjectGeometry {
                         lanes
                     })
                     .collect();
-                Cluster { members, lanes, centre, radius }
+                let radius = radius as f32 * (1.0 + 1e-5) + 1e-6;
+                Cluster { members, lanes, centre: Vec3A::from(centre.as_vec3()), radius }
             })
             .collect();
         Ok(ObjectGeometry { surface, field, clusters })
@@ -181,22 +181,15 @@ fn bounding_sphere(points: impl Iterator<Item = DVec3> + Clone) -> (DVec3, f64) 
     (centre, points.map(|p| p.distance(centre)).fold(0.0, f64::max))
 }
 
-/// A link's pose for one evaluation: the object-to-link transform and its bounding sphere in the
-/// object frame.
-struct LinkFrame {
-    link_T_object: Affine3A,
-    centre: Vec3A,
-    radius: f32,
-}
-
 /// Scratch buffers reused across the evaluations of one refinement.
 #[derive(Default)]
 pub(super) struct Workspace {
     poses: Vec<DAffine3>,
     positions: Vec<DVec3>,
     grad_points: Vec<DVec3>,
-    link_frames: Vec<LinkFrame>,
-    active: Vec<(f64, usize)>,
+    /// Per prepared link: the object-to-link transform.
+    link_T_object: Vec<Affine3A>,
+    active: Vec<(f32, usize)>,
     /// Per group of a cluster's members: the best squared distance so far and its hand point
     /// (`u32::MAX`: none yet).
     best: Vec<(Vec4, [u32; 4])>,
@@ -259,23 +252,17 @@ impl ContactProblem<'_> {
         }
         // Object → hand, cluster by cluster, link by link in link frames (single precision: the
         // nearest-point search only picks the hand point; its term is computed in f64).
-        ws.link_frames.clear();
-        ws.link_frames.extend(hand.links.iter().map(|l| {
-            let pose = ws.poses[l.link];
-            LinkFrame {
-                link_T_object: Affine3A::from_mat4(DMat4::from(pose.inverse()).as_mat4()),
-                centre: Vec3A::from(pose.transform_point3(l.centre).as_vec3()),
-                radius: l.radius as f32 * (1.0 + 1e-5) + 1e-6,
-            }
-        }));
-        let reach = f64::from(REACH_OBJECT);
+        ws.link_T_object.clear();
+        ws.link_T_object
+            .extend(hand.links.iter().map(|l| Affine3A::from_mat4(DMat4::from(ws.poses[l.link].inverse()).as_mat4())));
         for cluster in &object.clusters {
-            // Links that can reach the cluster, nearest first, so that the best distance found
-            // early rules the farther links out.
+            // Links whose box can come within reach of the cluster's sphere, nearest first: the
+            // best distances found early rule the farther links out.
             ws.active.clear();
-            for (l, frame) in ws.link_frames.iter().enumerate() {
-                let gap = frame.centre.as_dvec3().distance(cluster.centre) - f64::from(frame.radius) - cluster.radius;
-                if gap <= reach {
+            for (l, (link, link_T_object)) in hand.links.iter().zip(&ws.link_T_object).enumerate() {
+                let centre = link_T_object.transform_point3a(cluster.centre);
+                let gap = (link.box_lo - centre).max(centre - link.box_hi).max(Vec3A::ZERO).length() - cluster.radius;
+                if gap <= REACH_OBJECT {
                     ws.active.push((gap, l));
                 }
             }
@@ -286,14 +273,30 @@ impl ContactProblem<'_> {
                 continue;
             }
             ws.active.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+            // The padding lanes start at 0, never improved on, so that the largest best distance
+            // is a real member's.
             ws.best.clear();
-            ws.best.resize(cluster.lanes.len(), (Vec4::splat(REACH_OBJECT * REACH_OBJECT), [u32::MAX; 4]));
-            for &(_, l) in &ws.active {
-                let (link, frame) = (&hand.links[l], &ws.link_frames[l]);
-                let matrix = frame.link_T_object.matrix3;
-                let (x_axis, y_axis, z_axis, t) =
-                    (matrix.x_axis, matrix.y_axis, matrix.z_axis, frame.link_T_object.translation);
+            ws.best.extend(cluster.members.chunks(4).map(|group| {
+                let reach2 = REACH_OBJECT * REACH_OBJECT;
+                let d2 = Vec4::from_array([0, 1, 2, 3].map(|lane| if lane < group.len() { reach2 } else { 0.0 }));
+                (d2, [u32::MAX; 4])
+            }));
+            let mut worst_d2 = REACH_OBJECT * REACH_OBJECT;
+            for &(gap, l) in &ws.active {
+                // Every member is at least `gap` from this link's box and from all the farther
+                // links': once that exceeds every member's best distance, the cluster is done.
+                if gap > 0.0 && gap * gap > worst_d2 {
+                    break;
+                }
+                let (link, link_T_object) = (&hand.links[l], &ws.link_T_object[l]);
+                let (x_axis, y_axis, z_axis, t) = (
+                    link_T_object.matrix3.x_axis,
+                    link_T_object.matrix3.y_axis,
+                    link_T_object.matrix3.z_axis,
+                    link_T_object.translation,
+                );
                 let (box_lo, box_hi) = (link.box_lo, link.box_hi);
+                let mut worst = Vec4::ZERO;
                 for (best, [x, y, z]) in ws.best.iter_mut().zip(&cluster.lanes) {
                     // Four members into the link frame (the sums in `transform_point3a`'s order),
                     // then their squared distances to the link's box: the link's points are at
@@ -318,7 +321,9 @@ impl ContactProblem<'_> {
                             best.1[lane] = link.members[j];
                         }
                     }
+                    worst = worst.max(best.0);
                 }
+                worst_d2 = worst.max_element();
             }
             for (group, best) in cluster.members.chunks(4).zip(&ws.best) {
                 for (&i, &k) in group.iter().zip(&best.1) {

@@ -75,14 +75,22 @@ impl Columns {
         for column in columns.chain([&mut self.target, &mut self.cost, &mut self.depth]) {
             column.resize(pairs.len(), 0.0);
         }
+        // Slices of the pairs' length: the writes need no bounds checks.
+        let count = pairs.len();
+        let [hx, hy, hz] = &mut self.h;
+        let (hx, hy, hz) = (&mut hx[..count], &mut hy[..count], &mut hz[..count]);
+        let [ox, oy, oz] = &mut self.o;
+        let (ox, oy, oz) = (&mut ox[..count], &mut oy[..count], &mut oz[..count]);
+        let [nx, ny, nz] = &mut self.n;
+        let (nx, ny, nz) = (&mut nx[..count], &mut ny[..count], &mut nz[..count]);
+        let targets = &mut self.target[..count];
         for (j, &(k, i, target)) in pairs.iter().enumerate() {
             let (h, sample) = (positions[k as usize], &samples[i as usize]);
-            for a in 0..3 {
-                self.h[a][j] = h[a];
-                self.o[a][j] = f64::from(sample.position[a]);
-                self.n[a][j] = f64::from(sample.normal[a]);
-            }
-            self.target[j] = f64::from(target);
+            (hx[j], hy[j], hz[j]) = (h.x, h.y, h.z);
+            let (o, n) = (sample.position.as_dvec3(), sample.normal.as_dvec3());
+            (ox[j], oy[j], oz[j]) = (o.x, o.y, o.z);
+            (nx[j], ny[j], nz[j]) = (n.x, n.y, n.z);
+            targets[j] = f64::from(target);
         }
     }
 }
@@ -158,7 +166,9 @@ impl PairTerms {
             self.hand_pairs..self.pairs.len(),
             Kind { weight: weights.object, penetration: 0.0, ..base },
         );
+        let count = self.pairs.len();
         let [gx, gy, gz] = &columns.gradient;
+        let (gx, gy, gz) = (&gx[..count], &gy[..count], &gz[..count]);
         for (j, &(k, _, _)) in self.pairs.iter().enumerate() {
             grad_points[k as usize] += DVec3::new(gx[j], gy[j], gz[j]);
         }

@@ -7,7 +7,7 @@
 //! cell about the point spacing, a query near the surface touches a few dozen points instead of
 //! all of them: this is what makes contact detection and ICP correspondences cheap on the CPU.
 
-use glam::{DVec3, Vec3, Vec4};
+use glam::{DVec3, Vec3, Vec3A, Vec4};
 
 use super::sampling::SurfacePoint;
 use crate::error::{Error, Result};
@@ -203,12 +203,13 @@ impl PointGrid {
 #[derive(Clone, Debug)]
 pub struct NearestField {
     reach: f32,
-    origin: Vec3,
+    /// SIMD vectors (`Vec3A`): the query's range check is two packed compares.
+    origin: Vec3A,
     /// `1 / cell side`: queries multiply rather than divide.
     inv_cell: f32,
     dims: [usize; 3],
     /// `dims` as floats (exact), for the range check before the float-to-integer conversion.
-    upper: Vec3,
+    upper: Vec3A,
     /// `lanes[starts[v]..starts[v + 1]]` for voxel `v`, in units of 4 candidates.
     starts: Vec<u32>,
     /// Per group of 4 candidates: their x, y and z coordinates and their indices (`u32::MAX`
@@ -352,8 +353,8 @@ impl NearestField {
                 starts.push(lanes.len() as u32);
             }
         }
-        let upper = Vec3::from_array(dims.map(|d| d as f32));
-        Ok(NearestField { reach, origin, inv_cell: 1.0 / cell, dims, upper, starts, lanes })
+        let upper = Vec3A::from_array(dims.map(|d| d as f32));
+        Ok(NearestField { reach, origin: origin.into(), inv_cell: 1.0 / cell, dims, upper, starts, lanes })
     }
 
     /// The reach given at construction, metres.
@@ -365,9 +366,9 @@ impl NearestField {
     /// (ties may resolve to another point at the same distance than [`PointGrid::nearest`]).
     #[inline]
     pub fn nearest(&self, p: Vec3) -> Option<(usize, f32)> {
-        let rel = (p - self.origin) * self.inv_cell;
+        let rel = (Vec3A::from(p) - self.origin) * self.inv_cell;
         // Outside the table (NaN included): nothing within reach.
-        if !(rel.cmpge(Vec3::ZERO) & rel.cmplt(self.upper)).all() {
+        if !(rel.cmpge(Vec3A::ZERO) & rel.cmplt(self.upper)).all() {
             return None;
         }
         // The saturating `as` casts cost a dozen instructions each, a fifth of a query; the check
