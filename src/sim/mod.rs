@@ -428,6 +428,12 @@ pub fn simulate_with(
     let (mut clearance, mut clearance_stamp) = (vec![0.0f64; hand.points.len()], vec![0.0f64; hand.points.len()]);
     let mut link_motion = vec![0.0f64; hand.links.len()];
     let mut link_last: Vec<Option<(DVec3, DQuat)>> = vec![None; hand.links.len()];
+    // Per link: the least `clearance + clearance_stamp` of its points (−∞ until first sampled),
+    // so that a link none of whose points can touch is skipped without visiting them; whether
+    // any of its points holds a bristle; and the links whose points were visited this substep.
+    let mut link_slack = vec![f64::NEG_INFINITY; hand.links.len()];
+    let mut link_bristles = vec![false; hand.links.len()];
+    let mut visited_links: Vec<usize> = Vec::new();
     let mut contacts: Vec<Contact> = Vec::new();
     // Per substep: the points to sample (point index, world position) and their mesh-frame
     // positions, then the samples.
@@ -455,6 +461,7 @@ pub fn simulate_with(
                 contacts.clear();
                 queries.clear();
                 query_positions.clear();
+                visited_links.clear();
                 let mut deepest = 0.0f64;
                 for (l, link) in hand.links.iter().enumerate() {
                     let pose = poses[link.link];
@@ -472,9 +479,18 @@ pub fn simulate_with(
                     }
                     link_last[l] = Some((centre, orientation));
                     let near = centre.distance(x) <= link.radius + object.radius + 0.005;
+                    // The per-point test below for all of the link's points at once (the margin
+                    // is far above rounding, so it skips only links whose every point it would).
+                    if !near || link_slack[l] > link_motion[l] + 1e-9 {
+                        if std::mem::take(&mut link_bristles[l]) {
+                            bristle[link.range.0..link.range.1].fill(DVec3::ZERO);
+                        }
+                        continue;
+                    }
+                    visited_links.push(l);
                     for i in link.range.0..link.range.1 {
                         // A point whose last distance exceeds all motion since cannot touch yet.
-                        if !near || clearance[i] - (link_motion[l] - clearance_stamp[i]) > 0.0 {
+                        if clearance[i] - (link_motion[l] - clearance_stamp[i]) > 0.0 {
                             bristle[i] = DVec3::ZERO;
                             continue;
                         }
@@ -554,6 +570,12 @@ pub fn simulate_with(
                         slide_coefficient: 0.0,
                     });
                     bristle[i] = anchored;
+                    link_bristles[l] = true;
+                }
+                for &l in &visited_links {
+                    let range = hand.links[l].range;
+                    link_slack[l] =
+                        (range.0..range.1).map(|i| clearance[i] + clearance_stamp[i]).fold(f64::INFINITY, f64::min);
                 }
                 // One linearly implicit step of the object and the touching fingers together,
                 // re-solved while sticking contacts leave their friction cones, contacts would
