@@ -6,46 +6,60 @@
 /// regularisation that keeps near-singular systems solvable). `None` if `A` is not positive
 /// definite even so, or a value is not finite.
 pub fn solve_spd(a: &[f64], b: &[f64], damping: f64) -> Option<Vec<f64>> {
+    let (mut factor, mut x) = (a.to_vec(), b.to_vec());
+    solve_spd_in_place(&mut factor, &mut x, damping).then_some(x)
+}
+
+/// [`solve_spd`] without allocating, for solves in inner loops: `a` (`n × n`, row-major, `n` the
+/// length of `b`) is overwritten by its factor (lower triangle), `b` by the solution. `false`
+/// (the contents then unspecified) where [`solve_spd`] gives `None`.
+pub fn solve_spd_in_place(a: &mut [f64], b: &mut [f64], damping: f64) -> bool {
     let n = b.len();
-    debug_assert_eq!(a.len(), n * n);
+    assert_eq!(a.len(), n * n, "solve_spd: the matrix is not n × n for n = {n}");
     let max_diag = (0..n).map(|i| a[i * n + i]).fold(0.0f64, f64::max);
-    let mut l = a.to_vec();
     for i in 0..n {
-        l[i * n + i] += damping * max_diag.max(1e-300);
+        a[i * n + i] += damping * max_diag.max(1e-300);
     }
-    // In-place Cholesky: lower triangle holds L.
+    // In-place Cholesky, row by row: the lower triangle becomes L. The sums run over row slices
+    // (no bounds checks in the inner loops), in index order.
     for j in 0..n {
-        let mut d = l[j * n + j];
-        for k in 0..j {
-            d -= l[j * n + k] * l[j * n + k];
+        let (row_j, below) = a[j * n..].split_at_mut(n);
+        let mut d = row_j[j];
+        for &v in &row_j[..j] {
+            d -= v * v;
         }
         if !(d > 0.0) || !d.is_finite() {
-            return None;
+            return false;
         }
         let d = d.sqrt();
-        l[j * n + j] = d;
-        for i in j + 1..n {
-            let mut s = l[i * n + j];
-            for k in 0..j {
-                s -= l[i * n + k] * l[j * n + k];
+        row_j[j] = d;
+        let l_j = &row_j[..j];
+        for row_i in below.chunks_exact_mut(n) {
+            let mut s = row_i[j];
+            for (&l_ik, &l_jk) in row_i[..j].iter().zip(l_j) {
+                s -= l_ik * l_jk;
             }
-            l[i * n + j] = s / d;
+            row_i[j] = s / d;
         }
     }
-    let mut y = b.to_vec();
+    // L y = b, then Lᵀ x = y.
     for i in 0..n {
-        for k in 0..i {
-            y[i] -= l[i * n + k] * y[k];
+        let row_i = &a[i * n..i * n + i + 1];
+        let mut y = b[i];
+        for (&l_ik, &y_k) in row_i[..i].iter().zip(&b[..i]) {
+            y -= l_ik * y_k;
         }
-        y[i] /= l[i * n + i];
+        b[i] = y / row_i[i];
     }
     for i in (0..n).rev() {
-        for k in i + 1..n {
-            y[i] -= l[k * n + i] * y[k];
+        let mut x = b[i];
+        let column_below = &a[((i + 1) * n + i).min(n * n)..];
+        for (&l_ki, &x_k) in column_below.iter().step_by(n).zip(&b[i + 1..]) {
+            x -= l_ki * x_k;
         }
-        y[i] /= l[i * n + i];
+        b[i] = x / a[i * n + i];
     }
-    y.iter().all(|v| v.is_finite()).then_some(y)
+    b.iter().all(|v| v.is_finite())
 }
 
 /// Eigen-decomposition of a symmetric `n × n` matrix (row-major) by cyclic Jacobi rotations:
@@ -132,6 +146,18 @@ mod tests {
             assert!((s - e).abs() < 1e-12);
         }
         assert!(solve_spd(&[1.0, 2.0, 2.0, 1.0], &[1.0, 1.0], 0.0).is_none());
+        assert_eq!(solve_spd(&[4.0], &[2.0], 0.0), Some(vec![0.5]));
+        // A random SPD system of the simulator's size (M Mᵀ + I), solved in place.
+        let n = 22;
+        let mut rng = crate::rng::Rng::new(4);
+        let m: Vec<f64> = (0..n * n).map(|_| rng.normal()).collect();
+        let mut big: Vec<f64> = (0..n * n)
+            .map(|e| (0..n).map(|k| m[(e / n) * n + k] * m[(e % n) * n + k]).sum::<f64>() + f64::from(e / n == e % n))
+            .collect();
+        let x: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
+        let mut b: Vec<f64> = (0..n).map(|i| (0..n).map(|j| big[i * n + j] * x[j]).sum()).collect();
+        assert!(solve_spd_in_place(&mut big, &mut b, 0.0));
+        assert!(b.iter().zip(&x).all(|(s, e)| (s - e).abs() < 1e-9), "{b:?} vs {x:?}");
         let (values, vectors) = symmetric_eigen(&a, 3);
         for k in 0..3 {
             let v: Vec<f64> = (0..3).map(|r| vectors[r * 3 + k]).collect();

@@ -422,6 +422,8 @@ pub fn simulate_with(
     let mut flips: Vec<u8> = Vec::new();
     // The solve's matrix (row-major), right-hand side and solution, sized per substep.
     let (mut matrix, mut rhs, mut solution) = (Vec::<f64>::new(), Vec::<f64>::new(), Vec::<f64>::new());
+    // The Cholesky factor, in a copy: the matrix itself serves the fallback solve.
+    let mut factor = Vec::<f64>::new();
     let mut bristle = vec![DVec3::ZERO; hand.points.len()];
     // Per point: a lower bound on its distance to the object when last sampled, and its link's
     // accumulated motion then; points farther than the motion since are not sampled again.
@@ -670,10 +672,13 @@ pub fn simulate_with(
                             }
                         }
                     }
-                    solution = match crate::linalg::solve_spd(&matrix, &rhs, 0.0) {
-                        Some(s) => s,
-                        None => solve_general(&matrix, &rhs, size).unwrap_or_else(|| vec![0.0; size]),
-                    };
+                    factor.clear();
+                    factor.extend_from_slice(&matrix);
+                    solution.clear();
+                    solution.extend_from_slice(&rhs);
+                    if !crate::linalg::solve_spd_in_place(&mut factor, &mut solution, 0.0) {
+                        solution = solve_general(&matrix, &rhs, size).unwrap_or_else(|| vec![0.0; size]);
+                    }
                     if iteration == MAX_SOLVES {
                         break;
                     }
