@@ -10,9 +10,14 @@
 //!   the object's frame (`object_T_world` times the link poses), where the whole loss is computed;
 //! * object → hand: the hand moves, but each link is rigid, so every link gets a [`NearestField`]
 //!   over its own points in its own frame. Object samples are taken a cluster of nearby samples
-//!   at a time: the links whose bounding spheres can reach the cluster, nearest first, and for each
-//!   sample the link's sphere, then its box in the link frame, against the best distance so far,
-//!   before the sample is carried into the link frame and the field is asked.
+//!   at a time: the links whose point boxes (in their own frames) can come within reach of the
+//!   cluster's bounding sphere, nearest first, stopping at the first link farther than every
+//!   member's best distance so far. Per link, four members at a time are carried into the link
+//!   frame and measured against its box (SIMD lanes); only members whose box distance is within
+//!   their best so far ask the link's field.
+//!
+//! The searches only pick pairs. Their terms (capsule contact, asymmetric L1, penetration) are
+//! computed together afterwards, down f64 columns (`terms.rs`).
 //!
 //! The fields belong to a [`HandGeometry`] and an [`ObjectGeometry`], built once and shared by
 //! every grasp of a batch that uses that hand or object. The gradient reaches the configuration
@@ -35,10 +40,11 @@ use crate::robot::RobotModel;
 pub(super) const REACH_HAND: f32 = 0.03;
 /// Object samples farther than this from the hand are out of contact (metres).
 pub(super) const REACH_OBJECT: f32 = 0.03;
-/// Side of the cells object samples are clustered in for the link-sphere tests, metres.
+/// Side of the cells object samples are clustered in for the link-box tests, metres (1.2 and
+/// 1.5 cm cost more instructions per evaluation on the bench problem).
 const CLUSTER_CELL: f64 = 0.02;
 
-/// The hand points of one link, in its frame, with their field and bounding sphere.
+/// The hand points of one link, in its frame, with their field and bounding box.
 #[derive(Clone, Debug)]
 struct LinkPoints {
     link: usize,

@@ -231,6 +231,15 @@ impl SdfGrid {
         Ok(SdfGrid { origin, cell, dims, band, values })
     }
 
+    /// A lower bound on the distance from `p` (mesh frame) to the mesh, metres, for points
+    /// [`SdfGrid::sample`] has no value for: the band plus `p`'s distance to the grid's box (the
+    /// grid holds the mesh's bounding box grown by the band, and a point that far from the grown
+    /// box is at least that plus the band from the mesh). Inside the box, the band alone.
+    pub fn distance_bound_outside(&self, p: Vec3) -> f32 {
+        let far = self.origin + Vec3::from_array(self.dims.map(|d| d.saturating_sub(1) as f32)) * self.cell;
+        self.band + (self.origin - p).max(p - far).max(Vec3::ZERO).length()
+    }
+
     /// Distance beyond which values are clamped, metres.
     pub fn band(&self) -> f32 {
         self.band
@@ -312,6 +321,17 @@ mod tests {
                 assert_eq!(d > 0.0, truth > 0.0, "{p}: {d} vs {truth}");
             }
         }
+        // Where the grid has no value, the bound never exceeds the true distance, and grows
+        // with the way out (the sphere's mesh lies within its radius).
+        for _ in 0..500 {
+            let p = rng.point_in_box(Vec3::ZERO, 0.3);
+            if grid.sample(p).is_some() {
+                continue;
+            }
+            let bound = grid.distance_bound_outside(p);
+            assert!(bound >= grid.band() && bound <= p.length() - 0.05, "{p}: bound {bound}");
+        }
+        assert!(grid.distance_bound_outside(Vec3::new(0.3, 0.0, 0.0)) > 0.2);
         // Deeper than the band, depth keeps growing towards the centre.
         let ball = TriMesh::sphere(0.05, 48);
         let grid = SdfGrid::from_mesh(&ball, 0.002, 0.01, "ball").unwrap();

@@ -517,10 +517,11 @@ pub fn simulate_with(
                 }
                 system_joints.clear();
                 chain_terms.clear();
-                for (&(i, l, p), &sample) in queries.iter().zip(&samples) {
+                for ((&(i, l, p), &sample), &mesh_p) in queries.iter().zip(&samples).zip(&query_positions) {
                     let point = &hand.points[i];
-                    // Outside the grid the distance is at least the band (a safe budget).
-                    let d_here = sample.map_or(object.sdf.band(), |(d, _)| d);
+                    // Outside the grid the distance is at least the band plus the way to the
+                    // grid (a safe budget).
+                    let d_here = sample.map_or_else(|| object.sdf.distance_bound_outside(mesh_p), |(d, _)| d);
                     clearance[i] = 0.95 * f64::from(d_here.max(0.0));
                     clearance_stamp[i] = link_motion[l];
                     let Some((d, g)) = sample.filter(|(d, _)| *d < 0.0) else {
