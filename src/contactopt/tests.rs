@@ -192,7 +192,7 @@ fn brute_force_loss(problem: &ContactProblem, q: &[f64], options: &ContactOptOpt
     loss
 }
 
-/// The nearest-point structures (fields with pruned lists, link spheres and boxes, clusters)
+/// The nearest-point structures (fields with pruned lists, link boxes, clusters)
 /// change the cost of an evaluation, not its value: the loss equals the all-pairs one at the true
 /// grasp, near it and a few centimetres off, where most points are out of reach.
 #[test]
