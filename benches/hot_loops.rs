@@ -21,8 +21,7 @@
 
 use std::time::Instant;
 
-use vm_engine::contactopt::{ContactOptOptions, ContactProblem, HandGeometry, ObjectGeometry, estimate_targets};
-use vm_engine::human::{HandShape, HumanHand, Side};
+use vm_engine::contactopt::{ContactOptOptions, ContactProblem};
 use vm_engine::sim::{Protocol, SimHand, generate, grasps::GraspSet, objects::load_object, simulate};
 
 fn main() -> vm_engine::Result<()> {
@@ -40,24 +39,10 @@ fn main() -> vm_engine::Result<()> {
 
 /// `repetitions` refinements (2 restarts × 250 iterations) of the `contactopt` bench problem.
 fn contactopt(repetitions: usize) -> vm_engine::Result<()> {
-    let hand = HumanHand::new(&HandShape::default(), Side::Right)?;
-    let hand_geometry = HandGeometry::new(&hand.model, hand.surface(800)?.as_ref().clone())?;
-    let object = ObjectGeometry::from_mesh(&vm_engine::geom::TriMesh::sphere(0.033, 48), 2048, 4, "bench ball")?;
-    let world_T_object = glam::DAffine3::from_translation(glam::DVec3::new(0.06, 0.0, -0.045));
-    let values = std::collections::BTreeMap::from([
-        ("wrist_tz".to_string(), 0.005),
-        ("index_mcp".to_string(), 0.8),
-        ("middle_mcp".to_string(), 0.8),
-    ]);
-    let q0 = hand.model.configuration(&values)?;
-    let (object_targets, hand_targets) = estimate_targets(&hand_geometry, &object, &world_T_object, &q0, 0.01)?;
-    let problem = ContactProblem {
-        hand: &hand_geometry,
-        object: &object,
-        world_T_object,
-        object_targets: &object_targets,
-        hand_targets: &hand_targets,
-    };
+    vm_engine::bench::with_contactopt_problem(|problem, q0, _| contactopt_on(problem, q0, repetitions))
+}
+
+fn contactopt_on(problem: &ContactProblem, q0: &[f64], repetitions: usize) -> vm_engine::Result<()> {
     let options = ContactOptOptions { restarts: 2, ..Default::default() };
     // Evaluations per refinement: every iteration of every restart, the restarts' final losses
     // and the measures before and after.
@@ -65,7 +50,7 @@ fn contactopt(repetitions: usize) -> vm_engine::Result<()> {
     let (mut best, mut loss) = (f64::INFINITY, 0.0);
     for _ in 0..repetitions {
         let started = Instant::now();
-        loss = vm_engine::contactopt::optimize(&problem, &q0, &options, 3)?.after.loss;
+        loss = vm_engine::contactopt::optimize(problem, q0, &options, 3)?.after.loss;
         best = best.min(started.elapsed().as_secs_f64());
     }
     println!("contactopt: best {:.1} us per evaluation; checksum {loss:.15}", 1e6 * best / evaluations);

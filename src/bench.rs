@@ -500,7 +500,17 @@ fn contact_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchR
 /// grows with the batch) runs through [`crate::contactopt::optimize_batch_on`], one contact-kernel
 /// dispatch per iteration; software adapters are skipped, their timings mean nothing.
 fn contactopt_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
-    use crate::contactopt::{ContactOptOptions, ContactProblem, HandGeometry, ObjectGeometry, estimate_targets};
+    with_contactopt_problem(|problem, q0, setup_ms| contactopt_rows_on(backends, config, problem, q0, setup_ms))
+}
+
+/// The `contactopt` bench problem: the default right human hand model (800 surface points) with
+/// its wrist 5 mm into a 2048-sample ball of 3.3 cm radius and the index and middle fingers flexed
+/// 0.8 rad, targets from the built-in estimate (1 cm reach). Calls `f` with the problem, its
+/// starting configuration and the milliseconds the hand and object fields took to build.
+pub fn with_contactopt_problem<R>(
+    f: impl FnOnce(&crate::contactopt::ContactProblem, &[f64], f64) -> Result<R>,
+) -> Result<R> {
+    use crate::contactopt::{ContactProblem, HandGeometry, ObjectGeometry, estimate_targets};
     use crate::human::{HandShape, HumanHand, Side};
     let hand = HumanHand::new(&HandShape::default(), Side::Right)?;
     let ball = crate::geom::TriMesh::sphere(0.033, 48);
@@ -524,14 +534,26 @@ fn contactopt_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<Ben
         object_targets: &object_targets,
         hand_targets: &hand_targets,
     };
-    let tx = hand.model.actuated_names().iter().position(|n| *n == "wrist_tx").unwrap_or(0);
+    f(&problem, &q0, setup_ms)
+}
+
+fn contactopt_rows_on(
+    backends: &[Backend],
+    config: &BenchConfig,
+    problem: &crate::contactopt::ContactProblem,
+    q0: &[f64],
+    setup_ms: f64,
+) -> Result<Vec<BenchRow>> {
+    use crate::contactopt::ContactOptOptions;
+    let problem = *problem;
+    let tx = problem.hand.model.actuated_names().iter().position(|n| *n == "wrist_tx").unwrap_or(0);
     let options = ContactOptOptions::default();
     // `grasps` copies of the problem, the wrist shifted by `spacing` metres from one to the next,
     // refined on the full schedule on `backend`.
     let time_batch = |backend: &Backend, grasps: usize, spacing: f64| -> Result<(f64, usize)> {
         let starts: Vec<Vec<f64>> = (0..grasps)
             .map(|g| {
-                let mut q = q0.clone();
+                let mut q = q0.to_vec();
                 q[tx] += spacing * (g as f64 - 0.5 * grasps as f64);
                 q
             })
