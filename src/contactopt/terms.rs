@@ -6,7 +6,7 @@
 //! pair's term is then the same short formula in `f64` (a projection onto the sample's capsule
 //! axis, a square root, two divides, the asymmetric L1 cost and, for hand points, the
 //! penetration). Evaluated pair by pair with its gathers and scatters interleaved, that formula
-//! cost a third of an evaluation. Here the pairs' coordinates are first gathered into columns
+//! was a large share of an evaluation. Here the pairs' coordinates are first gathered into columns
 //! (structure of arrays), the formula then runs down the columns in one branch-free loop the
 //! compiler vectorises (four pairs per instruction where the processor has AVX2, chosen at run
 //! time; two with SSE2), and the gradients are scattered back to the hand points last.
