@@ -127,7 +127,7 @@ impl ContactProblem<'_> {
                 loss += weights.object * no_contact_cost(options, self.object_targets[i]);
             }
         }
-        loss += terms.evaluate(self, options, &placed.positions, &mut grad_points);
+        loss += terms.evaluate(self, options, &weights, &placed.positions, &mut grad_points);
         let mut gradient = vec![0.0; self.hand.model.actuated_len()];
         configuration_gradient(self.hand, &placed.poses, &placed.positions, &grad_points, &mut gradient);
         (loss, gradient)

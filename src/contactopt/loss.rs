@@ -340,7 +340,7 @@ impl ContactProblem<'_> {
                 }
             }
         }
-        loss += ws.terms.evaluate(self, options, &ws.positions, &mut ws.grad_points);
+        loss += ws.terms.evaluate(self, options, &weights, &ws.positions, &mut ws.grad_points);
         let (mut penetrations, mut gaps) = (Vec::new(), Vec::new());
         if measure {
             for (k, depth) in ws.terms.hand_depths() {

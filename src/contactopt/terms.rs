@@ -140,17 +140,17 @@ impl PairTerms {
         self.pairs.push((k as u32, i as u32, target));
     }
 
-    /// The pairs' summed loss (hand contact and penetration, object contact); their gradients
-    /// with respect to the hand points added into `grad_points`. `positions`: the hand points in
-    /// the object frame.
+    /// The pairs' summed loss (hand contact and penetration, object contact, `weights` those of
+    /// `problem` under `options`); their gradients with respect to the hand points added into
+    /// `grad_points`. `positions`: the hand points in the object frame.
     pub(super) fn evaluate(
         &mut self,
         problem: &ContactProblem,
         options: &ContactOptOptions,
+        weights: &TermWeights,
         positions: &[DVec3],
         grad_points: &mut [DVec3],
     ) -> f64 {
-        let weights = TermWeights::new(problem, options);
         let columns = &mut self.columns;
         columns.gather(&self.pairs, positions, &problem.object.surface.points);
         let base = Kind {
