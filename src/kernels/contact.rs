@@ -249,8 +249,9 @@ fn contact_of(p: &Params, h: Vec3, o: Vec3, n: Vec3) -> (Vec3, f32) {
 
 /// The contact value of hand point `h` against object point `o` with unit normal `n` under
 /// `model`, and its gradient with respect to `h`, in `f64`: the shader's formula (its capsule
-/// projection written without the divide, equal for a unit `n`), for optimisers that run on the
-/// CPU in double precision (ContactOpt).
+/// projection written without the divide, equal for a unit `n`), one pair at a time. ContactOpt
+/// evaluates the same formula, operation for operation, over columns of pairs
+/// (`contactopt/terms.rs`); this scalar form is the reference its tests compare against.
 #[inline(always)]
 pub fn contact_value(model: &ContactModel, h: DVec3, o: DVec3, n: DVec3) -> (f64, DVec3) {
     match *model {
