@@ -1,8 +1,8 @@
 //! Forward kinematics and point Jacobians, in `f64`.
 
-use glam::{DAffine3, DQuat, DVec3};
+use glam::{DAffine3, DMat3, DQuat, DVec3};
 
-use super::model::{JointKind, RobotModel};
+use super::model::{Joint, JointKind, RobotModel};
 
 impl RobotModel {
     /// `root_T_link` for every link at configuration `q` (actuated values; with a floating wrist
@@ -11,13 +11,20 @@ impl RobotModel {
     /// Panics if `q.len() != self.actuated_len()` (a programming error: configurations come from
     /// [`RobotModel::configuration`]).
     pub fn forward(&self, q: &[f64]) -> Vec<DAffine3> {
-        assert_eq!(q.len(), self.actuated_len(), "configuration length");
-        let values = self.joint_values(q);
-        let mut poses = vec![DAffine3::IDENTITY; self.links.len()];
-        for (joint, &value) in self.joints.iter().zip(&values) {
-            poses[joint.child] = poses[joint.parent] * joint.origin * joint_motion(joint.kind, joint.axis, value);
-        }
+        let mut poses = Vec::new();
+        self.forward_into(q, &mut poses);
         poses
+    }
+
+    /// [`RobotModel::forward`] into `poses` (resized to the link count), for loops that run it
+    /// every step without allocating.
+    pub fn forward_into(&self, q: &[f64], poses: &mut Vec<DAffine3>) {
+        assert_eq!(q.len(), self.actuated_len(), "configuration length");
+        poses.clear();
+        poses.resize(self.links.len(), DAffine3::IDENTITY);
+        for joint in &self.joints {
+            poses[joint.child] = joint.child_pose(poses[joint.parent], joint.value(q));
+        }
     }
 
     /// Position (in the root frame) of `point` fixed in link `link`, and its Jacobian with respect
@@ -88,6 +95,79 @@ impl RobotModel {
             moment[joint.parent] += m;
         }
         gradient
+    }
+}
+
+impl Joint {
+    /// `root_T_child` from `root_T_parent` at joint value `value`: `parent · origin · motion`,
+    /// multiplied in that order, but only the parts of the last product that the motion can
+    /// change are computed. A revolute motion has no translation, so the product keeps
+    /// `parent · origin`'s translation; a prismatic motion has no rotation; a fixed joint has
+    /// neither. Multiplying by those exact zeros and ones would give the same values (up to the
+    /// sign of a zero) at twice the cost.
+    #[inline]
+    pub fn child_pose(&self, root_T_parent: DAffine3, value: f64) -> DAffine3 {
+        let root_T_joint = root_T_parent * self.origin;
+        match self.kind {
+            JointKind::Revolute | JointKind::Continuous => DAffine3 {
+                matrix3: root_T_joint.matrix3 * DMat3::from_quat(DQuat::from_axis_angle(self.axis, value)),
+                translation: root_T_joint.translation,
+            },
+            JointKind::Prismatic => DAffine3 {
+                matrix3: root_T_joint.matrix3,
+                translation: root_T_joint.matrix3 * (self.axis * value) + root_T_joint.translation,
+            },
+            JointKind::Fixed => root_T_joint,
+        }
+    }
+}
+
+/// Forward kinematics for a loop whose configuration changes a few joints at a time (a
+/// simulator holding a fixed wrist, fingers stopped at their limits): each call recomputes only
+/// the poses below a joint whose value changed, so they are exactly those of
+/// [`RobotModel::forward`].
+#[derive(Clone, Debug, Default)]
+pub struct ForwardCache {
+    /// Per joint, its value at the last update (NaN before the first).
+    values: Vec<f64>,
+    /// Per link, `root_T_link` at the last update.
+    poses: Vec<DAffine3>,
+    /// Per link, whether the last update changed its pose.
+    changed: Vec<bool>,
+}
+
+impl ForwardCache {
+    /// Brings the poses to configuration `q` of `model` (always the same model). Panics as
+    /// [`RobotModel::forward`].
+    pub fn update(&mut self, model: &RobotModel, q: &[f64]) {
+        assert_eq!(q.len(), model.actuated_len(), "configuration length");
+        if self.values.len() != model.joints.len() {
+            self.values = vec![f64::NAN; model.joints.len()];
+            self.poses = vec![DAffine3::IDENTITY; model.links.len()];
+            self.changed = vec![true; model.links.len()];
+        } else {
+            // The root stays put; every other link is set by its joint below.
+            self.changed.fill(false);
+        }
+        for (joint, last) in model.joints.iter().zip(&mut self.values) {
+            let value = joint.value(q);
+            // A NaN value never equals itself, so it is recomputed (and propagates) every time.
+            if self.changed[joint.parent] || value != *last {
+                self.poses[joint.child] = joint.child_pose(self.poses[joint.parent], value);
+                self.changed[joint.child] = true;
+                *last = value;
+            }
+        }
+    }
+
+    /// `root_T_link` per link at the last update.
+    pub fn poses(&self) -> &[DAffine3] {
+        &self.poses
+    }
+
+    /// Whether the last update changed `link`'s pose (every link on the first).
+    pub fn changed(&self, link: usize) -> bool {
+        self.changed[link]
     }
 }
 

@@ -59,6 +59,17 @@ impl Joint {
         }
     }
 
+    /// The joint's value (radians or metres) at configuration `q` (actuated values): 0 for a
+    /// fixed joint.
+    #[inline]
+    pub fn value(&self, q: &[f64]) -> f64 {
+        match self.source {
+            JointSource::Fixed => 0.0,
+            JointSource::Actuated(i) => q[i],
+            JointSource::Mimic { actuated, multiplier, offset } => multiplier * q[actuated] + offset,
+        }
+    }
+
     /// The joint's unit axis and origin in the root frame, given the link poses of
     /// [`RobotModel::forward`].
     pub fn world_axis(&self, poses: &[DAffine3]) -> (DVec3, DVec3) {
@@ -309,14 +320,7 @@ impl RobotModel {
 
     /// The value of every joint (0 for fixed ones) for configuration `q`.
     pub fn joint_values(&self, q: &[f64]) -> Vec<f64> {
-        self.joints
-            .iter()
-            .map(|j| match j.source {
-                JointSource::Fixed => 0.0,
-                JointSource::Actuated(i) => q[i],
-                JointSource::Mimic { actuated, multiplier, offset } => multiplier * q[actuated] + offset,
-            })
-            .collect()
+        self.joints.iter().map(|j| j.value(q)).collect()
     }
 }
 

@@ -281,6 +281,73 @@ fn real_hands_fingertips_match_an_independent_forward_kinematics() {
     }
 }
 
+#[test]
+fn forward_skips_only_products_by_exact_zeros_and_ones() {
+    // `forward_into` computes only the parts of `parent · origin · motion` the motion changes;
+    // the full products must give the same values exactly (`==` counts −0 and +0 as equal).
+    let mut models = vec![from_str(ARM).unwrap()];
+    models.extend(real_hands());
+    let mut rng = Rng::new(5);
+    for model in &models {
+        let kinds: Vec<JointKind> = model.joints.iter().map(|j| j.kind).collect();
+        assert!(kinds.iter().any(|k| *k != JointKind::Fixed), "{}", model.name);
+        let mut poses = vec![glam::DAffine3::ZERO; 2];
+        for trial in 0..4 {
+            let q = trial_configuration(&model.actuated_limits(), trial, &mut rng);
+            model.forward_into(&q, &mut poses);
+            let mut full = vec![glam::DAffine3::IDENTITY; model.links.len()];
+            for joint in &model.joints {
+                full[joint.child] = full[joint.parent]
+                    * joint.origin
+                    * super::kinematics::joint_motion(joint.kind, joint.axis, joint.value(&q));
+            }
+            assert_eq!(poses.len(), full.len());
+            for (link, (ours, reference)) in poses.iter().zip(&full).enumerate() {
+                assert!(ours == reference, "{} link {link} trial {trial}: {ours:?} vs {reference:?}", model.name);
+            }
+        }
+    }
+}
+
+#[test]
+fn forward_cache_recomputes_exactly_the_links_that_moved() {
+    let mut models = vec![from_str(ARM).unwrap()];
+    models.extend(real_hands());
+    let mut rng = Rng::new(8);
+    for model in &models {
+        let limits = model.actuated_limits();
+        let mut q = trial_configuration(&limits, 2, &mut rng);
+        let mut cache = super::kinematics::ForwardCache::default();
+        cache.update(model, &q);
+        assert!((0..model.links.len()).all(|l| cache.changed(l)), "{}: the first update sets every link", model.name);
+        for step in 0..12 {
+            // One joint moves per step (a mimic source moves its followers too); step 5 moves
+            // none.
+            let moved = step % q.len();
+            if step != 5 {
+                q[moved] = limits[moved].0 + (limits[moved].1 - limits[moved].0) * f64::from(rng.next_f32());
+            }
+            cache.update(model, &q);
+            let reference = model.forward(&q);
+            assert!(cache.poses() == reference.as_slice(), "{} step {step}", model.name);
+            // A link is marked exactly when some joint on its path from the root changed value.
+            for (j, joint) in model.joints.iter().enumerate() {
+                let mut moves = false;
+                let mut link = joint.child;
+                while let Some(k) = model.links[link].parent_joint {
+                    let depends = match model.joints[k].source {
+                        JointSource::Actuated(i) | JointSource::Mimic { actuated: i, .. } => i == moved && step != 5,
+                        JointSource::Fixed => false,
+                    };
+                    moves |= depends;
+                    link = model.joints[k].parent;
+                }
+                assert_eq!(cache.changed(joint.child), moves, "{} step {step} joint {j}", model.name);
+            }
+        }
+    }
+}
+
 /// Trial 0: every joint at its lower limit; 1: upper; 2: mid-range; later: uniform in the limits.
 fn trial_configuration(limits: &[(f64, f64)], trial: usize, rng: &mut Rng) -> Vec<f64> {
     limits

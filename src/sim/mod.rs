@@ -56,6 +56,7 @@ use crate::error::{Error, Result};
 use crate::geom::TriMesh;
 use crate::geom::sdf::SdfGrid;
 pub use crate::kernels::sdf::Sample;
+use crate::robot::kinematics::ForwardCache;
 use crate::robot::{RobotModel, SurfaceOptions, SurfaceSource};
 
 /// A hand point that can touch the object.
@@ -424,18 +425,20 @@ pub fn simulate_with(
     let (mut matrix, mut rhs, mut solution) = (Vec::<f64>::new(), Vec::<f64>::new(), Vec::<f64>::new());
     // The Cholesky factor, in a copy: the matrix itself serves the fallback solve.
     let mut factor = Vec::<f64>::new();
+    // Link poses (world frame), per substep; only those below a moving joint are recomputed.
+    let mut forward = ForwardCache::default();
     let mut bristle = vec![DVec3::ZERO; hand.points.len()];
-    // Per point: a lower bound on its distance to the object when last sampled, and its link's
-    // accumulated motion then; points farther than the motion since are not sampled again.
-    let (mut clearance, mut clearance_stamp) = (vec![0.0f64; hand.points.len()], vec![0.0f64; hand.points.len()]);
+    // Per point: its link's accumulated motion up to which it cannot touch the object (a lower
+    // bound on its distance when last sampled, plus the link's motion then); a point is sampled
+    // again only once its link has moved that far.
+    let mut free_until = vec![0.0f64; hand.points.len()];
     let mut link_motion = vec![0.0f64; hand.links.len()];
     let mut link_last: Vec<Option<(DVec3, DQuat)>> = vec![None; hand.links.len()];
-    // Per link: the least `clearance + clearance_stamp` of its points (−∞ until first sampled),
-    // so that a link none of whose points can touch is skipped without visiting them; whether
-    // any of its points holds a bristle; and the links whose points were visited this substep.
+    // Per link: the least `free_until` of its points (−∞ until first sampled), so that a link
+    // none of whose points can touch is skipped without visiting them; and whether any of its
+    // points holds a bristle.
     let mut link_slack = vec![f64::NEG_INFINITY; hand.links.len()];
     let mut link_bristles = vec![false; hand.links.len()];
-    let mut visited_links: Vec<usize> = Vec::new();
     let mut contacts: Vec<Contact> = Vec::new();
     // Per substep: the points to sample (point index, world position) and their mesh-frame
     // positions, then the samples.
@@ -457,29 +460,41 @@ pub fn simulate_with(
         let phase_start = com(rotation, translation);
         for _ in 0..steps {
             for _ in 0..protocol.substeps {
-                let poses = model.forward(&q);
+                forward.update(model, &q);
+                let poses = forward.poses();
                 let x = com(rotation, translation);
                 let mesh_T_world = DAffine3::from_rotation_translation(rotation, translation).inverse();
                 contacts.clear();
                 queries.clear();
                 query_positions.clear();
-                visited_links.clear();
                 let mut deepest = 0.0f64;
                 for (l, link) in hand.links.iter().enumerate() {
                     let pose = poses[link.link];
-                    let centre = pose.transform_point3(link.centre);
                     // How far any point of this link can have moved relative to the object since
                     // the last substep: the link's own motion plus the object's.
-                    let orientation = DQuat::from_mat3(&pose.matrix3.into());
-                    if let Some((last_centre, last_rotation)) = link_last[l] {
-                        // The angle between unit quaternions at chord c is 4·asin(c/2) ≤ (π/√2)·c.
-                        let chord = (orientation - last_rotation).length().min((orientation + last_rotation).length());
-                        let turn = std::f64::consts::FRAC_PI_2 * std::f64::consts::SQRT_2 * chord;
-                        link_motion[l] += centre.distance(last_centre)
-                            + turn * link.radius
-                            + h * (velocity.length() + spin.length() * (centre.distance(x) + link.radius));
-                    }
-                    link_last[l] = Some((centre, orientation));
+                    let centre = match link_last[l] {
+                        // The link did not move: its own share is exactly zero.
+                        Some((last_centre, _)) if !forward.changed(link.link) => {
+                            link_motion[l] +=
+                                h * (velocity.length() + spin.length() * (last_centre.distance(x) + link.radius));
+                            last_centre
+                        }
+                        last => {
+                            let centre = pose.transform_point3(link.centre);
+                            let orientation = DQuat::from_mat3(&pose.matrix3.into());
+                            if let Some((last_centre, last_rotation)) = last {
+                                // The angle between unit quaternions at chord c is 4·asin(c/2) ≤ (π/√2)·c.
+                                let chord =
+                                    (orientation - last_rotation).length().min((orientation + last_rotation).length());
+                                let turn = std::f64::consts::FRAC_PI_2 * std::f64::consts::SQRT_2 * chord;
+                                link_motion[l] += centre.distance(last_centre)
+                                    + turn * link.radius
+                                    + h * (velocity.length() + spin.length() * (centre.distance(x) + link.radius));
+                            }
+                            link_last[l] = Some((centre, orientation));
+                            centre
+                        }
+                    };
                     let near = centre.distance(x) <= link.radius + object.radius + 0.005;
                     // The per-point test below for all of the link's points at once (the margin
                     // is far above rounding, so it skips only links whose every point it would).
@@ -489,17 +504,22 @@ pub fn simulate_with(
                         }
                         continue;
                     }
-                    visited_links.push(l);
-                    for i in link.range.0..link.range.1 {
+                    let motion = link_motion[l];
+                    // The skipped points' least `free_until`; the sampled ones join it below.
+                    let mut slack = f64::INFINITY;
+                    for (i, &free) in (link.range.0..link.range.1).zip(&free_until[link.range.0..link.range.1]) {
                         // A point whose last distance exceeds all motion since cannot touch yet.
-                        if clearance[i] - (link_motion[l] - clearance_stamp[i]) > 0.0 {
-                            bristle[i] = DVec3::ZERO;
+                        // Its bristle is already zero: only penetrating samples set one, and
+                        // those leave no clearance, so the point is sampled every substep.
+                        if free > motion {
+                            slack = slack.min(free);
                             continue;
                         }
                         let p = pose.transform_point3(hand.points[i].local);
                         queries.push((i, l, p));
                         query_positions.push(mesh_T_world.transform_point3(p).as_vec3());
                     }
+                    link_slack[l] = slack;
                 }
                 samples.clear();
                 sampler(&query_positions, &mut samples)?;
@@ -522,8 +542,8 @@ pub fn simulate_with(
                     // Outside the grid the distance is at least the band plus the way to the
                     // grid (a safe budget).
                     let d_here = sample.map_or_else(|| object.sdf.distance_bound_outside(mesh_p), |(d, _)| d);
-                    clearance[i] = 0.95 * f64::from(d_here.max(0.0));
-                    clearance_stamp[i] = link_motion[l];
+                    free_until[i] = 0.95 * f64::from(d_here.max(0.0)) + link_motion[l];
+                    link_slack[l] = link_slack[l].min(free_until[i]);
                     let Some((d, g)) = sample.filter(|(d, _)| *d < 0.0) else {
                         bristle[i] = DVec3::ZERO;
                         continue;
@@ -574,11 +594,6 @@ pub fn simulate_with(
                     });
                     bristle[i] = anchored;
                     link_bristles[l] = true;
-                }
-                for &l in &visited_links {
-                    let range = hand.links[l].range;
-                    link_slack[l] =
-                        (range.0..range.1).map(|i| clearance[i] + clearance_stamp[i]).fold(f64::INFINITY, f64::min);
                 }
                 // One linearly implicit step of the object and the touching fingers together,
                 // re-solved while sticking contacts leave their friction cones, contacts would
