@@ -440,6 +440,8 @@ pub fn simulate_with(
     let mut link_slack = vec![f64::NEG_INFINITY; hand.links.len()];
     let mut link_bristles = vec![false; hand.links.len()];
     let mut contacts: Vec<Contact> = Vec::new();
+    // One link's points due for sampling (offsets in the link's range), room for the largest.
+    let mut due = vec![0u32; hand.links.iter().map(|l| l.range.1 - l.range.0).max().unwrap_or(0)];
     // Per substep: the points to sample (point index, world position) and their mesh-frame
     // positions, then the samples.
     let (mut queries, mut query_positions, mut samples) = (Vec::new(), Vec::new(), Vec::new());
@@ -504,22 +506,18 @@ pub fn simulate_with(
                         }
                         continue;
                     }
-                    let motion = link_motion[l];
-                    // The skipped points' least `free_until`; the sampled ones join it below.
-                    let mut slack = f64::INFINITY;
-                    for (i, &free) in (link.range.0..link.range.1).zip(&free_until[link.range.0..link.range.1]) {
-                        // A point whose last distance exceeds all motion since cannot touch yet.
-                        // Its bristle is already zero: only penetrating samples set one, and
-                        // those leave no clearance, so the point is sampled every substep.
-                        if free > motion {
-                            slack = slack.min(free);
-                            continue;
-                        }
+                    // A point whose last distance exceeds all motion since cannot touch yet. Its
+                    // bristle is already zero: only penetrating samples set one, and those leave
+                    // no clearance, so the point is sampled every substep. The skipped points'
+                    // least `free_until` is the link's slack; the sampled ones join it below.
+                    let (count, slack) = due_points(&free_until[link.range.0..link.range.1], link_motion[l], &mut due);
+                    link_slack[l] = slack;
+                    for &offset in &due[..count] {
+                        let i = link.range.0 + offset as usize;
                         let p = pose.transform_point3(hand.points[i].local);
                         queries.push((i, l, p));
                         query_positions.push(mesh_T_world.transform_point3(p).as_vec3());
                     }
-                    link_slack[l] = slack;
                 }
                 samples.clear();
                 sampler(&query_positions, &mut samples)?;
@@ -848,6 +846,95 @@ pub fn simulate_with(
         max_penetration,
         curve,
     })
+}
+
+/// Writes to the front of `due` the offsets of the points whose `free_until` is not above
+/// `motion` (in order), and returns their count and the least `free_until` of the others (∞ if
+/// none). `due` must be at least as long as `free_until`.
+///
+/// Every substep scans each visited link's points (about 1,200 per contact substep on the bench
+/// grasps, most of them skipped), so the test runs on four points at a time and only the due ones
+/// leave the lanes. The lane minima are combined at the end, exactly the minimum a sequential
+/// scan gives. `due` is a slice, not a growing vector: a possible reallocation in the loop would
+/// keep the lanes on the stack.
+fn due_points(free_until: &[f64], motion: f64, due: &mut [u32]) -> (usize, f64) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the processor supports AVX2, checked just above.
+        return unsafe { due_points_avx2(free_until, motion, due) };
+    }
+    due_points_body(free_until, motion, due)
+}
+
+/// [`due_points_body`] in AVX2 lanes: one compare, blend and minimum per four points, and a
+/// movemask that is zero (nothing due) for most of them. The same results: compares and minima
+/// are exact.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn due_points_avx2(free_until: &[f64], motion: f64, due: &mut [u32]) -> (usize, f64) {
+    use std::arch::x86_64::*;
+    let due = &mut due[..free_until.len()];
+    let chunks = free_until.chunks_exact(4);
+    let tail = chunks.remainder();
+    let (motion_lanes, infinity) = (_mm256_set1_pd(motion), _mm256_set1_pd(f64::INFINITY));
+    let (mut count, mut least) = (0, infinity);
+    for (c, chunk) in chunks.enumerate() {
+        // SAFETY: `chunk` holds four f64; the load has no alignment requirement.
+        let free = unsafe { _mm256_loadu_pd(chunk.as_ptr()) };
+        let skipped = _mm256_cmp_pd::<_CMP_GT_OQ>(free, motion_lanes);
+        least = _mm256_min_pd(least, _mm256_blendv_pd(infinity, free, skipped));
+        let mut mask = !(_mm256_movemask_pd(skipped) as u32) & 0xf;
+        while mask != 0 {
+            due[count] = 4 * c as u32 + mask.trailing_zeros();
+            count += 1;
+            mask &= mask - 1;
+        }
+    }
+    let mut lanes = [0.0; 4];
+    // SAFETY: `lanes` holds four f64; the store has no alignment requirement.
+    unsafe { _mm256_storeu_pd(lanes.as_mut_ptr(), least) };
+    let mut slack = lanes.into_iter().fold(f64::INFINITY, f64::min);
+    let first_tail = free_until.len() - tail.len();
+    for (k, &free) in tail.iter().enumerate() {
+        if free > motion {
+            slack = slack.min(free);
+        } else {
+            due[count] = (first_tail + k) as u32;
+            count += 1;
+        }
+    }
+    (count, slack)
+}
+
+#[inline(always)]
+fn due_points_body(free_until: &[f64], motion: f64, due: &mut [u32]) -> (usize, f64) {
+    let due = &mut due[..free_until.len()];
+    let (mut count, mut slack) = (0, [f64::INFINITY; 4]);
+    let chunks = free_until.chunks_exact(4);
+    let tail = chunks.remainder();
+    for (c, chunk) in chunks.enumerate() {
+        let mut mask = 0u32;
+        for (lane, (&free, least)) in chunk.iter().zip(&mut slack).enumerate() {
+            let skipped = free > motion;
+            mask |= u32::from(!skipped) << lane;
+            *least = if skipped && free < *least { free } else { *least };
+        }
+        while mask != 0 {
+            due[count] = 4 * c as u32 + mask.trailing_zeros();
+            count += 1;
+            mask &= mask - 1;
+        }
+    }
+    let first_tail = free_until.len() - tail.len();
+    for (k, &free) in tail.iter().enumerate() {
+        if free > motion {
+            slack[0] = slack[0].min(free);
+        } else {
+            due[count] = (first_tail + k) as u32;
+            count += 1;
+        }
+    }
+    (count, slack.into_iter().fold(f64::INFINITY, f64::min))
 }
 
 /// Gaussian elimination with partial pivoting for an `n × n` system (row-major `a`) that the

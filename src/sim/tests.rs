@@ -105,6 +105,32 @@ fn a_pinched_object_rests_and_holds_below_the_friction_threshold_only() {
 }
 
 #[test]
+fn due_points_match_a_sequential_scan() {
+    // The dispatched scan (AVX2 lanes where the processor has them) against the portable body and
+    // a plain loop, on every length around the lane width, with ties at the motion.
+    let mut rng = crate::rng::Rng::new(3);
+    for len in 0..23 {
+        for motion in [0.0, 0.004, 1.0] {
+            let free: Vec<f64> = (0..len)
+                .map(|k| match k % 5 {
+                    0 => motion,
+                    1 => 0.0,
+                    _ => 0.008 * f64::from(rng.next_f32()),
+                })
+                .collect();
+            let expected_due: Vec<u32> = (0..len as u32).filter(|&k| free[k as usize] <= motion).collect();
+            let expected_slack = free.iter().copied().filter(|&f| f > motion).fold(f64::INFINITY, f64::min);
+            let (mut due, mut due_portable) = (vec![u32::MAX; len], vec![u32::MAX; len]);
+            let (count, slack) = due_points(&free, motion, &mut due);
+            let (count_portable, slack_portable) = due_points_body(&free, motion, &mut due_portable);
+            assert_eq!(&due[..count], expected_due.as_slice(), "length {len}, motion {motion}");
+            assert_eq!(&due_portable[..count_portable], expected_due.as_slice(), "length {len}, motion {motion}");
+            assert_eq!((slack, slack_portable), (expected_slack, expected_slack), "length {len}, motion {motion}");
+        }
+    }
+}
+
+#[test]
 fn bad_trials_and_objects_give_clear_errors() {
     let model = pads(5.0);
     let hand = SimHand::new(&model, &closing(), 200).unwrap();
