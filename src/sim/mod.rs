@@ -674,15 +674,15 @@ pub fn simulate_with(
                         a_columns.extend(
                             chain_terms[contact.terms.0..contact.terms.1].iter().map(|&(c, motion)| (6 + c, -motion)),
                         );
+                        // Only the lower triangle: the Cholesky factorisation reads no more (the
+                        // fallback mirrors it). The first three columns of A are the unit axes,
+                        // whose products are the entries themselves.
                         for (ci, &(col_i, a_i)) in a_columns.iter().enumerate() {
-                            let b_a = b * a_i;
-                            rhs[col_i] += h * a_i.dot(force0);
-                            for &(col_j, a_j) in &a_columns[..=ci] {
-                                let value = h * a_j.dot(b_a);
-                                matrix[col_j * size + col_i] += value;
-                                if col_j != col_i {
-                                    matrix[col_i * size + col_j] += value;
-                                }
+                            let b_a = if ci < 3 { b.col(ci) } else { b * a_i };
+                            rhs[col_i] += h * if ci < 3 { force0[ci] } else { a_i.dot(force0) };
+                            for (cj, &(col_j, a_j)) in a_columns[..=ci].iter().enumerate() {
+                                let value = h * if cj < 3 { b_a[cj] } else { a_j.dot(b_a) };
+                                matrix[col_i.max(col_j) * size + col_i.min(col_j)] += value;
                             }
                         }
                     }
@@ -691,6 +691,11 @@ pub fn simulate_with(
                     solution.clear();
                     solution.extend_from_slice(&rhs);
                     if !crate::linalg::solve_spd_in_place(&mut factor, &mut solution, 0.0) {
+                        for r in 0..size {
+                            for c in 0..r {
+                                matrix[c * size + r] = matrix[r * size + c];
+                            }
+                        }
                         solution = solve_general(&matrix, &rhs, size).unwrap_or_else(|| vec![0.0; size]);
                     }
                     if iteration == MAX_SOLVES {
