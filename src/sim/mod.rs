@@ -57,7 +57,7 @@ use crate::geom::TriMesh;
 use crate::geom::sdf::SdfGrid;
 pub use crate::kernels::sdf::Sample;
 use crate::robot::kinematics::ForwardCache;
-use crate::robot::{RobotModel, SurfaceOptions, SurfaceSource};
+use crate::robot::{JointKind, RobotModel, SurfaceOptions, SurfaceSource};
 
 /// A hand point that can touch the object.
 #[derive(Clone, Copy, Debug)]
@@ -66,6 +66,13 @@ struct ContactPoint {
     local: DVec3,
     /// Share of its link's surface, m².
     area: f64,
+}
+
+/// Where the hand and object were at a substep's kinematics, for skipping the next ones.
+struct FreeFlight {
+    q: Vec<f64>,
+    x: DVec3,
+    gap: f64,
 }
 
 /// A link's contact points (a range of [`SimHand::points`]) and bounding sphere.
@@ -90,6 +97,9 @@ pub struct SimHand<'a> {
     /// Per actuated joint: the URDF effort.
     effort: Vec<Option<f64>>,
     wrist: [usize; 6],
+    /// Per actuated joint: how far a unit change of it can move any link's point centre, metres
+    /// (1 for a prismatic joint, the longest lever below a revolute one).
+    reach_per_rate: Vec<f64>,
 }
 
 impl<'a> SimHand<'a> {
@@ -123,7 +133,8 @@ impl<'a> SimHand<'a> {
             }
         }
         let (points, links) = sample_points(model, count)?;
-        Ok(SimHand { model, points, links, closing: closing_sign, effort, wrist })
+        let reach_per_rate = reach_per_rate(model, &links);
+        Ok(SimHand { model, points, links, closing: closing_sign, effort, wrist, reach_per_rate })
     }
 
     /// The squeeze of `grasp` under `protocol`: the starting configuration (squeezed joints moved
@@ -153,7 +164,8 @@ impl<'a> SimHand<'a> {
     /// The same hand with `count` contact points (a denser sampling for placement checks).
     pub fn resampled(&self, count: usize) -> Result<SimHand<'a>> {
         let (points, links) = sample_points(self.model, count)?;
-        Ok(SimHand { points, links, ..self.clone() })
+        let reach_per_rate = reach_per_rate(self.model, &links);
+        Ok(SimHand { points, links, reach_per_rate, ..self.clone() })
     }
 
     /// Contact points in all.
@@ -171,6 +183,44 @@ impl<'a> SimHand<'a> {
 /// 16 steps per substep 1536 points still agree on 91.7 %, but rapier then holds the mustard bottle
 /// in 30.6 % of grasps and ours in 16.7 %. Cost: about a third more time per trial than 1024.
 pub const CONTACT_POINTS: usize = 1536;
+
+/// Per actuated joint of `model`: a bound on how far the centre of any of `links` moves per unit
+/// change of that joint, in any configuration, so that the bounds summed over joints bound the
+/// motion of every link centre between two configurations.
+///
+/// A revolute joint turning by δ moves a point at distance r from its axis by at most r·δ, and r
+/// is at most the length of the chain from the joint's frame to the centre: the offsets of the
+/// joints in between, the full travel of any prismatic ones, and the centre's offset in its link.
+/// A prismatic joint moves everything below it by δ. Mimic joints add their multiplier's share.
+fn reach_per_rate(model: &RobotModel, links: &[LinkPoints]) -> Vec<f64> {
+    let mut lever = vec![0.0f64; model.joints.len()];
+    for link in links {
+        let (mut current, mut chain) = (link.link, link.centre.length());
+        while let Some(k) = model.links[current].parent_joint {
+            let joint = &model.joints[k];
+            lever[k] = lever[k].max(chain);
+            let travel = match (joint.kind, joint.limits) {
+                (JointKind::Prismatic, Some((lo, hi))) => lo.abs().max(hi.abs()),
+                (JointKind::Prismatic, None) => f64::INFINITY,
+                _ => 0.0,
+            };
+            chain += joint.origin.translation.length() + travel;
+            current = joint.parent;
+        }
+    }
+    let mut reach = vec![0.0; model.actuated_len()];
+    for (joint, lever) in model.joints.iter().zip(lever) {
+        if let Some((i, scale)) = joint.column() {
+            let per_value = match joint.kind {
+                JointKind::Prismatic => 1.0,
+                JointKind::Revolute | JointKind::Continuous => lever,
+                JointKind::Fixed => 0.0,
+            };
+            reach[i] += scale.abs() * per_value;
+        }
+    }
+    reach
+}
 
 /// `count` contact points on `model`'s collision geometry (else its visual geometry), grouped
 /// by link, each carrying its share of its link's area.
@@ -439,6 +489,9 @@ pub fn simulate_with(
     // points holds a bristle.
     let mut link_slack = vec![f64::NEG_INFINITY; hand.links.len()];
     let mut link_bristles = vec![false; hand.links.len()];
+    // The configuration and object centre at the last kinematics, and the least gap then between
+    // a link's sphere and the object's (−∞: some link was near).
+    let mut free_flight = FreeFlight { q: Vec::new(), x: DVec3::ZERO, gap: f64::NEG_INFINITY };
     let mut contacts: Vec<Contact> = Vec::new();
     // One link's points due for sampling (offsets in the link's range), room for the largest.
     let mut due = vec![0u32; hand.links.iter().map(|l| l.range.1 - l.range.0).max().unwrap_or(0)];
@@ -462,15 +515,41 @@ pub fn simulate_with(
         let phase_start = com(rotation, translation);
         for _ in 0..steps {
             for _ in 0..protocol.substeps {
-                forward.update(model, &q);
-                let poses = forward.poses();
                 let x = com(rotation, translation);
                 let mesh_T_world = DAffine3::from_rotation_translation(rotation, translation).inverse();
                 contacts.clear();
                 queries.clear();
                 query_positions.clear();
                 let mut deepest = 0.0f64;
-                for (l, link) in hand.links.iter().enumerate() {
+                // Free flight: when no link was near the object at the last kinematics and the
+                // hand's and the object's motion since cannot have closed the least gap, no link
+                // is near now either. Then the kinematics and the link loop are skipped; each
+                // link's motion budget still grows by the object's share, with its centre
+                // anywhere within the hand's motion of where it was.
+                // (A joint that did not move adds nothing, even where its reach is unbounded.)
+                let hand_motion: f64 = q
+                    .iter()
+                    .zip(&free_flight.q)
+                    .zip(&hand.reach_per_rate)
+                    .map(|((q, q0), r)| if q == q0 { 0.0 } else { (q - q0).abs() * r })
+                    .sum();
+                let skip_links = free_flight.gap - hand_motion - x.distance(free_flight.x) > 1e-9;
+                if skip_links {
+                    for (l, link) in hand.links.iter().enumerate() {
+                        if let Some((last_centre, _)) = link_last[l] {
+                            link_motion[l] += h
+                                * (velocity.length()
+                                    + spin.length() * (last_centre.distance(x) + hand_motion + link.radius));
+                        }
+                    }
+                } else {
+                    forward.update(model, &q);
+                    free_flight.q.clone_from(&q);
+                    free_flight.x = x;
+                    free_flight.gap = f64::INFINITY;
+                }
+                let poses = forward.poses();
+                for (l, link) in hand.links.iter().enumerate().filter(|_| !skip_links) {
                     let pose = poses[link.link];
                     // How far any point of this link can have moved relative to the object since
                     // the last substep: the link's own motion plus the object's.
@@ -498,6 +577,11 @@ pub fn simulate_with(
                         }
                     };
                     let near = centre.distance(x) <= link.radius + object.radius + 0.005;
+                    free_flight.gap = if near {
+                        f64::NEG_INFINITY
+                    } else {
+                        free_flight.gap.min(centre.distance(x) - (link.radius + object.radius + 0.005))
+                    };
                     // The per-point test below for all of the link's points at once (the margin
                     // is far above rounding, so it skips only links whose every point it would).
                     if !near || link_slack[l] > link_motion[l] + 1e-9 {

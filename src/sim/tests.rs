@@ -131,6 +131,55 @@ fn due_points_match_a_sequential_scan() {
 }
 
 #[test]
+fn reach_per_rate_bounds_every_link_centre_motion() {
+    // The free-flight skip rests on this bound: between any two configurations no link centre
+    // moves farther than the joints' changes weighted by their reach. LEAP (revolute fingers, a
+    // floating wrist of prismatic and revolute joints) and the prismatic pads.
+    let options = LoadOptions { floating_wrist: true, ..Default::default() };
+    let leap = crate::robot::Hand::bundled("leap", &options).unwrap();
+    let pads_model = pads(10.0);
+    let hands =
+        [SimHand::new(&leap.model, &leap.closing, 512).unwrap(), SimHand::new(&pads_model, &closing(), 64).unwrap()];
+    let mut rng = crate::rng::Rng::new(21);
+    for hand in &hands {
+        let model = hand.model;
+        assert!(hand.reach_per_rate.iter().all(|r| r.is_finite() && *r >= 0.0), "{}", model.name);
+        let limits: Vec<(f64, f64)> =
+            model.actuated_limits().iter().map(|&(lo, hi)| (lo.max(-1.0), hi.min(1.0))).collect();
+        let sample = |rng: &mut crate::rng::Rng| -> Vec<f64> {
+            limits.iter().map(|&(lo, hi)| lo + (hi - lo) * f64::from(rng.next_f32())).collect()
+        };
+        let mut tightest = 0.0f64;
+        for _ in 0..200 {
+            let (a, mut b) = (sample(&mut rng), sample(&mut rng));
+            // Half the pairs differ in one joint only, where the bound is tightest.
+            if rng.next_f32() < 0.5 {
+                let keep = (rng.next_f32() * a.len() as f32) as usize % a.len();
+                b = a.iter().enumerate().map(|(i, &v)| if i == keep { b[i] } else { v }).collect();
+            }
+            let bound: f64 = a.iter().zip(&b).zip(&hand.reach_per_rate).map(|((a, b), r)| (a - b).abs() * r).sum();
+            let (poses_a, poses_b) = (model.forward(&a), model.forward(&b));
+            for link in &hand.links {
+                let moved = poses_a[link.link]
+                    .transform_point3(link.centre)
+                    .distance(poses_b[link.link].transform_point3(link.centre));
+                assert!(
+                    moved <= bound * (1.0 + 1e-9) + 1e-12,
+                    "{} link {}: moved {moved} > bound {bound}",
+                    model.name,
+                    link.link
+                );
+                if bound > 0.0 {
+                    tightest = tightest.max(moved / bound);
+                }
+            }
+        }
+        // Not vacuous: some pair comes within a factor of four of the bound.
+        assert!(tightest > 0.25, "{}: the bound is never approached ({tightest})", model.name);
+    }
+}
+
+#[test]
 fn bad_trials_and_objects_give_clear_errors() {
     let model = pads(5.0);
     let hand = SimHand::new(&model, &closing(), 200).unwrap();
