@@ -458,7 +458,11 @@ pub fn simulate_with(
     let mass = object.mass_under(protocol);
     let inertia_body = object.inertia_per_density * (mass / object.volume);
     let (mut q, target) = hand.squeeze(&trial.q, protocol);
-    let effort: Vec<f64> = (0..n).map(|i| hand.effort(i, protocol)).collect();
+    // Per actuated joint: its drive's effort (the wrist's is unlimited), and whether it is held
+    // fixed (the wrist, unless the protocol drives it).
+    let effort: Vec<f64> =
+        (0..n).map(|i| if hand.wrist.contains(&i) { f64::INFINITY } else { hand.effort(i, protocol) }).collect();
+    let held: Vec<bool> = (0..n).map(|i| hand.wrist.contains(&i) && !protocol.wrist_pd).collect();
     // Object state: pose of the mesh frame and velocities of the centre of mass.
     let (_, mut rotation, mut translation) = trial.world_T_object.to_scale_rotation_translation();
     let (mut velocity, mut spin) = (DVec3::ZERO, DVec3::ZERO);
@@ -643,7 +647,7 @@ pub fn simulate_with(
                         let joint = &model.joints[j];
                         current = joint.parent;
                         let Some((a, scale)) = joint.column() else { continue };
-                        if hand.wrist.contains(&a) && !protocol.wrist_pd {
+                        if held[a] {
                             continue;
                         }
                         let column = *column_of[a].get_or_insert_with(|| {
@@ -686,7 +690,6 @@ pub fn simulate_with(
                 let inertia = rotation_matrix * inertia_body * rotation_matrix.transpose();
                 let gravity = DVec3::from_array(protocol.gravity) * mass;
                 let (k_drive, d_drive) = (protocol.stiffness, protocol.damping);
-                let effort_of = |a: usize| if hand.wrist.contains(&a) { f64::INFINITY } else { effort[a] };
                 // Per system joint: 0 in the drive's linear range, ±1 saturated at ±effort.
                 saturation.clear();
                 saturation.resize(m, 0.0);
@@ -720,7 +723,7 @@ pub fn simulate_with(
                             // of its damping keeps the system definite where the contacts barely
                             // constrain the joint.
                             matrix[(6 + s) * size + 6 + s] = 1e-3 * h * d_drive;
-                            rhs[6 + s] = h * saturation[s] * effort_of(a);
+                            rhs[6 + s] = h * saturation[s] * effort[a];
                         }
                     }
                     for contact in contacts.iter().filter(|c| !c.separating) {
@@ -826,7 +829,7 @@ pub fn simulate_with(
                         }
                     }
                     for (s, &a) in system_joints.iter().enumerate() {
-                        let e = effort_of(a);
+                        let e = effort[a];
                         let torque = k_drive * (target[a] - q[a]) - d_drive * solution[6 + s];
                         let next = if !bearing[s] {
                             0.0
@@ -889,7 +892,7 @@ pub fn simulate_with(
                 // Joints that no touching point hangs below feel no contact torque: their
                 // massless drives run at k·e/d.
                 for i in 0..n {
-                    if hand.wrist.contains(&i) && !protocol.wrist_pd {
+                    if held[i] {
                         continue;
                     }
                     let rate = match column_of[i] {
