@@ -470,10 +470,10 @@ pub fn simulate_with(
     let h = protocol.dt / protocol.substeps as f64;
     let (k_c, c_c, mu) = (protocol.contact_stiffness, protocol.contact_damping, protocol.friction);
     // The substep solve's joints (actuated index per system column, and back), each contact's
-    // hand-motion terms, the drives' saturation and one contact's columns of the slip map.
+    // hand-motion terms, the drives' saturation and which drives bear on a contact.
     let (mut system_joints, mut column_of) = (Vec::<usize>::new(), vec![None::<usize>; n]);
     let (mut chain_terms, mut saturation) = (Vec::<(usize, DVec3)>::new(), Vec::<f64>::new());
-    let (mut a_columns, mut bearing) = (Vec::<(usize, DVec3)>::new(), Vec::<bool>::new());
+    let mut bearing = Vec::<bool>::new();
     let mut flips: Vec<u8> = Vec::new();
     // The solve's matrix (row-major), right-hand side and solution, sized per substep.
     let (mut matrix, mut rhs, mut solution) = (Vec::<f64>::new(), Vec::<f64>::new(), Vec::<f64>::new());
@@ -726,6 +726,16 @@ pub fn simulate_with(
                             rhs[6 + s] = h * saturation[s] * effort[a];
                         }
                     }
+                    // The object's rows (lower triangle) and right-hand side gather every contact's
+                    // share locally, in contact order as the matrix would, and are stored after.
+                    let mut object_block = [[0.0f64; 6]; 6];
+                    let mut object_rhs = [0.0f64; 6];
+                    for r in 0..6 {
+                        object_rhs[r] = rhs[r];
+                        for c in 0..=r {
+                            object_block[r][c] = matrix[r * size + c];
+                        }
+                    }
                     for contact in contacts.iter().filter(|c| !c.separating) {
                         let n = contact.normal;
                         let normal_block = DMat3::from_cols(n * n.x, n * n.y, n * n.z);
@@ -754,24 +764,47 @@ pub fn simulate_with(
                         // object is force0 − B·A·x. Every row gets h·Aᵀ(force0 − B·A·x): the
                         // object's momentum, and each massless joint's torque balance (the hand
                         // feels the opposite force through its own column, −motionᵀ).
-                        a_columns.clear();
-                        let lever_block = -cross_matrix(contact.lever);
-                        a_columns.extend([(0, DVec3::X), (1, DVec3::Y), (2, DVec3::Z)]);
-                        a_columns.extend((0..3).map(|k| (3 + k, lever_block.col(k))));
-                        a_columns.extend(
-                            chain_terms[contact.terms.0..contact.terms.1].iter().map(|&(c, motion)| (6 + c, -motion)),
-                        );
+                        //
                         // Only the lower triangle: the Cholesky factorisation reads no more (the
                         // fallback mirrors it). The first three columns of A are the unit axes,
                         // whose products are the entries themselves.
-                        for (ci, &(col_i, a_i)) in a_columns.iter().enumerate() {
+                        let lever_block = -cross_matrix(contact.lever);
+                        let object_columns = [
+                            DVec3::X,
+                            DVec3::Y,
+                            DVec3::Z,
+                            lever_block.x_axis,
+                            lever_block.y_axis,
+                            lever_block.z_axis,
+                        ];
+                        // Column j of A against B·a: the entry itself for a unit axis.
+                        let object_products =
+                            |b_a: DVec3, j: usize| if j < 3 { b_a[j] } else { object_columns[j].dot(b_a) };
+                        for (ci, &a_i) in object_columns.iter().enumerate() {
                             let b_a = if ci < 3 { b.col(ci) } else { b * a_i };
-                            rhs[col_i] += h * if ci < 3 { force0[ci] } else { a_i.dot(force0) };
-                            for (cj, &(col_j, a_j)) in a_columns[..=ci].iter().enumerate() {
-                                let value = h * if cj < 3 { b_a[cj] } else { a_j.dot(b_a) };
-                                matrix[col_i.max(col_j) * size + col_i.min(col_j)] += value;
+                            object_rhs[ci] += h * if ci < 3 { force0[ci] } else { a_i.dot(force0) };
+                            for (cj, entry) in object_block[ci][..=ci].iter_mut().enumerate() {
+                                *entry += h * object_products(b_a, cj);
                             }
                         }
+                        let terms = &chain_terms[contact.terms.0..contact.terms.1];
+                        for (ti, &(c_i, motion_i)) in terms.iter().enumerate() {
+                            let (col_i, a_i) = (6 + c_i, -motion_i);
+                            let b_a = b * a_i;
+                            rhs[col_i] += h * a_i.dot(force0);
+                            let row_i = &mut matrix[col_i * size..col_i * size + col_i + 1];
+                            for (cj, entry) in row_i[..6].iter_mut().enumerate() {
+                                *entry += h * object_products(b_a, cj);
+                            }
+                            for &(c_j, motion_j) in &terms[..=ti] {
+                                let (col_j, a_j) = (6 + c_j, -motion_j);
+                                matrix[col_i.max(col_j) * size + col_i.min(col_j)] += h * a_j.dot(b_a);
+                            }
+                        }
+                    }
+                    for r in 0..6 {
+                        rhs[r] = object_rhs[r];
+                        matrix[r * size..r * size + r + 1].copy_from_slice(&object_block[r][..=r]);
                     }
                     factor.clear();
                     factor.extend_from_slice(&matrix);
