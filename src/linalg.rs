@@ -16,9 +16,12 @@ pub fn solve_spd(a: &[f64], b: &[f64], damping: f64) -> Option<Vec<f64>> {
 pub fn solve_spd_in_place(a: &mut [f64], b: &mut [f64], damping: f64) -> bool {
     let n = b.len();
     assert_eq!(a.len(), n * n, "solve_spd: the matrix is not n × n for n = {n}");
-    let max_diag = (0..n).map(|i| a[i * n + i]).fold(0.0f64, f64::max);
-    for i in 0..n {
-        a[i * n + i] += damping * max_diag.max(1e-300);
+    // (No damping adds exact zeros: skipped.)
+    if damping != 0.0 {
+        let max_diag = (0..n).map(|i| a[i * n + i]).fold(0.0f64, f64::max);
+        for i in 0..n {
+            a[i * n + i] += damping * max_diag.max(1e-300);
+        }
     }
     // In-place Cholesky, row by row: the lower triangle becomes L. The sums run over row slices
     // (no bounds checks in the inner loops), in index order.
@@ -53,9 +56,11 @@ pub fn solve_spd_in_place(a: &mut [f64], b: &mut [f64], damping: f64) -> bool {
     }
     for i in (0..n).rev() {
         let mut x = b[i];
-        let column_below = &a[((i + 1) * n + i).min(n * n)..];
-        for (&l_ki, &x_k) in column_below.iter().step_by(n).zip(&b[i + 1..]) {
-            x -= l_ki * x_k;
+        // Down column i of L (a plain index step: `step_by` costs twice the products).
+        let mut l_ki = (i + 1) * n + i;
+        for &x_k in &b[i + 1..] {
+            x -= a[l_ki] * x_k;
+            l_ki += n;
         }
         b[i] = x / a[i * n + i];
     }
