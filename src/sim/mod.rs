@@ -68,6 +68,29 @@ struct ContactPoint {
     area: f64,
 }
 
+/// The substep solve of an object that nothing touches, `[velocity, spin]`: the system is block
+/// diagonal (`linear` times the identity, then `angular`), and the dense Cholesky solve of it
+/// reduces, operation for operation, to these 1 × 1 solves and one 3 × 3 solve (its other
+/// products are exact zeros). `None` where that solve would fail, for the general path to handle.
+fn free_object_solve(linear: f64, angular: DMat3, momentum: DVec3, angular_momentum: DVec3) -> Option<[f64; 6]> {
+    if !(linear > 0.0) || !linear.is_finite() {
+        return None;
+    }
+    let root = linear.sqrt();
+    let mut block = [0.0; 9];
+    for r in 0..3 {
+        for c in 0..3 {
+            block[r * 3 + c] = angular.col(c)[r];
+        }
+    }
+    let mut spin = angular_momentum.to_array();
+    if !crate::linalg::solve_spd_in_place(&mut block, &mut spin, 0.0) {
+        return None;
+    }
+    let velocity = momentum.to_array().map(|b| b / root / root);
+    velocity.iter().all(|v| v.is_finite()).then_some([velocity[0], velocity[1], velocity[2], spin[0], spin[1], spin[2]])
+}
+
 /// Where the hand and object were at a substep's kinematics, for skipping the next ones.
 struct FreeFlight {
     q: Vec<f64>,
@@ -699,7 +722,20 @@ pub fn simulate_with(
                 rhs.resize(size, 0.0);
                 flips.clear();
                 flips.resize(m, 0u8);
-                for iteration in 0..=MAX_SOLVES {
+                let free_object = (contacts.is_empty() && m == 0)
+                    .then(|| {
+                        free_object_solve(
+                            mass * (1.0 + h * protocol.object_linear_damping),
+                            inertia * (1.0 + h * protocol.object_angular_damping),
+                            mass * velocity + h * (push + gravity),
+                            inertia * spin,
+                        )
+                    })
+                    .flatten();
+                if let Some(free) = free_object {
+                    solution.copy_from_slice(&free);
+                }
+                for iteration in (0..=MAX_SOLVES).filter(|_| free_object.is_none()) {
                     matrix.fill(0.0);
                     for r in 0..3 {
                         matrix[r * size + r] = mass * (1.0 + h * protocol.object_linear_damping);
