@@ -12,7 +12,8 @@ pub fn solve_spd(a: &[f64], b: &[f64], damping: f64) -> Option<Vec<f64>> {
 
 /// [`solve_spd`] without allocating, for solves in inner loops: `a` (`n × n`, row-major, `n` the
 /// length of `b`) is overwritten by its factor (lower triangle), `b` by the solution. `false`
-/// (the contents then unspecified) where [`solve_spd`] gives `None`.
+/// (the contents then unspecified) where [`solve_spd`] gives `None`. Reads only the lower
+/// triangle of `a`.
 pub fn solve_spd_in_place(a: &mut [f64], b: &mut [f64], damping: f64) -> bool {
     let n = b.len();
     assert_eq!(a.len(), n * n, "solve_spd: the matrix is not n × n for n = {n}");
@@ -37,7 +38,20 @@ pub fn solve_spd_in_place(a: &mut [f64], b: &mut [f64], damping: f64) -> bool {
         let d = d.sqrt();
         row_j[j] = d;
         let l_j = &row_j[..j];
-        for row_i in below.chunks_exact_mut(n) {
+        // Two rows at a time: their sums are independent chains, so they overlap in the pipeline
+        // and share the loads of row j (each sum still runs in index order).
+        let mut pairs = below.chunks_exact_mut(2 * n);
+        for pair in &mut pairs {
+            let (row_a, row_b) = pair.split_at_mut(n);
+            let (mut s_a, mut s_b) = (row_a[j], row_b[j]);
+            for ((&l_ak, &l_bk), &l_jk) in row_a[..j].iter().zip(&row_b[..j]).zip(l_j) {
+                s_a -= l_ak * l_jk;
+                s_b -= l_bk * l_jk;
+            }
+            row_a[j] = s_a / d;
+            row_b[j] = s_b / d;
+        }
+        for row_i in pairs.into_remainder().chunks_exact_mut(n) {
             let mut s = row_i[j];
             for (&l_ik, &l_jk) in row_i[..j].iter().zip(l_j) {
                 s -= l_ik * l_jk;
@@ -161,8 +175,18 @@ mod tests {
             .collect();
         let x: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
         let mut b: Vec<f64> = (0..n).map(|i| (0..n).map(|j| big[i * n + j] * x[j]).sum()).collect();
+        // Only the lower triangle is read (the simulator assembles no more): NaN above it.
+        let mut lower = big.clone();
+        for r in 0..n {
+            for c in r + 1..n {
+                lower[r * n + c] = f64::NAN;
+            }
+        }
+        let mut b_lower = b.clone();
         assert!(solve_spd_in_place(&mut big, &mut b, 0.0));
         assert!(b.iter().zip(&x).all(|(s, e)| (s - e).abs() < 1e-9), "{b:?} vs {x:?}");
+        assert!(solve_spd_in_place(&mut lower, &mut b_lower, 0.0));
+        assert_eq!(b_lower, b);
         let (values, vectors) = symmetric_eigen(&a, 3);
         for k in 0..3 {
             let v: Vec<f64> = (0..3).map(|r| vectors[r * 3 + k]).collect();
