@@ -507,16 +507,12 @@ mod tests {
         assert!(index.signed_distance(Vec3::new(1.0, 0.0, 0.0), 0.1).is_none());
     }
 
-    #[test]
-    fn nearest_field_is_exact_within_its_reach() {
-        let mut rng = Rng::new(5);
-        let sphere = TriMesh::sphere(0.04, 32);
-        let points: Vec<Vec3> = sample_surface(&sphere, 2000, &mut rng).iter().map(|s| s.position).collect();
-        let reach = 0.03;
-        let field = NearestField::new(&points, 0.004, reach).unwrap();
+    /// Queries on and near the sphere's surface and far out, twice each (the second from a
+    /// filled voxel), against brute force, for one cell size.
+    fn check_nearest_field(points: &[Vec3], cell: f32, reach: f32, rng: &mut Rng) {
+        let field = NearestField::new(points, cell, reach).unwrap();
         let (mut inside, mut outside) = (0, 0);
         for k in 0..4000 {
-            // Queries on and near the surface, and far out; twice each, the second from a filled voxel.
             let q = if k % 2 == 0 {
                 rng.point_in_box(Vec3::ZERO, 0.09)
             } else {
@@ -528,19 +524,31 @@ mod tests {
                     Some((i, d2)) => {
                         assert!(
                             (d2.sqrt() - brute).abs() < 1e-6 && (points[i].distance(q) - brute).abs() < 1e-6,
-                            "{q}: {} vs {brute}",
+                            "cell {cell}, {q}: {} vs {brute}",
                             d2.sqrt()
                         );
                         inside += 1;
                     }
                     None => {
-                        assert!(brute > reach - 1e-6, "{q}: none within {reach} but {brute}");
+                        assert!(brute > reach - 1e-6, "cell {cell}, {q}: none within {reach} but {brute}");
                         outside += 1;
                     }
                 }
             }
         }
-        assert!(inside > 1000 && outside > 1000, "{inside} within reach, {outside} not");
+        assert!(inside > 1000 && outside > 1000, "cell {cell}: {inside} within reach, {outside} not");
+    }
+
+    #[test]
+    fn nearest_field_is_exact_within_its_reach() {
+        let mut rng = Rng::new(5);
+        let sphere = TriMesh::sphere(0.04, 32);
+        let points: Vec<Vec3> = sample_surface(&sphere, 2000, &mut rng).iter().map(|s| s.position).collect();
+        // ContactOpt's object cells (1.5 sample spacings, 2.3 mm here) and link cells (8 mm), and
+        // one between: the field is exact at any cell size.
+        for cell in [0.0025, 0.004, 0.008] {
+            check_nearest_field(&points, cell, 0.03, &mut rng);
+        }
         assert!(NearestField::new(&points, 0.004, 0.0).is_err());
         let mut out = Vec::new();
         let grid = PointGrid::new(&points, 0.01).unwrap();

@@ -805,14 +805,8 @@ pub fn simulate_with(
                         // fallback mirrors it). The first three columns of A are the unit axes,
                         // whose products are the entries themselves.
                         let lever_block = -cross_matrix(contact.lever);
-                        let object_columns = [
-                            DVec3::X,
-                            DVec3::Y,
-                            DVec3::Z,
-                            lever_block.x_axis,
-                            lever_block.y_axis,
-                            lever_block.z_axis,
-                        ];
+                        let object_columns =
+                            [DVec3::X, DVec3::Y, DVec3::Z, lever_block.x_axis, lever_block.y_axis, lever_block.z_axis];
                         // Column j of A against B·a: the entry itself for a unit axis.
                         let object_products =
                             |b_a: DVec3, j: usize| if j < 3 { b_a[j] } else { object_columns[j].dot(b_a) };
