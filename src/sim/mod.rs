@@ -36,6 +36,23 @@
 //!   whether its drive saturates at its effort (then it holds the effort at whatever rate the
 //!   contacts allow), until nothing changes (at most 12 times).
 //!
+//! # What a substep skips
+//!
+//! A substep costs the hand's kinematics, samples of the hand points that may touch, and the
+//! solve. None of the shortcuts below changes a result, to the last bit (the hot-loop bench's
+//! checksum checks it); they only skip work whose outcome is known:
+//!
+//! * a point is sampled again only once its link has moved, relative to the object, 0.95 of its
+//!   distance when last sampled (only touching points act, and none is missed); a link with no
+//!   point due is skipped whole;
+//! * while no link is near the object and the motion since the last kinematics cannot have
+//!   closed the least gap (the object's, plus the hand's bounded per joint by `reach_per_rate`),
+//!   the kinematics and the link loop are skipped: the free flight of an object a failed grasp
+//!   let go, about half the substeps of the bench's grasps;
+//! * [`ForwardCache`] recomputes only the links below a joint that moved (never the held wrist);
+//! * the solve assembles only the lower triangle the Cholesky factorisation reads, and an
+//!   untouched object's solve runs as the 1 × 1 and 3 × 3 solves the dense one reduces to.
+//!
 //! Trials are independent: [`simulate_batch`] runs them in parallel on the CPU;
 //! [`simulate_batch_on`] steps them in lockstep around one GPU dispatch of the `sdf_sample`
 //! kernel per substep.
