@@ -281,16 +281,21 @@ fn real_hands_fingertips_match_an_independent_forward_kinematics() {
     }
 }
 
+/// The test arm (revolute, prismatic, fixed and a mimic chain), then LEAP and Inspire where
+/// `../shared/assets` has them.
+fn kinematics_models() -> Vec<RobotModel> {
+    let mut models = vec![from_str(ARM).unwrap()];
+    models.extend(real_hands());
+    models
+}
+
 #[test]
 fn forward_skips_only_products_by_exact_zeros_and_ones() {
     // `forward_into` computes only the parts of `parent · origin · motion` the motion changes;
     // the full products must give the same values exactly (`==` counts −0 and +0 as equal).
-    let mut models = vec![from_str(ARM).unwrap()];
-    models.extend(real_hands());
     let mut rng = Rng::new(5);
-    for model in &models {
-        let kinds: Vec<JointKind> = model.joints.iter().map(|j| j.kind).collect();
-        assert!(kinds.iter().any(|k| *k != JointKind::Fixed), "{}", model.name);
+    for model in &kinematics_models() {
+        assert!(model.joints.iter().any(|j| j.kind != JointKind::Fixed), "{}", model.name);
         let mut poses = vec![glam::DAffine3::ZERO; 2];
         for trial in 0..4 {
             let q = trial_configuration(&model.actuated_limits(), trial, &mut rng);
@@ -311,10 +316,8 @@ fn forward_skips_only_products_by_exact_zeros_and_ones() {
 
 #[test]
 fn forward_cache_recomputes_exactly_the_links_that_moved() {
-    let mut models = vec![from_str(ARM).unwrap()];
-    models.extend(real_hands());
     let mut rng = Rng::new(8);
-    for model in &models {
+    for model in &kinematics_models() {
         let limits = model.actuated_limits();
         let mut q = trial_configuration(&limits, 2, &mut rng);
         let mut cache = super::kinematics::ForwardCache::default();

@@ -85,29 +85,6 @@ struct ContactPoint {
     area: f64,
 }
 
-/// The substep solve of an object that nothing touches, `[velocity, spin]`: the system is block
-/// diagonal (`linear` times the identity, then `angular`), and the dense Cholesky solve of it
-/// reduces, operation for operation, to these 1 × 1 solves and one 3 × 3 solve (its other
-/// products are exact zeros). `None` where that solve would fail, for the general path to handle.
-fn free_object_solve(linear: f64, angular: DMat3, momentum: DVec3, angular_momentum: DVec3) -> Option<[f64; 6]> {
-    if !(linear > 0.0) || !linear.is_finite() {
-        return None;
-    }
-    let root = linear.sqrt();
-    let mut block = [0.0; 9];
-    for r in 0..3 {
-        for c in 0..3 {
-            block[r * 3 + c] = angular.col(c)[r];
-        }
-    }
-    let mut spin = angular_momentum.to_array();
-    if !crate::linalg::solve_spd_in_place(&mut block, &mut spin, 0.0) {
-        return None;
-    }
-    let velocity = momentum.to_array().map(|b| b / root / root);
-    velocity.iter().all(|v| v.is_finite()).then_some([velocity[0], velocity[1], velocity[2], spin[0], spin[1], spin[2]])
-}
-
 /// Where the hand and object were at a substep's kinematics, for skipping the next ones.
 struct FreeFlight {
     q: Vec<f64>,
@@ -620,12 +597,10 @@ pub fn simulate_with(
                             centre
                         }
                     };
-                    let near = centre.distance(x) <= link.radius + object.radius + 0.005;
-                    free_flight.gap = if near {
-                        f64::NEG_INFINITY
-                    } else {
-                        free_flight.gap.min(centre.distance(x) - (link.radius + object.radius + 0.005))
-                    };
+                    let (distance, near_within) = (centre.distance(x), link.radius + object.radius + 0.005);
+                    let near = distance <= near_within;
+                    free_flight.gap =
+                        if near { f64::NEG_INFINITY } else { free_flight.gap.min(distance - near_within) };
                     // The per-point test below for all of the link's points at once (the margin
                     // is far above rounding, so it skips only links whose every point it would).
                     if !near || link_slack[l] > link_motion[l] + 1e-9 {
@@ -1107,6 +1082,29 @@ fn due_points_body(free_until: &[f64], motion: f64, due: &mut [u32]) -> (usize, 
         }
     }
     (count, slack.into_iter().fold(f64::INFINITY, f64::min))
+}
+
+/// The substep solve of an object that nothing touches, `[velocity, spin]`: the system is block
+/// diagonal (`linear` times the identity, then `angular`), and the dense Cholesky solve of it
+/// reduces, operation for operation, to these 1 × 1 solves and one 3 × 3 solve (its other
+/// products are exact zeros). `None` where that solve would fail, for the general path to handle.
+fn free_object_solve(linear: f64, angular: DMat3, momentum: DVec3, angular_momentum: DVec3) -> Option<[f64; 6]> {
+    if !(linear > 0.0) || !linear.is_finite() {
+        return None;
+    }
+    let root = linear.sqrt();
+    let mut block = [0.0; 9];
+    for r in 0..3 {
+        for c in 0..3 {
+            block[r * 3 + c] = angular.col(c)[r];
+        }
+    }
+    let mut spin = angular_momentum.to_array();
+    if !crate::linalg::solve_spd_in_place(&mut block, &mut spin, 0.0) {
+        return None;
+    }
+    let velocity = momentum.to_array().map(|b| b / root / root);
+    velocity.iter().all(|v| v.is_finite()).then_some([velocity[0], velocity[1], velocity[2], spin[0], spin[1], spin[2]])
 }
 
 /// Gaussian elimination with partial pivoting for an `n × n` system (row-major `a`) that the
