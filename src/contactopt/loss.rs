@@ -198,7 +198,7 @@ pub(super) struct Workspace {
     active: Vec<(f32, usize)>,
     /// Per group of a cluster's members: the best squared distance so far and its hand point
     /// (`u32::MAX`: none yet).
-    best: Vec<(Vec4, [u32; 4])>,
+    best: Vec<([f32; 4], [u32; 4])>,
     terms: PairTerms,
 }
 
@@ -284,8 +284,7 @@ impl ContactProblem<'_> {
             ws.best.clear();
             ws.best.extend(cluster.members.chunks(4).map(|group| {
                 let reach2 = REACH_OBJECT * REACH_OBJECT;
-                let d2 = Vec4::from_array([0, 1, 2, 3].map(|lane| if lane < group.len() { reach2 } else { 0.0 }));
-                (d2, [u32::MAX; 4])
+                ([0, 1, 2, 3].map(|lane| if lane < group.len() { reach2 } else { 0.0 }), [u32::MAX; 4])
             }));
             let mut worst_d2 = REACH_OBJECT * REACH_OBJECT;
             for &(gap, l) in &ws.active {
@@ -315,7 +314,10 @@ impl ContactProblem<'_> {
                     let ey = (box_lo.y - ly).max(ly - box_hi.y).max(Vec4::ZERO);
                     let ez = (box_lo.z - lz).max(lz - box_hi.z).max(Vec4::ZERO);
                     let box_d2 = ex * ex + ey * ey + ez * ez;
-                    let mut lanes = box_d2.cmple(best.0).bitmask();
+                    let mut lanes = box_d2.cmple(Vec4::from_array(best.0)).bitmask();
+                    // Lanes picked at run time are read from arrays: indexing a `Vec4` by a
+                    // variable compiles to a jump table, an indirect branch that rarely predicts.
+                    let (lx, ly, lz) = (lx.to_array(), ly.to_array(), lz.to_array());
                     while lanes != 0 {
                         let lane = lanes.trailing_zeros() as usize;
                         lanes &= lanes - 1;
@@ -327,7 +329,7 @@ impl ContactProblem<'_> {
                             best.1[lane] = link.members[j];
                         }
                     }
-                    worst = worst.max(best.0);
+                    worst = worst.max(Vec4::from_array(best.0));
                 }
                 worst_d2 = worst.max_element();
             }

@@ -399,7 +399,7 @@ impl NearestField {
             let lane = lanes.trailing_zeros() as usize;
             // SAFETY: a lane with a real candidate holds its group's number, a small non-negative
             // integer stored exactly.
-            let group = &self.lanes[first + unsafe { best_group[lane].to_int_unchecked::<u32>() } as usize];
+            let group = &self.lanes[first + unsafe { best_group.to_array()[lane].to_int_unchecked::<u32>() } as usize];
             (group.index[lane] as usize, d2)
         })
     }
