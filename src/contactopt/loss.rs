@@ -48,8 +48,7 @@ const CLUSTER_CELL: f64 = 0.02;
 #[derive(Clone, Debug)]
 struct LinkPoints {
     link: usize,
-    /// Indices into the hand's points.
-    members: Vec<u32>,
+    /// The link's points, answering with their indices among the hand's points.
     field: NearestField,
     /// The points' bounding box, link frame.
     box_lo: Vec3A,
@@ -93,8 +92,9 @@ impl<'a> HandGeometry<'a> {
                 let (box_lo, box_hi) =
                     local.iter().fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
                 let (box_lo, box_hi) = (Vec3A::from(box_lo - 1e-6), Vec3A::from(box_hi + 1e-6));
-                let field = NearestField::new(&local, 0.008, REACH_OBJECT)?;
-                Ok(LinkPoints { link, field, members, box_lo, box_hi })
+                // Numbered as the hand's points: a query answers with the hand point itself.
+                let field = NearestField::new(&local, 0.008, REACH_OBJECT)?.renumbered(&members)?;
+                Ok(LinkPoints { link, field, box_lo, box_hi })
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(HandGeometry { model, points, links })
@@ -326,7 +326,7 @@ impl ContactProblem<'_> {
                             && d2 < best.0[lane]
                         {
                             best.0[lane] = d2;
-                            best.1[lane] = link.members[j];
+                            best.1[lane] = j as u32;
                         }
                     }
                     worst = worst.max(Vec4::from_array(best.0));

@@ -212,8 +212,8 @@ pub struct NearestField {
     upper: Vec3A,
     /// `lanes[starts[v]..starts[v + 1]]` for voxel `v`, in units of 4 candidates.
     starts: Vec<u32>,
-    /// Per group of 4 candidates: their x, y and z coordinates and their indices (`u32::MAX`
-    /// and infinite coordinates in the padding).
+    /// Per group of 4 candidates: their x, y and z coordinates and their indices (−1 and
+    /// infinite coordinates in the padding).
     lanes: Vec<CandidateLanes>,
 }
 
@@ -264,14 +264,19 @@ fn prune_dominated(
     });
 }
 
-/// Four candidates of a [`NearestField`] list, structure-of-arrays.
+/// Four candidates of a [`NearestField`] list, structure-of-arrays. The indices are floats (exact
+/// below 2²⁴) so that the scan carries the best candidate's index in the same packed selects as
+/// its distance: no second lookup, no branch.
 #[derive(Clone, Copy, Debug)]
 struct CandidateLanes {
     x: Vec4,
     y: Vec4,
     z: Vec4,
-    index: [u32; 4],
+    index: Vec4,
 }
+
+/// Indices a [`NearestField`] can return exactly (they travel as `f32`).
+const MAX_FIELD_INDEX: usize = 1 << 24;
 
 impl NearestField {
     /// A field over `points` answering queries within `reach` metres, voxels of side about
@@ -283,6 +288,14 @@ impl NearestField {
             return Err(Error::InvalidValue {
                 what: "nearest-point reach".into(),
                 problem: format!("{reach} is not positive"),
+            });
+        }
+        if points.len() > MAX_FIELD_INDEX {
+            return Err(Error::LimitExceeded {
+                what: "a nearest-point field".into(),
+                limit: "points exactly numbered in f32 (2^24)",
+                requested: points.len() as u64,
+                max: MAX_FIELD_INDEX as u64,
             });
         }
         let grid = PointGrid::new(points, cell)?;
@@ -341,12 +354,12 @@ impl NearestField {
                         x: Vec4::INFINITY,
                         y: Vec4::INFINITY,
                         z: Vec4::INFINITY,
-                        index: [u32::MAX; 4],
+                        index: Vec4::splat(-1.0),
                     };
                     for (lane, &i) in group.iter().enumerate() {
                         let p = points[i as usize];
                         (group_lanes.x[lane], group_lanes.y[lane], group_lanes.z[lane]) = (p.x, p.y, p.z);
-                        group_lanes.index[lane] = i;
+                        group_lanes.index[lane] = i as f32;
                     }
                     lanes.push(group_lanes);
                 }
@@ -355,6 +368,32 @@ impl NearestField {
         }
         let upper = Vec3A::from_array(dims.map(|d| d as f32));
         Ok(NearestField { reach, origin: origin.into(), inv_cell: 1.0 / cell, dims, upper, starts, lanes })
+    }
+
+    /// The field with its points renumbered, point `i` answering as `numbers[i]`: a field over a
+    /// subset of a larger set can return the larger set's numbers. Errors: `numbers` shorter than
+    /// a point index or a number of 2²⁴ or more.
+    pub fn renumbered(mut self, numbers: &[u32]) -> Result<NearestField> {
+        if let Some(&n) = numbers.iter().find(|&&n| n as usize >= MAX_FIELD_INDEX) {
+            return Err(Error::LimitExceeded {
+                what: "a nearest-point field's point numbers".into(),
+                limit: "numbers exact in f32 (2^24)",
+                requested: u64::from(n) + 1,
+                max: MAX_FIELD_INDEX as u64,
+            });
+        }
+        for group in &mut self.lanes {
+            let mut index = group.index.to_array();
+            for i in index.iter_mut().filter(|i| **i >= 0.0) {
+                *i = *numbers.get(*i as usize).ok_or_else(|| Error::ShapeMismatch {
+                    what: "nearest-point field numbers".into(),
+                    expected: *i as usize + 1,
+                    got: numbers.len(),
+                })? as f32;
+            }
+            group.index = Vec4::from_array(index);
+        }
+        Ok(self)
     }
 
     /// The reach given at construction, metres.
@@ -379,28 +418,32 @@ impl NearestField {
         }
         .map(|c| c as usize);
         let key = (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0];
-        let (first, last) = (self.starts[key] as usize, self.starts[key + 1] as usize);
-        // Per lane, the best distance so far and the group it came from; the padding's infinite
+        // SAFETY: `key` is a voxel of the table (each coordinate below its dimension), and
+        // `starts` holds one entry per voxel and one more, each at most `lanes.len()`, in order.
+        let run = unsafe {
+            let (first, last) = (*self.starts.get_unchecked(key) as usize, *self.starts.get_unchecked(key + 1) as usize);
+            self.lanes.get_unchecked(first..last)
+        };
+        // Per lane, the best distance so far and its candidate's index; the padding's infinite
         // coordinates give infinite distances, never chosen.
         let (px, py, pz) = (Vec4::splat(p.x), Vec4::splat(p.y), Vec4::splat(p.z));
         let mut best_d2 = Vec4::splat(self.reach * self.reach);
-        let mut best_group = Vec4::splat(-1.0);
-        for (g, group) in self.lanes[first..last].iter().enumerate() {
+        let mut best_index = Vec4::splat(-1.0);
+        for group in run {
             let (dx, dy, dz) = (group.x - px, group.y - py, group.z - pz);
             let d2 = dx * dx + dy * dy + dz * dz;
             let closer = d2.cmple(best_d2);
             best_d2 = Vec4::select(closer, d2, best_d2);
-            best_group = Vec4::select(closer, Vec4::splat(g as f32), best_group);
+            best_index = Vec4::select(closer, group.index, best_index);
         }
         let d2 = best_d2.min_element();
         // The first lane holding the minimum that came from a real candidate.
-        let lanes = (best_d2.cmpeq(Vec4::splat(d2)) & best_group.cmpge(Vec4::ZERO)).bitmask();
+        let lanes = (best_d2.cmpeq(Vec4::splat(d2)) & best_index.cmpge(Vec4::ZERO)).bitmask();
         (lanes != 0).then(|| {
-            let lane = lanes.trailing_zeros() as usize;
-            // SAFETY: a lane with a real candidate holds its group's number, a small non-negative
-            // integer stored exactly.
-            let group = &self.lanes[first + unsafe { best_group.to_array()[lane].to_int_unchecked::<u32>() } as usize];
-            (group.index[lane] as usize, d2)
+            // SAFETY: a lane with a real candidate holds its index, a non-negative integer below
+            // 2²⁴ stored exactly.
+            let index = unsafe { best_index.to_array()[lanes.trailing_zeros() as usize].to_int_unchecked::<u32>() };
+            (index as usize, d2)
         })
     }
 }
@@ -550,6 +593,17 @@ mod tests {
             check_nearest_field(&points, cell, 0.03, &mut rng);
         }
         assert!(NearestField::new(&points, 0.004, 0.0).is_err());
+        // Renumbered, the same queries answer with the new numbers of the same points.
+        let field = NearestField::new(&points, 0.004, 0.03).unwrap();
+        let numbers: Vec<u32> = (0..points.len() as u32).map(|i| 3 * i + 1).collect();
+        let renumbered = field.clone().renumbered(&numbers).unwrap();
+        for _ in 0..500 {
+            let q = rng.point_in_box(Vec3::ZERO, 0.06);
+            let expected = field.nearest(q).map(|(i, d2)| (numbers[i] as usize, d2));
+            assert_eq!(renumbered.nearest(q), expected, "{q}");
+        }
+        assert!(field.clone().renumbered(&numbers[..10]).is_err(), "numbers missing for most points");
+        assert!(field.renumbered(&vec![1 << 24; points.len()]).is_err(), "numbers not exact in f32");
         let mut out = Vec::new();
         let grid = PointGrid::new(&points, 0.01).unwrap();
         grid.within(points[7], 0.01, &mut out);
