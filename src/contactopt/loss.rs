@@ -11,10 +11,16 @@
 //! * object → hand: the hand moves, but each link is rigid, so every link gets a [`NearestField`]
 //!   over its own points in its own frame. Object samples are taken a cluster of nearby samples
 //!   at a time: the links whose point boxes (in their own frames) can come within reach of the
-//!   cluster's bounding sphere, nearest first, stopping at the first link farther than every
-//!   member's best distance so far. Per link, four members at a time are carried into the link
-//!   frame and measured against its box (SIMD lanes); only members whose box distance is within
+//!   cluster's bounding sphere (every link against eight spheres at a time), nearest first,
+//!   stopping at the first link farther than every member's best distance so far. Per link,
+//!   eight members at a time are carried into the link frame and measured against its box (one
+//!   AVX2 register per coordinate, chosen at run time); only members whose box distance is within
 //!   their best so far ask the link's field.
+//!
+//! What made the searches fast, measured with instruction counts and side-by-side timings
+//! (`benches/hot_loops.rs`): no run-time indexing of SIMD vectors (a `Vec4` indexed by a variable
+//! lane compiles to a jump table whose indirect branch rarely predicts), candidates that carry
+//! their own index through the field's packed selects, and groups as wide as the register.
 //!
 //! The searches only pick pairs. Their terms (capsule contact, asymmetric L1, penetration) are
 //! computed together afterwards, down f64 columns (`terms.rs`).
@@ -26,7 +32,7 @@
 
 use std::collections::BTreeMap;
 
-use glam::{Affine3A, DAffine3, DMat4, DVec3, Vec3, Vec3A, Vec4};
+use glam::{Affine3A, DAffine3, DMat4, DVec3, Vec3, Vec3A};
 
 use super::terms::{PairTerms, TermWeights, no_contact_cost};
 use super::{ContactOptOptions, ContactProblem, GraspMeasures};
@@ -101,17 +107,36 @@ impl<'a> HandGeometry<'a> {
     }
 }
 
-/// Object samples near each other, with their bounding sphere.
+/// Members per group in the object → hand scan: one AVX2 register of `f32` (two SSE ones
+/// elsewhere).
+const LANES: usize = 8;
+
+/// One value per lane of a group.
+type Lanes = [f32; LANES];
+
+/// `a` if `a > b`, else `b`: the SSE `maxps` rule (as glam's `max`), which the lane loops use so
+/// that they compile to one instruction and give the bits the vector types did.
+#[inline(always)]
+fn max_ps(a: f32, b: f32) -> f32 {
+    if a > b { a } else { b }
+}
+
+/// Object samples near each other.
 #[derive(Clone, Debug)]
 struct Cluster {
     members: Vec<u32>,
-    /// The members' positions, four per group in member order (structure of arrays; the last
-    /// group padded with [`FAR`] points), for the scan's four-at-a-time box tests.
-    lanes: Vec<[Vec4; 3]>,
-    /// The members' bounding sphere, grown by a rounding margin (single precision: the tests
-    /// against link boxes must never rule out a member that rounding puts on the boundary).
-    centre: Vec3A,
-    radius: f32,
+    /// The members' positions, [`LANES`] per group in member order (structure of arrays; the last
+    /// group padded with [`FAR`] points), for the scan's group-at-a-time box tests.
+    lanes: Vec<[Lanes; 3]>,
+}
+
+/// The clusters' bounding spheres, [`LANES`] per group (structure of arrays; the padding at
+/// [`FAR`] with radius 0), each grown by a rounding margin (single precision: the tests against
+/// link boxes must never rule out a member that rounding puts on the boundary).
+#[derive(Clone, Debug)]
+struct ClusterSpheres {
+    centre: [Lanes; 3],
+    radius: Lanes,
 }
 
 /// Where a cluster's padding lanes sit (metres): far enough that no link box is ever near, finite
@@ -127,6 +152,7 @@ pub struct ObjectGeometry {
     pub surface: SurfaceIndex,
     field: NearestField,
     clusters: Vec<Cluster>,
+    spheres: Vec<ClusterSpheres>,
 }
 
 impl ObjectGeometry {
@@ -140,14 +166,13 @@ impl ObjectGeometry {
             let key = p.as_dvec3().to_array().map(|c| (c / CLUSTER_CELL).floor() as i64);
             cells.entry(key).or_default().push(i as u32);
         }
-        let clusters = cells
+        let clusters: Vec<Cluster> = cells
             .into_values()
             .map(|members| {
-                let (centre, radius) = bounding_sphere(members.iter().map(|&i| samples[i as usize].as_dvec3()));
                 let lanes = members
-                    .chunks(4)
+                    .chunks(LANES)
                     .map(|group| {
-                        let mut lanes = [Vec4::splat(FAR); 3];
+                        let mut lanes = [[FAR; LANES]; 3];
                         for (lane, &i) in group.iter().enumerate() {
                             for (axis, column) in lanes.iter_mut().enumerate() {
                                 column[lane] = samples[i as usize][axis];
@@ -156,11 +181,25 @@ impl ObjectGeometry {
                         lanes
                     })
                     .collect();
-                let radius = radius as f32 * (1.0 + 1e-5) + 1e-6;
-                Cluster { members, lanes, centre: Vec3A::from(centre.as_vec3()), radius }
+                Cluster { members, lanes }
             })
             .collect();
-        Ok(ObjectGeometry { surface, field, clusters })
+        let spheres = clusters
+            .chunks(LANES)
+            .map(|group| {
+                let mut spheres = ClusterSpheres { centre: [[FAR; LANES]; 3], radius: [0.0; LANES] };
+                for (lane, cluster) in group.iter().enumerate() {
+                    let (centre, radius) =
+                        bounding_sphere(cluster.members.iter().map(|&i| samples[i as usize].as_dvec3()));
+                    for (axis, column) in spheres.centre.iter_mut().enumerate() {
+                        column[lane] = centre.as_vec3()[axis];
+                    }
+                    spheres.radius[lane] = radius as f32 * (1.0 + 1e-5) + 1e-6;
+                }
+                spheres
+            })
+            .collect();
+        Ok(ObjectGeometry { surface, field, clusters, spheres })
     }
 
     /// `n` area-uniform samples of `mesh` (object frame), prepared. Penetration is measured along
@@ -195,10 +234,14 @@ pub(super) struct Workspace {
     grad_points: Vec<DVec3>,
     /// Per prepared link: the object-to-link transform.
     link_T_object: Vec<Affine3A>,
+    /// Per prepared link, per cluster (a row of whole groups): the gap between the link's box and
+    /// the cluster's sphere.
+    gaps: Vec<f32>,
+    /// A cluster's links within reach: gap and link.
     active: Vec<(f32, usize)>,
     /// Per group of a cluster's members: the best squared distance so far and its hand point
     /// (`u32::MAX`: none yet).
-    best: Vec<([f32; 4], [u32; 4])>,
+    best: Vec<(Lanes, [u32; LANES])>,
     terms: PairTerms,
 }
 
@@ -220,6 +263,150 @@ pub(super) fn configuration_gradient(
         moment[point.link as usize] += p.cross(*g);
     }
     gradient.copy_from_slice(&hand.model.gradient_from_link_forces(poses, &force, &moment));
+}
+
+/// The object → hand search of [`ContactProblem::evaluate`]: every object sample's nearest hand
+/// point within reach pushed as a pair into `ws.terms` (`ws.link_T_object` set); returns `loss`
+/// plus the cost of the samples without one, added in sample order.
+fn object_pairs(
+    problem: &ContactProblem,
+    options: &ContactOptOptions,
+    weights: &TermWeights,
+    ws: &mut Workspace,
+    loss: f64,
+) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the processor supports AVX2, checked just above.
+        return unsafe { object_pairs_avx2(problem, options, weights, ws, loss) };
+    }
+    object_pairs_body(problem, options, weights, ws, loss)
+}
+
+/// [`object_pairs_body`] compiled for AVX2: a group's eight lanes in one register (no FMA: the
+/// same bits as without).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn object_pairs_avx2(
+    problem: &ContactProblem,
+    options: &ContactOptOptions,
+    weights: &TermWeights,
+    ws: &mut Workspace,
+    loss: f64,
+) -> f64 {
+    object_pairs_body(problem, options, weights, ws, loss)
+}
+
+/// The lane loops below run over fixed-size arrays so that they compile to packed instructions;
+/// each lane's arithmetic is that of glam's `transform_point3a`, `max` and `length` in their order.
+#[inline(always)]
+fn object_pairs_body(
+    problem: &ContactProblem,
+    options: &ContactOptOptions,
+    weights: &TermWeights,
+    ws: &mut Workspace,
+    mut loss: f64,
+) -> f64 {
+    let (hand, object) = (problem.hand, problem.object);
+    // Every link's box against every cluster's sphere, a group of spheres at a time.
+    let row = LANES * object.spheres.len();
+    ws.gaps.clear();
+    for (link, link_T_object) in hand.links.iter().zip(&ws.link_T_object) {
+        let m = link_T_object.matrix3;
+        let (t, lo, hi) = (link_T_object.translation, link.box_lo, link.box_hi);
+        for spheres in &object.spheres {
+            let [x, y, z] = &spheres.centre;
+            let mut gaps = [0.0; LANES];
+            for lane in 0..LANES {
+                let (px, py, pz) = (x[lane], y[lane], z[lane]);
+                let cx = px * m.x_axis.x + py * m.y_axis.x + pz * m.z_axis.x + t.x;
+                let cy = px * m.x_axis.y + py * m.y_axis.y + pz * m.z_axis.y + t.y;
+                let cz = px * m.x_axis.z + py * m.y_axis.z + pz * m.z_axis.z + t.z;
+                let ex = max_ps(max_ps(lo.x - cx, cx - hi.x), 0.0);
+                let ey = max_ps(max_ps(lo.y - cy, cy - hi.y), 0.0);
+                let ez = max_ps(max_ps(lo.z - cz, cz - hi.z), 0.0);
+                gaps[lane] = (ex * ex + ey * ey + ez * ez).sqrt() - spheres.radius[lane];
+            }
+            ws.gaps.extend_from_slice(&gaps);
+        }
+    }
+    let reach2 = REACH_OBJECT * REACH_OBJECT;
+    for (c, cluster) in object.clusters.iter().enumerate() {
+        // Links whose box can come within reach of the cluster's sphere, nearest first: the
+        // best distances found early rule the farther links out.
+        ws.active.clear();
+        for l in 0..hand.links.len() {
+            let gap = ws.gaps[l * row + c];
+            if gap <= REACH_OBJECT {
+                ws.active.push((gap, l));
+            }
+        }
+        if ws.active.is_empty() {
+            for &i in &cluster.members {
+                loss += weights.object * no_contact_cost(options, problem.object_targets[i as usize]);
+            }
+            continue;
+        }
+        ws.active.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        // The padding lanes start at 0, never improved on, so that the largest best distance
+        // is a real member's.
+        ws.best.clear();
+        ws.best.extend(cluster.members.chunks(LANES).map(|group| {
+            (std::array::from_fn(|lane| if lane < group.len() { reach2 } else { 0.0 }), [u32::MAX; LANES])
+        }));
+        let mut worst_d2 = reach2;
+        for &(gap, l) in &ws.active {
+            // Every member is at least `gap` from this link's box and from all the farther
+            // links': once that exceeds every member's best distance, the cluster is done.
+            if gap > 0.0 && gap * gap > worst_d2 {
+                break;
+            }
+            let (link, link_T_object) = (&hand.links[l], &ws.link_T_object[l]);
+            let m = link_T_object.matrix3;
+            let (t, lo, hi) = (link_T_object.translation, link.box_lo, link.box_hi);
+            let mut worst = [0.0; LANES];
+            for (best, [x, y, z]) in ws.best.iter_mut().zip(&cluster.lanes) {
+                // The group's members into the link frame, then their squared distances to the
+                // link's box: the link's points are at least that far, so only members whose
+                // box distance is within their best distance so far ask the link's field.
+                let (mut lx, mut ly, mut lz) = ([0.0; LANES], [0.0; LANES], [0.0; LANES]);
+                let mut lanes = 0u32;
+                for lane in 0..LANES {
+                    let (px, py, pz) = (x[lane], y[lane], z[lane]);
+                    lx[lane] = px * m.x_axis.x + py * m.y_axis.x + pz * m.z_axis.x + t.x;
+                    ly[lane] = px * m.x_axis.y + py * m.y_axis.y + pz * m.z_axis.y + t.y;
+                    lz[lane] = px * m.x_axis.z + py * m.y_axis.z + pz * m.z_axis.z + t.z;
+                    let ex = max_ps(max_ps(lo.x - lx[lane], lx[lane] - hi.x), 0.0);
+                    let ey = max_ps(max_ps(lo.y - ly[lane], ly[lane] - hi.y), 0.0);
+                    let ez = max_ps(max_ps(lo.z - lz[lane], lz[lane] - hi.z), 0.0);
+                    lanes |= u32::from(ex * ex + ey * ey + ez * ez <= best.0[lane]) << lane;
+                }
+                while lanes != 0 {
+                    let lane = lanes.trailing_zeros() as usize;
+                    lanes &= lanes - 1;
+                    if let Some((k, d2)) = link.field.nearest(Vec3::new(lx[lane], ly[lane], lz[lane]))
+                        && d2 < best.0[lane]
+                    {
+                        best.0[lane] = d2;
+                        best.1[lane] = k as u32;
+                    }
+                }
+                for lane in 0..LANES {
+                    worst[lane] = max_ps(worst[lane], best.0[lane]);
+                }
+            }
+            worst_d2 = worst.into_iter().fold(0.0, max_ps);
+        }
+        for (group, best) in cluster.members.chunks(LANES).zip(&ws.best) {
+            for (&i, &k) in group.iter().zip(&best.1) {
+                match k {
+                    u32::MAX => loss += weights.object * no_contact_cost(options, problem.object_targets[i as usize]),
+                    k => ws.terms.push_object(i as usize, k as usize, problem.object_targets[i as usize]),
+                }
+            }
+        }
+    }
+    loss
 }
 
 impl ContactProblem<'_> {
@@ -261,87 +448,7 @@ impl ContactProblem<'_> {
         ws.link_T_object.clear();
         ws.link_T_object
             .extend(hand.links.iter().map(|l| Affine3A::from_mat4(DMat4::from(ws.poses[l.link].inverse()).as_mat4())));
-        for cluster in &object.clusters {
-            // Links whose box can come within reach of the cluster's sphere, nearest first: the
-            // best distances found early rule the farther links out.
-            ws.active.clear();
-            for (l, (link, link_T_object)) in hand.links.iter().zip(&ws.link_T_object).enumerate() {
-                let centre = link_T_object.transform_point3a(cluster.centre);
-                let gap = (link.box_lo - centre).max(centre - link.box_hi).max(Vec3A::ZERO).length() - cluster.radius;
-                if gap <= REACH_OBJECT {
-                    ws.active.push((gap, l));
-                }
-            }
-            if ws.active.is_empty() {
-                for &i in &cluster.members {
-                    loss += weights.object * no_contact_cost(options, self.object_targets[i as usize]);
-                }
-                continue;
-            }
-            ws.active.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-            // The padding lanes start at 0, never improved on, so that the largest best distance
-            // is a real member's.
-            ws.best.clear();
-            ws.best.extend(cluster.members.chunks(4).map(|group| {
-                let reach2 = REACH_OBJECT * REACH_OBJECT;
-                ([0, 1, 2, 3].map(|lane| if lane < group.len() { reach2 } else { 0.0 }), [u32::MAX; 4])
-            }));
-            let mut worst_d2 = REACH_OBJECT * REACH_OBJECT;
-            for &(gap, l) in &ws.active {
-                // Every member is at least `gap` from this link's box and from all the farther
-                // links': once that exceeds every member's best distance, the cluster is done.
-                if gap > 0.0 && gap * gap > worst_d2 {
-                    break;
-                }
-                let (link, link_T_object) = (&hand.links[l], &ws.link_T_object[l]);
-                let (x_axis, y_axis, z_axis, t) = (
-                    link_T_object.matrix3.x_axis,
-                    link_T_object.matrix3.y_axis,
-                    link_T_object.matrix3.z_axis,
-                    link_T_object.translation,
-                );
-                let (box_lo, box_hi) = (link.box_lo, link.box_hi);
-                let mut worst = Vec4::ZERO;
-                for (best, [x, y, z]) in ws.best.iter_mut().zip(&cluster.lanes) {
-                    // Four members into the link frame (the sums in `transform_point3a`'s order),
-                    // then their squared distances to the link's box: the link's points are at
-                    // least that far, so only members whose box distance is within their best
-                    // distance so far ask the link's field.
-                    let lx = *x * x_axis.x + *y * y_axis.x + *z * z_axis.x + t.x;
-                    let ly = *x * x_axis.y + *y * y_axis.y + *z * z_axis.y + t.y;
-                    let lz = *x * x_axis.z + *y * y_axis.z + *z * z_axis.z + t.z;
-                    let ex = (box_lo.x - lx).max(lx - box_hi.x).max(Vec4::ZERO);
-                    let ey = (box_lo.y - ly).max(ly - box_hi.y).max(Vec4::ZERO);
-                    let ez = (box_lo.z - lz).max(lz - box_hi.z).max(Vec4::ZERO);
-                    let box_d2 = ex * ex + ey * ey + ez * ez;
-                    let mut lanes = box_d2.cmple(Vec4::from_array(best.0)).bitmask();
-                    // Lanes picked at run time are read from arrays: indexing a `Vec4` by a
-                    // variable compiles to a jump table, an indirect branch that rarely predicts.
-                    let (lx, ly, lz) = (lx.to_array(), ly.to_array(), lz.to_array());
-                    while lanes != 0 {
-                        let lane = lanes.trailing_zeros() as usize;
-                        lanes &= lanes - 1;
-                        let point = Vec3::new(lx[lane], ly[lane], lz[lane]);
-                        if let Some((j, d2)) = link.field.nearest(point)
-                            && d2 < best.0[lane]
-                        {
-                            best.0[lane] = d2;
-                            best.1[lane] = j as u32;
-                        }
-                    }
-                    worst = worst.max(Vec4::from_array(best.0));
-                }
-                worst_d2 = worst.max_element();
-            }
-            for (group, best) in cluster.members.chunks(4).zip(&ws.best) {
-                for (&i, &k) in group.iter().zip(&best.1) {
-                    match k {
-                        u32::MAX => loss += weights.object * no_contact_cost(options, self.object_targets[i as usize]),
-                        k => ws.terms.push_object(i as usize, k as usize, self.object_targets[i as usize]),
-                    }
-                }
-            }
-        }
+        loss = object_pairs(self, options, &weights, ws, loss);
         loss += ws.terms.evaluate(self, options, &weights, &ws.positions, &mut ws.grad_points);
         let (mut penetrations, mut gaps) = (Vec::new(), Vec::new());
         if measure {
@@ -367,5 +474,43 @@ impl ContactProblem<'_> {
             median_penetration: median(penetrations),
             median_contact_gap: median(gaps),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The object → hand search gives the same pairs and the same cost bits compiled for AVX2 as
+    /// portably, at the bench grasp and with the wrist moved around it.
+    #[test]
+    fn object_pairs_are_the_same_bits_with_and_without_avx2() {
+        crate::bench::with_contactopt_problem(|problem, q0, _| {
+            let options = ContactOptOptions::default();
+            let weights = TermWeights::new(problem, &options);
+            let tx = problem.hand.model.actuated_names().iter().position(|n| *n == "wrist_tx").unwrap();
+            let mut ws = Workspace::default();
+            for shift in [-0.02, -0.005, 0.0, 0.004, 0.015] {
+                let mut q = q0.to_vec();
+                q[tx] += shift;
+                // Sets the link transforms for `q`.
+                problem.evaluate(&q, &options, None, false, &mut ws);
+                let mut run = |body: fn(&ContactProblem, &ContactOptOptions, &TermWeights, &mut Workspace, f64) -> f64| {
+                    ws.terms.clear();
+                    let loss = body(problem, &options, &weights, &mut ws, 0.25);
+                    (loss.to_bits(), ws.terms.pairs().to_vec())
+                };
+                let portable = run(object_pairs_body);
+                assert!(!portable.1.is_empty(), "shift {shift}: no object sample near the hand");
+                #[cfg(target_arch = "x86_64")]
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the processor supports AVX2, checked just above.
+                    let avx2 = run(|p, o, w, ws, l| unsafe { object_pairs_avx2(p, o, w, ws, l) });
+                    assert_eq!(portable, avx2, "shift {shift}");
+                }
+            }
+            Ok(())
+        })
+        .unwrap();
     }
 }

@@ -175,6 +175,12 @@ impl PairTerms {
         columns.cost.iter().sum()
     }
 
+    /// The pairs pushed since the last [`PairTerms::clear`].
+    #[cfg(test)]
+    pub(super) fn pairs(&self) -> &[(u32, u32, f32)] {
+        &self.pairs
+    }
+
     /// The hand pairs of the last [`PairTerms::evaluate`]: hand point and its signed depth along
     /// its nearest sample's normal (metres, negative inside).
     pub(super) fn hand_depths(&self) -> impl Iterator<Item = (usize, f64)> + '_ {
