@@ -8,8 +8,14 @@
 //! penetration). Evaluated pair by pair with its gathers and scatters interleaved, that formula
 //! was a large share of an evaluation. Here the pairs' coordinates are first gathered into columns
 //! (structure of arrays), the formula then runs down the columns in one branch-free loop the
-//! compiler vectorises (four pairs per instruction where the processor has AVX2, chosen at run
-//! time; two with SSE2), and the gradients are scattered back to the hand points last.
+//! compiler vectorises (eight pairs per instruction where the processor has AVX2, chosen at run
+//! time; four with SSE2), and the gradients are scattered back to the hand points last.
+//!
+//! Every term depends on the hand point `h` and the sample `o` only through their offset
+//! `d = h − o` (and the sample's normal), so the gather forms `d` in `f64` and the columns hold it
+//! in `f32`: rounded relative to its own size (millimetres), not to the coordinates' (a tenth of a
+//! metre), it keeps the loss smooth to about 1e-7 of a term, while eight pairs fit one AVX2
+//! register. The costs are summed in `f64`.
 //!
 //! A point without a pair (nothing within reach) has no contact: its cost is a constant,
 //! [`no_contact_cost`], and it has no gradient.
@@ -23,17 +29,19 @@ use crate::kernels::contact::ContactModel;
 /// `|Δ + asym · ReLU(Δ)|` with `Δ = target − value`, and its derivative with respect to `value`
 /// (branch-free: `copysign` for the sign, selects for the slope).
 #[inline(always)]
-fn asymmetric_l1(asymmetry: f64, target: f64, value: f64) -> (f64, f64) {
+fn asymmetric_l1(asymmetry: f32, target: f32, value: f32) -> (f32, f32) {
     let delta = target - value;
     let weighted = delta + asymmetry * delta.max(0.0);
     let slope = 1.0 + if delta > 0.0 { asymmetry } else { 0.0 };
-    (weighted.abs(), -1f64.copysign(weighted) * slope)
+    (weighted.abs(), -1f32.copysign(weighted) * slope)
 }
 
-/// The cost of a point with target `target` and no contact (nothing within reach), unweighted.
+/// The cost of a point with target `target` and no contact (nothing within reach), unweighted:
+/// [`asymmetric_l1`] at value 0, in `f64`.
 #[inline]
 pub(super) fn no_contact_cost(options: &ContactOptOptions, target: f32) -> f64 {
-    asymmetric_l1(options.asymmetry, f64::from(target), 0.0).0
+    let delta = f64::from(target);
+    (delta + options.asymmetry * delta.max(0.0)).abs()
 }
 
 /// The loss weights per hand point and per object sample (the terms are means).
@@ -54,43 +62,40 @@ impl TermWeights {
     }
 }
 
-/// The columns of the gathered pairs: hand point `h`, object sample `o` and its unit normal `n`
-/// (object frame, metres), the target; out, the weighted cost, its gradient with respect to `h`
-/// and the signed depth `(h − o)·n`.
+/// The columns of the gathered pairs: the offset `d = h − o` of hand point `h` from object sample
+/// `o`, the sample's unit normal `n` (object frame, metres), the target; out, the weighted cost,
+/// its gradient with respect to `h` and the signed depth `d·n`.
 #[derive(Default)]
 struct Columns {
-    h: [Vec<f64>; 3],
-    o: [Vec<f64>; 3],
-    n: [Vec<f64>; 3],
-    target: Vec<f64>,
-    cost: Vec<f64>,
-    gradient: [Vec<f64>; 3],
-    depth: Vec<f64>,
+    d: [Vec<f32>; 3],
+    n: [Vec<f32>; 3],
+    target: Vec<f32>,
+    cost: Vec<f32>,
+    gradient: [Vec<f32>; 3],
+    depth: Vec<f32>,
 }
 
 impl Columns {
     /// The columns of `pairs`, each `(hand point, object sample, target)`.
     fn gather(&mut self, pairs: &[(u32, u32, f32)], positions: &[DVec3], samples: &[SurfacePoint]) {
-        let columns = self.h.iter_mut().chain(&mut self.o).chain(&mut self.n).chain(&mut self.gradient);
+        let columns = self.d.iter_mut().chain(&mut self.n).chain(&mut self.gradient);
         for column in columns.chain([&mut self.target, &mut self.cost, &mut self.depth]) {
             column.resize(pairs.len(), 0.0);
         }
         // Slices of the pairs' length: the writes need no bounds checks.
         let count = pairs.len();
-        let [hx, hy, hz] = &mut self.h;
-        let (hx, hy, hz) = (&mut hx[..count], &mut hy[..count], &mut hz[..count]);
-        let [ox, oy, oz] = &mut self.o;
-        let (ox, oy, oz) = (&mut ox[..count], &mut oy[..count], &mut oz[..count]);
+        let [dx, dy, dz] = &mut self.d;
+        let (dx, dy, dz) = (&mut dx[..count], &mut dy[..count], &mut dz[..count]);
         let [nx, ny, nz] = &mut self.n;
         let (nx, ny, nz) = (&mut nx[..count], &mut ny[..count], &mut nz[..count]);
         let targets = &mut self.target[..count];
         for (j, &(k, i, target)) in pairs.iter().enumerate() {
             let (h, sample) = (positions[k as usize], &samples[i as usize]);
-            (hx[j], hy[j], hz[j]) = (h.x, h.y, h.z);
-            let (o, n) = (sample.position.as_dvec3(), sample.normal.as_dvec3());
-            (ox[j], oy[j], oz[j]) = (o.x, o.y, o.z);
+            let d = (h - sample.position.as_dvec3()).as_vec3();
+            (dx[j], dy[j], dz[j]) = (d.x, d.y, d.z);
+            let n = sample.normal;
             (nx[j], ny[j], nz[j]) = (n.x, n.y, n.z);
-            targets[j] = f64::from(target);
+            targets[j] = target;
         }
     }
 }
@@ -99,11 +104,11 @@ impl Columns {
 #[derive(Clone, Copy)]
 struct Kind {
     model: ContactModel,
-    asymmetry: f64,
-    weight: f64,
+    asymmetry: f32,
+    weight: f32,
     /// Penetration weight (0 for object samples, which have no penetration term) and allowance.
-    penetration: f64,
-    allowance: f64,
+    penetration: f32,
+    allowance: f32,
 }
 
 /// The nearest pairs of one evaluation: hand points with their nearest object sample, then object
@@ -155,24 +160,24 @@ impl PairTerms {
         columns.gather(&self.pairs, positions, &problem.object.surface.points);
         let base = Kind {
             model: options.model,
-            asymmetry: options.asymmetry,
-            weight: weights.hand,
-            penetration: weights.penetration,
-            allowance: options.allowance,
+            asymmetry: options.asymmetry as f32,
+            weight: weights.hand as f32,
+            penetration: weights.penetration as f32,
+            allowance: options.allowance as f32,
         };
         run_terms(columns, 0..self.hand_pairs, base);
         run_terms(
             columns,
             self.hand_pairs..self.pairs.len(),
-            Kind { weight: weights.object, penetration: 0.0, ..base },
+            Kind { weight: weights.object as f32, penetration: 0.0, ..base },
         );
         let count = self.pairs.len();
         let [gx, gy, gz] = &columns.gradient;
         let (gx, gy, gz) = (&gx[..count], &gy[..count], &gz[..count]);
         for (j, &(k, _, _)) in self.pairs.iter().enumerate() {
-            grad_points[k as usize] += DVec3::new(gx[j], gy[j], gz[j]);
+            grad_points[k as usize] += DVec3::new(f64::from(gx[j]), f64::from(gy[j]), f64::from(gz[j]));
         }
-        columns.cost.iter().sum()
+        columns.cost.iter().map(|&c| f64::from(c)).sum()
     }
 
     /// The pairs pushed since the last [`PairTerms::clear`].
@@ -184,7 +189,7 @@ impl PairTerms {
     /// The hand pairs of the last [`PairTerms::evaluate`]: hand point and its signed depth along
     /// its nearest sample's normal (metres, negative inside).
     pub(super) fn hand_depths(&self) -> impl Iterator<Item = (usize, f64)> + '_ {
-        self.pairs[..self.hand_pairs].iter().zip(&self.columns.depth).map(|(p, d)| (p.0 as usize, *d))
+        self.pairs[..self.hand_pairs].iter().zip(&self.columns.depth).map(|(p, d)| (p.0 as usize, f64::from(*d)))
     }
 }
 
@@ -212,14 +217,13 @@ unsafe fn run_terms_avx2(columns: &mut Columns, range: std::ops::Range<usize>, k
 fn run_terms_body(columns: &mut Columns, range: std::ops::Range<usize>, kind: Kind) {
     match kind.model {
         ContactModel::Capsule { top, bottom, radius } => {
-            let (lo, hi) = (f64::from(top.min(bottom)), f64::from(top.max(bottom)));
-            let inv_radius = 1.0 / f64::from(radius);
-            terms_loop(columns, range, kind, |h, o, n| {
+            let (lo, hi) = (top.min(bottom), top.max(bottom));
+            let inv_radius = 1.0 / radius;
+            terms_loop(columns, range, kind, |d, n| {
                 // The closest axis point is `o + s·n`, the axial coordinate `s` clamped into the
-                // axis; every operation in `contact_value`'s order, so the bits are the same.
-                let d = [h[0] - o[0], h[1] - o[1], h[2] - o[2]];
+                // axis (`contact_value`'s formula, relative to `o`).
                 let s = (d[0] * n[0] + d[1] * n[1] + d[2] * n[2]).max(lo).min(hi);
-                let offset = [0, 1, 2].map(|a| h[a] - (o[a] + s * n[a]));
+                let offset = [0, 1, 2].map(|a| d[a] - s * n[a]);
                 let distance = (offset[0] * offset[0] + offset[1] * offset[1] + offset[2] * offset[2]).sqrt();
                 let value = 1.0 / (distance * inv_radius + 1e-4);
                 let saturated = value >= 1.0 || distance <= 0.0;
@@ -228,9 +232,7 @@ fn run_terms_body(columns: &mut Columns, range: std::ops::Range<usize>, kind: Ki
             })
         }
         ContactModel::Linear { radius } => {
-            let radius = f64::from(radius);
-            terms_loop(columns, range, kind, |h, o, _| {
-                let d = [h[0] - o[0], h[1] - o[1], h[2] - o[2]];
+            terms_loop(columns, range, kind, |d, _| {
                 let distance = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
                 let inside = distance < radius && distance > 0.0;
                 let value = if distance <= 0.0 {
@@ -247,19 +249,18 @@ fn run_terms_body(columns: &mut Columns, range: std::ops::Range<usize>, kind: Ki
     }
 }
 
-/// Runs `contact(h, o, n) → (value, ∂value/∂h)` and the costs down pairs `range` of `columns`.
+/// Runs `contact(d, n) → (value, ∂value/∂h)` and the costs down pairs `range` of `columns`.
 #[inline(always)]
 fn terms_loop(
     columns: &mut Columns,
     range: std::ops::Range<usize>,
     kind: Kind,
-    contact: impl Fn([f64; 3], [f64; 3], [f64; 3]) -> (f64, [f64; 3]),
+    contact: impl Fn([f32; 3], [f32; 3]) -> (f32, [f32; 3]),
 ) {
-    let Columns { h, o, n, target, cost, gradient, depth } = columns;
+    let Columns { d, n, target, cost, gradient, depth } = columns;
     let (start, end) = (range.start, range.end);
     // Slices of one length: the loop runs without bounds checks, so it vectorises.
-    let (hx, hy, hz) = (&h[0][start..end], &h[1][start..end], &h[2][start..end]);
-    let (ox, oy, oz) = (&o[0][start..end], &o[1][start..end], &o[2][start..end]);
+    let (dx, dy, dz) = (&d[0][start..end], &d[1][start..end], &d[2][start..end]);
     let (nx, ny, nz) = (&n[0][start..end], &n[1][start..end], &n[2][start..end]);
     let target = &target[start..end];
     let cost = &mut cost[start..end];
@@ -267,10 +268,8 @@ fn terms_loop(
     let [gx, gy, gz] = gradient;
     let (gx, gy, gz) = (&mut gx[start..end], &mut gy[start..end], &mut gz[start..end]);
     for j in 0..end - start {
-        let (point, sample) = ([hx[j], hy[j], hz[j]], [ox[j], oy[j], oz[j]]);
-        let normal = [nx[j], ny[j], nz[j]];
-        let (value, dvalue_dh) = contact(point, sample, normal);
-        let d = [point[0] - sample[0], point[1] - sample[1], point[2] - sample[2]];
+        let (d, normal) = ([dx[j], dy[j], dz[j]], [nx[j], ny[j], nz[j]]);
+        let (value, dvalue_dh) = contact(d, normal);
         let (contact_cost, dcost_dvalue) = asymmetric_l1(kind.asymmetry, target[j], value);
         let scale = kind.weight * dcost_dvalue;
         let signed_depth = d[0] * normal[0] + d[1] * normal[1] + d[2] * normal[2];
@@ -290,32 +289,32 @@ mod tests {
     use crate::kernels::contact::contact_value;
     use crate::rng::Rng;
 
-    /// The column loop reproduces the scalar contact formula of the kernels' CPU twin for both
-    /// models, saturated, zero-distance and out-of-range pairs included.
+    /// The column loop reproduces the scalar contact formula of the kernels' CPU twin (f64) for
+    /// both models, saturated, zero-distance and out-of-range pairs included, to single precision.
     #[test]
     fn column_terms_match_the_scalar_contact_value() {
         let mut rng = Rng::new(3);
         for model in [ContactModel::CONTACTOPT, ContactModel::Linear { radius: 0.01 }] {
             let mut cases = Vec::new();
             for j in 0..203 {
-                let o = DVec3::new(rng.normal(), rng.normal(), rng.normal()) * 0.05;
-                let n = DVec3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+                let o = (DVec3::new(rng.normal(), rng.normal(), rng.normal()) * 0.05).as_vec3();
+                let n = DVec3::new(rng.normal(), rng.normal(), rng.normal()).normalize().as_vec3();
                 // Mostly within a few millimetres; one exactly on the sample.
-                let h = if j == 7 { o } else { o + DVec3::new(rng.normal(), rng.normal(), rng.normal()) * 0.004 };
-                cases.push((h, o.as_vec3().as_dvec3(), n.as_vec3().as_dvec3(), (j % 3) as f32 * 0.5));
+                let h = if j == 7 { o } else { o + (DVec3::new(rng.normal(), rng.normal(), rng.normal()) * 0.004).as_vec3() };
+                cases.push((h, o, n, (j % 3) as f32 * 0.5));
             }
             // One hand point and one sample per pair.
-            let positions: Vec<DVec3> = cases.iter().map(|c| c.0).collect();
-            let samples: Vec<SurfacePoint> =
-                cases.iter().map(|c| SurfacePoint { position: c.1.as_vec3(), normal: c.2.as_vec3() }).collect();
+            let positions: Vec<DVec3> = cases.iter().map(|c| c.0.as_dvec3()).collect();
+            let samples: Vec<SurfacePoint> = cases.iter().map(|c| SurfacePoint { position: c.1, normal: c.2 }).collect();
             let pairs: Vec<(u32, u32, f32)> = (0..cases.len() as u32).map(|j| (j, j, cases[j as usize].3)).collect();
             let mut columns = Columns::default();
             columns.gather(&pairs, &positions, &samples);
             let pairs = cases.len();
             let kind = Kind { model, asymmetry: 2.0, weight: 0.7, penetration: 3.0, allowance: 0.002 };
             run_terms(&mut columns, 0..pairs, kind);
+            let mut gradient_scale = 0.0f64;
             for (j, &(h, o, n, target)) in cases.iter().enumerate() {
-                let target = f64::from(target);
+                let (h, o, n, target) = (h.as_dvec3(), o.as_dvec3(), n.as_dvec3(), f64::from(target));
                 let (value, dc_dh) = contact_value(&model, h, o, n);
                 let delta = target - value;
                 let weighted = delta + 2.0 * delta.max(0.0);
@@ -324,14 +323,19 @@ mod tests {
                 let excess = (-depth - 0.002).max(0.0);
                 let expected_cost = 0.7 * weighted.abs() + 3.0 * excess;
                 let expected_gradient = 0.7 * dcost * dc_dh - if excess > 0.0 { 3.0 * n } else { DVec3::ZERO };
-                let gradient = DVec3::new(columns.gradient[0][j], columns.gradient[1][j], columns.gradient[2][j]);
-                assert!((columns.cost[j] - expected_cost).abs() <= 1e-12 * expected_cost.max(1.0), "{model:?} {j}");
+                let [gx, gy, gz] = &columns.gradient;
+                let gradient = DVec3::new(f64::from(gx[j]), f64::from(gy[j]), f64::from(gz[j]));
+                let cost = f64::from(columns.cost[j]);
+                assert!((cost - expected_cost).abs() <= 1e-5 * expected_cost.max(1.0), "{model:?} {j}: {cost} vs {expected_cost}");
                 assert!(
-                    (gradient - expected_gradient).length() <= 1e-9 * expected_gradient.length().max(1.0),
+                    (gradient - expected_gradient).length() <= 2e-4 * expected_gradient.length().max(1.0),
                     "{model:?} {j}: {gradient} vs {expected_gradient}"
                 );
-                assert_eq!(columns.depth[j], depth);
+                assert!((f64::from(columns.depth[j]) - depth).abs() <= 1e-8, "{model:?} {j}");
+                gradient_scale = gradient_scale.max(expected_gradient.length());
             }
+            // The gradients are not all negligible: the comparison above can fail.
+            assert!(gradient_scale > 10.0, "{model:?}: largest gradient {gradient_scale}");
         }
     }
 }

@@ -100,7 +100,9 @@ fn refines_a_retargeted_robot_grasp_on_its_own_joints() {
         estimate_targets(&geometry, &grasp.object, &grasp.world_T_object, &q0, 0.01).unwrap();
     let problem =
         ContactProblem { object_targets: &object_targets, hand_targets: &hand_targets, ..grasp.problem(&geometry) };
-    let options = ContactOptOptions { iterations: 150, restarts: 2, ..ContactOptOptions::rigid_hand() };
+    // The shipping schedule (250 iterations × 8 restarts): a shortened one ends near the 2 mm
+    // bound on the median, on one side or the other depending on rounding.
+    let options = ContactOptOptions::rigid_hand();
     let result = optimize(&problem, &q0, &options, 3).unwrap();
     eprintln!("LEAP on the bottle: before {:?}\n after {:?}", result.before, result.after);
     // Retargeting a human grasp onto the larger LEAP hand sinks its fingers centimetres deep.
@@ -113,7 +115,8 @@ fn refines_a_retargeted_robot_grasp_on_its_own_joints() {
 }
 
 /// Loss gradient against central differences of the loss, on a perturbed true grasp (the nearest
-/// points are piecewise constant, so a step of 1e-7 rarely crosses a switch).
+/// points are piecewise constant, so a step of 1e-6 rarely crosses a switch; the terms are summed
+/// from single-precision values, so a much smaller step would measure their rounding).
 #[test]
 fn loss_gradient_matches_finite_differences() {
     let grasp = true_grasp("bottle_lift");
@@ -129,7 +132,7 @@ fn loss_gradient_matches_finite_differences() {
         let _ = problem.evaluate(&q, &options, Some(&mut gradient), false, &mut ws);
         let scale = gradient.iter().map(|g| g.abs()).fold(0.0, f64::max);
         for i in 0..q.len() {
-            let h = 1e-7;
+            let h = 1e-6;
             let (mut plus, mut minus) = (q.clone(), q.clone());
             plus[i] += h;
             minus[i] -= h;
@@ -212,7 +215,9 @@ fn loss_matches_the_all_pairs_evaluation() {
         }
         let fast = problem.evaluate(&q, &options, None, false, &mut ws).loss;
         let brute = brute_force_loss(&problem, &q, &options);
-        assert!((fast - brute).abs() <= 1e-9 * brute.abs().max(1.0), "trial {trial}: {fast} vs all pairs {brute}");
+        // The terms run in single precision on offsets formed in double (`terms.rs`); the
+        // all-pairs loss in double throughout.
+        assert!((fast - brute).abs() <= 1e-7 * brute.abs().max(1.0), "trial {trial}: {fast} vs all pairs {brute}");
     }
 }
 
