@@ -249,6 +249,7 @@ pub(super) struct Workspace {
 /// hand point is `grad_points` (`positions` and link `poses` in one frame; the result does not
 /// depend on which): point gradients summed per link into a force and a moment, carried through
 /// the kinematic tree.
+#[inline]
 pub(super) fn configuration_gradient(
     hand: &HandGeometry,
     poses: &[DAffine3],
@@ -268,39 +269,11 @@ pub(super) fn configuration_gradient(
 /// The object → hand search of [`ContactProblem::evaluate`]: every object sample's nearest hand
 /// point within reach pushed as a pair into `ws.terms` (`ws.link_T_object` set); returns `loss`
 /// plus the cost of the samples without one, added in sample order.
-fn object_pairs(
-    problem: &ContactProblem,
-    options: &ContactOptOptions,
-    weights: &TermWeights,
-    ws: &mut Workspace,
-    loss: f64,
-) -> f64 {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the processor supports AVX2, checked just above.
-        return unsafe { object_pairs_avx2(problem, options, weights, ws, loss) };
-    }
-    object_pairs_body(problem, options, weights, ws, loss)
-}
-
-/// [`object_pairs_body`] compiled for AVX2: a group's eight lanes in one register (no FMA: the
-/// same bits as without).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn object_pairs_avx2(
-    problem: &ContactProblem,
-    options: &ContactOptOptions,
-    weights: &TermWeights,
-    ws: &mut Workspace,
-    loss: f64,
-) -> f64 {
-    object_pairs_body(problem, options, weights, ws, loss)
-}
-
+///
 /// The lane loops below run over fixed-size arrays so that they compile to packed instructions;
 /// each lane's arithmetic is that of glam's `transform_point3a`, `max` and `length` in their order.
 #[inline(always)]
-fn object_pairs_body(
+fn object_pairs(
     problem: &ContactProblem,
     options: &ContactOptOptions,
     weights: &TermWeights,
@@ -420,6 +393,39 @@ impl ContactProblem<'_> {
         measure: bool,
         ws: &mut Workspace,
     ) -> GraspMeasures {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the processor supports AVX2, checked just above.
+            return unsafe { self.evaluate_avx2(q, options, gradient, measure, ws) };
+        }
+        self.evaluate_body(q, options, gradient, measure, ws)
+    }
+
+    /// [`Self::evaluate_body`] compiled for AVX2: the object → hand scan's eight-lane groups in
+    /// one register, the f64 placement and sums in wider ones (no FMA: the same bits as without).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn evaluate_avx2(
+        &self,
+        q: &[f64],
+        options: &ContactOptOptions,
+        gradient: Option<&mut [f64]>,
+        measure: bool,
+        ws: &mut Workspace,
+    ) -> GraspMeasures {
+        self.evaluate_body(q, options, gradient, measure, ws)
+    }
+
+    /// [`Self::evaluate`], portable; inlined into its AVX2 twin.
+    #[inline(always)]
+    fn evaluate_body(
+        &self,
+        q: &[f64],
+        options: &ContactOptOptions,
+        gradient: Option<&mut [f64]>,
+        measure: bool,
+        ws: &mut Workspace,
+    ) -> GraspMeasures {
         let (hand, object) = (self.hand, self.object);
         let object_T_world = self.world_T_object.inverse();
         ws.poses.clear();
@@ -481,32 +487,28 @@ impl ContactProblem<'_> {
 mod tests {
     use super::*;
 
-    /// The object → hand search gives the same pairs and the same cost bits compiled for AVX2 as
-    /// portably, at the bench grasp and with the wrist moved around it.
+    /// An evaluation gives the same loss, gradient and measures, to the bit, compiled for AVX2
+    /// as portably, at the bench grasp and with the wrist moved around it.
     #[test]
-    fn object_pairs_are_the_same_bits_with_and_without_avx2() {
+    fn evaluations_are_the_same_bits_with_and_without_avx2() {
         crate::bench::with_contactopt_problem(|problem, q0, _| {
             let options = ContactOptOptions::default();
-            let weights = TermWeights::new(problem, &options);
             let tx = problem.hand.model.actuated_names().iter().position(|n| *n == "wrist_tx").unwrap();
             let mut ws = Workspace::default();
             for shift in [-0.02, -0.005, 0.0, 0.004, 0.015] {
                 let mut q = q0.to_vec();
                 q[tx] += shift;
-                // Sets the link transforms for `q`.
-                problem.evaluate(&q, &options, None, false, &mut ws);
-                let mut run = |body: fn(&ContactProblem, &ContactOptOptions, &TermWeights, &mut Workspace, f64) -> f64| {
-                    ws.terms.clear();
-                    let loss = body(problem, &options, &weights, &mut ws, 0.25);
-                    (loss.to_bits(), ws.terms.pairs().to_vec())
-                };
-                let portable = run(object_pairs_body);
-                assert!(!portable.1.is_empty(), "shift {shift}: no object sample near the hand");
+                let mut gradient = vec![0.0; q.len()];
+                let portable = problem.evaluate_body(&q, &options, Some(&mut gradient), true, &mut ws);
+                assert!(portable.loss > 0.0 && gradient.iter().any(|g| *g != 0.0), "shift {shift}: {portable:?}");
                 #[cfg(target_arch = "x86_64")]
                 if std::arch::is_x86_feature_detected!("avx2") {
+                    let mut avx2_gradient = vec![0.0; q.len()];
                     // SAFETY: the processor supports AVX2, checked just above.
-                    let avx2 = run(|p, o, w, ws, l| unsafe { object_pairs_avx2(p, o, w, ws, l) });
+                    let avx2 = unsafe { problem.evaluate_avx2(&q, &options, Some(&mut avx2_gradient), true, &mut ws) };
                     assert_eq!(portable, avx2, "shift {shift}");
+                    let bits = |g: &[f64]| g.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&gradient), bits(&avx2_gradient), "shift {shift}");
                 }
             }
             Ok(())

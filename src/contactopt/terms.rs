@@ -148,6 +148,7 @@ impl PairTerms {
     /// The pairs' summed loss (hand contact and penetration, object contact, `weights` those of
     /// `problem` under `options`); their gradients with respect to the hand points added into
     /// `grad_points`. `positions`: the hand points in the object frame.
+    #[inline]
     pub(super) fn evaluate(
         &mut self,
         problem: &ContactProblem,
@@ -178,12 +179,6 @@ impl PairTerms {
             grad_points[k as usize] += DVec3::new(f64::from(gx[j]), f64::from(gy[j]), f64::from(gz[j]));
         }
         columns.cost.iter().map(|&c| f64::from(c)).sum()
-    }
-
-    /// The pairs pushed since the last [`PairTerms::clear`].
-    #[cfg(test)]
-    pub(super) fn pairs(&self) -> &[(u32, u32, f32)] {
-        &self.pairs
     }
 
     /// The hand pairs of the last [`PairTerms::evaluate`]: hand point and its signed depth along
