@@ -260,8 +260,11 @@ pub(super) fn configuration_gradient(
     let links = hand.model.links.len();
     let (mut force, mut moment) = (vec![DVec3::ZERO; links], vec![DVec3::ZERO; links]);
     for ((p, g), point) in positions.iter().zip(grad_points).zip(&hand.points) {
-        force[point.link as usize] += *g;
-        moment[point.link as usize] += p.cross(*g);
+        // Most points have no pair and an exactly zero gradient, which would add exact zeros.
+        if *g != DVec3::ZERO {
+            force[point.link as usize] += *g;
+            moment[point.link as usize] += p.cross(*g);
+        }
     }
     gradient.copy_from_slice(&hand.model.gradient_from_link_forces(poses, &force, &moment));
 }
