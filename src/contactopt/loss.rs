@@ -23,7 +23,8 @@
 //! their own index through the field's packed selects, and groups as wide as the register.
 //!
 //! The searches only pick pairs. Their terms (capsule contact, asymmetric L1, penetration) are
-//! computed together afterwards, down f64 columns (`terms.rs`).
+//! computed together afterwards, down single-precision columns of the pairs' offsets formed in
+//! double precision (`terms.rs`).
 //!
 //! The fields belong to a [`HandGeometry`] and an [`ObjectGeometry`], built once and shared by
 //! every grasp of a batch that uses that hand or object. The gradient reaches the configuration
@@ -249,7 +250,6 @@ pub(super) struct Workspace {
 /// hand point is `grad_points` (`positions` and link `poses` in one frame; the result does not
 /// depend on which): point gradients summed per link into a force and a moment, carried through
 /// the kinematic tree.
-#[inline]
 pub(super) fn configuration_gradient(
     hand: &HandGeometry,
     poses: &[DAffine3],
@@ -453,7 +453,7 @@ impl ContactProblem<'_> {
             }
         }
         // Object → hand, cluster by cluster, link by link in link frames (single precision: the
-        // nearest-point search only picks the hand point; its term is computed in f64).
+        // nearest-point search only picks the hand point).
         ws.link_T_object.clear();
         ws.link_T_object
             .extend(hand.links.iter().map(|l| Affine3A::from_mat4(DMat4::from(ws.poses[l.link].inverse()).as_mat4())));

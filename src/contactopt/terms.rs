@@ -148,7 +148,6 @@ impl PairTerms {
     /// The pairs' summed loss (hand contact and penetration, object contact, `weights` those of
     /// `problem` under `options`); their gradients with respect to the hand points added into
     /// `grad_points`. `positions`: the hand points in the object frame.
-    #[inline]
     pub(super) fn evaluate(
         &mut self,
         problem: &ContactProblem,
