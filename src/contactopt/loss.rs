@@ -122,6 +122,22 @@ fn max_ps(a: f32, b: f32) -> f32 {
     if a > b { a } else { b }
 }
 
+/// Point `p` (object frame) carried into a link frame by `link_T_object`, and its squared distance
+/// to the link's box `lo..hi` there: each lane's arithmetic as glam's `transform_point3a`, `max`
+/// and `length_squared` do it, in their order.
+#[inline(always)]
+fn to_link_box(link_T_object: &Affine3A, lo: Vec3A, hi: Vec3A, p: [f32; 3]) -> ([f32; 3], f32) {
+    let (m, t) = (link_T_object.matrix3, link_T_object.translation);
+    let [px, py, pz] = p;
+    let x = px * m.x_axis.x + py * m.y_axis.x + pz * m.z_axis.x + t.x;
+    let y = px * m.x_axis.y + py * m.y_axis.y + pz * m.z_axis.y + t.y;
+    let z = px * m.x_axis.z + py * m.y_axis.z + pz * m.z_axis.z + t.z;
+    let ex = max_ps(max_ps(lo.x - x, x - hi.x), 0.0);
+    let ey = max_ps(max_ps(lo.y - y, y - hi.y), 0.0);
+    let ez = max_ps(max_ps(lo.z - z, z - hi.z), 0.0);
+    ([x, y, z], ex * ex + ey * ey + ez * ez)
+}
+
 /// Object samples near each other.
 #[derive(Clone, Debug)]
 struct Cluster {
@@ -273,8 +289,8 @@ pub(super) fn configuration_gradient(
 /// point within reach pushed as a pair into `ws.terms` (`ws.link_T_object` set); returns `loss`
 /// plus the cost of the samples without one, added in sample order.
 ///
-/// The lane loops below run over fixed-size arrays so that they compile to packed instructions;
-/// each lane's arithmetic is that of glam's `transform_point3a`, `max` and `length` in their order.
+/// The lane loops below run over fixed-size arrays so that they compile to packed instructions
+/// (each lane through [`to_link_box`]).
 #[inline(always)]
 fn object_pairs(
     problem: &ContactProblem,
@@ -287,21 +303,14 @@ fn object_pairs(
     // Every link's box against every cluster's sphere, a group of spheres at a time.
     let row = LANES * object.spheres.len();
     ws.gaps.clear();
-    for (link, link_T_object) in hand.links.iter().zip(&ws.link_T_object) {
-        let m = link_T_object.matrix3;
-        let (t, lo, hi) = (link_T_object.translation, link.box_lo, link.box_hi);
+    for (link, &link_T_object) in hand.links.iter().zip(&ws.link_T_object) {
+        let (lo, hi) = (link.box_lo, link.box_hi);
         for spheres in &object.spheres {
             let [x, y, z] = &spheres.centre;
             let mut gaps = [0.0; LANES];
-            for lane in 0..LANES {
-                let (px, py, pz) = (x[lane], y[lane], z[lane]);
-                let cx = px * m.x_axis.x + py * m.y_axis.x + pz * m.z_axis.x + t.x;
-                let cy = px * m.x_axis.y + py * m.y_axis.y + pz * m.z_axis.y + t.y;
-                let cz = px * m.x_axis.z + py * m.y_axis.z + pz * m.z_axis.z + t.z;
-                let ex = max_ps(max_ps(lo.x - cx, cx - hi.x), 0.0);
-                let ey = max_ps(max_ps(lo.y - cy, cy - hi.y), 0.0);
-                let ez = max_ps(max_ps(lo.z - cz, cz - hi.z), 0.0);
-                gaps[lane] = (ex * ex + ey * ey + ez * ez).sqrt() - spheres.radius[lane];
+            for (lane, gap) in gaps.iter_mut().enumerate() {
+                let (_, d2) = to_link_box(&link_T_object, lo, hi, [x[lane], y[lane], z[lane]]);
+                *gap = d2.sqrt() - spheres.radius[lane];
             }
             ws.gaps.extend_from_slice(&gaps);
         }
@@ -337,9 +346,8 @@ fn object_pairs(
             if gap > 0.0 && gap * gap > worst_d2 {
                 break;
             }
-            let (link, link_T_object) = (&hand.links[l], &ws.link_T_object[l]);
-            let m = link_T_object.matrix3;
-            let (t, lo, hi) = (link_T_object.translation, link.box_lo, link.box_hi);
+            let (link, link_T_object) = (&hand.links[l], ws.link_T_object[l]);
+            let (lo, hi) = (link.box_lo, link.box_hi);
             let mut worst = [0.0; LANES];
             for (best, [x, y, z]) in ws.best.iter_mut().zip(&cluster.lanes) {
                 // The group's members into the link frame, then their squared distances to the
@@ -348,14 +356,9 @@ fn object_pairs(
                 let (mut lx, mut ly, mut lz) = ([0.0; LANES], [0.0; LANES], [0.0; LANES]);
                 let mut lanes = 0u32;
                 for lane in 0..LANES {
-                    let (px, py, pz) = (x[lane], y[lane], z[lane]);
-                    lx[lane] = px * m.x_axis.x + py * m.y_axis.x + pz * m.z_axis.x + t.x;
-                    ly[lane] = px * m.x_axis.y + py * m.y_axis.y + pz * m.z_axis.y + t.y;
-                    lz[lane] = px * m.x_axis.z + py * m.y_axis.z + pz * m.z_axis.z + t.z;
-                    let ex = max_ps(max_ps(lo.x - lx[lane], lx[lane] - hi.x), 0.0);
-                    let ey = max_ps(max_ps(lo.y - ly[lane], ly[lane] - hi.y), 0.0);
-                    let ez = max_ps(max_ps(lo.z - lz[lane], lz[lane] - hi.z), 0.0);
-                    lanes |= u32::from(ex * ex + ey * ey + ez * ez <= best.0[lane]) << lane;
+                    let ([px, py, pz], d2) = to_link_box(&link_T_object, lo, hi, [x[lane], y[lane], z[lane]]);
+                    (lx[lane], ly[lane], lz[lane]) = (px, py, pz);
+                    lanes |= u32::from(d2 <= best.0[lane]) << lane;
                 }
                 while lanes != 0 {
                     let lane = lanes.trailing_zeros() as usize;

@@ -225,21 +225,19 @@ fn run_terms_body(columns: &mut Columns, range: std::ops::Range<usize>, kind: Ki
                 (if saturated { 1.0 } else { value }, offset.map(|c| slope * c))
             })
         }
-        ContactModel::Linear { radius } => {
-            terms_loop(columns, range, kind, |d, _| {
-                let distance = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-                let inside = distance < radius && distance > 0.0;
-                let value = if distance <= 0.0 {
-                    1.0
-                } else if inside {
-                    1.0 - distance / radius
-                } else {
-                    0.0
-                };
-                let scale = distance * radius;
-                (value, d.map(|c| if inside { -c / scale } else { 0.0 }))
-            })
-        }
+        ContactModel::Linear { radius } => terms_loop(columns, range, kind, |d, _| {
+            let distance = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            let inside = distance < radius && distance > 0.0;
+            let value = if distance <= 0.0 {
+                1.0
+            } else if inside {
+                1.0 - distance / radius
+            } else {
+                0.0
+            };
+            let scale = distance * radius;
+            (value, d.map(|c| if inside { -c / scale } else { 0.0 }))
+        }),
     }
 }
 
@@ -294,12 +292,17 @@ mod tests {
                 let o = (DVec3::new(rng.normal(), rng.normal(), rng.normal()) * 0.05).as_vec3();
                 let n = DVec3::new(rng.normal(), rng.normal(), rng.normal()).normalize().as_vec3();
                 // Mostly within a few millimetres; one exactly on the sample.
-                let h = if j == 7 { o } else { o + (DVec3::new(rng.normal(), rng.normal(), rng.normal()) * 0.004).as_vec3() };
+                let h = if j == 7 {
+                    o
+                } else {
+                    o + (DVec3::new(rng.normal(), rng.normal(), rng.normal()) * 0.004).as_vec3()
+                };
                 cases.push((h, o, n, (j % 3) as f32 * 0.5));
             }
             // One hand point and one sample per pair.
             let positions: Vec<DVec3> = cases.iter().map(|c| c.0.as_dvec3()).collect();
-            let samples: Vec<SurfacePoint> = cases.iter().map(|c| SurfacePoint { position: c.1, normal: c.2 }).collect();
+            let samples: Vec<SurfacePoint> =
+                cases.iter().map(|c| SurfacePoint { position: c.1, normal: c.2 }).collect();
             let pairs: Vec<(u32, u32, f32)> = (0..cases.len() as u32).map(|j| (j, j, cases[j as usize].3)).collect();
             let mut columns = Columns::default();
             columns.gather(&pairs, &positions, &samples);
@@ -320,7 +323,10 @@ mod tests {
                 let [gx, gy, gz] = &columns.gradient;
                 let gradient = DVec3::new(f64::from(gx[j]), f64::from(gy[j]), f64::from(gz[j]));
                 let cost = f64::from(columns.cost[j]);
-                assert!((cost - expected_cost).abs() <= 1e-5 * expected_cost.max(1.0), "{model:?} {j}: {cost} vs {expected_cost}");
+                assert!(
+                    (cost - expected_cost).abs() <= 1e-5 * expected_cost.max(1.0),
+                    "{model:?} {j}: {cost} vs {expected_cost}"
+                );
                 assert!(
                     (gradient - expected_gradient).length() <= 2e-4 * expected_gradient.length().max(1.0),
                     "{model:?} {j}: {gradient} vs {expected_gradient}"

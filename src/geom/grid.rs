@@ -421,7 +421,8 @@ impl NearestField {
         // SAFETY: `key` is a voxel of the table (each coordinate below its dimension), and
         // `starts` holds one entry per voxel and one more, each at most `lanes.len()`, in order.
         let run = unsafe {
-            let (first, last) = (*self.starts.get_unchecked(key) as usize, *self.starts.get_unchecked(key + 1) as usize);
+            let (first, last) =
+                (*self.starts.get_unchecked(key) as usize, *self.starts.get_unchecked(key + 1) as usize);
             self.lanes.get_unchecked(first..last)
         };
         // Per lane, the best distance so far and its candidate's index; the padding's infinite
