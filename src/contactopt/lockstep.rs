@@ -12,7 +12,7 @@
 use glam::{DVec3, Vec3};
 
 use super::loss::configuration_gradient;
-use super::terms::{PairTerms, TermWeights, no_contact_cost};
+use super::terms::{PairTerms, TermWeights, no_contact_total};
 use super::{Adam, ContactOptOptions, ContactOptResult, ContactProblem, check_finite, restart_start};
 use crate::Backend;
 use crate::error::{Error, Result};
@@ -112,19 +112,15 @@ impl ContactProblem<'_> {
         let weights = TermWeights::new(self, options);
         let mut grad_points = vec![DVec3::ZERO; placed.positions.len()];
         let mut terms = PairTerms::default();
-        let mut loss = 0.0;
+        let mut loss = no_contact_total(self, options, &weights);
         for (k, result) in hand.iter().enumerate() {
             if result.distance <= super::loss::REACH_HAND {
                 terms.push_hand(k, result.nearest as usize, self.hand_targets[k]);
-            } else {
-                loss += weights.hand * no_contact_cost(options, self.hand_targets[k]);
             }
         }
         for (i, result) in object.iter().enumerate() {
             if result.distance <= super::loss::REACH_OBJECT {
                 terms.push_object(i, result.nearest as usize, self.object_targets[i]);
-            } else {
-                loss += weights.object * no_contact_cost(options, self.object_targets[i]);
             }
         }
         loss += terms.evaluate(self, options, &weights, &placed.positions, &mut grad_points);

@@ -35,7 +35,7 @@ use std::collections::BTreeMap;
 
 use glam::{Affine3A, DAffine3, DMat4, DVec3, Vec3, Vec3A};
 
-use super::terms::{PairTerms, TermWeights, no_contact_cost};
+use super::terms::{PairTerms, TermWeights, no_contact_total};
 use super::{ContactOptOptions, ContactProblem, GraspMeasures};
 use crate::error::{Error, Result};
 use crate::geom::grid::{NearestField, SurfaceIndex};
@@ -260,6 +260,41 @@ pub(super) struct Workspace {
     /// (`u32::MAX`: none yet).
     best: Vec<(Lanes, [u32; LANES])>,
     terms: PairTerms,
+    /// [`no_contact_total`] of the problem last evaluated, with what it depends on: the target
+    /// slices (address and length) and the weights' bits. A workspace serves one problem at a
+    /// time (one refinement), so this sum over every point is taken once, not per evaluation.
+    no_contact: Option<(NoContactKey, f64)>,
+}
+
+/// What [`no_contact_total`] depends on.
+type NoContactKey = [u64; 7];
+
+impl Workspace {
+    /// [`no_contact_total`] of `problem`, computed when the workspace first sees it.
+    fn no_contact_total(
+        &mut self,
+        problem: &ContactProblem,
+        options: &ContactOptOptions,
+        weights: &TermWeights,
+    ) -> f64 {
+        let key = [
+            problem.hand_targets.as_ptr() as u64,
+            problem.hand_targets.len() as u64,
+            problem.object_targets.as_ptr() as u64,
+            problem.object_targets.len() as u64,
+            options.asymmetry.to_bits(),
+            weights.hand.to_bits(),
+            weights.object.to_bits(),
+        ];
+        match self.no_contact {
+            Some((cached, total)) if cached == key => total,
+            _ => {
+                let total = no_contact_total(problem, options, weights);
+                self.no_contact = Some((key, total));
+                total
+            }
+        }
+    }
 }
 
 /// The gradient with respect to the configuration of a loss whose gradient with respect to each
@@ -286,19 +321,13 @@ pub(super) fn configuration_gradient(
 }
 
 /// The object → hand search of [`ContactProblem::evaluate`]: every object sample's nearest hand
-/// point within reach pushed as a pair into `ws.terms` (`ws.link_T_object` set); returns `loss`
-/// plus the cost of the samples without one, added in sample order.
+/// point within reach pushed as a pair into `ws.terms` (`ws.link_T_object` set). Samples without
+/// one are never visited: clusters out of every link's reach are skipped whole.
 ///
 /// The lane loops below run over fixed-size arrays so that they compile to packed instructions
 /// (each lane through [`to_link_box`]).
 #[inline(always)]
-fn object_pairs(
-    problem: &ContactProblem,
-    options: &ContactOptOptions,
-    weights: &TermWeights,
-    ws: &mut Workspace,
-    mut loss: f64,
-) -> f64 {
+fn object_pairs(problem: &ContactProblem, ws: &mut Workspace) {
     let (hand, object) = (problem.hand, problem.object);
     // Every link's box against every cluster's sphere, a group of spheres at a time.
     let row = LANES * object.spheres.len();
@@ -327,9 +356,6 @@ fn object_pairs(
             }
         }
         if ws.active.is_empty() {
-            for &i in &cluster.members {
-                loss += weights.object * no_contact_cost(options, problem.object_targets[i as usize]);
-            }
             continue;
         }
         ws.active.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
@@ -378,14 +404,12 @@ fn object_pairs(
         }
         for (group, best) in cluster.members.chunks(LANES).zip(&ws.best) {
             for (&i, &k) in group.iter().zip(&best.1) {
-                match k {
-                    u32::MAX => loss += weights.object * no_contact_cost(options, problem.object_targets[i as usize]),
-                    k => ws.terms.push_object(i as usize, k as usize, problem.object_targets[i as usize]),
+                if k != u32::MAX {
+                    ws.terms.push_object(i as usize, k as usize, problem.object_targets[i as usize]);
                 }
             }
         }
     }
-    loss
 }
 
 impl ContactProblem<'_> {
@@ -446,13 +470,13 @@ impl ContactProblem<'_> {
         ws.grad_points.resize(n_hand, DVec3::ZERO);
         ws.terms.clear();
         let weights = TermWeights::new(self, options);
-        // Points with nothing in reach cost a constant; the others become pairs, their terms
-        // computed together at the end.
-        let mut loss = 0.0;
+        // Counted from the loss without any contact: points with nothing in reach add nothing;
+        // the others become pairs, their terms (differences from that) computed together at the
+        // end.
+        let mut loss = ws.no_contact_total(self, options, &weights);
         for (k, h) in ws.positions.iter().enumerate() {
-            match object.field.nearest(h.as_vec3()) {
-                Some((i, _)) => ws.terms.push_hand(k, i, self.hand_targets[k]),
-                None => loss += weights.hand * no_contact_cost(options, self.hand_targets[k]),
+            if let Some((i, _)) = object.field.nearest(h.as_vec3()) {
+                ws.terms.push_hand(k, i, self.hand_targets[k]);
             }
         }
         // Object → hand, cluster by cluster, link by link in link frames (single precision: the
@@ -460,7 +484,7 @@ impl ContactProblem<'_> {
         ws.link_T_object.clear();
         ws.link_T_object
             .extend(hand.links.iter().map(|l| Affine3A::from_mat4(DMat4::from(ws.poses[l.link].inverse()).as_mat4())));
-        loss = object_pairs(self, options, &weights, ws, loss);
+        object_pairs(self, ws);
         loss += ws.terms.evaluate(self, options, &weights, &ws.positions, &mut ws.grad_points);
         let (mut penetrations, mut gaps) = (Vec::new(), Vec::new());
         if measure {

@@ -17,8 +17,10 @@
 //! metre), it keeps the loss smooth to about 1e-7 of a term, while eight pairs fit one AVX2
 //! register. The costs are summed in `f64`.
 //!
-//! A point without a pair (nothing within reach) has no contact: its cost is a constant,
-//! [`no_contact_cost`], and it has no gradient.
+//! A point without a pair (nothing within reach) has no contact: its cost is a constant of its
+//! target and it has no gradient. So the loss is counted from the cost every point would have
+//! without contact ([`no_contact_total`], one sum over the targets), and each pair adds the
+//! difference its contact makes: the searches never visit the points that have no pair.
 
 use glam::DVec3;
 
@@ -38,10 +40,33 @@ fn asymmetric_l1(asymmetry: f32, target: f32, value: f32) -> (f32, f32) {
 
 /// The cost of a point with target `target` and no contact (nothing within reach), unweighted:
 /// [`asymmetric_l1`] at value 0, in `f64`.
-#[inline]
-pub(super) fn no_contact_cost(options: &ContactOptOptions, target: f32) -> f64 {
+#[inline(always)]
+fn no_contact_cost(asymmetry: f64, target: f32) -> f64 {
     let delta = f64::from(target);
-    (delta + options.asymmetry * delta.max(0.0)).abs()
+    (delta + asymmetry * delta.max(0.0)).abs()
+}
+
+/// The loss of `problem` under `options` if no point had contact: every hand point's and object
+/// sample's [`no_contact_cost`], weighted (the base the pairs' terms are differences from).
+pub(super) fn no_contact_total(problem: &ContactProblem, options: &ContactOptOptions, weights: &TermWeights) -> f64 {
+    let cost = |t: f32| no_contact_cost(options.asymmetry, t);
+    weights.hand * sum_by_lanes(problem.hand_targets, cost)
+        + weights.object * sum_by_lanes(problem.object_targets, cost)
+}
+
+/// `Σ f(v)` over `values` in `f64`, four running sums at a time (the compiler keeps them in one
+/// register), so that the adds do not wait on each other.
+#[inline(always)]
+fn sum_by_lanes(values: &[f32], f: impl Fn(f32) -> f64) -> f64 {
+    let mut lanes = [0.0f64; 4];
+    let mut chunks = values.chunks_exact(4);
+    for chunk in &mut chunks {
+        for (lane, &v) in lanes.iter_mut().zip(chunk) {
+            *lane += f(v);
+        }
+    }
+    let rest: f64 = chunks.remainder().iter().map(|&v| f(v)).sum();
+    (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]) + rest
 }
 
 /// The loss weights per hand point and per object sample (the terms are means).
@@ -63,8 +88,9 @@ impl TermWeights {
 }
 
 /// The columns of the gathered pairs: the offset `d = h − o` of hand point `h` from object sample
-/// `o`, the sample's unit normal `n` (object frame, metres), the target; out, the weighted cost,
-/// its gradient with respect to `h` and the signed depth `d·n`.
+/// `o`, the sample's unit normal `n` (object frame, metres), the target; out, the weighted cost
+/// less the point's weighted [`no_contact_cost`], its gradient with respect to `h` and the signed
+/// depth `d·n`.
 #[derive(Default)]
 struct Columns {
     d: [Vec<f32>; 3],
@@ -145,9 +171,10 @@ impl PairTerms {
         self.pairs.push((k as u32, i as u32, target));
     }
 
-    /// The pairs' summed loss (hand contact and penetration, object contact, `weights` those of
-    /// `problem` under `options`); their gradients with respect to the hand points added into
-    /// `grad_points`. `positions`: the hand points in the object frame.
+    /// What the pairs add to [`no_contact_total`] (hand contact and penetration, object contact,
+    /// each less the point's cost without contact; `weights` those of `problem` under `options`);
+    /// their gradients with respect to the hand points added into `grad_points`. `positions`: the
+    /// hand points in the object frame.
     pub(super) fn evaluate(
         &mut self,
         problem: &ContactProblem,
@@ -177,7 +204,7 @@ impl PairTerms {
         for (j, &(k, _, _)) in self.pairs.iter().enumerate() {
             grad_points[k as usize] += DVec3::new(f64::from(gx[j]), f64::from(gy[j]), f64::from(gz[j]));
         }
-        columns.cost.iter().map(|&c| f64::from(c)).sum()
+        sum_by_lanes(&columns.cost[..count], f64::from)
     }
 
     /// The hand pairs of the last [`PairTerms::evaluate`]: hand point and its signed depth along
@@ -205,8 +232,9 @@ unsafe fn run_terms_avx2(columns: &mut Columns, range: std::ops::Range<usize>, k
 }
 
 /// One loop per contact model, so that the loop body has no branch left: the contact value and its
-/// gradient (`crate::kernels::contact::contact_value`, written with selects), the asymmetric cost,
-/// and the penetration `ReLU(−depth − allowance)` with gradient `−n`.
+/// gradient (`crate::kernels::contact::contact_value`, written with selects), the asymmetric cost
+/// less the cost without contact, and the penetration `ReLU(−depth − allowance)` with gradient
+/// `−n`.
 #[inline(always)]
 fn run_terms_body(columns: &mut Columns, range: std::ops::Range<usize>, kind: Kind) {
     match kind.model {
@@ -263,11 +291,13 @@ fn terms_loop(
         let (d, normal) = ([dx[j], dy[j], dz[j]], [nx[j], ny[j], nz[j]]);
         let (value, dvalue_dh) = contact(d, normal);
         let (contact_cost, dcost_dvalue) = asymmetric_l1(kind.asymmetry, target[j], value);
+        // The cost without contact (value 0), which `no_contact_total` has counted already.
+        let (no_contact, _) = asymmetric_l1(kind.asymmetry, target[j], 0.0);
         let scale = kind.weight * dcost_dvalue;
         let signed_depth = d[0] * normal[0] + d[1] * normal[1] + d[2] * normal[2];
         let excess = -signed_depth - kind.allowance;
         let pushed = if excess > 0.0 { kind.penetration } else { 0.0 };
-        cost[j] = kind.weight * contact_cost + pushed * excess;
+        cost[j] = kind.weight * (contact_cost - no_contact) + pushed * excess;
         gx[j] = scale * dvalue_dh[0] - pushed * normal[0];
         gy[j] = scale * dvalue_dh[1] - pushed * normal[1];
         gz[j] = scale * dvalue_dh[2] - pushed * normal[2];
@@ -318,13 +348,14 @@ mod tests {
                 let dcost = -weighted.signum() * if delta > 0.0 { 3.0 } else { 1.0 };
                 let depth = (h - o).dot(n);
                 let excess = (-depth - 0.002).max(0.0);
-                let expected_cost = 0.7 * weighted.abs() + 3.0 * excess;
+                // Less the cost without contact, 3 · target.
+                let expected_cost = 0.7 * (weighted.abs() - 3.0 * target) + 3.0 * excess;
                 let expected_gradient = 0.7 * dcost * dc_dh - if excess > 0.0 { 3.0 * n } else { DVec3::ZERO };
                 let [gx, gy, gz] = &columns.gradient;
                 let gradient = DVec3::new(f64::from(gx[j]), f64::from(gy[j]), f64::from(gz[j]));
                 let cost = f64::from(columns.cost[j]);
                 assert!(
-                    (cost - expected_cost).abs() <= 1e-5 * expected_cost.max(1.0),
+                    (cost - expected_cost).abs() <= 1e-5 * expected_cost.abs().max(1.0),
                     "{model:?} {j}: {cost} vs {expected_cost}"
                 );
                 assert!(
