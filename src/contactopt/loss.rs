@@ -55,6 +55,9 @@ const CLUSTER_CELL: f64 = 0.02;
 #[derive(Clone, Debug)]
 struct LinkPoints {
     link: usize,
+    /// The link's points: their numbers among the hand's points and their positions (link frame).
+    members: Vec<u32>,
+    local: Vec<Vec3>,
     /// The link's points, answering with their indices among the hand's points.
     field: NearestField,
     /// The points' bounding box, link frame.
@@ -101,7 +104,7 @@ impl<'a> HandGeometry<'a> {
                 let (box_lo, box_hi) = (Vec3A::from(box_lo - 1e-6), Vec3A::from(box_hi + 1e-6));
                 // Numbered as the hand's points: a query answers with the hand point itself.
                 let field = NearestField::new(&local, 0.008, REACH_OBJECT)?.renumbered(&members)?;
-                Ok(LinkPoints { link, field, box_lo, box_hi })
+                Ok(LinkPoints { link, members, local, field, box_lo, box_hi })
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(HandGeometry { model, points, links })
@@ -254,6 +257,9 @@ pub(super) struct Workspace {
     /// Per prepared link, per cluster (a row of whole groups): the gap between the link's box and
     /// the cluster's sphere.
     gaps: Vec<f32>,
+    /// Per prepared link: whether some cluster's sphere is within reach of its box (else none of
+    /// its points has a pair, in either direction).
+    link_near: Vec<bool>,
     /// A cluster's links within reach: gap and link.
     active: Vec<(f32, usize)>,
     /// Per group of a cluster's members: the best squared distance so far and its hand point
@@ -320,8 +326,33 @@ pub(super) fn configuration_gradient(
     gradient.copy_from_slice(&hand.model.gradient_from_link_forces(poses, &force, &moment));
 }
 
+/// Every link's box against every cluster's sphere, a group of spheres at a time, into `ws.gaps`
+/// (`ws.link_T_object` set), and which links some cluster comes within reach of, into
+/// `ws.link_near`.
+#[inline(always)]
+fn link_gaps(problem: &ContactProblem, ws: &mut Workspace) {
+    let reach = REACH_HAND.max(REACH_OBJECT);
+    ws.gaps.clear();
+    ws.link_near.clear();
+    for (link, &link_T_object) in problem.hand.links.iter().zip(&ws.link_T_object) {
+        let (lo, hi) = (link.box_lo, link.box_hi);
+        let mut nearest = [f32::INFINITY; LANES];
+        for spheres in &problem.object.spheres {
+            let [x, y, z] = &spheres.centre;
+            let mut gaps = [0.0; LANES];
+            for (lane, gap) in gaps.iter_mut().enumerate() {
+                let (_, d2) = to_link_box(&link_T_object, lo, hi, [x[lane], y[lane], z[lane]]);
+                *gap = d2.sqrt() - spheres.radius[lane];
+                nearest[lane] = if *gap < nearest[lane] { *gap } else { nearest[lane] };
+            }
+            ws.gaps.extend_from_slice(&gaps);
+        }
+        ws.link_near.push(nearest.iter().any(|gap| *gap <= reach));
+    }
+}
+
 /// The object → hand search of [`ContactProblem::evaluate`]: every object sample's nearest hand
-/// point within reach pushed as a pair into `ws.terms` (`ws.link_T_object` set). Samples without
+/// point within reach pushed as a pair into `ws.terms` (`ws.gaps` set by [`link_gaps`]). Samples without
 /// one are never visited: clusters out of every link's reach are skipped whole.
 ///
 /// The lane loops below run over fixed-size arrays so that they compile to packed instructions
@@ -329,21 +360,7 @@ pub(super) fn configuration_gradient(
 #[inline(always)]
 fn object_pairs(problem: &ContactProblem, ws: &mut Workspace) {
     let (hand, object) = (problem.hand, problem.object);
-    // Every link's box against every cluster's sphere, a group of spheres at a time.
     let row = LANES * object.spheres.len();
-    ws.gaps.clear();
-    for (link, &link_T_object) in hand.links.iter().zip(&ws.link_T_object) {
-        let (lo, hi) = (link.box_lo, link.box_hi);
-        for spheres in &object.spheres {
-            let [x, y, z] = &spheres.centre;
-            let mut gaps = [0.0; LANES];
-            for (lane, gap) in gaps.iter_mut().enumerate() {
-                let (_, d2) = to_link_box(&link_T_object, lo, hi, [x[lane], y[lane], z[lane]]);
-                *gap = d2.sqrt() - spheres.radius[lane];
-            }
-            ws.gaps.extend_from_slice(&gaps);
-        }
-    }
     let reach2 = REACH_OBJECT * REACH_OBJECT;
     for (c, cluster) in object.clusters.iter().enumerate() {
         // Links whose box can come within reach of the cluster's sphere, nearest first: the
@@ -461,11 +478,10 @@ impl ContactProblem<'_> {
         ws.poses.clear();
         ws.poses.extend(hand.model.forward(q).into_iter().map(|p| object_T_world * p));
         let n_hand = hand.points.len();
-        let poses = &ws.poses;
-        ws.positions.clear();
-        ws.positions.extend(
-            hand.points.iter().map(|p| poses[p.link as usize].transform_point3(Vec3::from(p.position).as_dvec3())),
-        );
+        ws.link_T_object.clear();
+        ws.link_T_object
+            .extend(hand.links.iter().map(|l| Affine3A::from_mat4(DMat4::from(ws.poses[l.link].inverse()).as_mat4())));
+        link_gaps(self, ws);
         ws.grad_points.clear();
         ws.grad_points.resize(n_hand, DVec3::ZERO);
         ws.terms.clear();
@@ -474,16 +490,24 @@ impl ContactProblem<'_> {
         // the others become pairs, their terms (differences from that) computed together at the
         // end.
         let mut loss = ws.no_contact_total(self, options, &weights);
-        for (k, h) in ws.positions.iter().enumerate() {
-            if let Some((i, _)) = object.field.nearest(h.as_vec3()) {
-                ws.terms.push_hand(k, i, self.hand_targets[k]);
+        // The hand points placed link by link (the pose loaded once), each asking the object's
+        // field for its nearest sample. The points of links that no cluster comes near have no
+        // pair and are left at NaN: nothing reads them (a pair's points, and only theirs, are
+        // read), and a slip would show as a non-finite loss rather than a wrong one.
+        ws.positions.clear();
+        ws.positions.resize(n_hand, DVec3::NAN);
+        for (link, _) in hand.links.iter().zip(&ws.link_near).filter(|(_, near)| **near) {
+            let pose = ws.poses[link.link];
+            for (&k, local) in link.members.iter().zip(&link.local) {
+                let h = pose.transform_point3(local.as_dvec3());
+                ws.positions[k as usize] = h;
+                if let Some((i, _)) = object.field.nearest(h.as_vec3()) {
+                    ws.terms.push_hand(k as usize, i, self.hand_targets[k as usize]);
+                }
             }
         }
         // Object → hand, cluster by cluster, link by link in link frames (single precision: the
         // nearest-point search only picks the hand point).
-        ws.link_T_object.clear();
-        ws.link_T_object
-            .extend(hand.links.iter().map(|l| Affine3A::from_mat4(DMat4::from(ws.poses[l.link].inverse()).as_mat4())));
         object_pairs(self, ws);
         loss += ws.terms.evaluate(self, options, &weights, &ws.positions, &mut ws.grad_points);
         let (mut penetrations, mut gaps) = (Vec::new(), Vec::new());
