@@ -38,7 +38,7 @@ use glam::{Affine3A, DAffine3, DMat4, DVec3, Vec3, Vec3A};
 use super::terms::{PairTerms, TermWeights, no_contact_total};
 use super::{ContactOptOptions, ContactProblem, GraspMeasures};
 use crate::error::{Error, Result};
-use crate::geom::grid::{NearestField, SurfaceIndex};
+use crate::geom::grid::{NearestField, SurfaceIndex, Voxel};
 use crate::kernels::kinematics::PointOnLink;
 use crate::robot::RobotModel;
 
@@ -403,10 +403,17 @@ fn object_pairs(problem: &ContactProblem, ws: &mut Workspace) {
                     (lx[lane], ly[lane], lz[lane]) = (px, py, pz);
                     lanes |= u32::from(d2 <= best.0[lane]) << lane;
                 }
+                // Lanes outside the field's table have no point within reach.
+                let (voxels, inside) =
+                    if lanes != 0 { link.field.voxels(&lx, &ly, &lz) } else { ([Voxel::default(); 8], 0) };
+                lanes &= inside;
                 while lanes != 0 {
                     let lane = lanes.trailing_zeros() as usize;
                     lanes &= lanes - 1;
-                    if let Some((k, d2)) = link.field.nearest(Vec3::new(lx[lane], ly[lane], lz[lane]))
+                    // SAFETY: the voxels are this field's, from its `voxels` or the default.
+                    let nearest =
+                        unsafe { link.field.nearest_in_voxel(voxels[lane], Vec3::new(lx[lane], ly[lane], lz[lane])) };
+                    if let Some((k, d2)) = nearest
                         && d2 < best.0[lane]
                     {
                         best.0[lane] = d2;

@@ -275,6 +275,11 @@ struct CandidateLanes {
     index: Vec4,
 }
 
+/// A voxel of a [`NearestField`]'s table, as [`NearestField::voxels`] finds it (the default:
+/// the first voxel, which every table has).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Voxel(u32);
+
 /// Indices a [`NearestField`] can return exactly (they travel as `f32`).
 const MAX_FIELD_INDEX: usize = 1 << 24;
 
@@ -418,8 +423,55 @@ impl NearestField {
         }
         .map(|c| c as usize);
         let key = (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0];
-        // SAFETY: `key` is a voxel of the table (each coordinate below its dimension), and
-        // `starts` holds one entry per voxel and one more, each at most `lanes.len()`, in order.
+        // SAFETY: `key` is a voxel of this table, each coordinate below its dimension.
+        unsafe { self.nearest_in_voxel(Voxel(key as u32), p) }
+    }
+
+    /// The voxels of eight queries at once (their coordinates per axis), and a bit mask of the
+    /// lanes that lie inside the table: [`NearestField::nearest`]'s first half with its
+    /// arithmetic in packed lanes (one AVX2 register per axis where the caller is compiled for
+    /// it). A lane outside the table (NaN included) has no point within reach; its voxel is a
+    /// valid one but meaningless.
+    #[inline(always)]
+    pub fn voxels(&self, x: &[f32; 8], y: &[f32; 8], z: &[f32; 8]) -> ([Voxel; 8], u32) {
+        let (mut keys, mut inside) = ([Voxel(0); 8], 0u32);
+        let (dx, dy) = (self.dims[0] as i32, self.dims[1] as i32);
+        for lane in 0..8 {
+            let rel = [
+                (x[lane] - self.origin.x) * self.inv_cell,
+                (y[lane] - self.origin.y) * self.inv_cell,
+                (z[lane] - self.origin.z) * self.inv_cell,
+            ];
+            let upper = [self.upper.x, self.upper.y, self.upper.z];
+            let within = (rel[0] >= 0.0) & (rel[0] < upper[0]) & (rel[1] >= 0.0) & (rel[1] < upper[1]);
+            let within = within & (rel[2] >= 0.0) & (rel[2] < upper[2]);
+            inside |= u32::from(within) << lane;
+            // Clamped into [0, dims − 1] (NaN to 0: the comparison fails), so that the
+            // truncation is defined whatever the lane holds.
+            let c = [0, 1, 2].map(|a| {
+                let v = if rel[a] > 0.0 { rel[a] } else { 0.0 };
+                let v = if v < upper[a] - 1.0 { v } else { upper[a] - 1.0 };
+                // SAFETY: `v` is finite and in [0, dims − 1], below 2²¹.
+                unsafe { v.to_int_unchecked::<i32>() }
+            });
+            keys[lane] = Voxel(((c[2] * dy + c[1]) * dx + c[0]) as u32);
+        }
+        (keys, inside)
+    }
+
+    /// [`NearestField::nearest`] for a query `p` in voxel `voxel`.
+    ///
+    /// # Safety
+    ///
+    /// `voxel` must come from this field: from [`NearestField::voxels`] on it, or the default.
+    /// (A voxel of a larger table would read out of bounds; the check that would catch it costs
+    /// a sixtieth of a ContactOpt evaluation.)
+    #[inline(always)]
+    pub unsafe fn nearest_in_voxel(&self, voxel: Voxel, p: Vec3) -> Option<(usize, f32)> {
+        let key = voxel.0 as usize;
+        // SAFETY: `key` is a voxel of this table (the caller's promise: `voxels` clamps every
+        // coordinate below its dimension), and `starts` holds one entry per voxel and one more,
+        // each at most `lanes.len()`, in order.
         let run = unsafe {
             let (first, last) =
                 (*self.starts.get_unchecked(key) as usize, *self.starts.get_unchecked(key + 1) as usize);
@@ -603,6 +655,30 @@ mod tests {
             let expected = field.nearest(q).map(|(i, d2)| (numbers[i] as usize, d2));
             assert_eq!(renumbered.nearest(q), expected, "{q}");
         }
+        // Eight queries at a time through `voxels` answer as `nearest`, lanes outside the table
+        // (far, or NaN) masked off.
+        let mut answered = 0;
+        for _ in 0..100 {
+            let mut lanes = [[0.0f32; 8]; 3];
+            for lane in 0..8 {
+                let q = match lane {
+                    0 => Vec3::splat(f32::NAN),
+                    1 => Vec3::new(0.5, -0.5, 0.0),
+                    _ => rng.point_in_box(Vec3::ZERO, 0.08),
+                };
+                (lanes[0][lane], lanes[1][lane], lanes[2][lane]) = (q.x, q.y, q.z);
+            }
+            let (voxels, inside) = field.voxels(&lanes[0], &lanes[1], &lanes[2]);
+            assert_eq!(inside & 3, 0, "NaN and far lanes are outside");
+            for lane in 0..8 {
+                let q = Vec3::new(lanes[0][lane], lanes[1][lane], lanes[2][lane]);
+                // SAFETY: the voxels are this field's.
+                let batched = (inside >> lane & 1 == 1).then(|| unsafe { field.nearest_in_voxel(voxels[lane], q) });
+                assert_eq!(batched.flatten(), field.nearest(q), "{q}");
+                answered += usize::from(batched.flatten().is_some());
+            }
+        }
+        assert!(answered > 200, "only {answered} of 800 batched queries found a point");
         assert!(field.clone().renumbered(&numbers[..10]).is_err(), "numbers missing for most points");
         assert!(field.renumbered(&vec![1 << 24; points.len()]).is_err(), "numbers not exact in f32");
         let mut out = Vec::new();
