@@ -148,6 +148,10 @@ struct Cluster {
     /// The members' positions, [`LANES`] per group in member order (structure of arrays; the last
     /// group padded with [`FAR`] points), for the scan's group-at-a-time box tests.
     lanes: Vec<[Lanes; 3]>,
+    /// Per group, where the scan's best distances start: the squared reach in the members'
+    /// lanes, 0 in the padding (never improved on, so that the largest best distance is a real
+    /// member's), and no hand point. Copied in whole at each scan.
+    start_best: Vec<(Lanes, [u32; LANES])>,
 }
 
 /// The clusters' bounding spheres, [`LANES`] per group (structure of arrays; the padding at
@@ -201,7 +205,14 @@ impl ObjectGeometry {
                         lanes
                     })
                     .collect();
-                Cluster { members, lanes }
+                let start_best = members
+                    .chunks(LANES)
+                    .map(|group| {
+                        let reach2 = REACH_OBJECT * REACH_OBJECT;
+                        (std::array::from_fn(|lane| if lane < group.len() { reach2 } else { 0.0 }), [u32::MAX; LANES])
+                    })
+                    .collect();
+                Cluster { members, lanes, start_best }
             })
             .collect();
         let spheres = clusters
@@ -376,12 +387,8 @@ fn object_pairs(problem: &ContactProblem, ws: &mut Workspace) {
             continue;
         }
         ws.active.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-        // The padding lanes start at 0, never improved on, so that the largest best distance
-        // is a real member's.
         ws.best.clear();
-        ws.best.extend(cluster.members.chunks(LANES).map(|group| {
-            (std::array::from_fn(|lane| if lane < group.len() { reach2 } else { 0.0 }), [u32::MAX; LANES])
-        }));
+        ws.best.extend_from_slice(&cluster.start_best);
         let mut worst_d2 = reach2;
         for &(gap, l) in &ws.active {
             // Every member is at least `gap` from this link's box and from all the farther
