@@ -490,13 +490,16 @@ impl NearestField {
             best_index = Vec4::select(closer, group.index, best_index);
         }
         let d2 = best_d2.min_element();
-        // The first lane holding the minimum that came from a real candidate.
-        let lanes = (best_d2.cmpeq(Vec4::splat(d2)) & best_index.cmpge(Vec4::ZERO)).bitmask();
-        (lanes != 0).then(|| {
+        // The lanes holding the minimum that came from a real candidate; of those, the smallest
+        // index, found in registers: reading one lane back from memory after storing the vector
+        // stalled on the store (its forwarding to a narrower load), about a tenth of a ContactOpt
+        // evaluation.
+        let winners = best_d2.cmpeq(Vec4::splat(d2)) & best_index.cmpge(Vec4::ZERO);
+        winners.any().then(|| {
+            let index = Vec4::select(winners, best_index, Vec4::splat(f32::INFINITY)).min_element();
             // SAFETY: a lane with a real candidate holds its index, a non-negative integer below
-            // 2²⁴ stored exactly.
-            let index = unsafe { best_index.to_array()[lanes.trailing_zeros() as usize].to_int_unchecked::<u32>() };
-            (index as usize, d2)
+            // 2²⁴ stored exactly, and one such lane was selected.
+            (unsafe { index.to_int_unchecked::<u32>() } as usize, d2)
         })
     }
 }
