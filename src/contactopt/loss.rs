@@ -95,7 +95,8 @@ impl<'a> HandGeometry<'a> {
         }
         let links = by_link
             .into_iter()
-            .map(|(link, members)| {
+            .map(|(link, mut members)| {
+                spatial_order(&mut members, |k| Vec3::from(points[k as usize].position));
                 let local: Vec<Vec3> = members.iter().map(|&k| Vec3::from(points[k as usize].position)).collect();
                 // Grown by a micrometre: the single-precision tests must never rule out a point
                 // that rounding puts on the boundary.
@@ -192,7 +193,8 @@ impl ObjectGeometry {
         }
         let clusters: Vec<Cluster> = cells
             .into_values()
-            .map(|members| {
+            .map(|mut members| {
+                spatial_order(&mut members, |i| samples[i as usize]);
                 let lanes = members
                     .chunks(LANES)
                     .map(|group| {
@@ -249,6 +251,22 @@ impl ObjectGeometry {
         ObjectGeometry::new(SurfaceIndex::new(samples, mesh.total_area())?)
     }
 }
+
+/// Sorts `members` along a Z-order curve of their positions (`position` of each), in cells of
+/// [`ORDER_CELL`]: consecutive queries from them then land in nearby voxels of the fields they
+/// ask, which stay in cache. In sample order they hit voxels all over a table of megabytes, and
+/// those loads were a fifth of an evaluation's time.
+fn spatial_order(members: &mut [u32], position: impl Fn(u32) -> Vec3) {
+    let lo = members.iter().fold(Vec3::INFINITY, |lo, &m| lo.min(position(m)));
+    members.sort_by_key(|&m| {
+        let cell = ((position(m) - lo) / ORDER_CELL).to_array().map(|c| (c as u64).min(0x1f_ffff));
+        // Interleave the bits of the three cell coordinates (21 each).
+        (0..21).fold(0u64, |key, bit| key | (0..3).fold(0, |k, axis| k | ((cell[axis] >> bit) & 1) << (3 * bit + axis)))
+    });
+}
+
+/// Cell side of [`spatial_order`], metres (about the hand points' spacing).
+const ORDER_CELL: f32 = 0.004;
 
 /// Centre (the mean) and radius of a sphere holding `points`.
 fn bounding_sphere(points: impl Iterator<Item = DVec3> + Clone) -> (DVec3, f64) {
