@@ -451,13 +451,7 @@ fn object_pairs(problem: &ContactProblem, ws: &mut Workspace) {
             }
             worst_d2 = worst.into_iter().fold(0.0, max_ps);
         }
-        for (group, best) in cluster.members.chunks(LANES).zip(&ws.best) {
-            for (&i, &k) in group.iter().zip(&best.1) {
-                if k != u32::MAX {
-                    ws.terms.push_object(i as usize, k as usize, problem.object_targets[i as usize]);
-                }
-            }
-        }
+        ws.terms.push_objects(&cluster.members, ws.best.iter().flat_map(|best| best.1), problem.object_targets);
     }
 }
 

@@ -171,6 +171,29 @@ impl PairTerms {
         self.pairs.push((k as u32, i as u32, target));
     }
 
+    /// Object samples `samples`, each with its nearest hand point from `nearest` (`u32::MAX`:
+    /// none within reach, no pair), `targets` the object targets.
+    #[inline(always)]
+    pub(super) fn push_objects(&mut self, samples: &[u32], nearest: impl Iterator<Item = u32>, targets: &[f32]) {
+        // Written into a vector taken out of `self`: a local one keeps its length in a register.
+        // Pushed in place, the length went back to memory and was read again for every pair,
+        // since the pair's stores might have changed it: a store-to-load chain through every push.
+        // Every sample is written to the next free slot, which only a pair keeps: no branch on
+        // whether a sample has one (about half do, in no pattern a predictor learns).
+        let mut pairs = std::mem::take(&mut self.pairs);
+        pairs.reserve(samples.len());
+        let free = pairs.spare_capacity_mut();
+        let mut kept = 0;
+        for (&i, k) in samples.iter().zip(nearest) {
+            free[kept].write((k, i, targets[i as usize]));
+            kept += usize::from(k != u32::MAX);
+        }
+        // SAFETY: the first `kept` free slots were written just above (within the capacity
+        // reserved for `samples.len()` more pairs).
+        unsafe { pairs.set_len(pairs.len() + kept) };
+        self.pairs = pairs;
+    }
+
     /// What the pairs add to [`no_contact_total`] (hand contact and penetration, object contact,
     /// each less the point's cost without contact; `weights` those of `problem` under `options`);
     /// their gradients with respect to the hand points added into `grad_points`. `positions`: the
