@@ -524,11 +524,29 @@ impl ContactProblem<'_> {
         ws.positions.resize(n_hand, DVec3::NAN);
         for (link, _) in hand.links.iter().zip(&ws.link_near).filter(|(_, near)| **near) {
             let pose = ws.poses[link.link];
-            for (&k, local) in link.members.iter().zip(&link.local) {
-                let h = pose.transform_point3(local.as_dvec3());
-                ws.positions[k as usize] = h;
-                if let Some((i, _)) = object.field.nearest(h.as_vec3()) {
-                    ws.terms.push_hand(k as usize, i, self.hand_targets[k as usize]);
+            // Eight points at a time: placed, their voxels found in packed lanes and their loads
+            // started together, then their queries.
+            for (members, locals) in link.members.chunks(LANES).zip(link.local.chunks(LANES)) {
+                let (mut x, mut y, mut z) = ([0.0; LANES], [0.0; LANES], [0.0; LANES]);
+                for (lane, (&k, local)) in members.iter().zip(locals).enumerate() {
+                    let h = pose.transform_point3(local.as_dvec3());
+                    ws.positions[k as usize] = h;
+                    (x[lane], y[lane], z[lane]) = (h.x as f32, h.y as f32, h.z as f32);
+                }
+                let (voxels, inside) = object.field.voxels(&x, &y, &z);
+                for &voxel in &voxels[..members.len()] {
+                    object.field.prefetch(voxel);
+                }
+                for (lane, &k) in members.iter().enumerate() {
+                    if inside >> lane & 1 == 0 {
+                        continue;
+                    }
+                    // SAFETY: the voxels are the object field's, from its `voxels`.
+                    let nearest =
+                        unsafe { object.field.nearest_in_voxel(voxels[lane], Vec3::new(x[lane], y[lane], z[lane])) };
+                    if let Some((i, _)) = nearest {
+                        ws.terms.push_hand(k as usize, i, self.hand_targets[k as usize]);
+                    }
                 }
             }
         }

@@ -459,6 +459,19 @@ impl NearestField {
         (keys, inside)
     }
 
+    /// Asks the processor to start loading what a query in `voxel` will read (its list's bounds
+    /// and first run), so that a batch of queries waits on their loads together rather than one
+    /// after the other. No effect on results; `voxel` as for [`NearestField::nearest_in_voxel`].
+    #[inline(always)]
+    pub fn prefetch(&self, voxel: Voxel) {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(&first) = self.starts.get(voxel.0 as usize) {
+            use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+            // SAFETY: prefetching never faults, whatever the address; SSE is baseline on x86-64.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(self.lanes.as_ptr().wrapping_add(first as usize).cast()) };
+        }
+    }
+
     /// [`NearestField::nearest`] for a query `p` in voxel `voxel`.
     ///
     /// # Safety
