@@ -7,7 +7,9 @@
 //!
 //! * hand → object: the object is rigid, so a [`NearestField`] over its samples in its own frame
 //!   answers each query by scanning one voxel's short candidate list; the hand is carried into
-//!   the object's frame (`object_T_world` times the link poses), where the whole loss is computed;
+//!   the object's frame (`object_T_world` times the link poses), where the whole loss is computed.
+//!   Only the links that some cluster of samples (below) comes within reach of are placed and
+//!   asked, eight points at a time;
 //! * object → hand: the hand moves, but each link is rigid, so every link gets a [`NearestField`]
 //!   over its own points in its own frame. Object samples are taken a cluster of nearby samples
 //!   at a time: the links whose point boxes (in their own frames) can come within reach of the
@@ -22,9 +24,18 @@
 //! lane compiles to a jump table whose indirect branch rarely predicts), candidates that carry
 //! their own index through the field's packed selects, and groups as wide as the register.
 //!
+//! Past that point fewer instructions stopped giving less time: the evaluation waits on memory
+//! (the object's field is megabytes; the link fields together more than a core's L2) and on
+//! store-to-load chains. Sampled with `perf record -e cpu-clock` (it works in a VM without
+//! hardware counters), what paid: queries in Z order of their points (consecutive ones hit
+//! nearby voxels), the hand's queries issued eight at a time with their loads started together
+//! ([`NearestField::prefetch`]), no lane read back from a just-stored vector, and the pairs
+//! written into a local vector without a branch per point.
+//!
 //! The searches only pick pairs. Their terms (capsule contact, asymmetric L1, penetration) are
 //! computed together afterwards, down single-precision columns of the pairs' offsets formed in
-//! double precision (`terms.rs`).
+//! double precision (`terms.rs`), as differences from the loss without any contact: a point
+//! without a pair is never visited.
 //!
 //! The fields belong to a [`HandGeometry`] and an [`ObjectGeometry`], built once and shared by
 //! every grasp of a batch that uses that hand or object. The gradient reaches the configuration
