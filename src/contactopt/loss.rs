@@ -160,10 +160,10 @@ struct Cluster {
     /// The members' positions, [`LANES`] per group in member order (structure of arrays; the last
     /// group padded with [`FAR`] points), for the scan's group-at-a-time box tests.
     lanes: Vec<[Lanes; 3]>,
-    /// Per group, where the scan's best distances start: the squared reach in the members'
-    /// lanes, 0 in the padding (never improved on, so that the largest best distance is a real
-    /// member's), and no hand point. Copied in whole at each scan.
-    start_best: Vec<(Lanes, [u32; LANES])>,
+    /// Per group, where the scan's best squared distances start: the squared reach in the
+    /// members' lanes, 0 in the padding (never improved on, so that the largest best distance is
+    /// a real member's). Copied in whole at each scan.
+    start_d2: Vec<Lanes>,
 }
 
 /// The clusters' bounding spheres, [`LANES`] per group (structure of arrays; the padding at
@@ -218,14 +218,12 @@ impl ObjectGeometry {
                         lanes
                     })
                     .collect();
-                let start_best = members
+                let reach2 = REACH_OBJECT * REACH_OBJECT;
+                let start_d2 = members
                     .chunks(LANES)
-                    .map(|group| {
-                        let reach2 = REACH_OBJECT * REACH_OBJECT;
-                        (std::array::from_fn(|lane| if lane < group.len() { reach2 } else { 0.0 }), [u32::MAX; LANES])
-                    })
+                    .map(|group| std::array::from_fn(|lane| if lane < group.len() { reach2 } else { 0.0 }))
                     .collect();
-                Cluster { members, lanes, start_best }
+                Cluster { members, lanes, start_d2 }
             })
             .collect();
         let spheres = clusters
@@ -302,9 +300,10 @@ pub(super) struct Workspace {
     link_near: Vec<bool>,
     /// A cluster's links within reach: gap and link.
     active: Vec<(f32, usize)>,
-    /// Per group of a cluster's members: the best squared distance so far and its hand point
+    /// Per group of a cluster's members: the best squared distance so far, and its hand point
     /// (`u32::MAX`: none yet).
-    best: Vec<(Lanes, [u32; LANES])>,
+    best_d2: Vec<Lanes>,
+    best_point: Vec<[u32; LANES]>,
     terms: PairTerms,
     /// [`no_contact_total`] of the problem last evaluated, with what it depends on: the target
     /// slices (address and length) and the weights' bits. A workspace serves one problem at a
@@ -416,8 +415,10 @@ fn object_pairs(problem: &ContactProblem, ws: &mut Workspace) {
             continue;
         }
         ws.active.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-        ws.best.clear();
-        ws.best.extend_from_slice(&cluster.start_best);
+        ws.best_d2.clear();
+        ws.best_d2.extend_from_slice(&cluster.start_d2);
+        ws.best_point.clear();
+        ws.best_point.resize(cluster.start_d2.len(), [u32::MAX; LANES]);
         let mut worst_d2 = reach2;
         for &(gap, l) in &ws.active {
             // Every member is at least `gap` from this link's box and from all the farther
@@ -428,7 +429,8 @@ fn object_pairs(problem: &ContactProblem, ws: &mut Workspace) {
             let (link, link_T_object) = (&hand.links[l], ws.link_T_object[l]);
             let (lo, hi) = (link.box_lo, link.box_hi);
             let mut worst = [0.0; LANES];
-            for (best, [x, y, z]) in ws.best.iter_mut().zip(&cluster.lanes) {
+            for ((best_d2, best_point), [x, y, z]) in ws.best_d2.iter_mut().zip(&mut ws.best_point).zip(&cluster.lanes)
+            {
                 // The group's members into the link frame, then their squared distances to the
                 // link's box: the link's points are at least that far, so only members whose
                 // box distance is within their best distance so far ask the link's field.
@@ -437,7 +439,7 @@ fn object_pairs(problem: &ContactProblem, ws: &mut Workspace) {
                 for lane in 0..LANES {
                     let ([px, py, pz], d2) = to_link_box(&link_T_object, lo, hi, [x[lane], y[lane], z[lane]]);
                     (lx[lane], ly[lane], lz[lane]) = (px, py, pz);
-                    lanes |= u32::from(d2 <= best.0[lane]) << lane;
+                    lanes |= u32::from(d2 <= best_d2[lane]) << lane;
                 }
                 // Lanes outside the field's table have no point within reach.
                 let (voxels, inside) =
@@ -450,19 +452,19 @@ fn object_pairs(problem: &ContactProblem, ws: &mut Workspace) {
                     let nearest =
                         unsafe { link.field.nearest_in_voxel(voxels[lane], Vec3::new(lx[lane], ly[lane], lz[lane])) };
                     if let Some((k, d2)) = nearest
-                        && d2 < best.0[lane]
+                        && d2 < best_d2[lane]
                     {
-                        best.0[lane] = d2;
-                        best.1[lane] = k as u32;
+                        best_d2[lane] = d2;
+                        best_point[lane] = k as u32;
                     }
                 }
                 for lane in 0..LANES {
-                    worst[lane] = max_ps(worst[lane], best.0[lane]);
+                    worst[lane] = max_ps(worst[lane], best_d2[lane]);
                 }
             }
             worst_d2 = worst.into_iter().fold(0.0, max_ps);
         }
-        ws.terms.push_objects(&cluster.members, ws.best.iter().flat_map(|best| best.1), problem.object_targets);
+        ws.terms.push_objects(&cluster.members, ws.best_point.as_flattened(), problem.object_targets);
     }
 }
 

@@ -174,7 +174,7 @@ impl PairTerms {
     /// Object samples `samples`, each with its nearest hand point from `nearest` (`u32::MAX`:
     /// none within reach, no pair), `targets` the object targets.
     #[inline(always)]
-    pub(super) fn push_objects(&mut self, samples: &[u32], nearest: impl Iterator<Item = u32>, targets: &[f32]) {
+    pub(super) fn push_objects(&mut self, samples: &[u32], nearest: &[u32], targets: &[f32]) {
         // Written into a vector taken out of `self`: a local one keeps its length in a register.
         // Pushed in place, the length went back to memory and was read again for every pair,
         // since the pair's stores might have changed it: a store-to-load chain through every push.
@@ -184,7 +184,7 @@ impl PairTerms {
         pairs.reserve(samples.len());
         let free = pairs.spare_capacity_mut();
         let mut kept = 0;
-        for (&i, k) in samples.iter().zip(nearest) {
+        for (&i, &k) in samples.iter().zip(nearest) {
             free[kept].write((k, i, targets[i as usize]));
             kept += usize::from(k != u32::MAX);
         }
