@@ -547,6 +547,8 @@ impl ContactProblem<'_> {
                     (x[lane], y[lane], z[lane]) = (h.x as f32, h.y as f32, h.z as f32);
                 }
                 let (voxels, inside) = object.field.voxels(&x, &y, &z);
+                // Every point's, inside the table or not (a border voxel then: a wasted hint, no
+                // branch).
                 for &voxel in &voxels[..members.len()] {
                     object.field.prefetch(voxel);
                 }

@@ -459,9 +459,9 @@ impl NearestField {
         (keys, inside)
     }
 
-    /// Asks the processor to start loading what a query in `voxel` will read (its list's bounds
-    /// and first run), so that a batch of queries waits on their loads together rather than one
-    /// after the other. No effect on results; `voxel` as for [`NearestField::nearest_in_voxel`].
+    /// Asks the processor to start loading the first run of `voxel`'s list (reading where it
+    /// starts), so that a batch of queries waits on their loads together rather than one after
+    /// the other. No effect on results; a voxel of another field only wastes the hint.
     #[inline(always)]
     pub fn prefetch(&self, voxel: Voxel) {
         #[cfg(target_arch = "x86_64")]
