@@ -284,9 +284,10 @@ fn bounding_sphere(points: impl Iterator<Item = DVec3> + Clone) -> (DVec3, f64) 
     (centre, points.map(|p| p.distance(centre)).fold(0.0, f64::max))
 }
 
-/// Scratch buffers reused across the evaluations of one refinement.
+/// Scratch buffers reused across the evaluations of one refinement (`'a`: the problem's targets,
+/// which it keeps a sum of).
 #[derive(Default)]
-pub(super) struct Workspace {
+pub(super) struct Workspace<'a> {
     poses: Vec<DAffine3>,
     positions: Vec<DVec3>,
     grad_points: Vec<DVec3>,
@@ -305,37 +306,47 @@ pub(super) struct Workspace {
     best_d2: Vec<Lanes>,
     best_point: Vec<[u32; LANES]>,
     terms: PairTerms,
-    /// [`no_contact_total`] of the problem last evaluated, with what it depends on: the target
-    /// slices (address and length) and the weights' bits. A workspace serves one problem at a
-    /// time (one refinement), so this sum over every point is taken once, not per evaluation.
-    no_contact: Option<(NoContactKey, f64)>,
+    /// [`no_contact_total`] of the problem last evaluated, with what it depends on. A workspace
+    /// serves one problem at a time (one refinement), so this sum over every point is taken
+    /// once, not per evaluation.
+    no_contact: Option<NoContact<'a>>,
 }
 
-/// What [`no_contact_total`] depends on.
-type NoContactKey = [u64; 7];
+/// A [`no_contact_total`] and what it was taken over: the target slices themselves (borrowed, so
+/// that they cannot change while the sum is kept: the same slice is the same targets) and the
+/// weights' bits.
+struct NoContact<'a> {
+    hand_targets: &'a [f32],
+    object_targets: &'a [f32],
+    weights: [u64; 3],
+    total: f64,
+}
 
-impl Workspace {
+impl<'a> Workspace<'a> {
     /// [`no_contact_total`] of `problem`, computed when the workspace first sees it.
     fn no_contact_total(
         &mut self,
-        problem: &ContactProblem,
+        problem: &ContactProblem<'a>,
         options: &ContactOptOptions,
         weights: &TermWeights,
     ) -> f64 {
-        let key = [
-            problem.hand_targets.as_ptr() as u64,
-            problem.hand_targets.len() as u64,
-            problem.object_targets.as_ptr() as u64,
-            problem.object_targets.len() as u64,
-            options.asymmetry.to_bits(),
-            weights.hand.to_bits(),
-            weights.object.to_bits(),
-        ];
-        match self.no_contact {
-            Some((cached, total)) if cached == key => total,
+        let weight_bits = [options.asymmetry.to_bits(), weights.hand.to_bits(), weights.object.to_bits()];
+        match &self.no_contact {
+            Some(kept)
+                if std::ptr::eq(kept.hand_targets, problem.hand_targets)
+                    && std::ptr::eq(kept.object_targets, problem.object_targets)
+                    && kept.weights == weight_bits =>
+            {
+                kept.total
+            }
             _ => {
                 let total = no_contact_total(problem, options, weights);
-                self.no_contact = Some((key, total));
+                self.no_contact = Some(NoContact {
+                    hand_targets: problem.hand_targets,
+                    object_targets: problem.object_targets,
+                    weights: weight_bits,
+                    total,
+                });
                 total
             }
         }
@@ -369,7 +380,7 @@ pub(super) fn configuration_gradient(
 /// (`ws.link_T_object` set), and which links some cluster comes within reach of, into
 /// `ws.link_near`.
 #[inline(always)]
-fn link_gaps(problem: &ContactProblem, ws: &mut Workspace) {
+fn link_gaps(problem: &ContactProblem, ws: &mut Workspace<'_>) {
     let reach = REACH_HAND.max(REACH_OBJECT);
     ws.gaps.clear();
     ws.link_near.clear();
@@ -397,7 +408,7 @@ fn link_gaps(problem: &ContactProblem, ws: &mut Workspace) {
 /// The lane loops below run over fixed-size arrays so that they compile to packed instructions
 /// (each lane through [`to_link_box`]).
 #[inline(always)]
-fn object_pairs(problem: &ContactProblem, ws: &mut Workspace) {
+fn object_pairs(problem: &ContactProblem, ws: &mut Workspace<'_>) {
     let (hand, object) = (problem.hand, problem.object);
     let row = LANES * object.spheres.len();
     let reach2 = REACH_OBJECT * REACH_OBJECT;
@@ -468,7 +479,7 @@ fn object_pairs(problem: &ContactProblem, ws: &mut Workspace) {
     }
 }
 
-impl ContactProblem<'_> {
+impl<'a> ContactProblem<'a> {
     /// Loss, its gradient with respect to `q` (if asked) and, if `measure`, the penetration and
     /// gap measures at `q` (else those fields are 0).
     pub(super) fn evaluate(
@@ -477,7 +488,7 @@ impl ContactProblem<'_> {
         options: &ContactOptOptions,
         gradient: Option<&mut [f64]>,
         measure: bool,
-        ws: &mut Workspace,
+        ws: &mut Workspace<'a>,
     ) -> GraspMeasures {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
@@ -497,7 +508,7 @@ impl ContactProblem<'_> {
         options: &ContactOptOptions,
         gradient: Option<&mut [f64]>,
         measure: bool,
-        ws: &mut Workspace,
+        ws: &mut Workspace<'a>,
     ) -> GraspMeasures {
         self.evaluate_body(q, options, gradient, measure, ws)
     }
@@ -510,7 +521,7 @@ impl ContactProblem<'_> {
         options: &ContactOptOptions,
         gradient: Option<&mut [f64]>,
         measure: bool,
-        ws: &mut Workspace,
+        ws: &mut Workspace<'a>,
     ) -> GraspMeasures {
         let (hand, object) = (self.hand, self.object);
         let object_T_world = self.world_T_object.inverse();

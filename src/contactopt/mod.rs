@@ -282,7 +282,7 @@ pub fn optimize(
     Ok(problem.best_of(finals, before, options, &mut ws))
 }
 
-impl ContactProblem<'_> {
+impl<'a> ContactProblem<'a> {
     /// Validates the problem at `q0` and returns the hand's wrist indices.
     fn prepare(&self, q0: &[f64]) -> Result<[usize; 6]> {
         self.validate(q0)?;
@@ -300,7 +300,7 @@ impl ContactProblem<'_> {
         finals: Vec<Vec<f64>>,
         before: GraspMeasures,
         options: &ContactOptOptions,
-        ws: &mut loss::Workspace,
+        ws: &mut loss::Workspace<'a>,
     ) -> ContactOptResult {
         let mut best: Option<(f64, Vec<f64>)> = None;
         for q in finals {
