@@ -49,7 +49,7 @@ use glam::{Affine3A, DAffine3, DMat4, DVec3, Vec3, Vec3A};
 use super::terms::{PairTerms, TermWeights, no_contact_total};
 use super::{ContactOptOptions, ContactProblem, GraspMeasures};
 use crate::error::{Error, Result};
-use crate::geom::grid::{NearestField, SurfaceIndex, Voxel};
+use crate::geom::grid::{NearestField, SurfaceIndex};
 use crate::kernels::kinematics::PointOnLink;
 use crate::robot::RobotModel;
 
@@ -452,21 +452,24 @@ fn object_pairs(problem: &ContactProblem, ws: &mut Workspace<'_>) {
                     (lx[lane], ly[lane], lz[lane]) = (px, py, pz);
                     lanes |= u32::from(d2 <= best_d2[lane]) << lane;
                 }
-                // Lanes outside the field's table have no point within reach.
-                let (voxels, inside) =
-                    if lanes != 0 { link.field.voxels(&lx, &ly, &lz) } else { ([Voxel::default(); 8], 0) };
-                lanes &= inside;
-                while lanes != 0 {
-                    let lane = lanes.trailing_zeros() as usize;
-                    lanes &= lanes - 1;
-                    // SAFETY: the voxels are this field's, from its `voxels` or the default.
-                    let nearest =
-                        unsafe { link.field.nearest_in_voxel(voxels[lane], Vec3::new(lx[lane], ly[lane], lz[lane])) };
-                    if let Some((k, d2)) = nearest
-                        && d2 < best_d2[lane]
-                    {
-                        best_d2[lane] = d2;
-                        best_point[lane] = k as u32;
+                // Only groups with a member to ask find their voxels; lanes outside the field's
+                // table have no point within reach.
+                if lanes != 0 {
+                    let (voxels, inside) = link.field.voxels(&lx, &ly, &lz);
+                    lanes &= inside;
+                    while lanes != 0 {
+                        let lane = lanes.trailing_zeros() as usize;
+                        lanes &= lanes - 1;
+                        // SAFETY: the voxels are this field's, from its `voxels`.
+                        let nearest = unsafe {
+                            link.field.nearest_in_voxel(voxels[lane], Vec3::new(lx[lane], ly[lane], lz[lane]))
+                        };
+                        if let Some((k, d2)) = nearest
+                            && d2 < best_d2[lane]
+                        {
+                            best_d2[lane] = d2;
+                            best_point[lane] = k as u32;
+                        }
                     }
                 }
                 for lane in 0..LANES {

@@ -275,9 +275,9 @@ struct CandidateLanes {
     index: Vec4,
 }
 
-/// A voxel of a [`NearestField`]'s table, as [`NearestField::voxels`] finds it (the default:
-/// the first voxel, which every table has).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+/// A voxel of a [`NearestField`]'s table, as [`NearestField::voxels`] finds it (only a field makes
+/// one).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Voxel(u32);
 
 /// Indices a [`NearestField`] can return exactly (they travel as `f32`).
@@ -476,7 +476,7 @@ impl NearestField {
     ///
     /// # Safety
     ///
-    /// `voxel` must come from this field: from [`NearestField::voxels`] on it, or the default.
+    /// `voxel` must come from this field's [`NearestField::voxels`].
     /// (A voxel of a larger table would read out of bounds; the check that would catch it costs
     /// a sixtieth of a ContactOpt evaluation.)
     #[inline(always)]
