@@ -125,7 +125,7 @@ impl ContactProblem<'_> {
         }
         loss += terms.evaluate(self, options, &weights, &placed.positions, &mut grad_points);
         let mut gradient = vec![0.0; self.hand.model.actuated_len()];
-        configuration_gradient(self.hand, &placed.poses, &placed.positions, &grad_points, &mut gradient);
+        configuration_gradient(self.hand, &placed.poses, &placed.positions, &grad_points, None, &mut gradient);
         (loss, gradient)
     }
 }

@@ -356,22 +356,31 @@ impl<'a> Workspace<'a> {
 /// The gradient with respect to the configuration of a loss whose gradient with respect to each
 /// hand point is `grad_points` (`positions` and link `poses` in one frame; the result does not
 /// depend on which): point gradients summed per link into a force and a moment, carried through
-/// the kinematic tree.
+/// the kinematic tree. Links whose flag in `placed` (one per prepared link, if given) is false
+/// are skipped: their points were not placed and have no gradient.
 pub(super) fn configuration_gradient(
     hand: &HandGeometry,
     poses: &[DAffine3],
     positions: &[DVec3],
     grad_points: &[DVec3],
+    placed: Option<&[bool]>,
     gradient: &mut [f64],
 ) {
     let links = hand.model.links.len();
     let (mut force, mut moment) = (vec![DVec3::ZERO; links], vec![DVec3::ZERO; links]);
-    for ((p, g), point) in positions.iter().zip(grad_points).zip(&hand.points) {
-        // Most points have no pair and an exactly zero gradient, which would add exact zeros.
-        if *g != DVec3::ZERO {
-            force[point.link as usize] += *g;
-            moment[point.link as usize] += p.cross(*g);
+    for (l, link) in hand.links.iter().enumerate() {
+        if placed.is_some_and(|placed| !placed[l]) {
+            continue;
         }
+        // Every member summed in registers (a point without a pair adds exact zeros): a branch on
+        // whether a point has a gradient mispredicted, the points with pairs being scattered.
+        let (mut f, mut m) = (DVec3::ZERO, DVec3::ZERO);
+        for &k in &link.members {
+            let (p, g) = (positions[k as usize], grad_points[k as usize]);
+            f += g;
+            m += p.cross(g);
+        }
+        (force[link.link], moment[link.link]) = (f, m);
     }
     gradient.copy_from_slice(&hand.model.gradient_from_link_forces(poses, &force, &moment));
 }
@@ -597,7 +606,7 @@ impl<'a> ContactProblem<'a> {
             }
         }
         if let Some(gradient) = gradient {
-            configuration_gradient(hand, &ws.poses, &ws.positions, &ws.grad_points, gradient);
+            configuration_gradient(hand, &ws.poses, &ws.positions, &ws.grad_points, Some(&ws.link_near), gradient);
         }
         // No penetrating (or no contact) points: 0, not NaN.
         let median = |v: Vec<f64>| if v.is_empty() { 0.0 } else { crate::linalg::median(v) };
