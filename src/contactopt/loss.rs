@@ -157,6 +157,8 @@ fn to_link_box(link_T_object: &Affine3A, lo: Vec3A, hi: Vec3A, p: [f32; 3]) -> (
 #[derive(Clone, Debug)]
 struct Cluster {
     members: Vec<u32>,
+    /// Where its members start in the clusters' members one after the other.
+    first: usize,
     /// The members' positions, [`LANES`] per group in member order (structure of arrays; the last
     /// group padded with [`FAR`] points), for the scan's group-at-a-time box tests.
     lanes: Vec<[Lanes; 3]>,
@@ -202,6 +204,7 @@ impl ObjectGeometry {
             let key = p.as_dvec3().to_array().map(|c| (c / CLUSTER_CELL).floor() as i64);
             cells.entry(key).or_default().push(i as u32);
         }
+        let mut first = 0;
         let clusters: Vec<Cluster> = cells
             .into_values()
             .map(|mut members| {
@@ -223,7 +226,8 @@ impl ObjectGeometry {
                     .chunks(LANES)
                     .map(|group| std::array::from_fn(|lane| if lane < group.len() { reach2 } else { 0.0 }))
                     .collect();
-                Cluster { members, lanes, start_d2 }
+                first += members.len();
+                Cluster { first: first - members.len(), members, lanes, start_d2 }
             })
             .collect();
         let spheres = clusters
@@ -306,48 +310,55 @@ pub(super) struct Workspace<'a> {
     best_d2: Vec<Lanes>,
     best_point: Vec<[u32; LANES]>,
     terms: PairTerms,
-    /// [`no_contact_total`] of the problem last evaluated, with what it depends on. A workspace
-    /// serves one problem at a time (one refinement), so this sum over every point is taken
-    /// once, not per evaluation.
-    no_contact: Option<NoContact<'a>>,
+    /// What is kept of the problem last evaluated, with what it depends on. A workspace serves
+    /// one problem at a time (one refinement), so these are taken once, not per evaluation.
+    kept: Option<Kept<'a>>,
 }
 
-/// A [`no_contact_total`] and what it was taken over: the target slices themselves (borrowed, so
-/// that they cannot change while the sum is kept: the same slice is the same targets) and the
-/// weights' bits.
-struct NoContact<'a> {
+/// A problem's sums and orderings that do not change between evaluations, and what they were
+/// taken over: the target slices and the object themselves (borrowed, so that they cannot change
+/// while kept: the same slice is the same targets) and the weights' bits.
+struct Kept<'a> {
     hand_targets: &'a [f32],
     object_targets: &'a [f32],
+    object: &'a ObjectGeometry,
     weights: [u64; 3],
-    total: f64,
+    /// [`no_contact_total`].
+    no_contact: f64,
+    /// The object targets in cluster order (every cluster's members one after the other, from
+    /// [`Cluster::first`]): the object → hand scan writes its pairs cluster by cluster and reads
+    /// them in order, where reading them by sample number was a random load per member.
+    member_targets: Vec<f32>,
 }
 
 impl<'a> Workspace<'a> {
-    /// [`no_contact_total`] of `problem`, computed when the workspace first sees it.
-    fn no_contact_total(
-        &mut self,
-        problem: &ContactProblem<'a>,
-        options: &ContactOptOptions,
-        weights: &TermWeights,
-    ) -> f64 {
+    /// Keeps what does not change between evaluations of `problem` (computed when the workspace
+    /// first sees it); returns its [`no_contact_total`].
+    fn keep(&mut self, problem: &ContactProblem<'a>, options: &ContactOptOptions, weights: &TermWeights) -> f64 {
         let weight_bits = [options.asymmetry.to_bits(), weights.hand.to_bits(), weights.object.to_bits()];
-        match &self.no_contact {
+        match &self.kept {
             Some(kept)
                 if std::ptr::eq(kept.hand_targets, problem.hand_targets)
                     && std::ptr::eq(kept.object_targets, problem.object_targets)
+                    && std::ptr::eq(kept.object, problem.object)
                     && kept.weights == weight_bits =>
             {
-                kept.total
+                kept.no_contact
             }
             _ => {
-                let total = no_contact_total(problem, options, weights);
-                self.no_contact = Some(NoContact {
+                let no_contact = no_contact_total(problem, options, weights);
+                let member_targets = (problem.object.clusters.iter())
+                    .flat_map(|cluster| cluster.members.iter().map(|&i| problem.object_targets[i as usize]))
+                    .collect();
+                self.kept = Some(Kept {
                     hand_targets: problem.hand_targets,
                     object_targets: problem.object_targets,
+                    object: problem.object,
                     weights: weight_bits,
-                    total,
+                    no_contact,
+                    member_targets,
                 });
-                total
+                no_contact
             }
         }
     }
@@ -421,6 +432,7 @@ fn object_pairs(problem: &ContactProblem, ws: &mut Workspace<'_>) {
     let (hand, object) = (problem.hand, problem.object);
     let row = LANES * object.spheres.len();
     let reach2 = REACH_OBJECT * REACH_OBJECT;
+    let member_targets = &ws.kept.as_ref().expect("the problem is kept before its pairs are found").member_targets;
     for (c, cluster) in object.clusters.iter().enumerate() {
         // Links whose box can come within reach of the cluster's sphere, nearest first: the
         // best distances found early rule the farther links out.
@@ -487,7 +499,8 @@ fn object_pairs(problem: &ContactProblem, ws: &mut Workspace<'_>) {
             }
             worst_d2 = worst.into_iter().fold(0.0, max_ps);
         }
-        ws.terms.push_objects(&cluster.members, ws.best_point.as_flattened(), problem.object_targets);
+        let targets = &member_targets[cluster.first..cluster.first + cluster.members.len()];
+        ws.terms.push_objects(&cluster.members, ws.best_point.as_flattened(), targets);
     }
 }
 
@@ -551,7 +564,7 @@ impl<'a> ContactProblem<'a> {
         // Counted from the loss without any contact: points with nothing in reach add nothing;
         // the others become pairs, their terms (differences from that) computed together at the
         // end.
-        let mut loss = ws.no_contact_total(self, options, &weights);
+        let mut loss = ws.keep(self, options, &weights);
         // The hand points placed link by link (the pose loaded once), each asking the object's
         // field for its nearest sample. The points of links that no cluster comes near have no
         // pair and are left at NaN: nothing reads them (a pair's points, and only theirs, are

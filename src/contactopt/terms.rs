@@ -172,7 +172,7 @@ impl PairTerms {
     }
 
     /// Object samples `samples`, each with its nearest hand point from `nearest` (`u32::MAX`:
-    /// none within reach, no pair), `targets` the object targets.
+    /// none within reach, no pair) and its target from `targets` (in the same order).
     #[inline(always)]
     pub(super) fn push_objects(&mut self, samples: &[u32], nearest: &[u32], targets: &[f32]) {
         // Written into a vector taken out of `self`: a local one keeps its length in a register.
@@ -184,8 +184,8 @@ impl PairTerms {
         pairs.reserve(samples.len());
         let free = pairs.spare_capacity_mut();
         let mut kept = 0;
-        for (&i, &k) in samples.iter().zip(nearest) {
-            free[kept].write((k, i, targets[i as usize]));
+        for ((&i, &k), &target) in samples.iter().zip(nearest).zip(targets) {
+            free[kept].write((k, i, target));
             kept += usize::from(k != u32::MAX);
         }
         // SAFETY: the first `kept` free slots were written just above (within the capacity
