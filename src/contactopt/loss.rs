@@ -58,9 +58,11 @@ use crate::robot::RobotModel;
 pub(super) const REACH_HAND: f32 = 0.03;
 /// Object samples farther than this from the hand are out of contact (metres).
 pub(super) const REACH_OBJECT: f32 = 0.03;
-/// Side of the cells object samples are clustered in for the link-box tests, metres (1.2 and
-/// 1.5 cm cost more instructions per evaluation on the bench problem).
-const CLUSTER_CELL: f64 = 0.02;
+/// Side of the cells object samples are clustered in for the link-box tests, metres. Timed against
+/// 2 cm: 2.8 cm took about 2 % less on the bench problem's hot loop and 1.5 % less over the eval's
+/// scenes; 1.4 cm and 3.5 cm took more on the bench problem (smaller clusters: more box tests per
+/// link; larger: more members scanned per link that only a few of them are near).
+const CLUSTER_CELL: f64 = 0.028;
 
 /// The hand points of one link, in its frame, with their field and bounding box.
 #[derive(Clone, Debug)]
