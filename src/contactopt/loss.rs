@@ -228,8 +228,9 @@ impl ObjectGeometry {
                     .chunks(LANES)
                     .map(|group| std::array::from_fn(|lane| if lane < group.len() { reach2 } else { 0.0 }))
                     .collect();
+                let start = first;
                 first += members.len();
-                Cluster { first: first - members.len(), members, lanes, start_d2 }
+                Cluster { first: start, members, lanes, start_d2 }
             })
             .collect();
         let spheres = clusters
