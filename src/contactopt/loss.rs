@@ -29,8 +29,17 @@
 //! store-to-load chains. Sampled with `perf record -e cpu-clock` (it works in a VM without
 //! hardware counters), what paid: queries in Z order of their points (consecutive ones hit
 //! nearby voxels), the hand's queries issued eight at a time with their loads started together
-//! ([`NearestField::prefetch`]), no lane read back from a just-stored vector, and the pairs
-//! written into a local vector without a branch per point.
+//! ([`NearestField::prefetch`]), no lane read back from a just-stored vector, the pairs
+//! written into a local vector without a branch per point, point gradients summed per link
+//! without a branch on whether a point has one, and the object targets read in cluster order.
+//! Timed phase by phase (`rdtsc` around each), an evaluation of the bench problem spends about
+//! 45 % in the object → hand scan (three quarters of it in the link fields' queries), 20 % on the
+//! hand's placement and queries, 20 % on the pair terms (gathering and scattering more than the
+//! formula), the rest in kinematics and the configuration gradient. What did not pay, measured:
+//! queueing a link's queries with their loads started first, two queries at a time, a
+//! branch-free scan of two groups per list, a tree reduction of distance and index together,
+//! and skipping empty lists; the queries are bound by their instructions, not by memory (all
+//! queries of a group in one voxel took as long).
 //!
 //! The searches only pick pairs. Their terms (capsule contact, asymmetric L1, penetration) are
 //! computed together afterwards, down single-precision columns of the pairs' offsets formed in
