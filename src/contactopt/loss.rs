@@ -24,22 +24,21 @@
 //! lane compiles to a jump table whose indirect branch rarely predicts), candidates that carry
 //! their own index through the field's packed selects, and groups as wide as the register.
 //!
-//! Past that point fewer instructions stopped giving less time: the evaluation waits on memory
-//! (the object's field is megabytes; the link fields together more than a core's L2) and on
-//! store-to-load chains. Sampled with `perf record -e cpu-clock` (it works in a VM without
-//! hardware counters), what paid: queries in Z order of their points (consecutive ones hit
+//! Past that point, counted instructions stopped predicting time; what paid was found by
+//! sampling (`perf record -e cpu-clock`, which works in a VM without hardware counters) and by
+//! timing each phase (`rdtsc` around it): queries in Z order of their points (consecutive ones hit
 //! nearby voxels), the hand's queries issued eight at a time with their loads started together
-//! ([`NearestField::prefetch`]), no lane read back from a just-stored vector, the pairs
-//! written into a local vector without a branch per point, point gradients summed per link
-//! without a branch on whether a point has one, and the object targets read in cluster order.
-//! Timed phase by phase (`rdtsc` around each), an evaluation of the bench problem spends about
-//! 45 % in the object → hand scan (three quarters of it in the link fields' queries), 20 % on the
-//! hand's placement and queries, 20 % on the pair terms (gathering and scattering more than the
-//! formula), the rest in kinematics and the configuration gradient. What did not pay, measured:
+//! ([`NearestField::prefetch`]), no lane read back from a just-stored vector (a stalled
+//! store-to-load forward), the pairs written into a local vector without a branch per point, point
+//! gradients summed per link without a branch on whether a point has one, and the object targets
+//! read in cluster order. An evaluation of the bench problem then spends about 45 % in the object
+//! → hand scan (three quarters of it in the link fields' queries), 20 % on the hand's placement
+//! and queries, 20 % on the pair terms (gathering and scattering more than the formula), the rest
+//! in kinematics and the configuration gradient. The queries themselves are bound by their
+//! instructions, not by memory: sending all queries of a group to one voxel took as long, and
 //! queueing a link's queries with their loads started first, two queries at a time, a
-//! branch-free scan of two groups per list, a tree reduction of distance and index together,
-//! and skipping empty lists; the queries are bound by their instructions, not by memory (all
-//! queries of a group in one voxel took as long).
+//! branch-free scan of two groups per list, a tree reduction of distance and index together and
+//! skipping empty lists all took as long or longer.
 //!
 //! The searches only pick pairs. Their terms (capsule contact, asymmetric L1, penetration) are
 //! computed together afterwards, down single-precision columns of the pairs' offsets formed in
@@ -300,8 +299,8 @@ fn bounding_sphere(points: impl Iterator<Item = DVec3> + Clone) -> (DVec3, f64) 
     (centre, points.map(|p| p.distance(centre)).fold(0.0, f64::max))
 }
 
-/// Scratch buffers reused across the evaluations of one refinement (`'a`: the problem's targets,
-/// which it keeps a sum of).
+/// Scratch buffers reused across the evaluations of one refinement (`'a`: the problem's targets
+/// and object, of which it keeps what does not change between evaluations).
 #[derive(Default)]
 pub(super) struct Workspace<'a> {
     poses: Vec<DAffine3>,
