@@ -36,7 +36,9 @@ enum Command {
         hand: String,
         /// Objects the grasps name: bundled names, YCB folders (model.urdf + collision_vhacd.obj)
         /// or mesh files; a grasp's `object` is the bundled name or the folder's or file's stem.
-        #[arg(long, num_args = 1.., required = true)]
+        /// Grasps that name their own `mesh` (grasps from videos) need none; bundled objects the
+        /// grasps name are found without it too.
+        #[arg(long, num_args = 1..)]
         objects: Vec<String>,
         /// The grasp-set file (format in the README).
         #[arg(long)]
@@ -191,6 +193,28 @@ enum Command {
 
 #[derive(Subcommand)]
 enum EvalCommand {
+    /// The chain from a video to a robot grasp on synthesised scenes: per scene and seed,
+    /// synth → reconstruct → retarget → (robot ContactOpt) → grasp at t2 → disturbance check;
+    /// prints per object the success rate of the truth, raw, placed and contactopt grasps.
+    Grasps {
+        /// Only these scenes (bundled names or scene files; default: every bundled scene).
+        scenes: Vec<String>,
+        /// Bundled hand name or hand.toml.
+        #[arg(long, default_value = "inspire")]
+        hand: String,
+        /// Seeds per scene (independent sensor noise).
+        #[arg(long, default_value_t = 1)]
+        seeds: usize,
+        /// videomanip, dro, gendexgrasp, or a protocol TOML file.
+        #[arg(long, default_value = "videomanip")]
+        protocol: String,
+        /// Folder for every video's files (kept).
+        #[arg(long, default_value = "target/eval-grasps")]
+        work: PathBuf,
+        /// Also write the report (rows, overall, every video) as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Synthesize every bundled scene (or those named), reconstruct it and print errors
     /// against its truth, with medians over scenes.
     Recon {
@@ -240,6 +264,47 @@ enum EvalCommand {
 
 #[derive(Subcommand)]
 enum GraspsCommand {
+    /// Grasp-set entries from a reconstructed video: the robot hand at the stable grasp frame
+    /// (t2) with the reconstructed object mesh, its pose and mass; placed so that it starts
+    /// clear of the object with the fingers closed onto it (unless --as-is).
+    FromVideo {
+        /// Trajectory folder (from reconstruct).
+        trajectory: PathBuf,
+        /// Joints from a retarget output folder (robot_q.npy).
+        #[arg(long, required_unless_present = "contactopt", conflicts_with = "contactopt")]
+        robot: Option<PathBuf>,
+        /// Joints from a `contactopt --robot` output folder (robot_q_opt.npy).
+        #[arg(long)]
+        contactopt: Option<PathBuf>,
+        /// Bundled hand name or hand.toml (the one retargeted onto).
+        #[arg(long, default_value = "leap")]
+        hand: String,
+        /// Frames to take (default: t2).
+        #[arg(long, value_delimiter = ',')]
+        frames: Vec<usize>,
+        /// Keep the joints as they are (no back-off, no closing onto the object).
+        #[arg(long)]
+        as_is: bool,
+        /// Place only (back off, open, close onto the object): no squeeze check or search.
+        #[arg(long, conflicts_with = "as_is")]
+        no_settle: bool,
+        /// The protocol whose squeeze settles the placement (videomanip, dro, gendexgrasp, or a
+        /// protocol TOML file).
+        #[arg(long, default_value = "videomanip")]
+        protocol: String,
+        /// The object's name in the set (default: the trajectory folder's name).
+        #[arg(long)]
+        name: Option<String>,
+        /// A label for the entries.
+        #[arg(long)]
+        label: Option<String>,
+        /// Add to this grasp-set file if it exists (same hand) instead of replacing it.
+        #[arg(long)]
+        append: bool,
+        /// Output grasp-set file.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
     /// A labelled test set (good, marginal, bad) of palm approaches with fingers closed to
     /// contact, on each object.
     Generate {
@@ -385,6 +450,47 @@ fn main() -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::Eval { command: EvalCommand::Grasps { scenes, hand, seeds, protocol, work, json } } => {
+            let backend = Backend::select(choice)?.backend;
+            let scenes = if scenes.is_empty() {
+                vm_engine::synth::Scene::bundled()?
+            } else {
+                scenes.iter().map(|s| vm_engine::synth::Scene::find(s)).collect::<Result<_, _>>()?
+            };
+            let hand_file = load_hand(&hand)?;
+            let options = vm_engine::sim::chain::ChainOptions {
+                seeds,
+                protocol: vm_engine::sim::Protocol::find(&protocol)?,
+                contactopt: vm_engine::contactopt::ContactOptOptions::default(),
+                work,
+            };
+            let total = scenes.len() * seeds;
+            let mut done = 0;
+            let report =
+                vm_engine::sim::chain::evaluate_chain(&backend, &hand_file, &hand, &scenes, &options, &mut |video| {
+                    done += 1;
+                    let verdicts: Vec<String> = video
+                        .variants
+                        .iter()
+                        .map(|(k, v)| match v {
+                            Ok(r) => format!("{k} {}", r.verdict.as_str()),
+                            Err(e) => format!("{k} error ({e})"),
+                        })
+                        .collect();
+                    eprintln!(
+                        "[{done}/{total}] {} seed {}: {} ({:.1} s)",
+                        video.scene,
+                        video.seed,
+                        verdicts.join(", "),
+                        video.seconds
+                    );
+                })?;
+            print!("{}", vm_engine::sim::chain::table(&report));
+            if let Some(path) = json {
+                vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&report)?.as_bytes())?;
+            }
+            Ok(())
+        }
         Command::Eval { command: EvalCommand::Contactopt { scenes, cases, iterations, restarts, json } } => {
             let scenes = if scenes.is_empty() {
                 vm_engine::synth::Scene::bundled()?
@@ -452,7 +558,7 @@ fn main() -> anyhow::Result<()> {
             let hand_file = load_hand(&hand)?;
             let sim_hand =
                 vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, vm_engine::sim::CONTACT_POINTS)?;
-            let loaded = load_sim_objects(&objects)?;
+            let loaded = vm_engine::sim::objects::load_objects(&objects)?;
             let named: Vec<(String, &vm_engine::sim::SimObject)> = loaded.iter().map(|(k, o)| (k.clone(), o)).collect();
             let closed = hand_file.model.configuration(&hand_file.closing)?;
             let set = vm_engine::sim::generate::grasp_set(&sim_hand, &hand, &closed, &named, count, seed)?;
@@ -460,12 +566,102 @@ fn main() -> anyhow::Result<()> {
             println!("{} grasps on {} objects -> {}", set.grasps.len(), named.len(), output.display());
             Ok(())
         }
+        Command::Grasps {
+            command:
+                GraspsCommand::FromVideo {
+                    trajectory,
+                    robot,
+                    contactopt,
+                    hand,
+                    frames,
+                    as_is,
+                    no_settle,
+                    protocol,
+                    name,
+                    label,
+                    append,
+                    output,
+                },
+        } => {
+            use vm_engine::sim::video::{JointSource, VideoPlacement, grasps_from_video};
+            let hand_file = load_hand(&hand)?;
+            let sim_hand =
+                vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, vm_engine::sim::CONTACT_POINTS)?;
+            let joints = match (robot, contactopt) {
+                (Some(dir), _) => JointSource::Retargeted(dir),
+                (None, Some(dir)) => JointSource::ContactOpt(dir),
+                (None, None) => anyhow::bail!("give --robot or --contactopt"),
+            };
+            let name = match name {
+                Some(n) => n,
+                None => std::path::absolute(&trajectory)?
+                    .file_name()
+                    .and_then(|n| n.to_str())
+                    .unwrap_or("video")
+                    .to_string(),
+            };
+            let frames = (!frames.is_empty()).then_some(frames.as_slice());
+            let placement = match (as_is, no_settle) {
+                (true, _) => VideoPlacement::AsIs,
+                (false, true) => VideoPlacement::Place,
+                (false, false) => VideoPlacement::Settle(vm_engine::sim::Protocol::find(&protocol)?),
+            };
+            let entries = grasps_from_video(&sim_hand, &trajectory, &joints, frames, &placement, &name, &output)?;
+            let mut set = if append && output.exists() {
+                let set = vm_engine::sim::grasps::GraspSet::load(&output)?;
+                anyhow::ensure!(
+                    set.hand == hand,
+                    "{}: hand {:?}, not {hand:?}: append to a set of the same hand",
+                    output.display(),
+                    set.hand
+                );
+                set
+            } else {
+                vm_engine::sim::grasps::GraspSet {
+                    format: vm_engine::sim::grasps::FORMAT.into(),
+                    hand: hand.clone(),
+                    grasps: Vec::new(),
+                }
+            };
+            for entry in &entries {
+                let mut record = entry.record.clone();
+                record.label.clone_from(&label);
+                set.grasps.push(record);
+                match &entry.placement {
+                    Some(p) => println!(
+                        "frame {}: {}deepest point {:.1} -> {:.1} mm inside, wrist backed off {:.1} mm, {} of {} fingers opened, {} touching, enclosure {:.3}",
+                        entry.frame,
+                        match (p.settled, p.search_offset) {
+                            (Some(true), Some((d, a))) => format!(
+                                "settled (wrist moved {:.0} mm, turned {:.0} deg; {} placements tried), ",
+                                1e3 * d,
+                                a.to_degrees(),
+                                p.candidates_tried
+                            ),
+                            (Some(false), _) => format!("not settled by any of {} placements, ", p.candidates_tried),
+                            _ => String::new(),
+                        },
+                        1e3 * p.penetration_before,
+                        1e3 * p.penetration_after,
+                        1e3 * p.wrist_back_off,
+                        p.fingers_opened,
+                        p.fingers,
+                        p.fingers_touching,
+                        p.enclosure
+                    ),
+                    None => println!("frame {}: joints as they are", entry.frame),
+                }
+            }
+            set.save(&output)?;
+            println!("{} grasps ({} in all) -> {}", entries.len(), set.grasps.len(), output.display());
+            Ok(())
+        }
         Command::EvalGrasps { hand, objects, grasps, protocol, points, json, curves } => {
             let hand_file = load_hand(&hand)?;
             let sim_hand = vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, points)?;
             let protocol = vm_engine::sim::Protocol::find(&protocol)?;
-            let loaded = load_sim_objects(&objects)?;
             let set = vm_engine::sim::grasps::GraspSet::load(&grasps)?;
+            let loaded = vm_engine::sim::eval::resolve_objects(&set, &grasps, &objects)?;
             let (backend, reason) = lockstep_backend(choice)?;
             println!("simulating on: {reason}");
             let started = std::time::Instant::now();
@@ -516,16 +712,6 @@ fn run_objects(export: Option<&str>, output: Option<&std::path::Path>) -> anyhow
         );
     }
     Ok(())
-}
-
-/// Simulator objects keyed by the names grasp files use.
-fn load_sim_objects(specs: &[String]) -> anyhow::Result<std::collections::BTreeMap<String, vm_engine::sim::SimObject>> {
-    use rayon::prelude::*;
-    let loaded: Vec<(String, vm_engine::sim::SimObject)> = specs
-        .par_iter()
-        .map(|spec| Ok((vm_engine::sim::eval::object_key(spec), vm_engine::sim::objects::load_object(spec)?)))
-        .collect::<vm_engine::Result<_>>()?;
-    Ok(loaded.into_iter().collect())
 }
 
 fn load_hand(hand: &str) -> anyhow::Result<vm_engine::robot::Hand> {

@@ -115,6 +115,10 @@ pub struct Trajectory {
     pub t1: usize,
     /// Last frame before the object moves (stable grasp).
     pub t2: usize,
+    /// The object's mass from the capture's manifest, kg (grasp checks use it; none: their
+    /// protocol's density).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub object_mass: Option<f64>,
     /// Per-frame results.
     pub per_frame: Vec<FrameResult>,
     /// The options used.
@@ -410,6 +414,7 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
         depth_scale_correction,
         t1,
         t2,
+        object_mass: manifest.object.mass,
         per_frame,
         options: options.clone(),
         mesh,

@@ -33,6 +33,10 @@ pub struct ObjectRate {
     pub successes: usize,
     /// successes / trials.
     pub rate: f64,
+    /// Trials that started deeper inside the object than the protocol tolerates (not simulated).
+    pub start_too_deep: usize,
+    /// Median over the trials of the deepest hand point inside the object at the start, m.
+    pub median_start_penetration: f64,
     /// `(trials, successes)` per label.
     pub by_label: BTreeMap<String, (usize, usize)>,
 }
@@ -42,6 +46,35 @@ pub struct ObjectRate {
 pub fn object_key(spec: &str) -> String {
     let path = Path::new(spec);
     if path.exists() { path.file_stem().and_then(|s| s.to_str()).unwrap_or(spec).to_string() } else { spec.to_string() }
+}
+
+/// The objects `set` (read from `path`) needs: those it names by mesh
+/// ([`GraspSet::mesh_objects`]), the `specs` given (`--objects`), and bundled objects it names
+/// that neither gives. A spec's key that a mesh entry also names is an error (two meshes for one
+/// name); an object found nowhere is left for [`evaluate`] to report.
+pub fn resolve_objects(set: &GraspSet, path: &Path, specs: &[String]) -> Result<BTreeMap<String, SimObject>> {
+    let mut objects = set.mesh_objects(path)?;
+    for (key, object) in super::objects::load_objects(specs)? {
+        if objects.contains_key(&key) {
+            return Err(Error::Format {
+                path: path.to_path_buf(),
+                message: format!("object {key:?} has its own mesh in the grasp file and is also given by --objects"),
+            });
+        }
+        let _ = objects.insert(key, object);
+    }
+    let bundled: Vec<&str> = set
+        .grasps
+        .iter()
+        .map(|g| g.object.as_str())
+        .filter(|name| !objects.contains_key(*name) && crate::geom::objects::bundled_object(name).is_ok())
+        .collect::<std::collections::BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    for name in bundled {
+        let _ = objects.insert(name.to_string(), super::objects::load_object(name)?);
+    }
+    Ok(objects)
 }
 
 /// Builds the trials of `set` (read from `path`) for `hand`, runs them under `protocol` in
@@ -81,8 +114,16 @@ pub fn evaluate(
         let object = &objects[name];
         let trials: Vec<Trial> = entries.iter().map(|e| e.2.clone()).collect();
         let results = super::simulate_batch_on(backend, hand, object, &trials, protocol, record)?;
-        let mut rate =
-            ObjectRate { object: name.into(), trials: 0, successes: 0, rate: 0.0, by_label: BTreeMap::new() };
+        let mut rate = ObjectRate {
+            object: name.into(),
+            trials: 0,
+            successes: 0,
+            rate: 0.0,
+            start_too_deep: 0,
+            median_start_penetration: 0.0,
+            by_label: BTreeMap::new(),
+        };
+        let mut start_depths = Vec::with_capacity(entries.len());
         for ((g, grasp, _), result) in entries.into_iter().zip(results) {
             let result = result.map_err(|e| Error::InvalidValue {
                 what: format!("grasp {g} of {}", path.display()),
@@ -90,30 +131,42 @@ pub fn evaluate(
             })?;
             rate.trials += 1;
             rate.successes += usize::from(result.success);
+            rate.start_too_deep += usize::from(result.verdict == super::Verdict::StartTooDeep);
+            start_depths.push(result.start.max_penetration);
             let label = rate.by_label.entry(grasp.label.clone().unwrap_or_else(|| "-".into())).or_default();
             label.0 += 1;
             label.1 += usize::from(result.success);
             outcomes.push(GraspOutcome { grasp: g, object: name.into(), label: grasp.label.clone(), result });
         }
         rate.rate = rate.successes as f64 / rate.trials.max(1) as f64;
+        start_depths.sort_by(f64::total_cmp);
+        rate.median_start_penetration = start_depths.get(start_depths.len() / 2).copied().unwrap_or(0.0);
         rates.push(rate);
     }
     outcomes.sort_by_key(|o| o.grasp);
     Ok((outcomes, rates))
 }
 
-/// The Markdown table of `rates`.
+/// The Markdown table of `rates`: per object its trials, success rate, trials that started too
+/// deep, the median start depth, then successes over trials per label.
 pub fn table(rates: &[ObjectRate]) -> String {
     let mut labels: Vec<&String> = rates.iter().flat_map(|r| r.by_label.keys()).collect();
     labels.sort();
     labels.dedup();
-    let mut out = String::from("| object | trials | success % |");
+    let mut out = String::from("| object | trials | success % | start too deep | median start depth mm |");
     for label in &labels {
         out.push_str(&format!(" {label} |"));
     }
-    out.push_str(&format!("\n|---|---|---|{}\n", "---|".repeat(labels.len())));
+    out.push_str(&format!("\n|---|---|---|---|---|{}\n", "---|".repeat(labels.len())));
     for r in rates {
-        out.push_str(&format!("| {} | {} | {:.1} |", r.object, r.trials, 100.0 * r.rate));
+        out.push_str(&format!(
+            "| {} | {} | {:.1} | {} | {:.1} |",
+            r.object,
+            r.trials,
+            100.0 * r.rate,
+            r.start_too_deep,
+            1e3 * r.median_start_penetration
+        ));
         for label in &labels {
             match r.by_label.get(*label) {
                 Some((n, s)) => out.push_str(&format!(" {s}/{n} |")),

@@ -94,7 +94,7 @@ impl SimHand<'_> {
     }
 
     /// The palm centre and the closing direction, in the wrist frame.
-    fn palm_frame(&self, closed: &[f64], open: &[f64]) -> Result<(DVec3, DVec3)> {
+    pub(crate) fn palm_frame(&self, closed: &[f64], open: &[f64]) -> Result<(DVec3, DVec3)> {
         let (open_poses, closed_poses) = (self.model.forward(open), self.model.forward(closed));
         let (mut palm, mut palm_count, mut closing) = (DVec3::ZERO, 0usize, DVec3::ZERO);
         for point in &self.points {
@@ -356,6 +356,8 @@ pub fn grasp_set(
             };
             Ok(super::grasps::GraspRecord {
                 object: name.clone(),
+                mesh: None,
+                mass: None,
                 object_pose: None,
                 joints: hand.model.named(&trial.q),
                 label: Some(kind.into()),

@@ -17,7 +17,13 @@
 //! ```
 //!
 //! * `hand`: a bundled hand name or a `hand.toml` path, as `--hand` takes it.
-//! * `object`: a name the evaluation resolves (a bundled object, or a key of `--objects`).
+//! * `object`: a name the evaluation resolves: a bundled object, a key of `--objects`, or the
+//!   name of this file's `mesh` entries.
+//! * `mesh`: optional, the object's closed mesh (metres, its own frame), as a path relative to
+//!   this file (or absolute); grasps taken from a video name the reconstructed `object.obj`. Every
+//!   grasp naming the same `object` must name the same mesh. `eval-grasps` then needs no
+//!   `--objects` for it.
+//! * `mass`: optional, kg, with `mesh`; without it the protocol's density gives the mass.
 //! * `object_pose`: `world_T_object`, row-major 4 × 4 (metres); the identity if absent.
 //! * `joints`: joint values by name (radians or metres); the floating wrist's `wrist_tx … wrist_rz`
 //!   place the hand (translation, then roll–pitch–yaw about the wrist's own axes as the model's
@@ -41,6 +47,12 @@ pub const FORMAT: &str = "vm-engine grasps 1";
 pub struct GraspRecord {
     /// The object's name.
     pub object: String,
+    /// The object's mesh file, relative to the grasp file (or absolute).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mesh: Option<String>,
+    /// The object's mass with `mesh`, kg.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mass: Option<f64>,
     /// `world_T_object`, row-major.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub object_pose: Option<[[f64; 4]; 4]>,
@@ -80,8 +92,56 @@ impl GraspSet {
             if grasp.object_pose.is_some_and(|rows| rows.iter().flatten().any(|v| !v.is_finite())) {
                 return Err(fail(format!("grasp {g}: object_pose is not finite")));
             }
+            if let Some(m) = grasp.mass
+                && !(m.is_finite() && m > 0.0)
+            {
+                return Err(fail(format!("grasp {g}: mass {m} kg is not positive")));
+            }
+            if grasp.mass.is_some() && grasp.mesh.is_none() {
+                return Err(fail(format!("grasp {g}: mass without mesh (a named object brings its own mass)")));
+            }
+        }
+        let mut meshes: BTreeMap<&str, (&str, Option<f64>)> = BTreeMap::new();
+        for (g, grasp) in set.grasps.iter().enumerate() {
+            let Some(mesh) = &grasp.mesh else { continue };
+            match meshes.insert(&grasp.object, (mesh, grasp.mass)) {
+                Some(previous) if previous != (mesh.as_str(), grasp.mass) => {
+                    return Err(fail(format!(
+                        "grasp {g}: object {:?} names mesh {mesh:?} (mass {:?}), an earlier grasp {:?} (mass {:?})",
+                        grasp.object, grasp.mass, previous.0, previous.1
+                    )));
+                }
+                _ => {}
+            }
         }
         Ok(set)
+    }
+
+    /// The objects this set names by `mesh`, loaded for the simulator and keyed by `object`;
+    /// `path` is the file the set came from (mesh paths are relative to its folder). Errors name
+    /// the grasp file and the mesh: a missing or unreadable mesh, one that is not watertight.
+    pub fn mesh_objects(&self, path: &Path) -> Result<BTreeMap<String, super::SimObject>> {
+        use rayon::prelude::*;
+        let mut specs: BTreeMap<&str, (&str, Option<f64>)> = BTreeMap::new();
+        for grasp in &self.grasps {
+            if let Some(mesh) = &grasp.mesh {
+                let _ = specs.insert(&grasp.object, (mesh, grasp.mass));
+            }
+        }
+        let base = path.parent().unwrap_or(Path::new(""));
+        specs
+            .into_par_iter()
+            .map(|(name, (mesh, mass))| {
+                let mesh_path = base.join(mesh);
+                let loaded = crate::geom::TriMesh::load(&mesh_path)
+                    .and_then(|m| super::SimObject::from_mesh(&m, mass, name))
+                    .map_err(|e| Error::Format {
+                        path: path.to_path_buf(),
+                        message: format!("object {name:?}: mesh {}: {e}", mesh_path.display()),
+                    })?;
+                Ok((name.to_string(), loaded))
+            })
+            .collect()
     }
 
     /// Every grasp as a [`super::Trial`] of `model`, in order. Errors: a joint `model` lacks

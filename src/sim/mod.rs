@@ -57,17 +57,19 @@
 //! [`simulate_batch_on`] steps them in lockstep around one GPU dispatch of the `sdf_sample`
 //! kernel per substep.
 
+pub mod chain;
 pub mod eval;
 pub mod generate;
 pub mod grasps;
 pub mod objects;
 pub mod protocol;
+pub mod video;
 
 use std::collections::BTreeMap;
 
 use glam::{DAffine3, DMat3, DQuat, DVec3, Vec3};
 
-pub use protocol::{Criterion, Protocol, Push, Squeeze};
+pub use protocol::{Criterion, Protocol, Push, START_TOLERANCE, Squeeze};
 
 use crate::error::{Error, Result};
 use crate::geom::TriMesh;
@@ -183,6 +185,19 @@ impl<'a> SimHand<'a> {
         let (points, links) = sample_points(self.model, count)?;
         let reach_per_rate = reach_per_rate(self.model, &links);
         Ok(SimHand { points, links, reach_per_rate, ..self.clone() })
+    }
+
+    /// Whether actuated joint `i` moves link `link` (the joint, or a mimic of it, lies on the
+    /// chain from the root to the link).
+    pub fn moves_link(&self, i: usize, link: usize) -> bool {
+        let mut current = link;
+        while let Some(j) = self.model.links[current].parent_joint {
+            if self.model.joints[j].column().is_some_and(|(a, _)| a == i) {
+                return true;
+            }
+            current = self.model.joints[j].parent;
+        }
+        false
     }
 
     /// Contact points in all.
@@ -332,12 +347,53 @@ pub struct Trial {
     pub world_T_object: DAffine3,
 }
 
+/// How a trial started: the hand at the squeeze's starting configuration against the object at
+/// its given pose, before any force acts.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct TrialStart {
+    /// Deepest hand point inside the object, m (0 when none is inside).
+    pub max_penetration: f64,
+    /// Hand points inside the object.
+    pub contacts: usize,
+}
+
+/// What became of a trial.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Verdict {
+    /// The object stayed within the protocol's threshold.
+    Held,
+    /// The object moved past the threshold (pushed out, slipped, or never held).
+    Dropped,
+    /// The hand started deeper inside the object than [`Protocol::start_tolerance`]: not
+    /// simulated, since its first substep would only eject the object (a failure of the grasp's
+    /// placement, not of its hold).
+    StartTooDeep,
+}
+
+impl Verdict {
+    /// The word tables print.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Verdict::Held => "held",
+            Verdict::Dropped => "dropped",
+            Verdict::StartTooDeep => "start too deep",
+        }
+    }
+}
+
 /// The outcome of one trial.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct TrialResult {
-    /// Whether the object stayed within the threshold under the protocol's criterion.
+    /// Whether the object stayed within the threshold under the protocol's criterion (false for
+    /// a trial that started too deep).
     pub success: bool,
-    /// The displacement the criterion judged, m.
+    /// Held, dropped, or not simulated because it started too deep.
+    pub verdict: Verdict,
+    /// How the trial started.
+    pub start: TrialStart,
+    /// The displacement the criterion judged, m (NaN, `null` in JSON, for a trial that started
+    /// too deep).
     pub displacement: f64,
     /// Each push's own displacement (end − start), m.
     pub push_displacements: Vec<f64>,
@@ -523,6 +579,8 @@ pub fn simulate_with(
     let mut path_start = DVec3::ZERO;
     let (mut push_displacements, mut max_distance) = (Vec::new(), 0.0f64);
     let (mut contacts_after_squeeze, mut max_penetration) = (0, 0.0f64);
+    // The state at the first substep's contacts (every point is sampled then).
+    let mut start: Option<TrialStart> = None;
     // Phases: the squeeze (no force), then each push.
     let phases: Vec<(usize, DVec3)> = std::iter::once((protocol.squeeze.steps, DVec3::ZERO))
         .chain(
@@ -695,6 +753,23 @@ pub fn simulate_with(
                     });
                     bristle[i] = anchored;
                     link_bristles[l] = true;
+                }
+                // How the trial starts: every point is sampled at the first substep.
+                if start.is_none() {
+                    let first = TrialStart { max_penetration: deepest, contacts: contacts.len() };
+                    start = Some(first);
+                    if deepest > protocol.start_tolerance {
+                        return Ok(TrialResult {
+                            success: false,
+                            verdict: Verdict::StartTooDeep,
+                            start: first,
+                            displacement: f64::NAN,
+                            push_displacements: Vec::new(),
+                            contacts_after_squeeze: 0,
+                            max_penetration: deepest,
+                            curve,
+                        });
+                    }
                 }
                 // One linearly implicit step of the object and the touching fingers together,
                 // re-solved while sticking contacts leave their friction cones, contacts would
@@ -985,8 +1060,11 @@ pub fn simulate_with(
             problem: "the simulation diverged (non-finite object position)".into(),
         });
     }
+    let success = displacement <= protocol.threshold;
     Ok(TrialResult {
-        success: displacement <= protocol.threshold,
+        success,
+        verdict: if success { Verdict::Held } else { Verdict::Dropped },
+        start: start.unwrap_or(TrialStart { max_penetration: 0.0, contacts: 0 }),
         displacement,
         push_displacements,
         contacts_after_squeeze,
@@ -1137,6 +1215,49 @@ fn solve_general(a: &[f64], b: &[f64], n: usize) -> Option<Vec<f64>> {
         x[col] = s / m[col * n + col];
     }
     x.iter().all(|v| v.is_finite()).then_some(x)
+}
+
+/// What the squeeze alone does to a grasp ([`squeeze_check`]).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct SqueezeOutcome {
+    /// How the trial started.
+    pub start: TrialStart,
+    /// Whether it started deeper than the protocol tolerates (then nothing was simulated).
+    pub start_too_deep: bool,
+    /// How far the object's centre of mass moved during the squeeze, m.
+    pub displacement: f64,
+    /// Hand points in contact after the squeeze.
+    pub contacts: usize,
+}
+
+impl SqueezeOutcome {
+    /// Whether the squeeze settled the object in the hand: it stayed within `max_displacement`
+    /// (m) and at least `min_contacts` hand points touch it after the squeeze.
+    pub fn settled(&self, max_displacement: f64, min_contacts: usize) -> bool {
+        !self.start_too_deep && self.displacement <= max_displacement && self.contacts >= min_contacts
+    }
+}
+
+/// Runs only the squeeze of `protocol` on `trial` (no pushes): how far the closing fingers move
+/// the object, and how many hand points touch it afterwards. A grasp whose squeeze throws the
+/// object out, or leaves it touched by a point or two, will not survive the pushes; one that
+/// the squeeze settles usually does. Errors as [`simulate`].
+pub fn squeeze_check(hand: &SimHand, object: &SimObject, trial: &Trial, protocol: &Protocol) -> Result<SqueezeOutcome> {
+    let squeeze_only = Protocol { pushes: vec![Push { direction: [1.0, 0.0, 0.0], steps: 0 }], ..protocol.clone() };
+    let result = simulate(hand, object, trial, &squeeze_only, true)?;
+    let (_, rotation, translation) = trial.world_T_object.to_scale_rotation_translation();
+    let start_com = translation + rotation * object.centre;
+    let displacement = result
+        .curve
+        .as_ref()
+        .and_then(|c| c.last())
+        .map_or(0.0, |p| DVec3::from_array(p.map(f64::from)).distance(start_com));
+    Ok(SqueezeOutcome {
+        start: result.start,
+        start_too_deep: result.verdict == Verdict::StartTooDeep,
+        displacement,
+        contacts: result.contacts_after_squeeze,
+    })
 }
 
 /// [`simulate`] for many trials, in parallel; results in input order, each its own `Result`.

@@ -46,3 +46,10 @@ fn read(spec: &str) -> Result<(TriMesh, Option<f64>, String)> {
     let object = crate::geom::objects::bundled_object(spec)?;
     Ok((object.mesh, Some(object.mass), object.name))
 }
+
+/// Every object of `specs` (as [`load_object`] takes them), keyed by the name grasp files use
+/// ([`super::eval::object_key`]), loaded in parallel. Errors as [`load_object`].
+pub fn load_objects(specs: &[String]) -> Result<std::collections::BTreeMap<String, SimObject>> {
+    use rayon::prelude::*;
+    specs.par_iter().map(|spec| Ok((super::eval::object_key(spec), load_object(spec)?))).collect()
+}

@@ -105,6 +105,13 @@ pub struct Protocol {
     pub force_per_mass: f64,
     /// Success threshold on the displacement, m.
     pub threshold: f64,
+    /// Deepest a hand point may start inside the object, m: a trial that starts deeper is
+    /// reported as [`super::Verdict::StartTooDeep`] and not simulated. The protocols' PhysX
+    /// contacts are rigid and push a penetrating body out at the solver's depenetration speed,
+    /// so their validators eject such grasps in the first steps; our contacts are stiff enough
+    /// to do the same (a millimetre on one point of a LEAP fingertip pad is ~10³ N).
+    #[serde(default = "default_start_tolerance")]
+    pub start_tolerance: f64,
     /// How the displacement is measured.
     pub criterion: Criterion,
 }
@@ -112,6 +119,15 @@ pub struct Protocol {
 fn default_contact_stiffness() -> f64 {
     3.3e10
 }
+
+fn default_start_tolerance() -> f64 {
+    START_TOLERANCE
+}
+
+/// The built-in protocols' [`Protocol::start_tolerance`], m: what [`crate::sim::video`]'s
+/// placement leaves at most, and about the sampling error of the object's distance grid and the
+/// hand's points near an edge.
+pub const START_TOLERANCE: f64 = 0.003;
 
 fn default_contact_damping() -> f64 {
     3.3e7
@@ -153,6 +169,7 @@ impl Protocol {
             pushes: SIX.iter().map(|d| Push { direction: *d, steps: 50 }).collect(),
             force_per_mass: 0.5,
             threshold: 0.03,
+            start_tolerance: START_TOLERANCE,
             criterion: Criterion::Max,
         }
     }
@@ -241,6 +258,7 @@ impl Protocol {
             ("density", self.density),
             ("contact_stiffness", self.contact_stiffness),
             ("threshold", self.threshold),
+            ("start_tolerance", self.start_tolerance),
         ];
         if let Some((name, v)) = positive.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
             return Err(format!("{name} = {v} must be positive"));

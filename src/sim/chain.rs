@@ -1,0 +1,332 @@
+//! `vm-engine eval grasps`: the chain from a video to a robot grasp, run end to end on
+//! synthesised scenes and judged by the disturbance protocol.
+//!
+//! For every scene and seed (independent sensor noise): `synth` makes the capture; the chain
+//! then runs as a user would run it — `reconstruct`, `retarget` onto the robot hand, and the
+//! grasp taken at t2 ([`super::video`]) — and each variant of the grasp goes through the
+//! protocol:
+//!
+//! * `truth`: the synthetic person's true hand joints retargeted, on the true object mesh and
+//!   pose, then robot-hand ContactOpt and the settled placement, as `contactopt` below: the same
+//!   chain without reconstruction errors (an upper reference);
+//! * `raw`: the reconstructed, retargeted grasp as it is (no contact step);
+//! * `placed`: `raw` placed and settled ([`super::video::place_settled`]) without ContactOpt;
+//! * `contactopt`: robot-hand ContactOpt (rigid-hand preset) on the retargeted joints of
+//!   [t1, t2], then the settled placement.
+//!
+//! Everything a video's chain writes stays in the work folder (capture, trajectory, robot and
+//! ContactOpt folders, the grasp set with its results), so a user can look at any step.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use super::video::{JointSource, VideoPlacement, grasps_from_video};
+use super::{Protocol, SimHand, TrialResult};
+use crate::error::{Error, Result};
+use crate::gpu::Backend;
+use crate::robot::Hand;
+use crate::synth::Scene;
+
+/// The grasp variants, in table order.
+pub const VARIANTS: [&str; 4] = ["truth", "raw", "placed", "contactopt"];
+
+/// Settings of the chain evaluation.
+#[derive(Clone, Debug)]
+pub struct ChainOptions {
+    /// Seeds per scene: seed `k` is the scene's own seed plus `k`.
+    pub seeds: usize,
+    /// The protocol that judges (and whose squeeze settles) the grasps.
+    pub protocol: Protocol,
+    /// ContactOpt on the robot hand.
+    pub contactopt: crate::contactopt::ContactOptOptions,
+    /// Folder the chain writes into (one folder per scene and seed).
+    pub work: PathBuf,
+}
+
+/// One video through the chain.
+#[derive(Clone, Debug, Serialize)]
+pub struct ChainVideo {
+    /// Scene name.
+    pub scene: String,
+    /// The object's category (the table's rows).
+    pub object: String,
+    /// The seed.
+    pub seed: u64,
+    /// Seconds of the chain (reconstruct → grasps), synth excluded.
+    pub seconds: f64,
+    /// Per variant its trial, or the error that stopped its chain.
+    pub variants: BTreeMap<String, std::result::Result<TrialResult, String>>,
+}
+
+/// One row of the table: an object category over its scenes and seeds.
+#[derive(Clone, Debug, Serialize)]
+pub struct ChainRow {
+    /// Object category.
+    pub object: String,
+    /// Videos (scenes × seeds).
+    pub trials: usize,
+    /// Success rate per variant, 0…1 (a variant whose chain failed counts as a failure).
+    pub rates: BTreeMap<String, f64>,
+}
+
+/// The whole evaluation.
+#[derive(Clone, Debug, Serialize)]
+pub struct ChainReport {
+    /// The robot hand.
+    pub hand: String,
+    /// The protocol's name.
+    pub protocol: String,
+    /// One row per object category.
+    pub rows: Vec<ChainRow>,
+    /// Success rate per variant over every video.
+    pub overall: BTreeMap<String, f64>,
+    /// Mean seconds of the chain per video (synth excluded).
+    pub seconds_per_video: f64,
+    /// Every video.
+    pub videos: Vec<ChainVideo>,
+}
+
+/// Writes a trajectory folder of the scene's truth beside the capture in `capture`: the true
+/// object pose per frame, the true metric mesh (`object.obj` of the capture at its true scale),
+/// the true mass, t1 and t2; and the true hand joints. The chain's later steps read it as they
+/// read a reconstructed one.
+fn truth_trajectory(capture: &Path, out: &Path) -> Result<()> {
+    let truth_path = capture.join("truth/truth.json");
+    let text = std::fs::read_to_string(&truth_path).map_err(|e| Error::io(&truth_path, e))?;
+    let truth: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| Error::Format { path: truth_path.clone(), message: e.to_string() })?;
+    let bad = |what: &str| Error::Format { path: truth_path.clone(), message: format!("no {what}") };
+    let scale = truth["mesh_scale"].as_f64().ok_or_else(|| bad("mesh_scale"))?;
+    let frames = truth["frames"].as_array().ok_or_else(|| bad("frames"))?;
+    let mut poses = Vec::with_capacity(frames.len() * 16);
+    for frame in frames {
+        let rows = frame["world_T_mesh"].as_array().ok_or_else(|| bad("world_T_mesh"))?;
+        for row in rows {
+            for v in row.as_array().ok_or_else(|| bad("world_T_mesh rows"))? {
+                poses.push(v.as_f64().ok_or_else(|| bad("world_T_mesh values"))? as f32);
+            }
+        }
+    }
+    let manifest = crate::capture::read_manifest(capture)?;
+    let mesh = crate::geom::TriMesh::load(&capture.join(&manifest.object.mesh))?;
+    let summary = serde_json::json!({
+        "format": "vm-engine trajectory 1",
+        "source": "synthetic truth",
+        "frames": frames.len(),
+        "t1": truth["t1"],
+        "t2": truth["t2"],
+        "object_mass": truth["mass"],
+    });
+    crate::io::write_dir_atomically(out, "trajectory.json", |staging| {
+        crate::io::write_atomically(&staging.join("trajectory.json"), summary.to_string().as_bytes())?;
+        crate::io::write_npy_f32(&staging.join("object_poses.npy"), &[frames.len(), 4, 4], &poses)?;
+        std::fs::copy(capture.join("truth/hand_joints.npy"), staging.join("hand_joints.npy"))
+            .map_err(|e| Error::io(&capture.join("truth/hand_joints.npy"), e))?;
+        crate::io::write_obj(
+            &staging.join("object.obj"),
+            &mesh.transformed(glam::Vec3::splat(scale as f32), &glam::DAffine3::IDENTITY),
+        )
+    })
+}
+
+/// Retargets the hand joints of trajectory `trajectory` onto `hand` (position mode, the
+/// suggested scaling) into the robot trajectory folder `out`.
+fn retarget(hand: &Hand, trajectory: &Path, out: &Path) -> Result<()> {
+    use crate::retarget::{RetargetOptions, Retargeter};
+    let frames = crate::retarget::read_joint_frames(&trajectory.join("hand_joints.npy"))?;
+    let scaling = Retargeter::suggested_scaling(hand)?;
+    let solver = Retargeter::for_hand(hand, RetargetOptions { scaling_factor: scaling, ..Default::default() })?;
+    let rest = solver.model().configuration(&Default::default())?;
+    let solutions = solver.solve_sequence(&frames, &rest)?;
+    crate::retarget::write_robot_trajectory(out, &solver, &solutions)
+}
+
+/// Robot-hand ContactOpt (rigid-hand preset with `options`' schedule) on [t1, t2] of
+/// `trajectory` with the retargeted joints of `robot`, into `out`.
+fn robot_contactopt(
+    hand: &Hand,
+    trajectory: &Path,
+    robot: &Path,
+    out: &Path,
+    options: &crate::contactopt::ContactOptOptions,
+) -> Result<()> {
+    use crate::contactopt::{TargetSource, TrajectoryHand, refine_trajectory};
+    let q_path = robot.join("robot_q.npy");
+    let _ = refine_trajectory(
+        trajectory,
+        out,
+        options,
+        TrajectoryHand::Robot { model: &hand.model, q_path: &q_path },
+        &TargetSource::Estimate { reach: 0.01 },
+    )?;
+    Ok(())
+}
+
+/// One video of `scene` at seed `seed` through the chain, in `dir`.
+fn run_video(
+    backend: &Backend,
+    hand: &Hand,
+    hand_name: &str,
+    sim_hand: &SimHand,
+    scene: &Scene,
+    seed: u64,
+    dir: &Path,
+    options: &ChainOptions,
+) -> Result<ChainVideo> {
+    let capture = dir.join("capture");
+    let _ = crate::synth::synthesize(backend, scene, &capture, Some(seed))?;
+    let category = crate::geom::objects::bundled_object(&scene.object.name)?.category;
+    let grasp_file = dir.join("grasps.json");
+    let settle = VideoPlacement::Settle(options.protocol.clone());
+    let started = std::time::Instant::now();
+    // Each variant's grasp-set entry, or why its chain stopped.
+    let mut entries: BTreeMap<String, std::result::Result<super::grasps::GraspRecord, String>> = BTreeMap::new();
+    let take = |trajectory: &Path, joints: JointSource, placement: &VideoPlacement, name: &str| {
+        grasps_from_video(sim_hand, trajectory, &joints, None, placement, name, &grasp_file)
+            .map(|mut e| e.remove(0).record)
+    };
+    let recon = dir.join("trajectory");
+    let reconstructed = crate::recon::reconstruct(backend, &capture, &Default::default())
+        .and_then(|t| t.write(&recon))
+        .and_then(|()| retarget(hand, &recon, &dir.join("robot")));
+    match reconstructed {
+        Ok(()) => {
+            let robot = JointSource::Retargeted(dir.join("robot"));
+            entries.insert(
+                "raw".into(),
+                take(&recon, robot.clone(), &VideoPlacement::AsIs, "recon").map_err(|e| e.to_string()),
+            );
+            entries.insert("placed".into(), take(&recon, robot, &settle, "recon").map_err(|e| e.to_string()));
+            let refined =
+                robot_contactopt(hand, &recon, &dir.join("robot"), &dir.join("contactopt"), &options.contactopt)
+                    .and_then(|()| take(&recon, JointSource::ContactOpt(dir.join("contactopt")), &settle, "recon"));
+            entries.insert("contactopt".into(), refined.map_err(|e| e.to_string()));
+        }
+        Err(e) => {
+            for variant in ["raw", "placed", "contactopt"] {
+                entries.insert(variant.into(), Err(e.to_string()));
+            }
+        }
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    let truth = dir.join("truth_trajectory");
+    let truth_entry = truth_trajectory(&capture, &truth)
+        .and_then(|()| retarget(hand, &truth, &dir.join("truth_robot")))
+        .and_then(|()| {
+            robot_contactopt(hand, &truth, &dir.join("truth_robot"), &dir.join("truth_contactopt"), &options.contactopt)
+        })
+        .and_then(|()| take(&truth, JointSource::ContactOpt(dir.join("truth_contactopt")), &settle, "truth"));
+    entries.insert("truth".into(), truth_entry.map_err(|e| e.to_string()));
+    // The variants that have a grasp, as one grasp set (kept in `dir`), judged together.
+    let mut set =
+        super::grasps::GraspSet { format: super::grasps::FORMAT.into(), hand: hand_name.into(), grasps: Vec::new() };
+    let mut order = Vec::new();
+    for (variant, entry) in &entries {
+        if let Ok(record) = entry {
+            let mut record = record.clone();
+            record.label = Some(variant.clone());
+            set.grasps.push(record);
+            order.push(variant.clone());
+        }
+    }
+    set.save(&grasp_file)?;
+    let objects = set.mesh_objects(&grasp_file)?;
+    let (outcomes, _) =
+        super::eval::evaluate(&Backend::Cpu, sim_hand, &objects, &set, &grasp_file, &options.protocol, false)?;
+    let mut variants: BTreeMap<String, std::result::Result<TrialResult, String>> = BTreeMap::new();
+    for (variant, outcome) in order.iter().zip(outcomes) {
+        variants.insert(variant.clone(), Ok(outcome.result));
+    }
+    for (variant, entry) in entries {
+        if let Err(e) = entry {
+            variants.insert(variant, Err(e));
+        }
+    }
+    let results = serde_json::to_string_pretty(&variants)
+        .map_err(|e| Error::Format { path: dir.join("results.json"), message: e.to_string() })?;
+    crate::io::write_atomically(&dir.join("results.json"), results.as_bytes())?;
+    Ok(ChainVideo { scene: scene.name.clone(), object: category, seed, seconds, variants })
+}
+
+/// Runs the chain on every scene of `scenes` with `options.seeds` seeds each, for `hand`
+/// (`hand_name` as grasp files name it), and sums the verdicts up per object category.
+/// `progress` is told of each finished video. Errors: a work folder that cannot be written, a
+/// hand the simulator cannot use; a video whose synthesis fails (a broken scene). A chain step
+/// that fails on a video (reconstruction, a grasp that cannot be placed) counts as a failed
+/// trial of its variants, with the error kept in the report.
+pub fn evaluate_chain(
+    backend: &Backend,
+    hand: &Hand,
+    hand_name: &str,
+    scenes: &[Scene],
+    options: &ChainOptions,
+    progress: &mut dyn FnMut(&ChainVideo),
+) -> Result<ChainReport> {
+    let sim_hand = SimHand::new(&hand.model, &hand.closing, super::CONTACT_POINTS)?;
+    std::fs::create_dir_all(&options.work).map_err(|e| Error::io(&options.work, e))?;
+    let mut videos = Vec::new();
+    for scene in scenes {
+        for k in 0..options.seeds {
+            let seed = scene.seed + k as u64;
+            let dir = options.work.join(format!("{}-{hand_name}-{seed}", scene.name));
+            let video = run_video(backend, hand, hand_name, &sim_hand, scene, seed, &dir, options)?;
+            progress(&video);
+            videos.push(video);
+        }
+    }
+    let rate = |videos: &[&ChainVideo], variant: &str| {
+        let held = videos.iter().filter(|v| matches!(v.variants.get(variant), Some(Ok(r)) if r.success)).count();
+        held as f64 / videos.len().max(1) as f64
+    };
+    let mut by_object: BTreeMap<&str, Vec<&ChainVideo>> = BTreeMap::new();
+    for video in &videos {
+        by_object.entry(&video.object).or_default().push(video);
+    }
+    let rows = by_object
+        .iter()
+        .map(|(object, vs)| ChainRow {
+            object: object.to_string(),
+            trials: vs.len(),
+            rates: VARIANTS.iter().map(|v| (v.to_string(), rate(vs, v))).collect(),
+        })
+        .collect();
+    let all: Vec<&ChainVideo> = videos.iter().collect();
+    let overall = VARIANTS.iter().map(|v| (v.to_string(), rate(&all, v))).collect();
+    let seconds_per_video = videos.iter().map(|v| v.seconds).sum::<f64>() / videos.len().max(1) as f64;
+    Ok(ChainReport {
+        hand: hand_name.into(),
+        protocol: options.protocol.name.clone(),
+        rows,
+        overall,
+        seconds_per_video,
+        videos,
+    })
+}
+
+/// The Markdown table of `report`: per object category its videos and the success rate of each
+/// variant, then the overall rates and the chain's seconds per video.
+pub fn table(report: &ChainReport) -> String {
+    let mut out = format!("{} on {}: success % per variant\n\n| object | videos |", report.protocol, report.hand);
+    for v in VARIANTS {
+        out.push_str(&format!(" {v} |"));
+    }
+    out.push_str(&format!("\n|---|---|{}\n", "---|".repeat(VARIANTS.len())));
+    for row in &report.rows {
+        out.push_str(&format!("| {} | {} |", row.object, row.trials));
+        for v in VARIANTS {
+            out.push_str(&format!(" {:.0} |", 100.0 * row.rates[v]));
+        }
+        out.push('\n');
+    }
+    out.push_str(&format!("| **overall** | {} |", report.videos.len()));
+    for v in VARIANTS {
+        out.push_str(&format!(" **{:.1}** |", 100.0 * report.overall[v]));
+    }
+    out.push_str(&format!(
+        "\n\nchain (reconstruct → grasp, synth excluded): {:.1} s per video\n",
+        report.seconds_per_video
+    ));
+    out
+}

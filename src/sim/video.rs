@@ -1,0 +1,671 @@
+//! Grasps from a reconstructed video: the robot hand at the stable grasp frame of [t1, t2],
+//! placed so that the simulator can judge its hold, written as grasp-set entries.
+//!
+//! # Why a placement step
+//!
+//! Retargeting matches keypoints, not surfaces: a robot hand of another size than the person's,
+//! fitted to the person's fingertips and knuckles, ends up with its palm or finger links a
+//! centimetre or two inside the object, or with fingers that stop short of it. The first substep
+//! of a disturbance check then pushes a deep start out with thousands of newtons, and the object
+//! flies away (a rigid engine does the same). ContactOpt on the robot's joints (the rigid-hand
+//! preset) pulls most points out but minimises a mean: a few points stay millimetres deep.
+//!
+//! [`place`] therefore makes the start safe and the contact real, in the order a person would
+//! correct a hand by eye, keeping the video's wrist orientation and finger shape as far as it can:
+//!
+//! 1. **Back off**: while a point of the palm (links no squeezed joint moves) is inside the
+//!    object, the wrist moves out along the mean outward normal at the penetrating points.
+//! 2. **Open**: each finger (a squeezed chain from the palm) with a point inside the object moves
+//!    its squeezed joints towards open until its points clear the object by [`CLOSING_GAP`]; a
+//!    finger that cannot clear even fully open sends the wrist back a further step.
+//! 3. **Close**: every finger then closes, its squeezed joints turning towards closing in small
+//!    steps, and stops (with the joints between it and the palm) when one of its points comes
+//!    within [`CLOSING_GAP`] of the object, or at its limits. The fingers so meet the object
+//!    from the sides the video had them on, which the squeeze then presses.
+//!
+//! The hand is checked with dense points ([`PLACEMENT_POINTS`]) against the object's distance
+//! grid, so the simulator's sparser points start clear of the object too.
+
+use std::path::{Path, PathBuf};
+
+use glam::{DAffine3, DVec3};
+use serde::Serialize;
+
+use super::generate::{CLOSING_GAP, ENCLOSURE_FRICTION, ENCLOSURE_TOUCH, enclosure};
+use super::{SimHand, SimObject};
+use crate::error::{Error, Result};
+
+/// Hand points the placement checks (as `grasps generate`: about 0.2 mm apart on LEAP's pads).
+pub const PLACEMENT_POINTS: usize = 8192;
+/// Wrist step of the back-off, m.
+const BACK_OFF_STEP: f64 = 0.0005;
+/// Farthest the wrist backs off, m: a hand deeper than this is not a grasp of this object.
+const BACK_OFF_LIMIT: f64 = 0.06;
+/// Joint step of opening and closing, radians (metres on prismatic joints).
+const JOINT_STEP: f64 = 0.01;
+
+/// What [`place`] did to a grasp.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct PlacementReport {
+    /// Deepest hand point inside the object before, m (0 if none).
+    pub penetration_before: f64,
+    /// … and after (0 unless a finger could not clear at its limits).
+    pub penetration_after: f64,
+    /// How far the wrist moved back, m.
+    pub wrist_back_off: f64,
+    /// Fingers that were opened to clear the object.
+    pub fingers_opened: usize,
+    /// Fingers that touch the object after closing (within [`ENCLOSURE_TOUCH`]).
+    pub fingers_touching: usize,
+    /// Fingers of the hand.
+    pub fingers: usize,
+    /// Force-closure estimate of the contacts after closing ([`enclosure`] at
+    /// [`ENCLOSURE_FRICTION`]; > 0: no push or twist is free).
+    pub enclosure: f64,
+    /// With a search ([`place_settled`]): whether the protocol's squeeze settled the placed
+    /// grasp (see [`SETTLE_DISPLACEMENT`], [`SETTLE_CONTACTS`]).
+    pub settled: Option<bool>,
+    /// With a search: how far the chosen wrist is from the video's (m) and turned from it (rad).
+    pub search_offset: Option<(f64, f64)>,
+    /// With a search: placements tried.
+    pub candidates_tried: usize,
+}
+
+/// A squeeze settles a grasp when it moves the object at most this far, m …
+pub const SETTLE_DISPLACEMENT: f64 = 0.01;
+/// … and leaves at least this many of the simulator's hand points touching it.
+pub const SETTLE_CONTACTS: usize = 3;
+/// Placements a search tries per batch (in parallel), nearest the video's first.
+const SEARCH_BATCH: usize = 8;
+
+/// Wrist moves a search tries, nearest the video's pose first: (along the approach towards the
+/// object, the two lateral offsets in the palm's plane, m; turn about the approach, rad).
+fn search_moves() -> Vec<(f64, f64, f64, f64)> {
+    let mut moves = Vec::new();
+    for along in [0.0, 0.01, -0.01, 0.02] {
+        for u in [0.0, 0.015, -0.015] {
+            for v in [0.0, 0.015, -0.015] {
+                for turn in [0.0, 15f64.to_radians(), -15f64.to_radians()] {
+                    moves.push((along, u, v, turn));
+                }
+            }
+        }
+    }
+    let cost = |m: &(f64, f64, f64, f64)| (m.0 * m.0 + m.1 * m.1 + m.2 * m.2).sqrt() + 0.05 * m.3.abs();
+    moves.sort_by(|a, b| cost(a).total_cmp(&cost(b)));
+    moves
+}
+
+/// [`place`], then the protocol's squeeze ([`super::squeeze_check`] with `sim_hand`, the
+/// simulator's points) decides whether the placed grasp settles; if not, the wrist is moved
+/// (along its approach by −1…+2 cm, sideways in the palm's plane by up to 1.5 cm, turned by
+/// ±15° about the approach; 108 poses, nearest first) and the hand placed again, until one
+/// settles. The first that settles is kept, else the video's own placement. `dense` is the
+/// same hand with [`PLACEMENT_POINTS`] for the placement. Errors as [`place`].
+pub fn place_settled(
+    dense: &SimHand,
+    sim_hand: &SimHand,
+    object: &SimObject,
+    world_T_object: &DAffine3,
+    q: &[f64],
+    protocol: &super::Protocol,
+) -> Result<(Vec<f64>, PlacementReport)> {
+    use rayon::prelude::*;
+    let model = dense.model;
+    let mut open = model.configuration(&Default::default())?;
+    // Every squeezed joint at its closing limit: the palm is what that does not move.
+    let limits = model.actuated_limits();
+    let closed: Vec<f64> = (0..open.len())
+        .map(|i| match dense.closing[i] {
+            Some(sign) if sign > 0.0 => limits[i].1,
+            Some(_) => limits[i].0,
+            None => open[i],
+        })
+        .collect();
+    for &i in &dense.wrist {
+        open[i] = 0.0;
+    }
+    let (_, closing_local) = dense.palm_frame(&closed, &open)?;
+    let wrist = crate::robot::wrist_pose(dense.wrist.map(|i| q[i]));
+    let approach = wrist.transform_vector3(closing_local).normalize_or(DVec3::X);
+    let (side_u, side_v) = approach.any_orthonormal_pair();
+    let moves = search_moves();
+    let try_move = |&(along, u, v, turn): &(f64, f64, f64, f64)| -> Option<(Vec<f64>, PlacementReport, bool)> {
+        let mut start = q.to_vec();
+        let pivot = wrist.translation;
+        let moved = DAffine3::from_translation(pivot + approach * along + side_u * u + side_v * v)
+            * DAffine3::from_axis_angle(approach, turn)
+            * DAffine3::from_translation(-pivot)
+            * wrist;
+        for (i, value) in dense.wrist.into_iter().zip(crate::robot::wrist_values(&moved)) {
+            start[i] = value;
+        }
+        let (placed, report) = place(dense, object, world_T_object, &start).ok()?;
+        let trial = super::Trial { q: placed.clone(), world_T_object: *world_T_object };
+        let squeeze = super::squeeze_check(sim_hand, object, &trial, protocol).ok()?;
+        Some((placed, report, squeeze.settled(SETTLE_DISPLACEMENT, SETTLE_CONTACTS)))
+    };
+    let mut first: Option<(Vec<f64>, PlacementReport)> = None;
+    let mut tried = 0;
+    for batch in moves.chunks(SEARCH_BATCH) {
+        let results: Vec<_> = batch.par_iter().map(|m| (m, try_move(m))).collect();
+        for (m, result) in results {
+            tried += 1;
+            let Some((placed, mut report, settled)) = result else { continue };
+            if first.is_none() && *m == moves[0] {
+                first = Some((placed.clone(), report.clone()));
+            }
+            if settled {
+                report.settled = Some(true);
+                report.search_offset = Some(((m.0 * m.0 + m.1 * m.1 + m.2 * m.2).sqrt(), m.3.abs()));
+                report.candidates_tried = tried;
+                return Ok((placed, report));
+            }
+        }
+    }
+    // Nothing settled: the video's own placement, said so.
+    let (placed, mut report) = match first {
+        Some(f) => f,
+        None => place(dense, object, world_T_object, q)?,
+    };
+    report.settled = Some(false);
+    report.search_offset = Some((0.0, 0.0));
+    report.candidates_tried = tried;
+    Ok((placed, report))
+}
+
+/// A finger: the squeezed joints of one chain from the palm and the hand points they move.
+struct Finger {
+    joints: Vec<usize>,
+    points: Vec<usize>,
+}
+
+/// The hand split into palm points (moved by no squeezed joint) and fingers.
+fn fingers(hand: &SimHand) -> (Vec<usize>, Vec<Finger>) {
+    let model = hand.model;
+    // Per link: the topmost squeezed joint above it (the finger's root), and every squeezed
+    // joint above it.
+    let squeezed_above = |link: usize| -> Vec<usize> {
+        let (mut out, mut current) = (Vec::new(), link);
+        while let Some(j) = model.links[current].parent_joint {
+            if let Some((i, _)) = model.joints[j].column()
+                && hand.closing[i].is_some()
+            {
+                out.push(i);
+            }
+            current = model.joints[j].parent;
+        }
+        out
+    };
+    let mut palm = Vec::new();
+    let mut fingers: Vec<(usize, Finger)> = Vec::new();
+    for (p, point) in hand.points.iter().enumerate() {
+        let above = squeezed_above(point.link);
+        let Some(&root) = above.last() else {
+            palm.push(p);
+            continue;
+        };
+        let finger = match fingers.iter_mut().find(|(r, _)| *r == root) {
+            Some((_, f)) => f,
+            None => {
+                fingers.push((root, Finger { joints: Vec::new(), points: Vec::new() }));
+                &mut fingers.last_mut().expect("just pushed").1
+            }
+        };
+        finger.points.push(p);
+        for i in above {
+            if !finger.joints.contains(&i) {
+                finger.joints.push(i);
+            }
+        }
+    }
+    (palm, fingers.into_iter().map(|(_, f)| f).collect())
+}
+
+/// Signed distances (m; +∞ beyond the object's grid band) and outward normals (world) of the
+/// hand points `which` at `q`.
+fn distances(
+    hand: &SimHand,
+    object: &SimObject,
+    world_T_object: &DAffine3,
+    q: &[f64],
+    which: &[usize],
+) -> Vec<(f64, DVec3)> {
+    let poses = hand.model.forward(q);
+    let object_T_world = world_T_object.inverse();
+    which
+        .iter()
+        .map(|&p| {
+            let point = &hand.points[p];
+            let world = poses[point.link].transform_point3(point.local);
+            match object.sdf.sample(object_T_world.transform_point3(world).as_vec3()) {
+                Some((d, g)) => (f64::from(d), world_T_object.transform_vector3(g.as_dvec3()).normalize_or_zero()),
+                None => (f64::INFINITY, DVec3::ZERO),
+            }
+        })
+        .collect()
+}
+
+/// Moves the floating wrist of `q` by `offset` (world, m).
+fn shift_wrist(hand: &SimHand, q: &mut [f64], offset: DVec3) {
+    let pose = crate::robot::wrist_pose(hand.wrist.map(|i| q[i]));
+    let moved = DAffine3::from_translation(offset) * pose;
+    for (i, v) in hand.wrist.into_iter().zip(crate::robot::wrist_values(&moved)) {
+        q[i] = v;
+    }
+}
+
+/// Places grasp `q` (actuated configuration of `hand`'s model, floating wrist included) on
+/// `object` at `world_T_object` as the module doc describes: palm backed off, fingers opened
+/// clear and closed onto the object. `hand` should carry dense points ([`PLACEMENT_POINTS`],
+/// [`SimHand::resampled`]). Returns the placed configuration, within the joint limits.
+///
+/// Errors: a configuration of the wrong length or not finite; a palm still inside the object
+/// after backing off [`BACK_OFF_LIMIT`] (the hand is not grasping this object).
+pub fn place(
+    hand: &SimHand,
+    object: &SimObject,
+    world_T_object: &DAffine3,
+    q: &[f64],
+) -> Result<(Vec<f64>, PlacementReport)> {
+    let model = hand.model;
+    if q.len() != model.actuated_len() {
+        return Err(Error::ShapeMismatch {
+            what: "grasp configuration".into(),
+            expected: model.actuated_len(),
+            got: q.len(),
+        });
+    }
+    if let Some(i) = q.iter().position(|v| !v.is_finite()) {
+        return Err(Error::InvalidValue {
+            what: format!("grasp configuration entry {i} ({})", model.actuated_names()[i]),
+            problem: "is not finite".into(),
+        });
+    }
+    let limits = model.actuated_limits();
+    let mut q = q.to_vec();
+    model.clamp(&mut q);
+    let (palm, fingers) = fingers(hand);
+    let all: Vec<usize> = (0..hand.points.len()).collect();
+    let deepest = |q: &[f64], which: &[usize]| {
+        distances(hand, object, world_T_object, q, which).iter().map(|(d, _)| -d).fold(0.0f64, f64::max)
+    };
+    let mut report =
+        PlacementReport { penetration_before: deepest(&q, &all), fingers: fingers.len(), ..Default::default() };
+    let gap = f64::from(CLOSING_GAP);
+    // The way out: the mean outward normal where the palm (else the whole hand) is inside.
+    let way_out = |q: &[f64], which: &[usize]| -> Option<DVec3> {
+        let inside: DVec3 = distances(hand, object, world_T_object, q, which)
+            .iter()
+            .filter(|(d, _)| *d < gap)
+            .map(|(d, n)| *n * (gap - d))
+            .sum();
+        (inside != DVec3::ZERO).then(|| inside.normalize_or_zero())
+    };
+    let mut back_off = DVec3::ZERO;
+    let back_off_palm = |q: &mut Vec<f64>, back_off: &mut DVec3| -> Result<()> {
+        while let Some(out) = way_out(q, &palm) {
+            if back_off.length() > BACK_OFF_LIMIT {
+                return Err(Error::InvalidValue {
+                    what: format!("grasp of {:?}", object.name),
+                    problem: format!(
+                        "the palm is still {:.1} mm inside the object after backing the wrist off {:.0} mm: the hand does not grasp this object here",
+                        1e3 * deepest(q, &palm),
+                        1e3 * BACK_OFF_LIMIT
+                    ),
+                });
+            }
+            shift_wrist(hand, q, out * BACK_OFF_STEP);
+            *back_off += out * BACK_OFF_STEP;
+        }
+        Ok(())
+    };
+    back_off_palm(&mut q, &mut back_off)?;
+    // Open each finger inside the object until it clears; if one cannot, the wrist goes back.
+    let open_value = |i: usize| 0f64.clamp(limits[i].0, limits[i].1);
+    let mut opened = vec![false; fingers.len()];
+    'clear: loop {
+        for (f, finger) in fingers.iter().enumerate() {
+            let clear =
+                |q: &[f64]| distances(hand, object, world_T_object, q, &finger.points).iter().all(|(d, _)| *d >= gap);
+            if clear(&q) {
+                continue;
+            }
+            opened[f] = true;
+            let start: Vec<f64> = finger.joints.iter().map(|&i| q[i]).collect();
+            let mut cleared = false;
+            for step in 1..=50 {
+                let t = f64::from(step) / 50.0;
+                for (&i, &s) in finger.joints.iter().zip(&start) {
+                    q[i] = s + t * (open_value(i) - s);
+                }
+                if clear(&q) {
+                    cleared = true;
+                    break;
+                }
+            }
+            if !cleared {
+                // Even open, this finger is inside: the wrist goes back along the way out of
+                // the whole hand, and the fingers are checked again.
+                let out = way_out(&q, &finger.points).unwrap_or(DVec3::ZERO);
+                if out == DVec3::ZERO || back_off.length() > BACK_OFF_LIMIT {
+                    break 'clear;
+                }
+                shift_wrist(hand, &mut q, out * 2.0 * BACK_OFF_STEP);
+                back_off += out * 2.0 * BACK_OFF_STEP;
+                back_off_palm(&mut q, &mut back_off)?;
+                continue 'clear;
+            }
+        }
+        break;
+    }
+    report.fingers_opened = opened.iter().filter(|o| **o).count();
+    report.wrist_back_off = back_off.length();
+    // Close every finger onto the object: its squeezed joints turn towards closing together; a
+    // point that comes within the gap stops the joints between its link and the palm, and the
+    // joints below it go on, so that the distal links wrap on past where the first one touched.
+    for finger in &fingers {
+        let mut frozen = vec![false; finger.joints.len()];
+        let max_steps = finger
+            .joints
+            .iter()
+            .map(|&i| ((limits[i].1 - limits[i].0) / JOINT_STEP).ceil() as usize)
+            .max()
+            .unwrap_or(0);
+        let freeze_touching = |q: &[f64], frozen: &mut [bool]| {
+            let d = distances(hand, object, world_T_object, q, &finger.points);
+            for (&p, (distance, _)) in finger.points.iter().zip(&d) {
+                if *distance < gap {
+                    for (k, &i) in finger.joints.iter().enumerate() {
+                        frozen[k] |= hand.moves_link(i, hand.points[p].link);
+                    }
+                }
+            }
+        };
+        freeze_touching(&q, &mut frozen);
+        for _ in 0..max_steps {
+            if frozen.iter().all(|f| *f) {
+                break;
+            }
+            let mut next = q.clone();
+            let mut moved = false;
+            for (k, &i) in finger.joints.iter().enumerate() {
+                if frozen[k] {
+                    continue;
+                }
+                let sign = hand.closing[i].expect("a finger's joints are squeezed");
+                next[i] = (q[i] + sign * JOINT_STEP).clamp(limits[i].0, limits[i].1);
+                if next[i] == q[i] {
+                    frozen[k] = true;
+                }
+                moved |= next[i] != q[i];
+            }
+            if !moved {
+                break;
+            }
+            let mut touched = frozen.clone();
+            freeze_touching(&next, &mut touched);
+            if touched == frozen {
+                q = next;
+                continue;
+            }
+            // Something touched at `next`: the joints it stops stay at `q`, the rest move on.
+            for (k, &i) in finger.joints.iter().enumerate() {
+                if !touched[k] {
+                    q[i] = next[i];
+                }
+            }
+            frozen = touched;
+            // The rest moving may have touched with the stopped joints back at `q`; check again.
+            freeze_touching(&q, &mut frozen);
+        }
+    }
+    let after = distances(hand, object, world_T_object, &q, &all);
+    report.penetration_after = after.iter().map(|(d, _)| -d).fold(0.0f64, f64::max);
+    let touch = f64::from(ENCLOSURE_TOUCH);
+    report.fingers_touching = fingers.iter().filter(|f| f.points.iter().any(|&p| after[p].0 < touch)).count();
+    let contacts = hand.touching_points(object, world_T_object, &q, ENCLOSURE_TOUCH);
+    let centre = world_T_object.transform_point3(object.centre);
+    report.enclosure = enclosure(&contacts, centre, object.radius, ENCLOSURE_FRICTION);
+    Ok((q, report))
+}
+
+/// The files of a reconstructed video that a grasp is taken from.
+#[derive(Clone, Debug)]
+pub struct VideoGrasp {
+    /// The trajectory folder (from `vm-engine reconstruct`).
+    pub trajectory: PathBuf,
+    /// Grasp start and stable grasp frames.
+    pub t1: usize,
+    /// The last frame before the object moves: the fingers have settled on it.
+    pub t2: usize,
+    /// `world_T_object` of the metric `object.obj` at every frame.
+    pub object_poses: Vec<DAffine3>,
+    /// The object's mass from the capture's manifest, kg (none: the protocol's density).
+    pub object_mass: Option<f64>,
+}
+
+impl VideoGrasp {
+    /// Reads `trajectory.json` (t1, t2, the object's mass) and `object_poses.npy` of the
+    /// trajectory folder `dir`. Errors name the file: a missing or malformed file, a trajectory
+    /// without a grasp segment (no t1 and t2, or t1 after t2, or t2 past the last frame).
+    pub fn read(dir: &Path) -> Result<VideoGrasp> {
+        let summary_path = dir.join("trajectory.json");
+        let text = std::fs::read_to_string(&summary_path).map_err(|e| Error::io(&summary_path, e))?;
+        let summary: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| Error::Format { path: summary_path.clone(), message: e.to_string() })?;
+        let frame = |key: &str| -> Result<usize> {
+            summary.get(key).and_then(serde_json::Value::as_u64).map(|v| v as usize).ok_or_else(|| Error::Format {
+                path: summary_path.clone(),
+                message: format!("no grasp segment: {key} is missing or not a frame number"),
+            })
+        };
+        let (t1, t2) = (frame("t1")?, frame("t2")?);
+        let poses_path = dir.join("object_poses.npy");
+        let (shape, values) = crate::io::read_npy_f32(&poses_path)?;
+        if shape.len() != 3 || shape[1..] != [4, 4] || shape[0] == 0 {
+            return Err(Error::Format {
+                path: poses_path,
+                message: format!("shape {shape:?}, expected [frames, 4, 4]"),
+            });
+        }
+        if t1 > t2 || t2 >= shape[0] {
+            return Err(Error::Format {
+                path: summary_path,
+                message: format!("no grasp segment: t1 {t1}, t2 {t2} in a video of {} frames", shape[0]),
+            });
+        }
+        let object_poses = values
+            .chunks(16)
+            .map(|m| {
+                let rows: [[f64; 4]; 4] = std::array::from_fn(|r| std::array::from_fn(|c| f64::from(m[r * 4 + c])));
+                crate::geom::pose_from_rows(&rows)
+            })
+            .collect();
+        let object_mass = summary.get("object_mass").and_then(serde_json::Value::as_f64).filter(|m| *m > 0.0);
+        Ok(VideoGrasp { trajectory: dir.to_path_buf(), t1, t2, object_poses, object_mass })
+    }
+
+    /// The metric object mesh, `object.obj`.
+    pub fn mesh_path(&self) -> PathBuf {
+        self.trajectory.join("object.obj")
+    }
+}
+
+/// Joint values per frame for a video grasp: `robot_q.npy` of `vm-engine retarget` (every frame)
+/// or `robot_q_opt.npy` of `vm-engine contactopt --robot` (frames t1..=t2), read from `path`
+/// with `dof` columns. Returns the row of frame `frame`. Errors name the file: wrong shape, a
+/// frame the file does not hold, values that are not finite (no hand in that frame).
+pub fn joints_at(path: &Path, dof: usize, video: &VideoGrasp, frame: usize) -> Result<Vec<f64>> {
+    let (shape, values) = crate::io::read_npy_f32(path)?;
+    let frames = video.object_poses.len();
+    let segment = video.t2 - video.t1 + 1;
+    let row = match shape.as_slice() {
+        [f, n] if *n == dof && *f == frames => frame,
+        [f, n] if *n == dof && *f == segment && (video.t1..=video.t2).contains(&frame) => frame - video.t1,
+        _ => {
+            return Err(Error::Format {
+                path: path.to_path_buf(),
+                message: format!(
+                    "shape {shape:?}: expected [{frames}, {dof}] (every frame) or [{segment}, {dof}] (frames {}..={}) holding frame {frame}",
+                    video.t1, video.t2
+                ),
+            });
+        }
+    };
+    let q: Vec<f64> = values[row * dof..(row + 1) * dof].iter().map(|v| f64::from(*v)).collect();
+    if q.iter().any(|v| !v.is_finite()) {
+        return Err(Error::Format {
+            path: path.to_path_buf(),
+            message: format!("frame {frame} has no hand (NaN joints)"),
+        });
+    }
+    Ok(q)
+}
+
+/// `target` relative to the folder `base` when both are under a common root, else `target`
+/// made absolute: grasp files name their meshes relative to themselves.
+pub fn relative_path(target: &Path, base: &Path) -> Result<String> {
+    let absolute = |p: &Path| -> Result<PathBuf> { std::path::absolute(p).map_err(|e| Error::io(p, e)) };
+    let (target, base) = (absolute(target)?, absolute(base)?);
+    let normal = |p: &Path| -> Vec<std::ffi::OsString> {
+        let mut parts: Vec<std::ffi::OsString> = Vec::new();
+        for c in p.components() {
+            match c {
+                std::path::Component::ParentDir => {
+                    let _ = parts.pop();
+                }
+                std::path::Component::CurDir => {}
+                other => parts.push(other.as_os_str().to_os_string()),
+            }
+        }
+        parts
+    };
+    let (t, b) = (normal(&target), normal(&base));
+    let common = t.iter().zip(&b).take_while(|(x, y)| x == y).count();
+    if common == 0 {
+        return Ok(target.display().to_string());
+    }
+    let mut relative = PathBuf::new();
+    for _ in common..b.len() {
+        relative.push("..");
+    }
+    for part in &t[common..] {
+        relative.push(part);
+    }
+    Ok(relative.to_string_lossy().replace('\\', "/"))
+}
+
+/// Where a video grasp's joints come from.
+#[derive(Clone, Debug)]
+pub enum JointSource {
+    /// A `vm-engine retarget` output folder (`robot_q.npy`, every frame).
+    Retargeted(PathBuf),
+    /// A `vm-engine contactopt --robot` output folder (`robot_q_opt.npy`, frames t1..=t2).
+    ContactOpt(PathBuf),
+}
+
+impl JointSource {
+    /// The joint file.
+    pub fn path(&self) -> PathBuf {
+        match self {
+            JointSource::Retargeted(dir) => dir.join("robot_q.npy"),
+            JointSource::ContactOpt(dir) => dir.join("robot_q_opt.npy"),
+        }
+    }
+}
+
+/// One grasp taken from a video, with what placing it did.
+#[derive(Clone, Debug, Serialize)]
+pub struct VideoGraspEntry {
+    /// The frame it was taken at.
+    pub frame: usize,
+    /// The grasp-set entry.
+    pub record: super::grasps::GraspRecord,
+    /// What [`place`] did (none: the joints were kept as they were).
+    pub placement: Option<PlacementReport>,
+}
+
+/// How a video grasp is placed before it is written.
+#[derive(Clone, Debug)]
+pub enum VideoPlacement {
+    /// The joints as they are.
+    AsIs,
+    /// [`place`]: backed off, opened clear, closed onto the object.
+    Place,
+    /// [`place_settled`] under this protocol's squeeze.
+    Settle(super::Protocol),
+}
+
+/// Grasp-set entries of the video in `trajectory` (a reconstructed trajectory folder), for
+/// `hand` (its model with a floating wrist, the simulator's points), at `frames` (default: t2,
+/// the stable grasp), with joints from `joints`, placed as `placement` says. The entries name the object `name`,
+/// its mesh `object.obj` relative to `grasp_file`'s folder, its pose at the frame and the
+/// manifest's mass. Errors name the file: a trajectory without a grasp segment, joints of the
+/// wrong shape or without a hand at a frame, a mesh that is not watertight; a frame past the
+/// video; a palm that cannot be backed out of the object.
+pub fn grasps_from_video(
+    hand: &SimHand,
+    trajectory: &Path,
+    joints: &JointSource,
+    frames: Option<&[usize]>,
+    placement: &VideoPlacement,
+    name: &str,
+    grasp_file: &Path,
+) -> Result<Vec<VideoGraspEntry>> {
+    let video = VideoGrasp::read(trajectory)?;
+    let frames: Vec<usize> = frames.map_or_else(|| vec![video.t2], <[usize]>::to_vec);
+    if let Some(&f) = frames.iter().find(|&&f| f >= video.object_poses.len()) {
+        return Err(Error::InvalidValue {
+            what: format!("grasp frame {f}"),
+            problem: format!("the video {} has {} frames", trajectory.display(), video.object_poses.len()),
+        });
+    }
+    let mesh_path = video.mesh_path();
+    let mesh = crate::geom::TriMesh::load(&mesh_path)?;
+    let object = SimObject::from_mesh(&mesh, video.object_mass, name)
+        .map_err(|e| Error::Format { path: mesh_path.clone(), message: e.to_string() })?;
+    let dense;
+    let placed = !matches!(placement, VideoPlacement::AsIs);
+    let placing = if placed && hand.point_count() < PLACEMENT_POINTS {
+        dense = hand.resampled(PLACEMENT_POINTS)?;
+        &dense
+    } else {
+        hand
+    };
+    let base = grasp_file.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let mesh_name = relative_path(&mesh_path, base)?;
+    let joint_path = joints.path();
+    frames
+        .iter()
+        .map(|&frame| {
+            let q = joints_at(&joint_path, hand.model.actuated_len(), &video, frame)?;
+            let world_T_object = video.object_poses[frame];
+            let in_frame = |e: Error| Error::InvalidValue {
+                what: format!("frame {frame} of {}", trajectory.display()),
+                problem: e.to_string(),
+            };
+            let (q, placement) = match placement {
+                VideoPlacement::AsIs => (q, None),
+                VideoPlacement::Place => {
+                    let (q, report) = place(placing, &object, &world_T_object, &q).map_err(in_frame)?;
+                    (q, Some(report))
+                }
+                VideoPlacement::Settle(protocol) => {
+                    let (q, report) =
+                        place_settled(placing, hand, &object, &world_T_object, &q, protocol).map_err(in_frame)?;
+                    (q, Some(report))
+                }
+            };
+            let record = super::grasps::GraspRecord {
+                object: name.to_string(),
+                mesh: Some(mesh_name.clone()),
+                mass: video.object_mass,
+                object_pose: Some(crate::geom::pose_rows(&world_T_object)),
+                joints: hand.model.named(&q),
+                label: None,
+            };
+            Ok(VideoGraspEntry { frame, record, placement })
+        })
+        .collect()
+}
