@@ -664,6 +664,53 @@ fn sim_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>>
     Ok(rows)
 }
 
+/// The grasp chain on one synthesised video (`bottle_lift`, LEAP): reconstruct → retarget →
+/// robot ContactOpt → the grasp at t2 placed and settled, `raw` and `placed` variants beside it
+/// (what `eval grasps` runs per video); the synthesis is done once, outside the timing. On the
+/// CPU (reconstruction's rasterizer on the CPU twin).
+fn chain_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
+    use crate::robot::{Hand, LoadOptions};
+    use crate::sim::chain::{ChainOptions, chain_from_capture};
+    let hand = Hand::bundled("leap", &LoadOptions { floating_wrist: true, ..Default::default() })?;
+    let sim_hand = crate::sim::SimHand::new(&hand.model, &hand.closing, crate::sim::CONTACT_POINTS)?;
+    let work = std::env::temp_dir().join(format!("vm-engine-bench-chain-{}", std::process::id()));
+    let scene = crate::synth::Scene::find("bottle_lift")?;
+    let capture = work.join("capture");
+    let _ = crate::synth::synthesize(&Backend::Cpu, &scene, &capture, None)?;
+    let options = ChainOptions {
+        seeds: 1,
+        protocol: crate::sim::Protocol::videomanip(),
+        contactopt: Default::default(),
+        work: work.clone(),
+    };
+    // A video takes seconds: a few runs, whatever the configuration asks for short kernels.
+    let chain_config = BenchConfig { warmup: 0, min_runs: config.min_runs.min(3), max_runs: 3, ..config.clone() };
+    let measured = measure(&chain_config, || {
+        let started = Instant::now();
+        let entries =
+            chain_from_capture(&Backend::Cpu, &hand, &sim_hand, &capture, &work, &work.join("grasps.json"), &options);
+        if let Some((variant, Err(e))) = entries.iter().find(|(_, e)| e.is_err()) {
+            return Err(crate::error::Error::InvalidValue {
+                what: format!("bench chain variant {variant}"),
+                problem: e.clone(),
+            });
+        }
+        Ok(started.elapsed().as_secs_f64() * 1e3)
+    });
+    let _ = std::fs::remove_dir_all(&work);
+    let threads = format!("{} threads", rayon::current_num_threads());
+    Ok(vec![BenchRow::throughput(
+        "grasp_chain",
+        format!("bottle_lift {} frames, leap", scene.frames()),
+        &Backend::Cpu,
+        threads,
+        measured?,
+        "wall (synth excluded)",
+        1.0,
+        "videos",
+    )])
+}
+
 /// Every kernel on every backend in `backends`, in one run.
 pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
     let mut rows = Vec::new();
@@ -678,6 +725,9 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
     }
     if config.wants("retarget_position") {
         rows.extend(retarget_rows(config)?);
+    }
+    if config.wants("grasp_chain") {
+        rows.extend(chain_rows(config)?);
     }
     if config.wants("rasterize") {
         rows.extend(raster_rows(backends, config)?);

@@ -197,7 +197,8 @@ enum EvalCommand {
     /// synth → reconstruct → retarget → (robot ContactOpt) → grasp at t2 → disturbance check;
     /// prints per object the success rate of the truth, raw, placed and contactopt grasps.
     Grasps {
-        /// Only these scenes (bundled names or scene files; default: every bundled scene).
+        /// Only these scenes (bundled names or scene files; default: the bundled grasp-only
+        /// scenes, one per object category).
         scenes: Vec<String>,
         /// Bundled hand name or hand.toml.
         #[arg(long, default_value = "inspire")]
@@ -453,7 +454,7 @@ fn main() -> anyhow::Result<()> {
         Command::Eval { command: EvalCommand::Grasps { scenes, hand, seeds, protocol, work, json } } => {
             let backend = Backend::select(choice)?.backend;
             let scenes = if scenes.is_empty() {
-                vm_engine::synth::Scene::bundled()?
+                vm_engine::synth::Scene::bundled_grasps()?
             } else {
                 scenes.iter().map(|s| vm_engine::synth::Scene::find(s)).collect::<Result<_, _>>()?
             };

@@ -164,6 +164,48 @@ fn robot_contactopt(
     Ok(())
 }
 
+/// The chain on the capture in `capture`, as a user runs it, writing into `dir`: reconstruct
+/// (`dir/trajectory`), retarget (`dir/robot`), robot-hand ContactOpt (`dir/contactopt`), and the
+/// grasp at t2 of the `raw`, `placed` and `contactopt` variants (module doc), their meshes named
+/// relative to `grasp_file`. A step that fails leaves its error in the variants it stops.
+pub fn chain_from_capture(
+    backend: &Backend,
+    hand: &Hand,
+    sim_hand: &SimHand,
+    capture: &Path,
+    dir: &Path,
+    grasp_file: &Path,
+    options: &ChainOptions,
+) -> BTreeMap<String, std::result::Result<super::grasps::GraspRecord, String>> {
+    let settle = VideoPlacement::Settle(options.protocol.clone());
+    let take = |trajectory: &Path, joints: JointSource, placement: &VideoPlacement| {
+        grasps_from_video(sim_hand, trajectory, &joints, None, placement, "recon", grasp_file)
+            .map(|mut e| e.remove(0).record)
+    };
+    let mut entries = BTreeMap::new();
+    let recon = dir.join("trajectory");
+    let reconstructed = crate::recon::reconstruct(backend, capture, &Default::default())
+        .and_then(|t| t.write(&recon))
+        .and_then(|()| retarget(hand, &recon, &dir.join("robot")));
+    match reconstructed {
+        Ok(()) => {
+            let robot = JointSource::Retargeted(dir.join("robot"));
+            entries.insert("raw".into(), take(&recon, robot.clone(), &VideoPlacement::AsIs).map_err(|e| e.to_string()));
+            entries.insert("placed".into(), take(&recon, robot, &settle).map_err(|e| e.to_string()));
+            let refined =
+                robot_contactopt(hand, &recon, &dir.join("robot"), &dir.join("contactopt"), &options.contactopt)
+                    .and_then(|()| take(&recon, JointSource::ContactOpt(dir.join("contactopt")), &settle));
+            entries.insert("contactopt".into(), refined.map_err(|e| e.to_string()));
+        }
+        Err(e) => {
+            for variant in ["raw", "placed", "contactopt"] {
+                entries.insert(variant.into(), Err(e.to_string()));
+            }
+        }
+    }
+    entries
+}
+
 /// One video of `scene` at seed `seed` through the chain, in `dir`.
 fn run_video(
     backend: &Backend,
@@ -179,39 +221,15 @@ fn run_video(
     let _ = crate::synth::synthesize(backend, scene, &capture, Some(seed))?;
     let category = crate::geom::objects::bundled_object(&scene.object.name)?.category;
     let grasp_file = dir.join("grasps.json");
-    let settle = VideoPlacement::Settle(options.protocol.clone());
     let started = std::time::Instant::now();
-    // Each variant's grasp-set entry, or why its chain stopped.
-    let mut entries: BTreeMap<String, std::result::Result<super::grasps::GraspRecord, String>> = BTreeMap::new();
+    let mut entries = chain_from_capture(backend, hand, sim_hand, &capture, dir, &grasp_file, options);
+    let seconds = started.elapsed().as_secs_f64();
+    let truth = dir.join("truth_trajectory");
+    let settle = VideoPlacement::Settle(options.protocol.clone());
     let take = |trajectory: &Path, joints: JointSource, placement: &VideoPlacement, name: &str| {
         grasps_from_video(sim_hand, trajectory, &joints, None, placement, name, &grasp_file)
             .map(|mut e| e.remove(0).record)
     };
-    let recon = dir.join("trajectory");
-    let reconstructed = crate::recon::reconstruct(backend, &capture, &Default::default())
-        .and_then(|t| t.write(&recon))
-        .and_then(|()| retarget(hand, &recon, &dir.join("robot")));
-    match reconstructed {
-        Ok(()) => {
-            let robot = JointSource::Retargeted(dir.join("robot"));
-            entries.insert(
-                "raw".into(),
-                take(&recon, robot.clone(), &VideoPlacement::AsIs, "recon").map_err(|e| e.to_string()),
-            );
-            entries.insert("placed".into(), take(&recon, robot, &settle, "recon").map_err(|e| e.to_string()));
-            let refined =
-                robot_contactopt(hand, &recon, &dir.join("robot"), &dir.join("contactopt"), &options.contactopt)
-                    .and_then(|()| take(&recon, JointSource::ContactOpt(dir.join("contactopt")), &settle, "recon"));
-            entries.insert("contactopt".into(), refined.map_err(|e| e.to_string()));
-        }
-        Err(e) => {
-            for variant in ["raw", "placed", "contactopt"] {
-                entries.insert(variant.into(), Err(e.to_string()));
-            }
-        }
-    }
-    let seconds = started.elapsed().as_secs_f64();
-    let truth = dir.join("truth_trajectory");
     let truth_entry = truth_trajectory(&capture, &truth)
         .and_then(|()| retarget(hand, &truth, &dir.join("truth_robot")))
         .and_then(|()| {

@@ -282,11 +282,14 @@ const PLACEMENT_POINTS: usize = 8192;
 const GOOD_CANDIDATES: usize = 64;
 
 /// A labelled test set of `per_object` grasps on each of `objects` (`(name, object)`, each at
-/// the origin), labelled by geometry alone (no simulator is consulted):
+/// the origin):
 /// * half `good`: palm at the centre of mass from a random direction (within ±0.6 rad of
 ///   horizontal) and roll, fingers closed to contact, the first of up to 64 such placements
-///   whose contacts enclose the object ([`enclosure`] ≥ [`GOOD_ENCLOSURE`]); labelled
-///   `marginal` instead when none does;
+///   whose contacts enclose the object ([`enclosure`] ≥ [`GOOD_ENCLOSURE`]) and that the
+///   `videomanip` squeeze settles ([`super::squeeze_check`]: the object moves at most
+///   [`super::video::SETTLE_DISPLACEMENT`] and [`super::video::SETTLE_CONTACTS`] of `hand`'s
+///   points touch it after): enclosure alone does not tell a grasp the squeeze throws the
+///   object out of; labelled `marginal` instead when none does;
 /// * a quarter `marginal`: one such placement aimed off-centre by half the object's radius;
 /// * a quarter `bad`: an open hand at the object, or a closed one pulled 3 cm back.
 ///
@@ -300,6 +303,8 @@ pub fn grasp_set(
     seed: u64,
 ) -> Result<super::grasps::GraspSet> {
     use rayon::prelude::*;
+    let sim_hand = hand;
+    let protocol = super::Protocol::videomanip();
     let hand = &hand.resampled(PLACEMENT_POINTS.max(hand.point_count()))?;
     let jobs: Vec<(usize, usize)> = (0..objects.len()).flat_map(|o| (0..per_object).map(move |k| (o, k))).collect();
     let grasps = jobs
@@ -328,15 +333,20 @@ pub fn grasp_set(
                     for _ in 0..GOOD_CANDIDATES {
                         let trial = place_grasp(hand, object, &DAffine3::IDENTITY, closed, &random_placement(0.0))?;
                         let value = score(&trial);
+                        let settles = value >= GOOD_ENCLOSURE
+                            && super::squeeze_check(sim_hand, object, &trial, &protocol)?
+                                .settled(super::video::SETTLE_DISPLACEMENT, super::video::SETTLE_CONTACTS);
+                        // A settled grasp wins; among the others the best enclosed.
+                        let value = if settles { f64::INFINITY } else { value.min(GOOD_ENCLOSURE - 1e-9) };
                         if best.as_ref().is_none_or(|b| value > b.0) {
                             best = Some((value, trial));
                         }
-                        if value >= GOOD_ENCLOSURE {
+                        if settles {
                             break;
                         }
                     }
                     let (value, trial) = best.expect("at least one candidate");
-                    (if value >= GOOD_ENCLOSURE { "good" } else { "marginal" }, trial)
+                    (if value == f64::INFINITY { "good" } else { "marginal" }, trial)
                 }
                 2 => ("marginal", place_grasp(hand, object, &DAffine3::IDENTITY, closed, &random_placement(0.5))?),
                 _ => {

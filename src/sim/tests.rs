@@ -225,8 +225,8 @@ fn shared_ycb(name: &str) -> Option<String> {
 fn generated_leap_grasps_on_ycb_and_bundled_objects() {
     let options = LoadOptions { floating_wrist: true, ..Default::default() };
     let leap = crate::robot::Hand::bundled("leap", &options).unwrap();
-    let hand = SimHand::new(&leap.model, &leap.closing, 1024).unwrap();
-    let mut specs = vec!["soup_can".to_string(), "mustard_bottle".to_string()];
+    let hand = SimHand::new(&leap.model, &leap.closing, CONTACT_POINTS).unwrap();
+    let mut specs = vec!["soup_can".to_string(), "mug".to_string()];
     specs.extend(shared_ycb("YcbMustardBottle"));
     let objects: BTreeMap<String, SimObject> =
         specs.iter().map(|s| (eval::object_key(s), objects::load_object(s).unwrap())).collect();
@@ -236,22 +236,25 @@ fn generated_leap_grasps_on_ycb_and_bundled_objects() {
     }
     let named: Vec<(String, &SimObject)> = objects.iter().map(|(k, o)| (k.clone(), o)).collect();
     let closed = leap.model.configuration(&leap.closing).unwrap();
-    let set = generate::grasp_set(&hand, "leap", &closed, &named, 16, 3).unwrap();
+    let set = generate::grasp_set(&hand, "leap", &closed, &named, 8, 3).unwrap();
     let dir = std::env::temp_dir().join(format!("vm-engine-sim-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("grasps.json");
     set.save(&path).unwrap();
     let loaded = grasps::GraspSet::load(&path).unwrap();
     assert_eq!(loaded, set);
-    let protocol = Protocol::gendexgrasp();
+    // `good` means good under videomanip: it holds there (the generator's squeeze check), and
+    // `bad` does not.
+    let protocol = Protocol::videomanip();
     let (outcomes, rates) =
         eval::evaluate(&crate::Backend::Cpu, &hand, &objects, &loaded, &path, &protocol, false).unwrap();
     eprintln!("{}", eval::table(&rates));
     let rate = |label: &str| {
         let picked: Vec<_> = outcomes.iter().filter(|o| o.label.as_deref() == Some(label)).collect();
+        assert!(!picked.is_empty(), "no {label} grasp");
         picked.iter().filter(|o| o.result.success).count() as f64 / picked.len() as f64
     };
-    assert!(rate("good") >= rate("bad") + 0.3, "good {} bad {}", rate("good"), rate("bad"));
+    assert!(rate("good") >= 0.8 && rate("bad") < 0.2, "good {} bad {}", rate("good"), rate("bad"));
     let (again, _) = eval::evaluate(&crate::Backend::Cpu, &hand, &objects, &loaded, &path, &protocol, false).unwrap();
     assert!(outcomes.iter().zip(&again).all(|(a, b)| a.result == b.result), "not deterministic");
 
@@ -543,4 +546,94 @@ fn both_engines_hold_a_caged_cube_through_the_squeeze() {
     eprintln!("ours {:.4} m; rapier {moved:.4} m (squeeze moved it {squeezed:.4} m)", ours.displacement);
     assert!(ours.success, "{ours:?}");
     assert!(theirs, "rapier lost the caged cube: {moved} m, {squeezed} m in the squeeze");
+}
+
+#[test]
+fn a_grasp_that_starts_deep_inside_is_reported_and_not_simulated() {
+    let model = pads(5.0);
+    let hand = SimHand::new(&model, &closing(), 600).unwrap();
+    let (cube, mut trial) = pinch(&model);
+    let protocol = one_push([0.0, 1.0, 0.0], 0.5, 1.0, 60);
+    // Touching: starts with points in contact, shallow, and is simulated.
+    let touching = simulate(&hand, &cube, &trial, &protocol, false).unwrap();
+    assert_eq!(touching.verdict, Verdict::Held, "{touching:?}");
+    assert!(touching.start.contacts > 0 && touching.start.max_penetration < protocol.start_tolerance, "{touching:?}");
+    // Both pads 8 mm into the cube: reported as such, with its depth, not ejected.
+    for i in model.actuated_names().iter().enumerate().filter(|(_, n)| ["left", "right"].contains(n)).map(|(i, _)| i) {
+        trial.q[i] += 0.008;
+    }
+    let deep = simulate(&hand, &cube, &trial, &protocol, true).unwrap();
+    assert_eq!(deep.verdict, Verdict::StartTooDeep, "{deep:?}");
+    assert!(!deep.success && deep.displacement.is_nan() && deep.push_displacements.is_empty());
+    assert!((deep.start.max_penetration - 0.008).abs() < 1e-3, "{:?}", deep.start);
+    assert!(deep.start.contacts > 10, "{:?}", deep.start);
+    // A protocol that tolerates it simulates it (and the stiff contacts throw the cube out).
+    let lenient = Protocol { start_tolerance: 0.02, ..protocol };
+    assert_ne!(simulate(&hand, &cube, &trial, &lenient, false).unwrap().verdict, Verdict::StartTooDeep);
+    // In JSON the unjudged displacement is null and the verdict a word.
+    let json = serde_json::to_value(&deep).unwrap();
+    assert_eq!(json["verdict"], "start_too_deep");
+    assert!(json["displacement"].is_null());
+}
+
+#[test]
+fn the_squeeze_check_tells_a_settled_pinch_from_an_empty_hand() {
+    let model = pads(5.0);
+    let hand = SimHand::new(&model, &closing(), 600).unwrap();
+    let (cube, mut trial) = pinch(&model);
+    let protocol = one_push([0.0, 1.0, 0.0], 0.5, 1.0, 60);
+    let pinched = squeeze_check(&hand, &cube, &trial, &protocol).unwrap();
+    assert!(pinched.settled(0.005, 10), "{pinched:?}");
+    // The pads wide open: nothing touches after the squeeze.
+    for i in 0..model.actuated_len() {
+        if ["left", "right"].contains(&model.actuated_names()[i]) {
+            trial.q[i] = -0.02;
+        }
+    }
+    trial.world_T_object = DAffine3::from_translation(DVec3::new(0.0, 0.2, 0.0));
+    let empty = squeeze_check(&hand, &cube, &trial, &protocol).unwrap();
+    assert!(!empty.settled(0.005, 1) && empty.contacts == 0, "{empty:?}");
+}
+
+#[test]
+fn grasp_sets_name_meshes_and_missing_ones_are_clear_errors() {
+    let dir = std::env::temp_dir().join(format!("vm-grasp-mesh-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("objects")).unwrap();
+    crate::io::write_obj(&dir.join("objects/cube.obj"), &TriMesh::cuboid(Vec3::splat(0.04))).unwrap();
+    let record = |mesh: &str, mass: Option<f64>| grasps::GraspRecord {
+        object: "cube".into(),
+        mesh: Some(mesh.into()),
+        mass,
+        object_pose: None,
+        joints: BTreeMap::new(),
+        label: None,
+    };
+    let set = grasps::GraspSet {
+        format: grasps::FORMAT.into(),
+        hand: "leap".into(),
+        grasps: vec![record("objects/cube.obj", Some(0.1))],
+    };
+    let path = dir.join("set.json");
+    set.save(&path).unwrap();
+    let loaded = grasps::GraspSet::load(&path).unwrap();
+    let objects = eval::resolve_objects(&loaded, &path, &[]).unwrap();
+    assert_eq!(objects["cube"].mass, Some(0.1));
+    // A mesh that is not there: the error names the grasp file and the mesh.
+    let missing = grasps::GraspSet { grasps: vec![record("objects/gone.obj", None)], ..set.clone() };
+    missing.save(&path).unwrap();
+    let error = eval::resolve_objects(&grasps::GraspSet::load(&path).unwrap(), &path, &[]).unwrap_err().to_string();
+    assert!(error.contains("set.json") && error.contains("gone.obj"), "{error}");
+    // Two meshes for one name, and a mass without a mesh, are refused on load.
+    let two = grasps::GraspSet {
+        grasps: vec![record("objects/cube.obj", None), record("objects/other.obj", None)],
+        ..set.clone()
+    };
+    two.save(&path).unwrap();
+    let error = grasps::GraspSet::load(&path).unwrap_err().to_string();
+    assert!(error.contains("set.json") && error.contains("other.obj"), "{error}");
+    let massless =
+        grasps::GraspSet { grasps: vec![grasps::GraspRecord { mesh: None, ..record("x", Some(0.1)) }], ..set };
+    massless.save(&path).unwrap();
+    assert!(grasps::GraspSet::load(&path).unwrap_err().to_string().contains("mass without mesh"));
+    std::fs::remove_dir_all(&dir).unwrap();
 }

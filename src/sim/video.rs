@@ -38,11 +38,14 @@ use crate::error::{Error, Result};
 /// Hand points the placement checks (as `grasps generate`: about 0.2 mm apart on LEAP's pads).
 pub const PLACEMENT_POINTS: usize = 8192;
 /// Wrist step of the back-off, m.
-const BACK_OFF_STEP: f64 = 0.0005;
+const BACK_OFF_STEP: f64 = 0.001;
 /// Farthest the wrist backs off, m: a hand deeper than this is not a grasp of this object.
 const BACK_OFF_LIMIT: f64 = 0.06;
-/// Joint step of opening and closing, radians (metres on prismatic joints).
-const JOINT_STEP: f64 = 0.01;
+/// Joint step of closing, radians (metres on prismatic joints); a step that touches is bisected
+/// down to 1/32 of it.
+const JOINT_STEP: f64 = 0.04;
+/// Bisections of an opening or a closing step.
+const BISECTIONS: usize = 5;
 
 /// What [`place`] did to a grasp.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
@@ -140,38 +143,40 @@ pub fn place_settled(
         for (i, value) in dense.wrist.into_iter().zip(crate::robot::wrist_values(&moved)) {
             start[i] = value;
         }
-        let (placed, report) = place(dense, object, world_T_object, &start).ok()?;
+        let (placed, report) = place(sim_hand, object, world_T_object, &start).ok()?;
         let trial = super::Trial { q: placed.clone(), world_T_object: *world_T_object };
         let squeeze = super::squeeze_check(sim_hand, object, &trial, protocol).ok()?;
         Some((placed, report, squeeze.settled(SETTLE_DISPLACEMENT, SETTLE_CONTACTS)))
     };
-    let mut first: Option<(Vec<f64>, PlacementReport)> = None;
+    // The search places with the simulator's points (what its squeeze saw is what the protocol
+    // will see); the deepest point of the kept grasp is then measured with the dense points, so
+    // that a penetration between sparse points shows in the report.
+    let finish = |placed: Vec<f64>, searched: PlacementReport| -> Result<(Vec<f64>, PlacementReport)> {
+        let all: Vec<usize> = (0..dense.points.len()).collect();
+        let deepest =
+            distances(dense, object, world_T_object, &placed, &all).iter().map(|(d, _)| -d).fold(0.0f64, f64::max);
+        Ok((placed, PlacementReport { penetration_after: deepest, ..searched }))
+    };
     let mut tried = 0;
     for batch in moves.chunks(SEARCH_BATCH) {
         let results: Vec<_> = batch.par_iter().map(|m| (m, try_move(m))).collect();
         for (m, result) in results {
             tried += 1;
             let Some((placed, mut report, settled)) = result else { continue };
-            if first.is_none() && *m == moves[0] {
-                first = Some((placed.clone(), report.clone()));
-            }
             if settled {
                 report.settled = Some(true);
                 report.search_offset = Some(((m.0 * m.0 + m.1 * m.1 + m.2 * m.2).sqrt(), m.3.abs()));
                 report.candidates_tried = tried;
-                return Ok((placed, report));
+                return finish(placed, report);
             }
         }
     }
-    // Nothing settled: the video's own placement, said so.
-    let (placed, mut report) = match first {
-        Some(f) => f,
-        None => place(dense, object, world_T_object, q)?,
-    };
+    // Nothing settled: the video's own pose, placed, said so.
+    let (placed, mut report) = place(sim_hand, object, world_T_object, q)?;
     report.settled = Some(false);
     report.search_offset = Some((0.0, 0.0));
     report.candidates_tried = tried;
-    Ok((placed, report))
+    finish(placed, report)
 }
 
 /// A finger: the squeezed joints of one chain from the palm and the hand points they move.
@@ -302,14 +307,16 @@ pub fn place(
             .sum();
         (inside != DVec3::ZERO).then(|| inside.normalize_or_zero())
     };
-    let mut back_off = DVec3::ZERO;
-    let back_off_palm = |q: &mut Vec<f64>, back_off: &mut DVec3| -> Result<()> {
+    // The wrist's net move, and the length of its path: the limit bounds the path, since the
+    // way out can turn back and forth across a thin part (a handle) without the net move growing.
+    let (mut back_off, mut travelled) = (DVec3::ZERO, 0.0f64);
+    let back_off_palm = |q: &mut Vec<f64>, back_off: &mut DVec3, travelled: &mut f64| -> Result<()> {
         while let Some(out) = way_out(q, &palm) {
-            if back_off.length() > BACK_OFF_LIMIT {
+            if *travelled > BACK_OFF_LIMIT {
                 return Err(Error::InvalidValue {
                     what: format!("grasp of {:?}", object.name),
                     problem: format!(
-                        "the palm is still {:.1} mm inside the object after backing the wrist off {:.0} mm: the hand does not grasp this object here",
+                        "the palm is still {:.1} mm inside the object after moving the wrist {:.0} mm out: the hand does not grasp this object here",
                         1e3 * deepest(q, &palm),
                         1e3 * BACK_OFF_LIMIT
                     ),
@@ -317,10 +324,11 @@ pub fn place(
             }
             shift_wrist(hand, q, out * BACK_OFF_STEP);
             *back_off += out * BACK_OFF_STEP;
+            *travelled += BACK_OFF_STEP;
         }
         Ok(())
     };
-    back_off_palm(&mut q, &mut back_off)?;
+    back_off_palm(&mut q, &mut back_off, &mut travelled)?;
     // Open each finger inside the object until it clears; if one cannot, the wrist goes back.
     let open_value = |i: usize| 0f64.clamp(limits[i].0, limits[i].1);
     let mut opened = vec![false; fingers.len()];
@@ -333,27 +341,34 @@ pub fn place(
             }
             opened[f] = true;
             let start: Vec<f64> = finger.joints.iter().map(|&i| q[i]).collect();
-            let mut cleared = false;
-            for step in 1..=50 {
-                let t = f64::from(step) / 50.0;
+            let at = |q: &mut Vec<f64>, t: f64| {
                 for (&i, &s) in finger.joints.iter().zip(&start) {
                     q[i] = s + t * (open_value(i) - s);
                 }
-                if clear(&q) {
-                    cleared = true;
-                    break;
+            };
+            // The least opening (fraction of the way to open) that clears, by bisection.
+            at(&mut q, 1.0);
+            let cleared = clear(&q);
+            if cleared {
+                let (mut shut, mut open) = (0.0, 1.0);
+                for _ in 0..2 * BISECTIONS {
+                    let mid = 0.5 * (shut + open);
+                    at(&mut q, mid);
+                    if clear(&q) { open = mid } else { shut = mid }
                 }
+                at(&mut q, open);
             }
             if !cleared {
                 // Even open, this finger is inside: the wrist goes back along the way out of
                 // the whole hand, and the fingers are checked again.
                 let out = way_out(&q, &finger.points).unwrap_or(DVec3::ZERO);
-                if out == DVec3::ZERO || back_off.length() > BACK_OFF_LIMIT {
+                if out == DVec3::ZERO || travelled > BACK_OFF_LIMIT {
                     break 'clear;
                 }
                 shift_wrist(hand, &mut q, out * 2.0 * BACK_OFF_STEP);
                 back_off += out * 2.0 * BACK_OFF_STEP;
-                back_off_palm(&mut q, &mut back_off)?;
+                travelled += 2.0 * BACK_OFF_STEP;
+                back_off_palm(&mut q, &mut back_off, &mut travelled)?;
                 continue 'clear;
             }
         }
@@ -383,24 +398,24 @@ pub fn place(
             }
         };
         freeze_touching(&q, &mut frozen);
-        for _ in 0..max_steps {
-            if frozen.iter().all(|f| *f) {
-                break;
-            }
-            let mut next = q.clone();
-            let mut moved = false;
+        // `q` with the finger's moving joints `fraction` of a step further closed.
+        let stepped = |q: &[f64], frozen: &[bool], fraction: f64| -> Vec<f64> {
+            let mut next = q.to_vec();
             for (k, &i) in finger.joints.iter().enumerate() {
-                if frozen[k] {
-                    continue;
+                if !frozen[k] {
+                    let sign = hand.closing[i].expect("a finger's joints are squeezed");
+                    next[i] = (q[i] + sign * fraction * JOINT_STEP).clamp(limits[i].0, limits[i].1);
                 }
-                let sign = hand.closing[i].expect("a finger's joints are squeezed");
-                next[i] = (q[i] + sign * JOINT_STEP).clamp(limits[i].0, limits[i].1);
-                if next[i] == q[i] {
-                    frozen[k] = true;
-                }
-                moved |= next[i] != q[i];
             }
-            if !moved {
+            next
+        };
+        for _ in 0..max_steps {
+            let next = stepped(&q, &frozen, 1.0);
+            let moving: Vec<bool> = finger.joints.iter().map(|&i| next[i] != q[i]).collect();
+            for (k, m) in moving.iter().enumerate() {
+                frozen[k] |= !m;
+            }
+            if frozen.iter().all(|f| *f) {
                 break;
             }
             let mut touched = frozen.clone();
@@ -409,15 +424,17 @@ pub fn place(
                 q = next;
                 continue;
             }
-            // Something touched at `next`: the joints it stops stay at `q`, the rest move on.
-            for (k, &i) in finger.joints.iter().enumerate() {
-                if !touched[k] {
-                    q[i] = next[i];
-                }
+            // The step touches: the largest part of it that does not, by bisection, then the
+            // joints that the touching points hang below stop there and the rest go on.
+            let (mut clear_part, mut touching_part) = (0.0, 1.0);
+            for _ in 0..BISECTIONS {
+                let mid = 0.5 * (clear_part + touching_part);
+                let mut probe = frozen.clone();
+                freeze_touching(&stepped(&q, &frozen, mid), &mut probe);
+                if probe == frozen { clear_part = mid } else { touching_part = mid }
             }
-            frozen = touched;
-            // The rest moving may have touched with the stopped joints back at `q`; check again.
-            freeze_touching(&q, &mut frozen);
+            q = stepped(&q, &frozen, clear_part);
+            freeze_touching(&stepped(&q, &frozen, (touching_part - clear_part).max(1.0 / 32.0)), &mut frozen);
         }
     }
     let after = distances(hand, object, world_T_object, &q, &all);
@@ -669,3 +686,91 @@ pub fn grasps_from_video(
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::robot::{Hand, LoadOptions};
+
+    fn leap() -> Hand {
+        Hand::bundled("leap", &LoadOptions { floating_wrist: true, ..Default::default() }).unwrap()
+    }
+
+    #[test]
+    fn a_grasp_pushed_into_the_object_is_backed_off_and_closed_onto_it() {
+        let hand = leap();
+        let sim_hand = SimHand::new(&hand.model, &hand.closing, 2048).unwrap();
+        let object = super::super::objects::load_object("soup_can").unwrap();
+        let closed = hand.model.configuration(&hand.closing).unwrap();
+        let placement = super::super::generate::Placement {
+            direction: DVec3::X,
+            roll: 0.3,
+            offset: DVec3::ZERO,
+            standoff: 0.003,
+            close: true,
+        };
+        let grasp =
+            super::super::generate::place_grasp(&sim_hand, &object, &DAffine3::IDENTITY, &closed, &placement).unwrap();
+        // The whole hand 15 mm further in along the approach: the palm and fingers inside.
+        let mut deep = grasp.q.clone();
+        shift_wrist(&sim_hand, &mut deep, DVec3::X * 0.015);
+        let (placed, report) = place(&sim_hand, &object, &DAffine3::IDENTITY, &deep).unwrap();
+        assert!(report.penetration_before > 0.01, "{report:?}");
+        assert!(report.penetration_after < 1e-4, "{report:?}");
+        assert!(report.wrist_back_off > 0.005 && report.wrist_back_off < 0.03, "{report:?}");
+        assert!(report.fingers_touching >= 3, "{report:?}");
+        let limits = hand.model.actuated_limits();
+        assert!(placed.iter().zip(&limits).all(|(v, (lo, hi))| (lo - 1e-12..=hi + 1e-12).contains(v)));
+        // The simulator's points start clear too: no trial of it starts too deep.
+        let trial = super::super::Trial { q: placed, world_T_object: DAffine3::IDENTITY };
+        let protocol = super::super::Protocol::videomanip();
+        let squeeze = super::super::squeeze_check(&sim_hand, &object, &trial, &protocol).unwrap();
+        assert!(!squeeze.start_too_deep && squeeze.start.max_penetration < 1e-3, "{squeeze:?}");
+        // Bad input is an error, not a panic.
+        assert!(place(&sim_hand, &object, &DAffine3::IDENTITY, &deep[1..]).is_err());
+        let mut nan = deep.clone();
+        nan[3] = f64::NAN;
+        assert!(place(&sim_hand, &object, &DAffine3::IDENTITY, &nan).unwrap_err().to_string().contains("not finite"));
+    }
+
+    #[test]
+    fn a_trajectory_without_a_grasp_segment_is_a_clear_error() {
+        let dir = std::env::temp_dir().join(format!("vm-video-grasp-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let poses: Vec<f32> = (0..5)
+            .flat_map(|_| crate::geom::pose_rows(&DAffine3::IDENTITY).into_iter().flatten().map(|v| v as f32))
+            .collect();
+        crate::io::write_npy_f32(&dir.join("object_poses.npy"), &[5, 4, 4], &poses).unwrap();
+        for (summary, expected) in [
+            (r#"{"frames": 5}"#, "no grasp segment: t1"),
+            (r#"{"t1": 3, "t2": 1}"#, "no grasp segment: t1 3, t2 1"),
+            (r#"{"t1": 1, "t2": 9}"#, "no grasp segment: t1 1, t2 9 in a video of 5 frames"),
+        ] {
+            std::fs::write(dir.join("trajectory.json"), summary).unwrap();
+            let error = VideoGrasp::read(&dir).unwrap_err().to_string();
+            assert!(error.contains("trajectory.json") && error.contains(expected), "{error}");
+        }
+        std::fs::write(dir.join("trajectory.json"), r#"{"t1": 1, "t2": 3, "object_mass": 0.2}"#).unwrap();
+        let video = VideoGrasp::read(&dir).unwrap();
+        assert_eq!((video.t1, video.t2, video.object_mass, video.object_poses.len()), (1, 3, Some(0.2), 5));
+        // Joint rows: every frame or [t1, t2]; other shapes and frames without a hand are errors.
+        let q_path = dir.join("robot_q.npy");
+        crate::io::write_npy_f32(&q_path, &[3, 2], &[0.0, 0.1, 1.0, 1.1, f32::NAN, 2.1]).unwrap();
+        assert_eq!(joints_at(&q_path, 2, &video, 2).unwrap(), vec![1.0, f64::from(1.1f32)]);
+        assert!(joints_at(&q_path, 2, &video, 3).unwrap_err().to_string().contains("no hand"));
+        assert!(joints_at(&q_path, 2, &video, 0).unwrap_err().to_string().contains("robot_q.npy"));
+        assert!(joints_at(&q_path, 3, &video, 2).unwrap_err().to_string().contains("shape"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn mesh_paths_are_written_relative_to_the_grasp_file() {
+        assert_eq!(
+            relative_path(Path::new("/a/b/traj/object.obj"), Path::new("/a/b/sets")).unwrap(),
+            "../traj/object.obj"
+        );
+        assert_eq!(relative_path(Path::new("/a/b/object.obj"), Path::new("/a/b")).unwrap(), "object.obj");
+        assert_eq!(relative_path(Path::new("/a/./b/../c.obj"), Path::new("/a")).unwrap(), "c.obj");
+    }
+}
+

@@ -257,7 +257,18 @@ impl Scene {
 
     /// Every bundled scene (`datasets/scenes/*.toml`, compiled in), by name.
     pub fn bundled() -> Result<Vec<Scene>> {
-        BUNDLED
+        Scene::parse_bundled(BUNDLED)
+    }
+
+    /// The bundled grasp-only scenes (`datasets/scenes/grasps/*.toml`, compiled in): one per
+    /// object category, in-scene and in-the-wild, HaMeR and MediaPipe, side and top grasps,
+    /// left and right hands.
+    pub fn bundled_grasps() -> Result<Vec<Scene>> {
+        Scene::parse_bundled(BUNDLED_GRASPS)
+    }
+
+    fn parse_bundled(files: &[(&str, &str)]) -> Result<Vec<Scene>> {
+        files
             .iter()
             .map(|(file, text)| {
                 let path = Path::new("datasets/scenes").join(file);
@@ -275,7 +286,8 @@ impl Scene {
         if path.exists() {
             return Scene::load(path);
         }
-        let bundled = Scene::bundled()?;
+        let mut bundled = Scene::bundled()?;
+        bundled.extend(Scene::bundled_grasps()?);
         let names: Vec<&str> = bundled.iter().map(|s| s.name.as_str()).collect();
         let names = names.join(", ");
         bundled.iter().find(|s| s.name == name_or_path).cloned().ok_or_else(|| Error::InvalidValue {
@@ -372,4 +384,30 @@ const BUNDLED: &[(&str, &str)] = bundled_scenes!(
     "mustard_move.toml",
     "ball_grasp_left_wild.toml",
     "cup_lift_wild_gravity.toml",
+);
+
+/// The bundled grasp-only scenes (`datasets/scenes/grasps/`), one per object category of the
+/// paper's, for the grasp chain's evaluation (`vm-engine eval grasps`).
+const BUNDLED_GRASPS: &[(&str, &str)] = bundled_scenes!(
+    "grasps/apple_top_grasp.toml",
+    "grasps/bag_handle_grasp.toml",
+    "grasps/ball_top_grasp_wild.toml",
+    "grasps/bottle_grasp_wild.toml",
+    "grasps/bowl_rim_grasp.toml",
+    "grasps/box_grasp.toml",
+    "grasps/bulb_grasp.toml",
+    "grasps/can_top_grasp.toml",
+    "grasps/cup_grasp_left_wild.toml",
+    "grasps/drawer_edge_grasp.toml",
+    "grasps/glasses_case_grasp_wild.toml",
+    "grasps/hat_crown_grasp.toml",
+    "grasps/jar_lid_grasp_left.toml",
+    "grasps/marker_grasp.toml",
+    "grasps/mug_grasp_left_wild.toml",
+    "grasps/mustard_grasp.toml",
+    "grasps/pan_handle_grasp.toml",
+    "grasps/plate_rim_grasp.toml",
+    "grasps/soap_grasp_wild.toml",
+    "grasps/spray_grasp_left.toml",
+    "grasps/vase_grasp_wild.toml",
 );

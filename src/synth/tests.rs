@@ -218,3 +218,38 @@ fn every_bundled_scene_synthesizes_passes_check_and_matches_its_truth() {
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
+
+#[test]
+fn grasp_scenes_cover_the_categories_and_each_grasp_touches_with_the_thumb_and_a_finger() {
+    let scenes = Scene::bundled_grasps().unwrap();
+    assert!(scenes.len() >= 20, "{} grasp scenes", scenes.len());
+    let categories: std::collections::BTreeSet<String> =
+        scenes.iter().map(|s| objects::bundled_object(&s.object.name).unwrap().category).collect();
+    assert!(categories.len() >= 20, "{categories:?}");
+    assert!(scenes.iter().all(|s| s.manipulation.is_none()), "grasp-only");
+    let count = |f: &dyn Fn(&Scene) -> bool| scenes.iter().filter(|s| f(s)).count();
+    assert!(count(&|s| s.camera.kind == scene::CameraKind::InTheWild) >= 6);
+    assert!(count(&|s| s.camera.kind == scene::CameraKind::InScene) >= 6);
+    assert!(count(&|s| s.hand.source == HandSource::Mediapipe) >= 6);
+    assert!(count(&|s| s.hand.source == HandSource::Hamer) >= 6);
+    assert!(count(&|s| s.hand.side == crate::capture::Side::Left) >= 3);
+    assert!(count(&|s| s.hand.grasp == scene::GraspKind::Top) >= 6);
+    assert!(count(&|s| s.hand.grasp == scene::GraspKind::Side) >= 6);
+    // Names are unique across both bundled lists, and each is found by name.
+    let mut names: Vec<String> = Scene::bundled().unwrap().into_iter().chain(scenes.clone()).map(|s| s.name).collect();
+    let all = names.len();
+    names.sort();
+    names.dedup();
+    assert_eq!(names.len(), all);
+    for scene in &scenes {
+        assert_eq!(Scene::find(&scene.name).unwrap(), *scene);
+        let mut short = scene.clone();
+        (short.width, short.height, short.camera.focal) = (120, 90, scene.camera.focal / 4.0);
+        (short.hand.approach_frames, short.hand.close_frames, short.hand.hold_frames) = (4, 3, 1);
+        let dir = temp(&scene.name);
+        let summary = synthesize(&Backend::Cpu, &short, &dir, None).unwrap();
+        let touching = &summary.fingers_in_contact;
+        assert!(touching.iter().any(|f| f == "thumb") && touching.len() >= 2, "{}: {touching:?}", scene.name);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
