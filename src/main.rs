@@ -272,9 +272,11 @@ enum GraspsCommand {
         /// Trajectory folder (from reconstruct).
         trajectory: PathBuf,
         /// Joints from a retarget output folder (robot_q.npy).
-        #[arg(long, required_unless_present = "contactopt", conflicts_with = "contactopt")]
+        #[arg(long, required_unless_present = "contactopt")]
         robot: Option<PathBuf>,
-        /// Joints from a `contactopt --robot` output folder (robot_q_opt.npy).
+        /// Joints from a `contactopt --robot` output folder (robot_q_opt.npy); with --robot too,
+        /// ContactOpt's joints are placed first and the retargeted ones where the squeeze settles
+        /// no placement of them.
         #[arg(long)]
         contactopt: Option<PathBuf>,
         /// Bundled hand name or hand.toml (the one retargeted onto).
@@ -588,11 +590,8 @@ fn main() -> anyhow::Result<()> {
             let hand_file = load_hand(&hand)?;
             let sim_hand =
                 vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, vm_engine::sim::CONTACT_POINTS)?;
-            let joints = match (robot, contactopt) {
-                (Some(dir), _) => JointSource::Retargeted(dir),
-                (None, Some(dir)) => JointSource::ContactOpt(dir),
-                (None, None) => anyhow::bail!("give --robot or --contactopt"),
-            };
+            let joints: Vec<JointSource> =
+                contactopt.map(JointSource::ContactOpt).into_iter().chain(robot.map(JointSource::Retargeted)).collect();
             let name = match name {
                 Some(n) => n,
                 None => std::path::absolute(&trajectory)?
@@ -608,6 +607,7 @@ fn main() -> anyhow::Result<()> {
                 (false, false) => VideoPlacement::Settle(vm_engine::sim::Protocol::find(&protocol)?),
             };
             let entries = grasps_from_video(&sim_hand, &trajectory, &joints, frames, &placement, &name, &output)?;
+            let source_names = ["contactopt", "robot"];
             let mut set = if append && output.exists() {
                 let set = vm_engine::sim::grasps::GraspSet::load(&output)?;
                 anyhow::ensure!(
@@ -630,8 +630,9 @@ fn main() -> anyhow::Result<()> {
                 set.grasps.push(record);
                 match &entry.placement {
                     Some(p) => println!(
-                        "frame {}: {}deepest point {:.1} -> {:.1} mm inside, wrist backed off {:.1} mm, {} of {} fingers opened, {} touching, enclosure {:.3}",
+                        "frame {} ({} joints): {}deepest point {:.1} -> {:.1} mm inside, wrist backed off {:.1} mm, {} of {} fingers opened, {} touching, enclosure {:.3}",
                         entry.frame,
+                        if joints.len() == 2 { source_names[entry.source] } else { "given" },
                         match (p.settled, p.search_offset) {
                             (Some(true), Some((d, a))) => format!(
                                 "settled (wrist moved {:.0} mm, turned {:.0} deg; {} placements tried), ",

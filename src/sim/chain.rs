@@ -11,8 +11,10 @@
 //!   chain without reconstruction errors (an upper reference);
 //! * `raw`: the reconstructed, retargeted grasp as it is (no contact step);
 //! * `placed`: `raw` placed and settled ([`super::video::place_settled`]) without ContactOpt;
-//! * `contactopt`: robot-hand ContactOpt (rigid-hand preset) on the retargeted joints of
-//!   [t1, t2], then the settled placement.
+//! * `contactopt`: robot-hand ContactOpt on the retargeted joints of [t1, t2], then the settled
+//!   placement; where the squeeze settles no placement of ContactOpt's joints, the retargeted
+//!   joints' settled placement is taken (ContactOpt first, the raw joints second, as
+//!   `grasps from-video --contactopt DIR --robot DIR` does).
 //!
 //! Everything a video's chain writes stays in the work folder (capture, trajectory, robot and
 //! ContactOpt folders, the grasp set with its results), so a user can look at any step.
@@ -178,8 +180,8 @@ pub fn chain_from_capture(
     options: &ChainOptions,
 ) -> BTreeMap<String, std::result::Result<super::grasps::GraspRecord, String>> {
     let settle = VideoPlacement::Settle(options.protocol.clone());
-    let take = |trajectory: &Path, joints: JointSource, placement: &VideoPlacement| {
-        grasps_from_video(sim_hand, trajectory, &joints, None, placement, "recon", grasp_file)
+    let take = |trajectory: &Path, joints: &[JointSource], placement: &VideoPlacement| {
+        grasps_from_video(sim_hand, trajectory, joints, None, placement, "recon", grasp_file)
             .map(|mut e| e.remove(0).record)
     };
     let mut entries = BTreeMap::new();
@@ -190,11 +192,19 @@ pub fn chain_from_capture(
     match reconstructed {
         Ok(()) => {
             let robot = JointSource::Retargeted(dir.join("robot"));
-            entries.insert("raw".into(), take(&recon, robot.clone(), &VideoPlacement::AsIs).map_err(|e| e.to_string()));
-            entries.insert("placed".into(), take(&recon, robot, &settle).map_err(|e| e.to_string()));
+            entries.insert(
+                "raw".into(),
+                take(&recon, std::slice::from_ref(&robot), &VideoPlacement::AsIs).map_err(|e| e.to_string()),
+            );
+            entries.insert(
+                "placed".into(),
+                take(&recon, std::slice::from_ref(&robot), &settle).map_err(|e| e.to_string()),
+            );
             let refined =
                 robot_contactopt(hand, &recon, &dir.join("robot"), &dir.join("contactopt"), &options.contactopt)
-                    .and_then(|()| take(&recon, JointSource::ContactOpt(dir.join("contactopt")), &settle));
+                    .and_then(|()| {
+                        take(&recon, &[JointSource::ContactOpt(dir.join("contactopt")), robot.clone()], &settle)
+                    });
             entries.insert("contactopt".into(), refined.map_err(|e| e.to_string()));
         }
         Err(e) => {
@@ -226,8 +236,8 @@ fn run_video(
     let seconds = started.elapsed().as_secs_f64();
     let truth = dir.join("truth_trajectory");
     let settle = VideoPlacement::Settle(options.protocol.clone());
-    let take = |trajectory: &Path, joints: JointSource, placement: &VideoPlacement, name: &str| {
-        grasps_from_video(sim_hand, trajectory, &joints, None, placement, name, &grasp_file)
+    let take = |trajectory: &Path, joints: &[JointSource], placement: &VideoPlacement, name: &str| {
+        grasps_from_video(sim_hand, trajectory, joints, None, placement, name, &grasp_file)
             .map(|mut e| e.remove(0).record)
     };
     let truth_entry = truth_trajectory(&capture, &truth)
@@ -235,7 +245,13 @@ fn run_video(
         .and_then(|()| {
             robot_contactopt(hand, &truth, &dir.join("truth_robot"), &dir.join("truth_contactopt"), &options.contactopt)
         })
-        .and_then(|()| take(&truth, JointSource::ContactOpt(dir.join("truth_contactopt")), &settle, "truth"));
+        .and_then(|()| {
+            let sources = [
+                JointSource::ContactOpt(dir.join("truth_contactopt")),
+                JointSource::Retargeted(dir.join("truth_robot")),
+            ];
+            take(&truth, &sources, &settle, "truth")
+        });
     entries.insert("truth".into(), truth_entry.map_err(|e| e.to_string()));
     // The variants that have a grasp, as one grasp set (kept in `dir`), judged together.
     let mut set =
@@ -285,8 +301,9 @@ pub fn evaluate_chain(
     let sim_hand = SimHand::new(&hand.model, &hand.closing, super::CONTACT_POINTS)?;
     std::fs::create_dir_all(&options.work).map_err(|e| Error::io(&options.work, e))?;
     let mut videos = Vec::new();
-    for scene in scenes {
-        for k in 0..options.seeds {
+    // Seed by seed over every scene: a run cut short still covers every scene.
+    for k in 0..options.seeds {
+        for scene in scenes {
             let seed = scene.seed + k as u64;
             let dir = options.work.join(format!("{}-{hand_name}-{seed}", scene.name));
             let video = run_video(backend, hand, hand_name, &sim_hand, scene, seed, &dir, options)?;

@@ -14,7 +14,9 @@
 //! correct a hand by eye, keeping the video's wrist orientation and finger shape as far as it can:
 //!
 //! 1. **Back off**: while a point of the palm (links no squeezed joint moves) is inside the
-//!    object, the wrist moves out along the mean outward normal at the penetrating points.
+//!    object, the wrist moves out along the mean outward normal at the penetrating points
+//!    (against the hand's approach once that has gone half of [`BACK_OFF_LIMIT`]: across a thin
+//!    wall or rim the mean normal turns back and forth).
 //! 2. **Open**: each finger (a squeezed chain from the palm) with a point inside the object moves
 //!    its squeezed joints towards open until its points clear the object by [`CLOSING_GAP`]; a
 //!    finger that cannot clear even fully open sends the wrist back a further step.
@@ -114,23 +116,8 @@ pub fn place_settled(
     protocol: &super::Protocol,
 ) -> Result<(Vec<f64>, PlacementReport)> {
     use rayon::prelude::*;
-    let model = dense.model;
-    let mut open = model.configuration(&Default::default())?;
-    // Every squeezed joint at its closing limit: the palm is what that does not move.
-    let limits = model.actuated_limits();
-    let closed: Vec<f64> = (0..open.len())
-        .map(|i| match dense.closing[i] {
-            Some(sign) if sign > 0.0 => limits[i].1,
-            Some(_) => limits[i].0,
-            None => open[i],
-        })
-        .collect();
-    for &i in &dense.wrist {
-        open[i] = 0.0;
-    }
-    let (_, closing_local) = dense.palm_frame(&closed, &open)?;
     let wrist = crate::robot::wrist_pose(dense.wrist.map(|i| q[i]));
-    let approach = wrist.transform_vector3(closing_local).normalize_or(DVec3::X);
+    let approach = approach_direction(dense, q)?;
     let (side_u, side_v) = approach.any_orthonormal_pair();
     let moves = search_moves();
     let try_move = |&(along, u, v, turn): &(f64, f64, f64, f64)| -> Option<(Vec<f64>, PlacementReport, bool)> {
@@ -158,11 +145,16 @@ pub fn place_settled(
         Ok((placed, PlacementReport { penetration_after: deepest, ..searched }))
     };
     let mut tried = 0;
+    // The nearest placement that worked, for when none settles.
+    let mut nearest: Option<(Vec<f64>, PlacementReport, f64, f64)> = None;
     for batch in moves.chunks(SEARCH_BATCH) {
         let results: Vec<_> = batch.par_iter().map(|m| (m, try_move(m))).collect();
         for (m, result) in results {
             tried += 1;
             let Some((placed, mut report, settled)) = result else { continue };
+            if nearest.is_none() {
+                nearest = Some((placed.clone(), report.clone(), (m.0 * m.0 + m.1 * m.1 + m.2 * m.2).sqrt(), m.3.abs()));
+            }
             if settled {
                 report.settled = Some(true);
                 report.search_offset = Some(((m.0 * m.0 + m.1 * m.1 + m.2 * m.2).sqrt(), m.3.abs()));
@@ -171,10 +163,17 @@ pub fn place_settled(
             }
         }
     }
-    // Nothing settled: the video's own pose, placed, said so.
-    let (placed, mut report) = place(sim_hand, object, world_T_object, q)?;
+    // Nothing settled: the nearest pose that could be placed (the video's own, unless its palm
+    // could not be backed out), said so.
+    let (placed, mut report, distance, turn) = match nearest {
+        Some(n) => n,
+        None => {
+            let (placed, report) = place(sim_hand, object, world_T_object, q)?;
+            (placed, report, 0.0, 0.0)
+        }
+    };
     report.settled = Some(false);
-    report.search_offset = Some((0.0, 0.0));
+    report.search_offset = Some((distance, turn));
     report.candidates_tried = tried;
     finish(placed, report)
 }
@@ -260,6 +259,28 @@ fn shift_wrist(hand: &SimHand, q: &mut [f64], offset: DVec3) {
     }
 }
 
+/// The hand's approach direction at `q` (world, unit): the mean motion of its finger points from
+/// open to their closing limits, turned by the wrist, which is the way the palm faces.
+fn approach_direction(hand: &SimHand, q: &[f64]) -> Result<DVec3> {
+    let model = hand.model;
+    let mut open = model.configuration(&Default::default())?;
+    for &i in &hand.wrist {
+        open[i] = 0.0;
+    }
+    // Every squeezed joint at its closing limit: the palm is what that does not move.
+    let limits = model.actuated_limits();
+    let closed: Vec<f64> = (0..open.len())
+        .map(|i| match hand.closing[i] {
+            Some(sign) if sign > 0.0 => limits[i].1,
+            Some(_) => limits[i].0,
+            None => open[i],
+        })
+        .collect();
+    let (_, closing_local) = hand.palm_frame(&closed, &open)?;
+    let wrist = crate::robot::wrist_pose(hand.wrist.map(|i| q[i]));
+    Ok(wrist.transform_vector3(closing_local).normalize_or(DVec3::X))
+}
+
 /// Places grasp `q` (actuated configuration of `hand`'s model, floating wrist included) on
 /// `object` at `world_T_object` as the module doc describes: palm backed off, fingers opened
 /// clear and closed onto the object. `hand` should carry dense points ([`PLACEMENT_POINTS`],
@@ -298,20 +319,25 @@ pub fn place(
     let mut report =
         PlacementReport { penetration_before: deepest(&q, &all), fingers: fingers.len(), ..Default::default() };
     let gap = f64::from(CLOSING_GAP);
-    // The way out: the mean outward normal where the palm (else the whole hand) is inside.
-    let way_out = |q: &[f64], which: &[usize]| -> Option<DVec3> {
+    // The way out: the mean outward normal, weighted by depth, where points of `which` are
+    // closer to the object than `margin` (the palm: inside it; a finger: within the gap).
+    let way_out = |q: &[f64], which: &[usize], margin: f64| -> Option<DVec3> {
         let inside: DVec3 = distances(hand, object, world_T_object, q, which)
             .iter()
-            .filter(|(d, _)| *d < gap)
-            .map(|(d, n)| *n * (gap - d))
+            .filter(|(d, _)| *d < margin)
+            .map(|(d, n)| *n * (margin - d))
             .sum();
         (inside != DVec3::ZERO).then(|| inside.normalize_or_zero())
     };
     // The wrist's net move, and the length of its path: the limit bounds the path, since the
     // way out can turn back and forth across a thin part (a handle) without the net move growing.
     let (mut back_off, mut travelled) = (DVec3::ZERO, 0.0f64);
+    // Where the mean normal turns back and forth (a thin wall, a rim), the second half of the
+    // path backs off against the approach instead.
+    let approach = approach_direction(hand, &q)?;
     let back_off_palm = |q: &mut Vec<f64>, back_off: &mut DVec3, travelled: &mut f64| -> Result<()> {
-        while let Some(out) = way_out(q, &palm) {
+        while let Some(normal_out) = way_out(q, &palm, 0.0) {
+            let out = if *travelled > 0.5 * BACK_OFF_LIMIT { -approach } else { normal_out };
             if *travelled > BACK_OFF_LIMIT {
                 return Err(Error::InvalidValue {
                     what: format!("grasp of {:?}", object.name),
@@ -361,7 +387,7 @@ pub fn place(
             if !cleared {
                 // Even open, this finger is inside: the wrist goes back along the way out of
                 // the whole hand, and the fingers are checked again.
-                let out = way_out(&q, &finger.points).unwrap_or(DVec3::ZERO);
+                let out = way_out(&q, &finger.points, gap).unwrap_or(DVec3::ZERO);
                 if out == DVec3::ZERO || travelled > BACK_OFF_LIMIT {
                     break 'clear;
                 }
@@ -597,6 +623,8 @@ impl JointSource {
 pub struct VideoGraspEntry {
     /// The frame it was taken at.
     pub frame: usize,
+    /// Which of the joint sources it came from (index into the sources given).
+    pub source: usize,
     /// The grasp-set entry.
     pub record: super::grasps::GraspRecord,
     /// What [`place`] did (none: the joints were kept as they were).
@@ -616,7 +644,10 @@ pub enum VideoPlacement {
 
 /// Grasp-set entries of the video in `trajectory` (a reconstructed trajectory folder), for
 /// `hand` (its model with a floating wrist, the simulator's points), at `frames` (default: t2,
-/// the stable grasp), with joints from `joints`, placed as `placement` says. The entries name the object `name`,
+/// the stable grasp), with joints from `joints`, placed as `placement` says. With several joint
+/// sources (say ContactOpt's and the retargeted joints) and [`VideoPlacement::Settle`], each
+/// frame takes the first source, in order, whose placement the squeeze settles (else the
+/// first); otherwise the first source alone is used. The entries name the object `name`,
 /// its mesh `object.obj` relative to `grasp_file`'s folder, its pose at the frame and the
 /// manifest's mass. Errors name the file: a trajectory without a grasp segment, joints of the
 /// wrong shape or without a hand at a frame, a mesh that is not watertight; a frame past the
@@ -624,7 +655,7 @@ pub enum VideoPlacement {
 pub fn grasps_from_video(
     hand: &SimHand,
     trajectory: &Path,
-    joints: &JointSource,
+    joints: &[JointSource],
     frames: Option<&[usize]>,
     placement: &VideoPlacement,
     name: &str,
@@ -652,28 +683,54 @@ pub fn grasps_from_video(
     };
     let base = grasp_file.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let mesh_name = relative_path(&mesh_path, base)?;
-    let joint_path = joints.path();
+    if joints.is_empty() {
+        return Err(Error::InvalidValue { what: "video grasp".into(), problem: "no joint source given".into() });
+    }
+    let sources = match placement {
+        VideoPlacement::Settle(_) => joints,
+        _ => &joints[..1],
+    };
     frames
         .iter()
         .map(|&frame| {
-            let q = joints_at(&joint_path, hand.model.actuated_len(), &video, frame)?;
             let world_T_object = video.object_poses[frame];
             let in_frame = |e: Error| Error::InvalidValue {
                 what: format!("frame {frame} of {}", trajectory.display()),
                 problem: e.to_string(),
             };
-            let (q, placement) = match placement {
-                VideoPlacement::AsIs => (q, None),
-                VideoPlacement::Place => {
-                    let (q, report) = place(placing, &object, &world_T_object, &q).map_err(in_frame)?;
-                    (q, Some(report))
+            let mut chosen: Option<(usize, Vec<f64>, Option<PlacementReport>)> = None;
+            for (s, source) in sources.iter().enumerate() {
+                let q = joints_at(&source.path(), hand.model.actuated_len(), &video, frame)?;
+                let (q, report) = match placement {
+                    VideoPlacement::AsIs => (q, None),
+                    VideoPlacement::Place => {
+                        let (q, report) = place(placing, &object, &world_T_object, &q).map_err(in_frame)?;
+                        (q, Some(report))
+                    }
+                    VideoPlacement::Settle(protocol) => {
+                        match place_settled(placing, hand, &object, &world_T_object, &q, protocol) {
+                            Ok((q, report)) => (q, Some(report)),
+                            // A later source may still place.
+                            Err(e) if s + 1 < sources.len() => {
+                                if chosen.is_none() {
+                                    tracing::debug!("joint source {s}: {e}");
+                                }
+                                continue;
+                            }
+                            Err(e) if chosen.is_none() => return Err(in_frame(e)),
+                            Err(_) => break,
+                        }
+                    }
+                };
+                let settled = report.as_ref().and_then(|r| r.settled) == Some(true);
+                if chosen.is_none() || settled {
+                    chosen = Some((s, q, report));
                 }
-                VideoPlacement::Settle(protocol) => {
-                    let (q, report) =
-                        place_settled(placing, hand, &object, &world_T_object, &q, protocol).map_err(in_frame)?;
-                    (q, Some(report))
+                if settled {
+                    break;
                 }
-            };
+            }
+            let (source, q, placement) = chosen.expect("the last source either placed or returned its error");
             let record = super::grasps::GraspRecord {
                 object: name.to_string(),
                 mesh: Some(mesh_name.clone()),
@@ -682,7 +739,7 @@ pub fn grasps_from_video(
                 joints: hand.model.named(&q),
                 label: None,
             };
-            Ok(VideoGraspEntry { frame, record, placement })
+            Ok(VideoGraspEntry { frame, source, record, placement })
         })
         .collect()
 }
@@ -773,4 +830,3 @@ mod tests {
         assert_eq!(relative_path(Path::new("/a/./b/../c.obj"), Path::new("/a")).unwrap(), "c.obj");
     }
 }
-
