@@ -37,7 +37,7 @@
 //! | [`recon`] | capture → hand–object trajectory (hand depth, object scale and pose, gravity, segments) |
 //! | [`retarget`] | human keypoints → robot configurations (position, vector, DexPilot; dex-retargeting configs) |
 //! | [`contactopt`] | ContactOpt grasp refinement (contact and penetration terms, Adam, restarts) |
-//! | [`sim`] | batched grasp disturbance checks (hand holds object, pushes, protocols as data) |
+//! | [`sim`] | batched grasp disturbance checks (hand holds object, pushes, protocols as data); grasps from videos placed to start clear and settle ([`sim::video`]); the video-to-grasp chain evaluation ([`sim::chain`]) |
 //! | [`linalg`] | small dense solvers (Cholesky, symmetric eigen) |
 //! | [`io`] | atomic output files, PLY point clouds, PNG, `.npy`, OBJ |
 //! | [`mod@bench`] | the measurements behind `vm-engine bench` |
