@@ -527,7 +527,7 @@ fn main() -> anyhow::Result<()> {
             let q_path;
             let hand = match &robot {
                 Some(dir) => {
-                    loaded = load_hand(&hand)?;
+                    loaded = load_hand_for_trajectory(&hand, &trajectory)?.0;
                     q_path = dir.join("robot_q.npy");
                     TrajectoryHand::Robot { model: &loaded.model, q_path: &q_path }
                 }
@@ -587,7 +587,7 @@ fn main() -> anyhow::Result<()> {
                 },
         } => {
             use vm_engine::sim::video::{JointSource, VideoPlacement, grasps_from_video};
-            let hand_file = load_hand(&hand)?;
+            let (hand_file, hand) = load_hand_for_trajectory(&hand, &trajectory)?;
             let sim_hand =
                 vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, vm_engine::sim::CONTACT_POINTS)?;
             let joints: Vec<JointSource> =
@@ -659,10 +659,18 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::EvalGrasps { hand, objects, grasps, protocol, points, json, curves } => {
-            let hand_file = load_hand(&hand)?;
+            let set = vm_engine::sim::grasps::GraspSet::load(&grasps)?;
+            let mut hand_file = load_hand(&hand)?;
+            // A set of the other hand (`leap_left` for `--hand leap`) runs on the mirror image.
+            if let (Some(set_left), Some(hand_left)) =
+                (vm_engine::robot::model::name_is_left(&set.hand), hand_file.is_left())
+                && set_left != hand_left
+            {
+                hand_file = hand_file.mirrored();
+                eprintln!("{}: hand {:?}: simulating {:?}", grasps.display(), set.hand, hand_file.model.name);
+            }
             let sim_hand = vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, points)?;
             let protocol = vm_engine::sim::Protocol::find(&protocol)?;
-            let set = vm_engine::sim::grasps::GraspSet::load(&grasps)?;
             let loaded = vm_engine::sim::eval::resolve_objects(&set, &grasps, &objects)?;
             let (backend, reason) = lockstep_backend(choice)?;
             println!("simulating on: {reason}");
@@ -725,6 +733,27 @@ fn load_hand(hand: &str) -> anyhow::Result<vm_engine::robot::Hand> {
     })
 }
 
+/// The hand `hand` (a bundled name or a hand file) as the human hand of trajectory folder
+/// `trajectory` needs it (its mirror image for the other side, said on stderr), and the name a
+/// grasp set gives it (`NAME_left` for a mirrored bundled hand).
+fn load_hand_for_trajectory(
+    hand: &str,
+    trajectory: &std::path::Path,
+) -> anyhow::Result<(vm_engine::robot::Hand, String)> {
+    let left = vm_engine::retarget::trajectory_hand_is_left(trajectory)?;
+    let (chosen, note) = vm_engine::retarget::hand_for_side(&load_hand(hand)?, left);
+    let mirrored = note.is_some() && chosen.is_left() == Some(left);
+    if let Some(note) = note {
+        eprintln!("{}: {note}", trajectory.display());
+    }
+    let name = match (mirrored, vm_engine::robot::Hand::bundled_names().contains(&hand)) {
+        (false, _) => hand.to_string(),
+        (true, true) => format!("{hand}_{}", if left { "left" } else { "right" }),
+        (true, false) => chosen.model.name.clone(),
+    };
+    Ok((chosen, name))
+}
+
 fn run_retarget(
     trajectory: &std::path::Path,
     hand: &str,
@@ -744,7 +773,7 @@ fn run_retarget(
             loaded_config.retargeter()?
         }
         None => {
-            loaded_hand = load_hand(hand)?;
+            loaded_hand = load_hand_for_trajectory(hand, trajectory)?.0;
             let scale = match scaling {
                 Some(s) => s,
                 None => Retargeter::suggested_scaling(&loaded_hand)?,
@@ -757,6 +786,18 @@ fn run_retarget(
     };
     if let (Some(s), Some(_)) = (scaling, config) {
         solver.options.scaling_factor = s;
+    }
+    if config.is_some() {
+        let left = vm_engine::retarget::trajectory_hand_is_left(trajectory)?;
+        if vm_engine::robot::model::name_is_left(&solver.model().name) != Some(left) {
+            eprintln!(
+                "{}: warning: a {} human hand onto {:?}, whose name does not say it is a {} hand",
+                trajectory.display(),
+                if left { "left" } else { "right" },
+                solver.model().name,
+                if left { "left" } else { "right" }
+            );
+        }
     }
     let started = std::time::Instant::now();
     let rest = solver.model().configuration(&Default::default())?;

@@ -684,6 +684,48 @@ impl<'a> Retargeter<'a> {
     }
 }
 
+/// Whether the human hand of the trajectory folder `dir` is a left hand: `trajectory.json`'s
+/// `hand_side` (`"left"` or `"right"`; a trajectory that has none is a right hand). Errors: a
+/// missing or malformed `trajectory.json`, another side name.
+pub fn trajectory_hand_is_left(dir: &std::path::Path) -> Result<bool> {
+    let path = dir.join("trajectory.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+    let summary: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| Error::Format { path: path.clone(), message: e.to_string() })?;
+    match summary.get("hand_side").map(|v| v.as_str()) {
+        None => Ok(false),
+        Some(Some("left")) => Ok(true),
+        Some(Some("right")) => Ok(false),
+        Some(other) => {
+            Err(Error::Format { path, message: format!("hand_side is {other:?}, not \"left\" or \"right\"") })
+        }
+    }
+}
+
+/// The robot hand a human hand of side `left` is retargeted onto: `hand` itself when it is of
+/// that side, else its mirror image ([`Hand::mirrored`]: a left robot hand for a left human
+/// hand, as the maker's left URDF would be). The second value says what was done, for the user
+/// (`None` when `hand` was taken as it is and its name says its side).
+pub fn hand_for_side(hand: &Hand, left: bool) -> (Hand, Option<String>) {
+    let side = if left { "left" } else { "right" };
+    match hand.is_left() {
+        None => (
+            hand.clone(),
+            Some(format!(
+                "robot {:?} does not say which hand it is (no left/right in its name); a {side} human hand is retargeted onto it as it is",
+                hand.model.name
+            )),
+        ),
+        Some(_) => {
+            let (chosen, mirrored) = hand.for_side(left);
+            let note = mirrored.then(|| {
+                format!("{side} human hand: onto {:?}, the mirror image of {:?}", chosen.model.name, hand.model.name)
+            });
+            (chosen, note)
+        }
+    }
+}
+
 /// Per-frame human joints from a `F × 21 × 3` `.npy` (a trajectory's `hand_joints.npy` or a
 /// capture's `truth/hand_joints.npy`); frames with any NaN are `None`. Errors: another shape.
 pub fn read_joint_frames(path: &std::path::Path) -> Result<Vec<Option<[DVec3; 21]>>> {

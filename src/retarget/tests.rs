@@ -233,3 +233,61 @@ fn joint_files_of_the_wrong_shape_are_refused() {
     assert!(frames[0].is_some() && frames[1].is_none(), "a NaN joint drops the frame");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A left human hand (the right hand's motion reflected) onto the mirrored robot hand fits as the
+/// right hand fits the right robot hand; onto the right robot hand as it is, it fits badly (the
+/// case `hand_for_side` exists for).
+#[test]
+fn left_human_hands_retarget_onto_the_mirrored_robot_hand_like_right_ones() {
+    let options = LoadOptions { floating_wrist: true, ..Default::default() };
+    let right_motion: Vec<Option<[DVec3; 21]>> =
+        super::eval::synthetic_motion(90, 1.0, 3).unwrap().into_iter().map(Some).collect();
+    let left_motion: Vec<Option<[DVec3; 21]>> =
+        right_motion.iter().map(|f| f.map(|k| k.map(|p| DVec3::new(p.x, -p.y, p.z)))).collect();
+    let mean_residual = |hand: &Hand, frames: &[Option<[DVec3; 21]>]| {
+        let scaling = Retargeter::suggested_scaling(hand).unwrap();
+        let solver =
+            Retargeter::for_hand(hand, RetargetOptions { scaling_factor: scaling, ..Default::default() }).unwrap();
+        let rest = solver.model().configuration(&Default::default()).unwrap();
+        let solutions = solver.solve_sequence(frames, &rest).unwrap();
+        let errors: Vec<f64> = solutions.iter().flatten().flat_map(|s| s.errors.iter().copied()).collect();
+        errors.iter().sum::<f64>() / errors.len() as f64
+    };
+    for name in Hand::bundled_names() {
+        let right = Hand::bundled(name, &options).unwrap();
+        let (left, note) = hand_for_side(&right, true);
+        assert!(note.as_deref().is_some_and(|n| n.contains("mirror image")), "{note:?}");
+        assert_eq!(left.is_left(), Some(true));
+        assert!(hand_for_side(&right, false).1.is_none(), "a right hand for a right hand is taken as it is");
+        let (on_right, on_left, on_wrong) = (
+            mean_residual(&right, &right_motion),
+            mean_residual(&left, &left_motion),
+            mean_residual(&right, &left_motion),
+        );
+        println!(
+            "{name}: right {:.2} mm, left on mirrored {:.2} mm, left on right {:.2} mm",
+            1e3 * on_right,
+            1e3 * on_left,
+            1e3 * on_wrong
+        );
+        assert!((on_left - on_right).abs() <= 0.1 * on_right + 2e-4, "{name}: {on_left} against {on_right}");
+        assert!(on_wrong > 1.5 * on_right, "{name}: the wrong side fits as well ({on_wrong} against {on_right})");
+    }
+}
+
+#[test]
+fn trajectory_sides_are_read_and_checked() {
+    let dir = std::env::temp_dir().join(format!("vm-side-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let write = |text: &str| std::fs::write(dir.join("trajectory.json"), text).unwrap();
+    write(r#"{"hand_side": "left"}"#);
+    assert!(trajectory_hand_is_left(&dir).unwrap());
+    write(r#"{"frames": 3}"#);
+    assert!(!trajectory_hand_is_left(&dir).unwrap(), "no side: a right hand");
+    write(r#"{"hand_side": "both"}"#);
+    let err = trajectory_hand_is_left(&dir).unwrap_err().to_string();
+    assert!(err.contains("trajectory.json") && err.contains("both"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+    let err = trajectory_hand_is_left(&dir).unwrap_err().to_string();
+    assert!(err.contains("trajectory.json"), "{err}");
+}

@@ -88,19 +88,62 @@ impl Hand {
         BUNDLED.iter().map(|b| b.0).collect()
     }
 
-    /// A bundled hand (`"leap"` or `"inspire"`), compiled into the binary.
+    /// A bundled hand (`"leap"` or `"inspire"`: right hands), compiled into the binary;
+    /// `NAME_right` is the same hand and `NAME_left` its [`Hand::mirrored`] left hand.
     pub fn bundled(name: &str, options: &LoadOptions) -> Result<Hand> {
-        let Some(&(_, urdf, description)) = BUNDLED.iter().find(|b| b.0 == name) else {
+        let (base, left) = match (name.strip_suffix("_left"), name.strip_suffix("_right")) {
+            (Some(base), _) => (base, true),
+            (None, Some(base)) => (base, false),
+            (None, None) => (name, false),
+        };
+        let Some(&(_, urdf, description)) = BUNDLED.iter().find(|b| b.0 == base) else {
             return Err(Error::InvalidSetting {
                 name: "hand".into(),
                 value: name.into(),
-                expected: format!("one of {}", Hand::bundled_names().join(", ")),
+                expected: format!(
+                    "one of {} (right hands; NAME_left for the mirrored left hand)",
+                    Hand::bundled_names().join(", ")
+                ),
             });
         };
+        if left {
+            return Ok(Hand::bundled(base, options)?.mirrored());
+        }
         let origin = PathBuf::from(format!("datasets/hands/{name}/hand.toml"));
         let file = parse_description(description, &origin)?;
         let model = RobotModel::from_urdf_str(urdf, &origin.with_file_name(&file.urdf), Path::new("."), options)?;
         Hand::from_parsed(model, file, &origin)
+    }
+
+    /// The mirror-image hand ([`RobotModel::mirrored`]): a left hand from a right one and back,
+    /// with the keypoint offsets reflected and the same closing targets (joint values carry over
+    /// by name).
+    pub fn mirrored(&self) -> Hand {
+        Hand {
+            model: self.model.mirrored(),
+            keypoints: self
+                .keypoints
+                .iter()
+                .map(|k| KeypointFrame { offset: RobotModel::mirror_point(k.offset), ..k.clone() })
+                .collect(),
+            closing: self.closing.clone(),
+        }
+    }
+
+    /// Whether this is a left hand, as the robot's name says (`left` / `right` in it); `None`
+    /// where it says neither.
+    pub fn is_left(&self) -> Option<bool> {
+        super::model::name_is_left(&self.model.name)
+    }
+
+    /// This hand or its mirror image, whichever is a `left` (else right) hand, and whether it was
+    /// mirrored. A hand whose name says neither side is returned as it is (`false`); callers say
+    /// so to the user, since a human hand of the other side then fits it badly.
+    pub fn for_side(&self, left: bool) -> (Hand, bool) {
+        match self.is_left() {
+            Some(is_left) if is_left != left => (self.mirrored(), true),
+            _ => (self.clone(), false),
+        }
     }
 
     /// Loads a hand description file and the URDF it names (relative to the file).

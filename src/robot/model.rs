@@ -396,3 +396,82 @@ impl RobotModel {
         out
     }
 }
+
+/// Which hand a robot model is, by its name: `Some(true)` for a name with `left` in it,
+/// `Some(false)` for `right`, `None` where the name says neither (or both).
+pub fn name_is_left(name: &str) -> Option<bool> {
+    let lower = name.to_ascii_lowercase();
+    match (lower.contains("left"), lower.contains("right")) {
+        (true, false) => Some(true),
+        (false, true) => Some(false),
+        _ => None,
+    }
+}
+
+/// The reflection a mirrored model is built with: `y → −y` in the URDF root's frame. Any plane
+/// gives the mirror-image hand (two mirror images differ by a rotation, which the floating wrist
+/// absorbs); this one keeps URDF primitives (boxes centred, cylinders and capsules along z)
+/// symmetric in their own frames, so only their placements change.
+const MIRROR: DVec3 = DVec3::new(1.0, -1.0, 1.0);
+
+/// `M · pose · M` for the reflection `M` = diag([`MIRROR`]): the pose of a mirrored frame, a
+/// proper rigid transform again.
+fn mirror_pose(pose: &DAffine3) -> DAffine3 {
+    let m = glam::DMat3::from_diagonal(MIRROR);
+    DAffine3 { matrix3: m * pose.matrix3 * m, translation: MIRROR * pose.translation }
+}
+
+impl RobotModel {
+    /// The mirror image of this hand (a left hand from a right one and back), as the maker's
+    /// other-handed URDF would be: every link's geometry and inertia reflected through the root
+    /// frame's x–z plane, every joint frame reflected, revolute axes turned so that the same
+    /// joint value gives the mirrored motion (`M R(a, θ) M = R(−M a, θ)`), prismatic axes
+    /// reflected. Joint names, limits and the configuration layout stay as they are, so joint
+    /// values carry over by name; the floating wrist's six joints (world axes) are not reflected.
+    /// The name swaps `right` ↔ `left` (or gains `_mirrored`).
+    pub fn mirrored(&self) -> RobotModel {
+        let mut model = self.clone();
+        let lower = model.name.to_ascii_lowercase();
+        model.name = if let Some(at) = lower.find("right") {
+            format!("{}left{}", &model.name[..at], &model.name[at + 5..])
+        } else if let Some(at) = lower.find("left") {
+            format!("{}right{}", &model.name[..at], &model.name[at + 4..])
+        } else {
+            format!("{}_mirrored", model.name)
+        };
+        model.surface_cache = Default::default();
+        for joint in &mut model.joints {
+            if super::WRIST_JOINTS.contains(&joint.name.as_str()) {
+                continue;
+            }
+            joint.origin = mirror_pose(&joint.origin);
+            joint.axis = match joint.kind {
+                JointKind::Revolute | JointKind::Continuous => -(MIRROR * joint.axis),
+                JointKind::Prismatic | JointKind::Fixed => MIRROR * joint.axis,
+            };
+        }
+        for link in &mut model.links {
+            for geometry in link.visuals.iter_mut().chain(link.collisions.iter_mut()) {
+                geometry.origin = mirror_pose(&geometry.origin);
+                if let Shape::Mesh { mesh, .. } = &mut geometry.shape {
+                    let reflected = TriMesh {
+                        vertices: mesh.vertices.iter().map(|v| MIRROR.as_vec3() * *v).collect(),
+                        // A reflection turns a face's winding; swap two corners to keep normals out.
+                        triangles: mesh.triangles.iter().map(|t| [t[0], t[2], t[1]]).collect(),
+                    };
+                    *mesh = Arc::new(reflected);
+                }
+            }
+            link.inertial_origin = mirror_pose(&link.inertial_origin);
+            // I' = M I M: the products of inertia with one y index change sign.
+            let [ixx, ixy, ixz, iyy, iyz, izz] = link.inertia;
+            link.inertia = [ixx, -ixy, ixz, iyy, -iyz, izz];
+        }
+        model
+    }
+
+    /// The point `p` (root frame of this model) as it lies on the [`RobotModel::mirrored`] model.
+    pub fn mirror_point(p: DVec3) -> DVec3 {
+        MIRROR * p
+    }
+}

@@ -528,3 +528,106 @@ fn bundled_fingertip_workspace_matches_the_real_hands_within_a_centimetre() {
         assert!(worst < 0.01, "{bundled}: fingertips {worst} m from the real hand's");
     }
 }
+
+/// `M · pose · M` with `M = diag(1, −1, 1)`, written out independently of the model's own.
+fn reflected(pose: &glam::DAffine3) -> glam::DAffine3 {
+    let m = glam::DMat4::from_diagonal(glam::DVec4::new(1.0, -1.0, 1.0, 1.0));
+    glam::DAffine3::from_mat4(m * DMat4::from(*pose) * m)
+}
+
+#[test]
+fn mirrored_hands_are_the_mirror_image_link_by_link() {
+    let mut rng = Rng::new(31);
+    for name in Hand::bundled_names() {
+        let right = Hand::bundled(name, &LoadOptions::default()).unwrap();
+        let left = Hand::bundled(&format!("{name}_left"), &LoadOptions::default()).unwrap();
+        assert_eq!(left.model.name, right.model.name.replace("right", "left"));
+        assert_eq!((right.is_left(), left.is_left()), (Some(false), Some(true)));
+        assert_eq!(left.model.actuated_names(), right.model.actuated_names());
+        assert_eq!(left.closing, right.closing);
+        assert!(!right.for_side(false).1 && right.for_side(true).1 && !left.for_side(true).1);
+        let limits = right.model.actuated_limits();
+        for trial in 0..25 {
+            let q = trial_configuration(&limits, trial, &mut rng);
+            for (link, (r, l)) in right.model.forward(&q).iter().zip(left.model.forward(&q)).enumerate() {
+                let expected = reflected(r);
+                let error =
+                    (DMat4::from(expected) - DMat4::from(l)).to_cols_array().iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                assert!(error < 1e-12, "{name} link {link} trial {trial}: {error}");
+                assert!((l.matrix3.determinant() - 1.0).abs() < 1e-12, "a mirrored link frame must stay a rotation");
+            }
+            for (r, l) in right.keypoint_positions(&q).iter().zip(left.keypoint_positions(&q)) {
+                if let (Some(r), Some(l)) = (r, l) {
+                    assert!((DVec3::new(r.x, -r.y, r.z) - l).length() < 1e-12);
+                }
+            }
+        }
+        // The mirror image of the mirror image is the hand itself.
+        let back = left.mirrored();
+        assert_eq!(back.model.name, right.model.name);
+        let q = trial_configuration(&limits, 3, &mut rng);
+        for (r, b) in right.model.forward(&q).iter().zip(back.model.forward(&q)) {
+            assert!((DMat4::from(*r) - DMat4::from(b)).to_cols_array().iter().all(|v| v.abs() < 1e-12));
+        }
+        assert_jacobian_matches_finite_differences(&left.model, &mut rng, 10);
+        // Surface points lie on the reflected geometry, normals reflected with it.
+        let surface = SurfaceOptions::default();
+        let (points_r, points_l) =
+            (right.model.surface_points(&surface).unwrap(), left.model.surface_points(&surface).unwrap());
+        assert_eq!(points_r.len(), points_l.len());
+        for link in 0..right.model.links.len() as u32 {
+            // (Farthest-point selection spreads the points differently over small links, so
+            // per-link counts differ; the geometry they lie on must not.)
+            // Every mirrored point, reflected back, lies within the extent of the link's own
+            // geometry (visual, else collision, as the sampler takes it).
+            let geometry = &right.model.links[link as usize];
+            let chosen = if geometry.visuals.is_empty() { &geometry.collisions } else { &geometry.visuals };
+            if chosen.is_empty() {
+                continue;
+            }
+            let mut mesh = crate::geom::TriMesh::default();
+            for g in chosen {
+                mesh.append(&g.shape.to_mesh().transformed(glam::Vec3::ONE, &g.origin));
+            }
+            let (lo, hi) = mesh.bounds();
+            let (lo, hi) = (lo.as_dvec3() - 1e-4, hi.as_dvec3() + 1e-4);
+            for p in points_l.iter().filter(|p| p.link == link) {
+                let back = glam::Vec3::from_array(p.position).as_dvec3() * DVec3::new(1.0, -1.0, 1.0);
+                assert!(back.cmpge(lo).all() && back.cmple(hi).all(), "{name} link {link}: {back} outside");
+            }
+        }
+    }
+}
+
+#[test]
+fn mirrored_meshes_keep_their_faces_outward_and_their_inertia_reflected() {
+    let mut arm = from_str(ARM).unwrap();
+    let offset = glam::DAffine3::from_translation(DVec3::new(0.3, 0.2, -0.1));
+    let cuboid = crate::geom::TriMesh::cuboid(glam::Vec3::new(0.1, 0.2, 0.3)).transformed(glam::Vec3::ONE, &offset);
+    arm.links[1].visuals.push(Geometry {
+        origin: glam::DAffine3::from_rotation_z(0.4),
+        shape: Shape::Mesh {
+            path: "cuboid.obj".into(),
+            scale: DVec3::new(1.0, 2.0, 1.0),
+            mesh: std::sync::Arc::new(cuboid),
+        },
+    });
+    arm.links[1].inertia = [1.0, 0.1, 0.2, 2.0, 0.3, 3.0];
+    let mirrored = arm.mirrored();
+    assert_eq!(mirrored.name, "arm_mirrored");
+    let signed_volume = |mesh: &crate::geom::TriMesh| {
+        (0..mesh.triangles.len())
+            .map(|t| {
+                let [a, b, c] = mesh.corners(t);
+                a.dot(b.cross(c)) as f64 / 6.0
+            })
+            .sum::<f64>()
+    };
+    let (before, after) = (arm.links[1].visuals[0].shape.to_mesh(), mirrored.links[1].visuals[0].shape.to_mesh());
+    assert!((signed_volume(&before) - 0.012).abs() < 1e-6, "{}", signed_volume(&before));
+    assert!((signed_volume(&after) - signed_volume(&before)).abs() < 1e-9, "faces turned inward");
+    for (v, w) in before.vertices.iter().zip(&after.vertices) {
+        assert_eq!((v.x, -v.y, v.z), (w.x, w.y, w.z));
+    }
+    assert_eq!(mirrored.links[1].inertia, [1.0, -0.1, 0.2, 2.0, -0.3, 3.0]);
+}

@@ -14,7 +14,10 @@
 //! * `contactopt`: robot-hand ContactOpt on the retargeted joints of [t1, t2], then the settled
 //!   placement; where the squeeze settles no placement of ContactOpt's joints, the retargeted
 //!   joints' settled placement is taken (ContactOpt first, the raw joints second, as
-//!   `grasps from-video --contactopt DIR --robot DIR` does).
+//!   `grasps from-video --contactopt DIR --robot DIR` does);
+//! * `human_contactopt`: the paper's order — ContactOpt on the reconstructed human hand over
+//!   [t1, t2], its refined keypoints retargeted, then the settled placement (no robot-hand
+//!   ContactOpt).
 //!
 //! Everything a video's chain writes stays in the work folder (capture, trajectory, robot and
 //! ContactOpt folders, the grasp set with its results), so a user can look at any step.
@@ -32,7 +35,7 @@ use crate::robot::Hand;
 use crate::synth::Scene;
 
 /// The grasp variants, in table order.
-pub const VARIANTS: [&str; 4] = ["truth", "raw", "placed", "contactopt"];
+pub const VARIANTS: [&str; 5] = ["truth", "raw", "placed", "contactopt", "human_contactopt"];
 
 /// Settings of the chain evaluation.
 #[derive(Clone, Debug)]
@@ -120,6 +123,7 @@ fn truth_trajectory(capture: &Path, out: &Path) -> Result<()> {
         "t1": truth["t1"],
         "t2": truth["t2"],
         "object_mass": truth["mass"],
+        "hand_side": if manifest.hand.side == crate::capture::Side::Left { "left" } else { "right" },
     });
     crate::io::write_dir_atomically(out, "trajectory.json", |staging| {
         crate::io::write_atomically(&staging.join("trajectory.json"), summary.to_string().as_bytes())?;
@@ -166,6 +170,76 @@ fn robot_contactopt(
     Ok(())
 }
 
+/// The paper's order: ContactOpt on the reconstructed *human* hand of `trajectory` over
+/// [t1, t2] (into `dir/human_contactopt`), its refined keypoints written into a copy of the
+/// trajectory (`dir/human_opt_trajectory`, the other frames as they were), retargeted onto
+/// `hand` (`dir/human_opt_robot`). Returns the copied trajectory folder.
+fn human_contactopt_then_retarget(
+    hand: &Hand,
+    trajectory: &Path,
+    dir: &Path,
+    options: &crate::contactopt::ContactOptOptions,
+) -> Result<PathBuf> {
+    use crate::contactopt::{TargetSource, TrajectoryHand, refine_trajectory};
+    let refined = dir.join("human_contactopt");
+    let _ = refine_trajectory(
+        trajectory,
+        &refined,
+        options,
+        TrajectoryHand::Human,
+        &TargetSource::Estimate { reach: 0.01 },
+    )?;
+    let summary_path = trajectory.join("trajectory.json");
+    let text = std::fs::read_to_string(&summary_path).map_err(|e| Error::io(&summary_path, e))?;
+    let summary: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| Error::Format { path: summary_path.clone(), message: e.to_string() })?;
+    let bad = |what: &str| Error::Format { path: summary_path.clone(), message: format!("no {what}") };
+    let t1 = summary["t1"].as_u64().ok_or_else(|| bad("t1"))? as usize;
+    let scale = summary["hand_scale"].as_f64().ok_or_else(|| bad("hand_scale"))?;
+    let side = if crate::retarget::trajectory_hand_is_left(trajectory)? {
+        crate::capture::Side::Left
+    } else {
+        crate::capture::Side::Right
+    };
+    let human = crate::human::HumanHand::new(&crate::human::HandShape::default().scaled(scale), side)?;
+    let q_path = refined.join("hand_q_opt.npy");
+    let (q_shape, q) = crate::io::read_npy_f32(&q_path)?;
+    let joints_path = trajectory.join("hand_joints.npy");
+    let (joints_shape, mut joints) = crate::io::read_npy_f32(&joints_path)?;
+    let dof = human.model.actuated_len();
+    if q_shape.len() != 2 || q_shape[1] != dof {
+        return Err(Error::Format { path: q_path, message: format!("shape {q_shape:?}, not N x {dof}") });
+    }
+    if joints_shape.len() != 3 || joints_shape[1..] != [21, 3] || t1 + q_shape[0] > joints_shape[0] {
+        return Err(Error::Format {
+            path: joints_path,
+            message: format!("shape {joints_shape:?}, not at least {} x 21 x 3", t1 + q_shape[0]),
+        });
+    }
+    for (row, values) in q.chunks_exact(dof).enumerate() {
+        if values.iter().all(|v| v.is_finite()) {
+            let configuration: Vec<f64> = values.iter().map(|&v| f64::from(v)).collect();
+            let frame = &mut joints[(t1 + row) * 63..(t1 + row + 1) * 63];
+            for (k, p) in human.keypoints(&configuration).iter().enumerate() {
+                frame[3 * k..3 * k + 3].copy_from_slice(&p.as_vec3().to_array());
+            }
+        }
+    }
+    let out = dir.join("human_opt_trajectory");
+    crate::io::write_dir_atomically(&out, "trajectory.json", |staging| {
+        for entry in std::fs::read_dir(trajectory).map_err(|e| Error::io(trajectory, e))? {
+            let entry = entry.map_err(|e| Error::io(trajectory, e))?;
+            if entry.path().is_file() {
+                std::fs::copy(entry.path(), staging.join(entry.file_name()))
+                    .map_err(|e| Error::io(&entry.path(), e))?;
+            }
+        }
+        crate::io::write_npy_f32(&staging.join("hand_joints.npy"), &joints_shape, &joints)
+    })?;
+    retarget(hand, &out, &dir.join("human_opt_robot"))?;
+    Ok(out)
+}
+
 /// The chain on the capture in `capture`, as a user runs it, writing into `dir`: reconstruct
 /// (`dir/trajectory`), retarget (`dir/robot`), robot-hand ContactOpt (`dir/contactopt`), and the
 /// grasp at t2 of the `raw`, `placed` and `contactopt` variants (module doc), their meshes named
@@ -206,27 +280,49 @@ pub fn chain_from_capture(
                         take(&recon, &[JointSource::ContactOpt(dir.join("contactopt")), robot.clone()], &settle)
                     });
             entries.insert("contactopt".into(), refined.map_err(|e| e.to_string()));
+            let human_first = human_contactopt_then_retarget(hand, &recon, dir, &options.contactopt)
+                .and_then(|out| take(&out, &[JointSource::Retargeted(dir.join("human_opt_robot"))], &settle));
+            entries.insert("human_contactopt".into(), human_first.map_err(|e| e.to_string()));
         }
         Err(e) => {
-            for variant in ["raw", "placed", "contactopt"] {
-                entries.insert(variant.into(), Err(e.to_string()));
+            for variant in &VARIANTS[1..] {
+                entries.insert(variant.to_string(), Err(e.to_string()));
             }
         }
     }
     entries
 }
 
-/// One video of `scene` at seed `seed` through the chain, in `dir`.
+/// The robot hand of one side: the model, its name in grasp files, its simulator hand.
+struct SideHand<'a> {
+    hand: &'a Hand,
+    name: &'a str,
+    sim: SimHand<'a>,
+}
+
+/// `hand` (named `hand_name`) for a human hand of side `left`: the mirror image of the other
+/// side's hand ([`crate::retarget::hand_for_side`]), then named `NAME_left` or `NAME_right`.
+fn hand_of_side(hand: &Hand, hand_name: &str, left: bool) -> (Hand, String) {
+    let (chosen, _) = crate::retarget::hand_for_side(hand, left);
+    let name = if chosen.model.name == hand.model.name {
+        hand_name.to_string()
+    } else {
+        format!("{hand_name}_{}", if left { "left" } else { "right" })
+    };
+    (chosen, name)
+}
+
+/// One video of `scene` at seed `seed` through the chain, in `dir`, on the robot hand of the
+/// scene's side.
 fn run_video(
     backend: &Backend,
-    hand: &Hand,
-    hand_name: &str,
-    sim_hand: &SimHand,
+    side_hand: &SideHand<'_>,
     scene: &Scene,
     seed: u64,
     dir: &Path,
     options: &ChainOptions,
 ) -> Result<ChainVideo> {
+    let SideHand { hand, name: hand_name, sim: sim_hand } = side_hand;
     let capture = dir.join("capture");
     let _ = crate::synth::synthesize(backend, scene, &capture, Some(seed))?;
     let category = crate::geom::objects::bundled_object(&scene.object.name)?.category;
@@ -254,8 +350,11 @@ fn run_video(
         });
     entries.insert("truth".into(), truth_entry.map_err(|e| e.to_string()));
     // The variants that have a grasp, as one grasp set (kept in `dir`), judged together.
-    let mut set =
-        super::grasps::GraspSet { format: super::grasps::FORMAT.into(), hand: hand_name.into(), grasps: Vec::new() };
+    let mut set = super::grasps::GraspSet {
+        format: super::grasps::FORMAT.into(),
+        hand: hand_name.to_string(),
+        grasps: Vec::new(),
+    };
     let mut order = Vec::new();
     for (variant, entry) in &entries {
         if let Ok(record) = entry {
@@ -298,7 +397,11 @@ pub fn evaluate_chain(
     options: &ChainOptions,
     progress: &mut dyn FnMut(&ChainVideo),
 ) -> Result<ChainReport> {
-    let sim_hand = SimHand::new(&hand.model, &hand.closing, super::CONTACT_POINTS)?;
+    let sides = [hand_of_side(hand, hand_name, false), hand_of_side(hand, hand_name, true)];
+    let mut hands = Vec::with_capacity(2);
+    for (hand, name) in &sides {
+        hands.push(SideHand { hand, name, sim: SimHand::new(&hand.model, &hand.closing, super::CONTACT_POINTS)? });
+    }
     std::fs::create_dir_all(&options.work).map_err(|e| Error::io(&options.work, e))?;
     let mut videos = Vec::new();
     // Seed by seed over every scene: a run cut short still covers every scene.
@@ -306,7 +409,8 @@ pub fn evaluate_chain(
         for scene in scenes {
             let seed = scene.seed + k as u64;
             let dir = options.work.join(format!("{}-{hand_name}-{seed}", scene.name));
-            let video = run_video(backend, hand, hand_name, &sim_hand, scene, seed, &dir, options)?;
+            let side_hand = &hands[usize::from(scene.hand.side == crate::capture::Side::Left)];
+            let video = run_video(backend, side_hand, scene, seed, &dir, options)?;
             progress(&video);
             videos.push(video);
         }

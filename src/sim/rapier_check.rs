@@ -340,3 +340,21 @@ impl World {
         );
     }
 }
+
+/// How much of its convex parts' hulls the mesh fills: the mesh's volume over the hulls' (1 for
+/// convex parts; a mug's handle gap or a bowl's hollow bring it well below 1). Rapier sees the
+/// hulls, so a cross-check on a mesh that fills them poorly compares two different objects.
+pub fn hull_fill(mesh: &TriMesh) -> f64 {
+    let volume: f64 = (0..mesh.triangles.len())
+        .map(|t| {
+            let [a, b, c] = mesh.corners(t);
+            f64::from(a.dot(b.cross(c))) / 6.0
+        })
+        .sum();
+    let hulls: f64 = parts(mesh)
+        .iter()
+        .filter_map(|p| ColliderBuilder::convex_hull(p))
+        .map(|c| f64::from(c.shape.mass_properties(1.0).mass()))
+        .sum();
+    volume / hulls.max(f64::MIN_POSITIVE)
+}

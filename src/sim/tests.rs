@@ -637,3 +637,76 @@ fn grasp_sets_name_meshes_and_missing_ones_are_clear_errors() {
     assert!(grasps::GraspSet::load(&path).unwrap_err().to_string().contains("mass without mesh"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Ours against rapier on the grasp sets `eval grasps` wrote (`VM_RAPIER_SETS`: its work
+/// folder; one `grasps.json` per video, labelled by variant), per variant and per scene:
+/// unlike generated sets these have holding and failing grasps on every object. Objects whose
+/// mesh fills less than `VM_RAPIER_FILL` (default 0.9) of its convex hull are left out (rapier
+/// sees the hull; the harness has no convex decomposition).
+#[test]
+#[ignore]
+fn rapier_cross_check_video_grasps() {
+    let Ok(work) = std::env::var("VM_RAPIER_SETS") else {
+        eprintln!("skipped: VM_RAPIER_SETS is not set");
+        return;
+    };
+    let min_fill: f64 = std::env::var("VM_RAPIER_FILL").ok().and_then(|v| v.parse().ok()).unwrap_or(0.9);
+    let protocol = Protocol::videomanip();
+    let options = LoadOptions { floating_wrist: true, ..Default::default() };
+    let mut dirs: Vec<_> = std::fs::read_dir(&work).unwrap().map(|e| e.unwrap().path()).collect();
+    dirs.sort();
+    // (scene, label, ours, rapier)
+    let mut rows: Vec<(String, String, bool, bool)> = Vec::new();
+    let mut skipped = BTreeMap::new();
+    for dir in dirs {
+        let path = dir.join("grasps.json");
+        let Ok(set) = grasps::GraspSet::load(&path) else { continue };
+        let scene = dir.file_name().unwrap().to_string_lossy().split('-').next().unwrap().to_string();
+        let hand = crate::robot::Hand::bundled(&set.hand, &options).unwrap();
+        let sim_hand = SimHand::new(&hand.model, &hand.closing, CONTACT_POINTS).unwrap();
+        let objects = set.mesh_objects(&path).unwrap();
+        let trials = set.trials(&hand.model, &path).unwrap();
+        for (record, trial) in set.grasps.iter().zip(&trials) {
+            let mesh = TriMesh::load(&dir.join(record.mesh.as_ref().unwrap())).unwrap();
+            let fill = rapier_check::hull_fill(&mesh);
+            if fill < min_fill {
+                let _ = skipped.insert(scene.clone(), fill);
+                continue;
+            }
+            let object = &objects[&record.object];
+            let ours =
+                simulate_batch(&sim_hand, object, std::slice::from_ref(trial), &protocol, false).remove(0).unwrap();
+            let theirs =
+                rapier_check::simulate_rapier(&sim_hand, &mesh, object.mass_under(&protocol), trial, &protocol);
+            rows.push((scene.clone(), record.label.clone().unwrap_or_default(), ours.success, theirs.0));
+        }
+    }
+    for (scene, fill) in &skipped {
+        eprintln!("left out {scene}: the mesh fills {:.0} % of its hull", 100.0 * fill);
+    }
+    let summary = |picked: &[&(String, String, bool, bool)]| {
+        let n = picked.len().max(1) as f64;
+        let agree = picked.iter().filter(|r| r.2 == r.3).count();
+        let ours = picked.iter().filter(|r| r.2).count() as f64 / n;
+        let theirs = picked.iter().filter(|r| r.3).count() as f64 / n;
+        format!(
+            "{} trials, agree {agree} ({:.0} %), ours holds {:.0} %, rapier {:.0} %",
+            picked.len(),
+            100.0 * agree as f64 / n,
+            100.0 * ours,
+            100.0 * theirs
+        )
+    };
+    let labels: std::collections::BTreeSet<&str> = rows.iter().map(|r| r.1.as_str()).collect();
+    for label in labels {
+        let picked: Vec<_> = rows.iter().filter(|r| r.1 == label).collect();
+        eprintln!("| {label} | {} |", summary(&picked));
+    }
+    let scenes: std::collections::BTreeSet<&str> = rows.iter().map(|r| r.0.as_str()).collect();
+    for scene in scenes {
+        let picked: Vec<_> = rows.iter().filter(|r| r.0 == scene).collect();
+        eprintln!("| {scene} | {} |", summary(&picked));
+    }
+    let all: Vec<_> = rows.iter().collect();
+    eprintln!("| all | {} |", summary(&all));
+}
