@@ -241,6 +241,10 @@ enum EvalCommand {
         /// Temporal regulariser weight (default: the solver's).
         #[arg(long)]
         temporal_weight: Option<f64>,
+        /// Cold starts per frame for the optimality gap (fast, varied motion; position, vector
+        /// and DexPilot objectives); 0 leaves the gap table out.
+        #[arg(long, default_value_t = 24)]
+        gap_starts: u64,
     },
     /// Damage every bundled scene's true grasp (1–2 cm wrist offsets; pushes 5–10 mm into the
     /// object), refine it with ContactOpt (true and estimated targets) and print before/after
@@ -513,8 +517,8 @@ fn main() -> anyhow::Result<()> {
         Command::Retarget { trajectory, hand, config, urdf_dir, scaling, output } => {
             run_retarget(&trajectory, &hand, config.as_deref(), urdf_dir.as_deref(), scaling, &output)
         }
-        Command::Eval { command: EvalCommand::Retarget { captures, scaling, temporal_weight } } => {
-            run_eval_retarget(&captures, scaling, temporal_weight)
+        Command::Eval { command: EvalCommand::Retarget { captures, scaling, temporal_weight, gap_starts } } => {
+            run_eval_retarget(&captures, scaling, temporal_weight, gap_starts)
         }
         Command::Contactopt { trajectory, output, robot, hand, targets, reach, iterations, restarts } => {
             use vm_engine::contactopt::{ContactOptOptions, FrameRefinement, TargetSource, TrajectoryHand};
@@ -820,7 +824,12 @@ fn run_retarget(
     Ok(())
 }
 
-fn run_eval_retarget(captures: &[PathBuf], scaling: Option<f64>, temporal_weight: Option<f64>) -> anyhow::Result<()> {
+fn run_eval_retarget(
+    captures: &[PathBuf],
+    scaling: Option<f64>,
+    temporal_weight: Option<f64>,
+    gap_starts: u64,
+) -> anyhow::Result<()> {
     use vm_engine::retarget::{Retargeter, eval};
     let mut sequences: Vec<Vec<Option<[vm_engine::glam::DVec3; 21]>>> = (0..8)
         .map(|seed| eval::synthetic_motion(300, 1.0, seed).map(|m| m.into_iter().map(Some).collect()))
@@ -829,6 +838,7 @@ fn run_eval_retarget(captures: &[PathBuf], scaling: Option<f64>, temporal_weight
         sequences.push(vm_engine::retarget::read_joint_frames(&dir.join("truth/hand_joints.npy"))?);
     }
     let mut reports = Vec::new();
+    let mut hands = Vec::new();
     for name in vm_engine::robot::Hand::bundled_names() {
         let hand = load_hand(name)?;
         let scale = match scaling {
@@ -841,8 +851,22 @@ fn run_eval_retarget(captures: &[PathBuf], scaling: Option<f64>, temporal_weight
             options.temporal_weight = w;
         }
         reports.push(eval::report(&hand, &sequences, &options)?);
+        hands.push((hand, options));
     }
     print!("{}", eval::format_reports(&reports));
+    if gap_starts > 0 {
+        let motion: Vec<Vec<[vm_engine::glam::DVec3; 21]>> =
+            (0..4).map(|seed| eval::varied_motion(240, 1.0, seed)).collect::<Result<_, _>>()?;
+        let mut gaps = Vec::new();
+        for (hand, options) in &hands {
+            let rest = hand.model.configuration(&Default::default())?;
+            for (mode, solver) in eval::objectives(hand, options)? {
+                gaps.push(eval::optimality_gap(mode, &solver, &motion, &rest, gap_starts)?);
+            }
+        }
+        println!("\noptimality gap on fast, varied motion (4 x 240 frames, {gap_starts} cold starts per frame):\n");
+        print!("{}", eval::format_gaps(&gaps));
+    }
     Ok(())
 }
 

@@ -590,10 +590,22 @@ impl<'a> Retargeter<'a> {
         q_rest: &[f64],
         state: &mut PilotState,
     ) -> Result<Solution> {
+        self.solve_from_starts(targets, q_rest, 8, state)
+    }
+
+    /// [`Self::solve_first`] with `starts` starts (the first from [`Self::initial`]), the lowest
+    /// objective kept.
+    pub(crate) fn solve_from_starts(
+        &self,
+        targets: &[DVec3; 21],
+        q_rest: &[f64],
+        starts: u64,
+        state: &mut PilotState,
+    ) -> Result<Solution> {
         let base = self.initial(targets, q_rest);
         let wrist: Vec<usize> = self.wrist.map_or(Vec::new(), |w| w.to_vec());
         let mut best: Option<(f64, Solution, PilotState)> = None;
-        for start_index in 0..8u64 {
+        for start_index in 0..starts.max(1) {
             let mut start = base.clone();
             if start_index > 0 {
                 let mut rng = crate::rng::Rng::new(start_index);
@@ -621,7 +633,7 @@ impl<'a> Retargeter<'a> {
                 best = Some((cost, solution, trial_state));
             }
         }
-        let (_, solution, final_state) = best.expect("eight starts");
+        let (_, solution, final_state) = best.expect("at least one start");
         *state = final_state;
         Ok(solution)
     }

@@ -291,3 +291,41 @@ fn trajectory_sides_are_read_and_checked() {
     let err = trajectory_hand_is_left(&dir).unwrap_err().to_string();
     assert!(err.contains("trajectory.json"), "{err}");
 }
+
+/// The varied motion moves as a real hand does: fast (keypoints at metres per second), into a
+/// fist and into pinch-like thumb oppositions, not only the slow sinusoids of
+/// `synthetic_motion`.
+#[test]
+fn varied_motion_closes_fists_and_opposes_the_thumb_fast() {
+    let motion = super::eval::varied_motion(240, 1.0, 2).unwrap();
+    assert_eq!(motion.len(), 240);
+    let fastest_tip = motion
+        .windows(2)
+        .map(|w| (w[1][8] - w[1][0] - (w[0][8] - w[0][0])).length() * 30.0)
+        .fold(0.0f64, f64::max);
+    let closest_pinch = motion.iter().map(|k| (k[4] - k[8]).length()).fold(f64::INFINITY, f64::min);
+    let widest_pinch = motion.iter().map(|k| (k[4] - k[8]).length()).fold(0.0f64, f64::max);
+    println!("index tip up to {fastest_tip:.2} m/s about the wrist, thumb-index {closest_pinch:.3}..{widest_pinch:.3} m");
+    assert!(fastest_tip > 0.5, "{fastest_tip}");
+    assert!(closest_pinch < 0.045 && widest_pinch > 0.09, "{closest_pinch} {widest_pinch}");
+}
+
+/// On fast, varied motion the warm-started sequence settles within a millimetre (median) of the
+/// best of several cold starts per frame, in all three objectives (issue 23's bound).
+#[test]
+fn sequence_solutions_stay_near_the_best_cold_start_in_every_objective() {
+    let options = LoadOptions { floating_wrist: true, ..Default::default() };
+    let motion = vec![super::eval::varied_motion(60, 1.0, 5).unwrap()];
+    for name in Hand::bundled_names() {
+        let hand = Hand::bundled(name, &options).unwrap();
+        let scaling = Retargeter::suggested_scaling(&hand).unwrap();
+        let rest = hand.model.configuration(&Default::default()).unwrap();
+        let settings = RetargetOptions { scaling_factor: scaling, ..Default::default() };
+        for (mode, solver) in super::eval::objectives(&hand, &settings).unwrap() {
+            let gap = super::eval::optimality_gap(mode, &solver, &motion, &rest, 8).unwrap();
+            println!("{name} {mode}: gap median {:.3} mm p95 {:.3} mm", 1e3 * gap.median, 1e3 * gap.p95);
+            assert_eq!(gap.frames, 60);
+            assert!(gap.median <= 1e-3 && gap.p95 <= 3e-3, "{name} {mode}: {gap:?}");
+        }
+    }
+}
