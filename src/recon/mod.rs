@@ -475,7 +475,8 @@ fn grasp_end(
             }
             t0 += 0.25;
         }
-        return (best.1.round() as usize).clamp(t1 + 1, onset - 1);
+        // An onset right after t1 leaves no frame between them: t2 is the onset itself.
+        return (best.1.round() as usize).clamp(t1 + 1, (onset - 1).max(t1 + 1));
     }
     let tips = [4usize, 8, 12, 16, 20];
     let closure: Vec<f64> = (0..n)

@@ -178,3 +178,17 @@ fn rigid_fit_recovers_a_motion() {
     let b: Vec<DVec3> = a.iter().map(|p| motion.transform_point3(*p)).collect();
     assert!(crate::geom::rigid_fit(&a, &b).abs_diff_eq(motion, 1e-9));
 }
+
+/// An object that starts moving on the frame right after t1 leaves no frame between them: t2
+/// is that frame, not a panic (a `marker_grasp` seed did this: onset at t1 + 1).
+#[test]
+fn grasp_end_with_an_onset_right_after_t1() {
+    let model = object::ObjectModel::new(crate::geom::TriMesh::cuboid(glam::Vec3::splat(0.05))).unwrap();
+    let t1 = 5;
+    let poses: Vec<DAffine3> = (0..12)
+        .map(|f| DAffine3::from_translation(DVec3::new(0.0, 0.0, if f > t1 { 0.01 * (f - t1) as f64 } else { 0.0 })))
+        .collect();
+    let hands = vec![None; poses.len()];
+    let t2 = grasp_end(&model, 1.0, &poses, &hands, t1, &ReconOptions::default());
+    assert_eq!(t2, t1 + 1);
+}

@@ -12,7 +12,8 @@
 //!
 //! `normal_delta` weighs dex-retargeting's temporal term against a loss that is a mean over
 //! coordinates (position) or vectors; our objective is a sum, so the weight is multiplied by that
-//! count to keep the balance. Links are used at their origins, as dex-retargeting does.
+//! count to keep the balance, and in position mode also by `huber_delta` (its loss there is
+//! smooth L1, the Huber loss divided by its threshold). Links are used at their origins, as dex-retargeting does.
 
 use std::path::{Path, PathBuf};
 
@@ -202,10 +203,15 @@ impl LoadedConfig {
             }
             other => return Err(fail(format!("type {other:?} is not vector, position or dexpilot"))),
         };
+        // Position mode's loss is PyTorch's smooth L1 per coordinate, `x² / 2β` below β: the
+        // Huber loss divided by β. Ours is the Huber loss itself, so the temporal term shrinks by
+        // β with it (without this the regulariser is 50× too strong and the wrist lags centimetres
+        // behind a moving hand).
+        let loss_scale = if matches!(mode, Mode::Position { .. }) { c.huber_delta } else { 1.0 };
         let options = RetargetOptions {
             huber_delta: c.huber_delta,
             scaling_factor: c.scaling_factor,
-            temporal_weight: c.normal_delta * count as f64,
+            temporal_weight: c.normal_delta * count as f64 * loss_scale,
             low_pass_alpha: c.low_pass_alpha,
             project_dist: c.project_dist,
             escape_dist: c.escape_dist,

@@ -203,7 +203,8 @@ pub fn varied_motion(frames: usize, scale: f64, seed: u64) -> Result<Vec<[DVec3;
     let smoothstep = |x: f64| x * x * (3.0 - 2.0 * x);
     let mut out = Vec::with_capacity(frames);
     let mut from = pose(0, &mut rng);
-    let wrist_phases: Vec<(f64, f64)> = (0..6).map(|_| (rng.next_f64() * std::f64::consts::TAU, 1.2 + 1.8 * rng.next_f64())).collect();
+    let wrist_phases: Vec<(f64, f64)> =
+        (0..6).map(|_| (rng.next_f64() * std::f64::consts::TAU, 1.2 + 1.8 * rng.next_f64())).collect();
     while out.len() < frames {
         let kind = (rng.next_f64() * 8.0) as usize;
         let to = pose(kind, &mut rng);
@@ -249,11 +250,8 @@ pub fn objectives<'a>(hand: &'a Hand, options: &RetargetOptions) -> Result<Vec<(
     })?;
     let tips: Vec<usize> = [4usize, 8, 12, 16, 20].into_iter().filter(|&t| frame_of(t).is_some()).collect();
     let middles: Vec<usize> = [3usize, 6, 10, 14, 18].into_iter().filter(|&t| frame_of(t).is_some()).collect();
-    let pairs: Vec<(usize, usize, usize, usize)> = tips
-        .iter()
-        .chain(&middles)
-        .filter_map(|&h| frame_of(h).map(|f| (wrist, f, 0, h)))
-        .collect();
+    let pairs: Vec<(usize, usize, usize, usize)> =
+        tips.iter().chain(&middles).filter_map(|&h| frame_of(h).map(|f| (wrist, f, 0, h))).collect();
     let pilot_frames: Vec<usize> = std::iter::once(0).chain(tips.iter().copied()).collect();
     let pilot_points: Vec<(usize, DVec3)> =
         pilot_frames.iter().filter_map(|&h| frame_of(h).map(|f| points[f])).collect();

@@ -366,25 +366,57 @@ impl<'a> Retargeter<'a> {
         cost
     }
 
-    /// A configuration with the wrist placed by a rigid fit of the model's palm frames (wrist and
-    /// finger bases that a position map has) at `q_rest` to their targets: the first frame's
-    /// start. Other modes are wrist-relative and start at `q_rest`.
+    /// A configuration with the wrist placed by a rigid fit at `q_rest`: the first frame's start.
+    ///
+    /// In position mode the model's palm frames (wrist and finger bases the map has) are fitted
+    /// to their targets, or every mapped frame where fewer than three are palm frames
+    /// (dex-retargeting's configs map fingertips and DIPs only); the fingers' rest pose then
+    /// biases the fit, but it turns and places the wrist near the hand, where a start at the
+    /// rest pose can lie half a metre and a half turn away. In vector and DexPilot modes, which
+    /// see no translation, the wrist is turned by the rotation that best takes the robot's
+    /// vectors at rest onto the target vectors.
     pub fn initial(&self, targets: &[DVec3; 21], q_rest: &[f64]) -> Vec<f64> {
+        let mut q = q_rest.to_vec();
+        if self.wrist.is_none() {
+            return q;
+        }
         let palm = [0usize, 1, 5, 9, 13, 17];
         let (positions, _) = self.model.points_jacobian(q_rest, &self.points);
-        let pairs: Vec<(DVec3, DVec3)> = self
-            .human
-            .iter()
-            .zip(&positions)
-            .filter(|(h, _)| palm.contains(h))
-            .map(|(&h, &p)| (p, targets[0] + (targets[h] - targets[0]) * self.options.scaling_factor))
-            .collect();
-        let mut q = q_rest.to_vec();
-        if pairs.len() >= 3 {
-            let (a, b): (Vec<DVec3>, Vec<DVec3>) = pairs.into_iter().unzip();
-            let current = self.wrist_pose(q_rest);
-            let motion = crate::geom::rigid_fit(&a, &b);
-            self.set_wrist(&mut q, &(motion * current));
+        let current = self.wrist_pose(q_rest);
+        if !self.human.is_empty() {
+            let s = self.options.scaling_factor;
+            let all: Vec<(DVec3, DVec3)> = self
+                .human
+                .iter()
+                .zip(&positions)
+                .map(|(&h, &p)| (p, targets[0] + (targets[h] - targets[0]) * s))
+                .collect();
+            let in_palm: Vec<(DVec3, DVec3)> =
+                self.human.iter().zip(&all).filter(|(h, _)| palm.contains(h)).map(|(_, pair)| *pair).collect();
+            let pairs = if in_palm.len() >= 3 { in_palm } else { all };
+            if pairs.len() >= 3 {
+                let (a, b): (Vec<DVec3>, Vec<DVec3>) = pairs.into_iter().unzip();
+                let motion = crate::geom::rigid_fit(&a, &b);
+                self.set_wrist(&mut q, &(motion * current));
+            }
+            return q;
+        }
+        // Vector-like objectives: each term's robot vector at rest and its target, both with
+        // their negatives so that the fit's centroids are zero and it is a pure rotation.
+        let mut a = Vec::new();
+        let mut b = Vec::new();
+        for term in &self.terms(targets, &mut PilotState::default()) {
+            let robot = positions[term.task] - term.origin.map_or(DVec3::ZERO, |o| positions[o]);
+            if robot.length() > 1e-6 && term.target.length() > 1e-6 {
+                a.extend([robot, -robot]);
+                b.extend([term.target, -term.target]);
+            }
+        }
+        if a.len() >= 4 {
+            let turn = crate::geom::rigid_fit(&a, &b).matrix3;
+            let origin = current.translation;
+            let turned = DAffine3 { matrix3: turn * current.matrix3, translation: origin };
+            self.set_wrist(&mut q, &turned);
         }
         q
     }

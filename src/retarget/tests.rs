@@ -299,13 +299,13 @@ fn trajectory_sides_are_read_and_checked() {
 fn varied_motion_closes_fists_and_opposes_the_thumb_fast() {
     let motion = super::eval::varied_motion(240, 1.0, 2).unwrap();
     assert_eq!(motion.len(), 240);
-    let fastest_tip = motion
-        .windows(2)
-        .map(|w| (w[1][8] - w[1][0] - (w[0][8] - w[0][0])).length() * 30.0)
-        .fold(0.0f64, f64::max);
+    let fastest_tip =
+        motion.windows(2).map(|w| (w[1][8] - w[1][0] - (w[0][8] - w[0][0])).length() * 30.0).fold(0.0f64, f64::max);
     let closest_pinch = motion.iter().map(|k| (k[4] - k[8]).length()).fold(f64::INFINITY, f64::min);
     let widest_pinch = motion.iter().map(|k| (k[4] - k[8]).length()).fold(0.0f64, f64::max);
-    println!("index tip up to {fastest_tip:.2} m/s about the wrist, thumb-index {closest_pinch:.3}..{widest_pinch:.3} m");
+    println!(
+        "index tip up to {fastest_tip:.2} m/s about the wrist, thumb-index {closest_pinch:.3}..{widest_pinch:.3} m"
+    );
     assert!(fastest_tip > 0.5, "{fastest_tip}");
     assert!(closest_pinch < 0.045 && widest_pinch > 0.09, "{closest_pinch} {widest_pinch}");
 }
@@ -328,4 +328,87 @@ fn sequence_solutions_stay_near_the_best_cold_start_in_every_objective() {
             assert!(gap.median <= 1e-3 && gap.p95 <= 3e-3, "{name} {mode}: {gap:?}");
         }
     }
+}
+
+/// The optimality gap on the real LEAP URDF (`../shared/assets`), with dex-retargeting-style
+/// configs of all three objectives, on fast, varied motion: the case issue 23 measured against
+/// dex-retargeting (`cargo test --release -- --ignored real_leap_optimality_gap --nocapture`).
+/// Position mode as the offline configs (free root, world keypoints); vector and DexPilot as
+/// the teleop configs (fixed root, keypoints in the hand's own frame, turned once onto the
+/// robot's as dex-retargeting's operator-to-MANO rotation does).
+#[test]
+#[ignore]
+fn real_leap_optimality_gap_report() {
+    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/assets/hands/leap_hand");
+    if !shared.is_dir() {
+        eprintln!("skipped: {} is absent", shared.display());
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("vm-engine-realgap-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let tips = "[thumb_tip_head, index_tip_head, middle_tip_head, ring_tip_head]";
+    let configs = [
+        (
+            "position",
+            format!(
+                "  type: position\n  add_dummy_free_joint: true\n  scaling_factor: 1.6\n  target_link_names: [thumb_tip_head, index_tip_head, middle_tip_head, ring_tip_head, thumb_dip, dip, dip_2, dip_3]\n  target_link_human_indices: [4, 8, 12, 16, 2, 6, 10, 14]\n"
+            ),
+        ),
+        (
+            "vector",
+            format!(
+                "  type: vector\n  scaling_factor: 1.6\n  target_origin_link_names: [base, base, base, base]\n  target_task_link_names: {tips}\n  target_link_human_indices: [[0, 0, 0, 0], [4, 8, 12, 16]]\n"
+            ),
+        ),
+        (
+            "dexpilot",
+            format!(
+                "  type: DexPilot\n  scaling_factor: 1.6\n  wrist_link_name: base\n  finger_tip_link_names: {tips}\n"
+            ),
+        ),
+    ];
+    let world: Vec<Vec<[DVec3; 21]>> = (0..2).map(|s| super::eval::varied_motion(240, 1.0, s).unwrap()).collect();
+    // The hand's own frame per frame: its palm keypoints fitted to the rest pose's.
+    let human = HumanHand::new(&HandShape::default(), Side::Right).unwrap();
+    let rest_keypoints = human.keypoints(&human.model.configuration(&Default::default()).unwrap());
+    let palm = [0usize, 5, 9, 13, 17];
+    let in_hand_frame = |frame: &[DVec3; 21]| {
+        let a: Vec<DVec3> = palm.iter().map(|&i| frame[i]).collect();
+        let b: Vec<DVec3> = palm.iter().map(|&i| rest_keypoints[i]).collect();
+        let onto_rest = crate::geom::rigid_fit(&a, &b);
+        frame.map(|p| onto_rest.transform_point3(p))
+    };
+    let mut reports = Vec::new();
+    for (mode, body) in configs {
+        let path = dir.join(format!("{mode}.yml"));
+        std::fs::write(&path, format!("retargeting:\n  urdf_path: leap_hand_right.urdf\n{body}")).unwrap();
+        let loaded = config::LoadedConfig::load(&path, Some(&shared)).unwrap();
+        let solver = loaded.retargeter().unwrap();
+        let rest = solver.model().configuration(&Default::default()).unwrap();
+        let motion = if mode == "position" {
+            world.clone()
+        } else {
+            // One fixed turn of the hand frame onto the robot's: rest wrist-to-tip vectors
+            // (with their negatives: a pure rotation).
+            let poses = solver.model().forward(&rest);
+            let link = |name: &str| poses[solver.model().link_index(name).unwrap()].translation;
+            let base = link("base");
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            for (h, name) in
+                [(4, "thumb_tip_head"), (8, "index_tip_head"), (12, "middle_tip_head"), (16, "ring_tip_head")]
+            {
+                let (person, robot) = (rest_keypoints[h] - rest_keypoints[0], link(name) - base);
+                a.extend([person, -person]);
+                b.extend([robot, -robot]);
+            }
+            let turn = crate::geom::rigid_fit(&a, &b).matrix3;
+            world
+                .iter()
+                .map(|seq| seq.iter().map(|f| in_hand_frame(f).map(|p| turn * (p - rest_keypoints[0]))).collect())
+                .collect()
+        };
+        reports.push(super::eval::optimality_gap(mode, &solver, &motion, &rest, 24).unwrap());
+    }
+    println!("{}", super::eval::format_gaps(&reports));
+    std::fs::remove_dir_all(&dir).unwrap();
 }
