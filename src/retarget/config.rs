@@ -215,6 +215,7 @@ impl LoadedConfig {
             low_pass_alpha: c.low_pass_alpha,
             project_dist: c.project_dist,
             escape_dist: c.escape_dist,
+            temporal_in_cost: false,
             ..Default::default()
         };
         let mut retargeter =

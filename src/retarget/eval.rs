@@ -288,6 +288,9 @@ pub struct GapReport {
     pub median_residual: f64,
     /// Sequence frames solved per second (single thread).
     pub frames_per_second: f64,
+    /// Every frame's gap, metres, sequences one after the other.
+    #[serde(skip)]
+    pub per_frame: Vec<f64>,
 }
 
 /// [`GapReport`] of `solver` on `sequences` (each solved from `q_rest`), `starts` cold starts
@@ -316,12 +319,10 @@ pub fn optimality_gap(
         let mut solutions = Vec::with_capacity(frames.len());
         let mut state = super::PilotState::default();
         let mut previous: Option<Vec<f64>> = None;
+        let mut memory = super::SequenceMemory::default();
         for targets in frames {
             states.push(state.clone());
-            let solution = match &previous {
-                Some(q) => solver.solve_with_state(targets, q, Some(q), &mut state)?,
-                None => solver.solve_first_with_state(targets, q_rest, &mut state)?,
-            };
+            let solution = solver.sequence_step(targets, previous.as_deref(), q_rest, &mut state, &mut memory)?;
             previous = Some(solution.q.clone());
             solutions.push(solution);
         }
@@ -338,7 +339,8 @@ pub fn optimality_gap(
             .collect::<Result<_>>()?;
         per_frame.extend(gaps);
     }
-    let mut gaps: Vec<f64> = per_frame.iter().map(|g| g.0).collect();
+    let in_order: Vec<f64> = per_frame.iter().map(|g| g.0).collect();
+    let mut gaps = in_order.clone();
     let mut residuals: Vec<f64> = per_frame.iter().map(|g| g.1).collect();
     gaps.sort_by(f64::total_cmp);
     residuals.sort_by(f64::total_cmp);
@@ -352,6 +354,7 @@ pub fn optimality_gap(
         worse_than_1mm: gaps.iter().filter(|&&g| g > 1e-3).count(),
         median_residual: at(&residuals, 0.5),
         frames_per_second: solved as f64 / seconds.max(1e-12),
+        per_frame: in_order,
     })
 }
 

@@ -52,6 +52,11 @@ pub struct RetargetOptions {
     pub project_dist: f64,
     /// DexPilot: … and released above this one, metres.
     pub escape_dist: f64,
+    /// Whether the temporal term counts in the cost a step must lower (`true`), or only shapes
+    /// the steps (`false`: dex-retargeting's behaviour, whose temporal term is in the gradient
+    /// but not in the objective value, so that a frame follows the hand until the keypoint
+    /// loss stops falling instead of settling where the regulariser balances it).
+    pub temporal_in_cost: bool,
 }
 
 impl Default for RetargetOptions {
@@ -65,6 +70,7 @@ impl Default for RetargetOptions {
             low_pass_alpha: 1.0,
             project_dist: 0.03,
             escape_dist: 0.05,
+            temporal_in_cost: true,
         }
     }
 }
@@ -131,6 +137,21 @@ pub struct Retargeter<'a> {
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct PilotState {
     projected: Vec<bool>,
+}
+
+/// [`Retargeter::solve_sequence`] re-solves a frame from cold starts when its objective, as an
+/// RMS residual, rises by more than this from the previous frame's, metres.
+const JUMP_RMS: f64 = 1.5e-3;
+/// … and every this many frames.
+const RESTART_PERIOD: usize = 8;
+
+/// What [`Retargeter::solve_sequence`] carries between frames besides the configuration: the
+/// previous frame's objective and the frames since the last cold re-solve.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct SequenceMemory {
+    cost: Option<f64>,
+    since_restart: usize,
+    restarts: u64,
 }
 
 fn huber(d: f64, delta: f64) -> f64 {
@@ -474,7 +495,9 @@ impl<'a> Retargeter<'a> {
         let delta = self.options.huber_delta;
         let mut q: Vec<f64> = start.iter().zip(&self.limits).map(|(v, (lo, hi))| v.clamp(*lo, *hi)).collect();
         let (mut positions, mut jacobian) = self.model.points_jacobian(&q, &self.points);
-        let mut cost = self.cost(&positions, &terms, &q, previous);
+        // The cost steps must lower: with or without the temporal term (see `temporal_in_cost`).
+        let counted = if self.options.temporal_in_cost { previous } else { None };
+        let mut cost = self.cost(&positions, &terms, &q, counted);
         let mut mu = 1e-3;
         let mut iterations = 0;
         let mut a = vec![0.0; n * n];
@@ -575,7 +598,7 @@ impl<'a> Retargeter<'a> {
                     (candidate[rx], candidate[ry], candidate[rz]) = turned.to_euler(glam::EulerRot::XYZ);
                 }
                 let (p_new, j_new) = self.model.points_jacobian(&candidate, &self.points);
-                let c_new = self.cost(&p_new, &terms, &candidate, previous);
+                let c_new = self.cost(&p_new, &terms, &candidate, counted);
                 if c_new <= cost {
                     let moved = candidate.iter().zip(&q).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
                     let improvement = cost - c_new;
@@ -634,10 +657,24 @@ impl<'a> Retargeter<'a> {
         starts: u64,
         state: &mut PilotState,
     ) -> Result<Solution> {
+        let indices: Vec<u64> = (0..starts.max(1)).collect();
+        self.solve_from_start_indices(targets, q_rest, &indices, state)
+    }
+
+    /// [`Self::solve_from_starts`] over the starts `indices`: 0 is [`Self::initial`] at
+    /// `q_rest`, `k > 0` the same with the fingers spread at random and the wrist turned by up
+    /// to 30° (seed `k`).
+    fn solve_from_start_indices(
+        &self,
+        targets: &[DVec3; 21],
+        q_rest: &[f64],
+        indices: &[u64],
+        state: &mut PilotState,
+    ) -> Result<Solution> {
         let base = self.initial(targets, q_rest);
         let wrist: Vec<usize> = self.wrist.map_or(Vec::new(), |w| w.to_vec());
         let mut best: Option<(f64, Solution, PilotState)> = None;
-        for start_index in 0..starts.max(1) {
+        for &start_index in indices {
             let mut start = base.clone();
             if start_index > 0 {
                 let mut rng = crate::rng::Rng::new(start_index);
@@ -678,14 +715,12 @@ impl<'a> Retargeter<'a> {
         let mut filtered: Option<Vec<f64>> = None;
         let mut state = PilotState::default();
         let alpha = self.options.low_pass_alpha;
+        let mut memory = SequenceMemory::default();
         frames
             .iter()
             .map(|targets| {
                 let Some(targets) = targets else { return Ok(None) };
-                let mut solution = match &previous {
-                    Some(q) => self.solve_with_state(targets, q, Some(q), &mut state)?,
-                    None => self.solve_first_with_state(targets, q_rest, &mut state)?,
-                };
+                let mut solution = self.sequence_step(targets, previous.as_deref(), q_rest, &mut state, &mut memory)?;
                 previous = Some(solution.q.clone());
                 if alpha < 1.0 {
                     let y = match filtered.take() {
@@ -698,6 +733,81 @@ impl<'a> Retargeter<'a> {
                 Ok(Some(solution))
             })
             .collect()
+    }
+
+    /// One frame of [`Self::solve_sequence`]: warm-started from `previous` with the temporal
+    /// regulariser (cold, [`Self::solve_first`], on the first frame).
+    ///
+    /// A warm start follows the hand into whatever basin the motion leads it; a fast motion can
+    /// leave it in a worse one (a finger folded the wrong way, the thumb on the far side of a
+    /// fingertip) where it stays as long as the hand holds still — measured on the real LEAP,
+    /// 45 mm worse than a cold solve for 20 frames. So when the warm objective, as an RMS
+    /// residual, rises by more than [`JUMP_RMS`] from the previous frame's, the frame is also
+    /// solved from two cold starts (the previous frame's fingers with the wrist fitted again,
+    /// and fingers spread at random) and the better kept:
+    /// by the cost steps lower ([`RetargetOptions::temporal_in_cost`]: with the temporal term,
+    /// or without it as dex-retargeting). A basin can also be left slowly, by a millimetre a
+    /// frame, so one spread start is also tried every [`RESTART_PERIOD`] frames. `memory`
+    /// carries the objective and the frames since the last re-solve.
+    fn sequence_step(
+        &self,
+        targets: &[DVec3; 21],
+        previous: Option<&[f64]>,
+        q_rest: &[f64],
+        state: &mut PilotState,
+        memory: &mut SequenceMemory,
+    ) -> Result<Solution> {
+        let Some(q_previous) = previous else {
+            let before = state.clone();
+            let solution = self.solve_first_with_state(targets, q_rest, state)?;
+            *memory = SequenceMemory {
+                cost: Some(self.objective(&solution, targets, &before, None)),
+                ..SequenceMemory::default()
+            };
+            return Ok(solution);
+        };
+        let before = state.clone();
+        let warm = self.solve_with_state(targets, q_previous, Some(q_previous), state)?;
+        let warm_cost = self.objective(&warm, targets, &before, None);
+        // The objective as an RMS residual (the Huber loss is d² / 2 below its threshold).
+        let weights: f64 = self.terms(targets, &mut before.clone()).iter().map(|t| t.weight).sum();
+        let rms = |cost: f64| (2.0 * cost / weights.max(f64::MIN_POSITIVE)).sqrt();
+        let jumped = memory.cost.is_some_and(|c| rms(warm_cost) > rms(c) + JUMP_RMS);
+        memory.cost = Some(warm_cost);
+        memory.since_restart += 1;
+        // A basin can also be left slowly, a millimetre a frame: look again every few frames.
+        if !jumped && memory.since_restart < RESTART_PERIOD {
+            return Ok(warm);
+        }
+        memory.since_restart = 0;
+        let mut cold_state = before.clone();
+        // A jump: the wrist fitted again and one spread start; a periodic look: one spread start,
+        // a different one each time (seeds 1–7 in turn).
+        memory.restarts += 1;
+        let spread = 1 + memory.restarts % 7;
+        let indices: &[u64] = if jumped { &[0, spread] } else { &[spread] };
+        let cold = self.solve_from_start_indices(targets, q_previous, indices, &mut cold_state)?;
+        let counted = if self.options.temporal_in_cost { Some(q_previous) } else { None };
+        if self.objective(&cold, targets, &before, counted) < self.objective(&warm, targets, &before, counted) {
+            *state = cold_state;
+            memory.cost = Some(self.objective(&cold, targets, &before, None));
+            return Ok(cold);
+        }
+        Ok(warm)
+    }
+
+    /// The objective of `solution` on `targets` with DexPilot state `state`, with the temporal
+    /// term towards `previous` if given.
+    pub(crate) fn objective(
+        &self,
+        solution: &Solution,
+        targets: &[DVec3; 21],
+        state: &PilotState,
+        previous: Option<&[f64]>,
+    ) -> f64 {
+        let terms = self.terms(targets, &mut state.clone());
+        let (positions, _) = self.model.points_jacobian(&solution.q, &self.points);
+        self.cost(&positions, &terms, &solution.q, previous)
     }
 
     /// Robot hand size over human hand size for position mode: the mean wrist-to-keypoint

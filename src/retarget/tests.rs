@@ -410,5 +410,9 @@ fn real_leap_optimality_gap_report() {
         reports.push(super::eval::optimality_gap(mode, &solver, &motion, &rest, 24).unwrap());
     }
     println!("{}", super::eval::format_gaps(&reports));
+    for r in &reports {
+        let line: Vec<String> = r.per_frame.iter().map(|g| format!("{:.0}", 1e3 * g)).collect();
+        println!("{} gaps (mm) by frame: {}", r.mode, line.join(" "));
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
