@@ -416,7 +416,7 @@ fn raster_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRo
 
 /// Position retargeting of smooth synthetic human motion onto the bundled LEAP hand (CPU: the
 /// per-frame solve is a small dense problem): one sequence frame after frame, and eight
-/// sequences in parallel.
+/// sequences in parallel; then the vector and DexPilot objectives on a fast, varied sequence.
 fn retarget_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
     use crate::retarget::{RetargetOptions, Retargeter, eval::synthetic_motion};
     use crate::robot::{Hand, LoadOptions};
@@ -445,6 +445,27 @@ fn retarget_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
             (ms, runs),
             "wall",
             solved,
+            "frames",
+        ));
+    }
+    // The vector and DexPilot objectives on the same hand, one fast, varied sequence (fists,
+    // thumb oppositions): the motion where the sequence's cold re-solves run.
+    let varied: Vec<Vec<Option<[glam::DVec3; 21]>>> =
+        vec![crate::retarget::eval::varied_motion(frames, 1.0, 1)?.into_iter().map(Some).collect()];
+    for (mode, objective) in crate::retarget::eval::objectives(&hand, &solver.options)? {
+        let (ms, runs) = measure(config, || {
+            let started = Instant::now();
+            let _ = objective.solve_batch(&varied, &rest)?;
+            Ok(started.elapsed().as_secs_f64() * 1e3)
+        })?;
+        rows.push(BenchRow::throughput(
+            &format!("retarget_{mode}"),
+            "leap 1x300 varied frames".into(),
+            &Backend::Cpu,
+            "1 thread".into(),
+            (ms, runs),
+            "wall",
+            frames as f64,
             "frames",
         ));
     }
@@ -723,7 +744,7 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
     if config.wants("contact_maps") {
         rows.extend(contact_rows(backends, config)?);
     }
-    if config.wants("retarget_position") {
+    if ["retarget_position", "retarget_vector", "retarget_dexpilot"].iter().any(|k| config.wants(k)) {
         rows.extend(retarget_rows(config)?);
     }
     if config.wants("grasp_chain") {

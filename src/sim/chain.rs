@@ -280,8 +280,15 @@ pub fn chain_from_capture(
                         take(&recon, &[JointSource::ContactOpt(dir.join("contactopt")), robot.clone()], &settle)
                     });
             entries.insert("contactopt".into(), refined.map_err(|e| e.to_string()));
+            // The copied trajectory's mesh is the reconstruction's: the entry names that one, so
+            // that the set names one mesh per object (as `GraspSet::load` requires).
             let human_first = human_contactopt_then_retarget(hand, &recon, dir, &options.contactopt)
-                .and_then(|out| take(&out, &[JointSource::Retargeted(dir.join("human_opt_robot"))], &settle));
+                .and_then(|out| take(&out, &[JointSource::Retargeted(dir.join("human_opt_robot"))], &settle))
+                .and_then(|mut record| {
+                    let base = grasp_file.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+                    record.mesh = Some(super::video::relative_path(&recon.join("object.obj"), base)?);
+                    Ok(record)
+                });
             entries.insert("human_contactopt".into(), human_first.map_err(|e| e.to_string()));
         }
         Err(e) => {

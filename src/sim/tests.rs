@@ -660,7 +660,13 @@ fn rapier_cross_check_video_grasps() {
     let mut skipped = BTreeMap::new();
     for dir in dirs {
         let path = dir.join("grasps.json");
-        let Ok(set) = grasps::GraspSet::load(&path) else { continue };
+        let set = match grasps::GraspSet::load(&path) {
+            Ok(set) => set,
+            Err(e) => {
+                eprintln!("skipped: {e}");
+                continue;
+            }
+        };
         let scene = dir.file_name().unwrap().to_string_lossy().split('-').next().unwrap().to_string();
         let hand = crate::robot::Hand::bundled(&set.hand, &options).unwrap();
         let sim_hand = SimHand::new(&hand.model, &hand.closing, CONTACT_POINTS).unwrap();
@@ -709,4 +715,42 @@ fn rapier_cross_check_video_grasps() {
     }
     let all: Vec<_> = rows.iter().collect();
     eprintln!("| all | {} |", summary(&all));
+}
+
+/// The whole chain on one grasp scene: every variant reports a verdict or its error, the grasp
+/// set it leaves loads as `eval-grasps` loads it (one mesh per object), and the table has a
+/// column per variant.
+#[test]
+fn the_chain_runs_end_to_end_and_leaves_a_loadable_grasp_set() {
+    let options = LoadOptions { floating_wrist: true, ..Default::default() };
+    let leap = crate::robot::Hand::bundled("leap", &options).unwrap();
+    let scene = crate::synth::Scene::find("can_top_grasp").unwrap();
+    let work = std::env::temp_dir().join(format!("vm-chain-{}", std::process::id()));
+    let chain_options = chain::ChainOptions {
+        seeds: 1,
+        protocol: Protocol::videomanip(),
+        contactopt: crate::contactopt::ContactOptOptions { iterations: 40, restarts: 2, ..Default::default() },
+        work: work.clone(),
+    };
+    let mut seen = 0;
+    let report =
+        chain::evaluate_chain(&crate::gpu::Backend::Cpu, &leap, "leap", &[scene], &chain_options, &mut |_| seen += 1)
+            .unwrap();
+    assert_eq!((seen, report.videos.len()), (1, 1));
+    let video = &report.videos[0];
+    assert_eq!(video.variants.len(), chain::VARIANTS.len(), "{:?}", video.variants.keys());
+    assert!(video.variants["truth"].is_ok(), "{:?}", video.variants["truth"]);
+    let dir = work.join(format!("can_top_grasp-leap-{}", video.seed));
+    let path = dir.join("grasps.json");
+    let set = grasps::GraspSet::load(&path).unwrap();
+    assert!(set.grasps.len() >= 2);
+    let objects = set.mesh_objects(&path).unwrap();
+    assert!(objects.contains_key("truth") && objects.contains_key("recon"), "{:?}", objects.keys());
+    assert!(dir.join("results.json").is_file());
+    let table = chain::table(&report);
+    for variant in chain::VARIANTS {
+        assert!(table.contains(variant), "{table}");
+        assert!(report.overall.contains_key(variant));
+    }
+    std::fs::remove_dir_all(&work).unwrap();
 }
