@@ -416,3 +416,51 @@ fn real_leap_optimality_gap_report() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Left-hand captures retarget like right-hand ones: the true hand joints of the bundled left
+/// scenes, onto the mirror image of each bundled (right) robot hand, leave residuals like a right
+/// scene's on the right hand; onto the right hand as it is they fit worse (issue 23: 27.9 mm
+/// mean on `leap_right` before, with no warning).
+#[test]
+fn left_hand_scenes_retarget_onto_the_mirrored_hand_with_right_hand_residuals() {
+    let options = LoadOptions { floating_wrist: true, ..Default::default() };
+    let work = std::env::temp_dir().join(format!("vm-left-scenes-{}", std::process::id()));
+    let joints_of = |name: &str| {
+        let scene = crate::synth::Scene::find(name).unwrap();
+        let out = work.join(name);
+        let _ = crate::synth::synthesize(&crate::gpu::Backend::Cpu, &scene, &out, None).unwrap();
+        (scene.hand.side == crate::capture::Side::Left, read_joint_frames(&out.join("truth/hand_joints.npy")).unwrap())
+    };
+    let scenes = [joints_of("bottle_lift"), joints_of("ball_grasp_left_wild"), joints_of("soap_lift_left")];
+    assert_eq!(scenes.iter().map(|s| s.0).collect::<Vec<_>>(), [false, true, true]);
+    let mean_residual = |hand: &Hand, frames: &[Option<[DVec3; 21]>]| {
+        let scaling = Retargeter::suggested_scaling(hand).unwrap();
+        let solver =
+            Retargeter::for_hand(hand, RetargetOptions { scaling_factor: scaling, ..Default::default() }).unwrap();
+        let rest = solver.model().configuration(&Default::default()).unwrap();
+        let errors: Vec<f64> =
+            solver.solve_sequence(frames, &rest).unwrap().iter().flatten().flat_map(|s| s.errors.clone()).collect();
+        errors.iter().sum::<f64>() / errors.len() as f64
+    };
+    for name in Hand::bundled_names() {
+        let right = Hand::bundled(name, &options).unwrap();
+        let right_scene = mean_residual(&right, &scenes[0].1);
+        for (left, frames) in &scenes[1..] {
+            let (chosen, note) = hand_for_side(&right, *left);
+            assert!(note.is_some() && chosen.is_left() == Some(true));
+            let (mirrored, unmirrored) = (mean_residual(&chosen, frames), mean_residual(&right, frames));
+            println!(
+                "{name}: right scene {:.1} mm; left scene on the mirrored hand {:.1} mm, on the right hand {:.1} mm",
+                1e3 * right_scene,
+                1e3 * mirrored,
+                1e3 * unmirrored
+            );
+            assert!(mirrored < 1.3 * right_scene, "{name}: {mirrored} against a right scene's {right_scene}");
+            assert!(
+                unmirrored > 1.15 * mirrored,
+                "{name}: the unmirrored hand fits as well ({unmirrored} against {mirrored})"
+            );
+        }
+    }
+    std::fs::remove_dir_all(&work).unwrap();
+}
