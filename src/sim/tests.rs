@@ -646,19 +646,29 @@ fn grasp_sets_name_meshes_and_missing_ones_are_clear_errors() {
 #[test]
 #[ignore]
 fn rapier_cross_check_video_grasps() {
+    use rayon::prelude::*;
     let Ok(work) = std::env::var("VM_RAPIER_SETS") else {
         eprintln!("skipped: VM_RAPIER_SETS is not set");
         return;
     };
     let min_fill: f64 = std::env::var("VM_RAPIER_FILL").ok().and_then(|v| v.parse().ok()).unwrap_or(0.9);
+    // `VM_RAPIER_SEEDS`: the first this many seeds of each scene (all by default).
+    let seeds: usize = std::env::var("VM_RAPIER_SEEDS").ok().and_then(|v| v.parse().ok()).unwrap_or(usize::MAX);
     let protocol = Protocol::videomanip();
     let options = LoadOptions { floating_wrist: true, ..Default::default() };
     let mut dirs: Vec<_> = std::fs::read_dir(&work).unwrap().map(|e| e.unwrap().path()).collect();
     dirs.sort();
-    // (scene, label, ours, rapier)
-    let mut rows: Vec<(String, String, bool, bool)> = Vec::new();
+    let mut per_scene: BTreeMap<String, usize> = BTreeMap::new();
+    dirs.retain(|dir| {
+        let scene = dir.file_name().unwrap().to_string_lossy().split('-').next().unwrap().to_string();
+        let count = per_scene.entry(scene).or_default();
+        *count += 1;
+        *count <= seeds
+    });
     let mut skipped = BTreeMap::new();
-    for dir in dirs {
+    // (scene, label, grasp file, grasp index)
+    let mut jobs = Vec::new();
+    for dir in &dirs {
         let path = dir.join("grasps.json");
         let set = match grasps::GraspSet::load(&path) {
             Ok(set) => set,
@@ -668,25 +678,36 @@ fn rapier_cross_check_video_grasps() {
             }
         };
         let scene = dir.file_name().unwrap().to_string_lossy().split('-').next().unwrap().to_string();
-        let hand = crate::robot::Hand::bundled(&set.hand, &options).unwrap();
-        let sim_hand = SimHand::new(&hand.model, &hand.closing, CONTACT_POINTS).unwrap();
-        let objects = set.mesh_objects(&path).unwrap();
-        let trials = set.trials(&hand.model, &path).unwrap();
-        for (record, trial) in set.grasps.iter().zip(&trials) {
+        for (g, record) in set.grasps.iter().enumerate() {
             let mesh = TriMesh::load(&dir.join(record.mesh.as_ref().unwrap())).unwrap();
             let fill = rapier_check::hull_fill(&mesh);
             if fill < min_fill {
                 let _ = skipped.insert(scene.clone(), fill);
                 continue;
             }
+            jobs.push((scene.clone(), record.label.clone().unwrap_or_default(), path.clone(), g));
+        }
+    }
+    eprintln!("{} trials", jobs.len());
+    let rows: Vec<(String, String, bool, bool)> = jobs
+        .par_iter()
+        .map(|(scene, label, path, g)| {
+            let set = grasps::GraspSet::load(path).unwrap();
+            let hand = crate::robot::Hand::bundled(&set.hand, &options).unwrap();
+            let sim_hand = SimHand::new(&hand.model, &hand.closing, CONTACT_POINTS).unwrap();
+            let objects = set.mesh_objects(path).unwrap();
+            let record = &set.grasps[*g];
+            let trial = &set.trials(&hand.model, path).unwrap()[*g];
+            let mesh = TriMesh::load(&path.parent().unwrap().join(record.mesh.as_ref().unwrap())).unwrap();
             let object = &objects[&record.object];
             let ours =
                 simulate_batch(&sim_hand, object, std::slice::from_ref(trial), &protocol, false).remove(0).unwrap();
             let theirs =
                 rapier_check::simulate_rapier(&sim_hand, &mesh, object.mass_under(&protocol), trial, &protocol);
-            rows.push((scene.clone(), record.label.clone().unwrap_or_default(), ours.success, theirs.0));
-        }
-    }
+            eprintln!("row {scene} {label} ours {} rapier {}", ours.success, theirs.0);
+            (scene.clone(), label.clone(), ours.success, theirs.0)
+        })
+        .collect();
     for (scene, fill) in &skipped {
         eprintln!("left out {scene}: the mesh fills {:.0} % of its hull", 100.0 * fill);
     }
