@@ -666,12 +666,12 @@ fn main() -> anyhow::Result<()> {
             let set = vm_engine::sim::grasps::GraspSet::load(&grasps)?;
             let mut hand_file = load_hand(&hand)?;
             // A set of the other hand (`leap_left` for `--hand leap`) runs on the mirror image.
-            if let (Some(set_left), Some(hand_left)) =
-                (vm_engine::robot::model::name_is_left(&set.hand), hand_file.is_left())
-                && set_left != hand_left
-            {
-                hand_file = hand_file.mirrored();
-                eprintln!("{}: hand {:?}: simulating {:?}", grasps.display(), set.hand, hand_file.model.name);
+            if let Some(set_left) = vm_engine::robot::model::name_is_left(&set.hand) {
+                let (chosen, mirrored) = hand_file.for_side(set_left);
+                if mirrored {
+                    eprintln!("{}: hand {:?}: simulating {:?}", grasps.display(), set.hand, chosen.model.name);
+                }
+                hand_file = chosen;
             }
             let sim_hand = vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, points)?;
             let protocol = vm_engine::sim::Protocol::find(&protocol)?;
@@ -745,8 +745,9 @@ fn load_hand_for_trajectory(
     trajectory: &std::path::Path,
 ) -> anyhow::Result<(vm_engine::robot::Hand, String)> {
     let left = vm_engine::retarget::trajectory_hand_is_left(trajectory)?;
-    let (chosen, note) = vm_engine::retarget::hand_for_side(&load_hand(hand)?, left);
-    let mirrored = note.is_some() && chosen.is_left() == Some(left);
+    let loaded = load_hand(hand)?;
+    let mirrored = loaded.is_left().is_some_and(|is_left| is_left != left);
+    let (chosen, note) = vm_engine::retarget::hand_for_side(&loaded, left);
     if let Some(note) = note {
         eprintln!("{}: {note}", trajectory.display());
     }

@@ -304,10 +304,8 @@ pub fn optimality_gap(
 ) -> Result<GapReport> {
     use rayon::prelude::*;
     let equivalent = |solution: &super::Solution, targets: &[DVec3; 21], state: &super::PilotState| {
-        let terms = solver.terms(targets, &mut state.clone());
-        let (positions, _) = solver.model.points_jacobian(&solution.q, &solver.points);
-        let weights: f64 = terms.iter().map(|t| t.weight).sum();
-        (2.0 * solver.cost(&positions, &terms, &solution.q, None) / weights).sqrt()
+        let (cost, weights) = solver.objective(solution, targets, state);
+        (2.0 * cost / weights).sqrt()
     };
     let mut seconds = 0.0;
     let mut solved = 0usize;

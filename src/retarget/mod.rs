@@ -370,10 +370,24 @@ impl<'a> Retargeter<'a> {
     }
 
     fn cost(&self, positions: &[DVec3], terms: &[Term], q: &[f64], previous: Option<&[f64]>) -> f64 {
-        let mut cost: f64 = terms
-            .iter()
-            .map(|t| t.weight * huber(Self::residual(positions, t).length(), self.options.huber_delta))
-            .sum();
+        let lengths = terms.iter().map(|t| Self::residual(positions, t).length());
+        self.cost_of_lengths(lengths, terms, q, previous)
+    }
+
+    /// [`Self::cost`] of a solved frame from its residual lengths (`Solution::errors`, in
+    /// `terms` order): no kinematics needed.
+    fn solution_cost(&self, solution: &Solution, terms: &[Term], previous: Option<&[f64]>) -> f64 {
+        self.cost_of_lengths(solution.errors.iter().copied(), terms, &solution.q, previous)
+    }
+
+    fn cost_of_lengths(
+        &self,
+        lengths: impl Iterator<Item = f64>,
+        terms: &[Term],
+        q: &[f64],
+        previous: Option<&[f64]>,
+    ) -> f64 {
+        let mut cost: f64 = terms.iter().zip(lengths).map(|(t, d)| t.weight * huber(d, self.options.huber_delta)).sum();
         if let Some(prev) = previous {
             let rotation = self.wrist_rotation().unwrap_or([usize::MAX; 3]);
             cost += self.options.temporal_weight
@@ -757,20 +771,19 @@ impl<'a> Retargeter<'a> {
         state: &mut PilotState,
         memory: &mut SequenceMemory,
     ) -> Result<Solution> {
+        // The frame's terms, as every solve below sees them (DexPilot's state before the frame).
+        let before = state.clone();
+        let terms = self.terms(targets, &mut before.clone());
         let Some(q_previous) = previous else {
-            let before = state.clone();
             let solution = self.solve_first_with_state(targets, q_rest, state)?;
-            *memory = SequenceMemory {
-                cost: Some(self.objective(&solution, targets, &before, None)),
-                ..SequenceMemory::default()
-            };
+            *memory =
+                SequenceMemory { cost: Some(self.solution_cost(&solution, &terms, None)), ..SequenceMemory::default() };
             return Ok(solution);
         };
-        let before = state.clone();
         let warm = self.solve_with_state(targets, q_previous, Some(q_previous), state)?;
-        let warm_cost = self.objective(&warm, targets, &before, None);
+        let warm_cost = self.solution_cost(&warm, &terms, None);
         // The objective as an RMS residual (the Huber loss is d² / 2 below its threshold).
-        let weights: f64 = self.terms(targets, &mut before.clone()).iter().map(|t| t.weight).sum();
+        let weights: f64 = terms.iter().map(|t| t.weight).sum();
         let rms = |cost: f64| (2.0 * cost / weights.max(f64::MIN_POSITIVE)).sqrt();
         let jumped = memory.cost.is_some_and(|c| rms(warm_cost) > rms(c) + JUMP_RMS);
         memory.cost = Some(warm_cost);
@@ -780,7 +793,7 @@ impl<'a> Retargeter<'a> {
             return Ok(warm);
         }
         memory.since_restart = 0;
-        let mut cold_state = before.clone();
+        let mut cold_state = before;
         // A jump: the wrist fitted again and one spread start; a periodic look: one spread start,
         // a different one each time (seeds 1–7 in turn).
         memory.restarts += 1;
@@ -788,26 +801,19 @@ impl<'a> Retargeter<'a> {
         let indices: &[u64] = if jumped { &[0, spread] } else { &[spread] };
         let cold = self.solve_from_start_indices(targets, q_previous, indices, &mut cold_state)?;
         let counted = if self.options.temporal_in_cost { Some(q_previous) } else { None };
-        if self.objective(&cold, targets, &before, counted) < self.objective(&warm, targets, &before, counted) {
+        if self.solution_cost(&cold, &terms, counted) < self.solution_cost(&warm, &terms, counted) {
             *state = cold_state;
-            memory.cost = Some(self.objective(&cold, targets, &before, None));
+            memory.cost = Some(self.solution_cost(&cold, &terms, None));
             return Ok(cold);
         }
         Ok(warm)
     }
 
-    /// The objective of `solution` on `targets` with DexPilot state `state`, with the temporal
-    /// term towards `previous` if given.
-    pub(crate) fn objective(
-        &self,
-        solution: &Solution,
-        targets: &[DVec3; 21],
-        state: &PilotState,
-        previous: Option<&[f64]>,
-    ) -> f64 {
+    /// The objective (no temporal term) of `solution` on `targets` with DexPilot state `state`,
+    /// and the terms' total weight.
+    pub(crate) fn objective(&self, solution: &Solution, targets: &[DVec3; 21], state: &PilotState) -> (f64, f64) {
         let terms = self.terms(targets, &mut state.clone());
-        let (positions, _) = self.model.points_jacobian(&solution.q, &self.points);
-        self.cost(&positions, &terms, &solution.q, previous)
+        (self.solution_cost(solution, &terms, None), terms.iter().map(|t| t.weight).sum())
     }
 
     /// Robot hand size over human hand size for position mode: the mean wrist-to-keypoint

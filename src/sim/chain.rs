@@ -308,14 +308,11 @@ struct SideHand<'a> {
 }
 
 /// `hand` (named `hand_name`) for a human hand of side `left`: the mirror image of the other
-/// side's hand ([`crate::retarget::hand_for_side`]), then named `NAME_left` or `NAME_right`.
+/// side's hand ([`Hand::for_side`]), then named `NAME_left` or `NAME_right`.
 fn hand_of_side(hand: &Hand, hand_name: &str, left: bool) -> (Hand, String) {
-    let (chosen, _) = crate::retarget::hand_for_side(hand, left);
-    let name = if chosen.model.name == hand.model.name {
-        hand_name.to_string()
-    } else {
-        format!("{hand_name}_{}", if left { "left" } else { "right" })
-    };
+    let (chosen, mirrored) = hand.for_side(left);
+    let name =
+        if mirrored { format!("{hand_name}_{}", if left { "left" } else { "right" }) } else { hand_name.to_string() };
     (chosen, name)
 }
 
