@@ -4,7 +4,7 @@
 
 use vm_engine::Backend;
 use vm_engine::contactopt::{
-    self, ContactOptOptions, HandGeometry, eval, evaluate_batch_on, optimize_batch, optimize_batch_on,
+    self, ContactOptOptions, HandGeometry, eval, evaluate_batch, optimize_batch,
 };
 use vm_engine::rng::Rng;
 use vm_engine::synth::Scene;
@@ -30,8 +30,8 @@ fn contactopt_gpu_losses_and_gradients_match_the_cpu_fields() {
     let tx = grasp.hand.model.actuated_names().iter().position(|n| *n == "wrist_tx").unwrap();
     qs[3][tx] -= 0.03;
     let problems = vec![problem; qs.len()];
-    let fields = evaluate_batch_on(&Backend::Cpu, &problems, &qs, &options).unwrap();
-    let kernel = evaluate_batch_on(&backend, &problems, &qs, &options).unwrap();
+    let fields = evaluate_batch(&Backend::Cpu, &problems, &qs, &options).unwrap();
+    let kernel = evaluate_batch(&backend, &problems, &qs, &options).unwrap();
     for (k, ((loss_a, grad_a), (loss_b, grad_b))) in fields.iter().zip(&kernel).enumerate() {
         // Only ties between equidistant points may differ: one point's share of the loss.
         assert!((loss_a - loss_b).abs() <= 1e-6 * loss_a.abs().max(1.0), "configuration {k}: {loss_a} vs {loss_b}");
@@ -65,8 +65,8 @@ fn contactopt_gpu_batch_refines_like_the_cpu() {
         .collect();
     let options = ContactOptOptions { iterations: 60, restarts: 2, ..Default::default() };
     let problems = vec![problem; starts.len()];
-    let cpu = optimize_batch(&problems, &starts, &options, 5).unwrap();
-    let gpu = optimize_batch_on(&backend, &problems, &starts, &options, 5).unwrap();
+    let cpu = optimize_batch(&Backend::Cpu, &problems, &starts, &options, 5).unwrap();
+    let gpu = optimize_batch(&backend, &problems, &starts, &options, 5).unwrap();
     for (g, (a, b)) in cpu.into_iter().zip(gpu).enumerate() {
         let (a, b) = (a.unwrap(), b.unwrap());
         eprintln!("grasp {g}: cpu {:?}\n         gpu {:?}", a.after, b.after);
@@ -85,7 +85,7 @@ fn contactopt_gpu_batch_refines_like_the_cpu() {
     // Bad input in a batch fails only its own grasp.
     let mut bad = starts.clone();
     bad[1][0] = f64::NAN;
-    let results = optimize_batch_on(&backend, &problems, &bad, &options, 5).unwrap();
+    let results = optimize_batch(&backend, &problems, &bad, &options, 5).unwrap();
     assert!(results[0].is_ok());
     assert!(results[1].as_ref().unwrap_err().to_string().contains("not finite"));
 }

@@ -13,6 +13,7 @@ mod contact;
 mod contactopt;
 mod distances;
 mod kinematics;
+mod layers;
 mod memcopy;
 mod raster;
 mod sdf;

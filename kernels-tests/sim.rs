@@ -28,8 +28,8 @@ fn sim_gpu_matches_the_cpu_twin_on_leap_grasps() {
     // GenDexGrasp's damped protocol: most of these grasps hold there, so displacements of held
     // objects are compared too (under videomanip the squeeze sends most of them off).
     let protocol = Protocol::gendexgrasp();
-    let cpu = sim::simulate_batch(&hand, &object, &trials, &protocol, false);
-    let gpu = sim::simulate_batch_on(&backend, &hand, &object, &trials, &protocol, false).unwrap();
+    let cpu = sim::simulate_batch(&vm_engine::Backend::Cpu, &hand, &object, &trials, &protocol, false).unwrap();
+    let gpu = sim::simulate_batch(&backend, &hand, &object, &trials, &protocol, false).unwrap();
     let (mut held, mut worst) = (0, 0.0f64);
     for (g, (a, b)) in cpu.into_iter().zip(gpu).enumerate() {
         let (a, b) = (a.unwrap(), b.unwrap());

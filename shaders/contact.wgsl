@@ -54,28 +54,26 @@ struct Contact {
 
 // Contact value and d(contact)/d(h) for hand point h against object point o with normal n.
 fn contact_of(h: vec3<f32>, o: vec3<f32>, n: vec3<f32>) -> vec4<f32> {
+    let d = h - o;
     if (params.mode == MODE_LINEAR) {
-        let offset = h - o;
-        let d = length(offset);
-        if (d >= params.radius || d <= 0.0) {
-            return vec4<f32>(0.0, 0.0, 0.0, select(0.0, 1.0, d <= 0.0));
+        let distance = length(d);
+        if (distance >= params.radius || distance <= 0.0) {
+            return vec4<f32>(0.0, 0.0, 0.0, select(0.0, 1.0, distance <= 0.0));
         }
-        return vec4<f32>(-offset / (d * params.radius), 1.0 - d / params.radius);
+        return vec4<f32>(-d / (distance * params.radius), 1.0 - distance / params.radius);
     }
-    let a = o + params.capsule_top * n;
-    let b = o + params.capsule_bottom * n;
-    let axis = b - a;
-    let t = clamp(dot(h - a, axis) / dot(axis, axis), 0.0, 1.0);
-    let closest = a + t * axis;
-    let offset = h - closest;
+    // The closest axis point is o + s·n, the axial coordinate s clamped into the axis (n is unit).
+    let lo = min(params.capsule_top, params.capsule_bottom);
+    let hi = max(params.capsule_top, params.capsule_bottom);
+    let inv_radius = 1.0 / params.capsule_radius;
+    let s = clamp(dot(d, n), lo, hi);
+    let offset = d - s * n;
     let distance = length(offset);
-    let s = distance / params.capsule_radius;
-    let value = 1.0 / (s + 1e-4);
+    let value = 1.0 / (distance * inv_radius + 1e-4);
     if (value >= 1.0 || distance <= 0.0) {
         return vec4<f32>(0.0, 0.0, 0.0, 1.0);
     }
-    let dc_ds = -value * value;
-    return vec4<f32>(dc_ds * offset / (distance * params.capsule_radius), value);
+    return vec4<f32>((-value * value * inv_radius / distance) * offset, value);
 }
 
 @compute @workgroup_size(WORKGROUP_SIZE)

@@ -518,7 +518,7 @@ fn contact_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchR
 /// batch of grasps, `items_per_s` in grasps.
 ///
 /// On each hardware GPU in `backends` a larger batch (64 grasps: the lockstep path's throughput
-/// grows with the batch) runs through [`crate::contactopt::optimize_batch_on`], one contact-kernel
+/// grows with the batch) runs through [`crate::contactopt::optimize_batch`], one contact-kernel
 /// dispatch per iteration; software adapters are skipped, their timings mean nothing.
 fn contactopt_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
     with_contactopt_problem(|problem, q0, setup_ms| contactopt_rows_on(backends, config, problem, q0, setup_ms))
@@ -582,7 +582,7 @@ fn contactopt_rows_on(
         let problems = vec![problem; grasps];
         measure(&BenchConfig { warmup: 0, min_runs: 1, max_runs: 3, ..config.clone() }, || {
             let started = Instant::now();
-            for result in crate::contactopt::optimize_batch_on(backend, &problems, &starts, &options, 1)? {
+            for result in crate::contactopt::optimize_batch(backend, &problems, &starts, &options, 1)? {
                 result?;
             }
             Ok(started.elapsed().as_secs_f64() * 1e3)
@@ -621,7 +621,7 @@ fn contactopt_rows_on(
 /// (one `sdf_sample` dispatch per substep for all trials); software adapters are skipped, their
 /// timings mean nothing.
 fn sim_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
-    use crate::sim::{Protocol, SimHand, generate, objects::load_object, simulate_batch, simulate_batch_on};
+    use crate::sim::{Protocol, SimHand, generate, objects::load_object, simulate_batch};
     let hand =
         crate::robot::Hand::bundled("leap", &crate::robot::LoadOptions { floating_wrist: true, ..Default::default() })?;
     let ycb = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/assets/objects/ycb/YcbMustardBottle");
@@ -637,7 +637,7 @@ fn sim_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>>
     let protocol = Protocol::videomanip();
     let (ms, runs) = measure(&BenchConfig { warmup: 1, min_runs: 3, max_runs: 10, ..config.clone() }, || {
         let started = Instant::now();
-        for result in simulate_batch(&sim_hand, &object, &trials, &protocol, false) {
+        for result in simulate_batch(&Backend::Cpu, &sim_hand, &object, &trials, &protocol, false)? {
             result?;
         }
         Ok(started.elapsed().as_secs_f64() * 1e3)
@@ -666,7 +666,7 @@ fn sim_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>>
     for backend in backends.iter().filter(|b| b.gpu().is_some_and(|ctx| !ctx.is_software())) {
         let (ms, runs) = measure(&BenchConfig { warmup: 1, min_runs: 3, max_runs: 10, ..config.clone() }, || {
             let started = Instant::now();
-            for result in simulate_batch_on(backend, &sim_hand, &object, &trials, &protocol, false)? {
+            for result in simulate_batch(backend, &sim_hand, &object, &trials, &protocol, false)? {
                 result?;
             }
             Ok(started.elapsed().as_secs_f64() * 1e3)

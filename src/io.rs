@@ -156,6 +156,36 @@ pub fn read_npy_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
     Ok((shape, values))
 }
 
+/// `values` as rows of `width` (`f32` widened to `f64`); a row with any non-finite value is
+/// `None` (NaN marks a frame without a value in the engine's arrays). Width 0 gives no rows.
+pub fn finite_rows(values: &[f32], width: usize) -> Vec<Option<Vec<f64>>> {
+    if width == 0 {
+        return Vec::new();
+    }
+    values
+        .chunks(width)
+        .map(|row| {
+            let row: Vec<f64> = row.iter().map(|v| f64::from(*v)).collect();
+            row.iter().all(|v| v.is_finite()).then_some(row)
+        })
+        .collect()
+}
+
+/// Reads an `f32` `.npy` whose shape must match `expected` (`None`: any length along that
+/// axis). Errors name the file and both shapes.
+pub fn read_npy_f32_shaped(path: &Path, expected: &[Option<usize>]) -> Result<(Vec<usize>, Vec<f32>)> {
+    let (shape, values) = read_npy_f32(path)?;
+    let fits = shape.len() == expected.len() && shape.iter().zip(expected).all(|(n, e)| e.is_none_or(|e| e == *n));
+    if !fits {
+        let wanted: Vec<String> = expected.iter().map(|e| e.map_or("*".to_string(), |n| n.to_string())).collect();
+        return Err(Error::Format {
+            path: path.to_path_buf(),
+            message: format!("shape {shape:?}, expected [{}]", wanted.join(", ")),
+        });
+    }
+    Ok((shape, values))
+}
+
 /// Writes a C-order little-endian `float32` `.npy` array of `shape`, atomically.
 pub fn write_npy_f32(path: &Path, shape: &[usize], values: &[f32]) -> Result<()> {
     let count: usize = shape.iter().product();

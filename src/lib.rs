@@ -30,18 +30,23 @@
 //! | [`gpu`] | backend choice, the wgpu device, buffers, dispatch, chunking, timing |
 //! | [`kernels`] | every kernel: WGSL dispatch and CPU twin side by side |
 //! | [`geom`] | triangle meshes (OBJ, STL, PLY, glTF/GLB, primitives), surface sampling, SE(3) |
-//! | [`robot`] | URDF hands: kinematic model, FK, Jacobians, surface points, bundled hands |
+//! | [`robot`] | URDF hands: kinematic model, FK, Jacobians, surface points, bundled hands; the Levenberg–Marquardt IK recon and retarget share ([`robot::ik`]) |
 //! | [`human`] | the 21-keypoint human hand skeleton with a capsule surface |
 //! | [`capture`] | capture bundles: manifest, perception-output loaders, checks, pictures |
 //! | [`synth`] | synthetic captures with ground truth from scene specs |
-//! | [`recon`] | capture → hand–object trajectory (hand depth, object scale and pose, gravity, segments) |
-//! | [`retarget`] | human keypoints → robot configurations (position, vector, DexPilot; dex-retargeting configs) |
-//! | [`contactopt`] | ContactOpt grasp refinement (contact and penetration terms, Adam, restarts) |
+//! | [`recon`] | capture → hand–object trajectory ([`recon::Trajectory`]: hand depth, object scale and pose, gravity, segments) |
+//! | [`retarget`] | human keypoints → robot configurations ([`retarget::RobotTrajectory`]; position, vector, DexPilot; dex-retargeting configs) |
+//! | [`contactopt`] | ContactOpt grasp refinement (contact and penetration terms, Adam, restarts; [`contactopt::RefinedTrajectory`]) |
 //! | [`sim`] | batched grasp disturbance checks (hand holds object, pushes, protocols as data); grasps from videos placed to start clear and settle ([`sim::video`]); the video-to-grasp chain evaluation ([`sim::chain`]) |
 //! | [`linalg`] | small dense solvers (Cholesky, symmetric eigen) |
 //! | [`io`] | atomic output files, PLY point clouds, PNG, `.npy`, OBJ |
 //! | [`mod@bench`] | the measurements behind `vm-engine bench` |
 //! | [`rng`] | the seeded generator every random draw comes from |
+//!
+//! Modules import only leftward in the data flow (error, rng, linalg, gpu, geom, io, robot,
+//! kernels, human, capture, synth, recon, retarget, contactopt, sim, bench; checked by
+//! `kernels-tests/layers.rs`). The folders stages hand each other are typed values with `read` /
+//! `write`, documented in `docs/formats.md`.
 //!
 //! ## Backends
 //!

@@ -445,11 +445,7 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Eval { command: EvalCommand::Recon { scenes, work, json } } => {
             let backend = Backend::select(choice)?.backend;
-            let scenes = if scenes.is_empty() {
-                vm_engine::synth::Scene::bundled()?
-            } else {
-                scenes.iter().map(|s| vm_engine::synth::Scene::find(s)).collect::<Result<_, _>>()?
-            };
+            let scenes = vm_engine::synth::Scene::find_each(&scenes, vm_engine::synth::Scene::bundled)?;
             let rows = vm_engine::recon::eval::eval_scenes(&backend, &scenes, &work, &Default::default())?;
             print!("{}", vm_engine::recon::eval::format_table(&rows));
             if let Some(path) = json {
@@ -459,12 +455,8 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Eval { command: EvalCommand::Grasps { scenes, hand, seeds, protocol, work, json } } => {
             let backend = Backend::select(choice)?.backend;
-            let scenes = if scenes.is_empty() {
-                vm_engine::synth::Scene::bundled_grasps()?
-            } else {
-                scenes.iter().map(|s| vm_engine::synth::Scene::find(s)).collect::<Result<_, _>>()?
-            };
-            let hand_file = load_hand(&hand)?;
+            let scenes = vm_engine::synth::Scene::find_each(&scenes, vm_engine::synth::Scene::bundled_grasps)?;
+            let hand_file = vm_engine::robot::Hand::find(&hand)?;
             let options = vm_engine::sim::chain::ChainOptions {
                 seeds,
                 protocol: vm_engine::sim::Protocol::find(&protocol)?,
@@ -499,11 +491,7 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Eval { command: EvalCommand::Contactopt { scenes, cases, iterations, restarts, json } } => {
-            let scenes = if scenes.is_empty() {
-                vm_engine::synth::Scene::bundled()?
-            } else {
-                scenes.iter().map(|s| vm_engine::synth::Scene::find(s)).collect::<Result<_, _>>()?
-            };
+            let scenes = vm_engine::synth::Scene::find_each(&scenes, vm_engine::synth::Scene::bundled)?;
             let options = vm_engine::contactopt::ContactOptOptions { iterations, restarts, ..Default::default() };
             let started = std::time::Instant::now();
             let rows = vm_engine::contactopt::eval::eval_grasps(&scenes, &options, cases, 17)?;
@@ -521,55 +509,53 @@ fn main() -> anyhow::Result<()> {
             run_eval_retarget(&captures, scaling, temporal_weight, gap_starts)
         }
         Command::Contactopt { trajectory, output, robot, hand, targets, reach, iterations, restarts } => {
-            use vm_engine::contactopt::{ContactOptOptions, FrameRefinement, TargetSource, TrajectoryHand};
+            use vm_engine::contactopt::{ContactOptOptions, TargetSource, TrajectoryHand, refine_trajectory};
             let options = ContactOptOptions { iterations, restarts, ..Default::default() };
             let targets = match targets {
                 Some(dir) => TargetSource::File(dir),
                 None => TargetSource::Estimate { reach },
             };
-            let loaded;
-            let q_path;
-            let hand = match &robot {
-                Some(dir) => {
-                    loaded = load_hand_for_trajectory(&hand, &trajectory)?.0;
-                    q_path = dir.join("robot_q.npy");
-                    TrajectoryHand::Robot { model: &loaded.model, q_path: &q_path }
-                }
-                None => TrajectoryHand::Human,
+            let video = vm_engine::recon::Trajectory::read(&trajectory)?;
+            let (side_hand, joints) = match &robot {
+                Some(dir) => (
+                    Some(side_hand_for(&hand, &video, &trajectory)?),
+                    Some(vm_engine::retarget::RobotTrajectory::read(dir)?),
+                ),
+                None => (None, None),
             };
-            let (backend, reason) = lockstep_backend(choice)?;
+            let hand = match (&side_hand, &joints) {
+                (Some(side_hand), Some(joints)) => TrajectoryHand::Robot { model: &side_hand.hand.model, joints },
+                _ => TrajectoryHand::Human,
+            };
+            let (backend, reason) = Backend::select_for_lockstep(choice)?;
             println!("refining on: {reason}");
             let started = std::time::Instant::now();
-            let frames =
-                vm_engine::contactopt::refine_trajectory_on(&backend, &trajectory, &output, &options, hand, &targets)?;
-            let median = |f: &dyn Fn(&FrameRefinement) -> f64| {
-                let mut v: Vec<f64> = frames.iter().map(f).collect();
-                v.sort_by(f64::total_cmp);
-                v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
-            };
+            let refined = refine_trajectory(&backend, &video, hand, &options, &targets)?;
+            refined.write(&output)?;
+            let (before, after) = refined.medians();
             println!(
                 "{} frames refined in {:.1} s; median over frames: max penetration {:.1} -> {:.1} mm, median penetration {:.1} -> {:.1} mm, contact gap {:.1} -> {:.1} mm -> {}",
-                frames.len(),
+                refined.frames.len(),
                 started.elapsed().as_secs_f64(),
-                median(&|r| r.before.max_penetration_mm),
-                median(&|r| r.after.max_penetration_mm),
-                median(&|r| r.before.median_penetration_mm),
-                median(&|r| r.after.median_penetration_mm),
-                median(&|r| r.before.median_contact_gap_mm),
-                median(&|r| r.after.median_contact_gap_mm),
+                before.max_penetration_mm,
+                after.max_penetration_mm,
+                before.median_penetration_mm,
+                after.median_penetration_mm,
+                before.median_contact_gap_mm,
+                after.median_contact_gap_mm,
                 output.display()
             );
             Ok(())
         }
         Command::Grasps { command: GraspsCommand::Generate { hand, objects, count, seed, output } } => {
-            let hand_file = load_hand(&hand)?;
+            let hand_file = vm_engine::robot::Hand::find(&hand)?;
             let sim_hand =
                 vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, vm_engine::sim::CONTACT_POINTS)?;
             let loaded = vm_engine::sim::objects::load_objects(&objects)?;
             let named: Vec<(String, &vm_engine::sim::SimObject)> = loaded.iter().map(|(k, o)| (k.clone(), o)).collect();
             let closed = hand_file.model.configuration(&hand_file.closing)?;
             let set = vm_engine::sim::generate::grasp_set(&sim_hand, &hand, &closed, &named, count, seed)?;
-            set.save(&output)?;
+            set.write(&output)?;
             println!("{} grasps on {} objects -> {}", set.grasps.len(), named.len(), output.display());
             Ok(())
         }
@@ -591,11 +577,17 @@ fn main() -> anyhow::Result<()> {
                 },
         } => {
             use vm_engine::sim::video::{JointSource, VideoPlacement, grasps_from_video};
-            let (hand_file, hand) = load_hand_for_trajectory(&hand, &trajectory)?;
+            let side_hand = side_hand_for(&hand, &vm_engine::recon::Trajectory::read(&trajectory)?, &trajectory)?;
+            let (hand_file, hand) = (side_hand.hand, side_hand.name);
             let sim_hand =
                 vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, vm_engine::sim::CONTACT_POINTS)?;
-            let joints: Vec<JointSource> =
-                contactopt.map(JointSource::ContactOpt).into_iter().chain(robot.map(JointSource::Retargeted)).collect();
+            let mut joints: Vec<JointSource> = Vec::new();
+            if let Some(dir) = &contactopt {
+                joints.push(JointSource::read_contactopt(dir)?);
+            }
+            if let Some(dir) = &robot {
+                joints.push(JointSource::read_retargeted(dir)?);
+            }
             let name = match name {
                 Some(n) => n,
                 None => std::path::absolute(&trajectory)?
@@ -612,22 +604,7 @@ fn main() -> anyhow::Result<()> {
             };
             let entries = grasps_from_video(&sim_hand, &trajectory, &joints, frames, &placement, &name, &output)?;
             let source_names = ["contactopt", "robot"];
-            let mut set = if append && output.exists() {
-                let set = vm_engine::sim::grasps::GraspSet::load(&output)?;
-                anyhow::ensure!(
-                    set.hand == hand,
-                    "{}: hand {:?}, not {hand:?}: append to a set of the same hand",
-                    output.display(),
-                    set.hand
-                );
-                set
-            } else {
-                vm_engine::sim::grasps::GraspSet {
-                    format: vm_engine::sim::grasps::FORMAT.into(),
-                    hand: hand.clone(),
-                    grasps: Vec::new(),
-                }
-            };
+            let mut set = vm_engine::sim::grasps::GraspSet::for_appending(&output, &hand, append)?;
             for entry in &entries {
                 let mut record = entry.record.clone();
                 record.label.clone_from(&label);
@@ -658,38 +635,33 @@ fn main() -> anyhow::Result<()> {
                     None => println!("frame {}: joints as they are", entry.frame),
                 }
             }
-            set.save(&output)?;
+            set.write(&output)?;
             println!("{} grasps ({} in all) -> {}", entries.len(), set.grasps.len(), output.display());
             Ok(())
         }
         Command::EvalGrasps { hand, objects, grasps, protocol, points, json, curves } => {
-            let set = vm_engine::sim::grasps::GraspSet::load(&grasps)?;
-            let mut hand_file = load_hand(&hand)?;
+            let set = vm_engine::sim::grasps::GraspSet::read(&grasps)?;
             // A set of the other hand (`leap_left` for `--hand leap`) runs on the mirror image.
-            if let Some(set_left) = vm_engine::robot::model::name_is_left(&set.hand) {
-                let (chosen, mirrored) = hand_file.for_side(set_left);
-                if mirrored {
-                    eprintln!("{}: hand {:?}: simulating {:?}", grasps.display(), set.hand, chosen.model.name);
-                }
-                hand_file = chosen;
+            let (hand_file, mirrored) = vm_engine::robot::Hand::find(&hand)?.for_hand_named(&set.hand);
+            if mirrored {
+                eprintln!("{}: hand {:?}: simulating {:?}", grasps.display(), set.hand, hand_file.model.name);
             }
             let sim_hand = vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, points)?;
             let protocol = vm_engine::sim::Protocol::find(&protocol)?;
             let loaded = vm_engine::sim::eval::resolve_objects(&set, &grasps, &objects)?;
-            let (backend, reason) = lockstep_backend(choice)?;
+            let (backend, reason) = Backend::select_for_lockstep(choice)?;
             println!("simulating on: {reason}");
             let started = std::time::Instant::now();
             let (outcomes, rates) =
                 vm_engine::sim::eval::evaluate(&backend, &sim_hand, &loaded, &set, &grasps, &protocol, curves)?;
             let seconds = started.elapsed().as_secs_f64();
             print!("{}", vm_engine::sim::eval::table(&rates));
-            let total: usize = rates.iter().map(|r| r.trials).sum();
-            let successes: usize = rates.iter().map(|r| r.successes).sum();
+            let (total, _, rate) = vm_engine::sim::eval::overall(&rates);
             println!(
                 "{total} trials ({} protocol, {} steps each), {:.1} % success, {:.1} s, {:.1} trials/s",
                 protocol.name,
                 protocol.total_steps(),
-                100.0 * successes as f64 / total.max(1) as f64,
+                100.0 * rate,
                 seconds,
                 total as f64 / seconds
             );
@@ -728,35 +700,17 @@ fn run_objects(export: Option<&str>, output: Option<&std::path::Path>) -> anyhow
     Ok(())
 }
 
-fn load_hand(hand: &str) -> anyhow::Result<vm_engine::robot::Hand> {
-    let options = vm_engine::robot::LoadOptions { floating_wrist: true, ..Default::default() };
-    Ok(if std::path::Path::new(hand).exists() {
-        vm_engine::robot::Hand::load(std::path::Path::new(hand), &options)?
-    } else {
-        vm_engine::robot::Hand::bundled(hand, &options)?
-    })
-}
-
-/// The hand `hand` (a bundled name or a hand file) as the human hand of trajectory folder
-/// `trajectory` needs it (its mirror image for the other side, said on stderr), and the name a
-/// grasp set gives it (`NAME_left` for a mirrored bundled hand).
-fn load_hand_for_trajectory(
-    hand: &str,
-    trajectory: &std::path::Path,
-) -> anyhow::Result<(vm_engine::robot::Hand, String)> {
-    let left = vm_engine::retarget::trajectory_hand_is_left(trajectory)?;
-    let loaded = load_hand(hand)?;
-    let mirrored = loaded.is_left().is_some_and(|is_left| is_left != left);
-    let (chosen, note) = vm_engine::retarget::hand_for_side(&loaded, left);
-    if let Some(note) = note {
-        eprintln!("{}: {note}", trajectory.display());
+/// The robot hand `spec` for the human hand of `video` (read from `dir`), its note on stderr.
+fn side_hand_for(
+    spec: &str,
+    video: &vm_engine::recon::Trajectory,
+    dir: &std::path::Path,
+) -> anyhow::Result<vm_engine::retarget::SideHand> {
+    let side_hand = vm_engine::retarget::hand_for_trajectory(spec, video.hand_side)?;
+    if let Some(note) = &side_hand.note {
+        eprintln!("{}: {note}", dir.display());
     }
-    let name = match (mirrored, vm_engine::robot::Hand::bundled_names().contains(&hand)) {
-        (false, _) => hand.to_string(),
-        (true, true) => format!("{hand}_{}", if left { "left" } else { "right" }),
-        (true, false) => chosen.model.name.clone(),
-    };
-    Ok((chosen, name))
+    Ok(side_hand)
 }
 
 fn run_retarget(
@@ -768,9 +722,9 @@ fn run_retarget(
     output: &std::path::Path,
 ) -> anyhow::Result<()> {
     use vm_engine::retarget::{Retargeter, config::LoadedConfig};
-    let joints_path = trajectory.join("hand_joints.npy");
-    let frames = vm_engine::retarget::read_joint_frames(&joints_path)?;
-    let loaded_hand;
+    let video = vm_engine::recon::Trajectory::read(trajectory)?;
+    let left = video.hand_side == vm_engine::human::Side::Left;
+    let side_hand;
     let loaded_config;
     let mut solver = match config {
         Some(path) => {
@@ -778,13 +732,13 @@ fn run_retarget(
             loaded_config.retargeter()?
         }
         None => {
-            loaded_hand = load_hand_for_trajectory(hand, trajectory)?.0;
+            side_hand = side_hand_for(hand, &video, trajectory)?;
             let scale = match scaling {
                 Some(s) => s,
-                None => Retargeter::suggested_scaling(&loaded_hand)?,
+                None => Retargeter::suggested_scaling(&side_hand.hand)?,
             };
             Retargeter::for_hand(
-                &loaded_hand,
+                &side_hand.hand,
                 vm_engine::retarget::RetargetOptions { scaling_factor: scale, ..Default::default() },
             )?
         }
@@ -792,34 +746,27 @@ fn run_retarget(
     if let (Some(s), Some(_)) = (scaling, config) {
         solver.options.scaling_factor = s;
     }
-    if config.is_some() {
-        let left = vm_engine::retarget::trajectory_hand_is_left(trajectory)?;
-        if vm_engine::robot::model::name_is_left(&solver.model().name) != Some(left) {
-            eprintln!(
-                "{}: warning: a {} human hand onto {:?}, whose name does not say it is a {} hand",
-                trajectory.display(),
-                if left { "left" } else { "right" },
-                solver.model().name,
-                if left { "left" } else { "right" }
-            );
-        }
+    if config.is_some() && vm_engine::robot::model::name_is_left(&solver.model().name) != Some(left) {
+        eprintln!(
+            "{}: warning: a {side} human hand onto {:?}, whose name does not say it is a {side} hand",
+            trajectory.display(),
+            solver.model().name,
+            side = video.hand_side.as_str(),
+        );
     }
     let started = std::time::Instant::now();
-    let rest = solver.model().configuration(&Default::default())?;
-    let solutions = solver.solve_sequence(&frames, &rest)?;
+    let robot = vm_engine::retarget::retarget_trajectory(&solver, &video)?;
     let seconds = started.elapsed().as_secs_f64();
-    vm_engine::retarget::write_robot_trajectory(output, &solver, &solutions)?;
-    let solved = solutions.iter().flatten().count();
-    let mean_error = solutions.iter().flatten().flat_map(|s| s.errors.iter()).sum::<f64>()
-        / solutions.iter().flatten().map(|s| s.errors.len()).sum::<usize>().max(1) as f64;
+    robot.write(output)?;
     println!(
-        "{}: {solved} of {} frames onto {:?} (scaling {:.3}), mean residual {:.1} mm, {:.0} frames/s -> {}",
+        "{}: {} of {} frames onto {:?} (scaling {:.3}), mean residual {:.1} mm, {:.0} frames/s -> {}",
         trajectory.display(),
-        frames.len(),
+        robot.solved(),
+        video.frames,
         solver.model().name,
         solver.options.scaling_factor,
-        1e3 * mean_error,
-        solved as f64 / seconds,
+        1e3 * robot.mean_residual(),
+        robot.solved() as f64 / seconds,
         output.display()
     );
     Ok(())
@@ -831,40 +778,13 @@ fn run_eval_retarget(
     temporal_weight: Option<f64>,
     gap_starts: u64,
 ) -> anyhow::Result<()> {
-    use vm_engine::retarget::{Retargeter, eval};
-    let mut sequences: Vec<Vec<Option<[vm_engine::glam::DVec3; 21]>>> = (0..8)
-        .map(|seed| eval::synthetic_motion(300, 1.0, seed).map(|m| m.into_iter().map(Some).collect()))
-        .collect::<Result<_, _>>()?;
-    for dir in captures {
-        sequences.push(vm_engine::retarget::read_joint_frames(&dir.join("truth/hand_joints.npy"))?);
-    }
-    let mut reports = Vec::new();
-    let mut hands = Vec::new();
-    for name in vm_engine::robot::Hand::bundled_names() {
-        let hand = load_hand(name)?;
-        let scale = match scaling {
-            Some(s) => s,
-            None => Retargeter::suggested_scaling(&hand)?,
-        };
+    use vm_engine::retarget::eval;
+    let (reports, gaps, scalings) = eval::evaluate_bundled(captures, scaling, temporal_weight, gap_starts)?;
+    for (name, scale) in scalings {
         println!("{name}: scaling {scale:.3}");
-        let mut options = vm_engine::retarget::RetargetOptions { scaling_factor: scale, ..Default::default() };
-        if let Some(w) = temporal_weight {
-            options.temporal_weight = w;
-        }
-        reports.push(eval::report(&hand, &sequences, &options)?);
-        hands.push((hand, options));
     }
     print!("{}", eval::format_reports(&reports));
     if gap_starts > 0 {
-        let motion: Vec<Vec<[vm_engine::glam::DVec3; 21]>> =
-            (0..4).map(|seed| eval::varied_motion(240, 1.0, seed)).collect::<Result<_, _>>()?;
-        let mut gaps = Vec::new();
-        for (hand, options) in &hands {
-            let rest = hand.model.configuration(&Default::default())?;
-            for (mode, solver) in eval::objectives(hand, options)? {
-                gaps.push(eval::optimality_gap(mode, &solver, &motion, &rest, gap_starts)?);
-            }
-        }
         println!("\noptimality gap on fast, varied motion (4 x 240 frames, {gap_starts} cold starts per frame):\n");
         print!("{}", eval::format_gaps(&gaps));
     }
@@ -1023,16 +943,4 @@ fn print_info(selection: &vm_engine::gpu::Selection) -> anyhow::Result<()> {
     );
     println!("subgroup size: {}..{}", info.subgroup_min_size, info.subgroup_max_size);
     Ok(())
-}
-
-/// The backend for the lockstep batch paths (the simulator, ContactOpt), and why: they pay a
-/// dispatch per step, which on a software adapter is slower than the CPU twin, so `auto` keeps
-/// them on the CPU unless the adapter is a hardware GPU; `--backend gpu` forces the GPU.
-fn lockstep_backend(choice: BackendChoice) -> anyhow::Result<(Backend, String)> {
-    let selection = Backend::select(choice)?;
-    Ok(match selection.backend.gpu() {
-        Some(ctx) if ctx.is_software() && choice == BackendChoice::Auto => (Backend::Cpu, "cpu".to_string()),
-        Some(_) => (selection.backend.clone(), selection.reason),
-        None => (Backend::Cpu, "cpu".to_string()),
-    })
 }

@@ -90,15 +90,8 @@ pub enum HandSource {
     Mediapipe,
 }
 
-/// The person's hand.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
-#[serde(rename_all = "lowercase")]
-pub enum Side {
-    /// Right hand.
-    Right,
-    /// Left hand.
-    Left,
-}
+/// The person's hand (defined with the hand model, [`crate::human::Side`]).
+pub use crate::human::Side;
 
 /// `[hand]` of the manifest.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]

@@ -23,7 +23,7 @@ use crate::rng::Rng;
 /// searches of all of them in one dispatch of the contact kernel; on [`Backend::Cpu`], the
 /// nearest-point fields of [`super::optimize`], in parallel. Shapes as [`super::optimize`]; a
 /// problem that fails validation fails the whole batch.
-pub fn evaluate_batch_on(
+pub fn evaluate_batch(
     backend: &Backend,
     problems: &[ContactProblem],
     qs: &[Vec<f64>],
@@ -38,7 +38,7 @@ pub fn evaluate_batch_on(
     evaluate_prepared(backend, problems, qs, options)
 }
 
-/// [`evaluate_batch_on`] on problems already validated (the optimiser's runs, every iteration).
+/// [`evaluate_batch`] on problems already validated (the optimiser's runs, every iteration).
 fn evaluate_prepared(
     backend: &Backend,
     problems: &[ContactProblem],
@@ -130,15 +130,16 @@ impl ContactProblem<'_> {
     }
 }
 
-/// [`super::optimize_batch`] with every restart of every grasp in lockstep, one
-/// [`evaluate_batch_on`] per iteration: on a GPU, one dispatch of the contact kernel per
+/// [`super::optimize`] for many grasps on `backend`. On a GPU every restart of every grasp
+/// steps in lockstep, one [`evaluate_batch`] per iteration: on a GPU, one dispatch of the contact kernel per
 /// iteration for the whole batch. Restart starts, Adam and the choice of restart are those of
 /// [`super::optimize`] (grasp `g` seeded `seed + g`); before and after are measured on the CPU.
-/// On [`Backend::Cpu`] this is [`super::optimize_batch`].
+/// On [`Backend::Cpu`] each grasp runs [`super::optimize`] as its own rayon task: what a batched
+/// run over a grasp dataset calls.
 ///
 /// Results are in input order, each its own `Result` (a grasp that fails validation, or whose
 /// loss turns non-finite, does not stop the others); a failed dispatch fails the batch.
-pub fn optimize_batch_on(
+pub fn optimize_batch(
     backend: &Backend,
     problems: &[ContactProblem],
     q0: &[Vec<f64>],
@@ -146,7 +147,7 @@ pub fn optimize_batch_on(
     seed: u64,
 ) -> Result<Vec<Result<ContactOptResult>>> {
     if matches!(backend, Backend::Cpu) {
-        return super::optimize_batch(problems, q0, options, seed);
+        return super::optimize_batch_cpu(problems, q0, options, seed);
     }
     if problems.len() != q0.len() {
         return Err(Error::ShapeMismatch {

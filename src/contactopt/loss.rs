@@ -19,26 +19,7 @@
 //!   AVX2 register per coordinate, chosen at run time); only members whose box distance is within
 //!   their best so far ask the link's field.
 //!
-//! What made the searches fast, measured with instruction counts and side-by-side timings
-//! (`benches/hot_loops.rs`): no run-time indexing of SIMD vectors (a `Vec4` indexed by a variable
-//! lane compiles to a jump table whose indirect branch rarely predicts), candidates that carry
-//! their own index through the field's packed selects, and groups as wide as the register.
-//!
-//! Past that point, counted instructions stopped predicting time; what paid was found by
-//! sampling (`perf record -e cpu-clock`, which works in a VM without hardware counters) and by
-//! timing each phase (`rdtsc` around it): queries in Z order of their points (consecutive ones hit
-//! nearby voxels), the hand's queries issued eight at a time with their loads started together
-//! ([`NearestField::prefetch`]), no lane read back from a just-stored vector (a stalled
-//! store-to-load forward), the pairs written into a local vector without a branch per point, point
-//! gradients summed per link without a branch on whether a point has one, and the object targets
-//! read in cluster order. An evaluation of the bench problem then spends about 45 % in the object
-//! → hand scan (three quarters of it in the link fields' queries), 20 % on the hand's placement
-//! and queries, 20 % on the pair terms (gathering and scattering more than the formula), the rest
-//! in kinematics and the configuration gradient. The queries themselves are bound by their
-//! instructions, not by memory: sending all queries of a group to one voxel took as long, and
-//! queueing a link's queries with their loads started first, two queries at a time, a
-//! branch-free scan of two groups per list, a tree reduction of distance and index together and
-//! skipping empty lists all took as long or longer.
+//! How these searches were made fast, and what was tried and did not pay, is in `docs/perf.md`.
 //!
 //! The searches only pick pairs. Their terms (capsule contact, asymmetric L1, penetration) are
 //! computed together afterwards, down single-precision columns of the pairs' offsets formed in
@@ -58,7 +39,7 @@ use super::terms::{PairTerms, TermWeights, no_contact_total};
 use super::{ContactOptOptions, ContactProblem, GraspMeasures};
 use crate::error::{Error, Result};
 use crate::geom::grid::{NearestField, SurfaceIndex};
-use crate::kernels::kinematics::PointOnLink;
+use crate::robot::surface::PointOnLink;
 use crate::robot::RobotModel;
 
 /// Hand points farther than this from every object sample have no contact and no penetration

@@ -24,9 +24,8 @@
 //! ([`crate::geom::grid::NearestField`]) built once per object and per hand, so an evaluation
 //! costs a short list scan per point rather than a search (see `loss.rs`).
 //!
-//! Entry points: [`optimize`] (one grasp), [`optimize_batch`] (many, in parallel),
-//! [`optimize_batch_on`] (many, every restart in lockstep around one contact-kernel dispatch per
-//! iteration: the GPU path),
+//! Entry points: [`optimize`] (one grasp), [`optimize_batch`] (many: on the CPU in parallel, on a
+//! GPU every restart in lockstep around one contact-kernel dispatch per iteration),
 //! [`refine_trajectory`] (every frame of a trajectory's [t1, t2], human or robot hand, built-in or
 //! file targets) and [`eval::eval_grasps`] (damaged true grasps, before/after).
 
@@ -43,10 +42,11 @@ mod terms;
 mod trajectory;
 use crate::kernels::contact::ContactModel;
 use crate::rng::Rng;
-pub use lockstep::{evaluate_batch_on, optimize_batch_on};
+pub use lockstep::{evaluate_batch, optimize_batch};
 pub use loss::{HandGeometry, ObjectGeometry};
 pub use trajectory::{
-    FrameRefinement, HAND_POINTS, OBJECT_POINTS, TargetSource, TrajectoryHand, refine_trajectory, refine_trajectory_on,
+    CONTACTOPT_FILE, CONTACTOPT_FORMAT, FrameRefinement, HAND_POINTS, OBJECT_POINTS, RefinedHand, RefinedTrajectory, TargetSource,
+    TrajectoryHand, refine_trajectory,
 };
 
 /// ContactOpt's schedule and weights (its "image split" defaults).
@@ -391,10 +391,9 @@ impl Adam {
     }
 }
 
-/// [`optimize`] for many grasps at once, one rayon task per grasp (grasp `g` seeded `seed + g`):
-/// what a batched run over a grasp dataset calls. Results are in input order, each its own
-/// `Result` so that one bad grasp does not discard the others.
-pub fn optimize_batch(
+/// [`optimize`] for many grasps on the CPU, one rayon task per grasp (grasp `g` seeded
+/// `seed + g`); [`optimize_batch`] on [`crate::Backend::Cpu`].
+fn optimize_batch_cpu(
     problems: &[ContactProblem],
     q0: &[Vec<f64>],
     options: &ContactOptOptions,
@@ -411,7 +410,7 @@ pub fn optimize_batch(
 }
 
 /// Serializable [`GraspMeasures`] in millimetres.
-#[derive(Clone, Copy, Debug, serde::Serialize)]
+#[derive(Clone, Copy, Debug, serde::Serialize, serde::Deserialize)]
 pub struct Measures {
     /// Loss.
     pub loss: f64,

@@ -26,7 +26,7 @@ use glam::DVec3;
 
 use super::{ContactOptOptions, ContactProblem};
 use crate::geom::sampling::SurfacePoint;
-use crate::kernels::contact::ContactModel;
+use crate::kernels::contact::{ContactModel, capsule_contact, linear_contact};
 
 /// `|Δ + asym · ReLU(Δ)|` with `Δ = target − value`, and its derivative with respect to `value`
 /// (branch-free: `copysign` for the sign, selects for the slope).
@@ -255,40 +255,18 @@ unsafe fn run_terms_avx2(columns: &mut Columns, range: std::ops::Range<usize>, k
 }
 
 /// One loop per contact model, so that the loop body has no branch left: the contact value and its
-/// gradient (`crate::kernels::contact::contact_value`, written with selects), the asymmetric cost
-/// less the cost without contact, and the penetration `ReLU(−depth − allowance)` with gradient
-/// `−n`.
+/// gradient (the kernels' f32 formula, [`capsule_contact`] or [`linear_contact`], inlined), the
+/// asymmetric cost less the cost without contact, and the penetration `ReLU(−depth − allowance)`
+/// with gradient `−n`.
 #[inline(always)]
 fn run_terms_body(columns: &mut Columns, range: std::ops::Range<usize>, kind: Kind) {
     match kind.model {
         ContactModel::Capsule { top, bottom, radius } => {
             let (lo, hi) = (top.min(bottom), top.max(bottom));
             let inv_radius = 1.0 / radius;
-            terms_loop(columns, range, kind, |d, n| {
-                // The closest axis point is `o + s·n`, the axial coordinate `s` clamped into the
-                // axis (`contact_value`'s formula, relative to `o`).
-                let s = (d[0] * n[0] + d[1] * n[1] + d[2] * n[2]).max(lo).min(hi);
-                let offset = [0, 1, 2].map(|a| d[a] - s * n[a]);
-                let distance = (offset[0] * offset[0] + offset[1] * offset[1] + offset[2] * offset[2]).sqrt();
-                let value = 1.0 / (distance * inv_radius + 1e-4);
-                let saturated = value >= 1.0 || distance <= 0.0;
-                let slope = if saturated { 0.0 } else { -value * value * inv_radius / distance };
-                (if saturated { 1.0 } else { value }, offset.map(|c| slope * c))
-            })
+            terms_loop(columns, range, kind, |d, n| capsule_contact(lo, hi, inv_radius, d, n))
         }
-        ContactModel::Linear { radius } => terms_loop(columns, range, kind, |d, _| {
-            let distance = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            let inside = distance < radius && distance > 0.0;
-            let value = if distance <= 0.0 {
-                1.0
-            } else if inside {
-                1.0 - distance / radius
-            } else {
-                0.0
-            };
-            let scale = distance * radius;
-            (value, d.map(|c| if inside { -c / scale } else { 0.0 }))
-        }),
+        ContactModel::Linear { radius } => terms_loop(columns, range, kind, |d, _| linear_contact(radius, d)),
     }
 }
 

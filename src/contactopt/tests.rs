@@ -231,40 +231,49 @@ fn refines_reconstructed_trajectories_on_human_and_robot_hands() {
     let backend = crate::gpu::Backend::Cpu;
     crate::synth::synthesize(&backend, &Scene::find("bottle_lift").unwrap(), &capture, None).unwrap();
     crate::recon::reconstruct(&backend, &capture, &Default::default()).unwrap().write(&traj).unwrap();
+    let video = crate::recon::Trajectory::read(&traj).unwrap();
     let options = ContactOptOptions { iterations: 40, restarts: 1, ..Default::default() };
     let estimate = TargetSource::Estimate { reach: 0.01 };
-    let human = refine_trajectory(&traj, &root.join("human_opt"), &options, TrajectoryHand::Human, &estimate).unwrap();
-    assert!(!human.is_empty());
+    let refine = |hand: TrajectoryHand, options: &ContactOptOptions, targets: &TargetSource| {
+        refine_trajectory(&backend, &video, hand, options, targets)
+    };
+    let human = refine(TrajectoryHand::Human, &options, &estimate).unwrap();
+    assert!(!human.frames.is_empty());
     let median = |v: Vec<f64>| {
         let mut v = v;
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let before = median(human.iter().map(|f| f.before.loss).collect());
-    let after = median(human.iter().map(|f| f.after.loss).collect());
+    let before = median(human.frames.iter().map(|f| f.before.loss).collect());
+    let after = median(human.frames.iter().map(|f| f.after.loss).collect());
     assert!(after < before, "{before} -> {after}");
-    let (shape, _) = crate::io::read_npy_f32(&root.join("human_opt/hand_q_opt.npy")).unwrap();
-    assert_eq!(shape[0], human.len().max(shape[0]));
+    assert_eq!(human.medians().1.loss, after);
+    // The folder reads back as written: the joints of every frame of [t1, t2].
+    human.write(&root.join("human_opt")).unwrap();
+    let read = RefinedTrajectory::read(&root.join("human_opt")).unwrap();
+    assert_eq!((read.kind, read.t1, read.t2, read.q.len()), (Some(RefinedHand::Human), video.t1, video.t2, video.t2 - video.t1 + 1));
+    assert_eq!(read.q, human.q);
+    assert_eq!(read.frames.len(), human.frames.len());
 
     let leap = leap();
-    let frames = crate::retarget::read_joint_frames(&traj.join("hand_joints.npy")).unwrap();
     let solver = leap_retargeter(&leap);
-    let rest = leap.model.configuration(&Default::default()).unwrap();
-    crate::retarget::write_robot_trajectory(&robot, &solver, &solver.solve_sequence(&frames, &rest).unwrap()).unwrap();
-    let q_path = robot.join("robot_q.npy");
-    let on_robot = TrajectoryHand::Robot { model: &leap.model, q_path: &q_path };
+    let joints = crate::retarget::retarget_trajectory(&solver, &video).unwrap();
+    joints.write(&robot).unwrap();
+    let joints = crate::retarget::RobotTrajectory::read(&robot).unwrap();
+    let on_robot = TrajectoryHand::Robot { model: &leap.model, joints: &joints };
     let rigid = ContactOptOptions { iterations: 40, restarts: 1, ..ContactOptOptions::rigid_hand() };
-    let refined = refine_trajectory(&traj, &root.join("robot_opt"), &rigid, on_robot, &estimate).unwrap();
+    let refined = refine(on_robot, &rigid, &estimate).unwrap();
     let deepest = |r: &[FrameRefinement], after: bool| {
         median(r.iter().map(|f| if after { f.after.max_penetration_mm } else { f.before.max_penetration_mm }).collect())
     };
-    assert!(deepest(&refined, true) < deepest(&refined, false), "{refined:?}");
+    assert!(deepest(&refined.frames, true) < deepest(&refined.frames, false), "{refined:?}");
+    refined.write(&root.join("robot_opt")).unwrap();
     assert!(root.join("robot_opt/robot_q_opt.npy").exists());
+    assert_eq!(RefinedTrajectory::read(&root.join("robot_opt")).unwrap().kind, Some(RefinedHand::Robot));
 
     // Targets from a file: contact 1 on the object samples nearest the hand's in the estimate, 0
     // elsewhere, given once for every frame.
-    let mesh = crate::geom::TriMesh::load(&traj.join("object.obj")).unwrap();
-    let object = ObjectGeometry::from_mesh(&mesh, 500, 7, "test").unwrap();
+    let object = ObjectGeometry::from_mesh(&video.object_mesh, 500, 7, "test").unwrap();
     let targets = root.join("targets");
     std::fs::create_dir_all(&targets).unwrap();
     let flat: Vec<f32> = object.surface.points.iter().flat_map(|s| s.position.to_array()).collect();
@@ -272,30 +281,27 @@ fn refines_reconstructed_trajectories_on_human_and_robot_hands() {
     let contact: Vec<f32> = object.surface.points.iter().map(|s| if s.position.z > 0.0 { 1.0 } else { 0.0 }).collect();
     crate::io::write_npy_f32(&targets.join("object_contact.npy"), &[500], &contact).unwrap();
     let from_file = TargetSource::File(targets.clone());
-    let given = refine_trajectory(&traj, &root.join("file_opt"), &options, TrajectoryHand::Human, &from_file).unwrap();
-    assert_eq!(given.len(), human.len());
+    let given = refine(TrajectoryHand::Human, &options, &from_file).unwrap();
+    assert_eq!(given.frames.len(), human.frames.len());
     // Wrong shapes, values and frames name the file.
     crate::io::write_npy_f32(&targets.join("object_contact.npy"), &[499], &contact[..499]).unwrap();
-    let err = refine_trajectory(&traj, &root.join("bad"), &options, TrajectoryHand::Human, &from_file).unwrap_err();
+    let err = refine(TrajectoryHand::Human, &options, &from_file).unwrap_err();
     assert!(err.to_string().contains("object_contact.npy"), "{err}");
     let shifted: Vec<f32> = flat.iter().map(|v| v + 0.05).collect();
     crate::io::write_npy_f32(&targets.join("object_points.npy"), &[500, 3], &shifted).unwrap();
     crate::io::write_npy_f32(&targets.join("object_contact.npy"), &[500], &contact).unwrap();
-    let err = refine_trajectory(&traj, &root.join("bad"), &options, TrajectoryHand::Human, &from_file).unwrap_err();
+    let err = refine(TrajectoryHand::Human, &options, &from_file).unwrap_err();
     assert!(err.to_string().contains("object_points.npy") && err.to_string().contains("frame"), "{err}");
-    assert!(!root.join("bad").exists(), "no half-written output");
-    let narrow = vec![0.0f32; 7 * 26];
-    crate::io::write_npy_f32(&root.join("narrow.npy"), &[7, 26], &narrow).unwrap();
-    let narrow_path = root.join("narrow.npy");
-    let err = refine_trajectory(
-        &traj,
-        &root.join("bad"),
-        &options,
-        TrajectoryHand::Robot { model: &leap.model, q_path: &narrow_path },
-        &estimate,
-    )
-    .unwrap_err();
-    assert!(err.to_string().contains("narrow.npy"), "{err}");
+    // Joints of another trajectory (fewer frames) are refused, naming the robot.
+    let mut short = joints.clone();
+    short.q.truncate(7);
+    short.frames.truncate(7);
+    let err = refine(TrajectoryHand::Robot { model: &leap.model, joints: &short }, &rigid, &estimate).unwrap_err();
+    assert!(err.to_string().contains("7 frames") && err.to_string().contains(&joints.robot), "{err}");
+    // A ContactOpt folder without its joint file is a clear error.
+    std::fs::remove_file(root.join("robot_opt/robot_q_opt.npy")).unwrap();
+    let err = RefinedTrajectory::read(&root.join("robot_opt")).unwrap_err().to_string();
+    assert!(err.contains("contactopt.json") && err.contains("robot_q_opt.npy"), "{err}");
     let _ = std::fs::remove_dir_all(&root);
 }
 

@@ -10,6 +10,8 @@ use super::{ContactOptOptions, ContactProblem, HandGeometry, Measures, ObjectGeo
 use crate::Backend;
 use crate::error::{Error, Result};
 use crate::geom::grid::PointGrid;
+use crate::recon::Trajectory;
+use crate::retarget::RobotTrajectory;
 use crate::robot::RobotModel;
 
 /// Hand points ContactOpt places on the hand (human or robot).
@@ -23,14 +25,14 @@ pub enum TrajectoryHand<'a> {
     /// The human hand model fitted by `reconstruct` (`hand_q.npy` of the trajectory); writes
     /// `hand_q_opt.npy`.
     Human,
-    /// A robot hand (loaded with a floating wrist) and its joint values per frame (`robot_q.npy`
-    /// from `vm-engine retarget` on the same trajectory); writes `robot_q_opt.npy`. Refining the
-    /// robot's own joints removes the penetration retargeting adds.
+    /// A robot hand (loaded with a floating wrist) and its joints retargeted from the same
+    /// trajectory; writes `robot_q_opt.npy`. Refining the robot's own joints removes the
+    /// penetration retargeting adds.
     Robot {
         /// The robot model.
         model: &'a RobotModel,
-        /// Its joint values, frames × actuated joints.
-        q_path: &'a Path,
+        /// Its joints per frame of the trajectory.
+        joints: &'a RobotTrajectory,
     },
 }
 
@@ -56,7 +58,7 @@ pub enum TargetSource {
 }
 
 /// One refined frame of a trajectory.
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct FrameRefinement {
     /// Frame index.
     pub frame: usize,
@@ -131,21 +133,145 @@ impl FileTargets {
     }
 }
 
-/// Refines every frame of [t1, t2] of the trajectory folder `dir` (from `vm-engine reconstruct`)
-/// on `hand`, frames in parallel, and writes `out/`: `contactopt.json` (per frame before/after)
-/// and `hand_q_opt.npy` or `robot_q_opt.npy` (`(t2 − t1 + 1) × joints`; frames without a hand or
-/// away from the object are copied unchanged).
+/// Which hand a refinement's joints belong to; names its joint file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RefinedHand {
+    /// The fitted human hand model: `hand_q_opt.npy`.
+    Human,
+    /// A robot hand: `robot_q_opt.npy`.
+    Robot,
+}
+
+impl RefinedHand {
+    /// The joint file of this kind in a ContactOpt folder.
+    pub fn q_file(self) -> &'static str {
+        match self {
+            RefinedHand::Human => "hand_q_opt.npy",
+            RefinedHand::Robot => "robot_q_opt.npy",
+        }
+    }
+}
+
+/// The format string of `contactopt.json`.
+pub const CONTACTOPT_FORMAT: &str = "vm-engine contactopt 1";
+/// The file that marks a ContactOpt folder.
+pub const CONTACTOPT_FILE: &str = "contactopt.json";
+
+/// The contact → grasp hand-off: a trajectory's grasp segment [t1, t2] refined by ContactOpt.
 ///
-/// Errors name the file: a missing or malformed trajectory, joint values of the wrong width,
-/// targets that do not fit; the object mesh must have area (not being watertight only warns).
-pub fn refine_trajectory(
-    dir: &Path,
-    out: &Path,
-    options: &ContactOptOptions,
-    hand: TrajectoryHand,
-    targets: &TargetSource,
-) -> Result<Vec<FrameRefinement>> {
-    refine_trajectory_on(&Backend::Cpu, dir, out, options, hand, targets)
+/// Folder (documented in `docs/formats.md`): `contactopt.json` (hand, segment, joint names, per
+/// refined frame the measures before and after) and `hand_q_opt.npy` or `robot_q_opt.npy`
+/// (`(t2 − t1 + 1) × joints`; frames without a hand or away from the object are copied
+/// unchanged, NaN where there was no hand).
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct RefinedTrajectory {
+    /// The hand model's name.
+    pub hand: String,
+    /// First frame of the segment.
+    pub t1: usize,
+    /// Last frame of the segment.
+    pub t2: usize,
+    /// Actuated joint names, the columns of [`RefinedTrajectory::q`].
+    pub joint_names: Vec<String>,
+    /// The refined frames' measures (frames left as they were are not listed).
+    pub frames: Vec<FrameRefinement>,
+    /// Human or robot joints.
+    #[serde(skip)]
+    pub kind: Option<RefinedHand>,
+    /// Joint values of frames t1..=t2 (None: no hand in that frame).
+    #[serde(skip)]
+    pub q: Vec<Option<Vec<f64>>>,
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct RefinedSummary<T> {
+    format: String,
+    #[serde(flatten)]
+    refined: T,
+}
+
+impl RefinedTrajectory {
+    /// The joints of frame `frame` (in t1..=t2; None: no hand there or outside the segment).
+    pub fn q_at(&self, frame: usize) -> Option<&[f64]> {
+        frame.checked_sub(self.t1).and_then(|row| self.q.get(row)).and_then(|q| q.as_deref())
+    }
+
+    /// Per measure its median over the refined frames, before and after (NaN: none refined).
+    pub fn medians(&self) -> (Measures, Measures) {
+        let median = |f: &dyn Fn(&FrameRefinement) -> f64| {
+            let mut v: Vec<f64> = self.frames.iter().map(f).collect();
+            v.sort_by(f64::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+        };
+        let of = |m: &dyn Fn(&FrameRefinement) -> &Measures| Measures {
+            loss: median(&|r| m(r).loss),
+            max_penetration_mm: median(&|r| m(r).max_penetration_mm),
+            median_penetration_mm: median(&|r| m(r).median_penetration_mm),
+            median_contact_gap_mm: median(&|r| m(r).median_contact_gap_mm),
+        };
+        (of(&|r| &r.before), of(&|r| &r.after))
+    }
+
+    /// Writes the folder `out` (assembled under `out.partial`, then renamed).
+    pub fn write(&self, out: &Path) -> Result<()> {
+        let kind = self.kind.ok_or_else(|| Error::InvalidValue {
+            what: format!("ContactOpt result for {}", out.display()),
+            problem: "says neither human nor robot joints".into(),
+        })?;
+        let dof = self.joint_names.len();
+        if self.t1 > self.t2 || self.q.len() != self.t2 - self.t1 + 1 || self.q.iter().flatten().any(|q| q.len() != dof)
+        {
+            return Err(Error::InvalidValue {
+                what: format!("ContactOpt result for {}", out.display()),
+                problem: format!("{} joint rows for frames {}..={} of {dof} joints", self.q.len(), self.t1, self.t2),
+            });
+        }
+        crate::io::write_dir_atomically(out, CONTACTOPT_FILE, |staging| {
+            let summary = RefinedSummary { format: CONTACTOPT_FORMAT.to_string(), refined: self };
+            let json = serde_json::to_string_pretty(&summary)
+                .map_err(|e| Error::Format { path: staging.join(CONTACTOPT_FILE), message: e.to_string() })?;
+            crate::io::write_atomically(&staging.join(CONTACTOPT_FILE), json.as_bytes())?;
+            let q: Vec<f32> = self
+                .q
+                .iter()
+                .flat_map(|q| match q {
+                    Some(q) => q.iter().map(|v| *v as f32).collect::<Vec<_>>(),
+                    None => vec![f32::NAN; dof],
+                })
+                .collect();
+            crate::io::write_npy_f32(&staging.join(kind.q_file()), &[self.q.len(), dof], &q)
+        })
+    }
+
+    /// Reads the folder `dir`. Errors name the file: missing or malformed, another format, no
+    /// joint file or one that is not `(t2 − t1 + 1) × joints`.
+    pub fn read(dir: &Path) -> Result<RefinedTrajectory> {
+        let path = dir.join(CONTACTOPT_FILE);
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        let summary: RefinedSummary<RefinedTrajectory> =
+            serde_json::from_str(&text).map_err(|e| Error::Format { path: path.clone(), message: e.to_string() })?;
+        if summary.format != CONTACTOPT_FORMAT {
+            return Err(Error::Format {
+                path,
+                message: format!("format {:?}, this engine reads {CONTACTOPT_FORMAT:?}", summary.format),
+            });
+        }
+        let mut refined = summary.refined;
+        if refined.t1 > refined.t2 {
+            return Err(Error::Format { path, message: format!("t1 {} after t2 {}", refined.t1, refined.t2) });
+        }
+        let kind = [RefinedHand::Robot, RefinedHand::Human]
+            .into_iter()
+            .find(|k| dir.join(k.q_file()).exists())
+            .ok_or_else(|| Error::Format { path: path.clone(), message: "no robot_q_opt.npy or hand_q_opt.npy beside it".into() })?;
+        let dof = refined.joint_names.len();
+        let segment = refined.t2 - refined.t1 + 1;
+        let (_, q) = crate::io::read_npy_f32_shaped(&dir.join(kind.q_file()), &[Some(segment), Some(dof)])?;
+        refined.q = if dof == 0 { vec![None; segment] } else { crate::io::finite_rows(&q, dof) };
+        refined.kind = Some(kind);
+        Ok(refined)
+    }
 }
 
 /// One frame of [t1, t2]: its starting configuration and, if it is refined, the object pose and
@@ -156,63 +282,47 @@ struct FramePlan {
     refine: Option<(DAffine3, Vec<f32>, Vec<f32>)>,
 }
 
-/// [`refine_trajectory`] on `backend`: on the CPU frame by frame in parallel, on a GPU every
-/// frame's restarts in one lockstep batch ([`super::optimize_batch_on`]). Errors as
-/// [`refine_trajectory`].
-pub fn refine_trajectory_on(
+/// Refines every frame of [t1, t2] of `trajectory` on `hand` with `options`. On the CPU frames
+/// run in parallel (frame `f` seeded `f`); on a GPU every frame's restarts step in one lockstep
+/// batch ([`super::optimize_batch`], the k-th refined frame seeded t1 + k). Frames without a
+/// hand or with the hand away from the object are kept as they are.
+///
+/// Errors: robot joints that are not the model's or not one row per frame, targets that do not
+/// fit (naming their file); the object mesh must have area (not being watertight only warns).
+pub fn refine_trajectory(
     backend: &Backend,
-    dir: &Path,
-    out: &Path,
-    options: &ContactOptOptions,
+    trajectory: &Trajectory,
     hand: TrajectoryHand,
+    options: &ContactOptOptions,
     targets: &TargetSource,
-) -> Result<Vec<FrameRefinement>> {
-    let summary_path = dir.join("trajectory.json");
-    let text = std::fs::read_to_string(&summary_path).map_err(|e| Error::io(&summary_path, e))?;
-    let summary: serde_json::Value = serde_json::from_str(&text)
-        .map_err(|e| Error::Format { path: summary_path.clone(), message: e.to_string() })?;
-    let field = |key: &str| {
-        summary
-            .get(key)
-            .cloned()
-            .ok_or_else(|| Error::Format { path: summary_path.clone(), message: format!("no {key}") })
-    };
-    let (t1, t2) = (field("t1")?.as_u64().unwrap_or(0) as usize, field("t2")?.as_u64().unwrap_or(0) as usize);
+) -> Result<RefinedTrajectory> {
+    let (t1, t2) = (trajectory.t1, trajectory.t2);
     let human;
-    let (model, q_path, q_name, points): (&RobotModel, PathBuf, &str, _) = match hand {
+    let (model, rows, kind, points): (&RobotModel, &[Option<Vec<f64>>], RefinedHand, _) = match hand {
         TrajectoryHand::Human => {
-            let scale = field("hand_scale")?.as_f64().unwrap_or(1.0);
-            let side = if field("hand_side")?.as_str() == Some("left") {
-                crate::human::Side::Left
-            } else {
-                crate::human::Side::Right
-            };
-            human = crate::human::HumanHand::new(&crate::human::HandShape::default().scaled(scale), side)?;
-            (&human.model, dir.join("hand_q.npy"), "hand_q_opt.npy", human.surface(HAND_POINTS)?.as_ref().clone())
+            human = trajectory.human()?;
+            (&human.model, &trajectory.hand_q, RefinedHand::Human, human.surface(HAND_POINTS)?.as_ref().clone())
         }
-        TrajectoryHand::Robot { model, q_path } => {
+        TrajectoryHand::Robot { model, joints } => {
+            if joints.joint_names != model.actuated_names() || joints.q.len() != trajectory.frames {
+                return Err(Error::InvalidValue {
+                    what: format!("robot trajectory of {:?}", joints.robot),
+                    problem: format!(
+                        "{} frames of joints {:?}; ContactOpt on {:?} over the trajectory's {} frames needs its joints {:?}",
+                        joints.q.len(),
+                        joints.joint_names,
+                        model.name,
+                        trajectory.frames,
+                        model.actuated_names()
+                    ),
+                });
+            }
             let options = crate::robot::SurfaceOptions { count: HAND_POINTS, ..Default::default() };
-            (model, q_path.to_path_buf(), "robot_q_opt.npy", model.surface_points(&options)?.as_ref().clone())
+            (model, &joints.q, RefinedHand::Robot, model.surface_points(&options)?.as_ref().clone())
         }
     };
     let dof = model.actuated_len();
-    let (shape, q_all) = crate::io::read_npy_f32(&q_path)?;
-    if shape.len() != 2 || shape[1] != dof || t2 >= shape[0] || t1 > t2 {
-        return Err(Error::Format {
-            path: q_path,
-            message: format!("shape {shape:?} does not fit {dof} joints of {:?} and frames {t1}..={t2}", model.name),
-        });
-    }
-    let (shape, poses) = crate::io::read_npy_f32(&dir.join("object_poses.npy"))?;
-    if shape != [q_all.len() / dof, 4, 4] {
-        return Err(Error::Format {
-            path: dir.join("object_poses.npy"),
-            message: format!("shape {shape:?}, expected [{}, 4, 4]", q_all.len() / dof),
-        });
-    }
-    let mesh_path = dir.join("object.obj");
-    let mesh = crate::geom::TriMesh::load(&mesh_path)?;
-    let object = ObjectGeometry::from_mesh(&mesh, OBJECT_POINTS, 3, &mesh_path.display().to_string())?;
+    let object = ObjectGeometry::from_mesh(&trajectory.object_mesh, OBJECT_POINTS, 3, "the trajectory's object.obj")?;
     let hand_geometry = HandGeometry::new(model, points)?;
     let frames = t2 - t1 + 1;
     let given = match targets {
@@ -227,10 +337,8 @@ pub fn refine_trajectory_on(
     let plans: Vec<FramePlan> = (t1..=t2)
         .into_par_iter()
         .map(|frame| -> Result<FramePlan> {
-            let q0: Vec<f64> = q_all[frame * dof..(frame + 1) * dof].iter().map(|v| f64::from(*v)).collect();
-            let rows: [[f64; 4]; 4] =
-                std::array::from_fn(|r| std::array::from_fn(|c| f64::from(poses[frame * 16 + r * 4 + c])));
-            let world_T_object: DAffine3 = crate::geom::pose_from_rows(&rows);
+            let q0: Vec<f64> = rows[frame].clone().unwrap_or_else(|| vec![f64::NAN; dof]);
+            let world_T_object = trajectory.object_pose(frame);
             if q0.iter().any(|v| !v.is_finite()) || !world_T_object.is_finite() {
                 // No hand (or no object pose) in this frame: nothing to refine.
                 return Ok(FramePlan { frame, q0, refine: None });
@@ -266,52 +374,39 @@ pub fn refine_trajectory_on(
         })
         .collect();
     let outcomes: Vec<super::ContactOptResult> = match backend {
-        // Frames in parallel, frame `f` seeded `f`.
         Backend::Cpu => problems
             .par_iter()
             .zip(&refined_plans)
             .map(|(problem, plan)| optimize(problem, &plan.q0, options, plan.frame as u64))
             .collect::<Result<_>>()?,
-        // Every frame's restarts in one lockstep batch, the k-th refined frame seeded t1 + k.
         Backend::Gpu(_) => {
             let starts: Vec<Vec<f64>> = refined_plans.iter().map(|plan| plan.q0.clone()).collect();
-            super::optimize_batch_on(backend, &problems, &starts, options, t1 as u64)?
+            super::optimize_batch(backend, &problems, &starts, options, t1 as u64)?
                 .into_iter()
                 .collect::<Result<_>>()?
         }
     };
     let mut outcomes = outcomes.into_iter();
-    let results: Vec<(Vec<f32>, Option<FrameRefinement>)> = plans
+    let mut refined = Vec::new();
+    let q = plans
         .iter()
         .map(|plan| match plan.refine {
-            None => (plan.q0.iter().map(|v| *v as f32).collect(), None),
+            None => plan.q0.iter().all(|v| v.is_finite()).then(|| plan.q0.clone()),
             Some(_) => {
                 let result = outcomes.next().expect("one outcome per refined frame");
-                (
-                    result.q.iter().map(|v| *v as f32).collect(),
-                    Some(FrameRefinement {
-                        frame: plan.frame,
-                        before: result.before.into(),
-                        after: result.after.into(),
-                    }),
-                )
+                refined.push(FrameRefinement { frame: plan.frame, before: result.before.into(), after: result.after.into() });
+                // Stored as f32: the values a reader of the folder gets.
+                Some(result.q.iter().map(|v| f64::from(*v as f32)).collect())
             }
         })
         .collect();
-    let q_out: Vec<f32> = results.iter().flat_map(|(q, _)| q.iter().copied()).collect();
-    let refined: Vec<FrameRefinement> = results.into_iter().filter_map(|(_, r)| r).collect();
-    crate::io::write_dir_atomically(out, "contactopt.json", |staging| {
-        let json = serde_json::to_string_pretty(&serde_json::json!({
-            "format": "vm-engine contactopt 1",
-            "hand": model.name,
-            "t1": t1,
-            "t2": t2,
-            "joint_names": model.actuated_names(),
-            "frames": refined,
-        }))
-        .map_err(|e| Error::Format { path: staging.join("contactopt.json"), message: e.to_string() })?;
-        crate::io::write_atomically(&staging.join("contactopt.json"), json.as_bytes())?;
-        crate::io::write_npy_f32(&staging.join(q_name), &[frames, dof], &q_out)
-    })?;
-    Ok(refined)
+    Ok(RefinedTrajectory {
+        hand: model.name.clone(),
+        t1,
+        t2,
+        joint_names: model.actuated_names().iter().map(|s| s.to_string()).collect(),
+        frames: refined,
+        kind: Some(kind),
+        q,
+    })
 }

@@ -81,6 +81,13 @@ pub fn pose_rows(pose: &DAffine3) -> [[f64; 4]; 4] {
     [m.x_axis.to_array(), m.y_axis.to_array(), m.z_axis.to_array(), m.w_axis.to_array()]
 }
 
+/// The affine map of a row-major 4 × 4 matrix, exactly as given (the bottom row is ignored; no
+/// re-orthonormalisation): the inverse of [`pose_rows`], so stored poses read back bit for bit.
+pub fn affine_from_rows(rows: &[[f64; 4]; 4]) -> DAffine3 {
+    let column = |c: usize| DVec3::new(rows[0][c], rows[1][c], rows[2][c]);
+    DAffine3 { matrix3: glam::DMat3::from_cols(column(0), column(1), column(2)), translation: column(3) }
+}
+
 /// The rigid pose of a row-major 4 × 4 matrix (rotation re-orthonormalised through a quaternion).
 pub fn pose_from_rows(rows: &[[f64; 4]; 4]) -> DAffine3 {
     let m = glam::DMat3::from_cols(

@@ -149,6 +149,19 @@ impl Backend {
         Backend::select(choice)
     }
 
+    /// The backend for the lockstep batch paths (the simulator, ContactOpt over a trajectory),
+    /// and why. They pay a dispatch per step, which on a software adapter (lavapipe) is slower
+    /// than the CPU twin, so `auto` keeps them on the CPU unless the adapter is a hardware GPU;
+    /// `gpu` forces the adapter, whatever it is.
+    pub fn select_for_lockstep(choice: BackendChoice) -> Result<(Backend, String)> {
+        let selection = Backend::select(choice)?;
+        Ok(match selection.backend.gpu() {
+            Some(ctx) if ctx.is_software() && choice == BackendChoice::Auto => (Backend::Cpu, "cpu".to_string()),
+            Some(_) => (selection.backend.clone(), selection.reason),
+            None => (Backend::Cpu, "cpu".to_string()),
+        })
+    }
+
     /// Selects a backend for `choice` and logs which one and why, in one line.
     pub fn select(choice: BackendChoice) -> Result<Selection> {
         let selection = match choice {

@@ -23,11 +23,31 @@ use std::path::Path;
 use glam::DVec3;
 
 use crate::error::Result;
-use crate::kernels::kinematics::PointOnLink;
+use crate::robot::surface::PointOnLink;
 use crate::robot::{LoadOptions, RobotModel, SurfaceOptions, SurfaceSource};
 
 /// Which hand: the capture's own type (a left hand is the right hand mirrored in y).
-pub use crate::capture::Side;
+/// Which hand: the person's in a capture, the fitted model's in a trajectory (`"right"` or
+/// `"left"` in files).
+#[derive(Clone, Copy, Debug, serde::Deserialize, serde::Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Side {
+    /// Right hand.
+    #[default]
+    Right,
+    /// Left hand.
+    Left,
+}
+
+impl Side {
+    /// `"right"` or `"left"`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Side::Right => "right",
+            Side::Left => "left",
+        }
+    }
+}
 
 /// Finger names in keypoint order.
 pub const FINGERS: [&str; 5] = ["thumb", "index", "middle", "ring", "little"];
@@ -229,6 +249,34 @@ fn hand_urdf(shape: &HandShape, side: Side) -> String {
     }
     out.push_str("</robot>\n");
     out
+}
+
+impl<'a> crate::robot::ik::Retargeter<'a> {
+    /// All 21 keypoints of the human hand model (fitting it to observed joints).
+    pub fn for_human(hand: &'a HumanHand, options: crate::robot::ik::RetargetOptions) -> Result<Self> {
+        let points = hand.keypoint_links.iter().map(|&l| (l, DVec3::ZERO)).collect();
+        Self::new(&hand.model, points, (0..21).collect(), options)
+    }
+}
+
+/// Per-frame joints from a `F × 21 × 3` `.npy` (a trajectory's `hand_joints.npy`, a capture's
+/// `truth/hand_joints.npy`); frames with any NaN are `None`. Errors: another shape (naming the
+/// file).
+pub fn read_joint_frames(path: &Path) -> Result<Vec<Option<[DVec3; 21]>>> {
+    let (_, values) = crate::io::read_npy_f32_shaped(path, &[None, Some(21), Some(3)])?;
+    Ok(joint_rows(&values))
+}
+
+/// `F` frames of 21 joints from `values` (`F × 21 × 3`, metres); a frame with any NaN is `None`.
+pub fn joint_rows(values: &[f32]) -> Vec<Option<[DVec3; 21]>> {
+    values
+        .chunks(63)
+        .map(|f| {
+            let joints: [DVec3; 21] =
+                std::array::from_fn(|j| DVec3::new(f[3 * j].into(), f[3 * j + 1].into(), f[3 * j + 2].into()));
+            joints.iter().all(|p| p.is_finite()).then_some(joints)
+        })
+        .collect()
 }
 
 #[cfg(test)]

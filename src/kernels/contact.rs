@@ -222,36 +222,58 @@ fn params(set: &ContactSet, model: &ContactModel) -> Params {
     }
 }
 
-/// Mirrors WGSL `contact_of`: contact value and d(contact)/d(h).
+/// ContactOpt's capsule contact, the one f32 formula the shader (`contact_of`), this twin and
+/// ContactOpt's CPU loss (`contactopt/terms.rs`) all evaluate: for a hand point at offset
+/// `d = h − o` from an object point with unit normal `n`, the closest axis point is `o + s·n` with
+/// the axial coordinate `s = d·n` clamped into `[lo, hi]` (the axis ends, metres along the
+/// normal); `value = 1 / (distance / radius + 1e-4)`, saturated at 1 (inside the capsule, or on
+/// the axis). Returns the value and d(value)/d(h), per metre (zero where saturated).
+#[inline(always)]
+pub fn capsule_contact(lo: f32, hi: f32, inv_radius: f32, d: [f32; 3], n: [f32; 3]) -> (f32, [f32; 3]) {
+    let s = (d[0] * n[0] + d[1] * n[1] + d[2] * n[2]).max(lo).min(hi);
+    let offset = [0, 1, 2].map(|a| d[a] - s * n[a]);
+    let distance = (offset[0] * offset[0] + offset[1] * offset[1] + offset[2] * offset[2]).sqrt();
+    let value = 1.0 / (distance * inv_radius + 1e-4);
+    // Selects, not an early return: the CPU loss runs this down columns and must vectorise.
+    let saturated = value >= 1.0 || distance <= 0.0;
+    let slope = if saturated { 0.0 } else { -value * value * inv_radius / distance };
+    (if saturated { 1.0 } else { value }, offset.map(|c| slope * c))
+}
+
+/// VideoManip's linear contact `max(0, 1 − |d| / radius)` of a hand point at offset `d = h − o`
+/// (1 at `d = 0`), and d(value)/d(h), per metre; the f32 formula the shader, this twin and
+/// ContactOpt's CPU loss share.
+#[inline(always)]
+pub fn linear_contact(radius: f32, d: [f32; 3]) -> (f32, [f32; 3]) {
+    let distance = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    let inside = distance < radius && distance > 0.0;
+    let value = if distance <= 0.0 {
+        1.0
+    } else if inside {
+        1.0 - distance / radius
+    } else {
+        0.0
+    };
+    let scale = distance * radius;
+    (value, d.map(|c| if inside { -c / scale } else { 0.0 }))
+}
+
+/// Mirrors WGSL `contact_of`: d(contact)/d(h) and the contact value.
 fn contact_of(p: &Params, h: Vec3, o: Vec3, n: Vec3) -> (Vec3, f32) {
-    if p.mode == 0 {
-        let offset = h - o;
-        let d = offset.length();
-        if d >= p.radius || d <= 0.0 {
-            return (Vec3::ZERO, if d <= 0.0 { 1.0 } else { 0.0 });
-        }
-        return (-offset / (d * p.radius), 1.0 - d / p.radius);
-    }
-    let a = o + p.capsule_top * n;
-    let b = o + p.capsule_bottom * n;
-    let axis = b - a;
-    let t = ((h - a).dot(axis) / axis.dot(axis)).clamp(0.0, 1.0);
-    let closest = a + t * axis;
-    let offset = h - closest;
-    let distance = offset.length();
-    let s = distance / p.capsule_radius;
-    let value = 1.0 / (s + 1e-4);
-    if value >= 1.0 || distance <= 0.0 {
-        return (Vec3::ZERO, 1.0);
-    }
-    (-value * value * offset / (distance * p.capsule_radius), value)
+    let d = (h - o).to_array();
+    let (value, gradient) = if p.mode == 0 {
+        linear_contact(p.radius, d)
+    } else {
+        let (lo, hi) = (p.capsule_top.min(p.capsule_bottom), p.capsule_top.max(p.capsule_bottom));
+        capsule_contact(lo, hi, 1.0 / p.capsule_radius, d, n.to_array())
+    };
+    (Vec3::from_array(gradient), value)
 }
 
 /// The contact value of hand point `h` against object point `o` with unit normal `n` under
-/// `model`, and its gradient with respect to `h`, in `f64`: the shader's formula (its capsule
-/// projection written without the divide, equal for a unit `n`), one pair at a time. ContactOpt
-/// evaluates the same formula, operation for operation, over columns of pairs
-/// (`contactopt/terms.rs`); this scalar form is the reference its tests compare against.
+/// `model`, and its gradient with respect to `h`, in `f64`: [`capsule_contact`] and
+/// [`linear_contact`] in double precision, one pair at a time, the reference the tests of the
+/// shader, the twin and ContactOpt's loss compare against (not used by the engine itself).
 #[inline(always)]
 pub fn contact_value(model: &ContactModel, h: DVec3, o: DVec3, n: DVec3) -> (f64, DVec3) {
     match *model {

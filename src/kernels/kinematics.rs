@@ -86,25 +86,8 @@ pub struct LinkPose {
     pub translation: [f32; 4],
 }
 
-/// Mirrors WGSL `PointOnLink`: a point and normal fixed in a link's frame.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct PointOnLink {
-    /// Position in the link frame, metres.
-    pub position: [f32; 3],
-    /// Link index.
-    pub link: u32,
-    /// Unit normal in the link frame.
-    pub normal: [f32; 3],
-    _pad: u32,
-}
-
-impl PointOnLink {
-    /// A point with its normal on link `link`.
-    pub fn new(link: u32, position: [f32; 3], normal: [f32; 3]) -> Self {
-        PointOnLink { position, link, normal, _pad: 0 }
-    }
-}
+/// Mirrors WGSL `PointOnLink` (defined with the surfaces it samples, in [`crate::robot::surface`]).
+pub use crate::robot::surface::PointOnLink;
 
 /// A robot's joints flattened for the kernels.
 #[derive(Clone, Debug)]

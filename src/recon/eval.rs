@@ -16,9 +16,8 @@ use crate::error::{Error, Result};
 use crate::geom::objects::bundled_object;
 use crate::geom::pose_from_rows;
 use crate::gpu::Backend;
-use crate::io::read_npy_f32;
 use crate::linalg::median;
-use crate::synth::{Scene, synthesize};
+use crate::synth::{CaptureTruth, Scene, synthesize};
 
 /// Errors of one reconstructed capture (medians over frames).
 #[derive(Clone, Debug, Serialize)]
@@ -49,58 +48,47 @@ pub struct ReconErrors {
 
 /// Reconstructs the synthetic capture in `dir` and compares it with its `truth/`.
 pub fn eval_capture(backend: &Backend, dir: &Path, options: &ReconOptions) -> Result<ReconErrors> {
-    let truth_path = dir.join("truth/truth.json");
-    let text = std::fs::read_to_string(&truth_path).map_err(|e| Error::io(&truth_path, e))?;
-    let truth: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| Error::Format { path: truth_path.clone(), message: e.to_string() })?;
-    let bad = |what: &str| Error::Format { path: truth_path.clone(), message: format!("missing or malformed {what}") };
-    let rows = |v: &serde_json::Value, what: &str| -> Result<glam::DAffine3> {
-        let rows: [[f64; 4]; 4] = serde_json::from_value(v.clone()).map_err(|_| bad(what))?;
-        Ok(pose_from_rows(&rows))
-    };
+    let truth = CaptureTruth::read(dir)?;
     let trajectory = reconstruct(backend, dir, options)?;
-    let object = bundled_object(truth["object"].as_str().ok_or_else(|| bad("object"))?)?;
-    let mesh_scale = truth["mesh_scale"].as_f64().ok_or_else(|| bad("mesh_scale"))?;
-    let object_T_mesh = rows(&truth["object_T_mesh"], "object_T_mesh")?;
+    let object = bundled_object(&truth.object)?;
+    let object_T_mesh = pose_from_rows(&truth.object_t_mesh);
     let mesh_R_object = DQuat::from_affine3(&object_T_mesh.inverse());
-    let world_T_cam = rows(&truth["world_T_cam"], "world_T_cam")?;
-    let frames = truth["frames"].as_array().ok_or_else(|| bad("frames"))?;
-    let (shape, joints) = read_npy_f32(&dir.join("truth/hand_joints.npy"))?;
-    if shape != [trajectory.frames, 21, 3] || frames.len() != trajectory.frames {
-        return Err(bad("frames (count differs from the capture)"));
+    let world_T_cam = pose_from_rows(&truth.world_t_cam);
+    if truth.frames.len() != trajectory.frames {
+        return Err(Error::Format {
+            path: dir.join("truth/truth.json"),
+            message: format!("{} frames, the capture has {}", truth.frames.len(), trajectory.frames),
+        });
     }
     let cam_T_world = world_T_cam.inverse();
     let (mut translation, mut rotation, mut before, mut after) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for (f, result) in trajectory.per_frame.iter().enumerate() {
-        let cam_T_mesh = rows(&frames[f]["cam_T_mesh"], "cam_T_mesh")?;
+        let cam_T_mesh = pose_from_rows(&truth.frames[f].cam_t_mesh);
         translation.push((result.cam_T_mesh.translation - cam_T_mesh.translation).length());
         let estimated = DQuat::from_affine3(&result.cam_T_mesh) * mesh_R_object;
         let true_rotation = DQuat::from_affine3(&cam_T_mesh) * mesh_R_object;
         rotation.push(object.symmetry.angle_between(estimated, true_rotation).to_degrees());
-        let o = f * 63;
-        let root =
-            cam_T_world.transform_point3(DVec3::new(joints[o].into(), joints[o + 1].into(), joints[o + 2].into()));
+        // The true joints are never missing: a synthetic hand is always there.
+        let Some(true_joints) = truth.hand_joints[f] else { continue };
+        let root = cam_T_world.transform_point3(true_joints[0]);
         if let (Some(raw), Some(corrected)) = (result.hand_raw_cam, result.hand_cam) {
             before.push((raw[0].z - root.z).abs());
             after.push((corrected[0].z - root.z).abs());
         }
     }
-    let in_the_wild = truth["in_the_wild"].as_bool().unwrap_or(false);
-    let gravity: [f64; 3] = serde_json::from_value(truth["gravity_cam"].clone()).map_err(|_| bad("gravity_cam"))?;
     let gravity_error =
-        DVec3::from_array(trajectory.gravity_cam).angle_between(DVec3::from_array(gravity)).to_degrees();
-    let t = |key: &str| truth[key].as_i64().ok_or_else(|| bad(key));
+        DVec3::from_array(trajectory.gravity_cam).angle_between(DVec3::from_array(truth.gravity_cam)).to_degrees();
     Ok(ReconErrors {
-        scene: truth["scene"].as_str().unwrap_or("?").to_string(),
-        in_the_wild,
-        scale_error: (trajectory.scale / mesh_scale - 1.0).abs(),
+        scene: truth.scene.clone(),
+        in_the_wild: truth.in_the_wild,
+        scale_error: (trajectory.scale / truth.mesh_scale - 1.0).abs(),
         translation_error: median(translation),
         rotation_error_deg: median(rotation),
         hand_depth_before: median(before),
         hand_depth_after: median(after),
-        gravity_error_deg: in_the_wild.then_some(gravity_error),
-        t1_error: trajectory.t1 as i64 - t("t1")?,
-        t2_error: trajectory.t2 as i64 - t("t2")?,
+        gravity_error_deg: truth.in_the_wild.then_some(gravity_error),
+        t1_error: trajectory.t1 as i64 - truth.t1 as i64,
+        t2_error: trajectory.t2 as i64 - truth.t2 as i64,
         flagged_frames: trajectory.per_frame.iter().filter(|r| r.flags.iter().any(|f| f.starts_with("object"))).count(),
     })
 }
@@ -166,4 +154,65 @@ pub fn format_table(rows: &[ReconErrors]) -> String {
         m(&|r| r.t2_error.abs() as f64)
     );
     out
+}
+
+/// The ground truth of the synthetic capture in `dir` as a trajectory, for measuring what the
+/// later stages do with a perfect reconstruction: the true object pose per frame and the true
+/// metric mesh (the capture's mesh at its true scale), the true mass, t1 and t2, the true hand
+/// joints; no fitted hand model (`hand_q` is empty), every frame's `object_source` `truth`.
+/// Errors name the file: a capture without `truth/` or a malformed one.
+pub fn truth_trajectory(dir: &Path) -> Result<super::Trajectory> {
+    let truth = CaptureTruth::read(dir)?;
+    let manifest = crate::capture::read_manifest(dir)?;
+    let scale = truth.mesh_scale;
+    let world_T_cam = pose_from_rows(&truth.world_t_cam);
+    let frame_count = truth.frames.len();
+    let hand_world = truth.hand_joints.clone();
+    let cam_T_world = world_T_cam.inverse();
+    let mut world_T_object = Vec::with_capacity(frame_count);
+    let mut per_frame = Vec::with_capacity(frame_count);
+    for (frame, joints) in truth.frames.iter().zip(&hand_world) {
+        // The poses as the trajectory folder stores them (f32), so that the truth reads the same
+        // from memory and from its folder.
+        let stored: Vec<f32> = frame.world_t_mesh.iter().flatten().map(|v| *v as f32).collect();
+        world_T_object.push(super::trajectory::stored_pose(&stored));
+        per_frame.push(super::FrameResult {
+            hand_cam: joints.map(|j| j.map(|p| cam_T_world.transform_point3(p))),
+            hand_raw_cam: None,
+            hand_lambda: None,
+            cam_T_mesh: pose_from_rows(&frame.cam_t_mesh),
+            object_source: "truth".into(),
+            object_confidence: 1.0,
+            iou: 1.0,
+            depth_residual: 0.0,
+            hand_object_distance: None,
+            hand_fit_error: None,
+            flags: Vec::new(),
+        });
+    }
+    let mesh = crate::geom::TriMesh::load(&dir.join(&manifest.object.mesh))?;
+    let hand_scale = truth.hand_size_ratio;
+    let human = crate::human::HumanHand::new(&crate::human::HandShape::default().scaled(hand_scale), manifest.hand.side)?;
+    Ok(super::Trajectory {
+        frames: frame_count,
+        fps: manifest.fps,
+        scale,
+        scale_candidates: Vec::new(),
+        world_T_cam,
+        world_source: "synthetic truth".into(),
+        gravity_cam: truth.gravity_cam,
+        depth_scale_correction: 1.0,
+        t1: truth.t1,
+        t2: truth.t2,
+        object_mass: Some(truth.mass),
+        per_frame,
+        options: ReconOptions::default(),
+        hand_scale,
+        hand_side: manifest.hand.side,
+        hand_joint_names: human.model.actuated_names().iter().map(|s| s.to_string()).collect(),
+        hand_world,
+        hand_q: vec![None; frame_count],
+        world_T_object,
+        object_mesh: mesh.transformed(glam::Vec3::splat(scale as f32), &glam::DAffine3::IDENTITY),
+    })
 }

@@ -17,126 +17,106 @@
 //! 5. **Segments**: t1 (the hand within `t1_distance` of the object), t2 (the fingers have settled
 //!    on the object, just before it starts to move), and the manipulation [t2, T].
 //!
-//! The trajectory folder (`write`): `trajectory.json` (summary, conventions, segments, per-frame
-//! diagnostics and flags), `hand_joints.npy` (`F × 21 × 3`, world, metres; NaN where no hand),
-//! `hand_joints_cam.npy` (camera frame), `object_poses.npy` (`F × 4 × 4` row-major `world_T_mesh`;
-//! apply to the mesh scaled by `scale`), `object.obj` (the mesh in metres, its own frame),
-//! `hand_q.npy` (`F × 26`: the human hand model ([`crate::human`]) fitted to the joints, columns
-//! named by `hand_joint_names`, sized by `hand_scale`) and `hand_surface.npy` (`F × 800 × 6`:
-//! that model's surface points and normals in the world frame).
+//! The result, [`Trajectory`], and its folder are described in [`trajectory`].
 
 pub mod eval;
 pub mod frames;
 pub mod hand;
 pub mod object;
 pub mod plane;
+pub mod trajectory;
 
 use std::path::Path;
 
 use glam::{DAffine3, DQuat, DVec3, Vec3};
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::capture::{Intrinsics, read_manifest};
 use crate::error::{Error, Result};
-use crate::geom::{TriMesh, pose_from_rows, pose_rows};
+use crate::geom::{TriMesh, pose_from_rows};
 use crate::gpu::Backend;
-use crate::io::{write_atomically, write_npy_f32, write_obj};
 use frames::{Frame, back_project, dilate};
 use object::{Agreement, ObjectModel};
+pub use trajectory::{FrameResult, Trajectory};
 
-/// Thresholds of reconstruction (defaults suit table-top videos at 30 fps).
-#[derive(Clone, Debug, Serialize)]
+/// Thresholds of reconstruction (defaults suit table-top videos at 30 fps, objects of 5–25 cm
+/// at 0.3–1 m from the camera). Written into `trajectory.json`; a field missing there takes its
+/// default.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
 pub struct ReconOptions {
     /// t1: the first frame with the hand's surface (a joint less its skin) this close to the
-    /// object surface, metres.
+    /// object surface, metres. Default 8 mm: within the depth noise of touching.
     pub t1_distance: f64,
     /// The object has started to move once displaced this far from its rest pose, metres.
+    /// Default 1 cm: above the pose jitter of ICP on a still object (a few mm).
     pub onset_displacement: f64,
+    /// A frame can be a key frame when its mask has at least this many pixels with depth.
+    /// Default 50: fewer do not constrain a scale.
+    pub min_object_pixels: usize,
+    /// Key frames the scale is fitted over (the most visible of the first quarter). Default 6:
+    /// single masks are biased (a one-pixel dilation changes a 6 cm object's apparent size by 3 %).
+    pub key_frames: usize,
+    /// Support-plane RANSAC inlier distance, metres. Default 1 cm: depth noise at a metre.
+    pub plane_inlier_distance: f64,
+    /// The calibrated table corrects the depth scale only when the fitted plane's normal is
+    /// within this angle of the calibrated one, degrees. Default 3°.
+    pub depth_scale_max_angle_deg: f64,
+    /// … and the ratio of their distances is within this range. Default 0.8–1.25: a larger
+    /// disagreement means the plane seen is not the calibrated table.
+    pub depth_scale_ratio: (f64, f64),
+    /// Object depth points sampled per frame for ICP. Default 800.
+    pub icp_points: usize,
+    /// ICP iterations at the first key frame (from the scale fit's pose). Default 10.
+    pub icp_iterations_first: usize,
+    /// ICP iterations per tracked frame (from the previous frame's pose). Default 15.
+    pub icp_iterations: usize,
+    /// ICP trimming distance: correspondences farther apart are dropped, metres. Default 2 cm.
+    pub icp_trim: f64,
+    /// Frames with fewer object points are not fitted (they follow the hand or keep the pose).
+    /// Default 30.
+    pub min_fit_points: usize,
+    /// Points for full confidence: a fit's confidence is its inlier fraction × min(1, points /
+    /// this). Default 200.
+    pub confident_points: usize,
+    /// A tracked fit is kept when its inlier fraction exceeds this. Default 0.3.
+    pub track_min_inliers: f64,
+    /// … it moved less than this from the previous frame, metres. Default 5 cm (1.5 m/s at 30 fps).
+    pub track_max_step: f64,
+    /// … and turned less than this, degrees. Default 30°.
+    pub track_max_turn_deg: f64,
+    /// An unfitted frame follows the hand's rigid motion when a hand joint is this close to the
+    /// object, metres. Default 3 cm.
+    pub hand_carry_distance: f64,
+    /// Range of the fitted hand size relative to the default adult hand. Default 0.6–1.5
+    /// (children to large adults).
+    pub hand_scale_range: (f64, f64),
 }
 
 impl Default for ReconOptions {
     fn default() -> Self {
-        ReconOptions { t1_distance: 0.008, onset_displacement: 0.01 }
+        ReconOptions {
+            t1_distance: 0.008,
+            onset_displacement: 0.01,
+            min_object_pixels: 50,
+            key_frames: 6,
+            plane_inlier_distance: 0.01,
+            depth_scale_max_angle_deg: 3.0,
+            depth_scale_ratio: (0.8, 1.25),
+            icp_points: 800,
+            icp_iterations_first: 10,
+            icp_iterations: 15,
+            icp_trim: 0.02,
+            min_fit_points: 30,
+            confident_points: 200,
+            track_min_inliers: 0.3,
+            track_max_step: 0.05,
+            track_max_turn_deg: 30.0,
+            hand_carry_distance: 0.03,
+            hand_scale_range: (0.6, 1.5),
+        }
     }
-}
-
-/// One frame of the trajectory.
-#[derive(Clone, Debug, Serialize)]
-pub struct FrameResult {
-    /// Hand joints, camera frame, corrected and smoothed (None: no hand).
-    #[serde(skip)]
-    pub hand_cam: Option<[DVec3; 21]>,
-    /// Hand joints from the perception output alone (before depth correction).
-    #[serde(skip)]
-    pub hand_raw_cam: Option<[DVec3; 21]>,
-    /// Depth correction applied to the hand (smoothed λ).
-    pub hand_lambda: Option<f64>,
-    /// `cam_T_mesh` of the scaled mesh.
-    #[serde(skip)]
-    pub cam_T_mesh: DAffine3,
-    /// How the object pose was found: `icp`, `hand` (moved with the hand) or `held` (kept).
-    pub object_source: &'static str,
-    /// Object fit confidence 0…1 (matched fraction × coverage).
-    pub object_confidence: f64,
-    /// Silhouette IoU of the rendered object with the mask.
-    pub iou: f64,
-    /// Median depth residual on the object, metres.
-    pub depth_residual: f64,
-    /// Least distance of the hand's surface (joints less their skin) to the object surface, metres.
-    pub hand_object_distance: Option<f64>,
-    /// Mean distance of the fitted hand model's joints from the reconstructed joints, metres.
-    pub hand_fit_error: Option<f64>,
-    /// Problems of this frame.
-    pub flags: Vec<String>,
-}
-
-/// A reconstructed hand–object trajectory.
-#[derive(Clone, Debug, Serialize)]
-pub struct Trajectory {
-    /// Frames.
-    pub frames: usize,
-    /// Frames per second.
-    pub fps: f64,
-    /// Metres per mesh unit.
-    pub scale: f64,
-    /// Scales tried and their scores.
-    pub scale_candidates: Vec<(f64, f64)>,
-    /// `world_T_cam` (the world is z up, gravity −z).
-    #[serde(skip)]
-    pub world_T_cam: DAffine3,
-    /// Where the world frame came from.
-    pub world_source: String,
-    /// Gravity in the camera frame (unit).
-    pub gravity_cam: [f64; 3],
-    /// Factor the depth was divided by (1 if not corrected).
-    pub depth_scale_correction: f64,
-    /// Grasp start.
-    pub t1: usize,
-    /// Last frame before the object moves (stable grasp).
-    pub t2: usize,
-    /// The object's mass from the capture's manifest, kg (grasp checks use it; none: their
-    /// protocol's density).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub object_mass: Option<f64>,
-    /// Per-frame results.
-    pub per_frame: Vec<FrameResult>,
-    /// The options used.
-    pub options: ReconOptions,
-    /// Size of the fitted human hand model relative to the default adult hand.
-    pub hand_scale: f64,
-    /// Which hand (`"right"` or `"left"`).
-    pub hand_side: String,
-    /// Joint names of the fitted hand model, in `hand_q.npy` column order.
-    pub hand_joint_names: Vec<String>,
-    /// Fitted hand model configuration per frame.
-    #[serde(skip)]
-    pub hand_q: Vec<Option<Vec<f64>>>,
-    /// The fitted human hand model.
-    #[serde(skip)]
-    pub human: crate::human::HumanHand,
-    #[serde(skip)]
-    mesh: TriMesh,
 }
 
 /// Joints that move rigidly with the palm (wrist and finger bases).
@@ -174,15 +154,18 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
     let early = (manifest.frames / 4).max(3).min(manifest.frames);
     let mut ranked: Vec<(usize, usize)> = (0..early).map(|f| (visible(&frames[f]), f)).collect();
     ranked.sort_by(|a, b| b.cmp(a));
-    if ranked.first().is_none_or(|r| r.0 < 50) {
+    if ranked.first().is_none_or(|r| r.0 < options.min_object_pixels) {
         return Err(Error::InvalidValue {
             what: format!("capture {}", dir.display()),
             problem: format!("the object is not visible in any of the first {early} frames (empty masks or no depth)"),
         });
     }
-    // Several: single masks are biased (a one-pixel dilation alone changes a 6 cm object's
-    // apparent size by 3 %).
-    let keyframes: Vec<usize> = ranked.iter().take(6).filter(|r| r.0 >= 50).map(|r| r.1).collect();
+    let keyframes: Vec<usize> = ranked
+        .iter()
+        .take(options.key_frames.max(1))
+        .filter(|r| r.0 >= options.min_object_pixels)
+        .map(|r| r.1)
+        .collect();
 
     // Support plane in the first key frame, from pixels away from object and hand.
     let plane_points = |frame: &Frame, object_depth: f64| -> Vec<DVec3> {
@@ -205,7 +188,7 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
         z[z.len() / 2]
     };
     let known_up = manifest.gravity_cam.map(|g| -DVec3::from_array(g).normalize());
-    let plane = plane::support_plane(&plane_points(&frames[keyframes[0]], object_depth), 0.01, known_up, 7);
+    let plane = plane::support_plane(&plane_points(&frames[keyframes[0]], object_depth), options.plane_inlier_distance, known_up, 7);
 
     // Depth scale from a calibrated table.
     let mut depth_scale_correction = 1.0;
@@ -217,7 +200,8 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
             (normal, offset) = (-normal, -offset);
         }
         let ratio = plane.offset / offset;
-        if normal.angle_between(plane.normal) < 3f64.to_radians() && (0.8..1.25).contains(&ratio) {
+        let (lo, hi) = options.depth_scale_ratio;
+        if normal.angle_between(plane.normal) < options.depth_scale_max_angle_deg.to_radians() && (lo..hi).contains(&ratio) {
             depth_scale_correction = ratio;
             let factor = (1.0 / ratio) as f32;
             frames.par_iter_mut().for_each(|f| f.depth.iter_mut().for_each(|z| *z *= factor));
@@ -289,29 +273,32 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
     let order: Vec<(usize, usize)> =
         (start + 1..n).map(|f| (f - 1, f)).chain((0..start).rev().map(|f| (f + 1, f))).collect();
     {
-        let points = object::observed_points(&frames[start], &k, w, h, 800);
-        let fit = object::icp(&model, scale, &points, scale_fit.cam_T_mesh, 10, 0.02);
+        let points = object::observed_points(&frames[start], &k, w, h, options.icp_points);
+        let fit = object::icp(&model, scale, &points, scale_fit.cam_T_mesh, options.icp_iterations_first, options.icp_trim);
         poses[start] = fit.cam_T_mesh;
-        confidence[start] = fit.inliers * (points.len() as f64 / 200.0).min(1.0);
+        confidence[start] = fit.inliers * (points.len() as f64 / options.confident_points as f64).min(1.0);
     }
     for (previous, frame) in order {
         let prior = poses[previous];
-        let points = object::observed_points(&frames[frame], &k, w, h, 800);
-        let fit = (points.len() >= 30).then(|| object::icp(&model, scale, &points, prior, 15, 0.02));
+        let points = object::observed_points(&frames[frame], &k, w, h, options.icp_points);
+        let fit = (points.len() >= options.min_fit_points)
+            .then(|| object::icp(&model, scale, &points, prior, options.icp_iterations, options.icp_trim));
         let plausible = fit.is_some_and(|f| {
             let moved = (f.cam_T_mesh.translation - prior.translation).length();
             let turned =
                 crate::geom::rotation_angle_between(DQuat::from_affine3(&f.cam_T_mesh), DQuat::from_affine3(&prior));
-            f.inliers > 0.3 && moved < 0.05 && turned < 30f64.to_radians()
+            f.inliers > options.track_min_inliers
+                && moved < options.track_max_step
+                && turned < options.track_max_turn_deg.to_radians()
         });
         if let (true, Some(fit)) = (plausible, fit) {
             poses[frame] = fit.cam_T_mesh;
-            confidence[frame] = fit.inliers * (points.len() as f64 / 200.0).min(1.0);
+            confidence[frame] = fit.inliers * (points.len() as f64 / options.confident_points as f64).min(1.0);
             continue;
         }
         // Follow the hand's rigid motion when it is at the object, else keep the pose.
         let near = hand_cam[frame].zip(hand_cam[previous]).filter(|(a, _)| {
-            a.iter().any(|p| object::placed_distance(&model, scale, &prior, *p).is_some_and(|d| d < 0.03))
+            a.iter().any(|p| object::placed_distance(&model, scale, &prior, *p).is_some_and(|d| d < options.hand_carry_distance))
         });
         match near {
             Some((now, before)) => {
@@ -380,21 +367,21 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
     let default_sum = bone_sum(&default_hand.keypoints(&default_hand.model.configuration(&Default::default())?));
     let mut ratios: Vec<f64> = hand_cam.iter().flatten().map(|j| bone_sum(j) / default_sum).collect();
     ratios.sort_by(f64::total_cmp);
-    let hand_scale = ratios.get(ratios.len() / 2).copied().unwrap_or(1.0).clamp(0.6, 1.5);
+    let hand_scale = ratios.get(ratios.len() / 2).copied().unwrap_or(1.0).clamp(options.hand_scale_range.0, options.hand_scale_range.1);
     let human = crate::human::HumanHand::new(&default_shape.scaled(hand_scale), manifest.hand.side)?;
-    let fitter = crate::retarget::Retargeter::for_human(&human, Default::default())?;
+    let fitter = crate::robot::ik::Retargeter::for_human(&human, Default::default())?;
     let world_targets: Vec<Option<[DVec3; 21]>> =
         hand_cam.iter().map(|h| h.map(|j| j.map(|p| world_T_cam.transform_point3(p)))).collect();
     let rest = human.model.configuration(&Default::default())?;
     let fits = fitter.solve_sequence(&world_targets, &rest)?;
 
-    let per_frame = (0..n)
+    let per_frame: Vec<FrameResult> = (0..n)
         .map(|f| FrameResult {
             hand_cam: hand_cam[f],
             hand_raw_cam: estimates[f].as_ref().map(|e| e.joints_raw),
             hand_lambda: lambda_smooth[f].is_finite().then_some(lambda_smooth[f]),
             cam_T_mesh: poses[f],
-            object_source: sources[f],
+            object_source: sources[f].to_string(),
             object_confidence: confidence[f],
             iou: agreement[f].iou,
             depth_residual: agreement[f].depth_residual,
@@ -403,6 +390,8 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
             flags: std::mem::take(&mut frames[f].flags),
         })
         .collect();
+    let hand_world = Trajectory::hand_world_from_cam(&world_T_cam, &per_frame);
+    let world_T_object = per_frame.iter().map(|r| world_T_cam * r.cam_T_mesh).collect();
     Ok(Trajectory {
         frames: n,
         fps: manifest.fps,
@@ -417,12 +406,13 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
         object_mass: manifest.object.mass,
         per_frame,
         options: options.clone(),
-        mesh,
+        object_mesh: mesh.transformed(Vec3::splat(scale as f32), &DAffine3::IDENTITY),
         hand_scale,
-        hand_side: if manifest.hand.side == crate::capture::Side::Right { "right" } else { "left" }.to_string(),
+        hand_side: manifest.hand.side,
         hand_joint_names: human.model.actuated_names().iter().map(|s| s.to_string()).collect(),
         hand_q: fits.into_iter().map(|s| s.map(|s| s.q)).collect(),
-        human,
+        hand_world,
+        world_T_object,
     })
 }
 
@@ -511,94 +501,6 @@ fn grasp_end(
         a += 0.5;
     }
     (best.1.round() as usize).clamp(t1, n - 1)
-}
-
-#[derive(Serialize)]
-struct Summary<'a> {
-    format: &'static str,
-    conventions: &'static str,
-    #[serde(flatten)]
-    trajectory: &'a Trajectory,
-    #[serde(rename = "world_T_cam")]
-    world_t_cam: [[f64; 4]; 4],
-    manipulation: [usize; 2],
-}
-
-impl Trajectory {
-    /// `world_T_mesh` of frame `f` (apply to the mesh scaled by [`Trajectory::scale`]).
-    pub fn world_T_mesh(&self, f: usize) -> DAffine3 {
-        self.world_T_cam * self.per_frame[f].cam_T_mesh
-    }
-
-    /// Writes the trajectory folder `out` (assembled under `out.partial`, then renamed; an
-    /// existing trajectory folder is replaced).
-    pub fn write(&self, out: &Path) -> Result<()> {
-        crate::io::write_dir_atomically(out, "trajectory.json", |staging| {
-            let summary = Summary {
-                format: "vm-engine trajectory 1",
-                conventions: "metres; world z up (gravity -z); poses row-major 4x4 a_T_b mapping b to a; camera frame OpenCV (x right, y down, z forward); joints in MediaPipe/HaMeR order",
-                trajectory: self,
-                world_t_cam: pose_rows(&self.world_T_cam),
-                manipulation: [self.t2, self.frames - 1],
-            };
-            let json = serde_json::to_string_pretty(&summary)
-                .map_err(|e| Error::Format { path: staging.join("trajectory.json"), message: e.to_string() })?;
-            write_atomically(&staging.join("trajectory.json"), json.as_bytes())?;
-            let joints = |frame: &dyn Fn(&FrameResult) -> Option<[DVec3; 21]>| -> Vec<f32> {
-                self.per_frame
-                    .iter()
-                    .flat_map(|r| match frame(r) {
-                        Some(j) => j.iter().flat_map(|p| p.to_array()).map(|v| v as f32).collect::<Vec<_>>(),
-                        None => vec![f32::NAN; 63],
-                    })
-                    .collect()
-            };
-            let world = |r: &FrameResult| r.hand_cam.map(|j| j.map(|p| self.world_T_cam.transform_point3(p)));
-            write_npy_f32(&staging.join("hand_joints.npy"), &[self.frames, 21, 3], &joints(&world))?;
-            write_npy_f32(
-                &staging.join("hand_joints_cam.npy"),
-                &[self.frames, 21, 3],
-                &joints(&|r: &FrameResult| r.hand_cam),
-            )?;
-            let poses: Vec<f32> = (0..self.frames)
-                .flat_map(|f| {
-                    pose_rows(&self.world_T_mesh(f)).into_iter().flatten().map(|v| v as f32).collect::<Vec<_>>()
-                })
-                .collect();
-            write_npy_f32(&staging.join("object_poses.npy"), &[self.frames, 4, 4], &poses)?;
-            let dof = self.hand_joint_names.len();
-            let q: Vec<f32> = self
-                .hand_q
-                .iter()
-                .flat_map(|q| match q {
-                    Some(q) => q.iter().map(|v| *v as f32).collect::<Vec<_>>(),
-                    None => vec![f32::NAN; dof],
-                })
-                .collect();
-            write_npy_f32(&staging.join("hand_q.npy"), &[self.frames, dof], &q)?;
-            let surface = self.human.surface(800)?;
-            let mut values = Vec::with_capacity(self.frames * surface.len() * 6);
-            for q in &self.hand_q {
-                match q {
-                    Some(q) => {
-                        let poses = self.human.model.forward(q);
-                        for p in surface.iter() {
-                            let pose = poses[p.link as usize];
-                            let x = pose.transform_point3(Vec3::from(p.position).as_dvec3());
-                            let n = pose.transform_vector3(Vec3::from(p.normal).as_dvec3());
-                            values.extend(x.to_array().into_iter().chain(n.to_array()).map(|v| v as f32));
-                        }
-                    }
-                    None => values.extend(std::iter::repeat_n(f32::NAN, surface.len() * 6)),
-                }
-            }
-            write_npy_f32(&staging.join("hand_surface.npy"), &[self.frames, surface.len(), 6], &values)?;
-            write_obj(
-                &staging.join("object.obj"),
-                &self.mesh.transformed(Vec3::splat(self.scale as f32), &DAffine3::IDENTITY),
-            )
-        })
-    }
 }
 
 #[cfg(test)]

@@ -317,7 +317,7 @@ pub fn optimality_gap(
         let mut solutions = Vec::with_capacity(frames.len());
         let mut state = super::PilotState::default();
         let mut previous: Option<Vec<f64>> = None;
-        let mut memory = super::SequenceMemory::default();
+        let mut memory = crate::robot::ik::SequenceMemory::default();
         for targets in frames {
             states.push(state.clone());
             let solution = solver.sequence_step(targets, previous.as_deref(), q_rest, &mut state, &mut memory)?;
@@ -344,7 +344,7 @@ pub fn optimality_gap(
     residuals.sort_by(f64::total_cmp);
     let at = |v: &[f64], q: f64| v.get(((v.len() as f64 - 1.0) * q).round() as usize).copied().unwrap_or(f64::NAN);
     Ok(GapReport {
-        hand: solver.model.name.clone(),
+        hand: solver.model().name.clone(),
         mode: name.to_string(),
         frames: gaps.len(),
         median: at(&gaps, 0.5),
@@ -379,3 +379,47 @@ pub fn format_gaps(reports: &[GapReport]) -> String {
     out.push_str("gap: the sequence's objective against the best of many cold starts on the same frame, as an equivalent RMS residual (positive: the sequence is worse)\n");
     out
 }
+
+/// What `vm-engine eval retarget` measures: every bundled hand's [`report`] on 8 smooth synthetic
+/// sequences (300 frames) and the true hand joints of the synthetic captures in `captures`, and,
+/// with `gap_starts > 0`, every objective's [`optimality_gap`] on 4 fast, varied sequences (240
+/// frames) from that many cold starts per frame. `scaling` and `temporal_weight` replace the
+/// defaults (each hand's suggested scaling, the solver's weight). Returns the reports, the gaps
+/// and each hand's scaling. Errors: a capture without truth, a solver error.
+pub fn evaluate_bundled(
+    captures: &[std::path::PathBuf],
+    scaling: Option<f64>,
+    temporal_weight: Option<f64>,
+    gap_starts: u64,
+) -> Result<(Vec<RetargetReport>, Vec<GapReport>, Vec<(String, f64)>)> {
+    let mut sequences: Vec<Vec<Option<[DVec3; 21]>>> = (0..8)
+        .map(|seed| synthetic_motion(300, 1.0, seed).map(|m| m.into_iter().map(Some).collect()))
+        .collect::<Result<_>>()?;
+    for dir in captures {
+        sequences.push(crate::synth::CaptureTruth::read(dir)?.hand_joints);
+    }
+    let motion: Vec<Vec<[DVec3; 21]>> =
+        if gap_starts > 0 { (0..4).map(|seed| varied_motion(240, 1.0, seed)).collect::<Result<_>>()? } else { Vec::new() };
+    let (mut reports, mut gaps, mut scalings) = (Vec::new(), Vec::new(), Vec::new());
+    for name in Hand::bundled_names() {
+        let hand = Hand::find(name)?;
+        let scale = match scaling {
+            Some(s) => s,
+            None => Retargeter::suggested_scaling(&hand)?,
+        };
+        scalings.push((name.to_string(), scale));
+        let mut options = RetargetOptions { scaling_factor: scale, ..Default::default() };
+        if let Some(w) = temporal_weight {
+            options.temporal_weight = w;
+        }
+        reports.push(report(&hand, &sequences, &options)?);
+        if gap_starts > 0 {
+            let rest = hand.model.configuration(&Default::default())?;
+            for (mode, solver) in objectives(&hand, &options)? {
+                gaps.push(optimality_gap(mode, &solver, &motion, &rest, gap_starts)?);
+            }
+        }
+    }
+    Ok((reports, gaps, scalings))
+}
+

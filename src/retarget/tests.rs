@@ -1,7 +1,8 @@
 use super::*;
-use crate::human::{HandShape, Side};
+use crate::human::{HandShape, Side, read_joint_frames};
 use crate::rng::Rng;
-use crate::robot::LoadOptions;
+use crate::robot::{LoadOptions, RobotModel};
+use glam::DVec3;
 
 fn random_configuration(model: &RobotModel, rng: &mut Rng) -> Vec<f64> {
     model
@@ -273,23 +274,6 @@ fn left_human_hands_retarget_onto_the_mirrored_robot_hand_like_right_ones() {
         assert!((on_left - on_right).abs() <= 0.1 * on_right + 2e-4, "{name}: {on_left} against {on_right}");
         assert!(on_wrong > 1.5 * on_right, "{name}: the wrong side fits as well ({on_wrong} against {on_right})");
     }
-}
-
-#[test]
-fn trajectory_sides_are_read_and_checked() {
-    let dir = std::env::temp_dir().join(format!("vm-side-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let write = |text: &str| std::fs::write(dir.join("trajectory.json"), text).unwrap();
-    write(r#"{"hand_side": "left"}"#);
-    assert!(trajectory_hand_is_left(&dir).unwrap());
-    write(r#"{"frames": 3}"#);
-    assert!(!trajectory_hand_is_left(&dir).unwrap(), "no side: a right hand");
-    write(r#"{"hand_side": "both"}"#);
-    let err = trajectory_hand_is_left(&dir).unwrap_err().to_string();
-    assert!(err.contains("trajectory.json") && err.contains("both"), "{err}");
-    std::fs::remove_dir_all(&dir).unwrap();
-    let err = trajectory_hand_is_left(&dir).unwrap_err().to_string();
-    assert!(err.contains("trajectory.json"), "{err}");
 }
 
 /// The varied motion moves as a real hand does: fast (keypoints at metres per second), into a

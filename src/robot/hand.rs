@@ -88,6 +88,18 @@ impl Hand {
         BUNDLED.iter().map(|b| b.0).collect()
     }
 
+    /// The hand `spec` names, with the floating wrist: a `hand.toml` file if `spec` is a path
+    /// that exists, else a bundled hand's name (`leap`, `inspire`, `NAME_left`, …). Errors: an
+    /// unknown name, a file that does not load.
+    pub fn find(spec: &str) -> Result<Hand> {
+        let options = LoadOptions { floating_wrist: true, ..Default::default() };
+        if std::path::Path::new(spec).exists() {
+            Hand::load(std::path::Path::new(spec), &options)
+        } else {
+            Hand::bundled(spec, &options)
+        }
+    }
+
     /// A bundled hand (`"leap"` or `"inspire"`: right hands), compiled into the binary;
     /// `NAME_right` is the same hand and `NAME_left` its [`Hand::mirrored`] left hand.
     pub fn bundled(name: &str, options: &LoadOptions) -> Result<Hand> {
@@ -143,6 +155,16 @@ impl Hand {
         match self.is_left() {
             Some(is_left) if is_left != left => (self.mirrored(), true),
             _ => (self.clone(), false),
+        }
+    }
+
+    /// This hand as the side `name` says (`leap_left` asks for a left hand: the mirror image of
+    /// the bundled right LEAP), and whether it was mirrored; a name that says neither side keeps
+    /// this hand. What a grasp set or trajectory recorded for one hand is run on.
+    pub fn for_hand_named(&self, name: &str) -> (Hand, bool) {
+        match super::model::name_is_left(name) {
+            Some(left) => self.for_side(left),
+            None => (self.clone(), false),
         }
     }
 

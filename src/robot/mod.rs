@@ -21,6 +21,7 @@
 //! configurations at once.
 
 mod hand;
+pub mod ik;
 pub mod kinematics;
 mod load;
 pub mod model;

@@ -216,7 +216,7 @@ pub struct RobotModel {
         std::sync::Mutex<
             std::collections::HashMap<
                 super::surface::SurfaceOptions,
-                Arc<Vec<crate::kernels::kinematics::PointOnLink>>,
+                Arc<Vec<super::surface::PointOnLink>>,
             >,
         >,
     >,
@@ -329,7 +329,7 @@ impl RobotModel {
         &self,
     ) -> std::sync::MutexGuard<
         '_,
-        std::collections::HashMap<super::surface::SurfaceOptions, Arc<Vec<crate::kernels::kinematics::PointOnLink>>>,
+        std::collections::HashMap<super::surface::SurfaceOptions, Arc<Vec<super::surface::PointOnLink>>>,
     > {
         // Entries are inserted whole; a poisoned lock still holds a consistent map.
         self.surface_cache.lock().unwrap_or_else(|poisoned| poisoned.into_inner())

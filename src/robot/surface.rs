@@ -9,7 +9,6 @@ use glam::{DVec3, Vec3};
 use super::model::RobotModel;
 use crate::error::{Error, Result};
 use crate::geom::sampling::{farthest_point_indices, sample_surface};
-use crate::kernels::kinematics::PointOnLink;
 use crate::rng::Rng;
 
 /// Which geometry the points are sampled from.
@@ -97,5 +96,26 @@ impl RobotModel {
             .map(|p| poses[p.link as usize].transform_point3(DVec3::from_array(p.position.map(f64::from))).as_vec3())
             .collect();
         Ok(farthest_point_indices(&placed, options.count, 0).into_iter().map(|i| dense[i]).collect())
+    }
+}
+
+/// A point and normal fixed in a link's frame; the layout of WGSL `PointOnLink`
+/// (`shaders/kinematics.wgsl`), so arrays of it upload as they are.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct PointOnLink {
+    /// Position in the link frame, metres.
+    pub position: [f32; 3],
+    /// Link index.
+    pub link: u32,
+    /// Unit normal in the link frame.
+    pub normal: [f32; 3],
+    _pad: u32,
+}
+
+impl PointOnLink {
+    /// A point with its normal on link `link`.
+    pub fn new(link: u32, position: [f32; 3], normal: [f32; 3]) -> Self {
+        PointOnLink { position, link, normal, _pad: 0 }
     }
 }

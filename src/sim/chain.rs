@@ -31,6 +31,7 @@ use super::video::{JointSource, VideoPlacement, grasps_from_video};
 use super::{Protocol, SimHand, TrialResult};
 use crate::error::{Error, Result};
 use crate::gpu::Backend;
+use crate::recon::Trajectory;
 use crate::robot::Hand;
 use crate::synth::Scene;
 
@@ -93,60 +94,14 @@ pub struct ChainReport {
     pub videos: Vec<ChainVideo>,
 }
 
-/// Writes a trajectory folder of the scene's truth beside the capture in `capture`: the true
-/// object pose per frame, the true metric mesh (`object.obj` of the capture at its true scale),
-/// the true mass, t1 and t2; and the true hand joints. The chain's later steps read it as they
-/// read a reconstructed one.
-fn truth_trajectory(capture: &Path, out: &Path) -> Result<()> {
-    let truth_path = capture.join("truth/truth.json");
-    let text = std::fs::read_to_string(&truth_path).map_err(|e| Error::io(&truth_path, e))?;
-    let truth: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| Error::Format { path: truth_path.clone(), message: e.to_string() })?;
-    let bad = |what: &str| Error::Format { path: truth_path.clone(), message: format!("no {what}") };
-    let scale = truth["mesh_scale"].as_f64().ok_or_else(|| bad("mesh_scale"))?;
-    let frames = truth["frames"].as_array().ok_or_else(|| bad("frames"))?;
-    let mut poses = Vec::with_capacity(frames.len() * 16);
-    for frame in frames {
-        let rows = frame["world_T_mesh"].as_array().ok_or_else(|| bad("world_T_mesh"))?;
-        for row in rows {
-            for v in row.as_array().ok_or_else(|| bad("world_T_mesh rows"))? {
-                poses.push(v.as_f64().ok_or_else(|| bad("world_T_mesh values"))? as f32);
-            }
-        }
-    }
-    let manifest = crate::capture::read_manifest(capture)?;
-    let mesh = crate::geom::TriMesh::load(&capture.join(&manifest.object.mesh))?;
-    let summary = serde_json::json!({
-        "format": "vm-engine trajectory 1",
-        "source": "synthetic truth",
-        "frames": frames.len(),
-        "t1": truth["t1"],
-        "t2": truth["t2"],
-        "object_mass": truth["mass"],
-        "hand_side": if manifest.hand.side == crate::capture::Side::Left { "left" } else { "right" },
-    });
-    crate::io::write_dir_atomically(out, "trajectory.json", |staging| {
-        crate::io::write_atomically(&staging.join("trajectory.json"), summary.to_string().as_bytes())?;
-        crate::io::write_npy_f32(&staging.join("object_poses.npy"), &[frames.len(), 4, 4], &poses)?;
-        std::fs::copy(capture.join("truth/hand_joints.npy"), staging.join("hand_joints.npy"))
-            .map_err(|e| Error::io(&capture.join("truth/hand_joints.npy"), e))?;
-        crate::io::write_obj(
-            &staging.join("object.obj"),
-            &mesh.transformed(glam::Vec3::splat(scale as f32), &glam::DAffine3::IDENTITY),
-        )
-    })
-}
-
-/// Retargets the hand joints of trajectory `trajectory` onto `hand` (position mode, the
-/// suggested scaling) into the robot trajectory folder `out`.
+/// Retargets the hand joints of the trajectory folder `trajectory` onto `hand` (position mode,
+/// the suggested scaling) into the robot trajectory folder `out`.
 fn retarget(hand: &Hand, trajectory: &Path, out: &Path) -> Result<()> {
     use crate::retarget::{RetargetOptions, Retargeter};
-    let frames = crate::retarget::read_joint_frames(&trajectory.join("hand_joints.npy"))?;
+    let trajectory = Trajectory::read(trajectory)?;
     let scaling = Retargeter::suggested_scaling(hand)?;
     let solver = Retargeter::for_hand(hand, RetargetOptions { scaling_factor: scaling, ..Default::default() })?;
-    let rest = solver.model().configuration(&Default::default())?;
-    let solutions = solver.solve_sequence(&frames, &rest)?;
-    crate::retarget::write_robot_trajectory(out, &solver, &solutions)
+    crate::retarget::retarget_trajectory(&solver, &trajectory)?.write(out)
 }
 
 /// Robot-hand ContactOpt (rigid-hand preset with `options`' schedule) on [t1, t2] of
@@ -159,15 +114,15 @@ fn robot_contactopt(
     options: &crate::contactopt::ContactOptOptions,
 ) -> Result<()> {
     use crate::contactopt::{TargetSource, TrajectoryHand, refine_trajectory};
-    let q_path = robot.join("robot_q.npy");
-    let _ = refine_trajectory(
-        trajectory,
-        out,
+    let joints = crate::retarget::RobotTrajectory::read(robot)?;
+    refine_trajectory(
+        &Backend::Cpu,
+        &Trajectory::read(trajectory)?,
+        TrajectoryHand::Robot { model: &hand.model, joints: &joints },
         options,
-        TrajectoryHand::Robot { model: &hand.model, q_path: &q_path },
         &TargetSource::Estimate { reach: 0.01 },
-    )?;
-    Ok(())
+    )?
+    .write(out)
 }
 
 /// The paper's order: ContactOpt on the reconstructed *human* hand of `trajectory` over
@@ -181,61 +136,23 @@ fn human_contactopt_then_retarget(
     options: &crate::contactopt::ContactOptOptions,
 ) -> Result<PathBuf> {
     use crate::contactopt::{TargetSource, TrajectoryHand, refine_trajectory};
-    let refined = dir.join("human_contactopt");
-    let _ = refine_trajectory(
-        trajectory,
-        &refined,
-        options,
-        TrajectoryHand::Human,
-        &TargetSource::Estimate { reach: 0.01 },
-    )?;
-    let summary_path = trajectory.join("trajectory.json");
-    let text = std::fs::read_to_string(&summary_path).map_err(|e| Error::io(&summary_path, e))?;
-    let summary: serde_json::Value = serde_json::from_str(&text)
-        .map_err(|e| Error::Format { path: summary_path.clone(), message: e.to_string() })?;
-    let bad = |what: &str| Error::Format { path: summary_path.clone(), message: format!("no {what}") };
-    let t1 = summary["t1"].as_u64().ok_or_else(|| bad("t1"))? as usize;
-    let scale = summary["hand_scale"].as_f64().ok_or_else(|| bad("hand_scale"))?;
-    let side = if crate::retarget::trajectory_hand_is_left(trajectory)? {
-        crate::capture::Side::Left
-    } else {
-        crate::capture::Side::Right
-    };
-    let human = crate::human::HumanHand::new(&crate::human::HandShape::default().scaled(scale), side)?;
-    let q_path = refined.join("hand_q_opt.npy");
-    let (q_shape, q) = crate::io::read_npy_f32(&q_path)?;
-    let joints_path = trajectory.join("hand_joints.npy");
-    let (joints_shape, mut joints) = crate::io::read_npy_f32(&joints_path)?;
-    let dof = human.model.actuated_len();
-    if q_shape.len() != 2 || q_shape[1] != dof {
-        return Err(Error::Format { path: q_path, message: format!("shape {q_shape:?}, not N x {dof}") });
-    }
-    if joints_shape.len() != 3 || joints_shape[1..] != [21, 3] || t1 + q_shape[0] > joints_shape[0] {
-        return Err(Error::Format {
-            path: joints_path,
-            message: format!("shape {joints_shape:?}, not at least {} x 21 x 3", t1 + q_shape[0]),
-        });
-    }
-    for (row, values) in q.chunks_exact(dof).enumerate() {
-        if values.iter().all(|v| v.is_finite()) {
-            let configuration: Vec<f64> = values.iter().map(|&v| f64::from(v)).collect();
-            let frame = &mut joints[(t1 + row) * 63..(t1 + row + 1) * 63];
-            for (k, p) in human.keypoints(&configuration).iter().enumerate() {
-                frame[3 * k..3 * k + 3].copy_from_slice(&p.as_vec3().to_array());
-            }
+    let mut copy = Trajectory::read(trajectory)?;
+    let refined =
+        refine_trajectory(&Backend::Cpu, &copy, TrajectoryHand::Human, options, &TargetSource::Estimate { reach: 0.01 })?;
+    refined.write(&dir.join("human_contactopt"))?;
+    let human = copy.human()?;
+    let cam_T_world = copy.world_T_cam.inverse();
+    for frame in copy.grasp_segment() {
+        if let Some(q) = refined.q_at(frame) {
+            let joints: [glam::DVec3; 21] = human.keypoints(q);
+            // As the folder stores them (f32): the copy reads back what it holds.
+            let joints = joints.map(|p| p.as_vec3().as_dvec3());
+            copy.hand_world[frame] = Some(joints);
+            copy.per_frame[frame].hand_cam = Some(joints.map(|p| cam_T_world.transform_point3(p)));
         }
     }
     let out = dir.join("human_opt_trajectory");
-    crate::io::write_dir_atomically(&out, "trajectory.json", |staging| {
-        for entry in std::fs::read_dir(trajectory).map_err(|e| Error::io(trajectory, e))? {
-            let entry = entry.map_err(|e| Error::io(trajectory, e))?;
-            if entry.path().is_file() {
-                std::fs::copy(entry.path(), staging.join(entry.file_name()))
-                    .map_err(|e| Error::io(&entry.path(), e))?;
-            }
-        }
-        crate::io::write_npy_f32(&staging.join("hand_joints.npy"), &joints_shape, &joints)
-    })?;
+    copy.write(&out)?;
     retarget(hand, &out, &dir.join("human_opt_robot"))?;
     Ok(out)
 }
@@ -265,28 +182,32 @@ pub fn chain_from_capture(
         .and_then(|()| retarget(hand, &recon, &dir.join("robot")));
     match reconstructed {
         Ok(()) => {
-            let robot = JointSource::Retargeted(dir.join("robot"));
-            entries.insert(
-                "raw".into(),
-                take(&recon, std::slice::from_ref(&robot), &VideoPlacement::AsIs).map_err(|e| e.to_string()),
-            );
-            entries.insert(
-                "placed".into(),
-                take(&recon, std::slice::from_ref(&robot), &settle).map_err(|e| e.to_string()),
-            );
+            let robot = JointSource::read_retargeted(&dir.join("robot")).map_err(|e| e.to_string());
+            let with_robot = |sources: &dyn Fn(&JointSource) -> Result<Vec<JointSource>>,
+                              placement: &VideoPlacement|
+             -> std::result::Result<super::grasps::GraspRecord, String> {
+                let robot = robot.as_ref().map_err(Clone::clone)?;
+                sources(robot).and_then(|s| take(&recon, &s, placement)).map_err(|e| e.to_string())
+            };
+            entries.insert("raw".into(), with_robot(&|r| Ok(vec![r.clone()]), &VideoPlacement::AsIs));
+            entries.insert("placed".into(), with_robot(&|r| Ok(vec![r.clone()]), &settle));
             let refined =
                 robot_contactopt(hand, &recon, &dir.join("robot"), &dir.join("contactopt"), &options.contactopt)
+                    .map_err(|e| e.to_string())
                     .and_then(|()| {
-                        take(&recon, &[JointSource::ContactOpt(dir.join("contactopt")), robot.clone()], &settle)
+                        with_robot(
+                            &|r| Ok(vec![JointSource::read_contactopt(&dir.join("contactopt"))?, r.clone()]),
+                            &settle,
+                        )
                     });
-            entries.insert("contactopt".into(), refined.map_err(|e| e.to_string()));
+            entries.insert("contactopt".into(), refined);
             // The copied trajectory's mesh is the reconstruction's: the entry names that one, so
-            // that the set names one mesh per object (as `GraspSet::load` requires).
+            // that the set names one mesh per object (as `GraspSet::read` requires).
             let human_first = human_contactopt_then_retarget(hand, &recon, dir, &options.contactopt)
-                .and_then(|out| take(&out, &[JointSource::Retargeted(dir.join("human_opt_robot"))], &settle))
+                .and_then(|out| take(&out, &[JointSource::read_retargeted(&dir.join("human_opt_robot"))?], &settle))
                 .and_then(|mut record| {
                     let base = grasp_file.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-                    record.mesh = Some(super::video::relative_path(&recon.join("object.obj"), base)?);
+                    record.mesh = Some(super::video::relative_path(&Trajectory::object_mesh_path(&recon), base)?);
                     Ok(record)
                 });
             entries.insert("human_contactopt".into(), human_first.map_err(|e| e.to_string()));
@@ -340,15 +261,16 @@ fn run_video(
         grasps_from_video(sim_hand, trajectory, joints, None, placement, name, &grasp_file)
             .map(|mut e| e.remove(0).record)
     };
-    let truth_entry = truth_trajectory(&capture, &truth)
+    let truth_entry = crate::recon::eval::truth_trajectory(&capture)
+        .and_then(|t| t.write(&truth))
         .and_then(|()| retarget(hand, &truth, &dir.join("truth_robot")))
         .and_then(|()| {
             robot_contactopt(hand, &truth, &dir.join("truth_robot"), &dir.join("truth_contactopt"), &options.contactopt)
         })
         .and_then(|()| {
             let sources = [
-                JointSource::ContactOpt(dir.join("truth_contactopt")),
-                JointSource::Retargeted(dir.join("truth_robot")),
+                JointSource::read_contactopt(&dir.join("truth_contactopt"))?,
+                JointSource::read_retargeted(&dir.join("truth_robot"))?,
             ];
             take(&truth, &sources, &settle, "truth")
         });
@@ -368,7 +290,7 @@ fn run_video(
             order.push(variant.clone());
         }
     }
-    set.save(&grasp_file)?;
+    set.write(&grasp_file)?;
     let objects = set.mesh_objects(&grasp_file)?;
     let (outcomes, _) =
         super::eval::evaluate(&Backend::Cpu, sim_hand, &objects, &set, &grasp_file, &options.protocol, false)?;

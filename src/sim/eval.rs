@@ -113,7 +113,7 @@ pub fn evaluate(
     for (name, entries) in by_object {
         let object = &objects[name];
         let trials: Vec<Trial> = entries.iter().map(|e| e.2.clone()).collect();
-        let results = super::simulate_batch_on(backend, hand, object, &trials, protocol, record)?;
+        let results = super::simulate_batch(backend, hand, object, &trials, protocol, record)?;
         let mut rate = ObjectRate {
             object: name.into(),
             trials: 0,
@@ -145,6 +145,13 @@ pub fn evaluate(
     }
     outcomes.sort_by_key(|o| o.grasp);
     Ok((outcomes, rates))
+}
+
+/// Trials and successes over every object of `rates`, and the success rate (0 without trials).
+pub fn overall(rates: &[ObjectRate]) -> (usize, usize, f64) {
+    let trials: usize = rates.iter().map(|r| r.trials).sum();
+    let successes: usize = rates.iter().map(|r| r.successes).sum();
+    (trials, successes, if trials == 0 { 0.0 } else { successes as f64 / trials as f64 })
 }
 
 /// The Markdown table of `rates`: per object its trials, success rate, trials that started too

@@ -77,7 +77,7 @@ pub struct GraspSet {
 
 impl GraspSet {
     /// Reads and checks `path`: the format tag, finite values. Errors name the file and grasp.
-    pub fn load(path: &Path) -> Result<GraspSet> {
+    pub fn read(path: &Path) -> Result<GraspSet> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
         let set: GraspSet = serde_json::from_str(&text)
             .map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })?;
@@ -154,8 +154,24 @@ impl GraspSet {
             .collect()
     }
 
+    /// The set to add grasps of `hand` to: the one in `path` when `append` and it exists (it
+    /// must be of `hand`), else an empty one. Errors: a malformed file, another hand.
+    pub fn for_appending(path: &Path, hand: &str, append: bool) -> Result<GraspSet> {
+        if !(append && path.exists()) {
+            return Ok(GraspSet { format: FORMAT.into(), hand: hand.to_string(), grasps: Vec::new() });
+        }
+        let set = GraspSet::read(path)?;
+        if set.hand != hand {
+            return Err(Error::InvalidValue {
+                what: format!("grasp set {}", path.display()),
+                problem: format!("hand {:?}, not {hand:?}: append to a set of the same hand", set.hand),
+            });
+        }
+        Ok(set)
+    }
+
     /// Writes the set to `path` (atomically).
-    pub fn save(&self, path: &Path) -> Result<()> {
+    pub fn write(&self, path: &Path) -> Result<()> {
         let json = serde_json::to_string_pretty(self)
             .map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })?;
         crate::io::write_atomically(path, json.as_bytes())

@@ -53,9 +53,8 @@
 //! * the solve assembles only the lower triangle the Cholesky factorisation reads, and an
 //!   untouched object's solve runs as the 1 × 1 and 3 × 3 solves the dense one reduces to.
 //!
-//! Trials are independent: [`simulate_batch`] runs them in parallel on the CPU;
-//! [`simulate_batch_on`] steps them in lockstep around one GPU dispatch of the `sdf_sample`
-//! kernel per substep.
+//! Trials are independent: [`simulate_batch`] runs them in parallel on the CPU, and on a GPU
+//! steps them in lockstep around one dispatch of the `sdf_sample` kernel per substep.
 
 pub mod chain;
 pub mod eval;
@@ -1260,8 +1259,8 @@ pub fn squeeze_check(hand: &SimHand, object: &SimObject, trial: &Trial, protocol
     })
 }
 
-/// [`simulate`] for many trials, in parallel; results in input order, each its own `Result`.
-pub fn simulate_batch(
+/// [`simulate`] for many trials on the CPU, in parallel; results in input order.
+fn simulate_batch_cpu(
     hand: &SimHand,
     object: &SimObject,
     trials: &[Trial],
@@ -1275,13 +1274,14 @@ pub fn simulate_batch(
 /// Most trials one GPU batch steps together (one thread each, in lockstep).
 pub const GPU_BATCH: usize = 256;
 
-/// [`simulate_batch`] on `backend`. On the GPU, up to [`GPU_BATCH`] trials step in lockstep:
+/// [`simulate`] for many trials on `backend`; results in input order, each its own `Result`
+/// (a failed dispatch fails the batch). On the CPU trials run in parallel (rayon). On the GPU, up to [`GPU_BATCH`] trials step in lockstep:
 /// at every substep each trial hands its hand points (mesh frame) to a shared batch, and one
 /// `sdf_sample` dispatch samples all of them against the object's grid, resident on the device.
 /// Everything else (the 6 × 6 object step, the finger drives) stays on the CPU, per trial. The
 /// verdicts match the CPU path's; the samples can differ from it in the last bits (the GPU may
 /// fuse multiply-adds), so displacements agree to a tolerance (see `kernels-tests/sim.rs`).
-pub fn simulate_batch_on(
+pub fn simulate_batch(
     backend: &crate::Backend,
     hand: &SimHand,
     object: &SimObject,
@@ -1290,7 +1290,7 @@ pub fn simulate_batch_on(
     record: bool,
 ) -> Result<Vec<Result<TrialResult>>> {
     let ctx = match backend {
-        crate::Backend::Cpu => return Ok(simulate_batch(hand, object, trials, protocol, record)),
+        crate::Backend::Cpu => return Ok(simulate_batch_cpu(hand, object, trials, protocol, record)),
         crate::Backend::Gpu(ctx) => ctx,
     };
     let grid = crate::kernels::sdf::GpuSdf::new(ctx, &object.sdf)?;

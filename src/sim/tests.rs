@@ -240,8 +240,8 @@ fn generated_leap_grasps_on_ycb_and_bundled_objects() {
     let dir = std::env::temp_dir().join(format!("vm-engine-sim-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("grasps.json");
-    set.save(&path).unwrap();
-    let loaded = grasps::GraspSet::load(&path).unwrap();
+    set.write(&path).unwrap();
+    let loaded = grasps::GraspSet::read(&path).unwrap();
     assert_eq!(loaded, set);
     // `good` means good under videomanip: it holds there (the generator's squeeze check), and
     // `bad` does not.
@@ -260,8 +260,8 @@ fn generated_leap_grasps_on_ycb_and_bundled_objects() {
 
     // A joint the hand lacks, an object not given, a NaN: errors naming the file.
     let evaluate_saved = |bad: &grasps::GraspSet| {
-        bad.save(&path).unwrap();
-        let loaded = grasps::GraspSet::load(&path).unwrap();
+        bad.write(&path).unwrap();
+        let loaded = grasps::GraspSet::read(&path).unwrap();
         eval::evaluate(&crate::Backend::Cpu, &hand, &objects, &loaded, &path, &protocol, false).unwrap_err().to_string()
     };
     let mut bad = set.clone();
@@ -274,7 +274,7 @@ fn generated_leap_grasps_on_ycb_and_bundled_objects() {
     assert!(err.contains("teapot") && err.contains("grasp 1"), "{err}");
     let text = std::fs::read_to_string(&path).unwrap().replacen("\"wrist_tx\": ", "\"wrist_tx\": NaN, \"x\": ", 1);
     std::fs::write(&path, text).unwrap();
-    assert!(grasps::GraspSet::load(&path).unwrap_err().to_string().contains("grasps.json"));
+    assert!(grasps::GraspSet::read(&path).unwrap_err().to_string().contains("grasps.json"));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -296,7 +296,7 @@ fn cross_check(per_object: usize, specs: &[String]) -> Vec<(String, String, bool
         let key = eval::object_key(spec);
         let set = generate::grasp_set(&hand, "leap", &closed, &[(key.clone(), &object)], per_object, 11).unwrap();
         let trials = set.trials(&leap.model, Path::new("set")).unwrap();
-        let ours = simulate_batch(&hand, &object, &trials, &protocol, true);
+        let ours = simulate_batch(&crate::Backend::Cpu, &hand, &object, &trials, &protocol, true).unwrap();
         use rayon::prelude::*;
         let mass = object.mass_under(&protocol);
         let theirs: Vec<(bool, f64, f64)> =
@@ -614,27 +614,27 @@ fn grasp_sets_name_meshes_and_missing_ones_are_clear_errors() {
         grasps: vec![record("objects/cube.obj", Some(0.1))],
     };
     let path = dir.join("set.json");
-    set.save(&path).unwrap();
-    let loaded = grasps::GraspSet::load(&path).unwrap();
+    set.write(&path).unwrap();
+    let loaded = grasps::GraspSet::read(&path).unwrap();
     let objects = eval::resolve_objects(&loaded, &path, &[]).unwrap();
     assert_eq!(objects["cube"].mass, Some(0.1));
     // A mesh that is not there: the error names the grasp file and the mesh.
     let missing = grasps::GraspSet { grasps: vec![record("objects/gone.obj", None)], ..set.clone() };
-    missing.save(&path).unwrap();
-    let error = eval::resolve_objects(&grasps::GraspSet::load(&path).unwrap(), &path, &[]).unwrap_err().to_string();
+    missing.write(&path).unwrap();
+    let error = eval::resolve_objects(&grasps::GraspSet::read(&path).unwrap(), &path, &[]).unwrap_err().to_string();
     assert!(error.contains("set.json") && error.contains("gone.obj"), "{error}");
     // Two meshes for one name, and a mass without a mesh, are refused on load.
     let two = grasps::GraspSet {
         grasps: vec![record("objects/cube.obj", None), record("objects/other.obj", None)],
         ..set.clone()
     };
-    two.save(&path).unwrap();
-    let error = grasps::GraspSet::load(&path).unwrap_err().to_string();
+    two.write(&path).unwrap();
+    let error = grasps::GraspSet::read(&path).unwrap_err().to_string();
     assert!(error.contains("set.json") && error.contains("other.obj"), "{error}");
     let massless =
         grasps::GraspSet { grasps: vec![grasps::GraspRecord { mesh: None, ..record("x", Some(0.1)) }], ..set };
-    massless.save(&path).unwrap();
-    assert!(grasps::GraspSet::load(&path).unwrap_err().to_string().contains("mass without mesh"));
+    massless.write(&path).unwrap();
+    assert!(grasps::GraspSet::read(&path).unwrap_err().to_string().contains("mass without mesh"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -670,7 +670,7 @@ fn rapier_cross_check_video_grasps() {
     let mut jobs = Vec::new();
     for dir in &dirs {
         let path = dir.join("grasps.json");
-        let set = match grasps::GraspSet::load(&path) {
+        let set = match grasps::GraspSet::read(&path) {
             Ok(set) => set,
             Err(e) => {
                 eprintln!("skipped: {e}");
@@ -692,7 +692,7 @@ fn rapier_cross_check_video_grasps() {
     let rows: Vec<(String, String, bool, bool)> = jobs
         .par_iter()
         .map(|(scene, label, path, g)| {
-            let set = grasps::GraspSet::load(path).unwrap();
+            let set = grasps::GraspSet::read(path).unwrap();
             let hand = crate::robot::Hand::bundled(&set.hand, &options).unwrap();
             let sim_hand = SimHand::new(&hand.model, &hand.closing, CONTACT_POINTS).unwrap();
             let objects = set.mesh_objects(path).unwrap();
@@ -701,7 +701,7 @@ fn rapier_cross_check_video_grasps() {
             let mesh = TriMesh::load(&path.parent().unwrap().join(record.mesh.as_ref().unwrap())).unwrap();
             let object = &objects[&record.object];
             let ours =
-                simulate_batch(&sim_hand, object, std::slice::from_ref(trial), &protocol, false).remove(0).unwrap();
+                simulate_batch(&crate::Backend::Cpu, &sim_hand, object, std::slice::from_ref(trial), &protocol, false).unwrap().remove(0).unwrap();
             let theirs =
                 rapier_check::simulate_rapier(&sim_hand, &mesh, object.mass_under(&protocol), trial, &protocol);
             eprintln!("row {scene} {label} ours {} rapier {}", ours.success, theirs.0);
@@ -763,7 +763,7 @@ fn the_chain_runs_end_to_end_and_leaves_a_loadable_grasp_set() {
     assert!(video.variants["truth"].is_ok(), "{:?}", video.variants["truth"]);
     let dir = work.join(format!("can_top_grasp-leap-{}", video.seed));
     let path = dir.join("grasps.json");
-    let set = grasps::GraspSet::load(&path).unwrap();
+    let set = grasps::GraspSet::read(&path).unwrap();
     assert!(set.grasps.len() >= 2);
     let objects = set.mesh_objects(&path).unwrap();
     assert!(objects.contains_key("truth") && objects.contains_key("recon"), "{:?}", objects.keys());

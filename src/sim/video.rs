@@ -15,7 +15,7 @@
 //!
 //! 1. **Back off**: while a point of the palm (links no squeezed joint moves) is inside the
 //!    object, the wrist moves out along the mean outward normal at the penetrating points
-//!    (against the hand's approach once that has gone half of [`BACK_OFF_LIMIT`]: across a thin
+//!    (against the hand's approach once that has gone half of `BACK_OFF_LIMIT` (6 cm): across a thin
 //!    wall or rim the mean normal turns back and forth).
 //! 2. **Open**: each finger (a squeezed chain from the palm) with a point inside the object moves
 //!    its squeezed joints towards open until its points clear the object by [`CLOSING_GAP`]; a
@@ -473,99 +473,6 @@ pub fn place(
     Ok((q, report))
 }
 
-/// The files of a reconstructed video that a grasp is taken from.
-#[derive(Clone, Debug)]
-pub struct VideoGrasp {
-    /// The trajectory folder (from `vm-engine reconstruct`).
-    pub trajectory: PathBuf,
-    /// Grasp start and stable grasp frames.
-    pub t1: usize,
-    /// The last frame before the object moves: the fingers have settled on it.
-    pub t2: usize,
-    /// `world_T_object` of the metric `object.obj` at every frame.
-    pub object_poses: Vec<DAffine3>,
-    /// The object's mass from the capture's manifest, kg (none: the protocol's density).
-    pub object_mass: Option<f64>,
-}
-
-impl VideoGrasp {
-    /// Reads `trajectory.json` (t1, t2, the object's mass) and `object_poses.npy` of the
-    /// trajectory folder `dir`. Errors name the file: a missing or malformed file, a trajectory
-    /// without a grasp segment (no t1 and t2, or t1 after t2, or t2 past the last frame).
-    pub fn read(dir: &Path) -> Result<VideoGrasp> {
-        let summary_path = dir.join("trajectory.json");
-        let text = std::fs::read_to_string(&summary_path).map_err(|e| Error::io(&summary_path, e))?;
-        let summary: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|e| Error::Format { path: summary_path.clone(), message: e.to_string() })?;
-        let frame = |key: &str| -> Result<usize> {
-            summary.get(key).and_then(serde_json::Value::as_u64).map(|v| v as usize).ok_or_else(|| Error::Format {
-                path: summary_path.clone(),
-                message: format!("no grasp segment: {key} is missing or not a frame number"),
-            })
-        };
-        let (t1, t2) = (frame("t1")?, frame("t2")?);
-        let poses_path = dir.join("object_poses.npy");
-        let (shape, values) = crate::io::read_npy_f32(&poses_path)?;
-        if shape.len() != 3 || shape[1..] != [4, 4] || shape[0] == 0 {
-            return Err(Error::Format {
-                path: poses_path,
-                message: format!("shape {shape:?}, expected [frames, 4, 4]"),
-            });
-        }
-        if t1 > t2 || t2 >= shape[0] {
-            return Err(Error::Format {
-                path: summary_path,
-                message: format!("no grasp segment: t1 {t1}, t2 {t2} in a video of {} frames", shape[0]),
-            });
-        }
-        let object_poses = values
-            .chunks(16)
-            .map(|m| {
-                let rows: [[f64; 4]; 4] = std::array::from_fn(|r| std::array::from_fn(|c| f64::from(m[r * 4 + c])));
-                crate::geom::pose_from_rows(&rows)
-            })
-            .collect();
-        let object_mass = summary.get("object_mass").and_then(serde_json::Value::as_f64).filter(|m| *m > 0.0);
-        Ok(VideoGrasp { trajectory: dir.to_path_buf(), t1, t2, object_poses, object_mass })
-    }
-
-    /// The metric object mesh, `object.obj`.
-    pub fn mesh_path(&self) -> PathBuf {
-        self.trajectory.join("object.obj")
-    }
-}
-
-/// Joint values per frame for a video grasp: `robot_q.npy` of `vm-engine retarget` (every frame)
-/// or `robot_q_opt.npy` of `vm-engine contactopt --robot` (frames t1..=t2), read from `path`
-/// with `dof` columns. Returns the row of frame `frame`. Errors name the file: wrong shape, a
-/// frame the file does not hold, values that are not finite (no hand in that frame).
-pub fn joints_at(path: &Path, dof: usize, video: &VideoGrasp, frame: usize) -> Result<Vec<f64>> {
-    let (shape, values) = crate::io::read_npy_f32(path)?;
-    let frames = video.object_poses.len();
-    let segment = video.t2 - video.t1 + 1;
-    let row = match shape.as_slice() {
-        [f, n] if *n == dof && *f == frames => frame,
-        [f, n] if *n == dof && *f == segment && (video.t1..=video.t2).contains(&frame) => frame - video.t1,
-        _ => {
-            return Err(Error::Format {
-                path: path.to_path_buf(),
-                message: format!(
-                    "shape {shape:?}: expected [{frames}, {dof}] (every frame) or [{segment}, {dof}] (frames {}..={}) holding frame {frame}",
-                    video.t1, video.t2
-                ),
-            });
-        }
-    };
-    let q: Vec<f64> = values[row * dof..(row + 1) * dof].iter().map(|v| f64::from(*v)).collect();
-    if q.iter().any(|v| !v.is_finite()) {
-        return Err(Error::Format {
-            path: path.to_path_buf(),
-            message: format!("frame {frame} has no hand (NaN joints)"),
-        });
-    }
-    Ok(q)
-}
-
 /// `target` relative to the folder `base` when both are under a common root, else `target`
 /// made absolute: grasp files name their meshes relative to themselves.
 pub fn relative_path(target: &Path, base: &Path) -> Result<String> {
@@ -602,18 +509,51 @@ pub fn relative_path(target: &Path, base: &Path) -> Result<String> {
 /// Where a video grasp's joints come from.
 #[derive(Clone, Debug)]
 pub enum JointSource {
-    /// A `vm-engine retarget` output folder (`robot_q.npy`, every frame).
-    Retargeted(PathBuf),
-    /// A `vm-engine contactopt --robot` output folder (`robot_q_opt.npy`, frames t1..=t2).
-    ContactOpt(PathBuf),
+    /// Retargeted joints (`vm-engine retarget`), every frame.
+    Retargeted(crate::retarget::RobotTrajectory),
+    /// Robot-hand ContactOpt's joints (`vm-engine contactopt --robot`), frames t1..=t2.
+    ContactOpt(crate::contactopt::RefinedTrajectory),
 }
 
 impl JointSource {
-    /// The joint file.
-    pub fn path(&self) -> PathBuf {
-        match self {
-            JointSource::Retargeted(dir) => dir.join("robot_q.npy"),
-            JointSource::ContactOpt(dir) => dir.join("robot_q_opt.npy"),
+    /// The retargeted joints of the robot trajectory folder `dir`.
+    pub fn read_retargeted(dir: &Path) -> Result<JointSource> {
+        crate::retarget::RobotTrajectory::read(dir).map(JointSource::Retargeted)
+    }
+
+    /// The refined joints of the ContactOpt folder `dir` (robot joints).
+    pub fn read_contactopt(dir: &Path) -> Result<JointSource> {
+        let refined = crate::contactopt::RefinedTrajectory::read(dir)?;
+        if refined.kind != Some(crate::contactopt::RefinedHand::Robot) {
+            return Err(Error::InvalidValue {
+                what: format!("ContactOpt result {}", dir.display()),
+                problem: "refines the human hand; grasps need robot joints (contactopt --robot)".into(),
+            });
+        }
+        Ok(JointSource::ContactOpt(refined))
+    }
+
+    /// The joints at `frame` for a hand of `joint_names`. Errors: other joints, a frame the
+    /// source does not hold, no hand in that frame.
+    pub fn joints_at(&self, joint_names: &[&str], frame: usize) -> Result<Vec<f64>> {
+        let (what, names, q) = match self {
+            JointSource::Retargeted(t) => {
+                (format!("retargeted joints of {:?}", t.robot), &t.joint_names, t.q.get(frame).map(Option::as_deref))
+            }
+            JointSource::ContactOpt(r) => (
+                format!("ContactOpt joints of {:?} (frames {}..={})", r.hand, r.t1, r.t2),
+                &r.joint_names,
+                (r.t1..=r.t2).contains(&frame).then(|| r.q_at(frame)),
+            ),
+        };
+        let fail = |problem: String| Error::InvalidValue { what: what.clone(), problem };
+        if names.len() != joint_names.len() || names.iter().zip(joint_names).any(|(a, b)| a != b) {
+            return Err(fail(format!("joints {names:?}, the hand has {joint_names:?}")));
+        }
+        match q {
+            None => Err(fail(format!("no frame {frame}"))),
+            Some(None) => Err(fail(format!("frame {frame} has no hand (NaN joints)"))),
+            Some(Some(q)) => Ok(q.to_vec()),
         }
     }
 }
@@ -661,17 +601,16 @@ pub fn grasps_from_video(
     name: &str,
     grasp_file: &Path,
 ) -> Result<Vec<VideoGraspEntry>> {
-    let video = VideoGrasp::read(trajectory)?;
+    let video = crate::recon::Trajectory::read(trajectory)?;
     let frames: Vec<usize> = frames.map_or_else(|| vec![video.t2], <[usize]>::to_vec);
-    if let Some(&f) = frames.iter().find(|&&f| f >= video.object_poses.len()) {
+    if let Some(&f) = frames.iter().find(|&&f| f >= video.frames) {
         return Err(Error::InvalidValue {
             what: format!("grasp frame {f}"),
-            problem: format!("the video {} has {} frames", trajectory.display(), video.object_poses.len()),
+            problem: format!("the video {} has {} frames", trajectory.display(), video.frames),
         });
     }
-    let mesh_path = video.mesh_path();
-    let mesh = crate::geom::TriMesh::load(&mesh_path)?;
-    let object = SimObject::from_mesh(&mesh, video.object_mass, name)
+    let mesh_path = crate::recon::Trajectory::object_mesh_path(trajectory);
+    let object = SimObject::from_mesh(&video.object_mesh, video.object_mass, name)
         .map_err(|e| Error::Format { path: mesh_path.clone(), message: e.to_string() })?;
     let dense;
     let placed = !matches!(placement, VideoPlacement::AsIs);
@@ -693,14 +632,14 @@ pub fn grasps_from_video(
     frames
         .iter()
         .map(|&frame| {
-            let world_T_object = video.object_poses[frame];
+            let world_T_object = video.object_pose(frame);
             let in_frame = |e: Error| Error::InvalidValue {
                 what: format!("frame {frame} of {}", trajectory.display()),
                 problem: e.to_string(),
             };
             let mut chosen: Option<(usize, Vec<f64>, Option<PlacementReport>)> = None;
             for (s, source) in sources.iter().enumerate() {
-                let q = joints_at(&source.path(), hand.model.actuated_len(), &video, frame)?;
+                let q = source.joints_at(&hand.model.actuated_names(), frame)?;
                 let (q, report) = match placement {
                     VideoPlacement::AsIs => (q, None),
                     VideoPlacement::Place => {
@@ -791,33 +730,31 @@ mod tests {
     }
 
     #[test]
-    fn a_trajectory_without_a_grasp_segment_is_a_clear_error() {
-        let dir = std::env::temp_dir().join(format!("vm-video-grasp-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let poses: Vec<f32> = (0..5)
-            .flat_map(|_| crate::geom::pose_rows(&DAffine3::IDENTITY).into_iter().flatten().map(|v| v as f32))
-            .collect();
-        crate::io::write_npy_f32(&dir.join("object_poses.npy"), &[5, 4, 4], &poses).unwrap();
-        for (summary, expected) in [
-            (r#"{"frames": 5}"#, "no grasp segment: t1"),
-            (r#"{"t1": 3, "t2": 1}"#, "no grasp segment: t1 3, t2 1"),
-            (r#"{"t1": 1, "t2": 9}"#, "no grasp segment: t1 1, t2 9 in a video of 5 frames"),
-        ] {
-            std::fs::write(dir.join("trajectory.json"), summary).unwrap();
-            let error = VideoGrasp::read(&dir).unwrap_err().to_string();
-            assert!(error.contains("trajectory.json") && error.contains(expected), "{error}");
-        }
-        std::fs::write(dir.join("trajectory.json"), r#"{"t1": 1, "t2": 3, "object_mass": 0.2}"#).unwrap();
-        let video = VideoGrasp::read(&dir).unwrap();
-        assert_eq!((video.t1, video.t2, video.object_mass, video.object_poses.len()), (1, 3, Some(0.2), 5));
-        // Joint rows: every frame or [t1, t2]; other shapes and frames without a hand are errors.
-        let q_path = dir.join("robot_q.npy");
-        crate::io::write_npy_f32(&q_path, &[3, 2], &[0.0, 0.1, 1.0, 1.1, f32::NAN, 2.1]).unwrap();
-        assert_eq!(joints_at(&q_path, 2, &video, 2).unwrap(), vec![1.0, f64::from(1.1f32)]);
-        assert!(joints_at(&q_path, 2, &video, 3).unwrap_err().to_string().contains("no hand"));
-        assert!(joints_at(&q_path, 2, &video, 0).unwrap_err().to_string().contains("robot_q.npy"));
-        assert!(joints_at(&q_path, 3, &video, 2).unwrap_err().to_string().contains("shape"));
-        std::fs::remove_dir_all(&dir).unwrap();
+    fn joint_sources_give_their_frames_and_clear_errors() {
+        let frame = |q: &[f64]| crate::retarget::RobotFrame { q: Default::default(), residuals: vec![], iterations: q.len() };
+        let retargeted = JointSource::Retargeted(crate::retarget::RobotTrajectory {
+            robot: "r".into(),
+            joint_names: vec!["a".into(), "b".into()],
+            scaling_factor: 1.0,
+            frames: vec![Some(frame(&[0.0, 0.1])), Some(frame(&[1.0, 1.1])), None],
+            q: vec![Some(vec![0.0, 0.1]), Some(vec![1.0, 1.1]), None],
+        });
+        assert_eq!(retargeted.joints_at(&["a", "b"], 1).unwrap(), vec![1.0, 1.1]);
+        assert!(retargeted.joints_at(&["a", "b"], 2).unwrap_err().to_string().contains("no hand"));
+        assert!(retargeted.joints_at(&["a", "b"], 3).unwrap_err().to_string().contains("no frame 3"));
+        assert!(retargeted.joints_at(&["a", "c"], 1).unwrap_err().to_string().contains("the hand has"));
+        let refined = JointSource::ContactOpt(crate::contactopt::RefinedTrajectory {
+            hand: "r".into(),
+            t1: 4,
+            t2: 5,
+            joint_names: vec!["a".into(), "b".into()],
+            frames: vec![],
+            kind: Some(crate::contactopt::RefinedHand::Robot),
+            q: vec![Some(vec![4.0, 4.1]), Some(vec![5.0, 5.1])],
+        });
+        assert_eq!(refined.joints_at(&["a", "b"], 5).unwrap(), vec![5.0, 5.1]);
+        let outside = refined.joints_at(&["a", "b"], 3).unwrap_err().to_string();
+        assert!(outside.contains("frames 4..=5") && outside.contains("no frame 3"), "{outside}");
     }
 
     #[test]

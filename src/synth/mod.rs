@@ -34,7 +34,7 @@ use std::path::{Path, PathBuf};
 
 use glam::{DAffine3, DMat3, DQuat, DVec3, Vec3};
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 pub use scene::Scene;
 
@@ -77,41 +77,88 @@ pub struct SynthSummary {
     pub least_clearance: f64,
 }
 
-#[derive(Serialize)]
-struct TruthFrame {
+/// One frame of a synthetic capture's truth.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TruthFrame {
+    /// `world_T_mesh` of the capture's mesh scaled by [`CaptureTruth::mesh_scale`].
     #[serde(rename = "world_T_mesh")]
-    world_t_mesh: [[f64; 4]; 4],
+    pub world_t_mesh: [[f64; 4]; 4],
+    /// `cam_T_mesh` of the same.
     #[serde(rename = "cam_T_mesh")]
-    cam_t_mesh: [[f64; 4]; 4],
-    hand_q: BTreeMap<String, f64>,
-    clearance: f64,
+    pub cam_t_mesh: [[f64; 4]; 4],
+    /// The true hand's joint values by name.
+    pub hand_q: BTreeMap<String, f64>,
+    /// Least hand–object clearance, metres (negative: penetration).
+    pub clearance: f64,
 }
 
-#[derive(Serialize)]
-struct Truth {
-    scene: String,
-    seed: u64,
-    object: String,
-    category: String,
-    mass: f64,
+/// The ground truth of a synthetic capture (`truth/truth.json` and `truth/hand_joints.npy`):
+/// what `eval recon` and the chain evaluation compare against. Poses row-major 4 × 4.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CaptureTruth {
+    /// Scene name.
+    pub scene: String,
+    /// Seed of the sensor noise.
+    pub seed: u64,
+    /// Bundled object name.
+    pub object: String,
+    /// Its category.
+    pub category: String,
+    /// Its mass, kg.
+    pub mass: f64,
     /// Metres per exported mesh unit.
-    mesh_scale: f64,
+    pub mesh_scale: f64,
     /// The bundled object's own frame (z up, symmetry axis) from the (metric) mesh frame.
     #[serde(rename = "object_T_mesh")]
-    object_t_mesh: [[f64; 4]; 4],
-    depth_scale: f64,
-    hand_size_ratio: f64,
+    pub object_t_mesh: [[f64; 4]; 4],
+    /// Global depth scale error applied.
+    pub depth_scale: f64,
+    /// The person's hand size relative to the default adult hand.
+    pub hand_size_ratio: f64,
+    /// `world_T_cam`.
     #[serde(rename = "world_T_cam")]
-    world_t_cam: [[f64; 4]; 4],
-    gravity_world: [f64; 3],
-    gravity_cam: [f64; 3],
-    in_the_wild: bool,
-    t1: usize,
-    t2: usize,
-    manipulation: Option<scene::Manipulation>,
-    fingers_in_contact: Vec<String>,
-    backend: String,
-    frames: Vec<TruthFrame>,
+    pub world_t_cam: [[f64; 4]; 4],
+    /// Gravity in the world frame (unit).
+    pub gravity_world: [f64; 3],
+    /// Gravity in the camera frame (unit).
+    pub gravity_cam: [f64; 3],
+    /// Whether the capture is in the wild (no calibrated world frame in the manifest).
+    pub in_the_wild: bool,
+    /// Grasp start.
+    pub t1: usize,
+    /// Last frame of the stable grasp.
+    pub t2: usize,
+    /// The scene's manipulation, if any.
+    pub manipulation: Option<scene::Manipulation>,
+    /// Fingers touching the object at the grasp.
+    pub fingers_in_contact: Vec<String>,
+    /// The backend that rendered it.
+    pub backend: String,
+    /// Per frame.
+    pub frames: Vec<TruthFrame>,
+    /// The true hand joints per frame, world frame (`truth/hand_joints.npy`).
+    #[serde(skip)]
+    pub hand_joints: Vec<Option<[DVec3; 21]>>,
+}
+
+impl CaptureTruth {
+    /// Reads the truth of the synthetic capture in `dir`. Errors name the file: no `truth/`
+    /// (not a synthetic capture), malformed files, joints for another frame count.
+    pub fn read(dir: &Path) -> Result<CaptureTruth> {
+        let path = dir.join("truth/truth.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        let mut truth: CaptureTruth =
+            serde_json::from_str(&text).map_err(|e| Error::Format { path: path.clone(), message: e.to_string() })?;
+        let joints_path = dir.join("truth/hand_joints.npy");
+        truth.hand_joints = crate::human::read_joint_frames(&joints_path)?;
+        if truth.hand_joints.len() != truth.frames.len() {
+            return Err(Error::Format {
+                path: joints_path,
+                message: format!("{} frames, truth.json has {}", truth.hand_joints.len(), truth.frames.len()),
+            });
+        }
+        Ok(truth)
+    }
 }
 
 /// `world_T_cam` of an OpenCV camera (x right, y down, z forward) at `position` looking at
@@ -455,7 +502,7 @@ fn write_bundle(backend: &Backend, scene: &Scene, dir: &Path, seed: u64) -> Resu
 
     let fingers_in_contact: Vec<String> =
         FINGERS.iter().zip(motion.finger_contact).filter(|(_, c)| *c).map(|(f, _)| f.to_string()).collect();
-    let truth = Truth {
+    let truth = CaptureTruth {
         scene: scene.name.clone(),
         seed,
         object: object.name.clone(),
@@ -475,6 +522,7 @@ fn write_bundle(backend: &Backend, scene: &Scene, dir: &Path, seed: u64) -> Resu
         fingers_in_contact: fingers_in_contact.clone(),
         backend: format!("{} ({})", backend.kind(), backend.adapter_name()),
         frames: truth_frames,
+        hand_joints: Vec::new(),
     };
     let json = serde_json::to_string_pretty(&truth)
         .map_err(|e| Error::Format { path: dir.join("truth/truth.json"), message: e.to_string() })?;

@@ -15,7 +15,7 @@ use crate::error::{Error, Result};
 use crate::geom::grid::SurfaceIndex;
 use crate::geom::min_jerk;
 use crate::human::{FINGERS, HumanHand};
-use crate::kernels::kinematics::PointOnLink;
+use crate::robot::surface::PointOnLink;
 
 /// Gap kept between the palm and the object when the approach ends, metres.
 const PALM_GAP: f64 = 0.003;

@@ -280,6 +280,11 @@ impl Scene {
             .collect()
     }
 
+    /// The scenes `names` names ([`Scene::find`] each), or `default` when none is named.
+    pub fn find_each(names: &[String], default: fn() -> Result<Vec<Scene>>) -> Result<Vec<Scene>> {
+        if names.is_empty() { default() } else { names.iter().map(|n| Scene::find(n)).collect() }
+    }
+
     /// The scene in file `name_or_path`, or else the bundled scene of that name.
     pub fn find(name_or_path: &str) -> Result<Scene> {
         let path = Path::new(name_or_path);
