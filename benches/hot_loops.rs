@@ -68,12 +68,12 @@ fn sim(repetitions: usize) -> vm_engine::Result<()> {
     let object = load_object(&spec)?;
     let sim_hand = SimHand::new(&hand.model, &hand.closing, vm_engine::sim::CONTACT_POINTS)?;
     let cache = std::env::temp_dir().join("vm-engine-hot-loops-grasps.json");
-    let set = match GraspSet::load(&cache) {
+    let set = match GraspSet::read(&cache) {
         Ok(set) => set,
         Err(_) => {
             let closed = hand.model.configuration(&hand.closing)?;
             let set = generate::grasp_set(&sim_hand, "leap", &closed, &[("mustard".into(), &object)], 24, 7)?;
-            set.save(&cache)?;
+            set.write(&cache)?;
             set
         }
     };

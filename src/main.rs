@@ -721,39 +721,17 @@ fn run_retarget(
     scaling: Option<f64>,
     output: &std::path::Path,
 ) -> anyhow::Result<()> {
-    use vm_engine::retarget::{Retargeter, config::LoadedConfig};
+    use vm_engine::retarget::{RetargetSetup, RobotSpec};
     let video = vm_engine::recon::Trajectory::read(trajectory)?;
-    let left = video.hand_side == vm_engine::human::Side::Left;
-    let side_hand;
-    let loaded_config;
-    let mut solver = match config {
-        Some(path) => {
-            loaded_config = LoadedConfig::load(path, urdf_dir)?;
-            loaded_config.retargeter()?
-        }
-        None => {
-            side_hand = side_hand_for(hand, &video, trajectory)?;
-            let scale = match scaling {
-                Some(s) => s,
-                None => Retargeter::suggested_scaling(&side_hand.hand)?,
-            };
-            Retargeter::for_hand(
-                &side_hand.hand,
-                vm_engine::retarget::RetargetOptions { scaling_factor: scale, ..Default::default() },
-            )?
-        }
+    let spec = match config {
+        Some(path) => RobotSpec::Config { path, urdf_dir },
+        None => RobotSpec::Hand(hand),
     };
-    if let (Some(s), Some(_)) = (scaling, config) {
-        solver.options.scaling_factor = s;
+    let setup = RetargetSetup::new(spec, video.hand_side, scaling)?;
+    for note in &setup.notes {
+        eprintln!("{}: {note}", trajectory.display());
     }
-    if config.is_some() && vm_engine::robot::model::name_is_left(&solver.model().name) != Some(left) {
-        eprintln!(
-            "{}: warning: a {side} human hand onto {:?}, whose name does not say it is a {side} hand",
-            trajectory.display(),
-            solver.model().name,
-            side = video.hand_side.as_str(),
-        );
-    }
+    let solver = setup.retargeter()?;
     let started = std::time::Instant::now();
     let robot = vm_engine::retarget::retarget_trajectory(&solver, &video)?;
     let seconds = started.elapsed().as_secs_f64();

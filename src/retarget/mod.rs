@@ -86,6 +86,90 @@ pub fn hand_for_trajectory(spec: &str, side: crate::human::Side) -> Result<SideH
     Ok(SideHand { hand, name, note })
 }
 
+/// What a trajectory is retargeted onto (the CLI's `--hand` or `--config`).
+#[derive(Clone, Copy, Debug)]
+pub enum RobotSpec<'a> {
+    /// A bundled hand name or a `hand.toml` ([`hand_for_trajectory`]: mirrored for the other side).
+    Hand(&'a str),
+    /// A dex-retargeting YAML config, taken as it is: a config is not mirrored.
+    Config {
+        /// The YAML file.
+        path: &'a std::path::Path,
+        /// What its `urdf_path` is relative to (default: the config's folder).
+        urdf_dir: Option<&'a std::path::Path>,
+    },
+}
+
+/// The robot a trajectory's human hand goes onto, owned so that a [`Retargeter`] can borrow it:
+/// [`RetargetSetup::new`] chooses it, [`RetargetSetup::retargeter`] makes the solver.
+#[derive(Clone, Debug)]
+pub struct RetargetSetup {
+    robot: SetupRobot,
+    /// The scaling factor: the one asked for, else (for a hand) [`Retargeter::suggested_scaling`]
+    /// and (for a config) the config's own.
+    scaling: Option<f64>,
+    /// What the user should know: a mirrored hand, a robot whose name does not say its side, a
+    /// config whose robot is of the other side than the person's hand.
+    pub notes: Vec<String>,
+}
+
+#[derive(Clone, Debug)]
+enum SetupRobot {
+    Hand(SideHand),
+    Config(config::LoadedConfig),
+}
+
+impl RetargetSetup {
+    /// The robot `spec` names for a human hand of side `side`, with `scaling` if given. Errors
+    /// as [`hand_for_trajectory`] and [`config::LoadedConfig::load`].
+    pub fn new(spec: RobotSpec, side: crate::human::Side, scaling: Option<f64>) -> Result<RetargetSetup> {
+        match spec {
+            RobotSpec::Hand(name) => {
+                let side_hand = hand_for_trajectory(name, side)?;
+                let scaling = Some(match scaling {
+                    Some(s) => s,
+                    None => Retargeter::suggested_scaling(&side_hand.hand)?,
+                });
+                let notes = side_hand.note.iter().cloned().collect();
+                Ok(RetargetSetup { robot: SetupRobot::Hand(side_hand), scaling, notes })
+            }
+            RobotSpec::Config { path, urdf_dir } => {
+                let loaded = config::LoadedConfig::load(path, urdf_dir)?;
+                let mut notes = Vec::new();
+                if crate::robot::model::name_is_left(&loaded.model.name) != Some(side == crate::human::Side::Left) {
+                    notes.push(format!(
+                        "warning: a {side} human hand onto {:?}, whose name does not say it is a {side} hand",
+                        loaded.model.name,
+                        side = side.as_str(),
+                    ));
+                }
+                Ok(RetargetSetup { robot: SetupRobot::Config(loaded), scaling, notes })
+            }
+        }
+    }
+
+    /// The chosen hand, for a hand spec (`None` for a config).
+    pub fn side_hand(&self) -> Option<&SideHand> {
+        match &self.robot {
+            SetupRobot::Hand(side_hand) => Some(side_hand),
+            SetupRobot::Config(_) => None,
+        }
+    }
+
+    /// The solver: position mode on the hand, or what the config describes; the scaling as
+    /// [`RetargetSetup::scaling`]'s field says. Errors as [`config::LoadedConfig::retargeter`].
+    pub fn retargeter(&self) -> Result<Retargeter<'_>> {
+        let mut solver = match &self.robot {
+            SetupRobot::Hand(side_hand) => Retargeter::for_hand(&side_hand.hand, RetargetOptions::default())?,
+            SetupRobot::Config(loaded) => loaded.retargeter()?,
+        };
+        if let Some(s) = self.scaling {
+            solver.options.scaling_factor = s;
+        }
+        Ok(solver)
+    }
+}
+
 /// Retargets the human hand of `trajectory` (its world-frame joints, every frame) with
 /// `solver`, from the model's rest configuration: [`Retargeter::solve_sequence`] as a robot
 /// trajectory. Errors as `solve_sequence`.
