@@ -3,9 +3,7 @@
 //! the same place.
 
 use vm_engine::Backend;
-use vm_engine::contactopt::{
-    self, ContactOptOptions, HandGeometry, eval, evaluate_batch, optimize_batch,
-};
+use vm_engine::contactopt::{self, ContactOptOptions, HandGeometry, eval, evaluate_batch, optimize_batch};
 use vm_engine::rng::Rng;
 use vm_engine::synth::Scene;
 

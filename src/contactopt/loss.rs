@@ -39,8 +39,8 @@ use super::terms::{PairTerms, TermWeights, no_contact_total};
 use super::{ContactOptOptions, ContactProblem, GraspMeasures};
 use crate::error::{Error, Result};
 use crate::geom::grid::{NearestField, SurfaceIndex};
-use crate::robot::surface::PointOnLink;
 use crate::robot::RobotModel;
+use crate::robot::surface::PointOnLink;
 
 /// Hand points farther than this from every object sample have no contact and no penetration
 /// (metres; the capsule contact there is under 1/30).

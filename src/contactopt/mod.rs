@@ -45,8 +45,8 @@ use crate::rng::Rng;
 pub use lockstep::{evaluate_batch, optimize_batch};
 pub use loss::{HandGeometry, ObjectGeometry};
 pub use trajectory::{
-    CONTACTOPT_FILE, CONTACTOPT_FORMAT, FrameRefinement, HAND_POINTS, OBJECT_POINTS, RefinedHand, RefinedTrajectory, TargetSource,
-    TrajectoryHand, refine_trajectory,
+    CONTACTOPT_FILE, CONTACTOPT_FORMAT, FrameRefinement, HAND_POINTS, OBJECT_POINTS, RefinedHand, RefinedTrajectory,
+    TargetSource, TrajectoryHand, refine_trajectory,
 };
 
 /// ContactOpt's schedule and weights (its "image split" defaults).

@@ -251,7 +251,10 @@ fn refines_reconstructed_trajectories_on_human_and_robot_hands() {
     // The folder reads back as written: the joints of every frame of [t1, t2].
     human.write(&root.join("human_opt")).unwrap();
     let read = RefinedTrajectory::read(&root.join("human_opt")).unwrap();
-    assert_eq!((read.kind, read.t1, read.t2, read.q.len()), (Some(RefinedHand::Human), video.t1, video.t2, video.t2 - video.t1 + 1));
+    assert_eq!(
+        (read.kind, read.t1, read.t2, read.q.len()),
+        (Some(RefinedHand::Human), video.t1, video.t2, video.t2 - video.t1 + 1)
+    );
     assert_eq!(read.q, human.q);
     assert_eq!(read.frames.len(), human.frames.len());
 

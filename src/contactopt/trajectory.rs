@@ -264,7 +264,10 @@ impl RefinedTrajectory {
         let kind = [RefinedHand::Robot, RefinedHand::Human]
             .into_iter()
             .find(|k| dir.join(k.q_file()).exists())
-            .ok_or_else(|| Error::Format { path: path.clone(), message: "no robot_q_opt.npy or hand_q_opt.npy beside it".into() })?;
+            .ok_or_else(|| Error::Format {
+                path: path.clone(),
+                message: "no robot_q_opt.npy or hand_q_opt.npy beside it".into(),
+            })?;
         let dof = refined.joint_names.len();
         let segment = refined.t2 - refined.t1 + 1;
         let (_, q) = crate::io::read_npy_f32_shaped(&dir.join(kind.q_file()), &[Some(segment), Some(dof)])?;
@@ -394,7 +397,11 @@ pub fn refine_trajectory(
             None => plan.q0.iter().all(|v| v.is_finite()).then(|| plan.q0.clone()),
             Some(_) => {
                 let result = outcomes.next().expect("one outcome per refined frame");
-                refined.push(FrameRefinement { frame: plan.frame, before: result.before.into(), after: result.after.into() });
+                refined.push(FrameRefinement {
+                    frame: plan.frame,
+                    before: result.before.into(),
+                    after: result.after.into(),
+                });
                 // Stored as f32: the values a reader of the folder gets.
                 Some(result.q.iter().map(|v| f64::from(*v as f32)).collect())
             }

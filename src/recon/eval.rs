@@ -192,7 +192,8 @@ pub fn truth_trajectory(dir: &Path) -> Result<super::Trajectory> {
     }
     let mesh = crate::geom::TriMesh::load(&dir.join(&manifest.object.mesh))?;
     let hand_scale = truth.hand_size_ratio;
-    let human = crate::human::HumanHand::new(&crate::human::HandShape::default().scaled(hand_scale), manifest.hand.side)?;
+    let human =
+        crate::human::HumanHand::new(&crate::human::HandShape::default().scaled(hand_scale), manifest.hand.side)?;
     Ok(super::Trajectory {
         frames: frame_count,
         fps: manifest.fps,

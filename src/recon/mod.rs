@@ -188,7 +188,12 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
         z[z.len() / 2]
     };
     let known_up = manifest.gravity_cam.map(|g| -DVec3::from_array(g).normalize());
-    let plane = plane::support_plane(&plane_points(&frames[keyframes[0]], object_depth), options.plane_inlier_distance, known_up, 7);
+    let plane = plane::support_plane(
+        &plane_points(&frames[keyframes[0]], object_depth),
+        options.plane_inlier_distance,
+        known_up,
+        7,
+    );
 
     // Depth scale from a calibrated table.
     let mut depth_scale_correction = 1.0;
@@ -201,7 +206,9 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
         }
         let ratio = plane.offset / offset;
         let (lo, hi) = options.depth_scale_ratio;
-        if normal.angle_between(plane.normal) < options.depth_scale_max_angle_deg.to_radians() && (lo..hi).contains(&ratio) {
+        if normal.angle_between(plane.normal) < options.depth_scale_max_angle_deg.to_radians()
+            && (lo..hi).contains(&ratio)
+        {
             depth_scale_correction = ratio;
             let factor = (1.0 / ratio) as f32;
             frames.par_iter_mut().for_each(|f| f.depth.iter_mut().for_each(|z| *z *= factor));
@@ -274,7 +281,8 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
         (start + 1..n).map(|f| (f - 1, f)).chain((0..start).rev().map(|f| (f + 1, f))).collect();
     {
         let points = object::observed_points(&frames[start], &k, w, h, options.icp_points);
-        let fit = object::icp(&model, scale, &points, scale_fit.cam_T_mesh, options.icp_iterations_first, options.icp_trim);
+        let fit =
+            object::icp(&model, scale, &points, scale_fit.cam_T_mesh, options.icp_iterations_first, options.icp_trim);
         poses[start] = fit.cam_T_mesh;
         confidence[start] = fit.inliers * (points.len() as f64 / options.confident_points as f64).min(1.0);
     }
@@ -298,7 +306,9 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
         }
         // Follow the hand's rigid motion when it is at the object, else keep the pose.
         let near = hand_cam[frame].zip(hand_cam[previous]).filter(|(a, _)| {
-            a.iter().any(|p| object::placed_distance(&model, scale, &prior, *p).is_some_and(|d| d < options.hand_carry_distance))
+            a.iter().any(|p| {
+                object::placed_distance(&model, scale, &prior, *p).is_some_and(|d| d < options.hand_carry_distance)
+            })
         });
         match near {
             Some((now, before)) => {
@@ -367,7 +377,11 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
     let default_sum = bone_sum(&default_hand.keypoints(&default_hand.model.configuration(&Default::default())?));
     let mut ratios: Vec<f64> = hand_cam.iter().flatten().map(|j| bone_sum(j) / default_sum).collect();
     ratios.sort_by(f64::total_cmp);
-    let hand_scale = ratios.get(ratios.len() / 2).copied().unwrap_or(1.0).clamp(options.hand_scale_range.0, options.hand_scale_range.1);
+    let hand_scale = ratios
+        .get(ratios.len() / 2)
+        .copied()
+        .unwrap_or(1.0)
+        .clamp(options.hand_scale_range.0, options.hand_scale_range.1);
     let human = crate::human::HumanHand::new(&default_shape.scaled(hand_scale), manifest.hand.side)?;
     let fitter = crate::robot::ik::Retargeter::for_human(&human, Default::default())?;
     let world_targets: Vec<Option<[DVec3; 21]>> =

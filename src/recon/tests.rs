@@ -112,7 +112,10 @@ fn trajectory_files_have_their_documented_shapes_and_replace_only_trajectories()
     // Read back: the same trajectory at the files' f32 precision, and writing it again gives the
     // same arrays.
     let read = Trajectory::read(&out).unwrap();
-    assert_eq!((read.frames, read.t1, read.t2, read.hand_side), (trajectory.frames, trajectory.t1, trajectory.t2, trajectory.hand_side));
+    assert_eq!(
+        (read.frames, read.t1, read.t2, read.hand_side),
+        (trajectory.frames, trajectory.t1, trajectory.t2, trajectory.hand_side)
+    );
     assert_eq!(read.per_frame.len(), trajectory.frames);
     assert_eq!(read.per_frame[t2].flags, trajectory.per_frame[t2].flags);
     assert_eq!(read.world_T_cam, trajectory.world_T_cam);
@@ -123,20 +126,29 @@ fn trajectory_files_have_their_documented_shapes_and_replace_only_trajectories()
             assert!(r.iter().zip(t).all(|(a, b)| close(a, b)));
         }
     }
-    assert!(read.world_T_object.iter().zip(&trajectory.world_T_object).all(|(a, b)| close(&a.translation, &b.translation)));
+    assert!(
+        read.world_T_object.iter().zip(&trajectory.world_T_object).all(|(a, b)| close(&a.translation, &b.translation))
+    );
     assert_eq!(read.object_mesh.triangles, trajectory.object_mesh.triangles);
     let again = out.with_file_name(format!("vm-engine-traj-again-{}", std::process::id()));
     read.write(&again).unwrap();
-    for file in ["trajectory.json", "hand_joints.npy", "hand_joints_cam.npy", "object_poses.npy", "hand_q.npy", "object.obj"] {
+    for file in
+        ["trajectory.json", "hand_joints.npy", "hand_joints_cam.npy", "object_poses.npy", "hand_q.npy", "object.obj"]
+    {
         assert_eq!(std::fs::read(out.join(file)).unwrap(), std::fs::read(again.join(file)).unwrap(), "{file}");
     }
     // Broken folders are clear errors naming the file.
     let summary_text = std::fs::read_to_string(again.join("trajectory.json")).unwrap();
-    let bad_segment = summary_text.replacen(&format!("\"t1\": {}", trajectory.t1), &format!("\"t1\": {}", trajectory.frames + 5), 1);
+    let bad_segment =
+        summary_text.replacen(&format!("\"t1\": {}", trajectory.t1), &format!("\"t1\": {}", trajectory.frames + 5), 1);
     std::fs::write(again.join("trajectory.json"), bad_segment).unwrap();
     let err = Trajectory::read(&again).unwrap_err().to_string();
     assert!(err.contains("trajectory.json") && err.contains("no grasp segment"), "{err}");
-    std::fs::write(again.join("trajectory.json"), summary_text.replacen("vm-engine trajectory 1", "vm-engine trajectory 9", 1)).unwrap();
+    std::fs::write(
+        again.join("trajectory.json"),
+        summary_text.replacen("vm-engine trajectory 1", "vm-engine trajectory 9", 1),
+    )
+    .unwrap();
     assert!(Trajectory::read(&again).unwrap_err().to_string().contains("this engine reads"));
     std::fs::write(again.join("trajectory.json"), &summary_text).unwrap();
     crate::io::write_npy_f32(&again.join("object_poses.npy"), &[2, 4, 4], &[0.0; 32]).unwrap();

@@ -398,8 +398,11 @@ pub fn evaluate_bundled(
     for dir in captures {
         sequences.push(crate::synth::CaptureTruth::read(dir)?.hand_joints);
     }
-    let motion: Vec<Vec<[DVec3; 21]>> =
-        if gap_starts > 0 { (0..4).map(|seed| varied_motion(240, 1.0, seed)).collect::<Result<_>>()? } else { Vec::new() };
+    let motion: Vec<Vec<[DVec3; 21]>> = if gap_starts > 0 {
+        (0..4).map(|seed| varied_motion(240, 1.0, seed)).collect::<Result<_>>()?
+    } else {
+        Vec::new()
+    };
     let (mut reports, mut gaps, mut scalings) = (Vec::new(), Vec::new(), Vec::new());
     for name in Hand::bundled_names() {
         let hand = Hand::find(name)?;
@@ -422,4 +425,3 @@ pub fn evaluate_bundled(
     }
     Ok((reports, gaps, scalings))
 }
-

@@ -85,7 +85,11 @@ impl RobotTrajectory {
         if self.frames.len() != self.q.len() || self.q.iter().flatten().any(|q| q.len() != dof) {
             return Err(Error::InvalidValue {
                 what: format!("robot trajectory for {}", out.display()),
-                problem: format!("{} frames, {} joint rows, rows must have {dof} values", self.frames.len(), self.q.len()),
+                problem: format!(
+                    "{} frames, {} joint rows, rows must have {dof} values",
+                    self.frames.len(),
+                    self.q.len()
+                ),
             });
         }
         crate::io::write_dir_atomically(out, ROBOT_TRAJECTORY_FILE, |staging| {

@@ -26,9 +26,9 @@
 use glam::{DAffine3, DVec3};
 use rayon::prelude::*;
 
+use super::{Hand, RobotModel};
 use crate::error::{Error, Result};
 use crate::linalg::solve_spd;
-use super::{Hand, RobotModel};
 
 /// Solver settings (dex-retargeting's names where they exist).
 #[derive(Clone, Debug, PartialEq)]

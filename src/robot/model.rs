@@ -214,10 +214,7 @@ pub struct RobotModel {
     /// Surface points already sampled, by options (see [`RobotModel::surface_points`]).
     pub(crate) surface_cache: Arc<
         std::sync::Mutex<
-            std::collections::HashMap<
-                super::surface::SurfaceOptions,
-                Arc<Vec<super::surface::PointOnLink>>,
-            >,
+            std::collections::HashMap<super::surface::SurfaceOptions, Arc<Vec<super::surface::PointOnLink>>>,
         >,
     >,
 }

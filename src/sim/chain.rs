@@ -137,8 +137,13 @@ fn human_contactopt_then_retarget(
 ) -> Result<PathBuf> {
     use crate::contactopt::{TargetSource, TrajectoryHand, refine_trajectory};
     let mut copy = Trajectory::read(trajectory)?;
-    let refined =
-        refine_trajectory(&Backend::Cpu, &copy, TrajectoryHand::Human, options, &TargetSource::Estimate { reach: 0.01 })?;
+    let refined = refine_trajectory(
+        &Backend::Cpu,
+        &copy,
+        TrajectoryHand::Human,
+        options,
+        &TargetSource::Estimate { reach: 0.01 },
+    )?;
     refined.write(&dir.join("human_contactopt"))?;
     let human = copy.human()?;
     let cam_T_world = copy.world_T_cam.inverse();

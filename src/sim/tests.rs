@@ -701,7 +701,10 @@ fn rapier_cross_check_video_grasps() {
             let mesh = TriMesh::load(&path.parent().unwrap().join(record.mesh.as_ref().unwrap())).unwrap();
             let object = &objects[&record.object];
             let ours =
-                simulate_batch(&crate::Backend::Cpu, &sim_hand, object, std::slice::from_ref(trial), &protocol, false).unwrap().remove(0).unwrap();
+                simulate_batch(&crate::Backend::Cpu, &sim_hand, object, std::slice::from_ref(trial), &protocol, false)
+                    .unwrap()
+                    .remove(0)
+                    .unwrap();
             let theirs =
                 rapier_check::simulate_rapier(&sim_hand, &mesh, object.mass_under(&protocol), trial, &protocol);
             eprintln!("row {scene} {label} ours {} rapier {}", ours.success, theirs.0);

@@ -731,7 +731,8 @@ mod tests {
 
     #[test]
     fn joint_sources_give_their_frames_and_clear_errors() {
-        let frame = |q: &[f64]| crate::retarget::RobotFrame { q: Default::default(), residuals: vec![], iterations: q.len() };
+        let frame =
+            |q: &[f64]| crate::retarget::RobotFrame { q: Default::default(), residuals: vec![], iterations: q.len() };
         let retargeted = JointSource::Retargeted(crate::retarget::RobotTrajectory {
             robot: "r".into(),
             joint_names: vec!["a".into(), "b".into()],
