@@ -7,8 +7,21 @@ use std::path::{Path, PathBuf};
 
 /// Every top-level module of `src/`, leftmost first. A module may use the ones before it.
 const LAYERS: &[&str] = &[
-    "error", "rng", "linalg", "gpu", "geom", "io", "robot", "kernels", "human", // foundations
-    "capture", "synth", "recon", "retarget", "contactopt", "sim", // stages, in data-flow order
+    "error",
+    "rng",
+    "linalg",
+    "gpu",
+    "geom",
+    "io",
+    "robot",
+    "kernels",
+    "human", // foundations
+    "capture",
+    "synth",
+    "recon",
+    "retarget",
+    "contactopt",
+    "sim",   // stages, in data-flow order
     "bench", // measures every stage
 ];
 
@@ -41,7 +54,13 @@ fn imports(text: &str) -> Vec<(usize, String)> {
             rest = &rest[at + "crate::".len()..];
             let names: Vec<&str> = if let Some(group) = rest.strip_prefix('{') {
                 // `crate::{a, b::c}`: the first segment of each item.
-                group.split('}').next().unwrap_or("").split(',').map(|s| s.trim().split("::").next().unwrap_or("")).collect()
+                group
+                    .split('}')
+                    .next()
+                    .unwrap_or("")
+                    .split(',')
+                    .map(|s| s.trim().split("::").next().unwrap_or(""))
+                    .collect()
             } else {
                 vec![rest.split(|c: char| !(c.is_alphanumeric() || c == '_')).next().unwrap_or("")]
             };
@@ -60,7 +79,8 @@ fn modules_import_only_leftward_in_the_data_flow() {
     let mut seen = std::collections::BTreeSet::new();
     for file in &files {
         let relative = file.strip_prefix(&src).unwrap();
-        let module = relative.components().next().unwrap().as_os_str().to_string_lossy().trim_end_matches(".rs").to_string();
+        let module =
+            relative.components().next().unwrap().as_os_str().to_string_lossy().trim_end_matches(".rs").to_string();
         if matches!(module.as_str(), "lib" | "main") || relative.file_name().is_some_and(|n| n == "tests.rs") {
             continue;
         }
@@ -75,8 +95,13 @@ fn modules_import_only_leftward_in_the_data_flow() {
             }
             match LAYERS.iter().position(|m| *m == used) {
                 Some(r) if r < rank => {}
-                Some(_) => wrong.push(format!("{}:{line}: {module} uses {used}, which is right of it", relative.display())),
-                None => wrong.push(format!("{}:{line}: {module} uses crate::{used}, not a module of LAYERS", relative.display())),
+                Some(_) => {
+                    wrong.push(format!("{}:{line}: {module} uses {used}, which is right of it", relative.display()))
+                }
+                None => wrong.push(format!(
+                    "{}:{line}: {module} uses crate::{used}, not a module of LAYERS",
+                    relative.display()
+                )),
             }
         }
     }

@@ -15,6 +15,7 @@ mod distances;
 mod kinematics;
 mod layers;
 mod memcopy;
+mod multilateration;
 mod raster;
 mod sdf;
 mod shaders;

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use vm_engine::kernels::{self, contact, distances, kinematics, memcopy, raster, sdf};
+use vm_engine::kernels::{self, contact, distances, kinematics, memcopy, multilateration, raster, sdf};
 
 fn shader_dir() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders")
@@ -81,12 +81,14 @@ fn shaders_constants_match_their_cpu_twins() {
     assert_eq!(u32_constant(&module, "VECTORS_PER_INVOCATION"), memcopy::VECTORS_PER_INVOCATION);
     let module = parse("sdf_sample.wgsl", sdf::SHADER.wgsl);
     assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), sdf::WORKGROUP_SIZE);
+    let module = parse("multilateration.wgsl", multilateration::SHADER.wgsl);
+    assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), multilateration::WORKGROUP_SIZE);
 }
 
 #[test]
 fn shaders_struct_layouts_match_the_rust_mirrors() {
     use std::mem::size_of;
-    let cases: [(&vm_engine::gpu::ShaderSource, &[(&str, usize)]); 4] = [
+    let cases: [(&vm_engine::gpu::ShaderSource, &[(&str, usize)]); 5] = [
         (
             &contact::SHADER,
             &[
@@ -114,6 +116,14 @@ fn shaders_struct_layouts_match_the_rust_mirrors() {
             ],
         ),
         (&raster::SHADER, &[("Params", size_of::<raster::Params>()), ("Instance", size_of::<raster::GpuInstance>())]),
+        (
+            &multilateration::SHADER,
+            &[
+                ("Params", size_of::<multilateration::Params>()),
+                ("AnchorFrame", size_of::<multilateration::AnchorFrame>()),
+                ("Item", size_of::<multilateration::Item>()),
+            ],
+        ),
     ];
     for (shader, structs) in cases {
         let module = parse(shader.name, shader.wgsl);

@@ -38,7 +38,8 @@
 //! | [`retarget`] | human keypoints → robot configurations ([`retarget::RobotTrajectory`]; position, vector, DexPilot; dex-retargeting configs) |
 //! | [`contactopt`] | ContactOpt grasp refinement (contact and penetration terms, Adam, restarts; [`contactopt::RefinedTrajectory`]) |
 //! | [`sim`] | batched grasp disturbance checks (hand holds object, pushes, protocols as data); grasps from videos placed to start clear and settle ([`sim::video`]); the video-to-grasp chain evaluation ([`sim::chain`]) |
-//! | [`linalg`] | small dense solvers (Cholesky, symmetric eigen) |
+//! | [`dro`] | DRO grasp synthesis: robot cloud, link rigid fits and the joint fit after multilateration, DRO's initial configuration |
+//! | [`linalg`] | small dense solvers (Cholesky, symmetric eigen, box-limited quadratic programs) |
 //! | [`io`] | atomic output files, PLY point clouds, PNG, `.npy`, OBJ |
 //! | [`mod@bench`] | the measurements behind `vm-engine bench` |
 //! | [`rng`] | the seeded generator every random draw comes from |
@@ -68,6 +69,7 @@
 pub mod bench;
 pub mod capture;
 pub mod contactopt;
+pub mod dro;
 pub mod error;
 pub mod geom;
 pub mod gpu;

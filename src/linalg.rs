@@ -81,6 +81,63 @@ pub fn solve_spd_in_place(a: &mut [f64], b: &mut [f64], damping: f64) -> bool {
     b.iter().all(|v| v.is_finite())
 }
 
+/// Minimises `½ xᵀ H x + gᵀ x` subject to `lo ≤ x ≤ hi` (elementwise; `lo ≤ 0 ≤ hi`, so `x = 0`
+/// is feasible), for symmetric positive semi-definite `H` (`n × n`, row-major) with `damping` as
+/// in [`solve_spd`]: the box-limited step of a linearised least-squares solver.
+///
+/// Projected Newton with an active set: variables at a bound whose gradient pushes outward are
+/// held there, Newton's step is taken on the others and projected into the box, halved until the
+/// objective decreases. A convex problem of a few dozen unknowns settles in a few rounds; at most
+/// `4n + 8` are run. Returns `x` (zeros where no step decreased the objective).
+pub fn box_qp(h: &[f64], g: &[f64], lo: &[f64], hi: &[f64], damping: f64) -> Vec<f64> {
+    let n = g.len();
+    assert!(h.len() == n * n && lo.len() == n && hi.len() == n, "box_qp: shapes do not agree for n = {n}");
+    let objective = |x: &[f64]| -> f64 {
+        (0..n).map(|i| x[i] * (g[i] + 0.5 * (0..n).map(|j| h[i * n + j] * x[j]).sum::<f64>())).sum()
+    };
+    let mut x: Vec<f64> = (0..n).map(|i| 0.0f64.clamp(lo[i], hi[i])).collect();
+    let mut value = objective(&x);
+    for _round in 0..4 * n + 8 {
+        let gradient: Vec<f64> = (0..n).map(|i| g[i] + (0..n).map(|j| h[i * n + j] * x[j]).sum::<f64>()).collect();
+        let free: Vec<usize> = (0..n)
+            .filter(|&i| !((x[i] <= lo[i] && gradient[i] > 0.0) || (x[i] >= hi[i] && gradient[i] < 0.0)))
+            .collect();
+        if free.is_empty() {
+            break;
+        }
+        let m = free.len();
+        let mut reduced = vec![0.0; m * m];
+        for (a, &i) in free.iter().enumerate() {
+            for (b, &j) in free.iter().enumerate() {
+                reduced[a * m + b] = h[i * n + j];
+            }
+        }
+        let rhs: Vec<f64> = free.iter().map(|&i| -gradient[i]).collect();
+        let Some(step) = solve_spd(&reduced, &rhs, damping.max(1e-12)) else { break };
+        let mut alpha = 1.0;
+        let mut improved = false;
+        for _halving in 0..30 {
+            let mut trial = x.clone();
+            for (a, &i) in free.iter().enumerate() {
+                trial[i] = (x[i] + alpha * step[a]).clamp(lo[i], hi[i]);
+            }
+            let trial_value = objective(&trial);
+            if trial_value < value {
+                let moved = trial.iter().zip(&x).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+                x = trial;
+                value = trial_value;
+                improved = moved > 1e-15;
+                break;
+            }
+            alpha *= 0.5;
+        }
+        if !improved {
+            break;
+        }
+    }
+    x
+}
+
 /// Eigen-decomposition of a symmetric `n × n` matrix (row-major) by cyclic Jacobi rotations:
 /// `(eigenvalues, eigenvectors)` with eigenvector `k` in column `k` of the row-major result,
 /// sorted by decreasing eigenvalue. Accurate to rounding for the small matrices used here.
@@ -154,6 +211,40 @@ pub fn median(mut values: Vec<f64>) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn box_qp_meets_the_optimality_conditions() {
+        // Separable: the unconstrained optimum (2, -0.5) clipped into [-1, 1]².
+        let x = box_qp(&[1.0, 0.0, 0.0, 1.0], &[-2.0, 0.5], &[-1.0, -1.0], &[1.0, 1.0], 0.0);
+        assert!((x[0] - 1.0).abs() < 1e-12 && (x[1] + 0.5).abs() < 1e-9, "{x:?}");
+        // Coupled random problems (JᵀJ of a tall J): at the result, a variable strictly inside its
+        // bounds has zero gradient, one at a bound a gradient pointing outward (KKT).
+        let mut rng = crate::rng::Rng::new(9);
+        for n in [3usize, 8, 22] {
+            for _ in 0..20 {
+                let rows = 2 * n;
+                let j: Vec<f64> = (0..rows * n).map(|_| rng.normal()).collect();
+                let h: Vec<f64> =
+                    (0..n * n).map(|e| (0..rows).map(|r| j[r * n + e / n] * j[r * n + e % n]).sum()).collect();
+                let g: Vec<f64> = (0..n).map(|_| 3.0 * rng.normal()).collect();
+                let lo: Vec<f64> = (0..n).map(|_| -0.5 * rng.next_f64()).collect();
+                let hi: Vec<f64> = (0..n).map(|_| 0.5 * rng.next_f64()).collect();
+                let x = box_qp(&h, &g, &lo, &hi, 0.0);
+                for i in 0..n {
+                    let gradient = g[i] + (0..n).map(|k| h[i * n + k] * x[k]).sum::<f64>();
+                    assert!(x[i] >= lo[i] && x[i] <= hi[i]);
+                    let scale = 1e-6 * (1.0 + g.iter().map(|v| v.abs()).fold(0.0, f64::max));
+                    if x[i] > lo[i] + 1e-12 && x[i] < hi[i] - 1e-12 {
+                        assert!(gradient.abs() < scale, "n {n}, free {i}: gradient {gradient}");
+                    } else if x[i] <= lo[i] + 1e-12 {
+                        assert!(gradient > -scale, "n {n}, at lower {i}: gradient {gradient}");
+                    } else {
+                        assert!(gradient < scale, "n {n}, at upper {i}: gradient {gradient}");
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn cholesky_solves_and_refuses_indefinite() {

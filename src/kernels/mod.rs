@@ -11,17 +11,26 @@
 //! | [`kinematics`] | `kinematics.wgsl` | batched forward kinematics and robot point clouds |
 //! | [`raster`] | `raster.wgsl` | depth and instance-id images of posed meshes |
 //! | [`sdf`] | `sdf_sample.wgsl` | signed distance samples of many points (the simulator's contacts) |
+//! | [`multilateration`] | `multilateration.wgsl` | points placed from their ranges to anchors (DRO's matrix → cloud) |
 //! | [`memcopy`] | `memcopy.wgsl` | a plain copy: the bandwidth floor benchmarks compare against |
 
 pub mod contact;
 pub mod distances;
 pub mod kinematics;
 pub mod memcopy;
+pub mod multilateration;
 pub mod raster;
 pub mod sdf;
 
 use crate::gpu::ShaderSource;
 
 /// Every shader compiled into the binary (tests validate each and check it is listed here).
-pub const SHADERS: &[ShaderSource] =
-    &[contact::SHADER, distances::gpu::SHADER, kinematics::SHADER, memcopy::SHADER, raster::SHADER, sdf::SHADER];
+pub const SHADERS: &[ShaderSource] = &[
+    contact::SHADER,
+    distances::gpu::SHADER,
+    kinematics::SHADER,
+    memcopy::SHADER,
+    multilateration::SHADER,
+    raster::SHADER,
+    sdf::SHADER,
+];
