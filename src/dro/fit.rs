@@ -174,7 +174,11 @@ pub fn fit_joints(
 ) -> Result<JointFit> {
     let n = model.actuated_len();
     if start.len() != n {
-        return Err(Error::ShapeMismatch { what: "joint fit start configuration".into(), expected: n, got: start.len() });
+        return Err(Error::ShapeMismatch {
+            what: "joint fit start configuration".into(),
+            expected: n,
+            got: start.len(),
+        });
     }
     if start.iter().any(|v| !v.is_finite()) {
         return Err(Error::InvalidValue { what: "joint fit start configuration".into(), problem: "not finite".into() });
@@ -221,10 +225,7 @@ pub fn fit_joints(
         }
     }
     let poses = model.forward(&q);
-    let mean_error = targets
-        .iter()
-        .map(|t| poses[t.link].transform_point3(t.local).distance(t.target))
-        .sum::<f64>()
+    let mean_error = targets.iter().map(|t| poses[t.link].transform_point3(t.local).distance(t.target)).sum::<f64>()
         / targets.len() as f64;
     Ok(JointFit { q, iterations, mean_error })
 }
@@ -270,7 +271,8 @@ pub fn configuration_from_link_poses(model: &RobotModel, poses: &[(usize, DAffin
             };
             q[i] = value.clamp(limits[i].0, limits[i].1);
         }
-        estimate[joint.child] = fitted[joint.child].unwrap_or_else(|| joint.child_pose(estimate[joint.parent], joint.value(&q)));
+        estimate[joint.child] =
+            fitted[joint.child].unwrap_or_else(|| joint.child_pose(estimate[joint.parent], joint.value(&q)));
     }
     q
 }
@@ -292,7 +294,11 @@ pub fn fit_grasp(
 ) -> Result<JointFit> {
     if start.len() != model.actuated_len() {
         let n = model.actuated_len();
-        return Err(Error::ShapeMismatch { what: "joint fit start configuration".into(), expected: n, got: start.len() });
+        return Err(Error::ShapeMismatch {
+            what: "joint fit start configuration".into(),
+            expected: n,
+            got: start.len(),
+        });
     }
     let poses = link_poses(cloud, predicted)?;
     if poses.is_empty() {

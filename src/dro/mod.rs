@@ -7,16 +7,20 @@
 //! of its points, and the joints by an inverse-kinematics fit to the links ([`fit`]). VideoManip
 //! trains one such model on the grasps reconstructed and refined from all its videos.
 //!
-//! This module holds the geometry after the network (the network, its training and the
-//! `grasp train` / `grasp predict` commands build on it) and DRO's initial configuration.
+//! [`net`] is the network (burn; feature `learn`), [`train`] its objective and steps, [`fit`]
+//! the geometry after it, and [`initial_configuration`] DRO's starting hand.
 
 pub mod fit;
+#[cfg(feature = "learn")]
+pub mod net;
 #[cfg(test)]
 mod tests;
+#[cfg(feature = "learn")]
+pub mod train;
 
 pub use fit::{
-    JointFit, JointFitOptions, LinkTarget, RobotCloud, configuration_from_link_poses, fit_grasp, fit_joints, link_poses,
-    link_targets,
+    JointFit, JointFitOptions, LinkTarget, RobotCloud, configuration_from_link_poses, fit_grasp, fit_joints,
+    link_poses, link_targets,
 };
 
 use crate::rng::Rng;

@@ -43,7 +43,12 @@ fn joint_fit_recovers_configurations_from_their_own_link_positions() {
             let (fitted, wanted) = (model.forward(&fit.q), model.forward(&truth));
             for (link, _) in &cloud.links {
                 let error = fitted[*link].translation.distance(wanted[*link].translation);
-                assert!(error <= 2e-3, "{name}, trial {trial}, link {}: {:.2} mm", model.links[*link].name, 1e3 * error);
+                assert!(
+                    error <= 2e-3,
+                    "{name}, trial {trial}, link {}: {:.2} mm",
+                    model.links[*link].name,
+                    1e3 * error
+                );
                 worst = worst.max(error);
             }
             // Every point of the cloud lands where it was.
@@ -126,5 +131,132 @@ fn joint_fit_under_point_noise_stays_near_the_grasp() {
         let worst = errors.iter().copied().fold(0.0, f64::max);
         eprintln!("{name}, 2 mm point noise: link error mean {:.2} mm, worst {:.2} mm", 1e3 * mean, 1e3 * worst);
         assert!(mean <= 1.5e-3 && worst <= 6e-3, "{name}: mean {:.2} mm, worst {:.2} mm", 1e3 * mean, 1e3 * worst);
+    }
+}
+
+#[cfg(feature = "learn")]
+mod learned {
+    use burn::tensor::{Device, Tensor, TensorData};
+
+    use super::super::net::{DroConfig, DroNet, knn_indices};
+    use super::super::train::{Sample, Trainer, multilaterate, prepare};
+    use crate::kernels::multilateration::{AnchorSet, RangeRows, multilaterate_cpu};
+    use crate::rng::Rng;
+
+    fn tiny(points: usize) -> DroConfig {
+        DroConfig {
+            points,
+            neighbours: 8,
+            edge_widths: vec![16, 16],
+            embedding: 16,
+            heads: 2,
+            feed_forward: 32,
+            latent: 4,
+            latent_neighbours: 8,
+            head_hidden: [16, 8],
+        }
+    }
+
+    fn ball(count: usize, radius: f32, centre: [f32; 3], rng: &mut Rng) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+        (0..count)
+            .map(|_| {
+                let v = glam::Vec3::new(rng.normal() as f32, rng.normal() as f32, rng.normal() as f32).normalize();
+                ((glam::Vec3::from(centre) + v * radius).to_array(), v.to_array())
+            })
+            .unzip()
+    }
+
+    fn sample(points: usize, rng: &mut Rng) -> Sample {
+        let (object, object_normals) = ball(points, 0.03, [0.0; 3], rng);
+        let robot_initial: Vec<[f32; 3]> = (0..points)
+            .map(|_| [0.05 * rng.normal() as f32, 0.02 * rng.normal() as f32, 0.01 * rng.normal() as f32])
+            .collect();
+        let robot_target = robot_initial.iter().map(|p| [p[0], p[1] + 0.04, p[2] + 0.02]).collect();
+        Sample { object, object_normals, robot_initial, robot_target }
+    }
+
+    #[test]
+    fn knn_lists_the_nearest_other_points_in_order() {
+        let points = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 2.5, 0.0]];
+        assert_eq!(knn_indices(&points, 2), vec![1, 3, 0, 2, 1, 0, 0, 1]);
+        // Fewer others than k: the farthest repeats.
+        assert_eq!(knn_indices(&points[..2], 3), vec![1, 1, 1, 0, 0, 0]);
+    }
+
+    #[test]
+    fn the_network_gives_a_non_negative_matrix_of_the_clouds_sizes() {
+        let device = Device::flex();
+        device.seed(1);
+        let config = tiny(48);
+        let model = DroNet::new(&config, &device);
+        let mut rng = Rng::new(2);
+        let samples = [sample(48, &mut rng), sample(48, &mut rng)];
+        let batch = prepare(&samples, &config, &device).unwrap();
+        let features = model.features(&batch.inputs, config.neighbours);
+        let z = Tensor::<2>::zeros([2, config.latent], &device);
+        let whole = model.distances((&features.0, &features.1), z.clone(), 0);
+        assert_eq!(whole.dims(), [2, 48, 48]);
+        let values = whole.clone().into_data().try_to_vec::<f32>().unwrap();
+        assert!(values.iter().all(|v| v.is_finite() && *v >= 0.0));
+        // Row blocks give the same matrix as all rows at once.
+        let blocked = model.distances((&features.0, &features.1), z, 20).into_data().try_to_vec::<f32>().unwrap();
+        for (a, b) in values.iter().zip(&blocked) {
+            assert!((a - b).abs() <= 1e-5 * (1.0 + a.abs()), "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn multilateration_in_burn_matches_the_kernel() {
+        let device = Device::flex();
+        let mut rng = Rng::new(3);
+        let config = tiny(64);
+        let samples = [sample(64, &mut rng)];
+        let batch = prepare(&samples, &config, &device).unwrap();
+        let placed = multilaterate(batch.truth.clone(), &batch.anchors).into_data().try_to_vec::<f32>().unwrap();
+        let anchors: Vec<glam::Vec3> = samples[0].object.iter().map(|p| glam::Vec3::from(*p)).collect();
+        let set = AnchorSet::new(&anchors, "object").unwrap();
+        let ranges = batch.truth.into_data().try_to_vec::<f32>().unwrap();
+        let kernel = multilaterate_cpu(&[set], &[RangeRows { anchors: 0, ranges: &ranges }]).unwrap();
+        for (i, (p, truth)) in kernel[0].iter().zip(&samples[0].robot_target).enumerate() {
+            let q = glam::Vec3::new(placed[3 * i], placed[3 * i + 1], placed[3 * i + 2]);
+            assert!(p.distance(q) < 2e-5, "point {i}: kernel {p}, burn {q}");
+            assert!(q.distance(glam::Vec3::from(*truth)) < 1e-4, "point {i}: {q} vs truth {truth:?}");
+        }
+    }
+
+    #[test]
+    fn bad_batches_are_refused_with_the_sample_named() {
+        let device = Device::flex();
+        let mut rng = Rng::new(4);
+        let config = tiny(32);
+        let mut short = sample(32, &mut rng);
+        short.robot_target.pop();
+        let e = prepare(&[sample(32, &mut rng), short], &config, &device).err().unwrap().to_string();
+        assert!(e.contains("sample 1: grasp robot cloud") && e.contains("expected 32, got 31"), "{e}");
+        let mut broken = sample(32, &mut rng);
+        broken.object[3][1] = f32::NAN;
+        let e = prepare(&[broken], &config, &device).err().unwrap().to_string();
+        assert!(e.contains("sample 0: object cloud, point 3"), "{e}");
+        assert!(prepare(&[], &config, &device).err().unwrap().to_string().contains("is empty"));
+    }
+
+    #[test]
+    fn training_on_one_grasp_fits_its_matrix() {
+        let mut rng = Rng::new(5);
+        let config = tiny(48);
+        let samples = [sample(48, &mut rng)];
+        let mut trainer = Trainer::new(config, &Device::flex(), 6, 3e-3);
+        let first = trainer.step(&samples).unwrap();
+        let mut last = first;
+        for _ in 0..150 {
+            last = trainer.step(&samples).unwrap();
+        }
+        eprintln!(
+            "one grasp: L1 {:.4} -> {:.4} m, total {:.4} -> {:.4}",
+            first.distance, last.distance, first.total, last.total
+        );
+        assert!(last.distance < 0.3 * first.distance, "L1 {} -> {}", first.distance, last.distance);
+        assert_eq!(trainer.steps, (151, 0));
+        let _ = TensorData::new(vec![0.0f32], [1]);
     }
 }

@@ -159,6 +159,23 @@ impl AnchorSet {
         self.anchors.len()
     }
 
+    /// The anchors' centroid `c`, metres.
+    pub fn centroid(&self) -> [f32; 3] {
+        let c = self.frame.centroid;
+        [c[0], c[1], c[2]]
+    }
+
+    /// `solve = −½ (Σ q qᵀ)⁻¹`, row-major (it is symmetric).
+    pub fn solve(&self) -> [[f32; 3]; 3] {
+        let [x, y, z] = self.frame.solve;
+        [[x[0], y[0], z[0]], [x[1], y[1], z[1]], [x[2], y[2], z[2]]]
+    }
+
+    /// Every anchor's `(q, |q|²)`: its offset from the centroid and that offset's squared length.
+    pub fn centred(&self) -> &[[f32; 4]] {
+        &self.anchors
+    }
+
     /// Whether the set has no anchors (never, for a set [`AnchorSet::new`] built).
     pub fn is_empty(&self) -> bool {
         self.anchors.is_empty()
