@@ -12,6 +12,8 @@ mod cli;
 mod contact;
 mod contactopt;
 mod distances;
+#[cfg(feature = "learn")]
+mod dro;
 mod kinematics;
 mod layers;
 mod memcopy;

@@ -732,6 +732,73 @@ fn chain_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
     )])
 }
 
+/// DRO's grasp prediction (network, multilateration, fits) with an untrained model (the weights
+/// do not change the work) of each size on the Inspire hand and the bundled mustard bottle:
+/// grasps per second, `batch` grasps per network call; burn on the engine's GPU where there is a
+/// hardware one, else on the CPU. Then the multilateration kernel alone on every backend.
+#[cfg(feature = "learn")]
+fn dro_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
+    use crate::dro::model::{DroModel, burn_device, objects_for_prediction, predict};
+    use crate::dro::net::DroConfig;
+    let mut rows = Vec::new();
+    let objects = objects_for_prediction(&["mustard_bottle".to_string()], 0)?;
+    // Prediction takes a second or more: a few runs.
+    let slow = BenchConfig { warmup: 1, min_runs: config.min_runs.min(3), max_runs: 3, ..config.clone() };
+    let backend = backends.last().unwrap_or(&Backend::Cpu);
+    let (device, reason) = burn_device(backend);
+    let threads = format!("{} threads; {reason}", rayon::current_num_threads());
+    if config.wants("dro_predict") {
+        for (name, dro) in [("small", DroConfig::small()), ("full", DroConfig::full())] {
+            let batch = 8;
+            let shape = format!("{name} {0}+{0} points, inspire, batch {batch}", dro.points);
+            let model = DroModel::untrained(dro, "inspire", &device, 1)?;
+            let measured = measure(&slow, || {
+                let started = Instant::now();
+                let _ = predict(&model, backend, &objects, batch, batch, 2)?;
+                Ok(started.elapsed().as_secs_f64() * 1e3)
+            })?;
+            rows.push(BenchRow::throughput(
+                "dro_predict",
+                shape,
+                backend,
+                threads.clone(),
+                measured,
+                "wall",
+                batch as f64,
+                "grasps",
+            ));
+        }
+    }
+    if config.wants("multilateration") {
+        use crate::kernels::multilateration::{AnchorSet, RangeRows, multilaterate};
+        let pairs = synthetic_pairs(8, 512, 512, 5)?;
+        let object: Vec<glam::Vec3> = (0..512).map(|j| glam::Vec3::from_slice(&pairs.points()[512 + j][..3])).collect();
+        let set = AnchorSet::new(&object, "bench object")?;
+        let matrices = crate::kernels::distances::distance_matrix(&Backend::Cpu, &pairs)?;
+        let problems: Vec<RangeRows> =
+            (0..matrices.len()).map(|p| RangeRows { anchors: 0, ranges: matrices.matrix(p) }).collect();
+        for backend in backends {
+            let measured = measure(config, || {
+                let started = Instant::now();
+                let _ = multilaterate(backend, std::slice::from_ref(&set), &problems)?;
+                Ok(started.elapsed().as_secs_f64() * 1e3)
+            })?;
+            let adapter = backend.adapter_name();
+            rows.push(BenchRow::throughput(
+                "multilateration",
+                "8x512 points x 512 anchors".into(),
+                backend,
+                adapter,
+                measured,
+                "wall (upload and read-back included)",
+                8.0 * 512.0,
+                "points",
+            ));
+        }
+    }
+    Ok(rows)
+}
+
 /// Every kernel on every backend in `backends`, in one run.
 pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
     let mut rows = Vec::new();
@@ -749,6 +816,10 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
     }
     if config.wants("grasp_chain") {
         rows.extend(chain_rows(config)?);
+    }
+    #[cfg(feature = "learn")]
+    if config.wants("dro_predict") || config.wants("multilateration") {
+        rows.extend(dro_rows(backends, config)?);
     }
     if config.wants("rasterize") {
         rows.extend(raster_rows(backends, config)?);

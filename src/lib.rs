@@ -84,6 +84,8 @@ pub mod robot;
 pub mod sim;
 pub mod synth;
 
+#[cfg(feature = "learn")]
+pub use burn;
 pub use error::{Error, Result};
 pub use glam;
 pub use gpu::{Backend, BackendChoice, GpuContext};

@@ -23,6 +23,12 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// DRO grasp synthesis: train a model on grasp sets, predict grasps for objects.
+    #[cfg(feature = "learn")]
+    Grasp {
+        #[command(subcommand)]
+        command: GraspCommand,
+    },
     /// Grasp sets: generate a labelled test set.
     Grasps {
         #[command(subcommand)]
@@ -267,6 +273,60 @@ enum EvalCommand {
     },
 }
 
+#[cfg(feature = "learn")]
+#[derive(Subcommand)]
+enum GraspCommand {
+    /// Train a DRO model on grasp sets (grasps labelled "bad" left out); resumes from the
+    /// checkpoint in OUTPUT if there is one, writing it after every epoch.
+    Train {
+        /// Grasp-set files (all of one hand).
+        #[arg(required = true)]
+        grasps: Vec<PathBuf>,
+        /// The hand the grasps are of (bundled name or hand.toml), as the sets name it.
+        #[arg(long, default_value = "inspire")]
+        hand: String,
+        /// The small network (256 + 256 points, 64-wide), which trains on a CPU in minutes,
+        /// instead of DRO's (512 + 512 points, 512-wide).
+        #[arg(long)]
+        small: bool,
+        /// Epochs in all (a resumed run continues to this many).
+        #[arg(long, default_value_t = 200)]
+        epochs: usize,
+        /// Grasps per step.
+        #[arg(long, default_value_t = 8)]
+        batch: usize,
+        /// Adam's learning rate.
+        #[arg(long, default_value_t = 1e-4)]
+        learning_rate: f64,
+        /// Seed of the weights and the draws.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Model folder.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Predict grasps for objects with a trained model; writes a grasp set eval-grasps reads.
+    Predict {
+        /// Model folder (from grasp train).
+        model: PathBuf,
+        /// Objects: bundled names or mesh files (metres, object frame).
+        #[arg(long, required = true, value_delimiter = ',')]
+        objects: Vec<String>,
+        /// Grasps per object.
+        #[arg(long, default_value_t = 100)]
+        count: usize,
+        /// Grasps per network batch.
+        #[arg(long, default_value_t = 8)]
+        batch: usize,
+        /// Seed of the starts and latents.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output grasp-set file.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+}
+
 #[derive(Subcommand)]
 enum GraspsCommand {
     /// Grasp-set entries from a reconstructed video: the robot hand at the stable grasp frame
@@ -412,6 +472,8 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     let choice: BackendChoice = cli.backend.parse()?;
     match cli.command {
+        #[cfg(feature = "learn")]
+        Command::Grasp { command } => run_grasp(command, choice),
         Command::Robot { command } => run_robot(&command, choice),
         Command::Objects { export, output } => run_objects(export.as_deref(), output.as_deref()),
         Command::Render { dir, frame, rgb, output } => {
@@ -674,6 +736,72 @@ fn main() -> anyhow::Result<()> {
         Command::Synth { scene, all, output, seed } => run_synth(choice, scene.as_deref(), all, &output, seed),
         Command::Info => print_info(&Backend::select(choice)?),
         Command::Bench { json, output, filter, quick } => run_bench(choice, json, output.as_deref(), filter, quick),
+    }
+}
+
+#[cfg(feature = "learn")]
+fn run_grasp(command: GraspCommand, choice: BackendChoice) -> anyhow::Result<()> {
+    use std::io::Write;
+    use vm_engine::dro::model::{DroModel, TrainOptions, burn_device, objects_for_prediction, predict, train};
+    use vm_engine::dro::net::DroConfig;
+    let backend = Backend::select(choice)?.backend;
+    let (device, reason) = burn_device(&backend);
+    match command {
+        GraspCommand::Train { grasps, hand, small, epochs, batch, learning_rate, seed, output } => {
+            let config = if small { DroConfig::small() } else { DroConfig::full() };
+            let dataset = vm_engine::dro::data::GraspDataset::from_files(&grasps, &hand, config.points, seed)?;
+            println!(
+                "training on {} grasps of {} objects ({reason}); model -> {}",
+                dataset.grasps.len(),
+                dataset.objects.len(),
+                output.display()
+            );
+            let options = TrainOptions { config, epochs, batch, learning_rate, seed };
+            let started = std::time::Instant::now();
+            let info = train(&dataset, &grasps, &output, &options, &device, |epoch, step, steps, loss| {
+                eprint!(
+                    "\repoch {epoch}/{epochs} step {step}/{steps}: loss {:.4} (matrix L1 {:.1} mm, penetration {:.1} mm)",
+                    loss.total,
+                    1e3 * loss.distance,
+                    1e3 * loss.penetration
+                );
+                if step == steps {
+                    eprintln!();
+                }
+                let _ = std::io::stderr().flush();
+            })?;
+            let last = info.history.last().copied().unwrap_or([f64::NAN; 2]);
+            println!(
+                "{} epochs, {} steps ({} dropped) in {:.0} s; last epoch: loss {:.4}, matrix L1 {:.1} mm -> {}",
+                info.epochs,
+                info.steps,
+                info.dropped_steps,
+                started.elapsed().as_secs_f64(),
+                last[0],
+                1e3 * last[1],
+                output.display()
+            );
+            Ok(())
+        }
+        GraspCommand::Predict { model, objects, count, batch, seed, output } => {
+            let loaded = DroModel::read(&model, &device)?;
+            let surfaces = objects_for_prediction(&objects, seed)?;
+            let started = std::time::Instant::now();
+            let (set, timing) = predict(&loaded, &backend, &surfaces, count, batch, seed)?;
+            set.write(&output)?;
+            let seconds = started.elapsed().as_secs_f64();
+            println!(
+                "{} grasps of {} objects in {seconds:.1} s ({:.1} per second; network {:.1} s, multilateration {:.2} s, fit {:.1} s; {reason}) -> {}",
+                set.grasps.len(),
+                surfaces.len(),
+                timing.grasps as f64 / seconds,
+                timing.network,
+                timing.multilateration,
+                timing.fit,
+                output.display()
+            );
+            Ok(())
+        }
     }
 }
 

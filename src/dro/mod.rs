@@ -10,7 +10,10 @@
 //! [`net`] is the network (burn; feature `learn`), [`train`] its objective and steps, [`fit`]
 //! the geometry after it, and [`initial_configuration`] DRO's starting hand.
 
+pub mod data;
 pub mod fit;
+#[cfg(feature = "learn")]
+pub mod model;
 #[cfg(feature = "learn")]
 pub mod net;
 #[cfg(test)]

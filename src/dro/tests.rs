@@ -259,4 +259,58 @@ mod learned {
         assert_eq!(trainer.steps, (151, 0));
         let _ = TensorData::new(vec![0.0f32], [1]);
     }
+
+    /// Issue 25's overfit criterion. Not met yet: after 400 steps of the tiny network the
+    /// matrix L1 is 12.8 mm and a predicted link 134 mm off (random starts and prior latents at
+    /// prediction); run with `--ignored` while that is worked on.
+    #[test]
+    #[ignore = "not met yet (issue 25): predicted links 134 mm off after 400 steps"]
+    fn trained_on_one_grasp_the_model_predicts_that_grasp() {
+        use super::super::data::GraspDataset;
+        use super::super::model::{DroModel, TrainOptions, objects_for_prediction, predict, train};
+        use crate::robot::{Hand, LoadOptions};
+        let dir = std::env::temp_dir().join(format!("vm-engine-dro-overfit-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        // One Inspire grasp of the bundled mustard bottle from the grasp generator (not a `bad`
+        // one: those the dataset leaves out).
+        let hand = Hand::bundled("inspire", &LoadOptions { floating_wrist: true, ..Default::default() }).unwrap();
+        let sim_hand = crate::sim::SimHand::new(&hand.model, &hand.closing, crate::sim::CONTACT_POINTS).unwrap();
+        let object = crate::sim::objects::load_object("mustard_bottle").unwrap();
+        let closed = hand.model.configuration(&hand.closing).unwrap();
+        let mut set =
+            crate::sim::generate::grasp_set(&sim_hand, "inspire", &closed, &[("mustard_bottle".into(), &object)], 6, 7)
+                .unwrap();
+        set.grasps.retain(|g| g.label.as_deref() != Some("bad"));
+        set.grasps.truncate(1);
+        assert_eq!(set.grasps.len(), 1, "the generator gave only bad grasps");
+        let file = dir.join("one.json");
+        set.write(&file).unwrap();
+        let config = tiny(64);
+        let dataset = GraspDataset::from_files(std::slice::from_ref(&file), "inspire", config.points, 0).unwrap();
+        let options = TrainOptions { config, epochs: 400, batch: 1, learning_rate: 3e-3, seed: 0 };
+        let model_dir = dir.join("model");
+        let info = train(&dataset, std::slice::from_ref(&file), &model_dir, &options, &Device::flex(), |_, _, _, _| {})
+            .unwrap();
+        let model = DroModel::read(&model_dir, &Device::flex()).unwrap();
+        let objects = objects_for_prediction(&["mustard_bottle".to_string()], 0).unwrap();
+        let (predicted, _) = predict(&model, &crate::gpu::Backend::Cpu, &objects, 4, 4, 1).unwrap();
+        let truth = model.hand.model.forward(&dataset.grasps[0].q);
+        let mut worst = 0.0f64;
+        for grasp in &predicted.grasps {
+            let q = model.hand.model.configuration(&grasp.joints).unwrap();
+            let poses = model.hand.model.forward(&q);
+            for (link, _) in &model.cloud.links {
+                worst = worst.max(poses[*link].translation.distance(truth[*link].translation));
+            }
+        }
+        eprintln!(
+            "one grasp, {} epochs: last matrix L1 {:.2} mm; predicted links at most {:.2} mm off",
+            info.epochs,
+            1e3 * info.history.last().unwrap()[1],
+            1e3 * worst
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+        assert!(worst <= 5e-3, "a predicted link {:.2} mm from the trained grasp's", 1e3 * worst);
+    }
 }

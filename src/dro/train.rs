@@ -298,6 +298,27 @@ impl Trainer {
         Ok(report)
     }
 
+    /// Replaces the weights by `record` and, if `optimizer` exists, Adam's state by the one
+    /// saved there (a resumed run). On an error the trainer keeps its own weights.
+    pub fn load(
+        &mut self,
+        record: burn::store::ModuleRecord,
+        optimizer: &std::path::Path,
+    ) -> Result<(), burn::store::RecordError> {
+        let model = self.model().clone().try_load_record(record)?;
+        self.model = Some(model);
+        if optimizer.exists() {
+            let fresh = std::mem::replace(&mut self.optimizer, AdamConfig::new().init());
+            self.optimizer = fresh.load(optimizer)?;
+        }
+        Ok(())
+    }
+
+    /// Writes Adam's state to `path`.
+    pub fn save_optimizer(&self, path: &std::path::Path) -> Result<(), burn::store::RecordError> {
+        self.optimizer.save(path)
+    }
+
     /// The model being trained.
     pub fn model(&self) -> &DroNet {
         self.model.as_ref().expect("the model is back after every step")
