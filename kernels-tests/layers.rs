@@ -6,22 +6,10 @@
 use std::path::{Path, PathBuf};
 
 /// Every top-level module of `src/`, leftmost first. A module may use the ones before it.
+#[rustfmt::skip]
 const LAYERS: &[&str] = &[
-    "error",
-    "rng",
-    "linalg",
-    "gpu",
-    "geom",
-    "io",
-    "robot",
-    "kernels",
-    "human", // foundations
-    "capture",
-    "synth",
-    "recon",
-    "retarget",
-    "contactopt",
-    "sim",   // stages, in data-flow order
+    "error", "rng", "linalg", "gpu", "geom", "io", "robot", "kernels", "human", // foundations
+    "capture", "synth", "recon", "retarget", "contactopt", "sim", "dro", // stages, in data-flow order
     "bench", // measures every stage
 ];
 

@@ -6,6 +6,27 @@ use std::path::Path;
 
 use crate::error::{Error, Result};
 
+/// Reads and parses the JSON file `path`, then checks its format tag (`format_of` picks it
+/// from the parsed value) against `expected`: every versioned hand-off file's first step.
+/// Errors name the file: missing or unreadable, malformed, another format or version.
+pub fn read_versioned_json<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    expected: &str,
+    format_of: impl FnOnce(&T) -> &str,
+) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let value: T =
+        serde_json::from_str(&text).map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })?;
+    let found = format_of(&value);
+    if found != expected {
+        return Err(Error::Format {
+            path: path.to_path_buf(),
+            message: format!("format {found:?}; this engine reads {expected:?}"),
+        });
+    }
+    Ok(value)
+}
+
 /// Writes `bytes` to `path` atomically (temporary file in the same folder, synced, renamed).
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     let file_name = path

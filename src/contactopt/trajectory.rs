@@ -248,15 +248,10 @@ impl RefinedTrajectory {
     /// joint file or one that is not `(t2 − t1 + 1) × joints`.
     pub fn read(dir: &Path) -> Result<RefinedTrajectory> {
         let path = dir.join(CONTACTOPT_FILE);
-        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
         let summary: RefinedSummary<RefinedTrajectory> =
-            serde_json::from_str(&text).map_err(|e| Error::Format { path: path.clone(), message: e.to_string() })?;
-        if summary.format != CONTACTOPT_FORMAT {
-            return Err(Error::Format {
-                path,
-                message: format!("format {:?}, this engine reads {CONTACTOPT_FORMAT:?}", summary.format),
-            });
-        }
+            crate::io::read_versioned_json(&path, CONTACTOPT_FORMAT, |s: &RefinedSummary<RefinedTrajectory>| {
+                &s.format
+            })?;
         let mut refined = summary.refined;
         if refined.t1 > refined.t2 {
             return Err(Error::Format { path, message: format!("t1 {} after t2 {}", refined.t1, refined.t2) });

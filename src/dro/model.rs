@@ -72,15 +72,7 @@ fn rename(from: &Path, to: &Path) -> Result<()> {
 /// Reads `dir/model.json`. Errors: missing, malformed, not [`FORMAT`].
 pub fn read_info(dir: &Path) -> Result<ModelInfo> {
     let path = dir.join("model.json");
-    let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-    let info: ModelInfo = serde_json::from_str(&text).map_err(|e| record_error(&path, e))?;
-    if info.format != FORMAT {
-        return Err(record_error(
-            &path,
-            format!("format {:?}, not {FORMAT:?}: not a vm-engine DRO model", info.format),
-        ));
-    }
-    Ok(info)
+    crate::io::read_versioned_json(&path, FORMAT, |i: &ModelInfo| &i.format)
 }
 
 /// A model loaded for prediction.

@@ -260,20 +260,12 @@ mod learned {
         let _ = TensorData::new(vec![0.0f32], [1]);
     }
 
-    /// Issue 25's overfit criterion. Not met yet: after 400 steps of the tiny network the
-    /// matrix L1 is 12.8 mm and a predicted link 134 mm off (random starts and prior latents at
-    /// prediction); run with `--ignored` while that is worked on.
-    #[test]
-    #[ignore = "not met yet (issue 25): predicted links 134 mm off after 400 steps"]
-    fn trained_on_one_grasp_the_model_predicts_that_grasp() {
-        use super::super::data::GraspDataset;
-        use super::super::model::{DroModel, TrainOptions, objects_for_prediction, predict, train};
+    /// A grasp-set file in a fresh `dir` with one Inspire grasp of the bundled mustard bottle
+    /// from the grasp generator (not a `bad` one: those the dataset leaves out).
+    fn one_grasp_file(dir: &std::path::Path) -> std::path::PathBuf {
         use crate::robot::{Hand, LoadOptions};
-        let dir = std::env::temp_dir().join(format!("vm-engine-dro-overfit-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        // One Inspire grasp of the bundled mustard bottle from the grasp generator (not a `bad`
-        // one: those the dataset leaves out).
+        let _ = std::fs::remove_dir_all(dir);
+        std::fs::create_dir_all(dir).unwrap();
         let hand = Hand::bundled("inspire", &LoadOptions { floating_wrist: true, ..Default::default() }).unwrap();
         let sim_hand = crate::sim::SimHand::new(&hand.model, &hand.closing, crate::sim::CONTACT_POINTS).unwrap();
         let object = crate::sim::objects::load_object("mustard_bottle").unwrap();
@@ -286,6 +278,49 @@ mod learned {
         assert_eq!(set.grasps.len(), 1, "the generator gave only bad grasps");
         let file = dir.join("one.json");
         set.write(&file).unwrap();
+        file
+    }
+
+    #[test]
+    fn models_and_grasp_sets_that_do_not_fit_are_refused_by_name() {
+        use super::super::data::GraspDataset;
+        use super::super::model::{DroModel, TrainOptions, train};
+        let dir = std::env::temp_dir().join(format!("vm-engine-dro-bad-model-{}", std::process::id()));
+        let file = one_grasp_file(&dir);
+        let config = tiny(32);
+        let dataset = GraspDataset::from_files(std::slice::from_ref(&file), "inspire", config.points, 0).unwrap();
+        let e = GraspDataset::from_files(std::slice::from_ref(&file), "leap", 32, 0).err().unwrap().to_string();
+        assert!(e.contains("one.json") && e.contains("grasps of hand \"inspire\""), "{e}");
+        let model_dir = dir.join("model");
+        let options = TrainOptions { config, epochs: 1, batch: 1, learning_rate: 1e-3, seed: 0 };
+        let _ = train(&dataset, std::slice::from_ref(&file), &model_dir, &options, &Device::flex(), |_, _, _, _| {})
+            .unwrap();
+        assert!(DroModel::read(&model_dir, &Device::flex()).is_ok());
+        let json_path = model_dir.join("model.json");
+        let json = std::fs::read_to_string(&json_path).unwrap();
+        // Weights of another configuration than model.json says.
+        std::fs::write(&json_path, json.replace("\"embedding\": 16", "\"embedding\": 24")).unwrap();
+        let e = DroModel::read(&model_dir, &Device::flex()).err().unwrap().to_string();
+        assert!(e.contains("weights.bpk") && e.contains("another configuration"), "{e}");
+        // Not one of ours.
+        std::fs::write(&json_path, json.replace("vm-engine dro model 1", "something else")).unwrap();
+        let e = DroModel::read(&model_dir, &Device::flex()).err().unwrap().to_string();
+        assert!(e.contains("model.json") && e.contains("this engine reads"), "{e}");
+        std::fs::write(&json_path, "{ not json").unwrap();
+        assert!(DroModel::read(&model_dir, &Device::flex()).err().unwrap().to_string().contains("model.json"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Issue 25's overfit criterion. Not met yet: after 400 steps of the tiny network the
+    /// matrix L1 is 12.8 mm and a predicted link 134 mm off (random starts and prior latents at
+    /// prediction); run with `--ignored` while that is worked on.
+    #[test]
+    #[ignore = "not met yet (issue 25): predicted links 134 mm off after 400 steps"]
+    fn trained_on_one_grasp_the_model_predicts_that_grasp() {
+        use super::super::data::GraspDataset;
+        use super::super::model::{DroModel, TrainOptions, objects_for_prediction, predict, train};
+        let dir = std::env::temp_dir().join(format!("vm-engine-dro-overfit-{}", std::process::id()));
+        let file = one_grasp_file(&dir);
         let config = tiny(64);
         let dataset = GraspDataset::from_files(std::slice::from_ref(&file), "inspire", config.points, 0).unwrap();
         let options = TrainOptions { config, epochs: 400, batch: 1, learning_rate: 3e-3, seed: 0 };

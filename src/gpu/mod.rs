@@ -305,16 +305,20 @@ impl GpuContext {
         Self::from_adapter(instance, adapter)
     }
 
-    /// Creates the device on a given adapter, with [`required_limits`] and, where the adapter has
-    /// it, `TIMESTAMP_QUERY` for kernel timing.
+    /// Creates the device on a given adapter, after checking that it meets [`required_limits`]:
+    /// with all the adapter's features and limits, as burn's runtime asks for them, so that burn
+    /// can run on this same device (`dro::model::wgpu_device`; its kernels rely on
+    /// what the adapter offers, and fail to launch on a device granted less). `limits` keeps
+    /// what vm-engine's own kernels rely on.
     pub fn from_adapter(instance: wgpu::Instance, adapter: wgpu::Adapter) -> Result<Self> {
         let info = adapter.get_info();
         let limits = checked_limits(&info.name, &adapter.limits())?;
-        let features = adapter.features() & wgpu::Features::TIMESTAMP_QUERY;
+        // Mappable primary buffers are slow on discrete GPUs; burn leaves them out too.
+        let features = adapter.features().difference(wgpu::Features::MAPPABLE_PRIMARY_BUFFERS);
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("vm-engine"),
             required_features: features,
-            required_limits: limits.clone(),
+            required_limits: adapter.limits(),
             experimental_features: wgpu::ExperimentalFeatures::disabled(),
             memory_hints: wgpu::MemoryHints::Performance,
             trace: wgpu::Trace::Off,

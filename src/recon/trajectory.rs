@@ -222,15 +222,8 @@ impl Trajectory {
     /// segment that is not one (t1 after t2, t2 past the last frame).
     pub fn read(dir: &Path) -> Result<Trajectory> {
         let summary_path = dir.join(TRAJECTORY_FILE);
-        let text = std::fs::read_to_string(&summary_path).map_err(|e| Error::io(&summary_path, e))?;
-        let summary: SummaryIn = serde_json::from_str(&text)
-            .map_err(|e| Error::Format { path: summary_path.clone(), message: e.to_string() })?;
-        if summary.format != TRAJECTORY_FORMAT {
-            return Err(Error::Format {
-                path: summary_path,
-                message: format!("format {:?}, this engine reads {TRAJECTORY_FORMAT:?}", summary.format),
-            });
-        }
+        let summary: SummaryIn =
+            crate::io::read_versioned_json(&summary_path, TRAJECTORY_FORMAT, |s: &SummaryIn| &s.format)?;
         let mut trajectory = summary.trajectory;
         // Exactly as stored: JSON keeps every f64 digit, so the folder round-trips bit for bit.
         trajectory.world_T_cam = affine_from_rows(&summary.world_t_cam);

@@ -113,15 +113,8 @@ impl RobotTrajectory {
     /// `robot_q.npy` not `F × joints` of the summary.
     pub fn read(dir: &Path) -> Result<RobotTrajectory> {
         let path = dir.join(ROBOT_TRAJECTORY_FILE);
-        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
         let summary: Summary<RobotTrajectory> =
-            serde_json::from_str(&text).map_err(|e| Error::Format { path: path.clone(), message: e.to_string() })?;
-        if summary.format != ROBOT_TRAJECTORY_FORMAT {
-            return Err(Error::Format {
-                path,
-                message: format!("format {:?}, this engine reads {ROBOT_TRAJECTORY_FORMAT:?}", summary.format),
-            });
-        }
+            crate::io::read_versioned_json(&path, ROBOT_TRAJECTORY_FORMAT, |s: &Summary<RobotTrajectory>| &s.format)?;
         let mut trajectory = summary.trajectory;
         let dof = trajectory.joint_names.len();
         let q_path = dir.join(ROBOT_Q_FILE);

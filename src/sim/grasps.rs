@@ -78,13 +78,8 @@ pub struct GraspSet {
 impl GraspSet {
     /// Reads and checks `path`: the format tag, finite values. Errors name the file and grasp.
     pub fn read(path: &Path) -> Result<GraspSet> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let set: GraspSet = serde_json::from_str(&text)
-            .map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })?;
+        let set: GraspSet = crate::io::read_versioned_json(path, FORMAT, |s: &GraspSet| &s.format)?;
         let fail = |message: String| Error::Format { path: path.to_path_buf(), message };
-        if set.format != FORMAT {
-            return Err(fail(format!("format {:?}, expected {FORMAT:?}", set.format)));
-        }
         for (g, grasp) in set.grasps.iter().enumerate() {
             if let Some((name, v)) = grasp.joints.iter().find(|(_, v)| !v.is_finite()) {
                 return Err(fail(format!("grasp {g}: joint {name:?} = {v} is not finite")));
