@@ -744,7 +744,9 @@ fn run_grasp(command: GraspCommand, choice: BackendChoice) -> anyhow::Result<()>
     use std::io::Write;
     use vm_engine::dro::model::{DroModel, TrainOptions, burn_device, objects_for_prediction, predict, train};
     use vm_engine::dro::net::DroConfig;
-    let backend = Backend::select(choice)?.backend;
+    // Software Vulkan only where asked for (`--backend gpu`): the network and the
+    // multilateration run far faster on the CPU than on lavapipe.
+    let (backend, _) = Backend::select_for_lockstep(choice)?;
     let (device, reason) = burn_device(&backend);
     match command {
         GraspCommand::Train { grasps, hand, small, epochs, batch, learning_rate, seed, output } => {

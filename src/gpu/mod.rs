@@ -149,7 +149,7 @@ impl Backend {
         Backend::select(choice)
     }
 
-    /// The backend for the lockstep batch paths (the simulator, ContactOpt over a trajectory),
+    /// The backend for the lockstep batch paths (the simulator, ContactOpt over a trajectory, DRO),
     /// and why. They pay a dispatch per step, which on a software adapter (lavapipe) is slower
     /// than the CPU twin, so `auto` keeps them on the CPU unless the adapter is a hardware GPU;
     /// `gpu` forces the adapter, whatever it is.
