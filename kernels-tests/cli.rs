@@ -112,7 +112,7 @@ fn cli_synth_then_capture_check_and_render() {
     assert_eq!(summary["frames"].as_array().unwrap().len(), 47);
     assert!(summary["joint_names"].as_array().unwrap().iter().any(|n| n == "wrist_rz"));
     let (ok, _, stderr) = vm_engine(&["retarget", cap.to_str().unwrap(), "-o", robot.to_str().unwrap()]);
-    assert!(!ok && stderr.contains("hand_joints.npy"), "not a trajectory: {stderr}");
+    assert!(!ok && stderr.contains("trajectory.json"), "not a trajectory: {stderr}");
     let (ok, _, stderr) = vm_engine(&["synth", "teapot_pour", "-o", cap.to_str().unwrap()]);
     assert!(!ok && stderr.contains("teapot_pour") && stderr.contains("bottle_lift"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);

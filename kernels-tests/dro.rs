@@ -25,6 +25,7 @@ fn dro_network_agrees_between_flex_and_the_shared_wgpu_device() {
         latent: 4,
         latent_neighbours: 6,
         head_hidden: [8, 4],
+        robot_input: Default::default(),
     };
     let flex = Device::flex();
     flex.seed(3);

@@ -285,19 +285,33 @@ enum GraspCommand {
         /// The hand the grasps are of (bundled name or hand.toml), as the sets name it.
         #[arg(long, default_value = "inspire")]
         hand: String,
+        /// Train only on grasps with these labels (comma-separated; default: every grasp not
+        /// labelled bad). `eval grasps` labels each video's grasps by variant: contactopt, raw,
+        /// placed, human_contactopt, truth.
+        #[arg(long, value_delimiter = ',')]
+        label: Vec<String>,
         /// The small network (256 + 256 points, 64-wide), which trains on a CPU in minutes,
         /// instead of DRO's (512 + 512 points, 512-wide).
         #[arg(long)]
         small: bool,
+        /// How the network sees the robot's start: `wrist` (its rotation taken out, so that a
+        /// random start at prediction is a cloud training has seen) or `centred` (DRO's: the
+        /// start's rotation tells where to approach from; needs grasps from every side).
+        #[arg(long, default_value = "wrist", value_parser = ["wrist", "centred"])]
+        robot_input: String,
         /// Epochs in all (a resumed run continues to this many).
         #[arg(long, default_value_t = 200)]
         epochs: usize,
         /// Grasps per step.
         #[arg(long, default_value_t = 8)]
         batch: usize,
-        /// Adam's learning rate.
+        /// Adam's learning rate (the peak of a cosine schedule).
         #[arg(long, default_value_t = 1e-4)]
         learning_rate: f64,
+        /// `constant` (DRO's) or `cosine` (down to 1 % of the rate at the last epoch: for
+        /// short runs at a higher rate).
+        #[arg(long, default_value = "constant", value_parser = ["constant", "cosine"])]
+        schedule: String,
         /// Seed of the weights and the draws.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -742,23 +756,39 @@ fn main() -> anyhow::Result<()> {
 #[cfg(feature = "learn")]
 fn run_grasp(command: GraspCommand, choice: BackendChoice) -> anyhow::Result<()> {
     use std::io::Write;
-    use vm_engine::dro::model::{DroModel, TrainOptions, burn_device, objects_for_prediction, predict, train};
-    use vm_engine::dro::net::DroConfig;
+    use vm_engine::dro::model::{
+        DroModel, Schedule, TrainOptions, burn_device, objects_for_prediction, predict, train,
+    };
+    use vm_engine::dro::net::{DroConfig, RobotInput};
     // Software Vulkan only where asked for (`--backend gpu`): the network and the
     // multilateration run far faster on the CPU than on lavapipe.
     let (backend, _) = Backend::select_for_lockstep(choice)?;
     let (device, reason) = burn_device(&backend);
     match command {
-        GraspCommand::Train { grasps, hand, small, epochs, batch, learning_rate, seed, output } => {
-            let config = if small { DroConfig::small() } else { DroConfig::full() };
-            let dataset = vm_engine::dro::data::GraspDataset::from_files(&grasps, &hand, config.points, seed)?;
+        GraspCommand::Train {
+            grasps,
+            hand,
+            label,
+            small,
+            robot_input,
+            epochs,
+            batch,
+            learning_rate,
+            schedule,
+            seed,
+            output,
+        } => {
+            let mut config = if small { DroConfig::small() } else { DroConfig::full() };
+            config.robot_input = if robot_input == "centred" { RobotInput::Centred } else { RobotInput::Wrist };
+            let dataset = vm_engine::dro::data::GraspDataset::from_files(&grasps, &hand, config.points, seed, &label)?;
             println!(
                 "training on {} grasps of {} objects ({reason}); model -> {}",
                 dataset.grasps.len(),
                 dataset.objects.len(),
                 output.display()
             );
-            let options = TrainOptions { config, epochs, batch, learning_rate, seed };
+            let schedule = if schedule == "cosine" { Schedule::Cosine } else { Schedule::Constant };
+            let options = TrainOptions { config, epochs, batch, learning_rate, schedule, seed };
             let started = std::time::Instant::now();
             let info = train(&dataset, &grasps, &output, &options, &device, |epoch, step, steps, loss| {
                 eprint!(

@@ -84,12 +84,24 @@ impl ObjectSurface {
 /// frame.
 #[derive(Clone, Debug)]
 pub struct GraspExample {
-    /// Key into [`GraspDataset::objects`].
+    /// Key into [`GraspDataset::objects`]: the object's mesh file, or its name when the grasp
+    /// names a bundled object.
     pub object: String,
     /// Actuated joint values, wrist relative to the object.
     pub q: Vec<f64>,
     /// Where it came from: file and index, for messages.
     pub source: String,
+}
+
+/// Whether hands `a` and `b` are each other's mirror image as the engine names them (`NAME` and
+/// `NAME_left`, as `eval grasps` names the hand of a left-handed video).
+fn mirror_images(a: &str, b: &str) -> bool {
+    a.strip_suffix("_left") == Some(b) || b.strip_suffix("_left") == Some(a)
+}
+
+/// `p` reflected through the object frame's x–z plane (`y → −y`).
+fn mirror(p: Vec3) -> Vec3 {
+    Vec3::new(p.x, -p.y, p.z)
 }
 
 /// The configuration `q` (floating-wrist model, world frame) with its wrist moved into the frame
@@ -115,21 +127,31 @@ pub struct GraspDataset {
     pub hand_name: String,
     /// The canonical robot cloud the matrices' rows stand for.
     pub cloud: RobotCloud,
-    /// The objects by name.
+    /// The objects by mesh (the file, or the bundled object's name).
     pub objects: BTreeMap<String, ObjectSurface>,
     /// The grasps.
     pub grasps: Vec<GraspExample>,
 }
 
 impl GraspDataset {
-    /// Reads `files` (grasp sets, all of hand `hand_name`: a bundled name or a `hand.toml`),
-    /// keeps the grasps whose label is not `bad` and whose object has a mesh (a grasp's `mesh`,
-    /// or a bundled object of that name), and samples every object once. `points`: the robot
-    /// cloud's size.
+    /// Reads `files` (grasp sets of hand `hand_name`, a bundled name or a `hand.toml`, or of its
+    /// mirror image `NAME_left`: those grasps are reflected, with their objects, through the
+    /// object frame's x–z plane, the same fingers on the mirrored wrist `M · wrist · M`, which
+    /// is exactly `hand_name`'s grasp of the mirrored object),
+    /// keeps the grasps whose label is one of `labels` (empty: any label but `bad`) and whose
+    /// object has a mesh (a grasp's `mesh`, or a bundled object of that name), and samples every
+    /// object once. `points`: the robot cloud's size. `labels` picks one variant of the sets
+    /// `eval grasps` leaves per video (`contactopt`, `raw`, …).
     ///
     /// Errors name the file: unreadable or malformed; a set of another hand; a joint the hand
     /// lacks; an object with no mesh; no grasps at all.
-    pub fn from_files(files: &[PathBuf], hand_name: &str, points: usize, seed: u64) -> Result<GraspDataset> {
+    pub fn from_files(
+        files: &[PathBuf],
+        hand_name: &str,
+        points: usize,
+        seed: u64,
+        labels: &[String],
+    ) -> Result<GraspDataset> {
         let hand = Hand::bundled(hand_name, &crate::robot::LoadOptions { floating_wrist: true, ..Default::default() })
             .or_else(|_| {
                 Hand::load(
@@ -142,39 +164,67 @@ impl GraspDataset {
         let mut grasps = Vec::new();
         for file in files {
             let set = GraspSet::read(file)?;
-            if set.hand != hand_name {
+            let mirrored = if set.hand == hand_name {
+                false
+            } else if mirror_images(&set.hand, hand_name) {
+                true
+            } else {
                 return Err(Error::Format {
                     path: file.clone(),
                     message: format!("grasps of hand {:?}; this model is for {hand_name:?}", set.hand),
                 });
-            }
+            };
             let base = file.parent().unwrap_or(Path::new(""));
             for (g, record) in set.grasps.iter().enumerate() {
-                if record.label.as_deref() == Some("bad") {
+                let wanted = match record.label.as_deref() {
+                    Some(label) if !labels.is_empty() => labels.iter().any(|l| l == label),
+                    None if !labels.is_empty() => false,
+                    label => label != Some("bad"),
+                };
+                if !wanted {
                     continue;
                 }
-                if !objects.contains_key(&record.object) {
-                    let spec = match &record.mesh {
-                        Some(mesh) => base.join(mesh).display().to_string(),
-                        None => record.object.clone(),
-                    };
+                // Keyed by the mesh, not the name: sets from different videos name their own
+                // reconstructions alike ("recon").
+                let spec = match &record.mesh {
+                    Some(mesh) => base.join(mesh).display().to_string(),
+                    None => record.object.clone(),
+                };
+                let key = if mirrored { format!("{spec} (mirrored)") } else { spec.clone() };
+                if !objects.contains_key(&key) {
                     let mesh = crate::sim::objects::load_mesh(&spec).map_err(|e| Error::Format {
                         path: file.clone(),
                         message: format!("grasp {g}: object {:?}: {e}", record.object),
                     })?;
-                    let surface = ObjectSurface::new(&record.object, &spec, &mesh, seed)?;
-                    let _ = objects.insert(record.object.clone(), surface);
+                    let mut surface = ObjectSurface::new(&record.object, &spec, &mesh, seed)?;
+                    if mirrored {
+                        for p in &mut surface.pool {
+                            p.position = mirror(p.position);
+                            p.normal = mirror(p.normal);
+                        }
+                    }
+                    let _ = objects.insert(key.clone(), surface);
                 }
                 let q = record.configuration(&hand.model, g, file)?;
-                grasps.push(GraspExample {
-                    object: record.object.clone(),
-                    q: in_object_frame(&hand.model, &q, &record.world_T_object()),
-                    source: format!("{} grasp {g}", file.display()),
-                });
+                let mut q = in_object_frame(&hand.model, &q, &record.world_T_object());
+                if mirrored && let Some(wrist) = hand.model.wrist_indices() {
+                    let m = glam::DMat3::from_diagonal(DVec3::new(1.0, -1.0, 1.0));
+                    let pose = wrist_pose(wrist.map(|i| q[i]));
+                    let reflected = DAffine3 { matrix3: m * pose.matrix3 * m, translation: m * pose.translation };
+                    for (index, value) in wrist.iter().zip(wrist_values(&reflected)) {
+                        q[*index] = value;
+                    }
+                }
+                grasps.push(GraspExample { object: key, q, source: format!("{} grasp {g}", file.display()) });
             }
         }
         if grasps.is_empty() {
-            return Err(Error::Empty { what: format!("grasps (not labelled bad) in {} grasp files", files.len()) });
+            let which = if labels.is_empty() {
+                "not labelled bad".to_string()
+            } else {
+                format!("labelled {}", labels.join(" or "))
+            };
+            return Err(Error::Empty { what: format!("grasps ({which}) in {} grasp files", files.len()) });
         }
         Ok(GraspDataset { hand, hand_name: hand_name.to_string(), cloud, objects, grasps })
     }
@@ -200,9 +250,9 @@ impl GraspDataset {
     }
 
     /// Grasp `index` as a training sample of `points` object points (noisy draw) from a fresh
-    /// training start.
+    /// training start, given to the network as `input` says.
     #[cfg(feature = "learn")]
-    pub fn sample(&self, index: usize, points: usize, rng: &mut Rng) -> Sample {
+    pub fn sample(&self, index: usize, points: usize, input: super::net::RobotInput, rng: &mut Rng) -> Sample {
         let grasp = &self.grasps[index];
         let (object, object_normals) = self.objects[&grasp.object].cloud(points, true, rng);
         let start = self.training_start(&grasp.q, rng);
@@ -211,7 +261,7 @@ impl GraspDataset {
         Sample {
             object,
             object_normals,
-            robot_initial: to_array(self.cloud.posed(model, &start)),
+            robot_initial: to_array(self.cloud.posed(model, &input.network_start(model, &start))),
             robot_target: to_array(self.cloud.posed(model, &grasp.q)),
         }
     }

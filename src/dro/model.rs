@@ -44,8 +44,11 @@ pub struct ModelInfo {
     pub hand: String,
     /// Seed of the weights and of the training draws.
     pub seed: u64,
-    /// Learning rate.
+    /// Learning rate (the schedule's peak).
     pub learning_rate: f64,
+    /// How the learning rate changes over the run.
+    #[serde(default)]
+    pub schedule: Schedule,
     /// Grasps per step.
     pub batch: usize,
     /// Epochs finished.
@@ -108,6 +111,7 @@ impl DroModel {
             hand: hand_spec.to_string(),
             seed,
             learning_rate: 0.0,
+            schedule: Schedule::Constant,
             batch: 0,
             epochs: 0,
             steps: 0,
@@ -181,6 +185,32 @@ pub fn objects_for_prediction(specs: &[String], seed: u64) -> Result<Vec<ObjectS
         .collect()
 }
 
+/// The learning rate over a run.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Schedule {
+    /// The same rate throughout (DRO's: 1e-4 for 200 epochs of thousands of grasps).
+    #[default]
+    Constant,
+    /// Half a cosine from the rate down to 1 % of it at the run's last step: a short run on a
+    /// CPU can start high and still end with small steps, which is what the matrix's last
+    /// millimetres need (the per-step draws of clouds and starts otherwise keep it jittering).
+    Cosine,
+}
+
+impl Schedule {
+    /// The rate of step `step` (0-based) of `total`, for peak rate `peak`.
+    pub fn rate(self, peak: f64, step: u64, total: u64) -> f64 {
+        match self {
+            Schedule::Constant => peak,
+            Schedule::Cosine => {
+                let progress = (step as f64 / total.max(1) as f64).min(1.0);
+                peak * (0.01 + 0.99 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
+            }
+        }
+    }
+}
+
 /// Settings of a training run.
 #[derive(Clone, Debug)]
 pub struct TrainOptions {
@@ -190,8 +220,11 @@ pub struct TrainOptions {
     pub epochs: usize,
     /// Grasps per step (DRO: 8 per GPU).
     pub batch: usize,
-    /// Adam's learning rate (DRO: 1e-4).
+    /// Adam's learning rate (DRO: 1e-4); the peak of `schedule`.
     pub learning_rate: f64,
+    /// The rate over the run (ignored when resuming: the folder's is kept). A cosine decays
+    /// over `epochs`, so a resumed run to the same number of epochs takes the same steps.
+    pub schedule: Schedule,
     /// Seed.
     pub seed: u64,
 }
@@ -228,6 +261,7 @@ pub fn train(
             hand: dataset.hand_name.clone(),
             seed: options.seed,
             learning_rate: options.learning_rate,
+            schedule: options.schedule,
             batch: options.batch.max(1),
             epochs: 0,
             steps: 0,
@@ -255,7 +289,10 @@ pub fn train(
         }
         let (mut total, mut distance, mut counted) = (0.0, 0.0, 0usize);
         for (step, chunk) in order.chunks(info.batch).enumerate() {
-            let samples: Vec<_> = chunk.iter().map(|&g| dataset.sample(g, points, &mut rng)).collect();
+            let samples: Vec<_> =
+                chunk.iter().map(|&g| dataset.sample(g, points, info.config.robot_input, &mut rng)).collect();
+            trainer.learning_rate =
+                info.schedule.rate(info.learning_rate, trainer.steps.0, (options.epochs * per_epoch) as u64);
             let report = trainer.step(&samples)?;
             if report.total.is_finite() {
                 total += report.total;
@@ -298,8 +335,10 @@ pub struct PredictTiming {
 }
 
 /// `count` grasps of `model` for every object of `objects` (name, mesh spec, mesh), `batch` at a
-/// time through the network, seeded. The grasps' `object_pose` is the identity (object frame)
-/// and `mesh` the spec when it is a file. Multilateration runs on `backend`.
+/// time through the network, seeded, each from DRO's inference start (wrist turned at random,
+/// fingers mostly open: [`super::initial_configuration`]). The grasps' `object_pose` is the
+/// identity (object frame) and `mesh` the spec when it is a file. Multilateration runs on
+/// `backend`.
 ///
 /// Errors: an object cloud too flat to multilaterate; a non-finite prediction.
 pub fn predict(
@@ -310,9 +349,59 @@ pub fn predict(
     batch: usize,
     seed: u64,
 ) -> Result<(GraspSet, PredictTiming)> {
+    let starts: Vec<Vec<Vec<f64>>> = (0..objects.len())
+        .map(|o| {
+            let mut rng = Rng::stream(seed, 0x5_7A27 + o as u64);
+            (0..count).map(|_| super::initial_configuration(&model.hand.model, &mut rng)).collect()
+        })
+        .collect();
+    predict_from(model, backend, objects, &starts, batch, seed)
+}
+
+/// One grasp of `model` per start configuration of `starts[o]` for object `objects[o]` (actuated
+/// joint values of the floating-wrist hand, object frame; the wrist's translation is ignored, as
+/// the network centres the robot cloud). The start's wrist rotation tells the network where to
+/// approach from: DRO trains on starts within 30° of the grasp's
+/// ([`super::data::GraspDataset::training_start`]), so a start facing some way asks for a grasp
+/// from about that side. Otherwise as [`predict`].
+///
+/// Errors: as [`predict`]; `starts` not one list per object, a start of the wrong length or
+/// not finite.
+pub fn predict_from(
+    model: &DroModel,
+    backend: &Backend,
+    objects: &[ObjectSurface],
+    starts: &[Vec<Vec<f64>>],
+    batch: usize,
+    seed: u64,
+) -> Result<(GraspSet, PredictTiming)> {
+    let hand_model = &model.hand.model;
+    if starts.len() != objects.len() {
+        return Err(Error::ShapeMismatch {
+            what: "DRO start lists (one per object)".into(),
+            expected: objects.len(),
+            got: starts.len(),
+        });
+    }
+    for (o, list) in starts.iter().enumerate() {
+        for (s, q) in list.iter().enumerate() {
+            if q.len() != hand_model.actuated_len() {
+                return Err(Error::ShapeMismatch {
+                    what: format!("object {o}: DRO start {s}"),
+                    expected: hand_model.actuated_len(),
+                    got: q.len(),
+                });
+            }
+            if q.iter().any(|v| !v.is_finite()) {
+                return Err(Error::InvalidValue {
+                    what: format!("object {o}: DRO start {s}"),
+                    problem: "not finite".into(),
+                });
+            }
+        }
+    }
     let config = &model.info.config;
     let (n, m) = (config.points, config.points);
-    let hand_model = &model.hand.model;
     let mut timing = PredictTiming::default();
     let mut set =
         GraspSet { format: crate::sim::grasps::FORMAT.into(), hand: model.info.hand.clone(), grasps: Vec::new() };
@@ -324,14 +413,18 @@ pub fn predict(
             &format!("object {:?} cloud", object.name),
         )?;
         let object_graph = knn_indices(&cloud, config.neighbours);
+        let count = starts[o].len();
         let mut done = 0;
         while done < count {
             let b = batch.max(1).min(count - done);
             let started = std::time::Instant::now();
-            let starts: Vec<Vec<f64>> = (0..b).map(|_| super::initial_configuration(hand_model, &mut rng)).collect();
+            let starts = &starts[o][done..done + b];
             let robots: Vec<Vec<[f32; 3]>> = starts
                 .iter()
-                .map(|q| model.cloud.posed(hand_model, q).iter().map(|p| p.to_array()).collect())
+                .map(|q| {
+                    let input = config.robot_input.network_start(hand_model, q);
+                    model.cloud.posed(hand_model, &input).iter().map(|p| p.to_array()).collect()
+                })
                 .collect();
             let robot_graphs: Vec<Vec<i64>> = robots.iter().map(|r| knn_indices(r, config.neighbours)).collect();
             let device = &model.device;
@@ -367,7 +460,7 @@ pub fn predict(
             use rayon::prelude::*;
             let fits: Vec<Result<Vec<f64>>> = placed
                 .par_iter()
-                .zip(&starts)
+                .zip(starts)
                 .map(|(points, start)| {
                     Ok(fit_grasp(hand_model, &model.cloud, points, start, &JointFitOptions::default())?.q)
                 })

@@ -24,7 +24,9 @@
 //!
 //! Differences from DRO, by choice: the robot encoder is trained with the rest (DRO pretrains it
 //! contrastively and freezes it); the latent encoder is one edge layer and a plain MLP (DRO: a
-//! five-layer DGCNN and an MLP with batch norm and dropout).
+//! five-layer DGCNN and an MLP with batch norm and dropout); by default the robot's start is
+//! given with its wrist rotation taken out ([`RobotInput::Wrist`]; DRO's [`RobotInput::Centred`]
+//! is a setting), so a random start at prediction is a cloud training has seen.
 
 use burn::module::Module;
 use burn::nn::transformer::{
@@ -62,6 +64,43 @@ pub struct DroConfig {
     pub latent_neighbours: usize,
     /// Hidden widths of the distance head after its split first layer (DRO: 300, 100).
     pub head_hidden: [usize; 2],
+    /// The frame the robot's start cloud is given to the network in.
+    #[serde(default)]
+    pub robot_input: RobotInput,
+}
+
+/// How the network sees the robot's start: the cloud posed at the start configuration and
+/// centred (DRO's), or posed with the wrist at the identity, the start's rotation taken out.
+///
+/// DRO trains on starts within 30° of each grasp's wrist rotation and predicts from uniformly
+/// random ones, which works because its robot encoder is pretrained (InfoNCE) to give a point
+/// the same embedding in any configuration, and because its data hold grasps from every side of
+/// every object. Without either (grasps from a few videos: one approach per object), a start
+/// facing elsewhere is a cloud the network never saw. [`RobotInput::Wrist`] makes the input
+/// independent of the start's rotation by construction, so training and prediction see the same
+/// clouds; the start then only seeds the joint fit, and the grasps' variety comes from `z`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RobotInput {
+    /// The start as posed, centred: DRO's (the start's rotation tells where to approach from).
+    Centred,
+    /// The start's fingers with the wrist at the identity, centred (the engine's default).
+    #[default]
+    Wrist,
+}
+
+impl RobotInput {
+    /// The configuration whose posed cloud the network is given for start `q` (floating-wrist
+    /// model; a model without a wrist is taken as it is).
+    pub fn network_start(self, model: &crate::robot::RobotModel, q: &[f64]) -> Vec<f64> {
+        let mut out = q.to_vec();
+        if let (RobotInput::Wrist, Some(wrist)) = (self, model.wrist_indices()) {
+            for index in wrist {
+                out[index] = 0.0;
+            }
+        }
+        out
+    }
 }
 
 impl DroConfig {
@@ -77,6 +116,7 @@ impl DroConfig {
             latent: 64,
             latent_neighbours: 20,
             head_hidden: [300, 100],
+            robot_input: RobotInput::Wrist,
         }
     }
 
@@ -92,6 +132,7 @@ impl DroConfig {
             latent: 16,
             latent_neighbours: 12,
             head_hidden: [64, 32],
+            robot_input: RobotInput::Wrist,
         }
     }
 
