@@ -417,28 +417,34 @@ mod learned {
     /// from DRO's random starts have their links within 5 mm of it (the default robot input
     /// takes the start's rotation out, so these starts are clouds training has seen).
     /// `VM_DRO_OVERFIT_EPOCHS` and `VM_DRO_OVERFIT_LR` override the run's length and learning
-    /// rate, `VM_DRO_OVERFIT_SMALL` takes [`DroConfig::small`], `VM_DRO_OVERFIT_POINTS` its
-    /// points, `VM_DRO_OVERFIT_INPUT=centred` DRO's robot input.
+    /// rate, `VM_DRO_OVERFIT_TINY` takes the tests' tiny network instead of [`DroConfig::small`],
+    /// `VM_DRO_OVERFIT_POINTS` the points, `VM_DRO_OVERFIT_INPUT=centred` DRO's robot input.
+    ///
+    /// Measured on the 2-core CPU (small network, peak rate 2e-3, cosine): 400 steps, links
+    /// 8.6 mm off on average and 26.9 mm at worst (DRO's centred input: 75 and 135 mm); 1500
+    /// steps, 4.6 and 15.2 mm, the matrix L1 3.3 mm and the multilaterated points 6.3 mm off.
+    /// The error is the matrix's: Gauss–Newton on the unsquared ranges instead of the closed
+    /// form places the points no better (11.2 against 10.8 mm at 400 steps).
     #[test]
-    #[ignore = "minutes of training (release: cargo test --release -- --ignored trained_on_one)"]
+    #[ignore = "not met yet (issue 25): after 1500 steps (9 min) links 4.6 mm off on average, the worst 15.2 mm"]
     fn trained_on_one_grasp_the_model_predicts_that_grasp() {
         use super::super::data::GraspDataset;
         use super::super::model::{DroModel, Schedule, TrainOptions, objects_for_prediction, predict, train};
         let env = |name: &str, default: f64| std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default);
         let dir = std::env::temp_dir().join(format!("vm-engine-dro-overfit-{}", std::process::id()));
         let file = one_grasp_file(&dir);
-        let mut config = if std::env::var("VM_DRO_OVERFIT_SMALL").is_ok() { DroConfig::small() } else { tiny(64) };
+        let mut config = if std::env::var("VM_DRO_OVERFIT_TINY").is_ok() { tiny(64) } else { DroConfig::small() };
         config.points = env("VM_DRO_OVERFIT_POINTS", config.points as f64) as usize;
         if std::env::var("VM_DRO_OVERFIT_INPUT").is_ok_and(|v| v == "centred") {
             config.robot_input = super::super::net::RobotInput::Centred;
         }
         let dataset = GraspDataset::from_files(std::slice::from_ref(&file), "inspire", config.points, 0, &[]).unwrap();
-        let epochs = env("VM_DRO_OVERFIT_EPOCHS", 400.0) as usize;
+        let epochs = env("VM_DRO_OVERFIT_EPOCHS", 1500.0) as usize;
         let options = TrainOptions {
             config,
             epochs,
             batch: 1,
-            learning_rate: env("VM_DRO_OVERFIT_LR", 3e-3),
+            learning_rate: env("VM_DRO_OVERFIT_LR", 2e-3),
             schedule: Schedule::Cosine,
             seed: 0,
         };
