@@ -240,7 +240,7 @@ impl GraspDataset {
             let axis = (random - toward_object * random.dot(toward_object))
                 .normalize_or(toward_object.any_orthonormal_vector());
             let turn = DQuat::from_axis_angle(axis, START_TURN * rng.next_f64());
-            let rotation = turn * DQuat::from_mat3(&grasp.matrix3.into());
+            let rotation = turn * DQuat::from_mat3(&grasp.matrix3);
             let start_pose = DAffine3::from_rotation_translation(rotation, DVec3::ZERO);
             for (index, value) in wrist.iter().zip(wrist_values(&start_pose)) {
                 start[*index] = value;

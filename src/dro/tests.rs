@@ -72,12 +72,12 @@ fn link_poses_are_rigid_fits_of_each_links_points() {
     for (link, pose) in poses {
         assert!(pose.translation.distance(truth[link].translation) < 1e-5);
         let angle = crate::geom::rotation_angle_between(
-            glam::DQuat::from_mat3(&pose.matrix3.into()),
-            glam::DQuat::from_mat3(&truth[link].matrix3.into()),
+            glam::DQuat::from_mat3(&pose.matrix3),
+            glam::DQuat::from_mat3(&truth[link].matrix3),
         );
         assert!(angle < 1e-4, "link {link}: {angle} rad");
     }
-    let e = link_poses(&cloud, &vec![Vec3::ZERO; 10]).unwrap_err().to_string();
+    let e = link_poses(&cloud, &[Vec3::ZERO; 10]).unwrap_err().to_string();
     assert!(e.contains("expected 512, got 10"), "{e}");
     let mut broken = cloud.posed(&hand.model, &q);
     broken[5].x = f32::NAN;

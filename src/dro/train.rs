@@ -154,11 +154,8 @@ pub fn prepare(samples: &[Sample], config: &DroConfig, device: &Device) -> Resul
             squared.push(a[3]);
         }
         let solve = set.solve();
-        for row in 0..3 {
-            for col in 0..3 {
-                solve_t.push(solve[col][row]);
-            }
-        }
+        // Row-major `solveᵀ`: entry (row, col) is `solve[col][row]`.
+        solve_t.extend((0..3).flat_map(|row| solve.iter().map(move |column| column[row])));
     }
     let e = config.embedding;
     Ok(PreparedBatch {
