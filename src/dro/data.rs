@@ -3,7 +3,7 @@
 //!
 //! Per grasp (components spec §4, "Shapes" and "Initial configuration"):
 //!
-//! * the object cloud: [`DroConfig::points`] of a pool of [`POOL_POINTS`] surface samples of the
+//! * the object cloud: [`super::net::DroConfig::points`] of a pool of [`POOL_POINTS`] surface samples of the
 //!   object's mesh, drawn at random with N(0, 2 mm) noise for training, a fixed draw for
 //!   evaluation; normals come with the samples;
 //! * the grasp-pose robot cloud: the hand's canonical cloud ([`RobotCloud`]) posed at the grasp,

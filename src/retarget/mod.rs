@@ -157,7 +157,7 @@ impl RetargetSetup {
     }
 
     /// The solver: position mode on the hand, or what the config describes; the scaling as
-    /// [`RetargetSetup::scaling`]'s field says. Errors as [`config::LoadedConfig::retargeter`].
+    /// `RetargetSetup::scaling`'s field says. Errors as [`config::LoadedConfig::retargeter`].
     pub fn retargeter(&self) -> Result<Retargeter<'_>> {
         let mut solver = match &self.robot {
             SetupRobot::Hand(side_hand) => Retargeter::for_hand(&side_hand.hand, RetargetOptions::default())?,

@@ -287,7 +287,7 @@ fn approach_direction(hand: &SimHand, q: &[f64]) -> Result<DVec3> {
 /// [`SimHand::resampled`]). Returns the placed configuration, within the joint limits.
 ///
 /// Errors: a configuration of the wrong length or not finite; a palm still inside the object
-/// after backing off [`BACK_OFF_LIMIT`] (the hand is not grasping this object).
+/// after backing off 6 cm (`BACK_OFF_LIMIT`: the hand is not grasping this object).
 pub fn place(
     hand: &SimHand,
     object: &SimObject,
