@@ -93,6 +93,13 @@ pub struct GraspExample {
     pub source: String,
 }
 
+/// The hand `spec` names (a bundled name, else a `hand.toml` path) with its floating wrist, as
+/// DRO poses it in the object's frame.
+pub fn floating_hand(spec: &str) -> Result<Hand> {
+    let options = crate::robot::LoadOptions { floating_wrist: true, ..Default::default() };
+    Hand::bundled(spec, &options).or_else(|_| Hand::load(Path::new(spec), &options))
+}
+
 /// Whether hands `a` and `b` are each other's mirror image as the engine names them (`NAME` and
 /// `NAME_left`, as `eval grasps` names the hand of a left-handed video).
 fn mirror_images(a: &str, b: &str) -> bool {
@@ -152,13 +159,7 @@ impl GraspDataset {
         seed: u64,
         labels: &[String],
     ) -> Result<GraspDataset> {
-        let hand = Hand::bundled(hand_name, &crate::robot::LoadOptions { floating_wrist: true, ..Default::default() })
-            .or_else(|_| {
-                Hand::load(
-                    Path::new(hand_name),
-                    &crate::robot::LoadOptions { floating_wrist: true, ..Default::default() },
-                )
-            })?;
+        let hand = floating_hand(hand_name)?;
         let cloud = RobotCloud::new(&hand.model, points)?;
         let mut objects: BTreeMap<String, ObjectSurface> = BTreeMap::new();
         let mut grasps = Vec::new();

@@ -18,15 +18,15 @@ use burn::tensor::{Device, Tensor, TensorData};
 use glam::Vec3;
 use serde::{Deserialize, Serialize};
 
-use super::data::{GraspDataset, ObjectSurface};
+use super::data::{GraspDataset, ObjectSurface, floating_hand};
 use super::fit::{JointFitOptions, RobotCloud, fit_grasp};
 use super::net::{DroConfig, DroNet, ROW_BLOCK, knn_indices, neighbour_tensor};
-use super::train::{LossReport, Trainer};
+use super::train::{LossReport, Trainer, tensor3};
 use crate::error::{Error, Result};
 use crate::gpu::Backend;
 use crate::kernels::multilateration::{AnchorSet, RangeRows, multilaterate};
 use crate::rng::Rng;
-use crate::robot::{Hand, LoadOptions};
+use crate::robot::Hand;
 use crate::sim::grasps::{GraspRecord, GraspSet};
 
 /// The format tag of `model.json`.
@@ -90,11 +90,6 @@ pub struct DroModel {
     pub cloud: RobotCloud,
     /// Where the network runs.
     pub device: Device,
-}
-
-fn floating_hand(spec: &str) -> Result<Hand> {
-    let options = LoadOptions { floating_wrist: true, ..Default::default() };
-    Hand::bundled(spec, &options).or_else(|_| Hand::load(Path::new(spec), &options))
 }
 
 impl DroModel {
@@ -428,19 +423,10 @@ pub fn predict_from(
                 .collect();
             let robot_graphs: Vec<Vec<i64>> = robots.iter().map(|r| knn_indices(r, config.neighbours)).collect();
             let device = &model.device;
-            let flat = |clouds: &[&Vec<[f32; 3]>], len: usize| {
-                Tensor::<3>::from_data(
-                    TensorData::new(
-                        clouds.iter().flat_map(|c| c.iter().flatten().copied()).collect::<Vec<f32>>(),
-                        [clouds.len(), len, 3],
-                    ),
-                    device,
-                )
-            };
             let inputs = super::net::DroBatch {
-                robot_initial: flat(&robots.iter().collect::<Vec<_>>(), n),
+                robot_initial: tensor3(robots.iter().flatten().copied(), b, n, device),
                 robot_neighbours: neighbour_tensor(&robot_graphs, 3, device),
-                object: flat(&vec![&cloud; b], m),
+                object: tensor3((0..b).flat_map(|_| cloud.iter().copied()), b, m, device),
                 object_neighbours: neighbour_tensor(&vec![object_graph.clone(); b], 3, device),
             };
             let features = model.net.features(&inputs, config.neighbours);

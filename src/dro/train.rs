@@ -74,7 +74,8 @@ pub struct LossReport {
     pub penetration: f64,
 }
 
-fn tensor3(rows: impl Iterator<Item = [f32; 3]>, b: usize, n: usize, device: &Device) -> Tensor<3> {
+/// `b` clouds of `n` points each, given point after point, as a `[b, n, 3]` tensor.
+pub(crate) fn tensor3(rows: impl Iterator<Item = [f32; 3]>, b: usize, n: usize, device: &Device) -> Tensor<3> {
     let flat: Vec<f32> = rows.flatten().collect();
     Tensor::from_data(TensorData::new(flat, [b, n, 3]), device)
 }
