@@ -386,6 +386,30 @@ enum GraspsCommand {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// Place every grasp of a set on its object as video grasps are (back off out of the
+    /// object, open the fingers clear, close them onto it; with --settle, also search nearby
+    /// wrist poses until the protocol's squeeze settles): for predicted or imported grasps.
+    Place {
+        /// Bundled hand name or hand.toml (the set's hand, or its mirror image).
+        #[arg(long, default_value = "leap")]
+        hand: String,
+        /// The grasp-set file.
+        #[arg(long)]
+        grasps: PathBuf,
+        /// Objects the grasps name (as eval-grasps takes them).
+        #[arg(long, num_args = 1..)]
+        objects: Vec<String>,
+        /// Also search wrist poses near each grasp until this protocol's squeeze settles it
+        /// (videomanip, dro, gendexgrasp or a protocol TOML file).
+        #[arg(long)]
+        settle: Option<String>,
+        /// Write each grasp's placement report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Output grasp-set file.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
     /// A labelled test set (good, marginal, bad) of palm approaches with fingers closed to
     /// contact, on each object.
     Generate {
@@ -619,6 +643,48 @@ fn main() -> anyhow::Result<()> {
                 after.median_penetration_mm,
                 before.median_contact_gap_mm,
                 after.median_contact_gap_mm,
+                output.display()
+            );
+            Ok(())
+        }
+        Command::Grasps { command: GraspsCommand::Place { hand, grasps, objects, settle, json, output } } => {
+            use vm_engine::sim::video::{VideoPlacement, place_set};
+            let set = vm_engine::sim::grasps::GraspSet::read(&grasps)?;
+            let (hand_file, mirrored) = vm_engine::robot::Hand::find(&hand)?.for_hand_named(&set.hand);
+            if mirrored {
+                eprintln!("{}: hand {:?}: placing with {:?}", grasps.display(), set.hand, hand_file.model.name);
+            }
+            let sim_hand =
+                vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, vm_engine::sim::CONTACT_POINTS)?;
+            let loaded = vm_engine::sim::eval::resolve_objects(&set, &grasps, &objects)?;
+            let placement = match &settle {
+                Some(protocol) => VideoPlacement::Settle(vm_engine::sim::Protocol::find(protocol)?),
+                None => VideoPlacement::Place,
+            };
+            let started = std::time::Instant::now();
+            let (placed, reports) = place_set(&sim_hand, &loaded, &set, &grasps, &placement, &output)?;
+            placed.write(&output)?;
+            if let Some(path) = &json {
+                let text = serde_json::to_string_pretty(&reports)?;
+                vm_engine::io::write_atomically(path, text.as_bytes())?;
+            }
+            let ok: Vec<&vm_engine::sim::video::PlacementReport> =
+                reports.iter().filter_map(|r| r.outcome.as_ref().ok()).collect();
+            let mean = |f: &dyn Fn(&vm_engine::sim::video::PlacementReport) -> f64| {
+                ok.iter().map(|r| f(r)).sum::<f64>() / ok.len().max(1) as f64
+            };
+            let settled = ok.iter().filter(|r| r.settled == Some(true)).count();
+            println!(
+                "{} of {} grasps placed in {:.1} s ({} kept as they were: palm not backed out); mean depth before {:.1} mm, after {:.2} mm; wrist backed off {:.1} mm; fingers touching {:.1}{} -> {}",
+                ok.len(),
+                reports.len(),
+                started.elapsed().as_secs_f64(),
+                reports.len() - ok.len(),
+                1e3 * mean(&|r| r.penetration_before),
+                1e3 * mean(&|r| r.penetration_after),
+                1e3 * mean(&|r| r.wrist_back_off),
+                mean(&|r| r.fingers_touching as f64),
+                if settle.is_some() { format!("; {settled} settled") } else { String::new() },
                 output.display()
             );
             Ok(())

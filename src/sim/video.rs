@@ -571,7 +571,8 @@ pub struct VideoGraspEntry {
     pub placement: Option<PlacementReport>,
 }
 
-/// How a video grasp is placed before it is written.
+/// How a grasp is placed before it is written (a video grasp, or every grasp of a set with
+/// [`place_set`]).
 #[derive(Clone, Debug)]
 pub enum VideoPlacement {
     /// The joints as they are.
@@ -683,6 +684,78 @@ pub fn grasps_from_video(
         .collect()
 }
 
+/// What placing one grasp of a set did ([`place_set`]).
+#[derive(Clone, Debug, Serialize)]
+pub struct SetPlacement {
+    /// The grasp's index in the set.
+    pub grasp: usize,
+    /// What [`place`] did, or why the grasp could not be placed (it is then kept as it was).
+    pub outcome: std::result::Result<PlacementReport, String>,
+}
+
+/// Every grasp of `set` (read from `path`) placed on its object as `placement` says, the way
+/// the chain's video grasps are before they go to the simulator: for grasps made elsewhere
+/// (DRO's predictions, other tools' sets) that start inside the object or short of it.
+/// `hand` is the set's hand with the simulator's points (dense placement points are made
+/// here); `objects` holds every object the set names (see [`super::eval::resolve_objects`]).
+/// Grasps run in parallel. A grasp that cannot be placed (a palm that cannot be backed out of
+/// the object) is kept as it was, its report saying why; mesh paths are rewritten relative to
+/// `output` (the file the placed set will be written to). Errors: an object missing from
+/// `objects`, a joint the hand lacks (naming the grasp and `path`).
+pub fn place_set(
+    hand: &SimHand,
+    objects: &std::collections::BTreeMap<String, SimObject>,
+    set: &super::grasps::GraspSet,
+    path: &Path,
+    placement: &VideoPlacement,
+    output: &Path,
+) -> Result<(super::grasps::GraspSet, Vec<SetPlacement>)> {
+    use rayon::prelude::*;
+    let dense;
+    let placing = if hand.point_count() < PLACEMENT_POINTS {
+        dense = hand.resampled(PLACEMENT_POINTS)?;
+        &dense
+    } else {
+        hand
+    };
+    let input_base = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let output_base = output.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let mut jobs = Vec::with_capacity(set.grasps.len());
+    for (g, grasp) in set.grasps.iter().enumerate() {
+        let object = objects.get(&grasp.object).ok_or_else(|| Error::Format {
+            path: path.to_path_buf(),
+            message: format!("grasp {g}: object {:?} is not among the objects given", grasp.object),
+        })?;
+        jobs.push((g, grasp, object, grasp.configuration(hand.model, g, path)?));
+    }
+    let placed: Vec<(super::grasps::GraspRecord, SetPlacement)> = jobs
+        .into_par_iter()
+        .map(|(g, grasp, object, q)| {
+            let world_T_object = grasp.world_T_object();
+            let result = match placement {
+                VideoPlacement::AsIs => Ok((q.clone(), PlacementReport::default())),
+                VideoPlacement::Place => place(placing, object, &world_T_object, &q),
+                VideoPlacement::Settle(protocol) => place_settled(placing, hand, object, &world_T_object, &q, protocol),
+            };
+            let mut record = grasp.clone();
+            if let Some(mesh) = &grasp.mesh {
+                let resolved = input_base.join(mesh);
+                record.mesh = Some(relative_path(&resolved, output_base)?);
+            }
+            let outcome = match result {
+                Ok((placed_q, report)) => {
+                    record.joints = hand.model.named(&placed_q);
+                    Ok(report)
+                }
+                Err(e) => Err(e.to_string()),
+            };
+            Ok((record, SetPlacement { grasp: g, outcome }))
+        })
+        .collect::<Result<_>>()?;
+    let (grasps, reports) = placed.into_iter().unzip();
+    Ok((super::grasps::GraspSet { format: set.format.clone(), hand: set.hand.clone(), grasps }, reports))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -727,6 +800,65 @@ mod tests {
         let mut nan = deep.clone();
         nan[3] = f64::NAN;
         assert!(place(&sim_hand, &object, &DAffine3::IDENTITY, &nan).unwrap_err().to_string().contains("not finite"));
+    }
+
+    #[test]
+    fn a_set_is_placed_grasp_by_grasp_and_an_unplaceable_grasp_is_kept_and_said_so() {
+        let hand = leap();
+        let sim_hand = SimHand::new(&hand.model, &hand.closing, 1024).unwrap();
+        let object = super::super::objects::load_object("soup_can").unwrap();
+        let closed = hand.model.configuration(&hand.closing).unwrap();
+        let placement = super::super::generate::Placement {
+            direction: DVec3::X,
+            roll: 0.3,
+            offset: DVec3::ZERO,
+            standoff: 0.003,
+            close: true,
+        };
+        let grasp =
+            super::super::generate::place_grasp(&sim_hand, &object, &DAffine3::IDENTITY, &closed, &placement).unwrap();
+        let mut deep = grasp.q.clone();
+        shift_wrist(&sim_hand, &mut deep, DVec3::X * 0.015);
+        // The wrist at the can's axis, 10 cm further in: no back-off within the limit frees it.
+        let mut through = grasp.q.clone();
+        shift_wrist(&sim_hand, &mut through, DVec3::X * 0.1);
+        let record = |q: &[f64], mesh: Option<&str>| super::super::grasps::GraspRecord {
+            object: "soup_can".into(),
+            mesh: mesh.map(str::to_string),
+            mass: None,
+            object_pose: None,
+            joints: hand.model.named(q),
+            label: Some("predicted".into()),
+        };
+        let dir = std::env::temp_dir().join(format!("vm-place-set-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("in")).unwrap();
+        let set = super::super::grasps::GraspSet {
+            format: super::super::grasps::FORMAT.into(),
+            hand: "leap".into(),
+            grasps: vec![record(&deep, Some("can.obj")), record(&through, Some("can.obj"))],
+        };
+        let objects: std::collections::BTreeMap<String, SimObject> = [("soup_can".to_string(), object)].into();
+        let input = dir.join("in/set.json");
+        let output = dir.join("out/placed.json");
+        let (placed, reports) =
+            place_set(&sim_hand, &objects, &set, &input, &VideoPlacement::Place, &output).unwrap();
+        assert_eq!(placed.grasps.len(), 2);
+        let first = reports[0].outcome.as_ref().unwrap();
+        assert!(first.penetration_before > 0.01 && first.penetration_after < 1e-4, "{first:?}");
+        assert!(first.fingers_touching >= 3, "{first:?}");
+        assert_ne!(placed.grasps[0].joints, set.grasps[0].joints);
+        assert_eq!(placed.grasps[0].label.as_deref(), Some("predicted"));
+        // The second cannot be backed out: kept as it was, with the reason.
+        assert!(reports[1].outcome.as_ref().unwrap_err().contains("inside the object"), "{:?}", reports[1]);
+        assert_eq!(placed.grasps[1].joints, set.grasps[1].joints);
+        // Mesh paths follow the output file's folder.
+        assert_eq!(placed.grasps[0].mesh.as_deref(), Some("../in/can.obj"));
+        // An object the set names but nobody gave: an error naming the file.
+        let mut stranger = set.clone();
+        stranger.grasps[0].object = "teapot".into();
+        let e = place_set(&sim_hand, &objects, &stranger, &input, &VideoPlacement::Place, &output).unwrap_err();
+        assert!(e.to_string().contains("teapot") && e.to_string().contains("set.json"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
