@@ -18,6 +18,7 @@ mod kinematics;
 mod layers;
 mod memcopy;
 mod multilateration;
+mod posed_points;
 mod raster;
 mod sdf;
 mod shaders;

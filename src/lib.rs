@@ -39,13 +39,14 @@
 //! | [`contactopt`] | ContactOpt grasp refinement (contact and penetration terms, Adam, restarts; [`contactopt::RefinedTrajectory`]) |
 //! | [`sim`] | batched grasp disturbance checks (hand holds object, pushes, protocols as data); grasps from videos placed to start clear and settle ([`sim::video`]); the video-to-grasp chain evaluation ([`sim::chain`]) |
 //! | [`dro`] | DRO grasp synthesis: robot cloud, link rigid fits and the joint fit after multilateration, DRO's initial configuration |
+//! | [`demogen`] | DemoGen: one manipulation → many demos for new object placements (SE(3)), edited clouds, DP3 zarr |
 //! | [`linalg`] | small dense solvers (Cholesky, symmetric eigen, box-limited quadratic programs) |
 //! | [`io`] | atomic output files, PLY point clouds, PNG, `.npy`, OBJ |
 //! | [`mod@bench`] | the measurements behind `vm-engine bench` |
 //! | [`rng`] | the seeded generator every random draw comes from |
 //!
 //! Modules import only leftward in the data flow (error, rng, linalg, gpu, geom, io, robot,
-//! kernels, human, capture, synth, recon, retarget, contactopt, sim, bench; checked by
+//! kernels, human, capture, synth, recon, retarget, contactopt, sim, dro, demogen, bench; checked by
 //! `kernels-tests/layers.rs`). The folders stages hand each other are typed values with `read` /
 //! `write`, documented in `docs/formats.md`.
 //!
@@ -69,6 +70,7 @@
 pub mod bench;
 pub mod capture;
 pub mod contactopt;
+pub mod demogen;
 pub mod dro;
 pub mod error;
 pub mod geom;

@@ -85,6 +85,58 @@ enum Command {
         #[arg(short, long)]
         output: Option<PathBuf>,
     },
+    /// DemoGen: one reconstructed, retargeted manipulation → N demonstrations for new object
+    /// placements (translations and turns about gravity), written as a DP3 zarr dataset.
+    Demogen {
+        /// Trajectory folder (from reconstruct): the object's poses and mesh.
+        trajectory: PathBuf,
+        /// Retarget output folder (robot_q.npy): the hand per frame.
+        #[arg(long)]
+        robot: PathBuf,
+        /// Bundled hand name or hand.toml (the one retargeted onto).
+        #[arg(long, default_value = "leap")]
+        hand: String,
+        /// A target object (bundled name or mesh file) for two-object tasks.
+        #[arg(long)]
+        target: Option<String>,
+        /// Where the target stands: x,y (m) and optionally its turn about gravity (degrees).
+        #[arg(long, value_delimiter = ',', requires = "target", allow_hyphen_values = true)]
+        target_at: Vec<f64>,
+        /// Segment frames instead of finding them: skill-1 start (with a target also motion-2
+        /// start and skill-2 start).
+        #[arg(long, value_delimiter = ',')]
+        segments: Vec<usize>,
+        /// Demos to generate.
+        #[arg(long, default_value_t = 1000)]
+        n: usize,
+        /// Half range of the object's placement in x and y, m.
+        #[arg(long, default_value_t = 0.1)]
+        range: f64,
+        /// Half range of the object's turn about gravity, degrees.
+        #[arg(long, default_value_t = 30.0)]
+        yaw_range_deg: f64,
+        /// Half ranges for the target (x–y m, turn degrees); default: as the object's.
+        #[arg(long, value_delimiter = ',')]
+        target_range: Vec<f64>,
+        /// An even grid (n a square, a fourth power with a target) instead of random draws.
+        #[arg(long)]
+        grid: bool,
+        /// Seed of the placements and the clouds.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Motion re-planning: stepped (DemoGen's, 1.5 cm vertical steps) or linear.
+        #[arg(long, default_value = "stepped")]
+        planner: String,
+        /// Actions: delta (6-D wrist step), delta-fingers (step + finger joints) or absolute.
+        #[arg(long, default_value = "delta-fingers")]
+        actions: String,
+        /// Points per cloud: object, target, hand.
+        #[arg(long, value_delimiter = ',', default_values_t = [384usize, 128, 512])]
+        points: Vec<usize>,
+        /// Output zarr folder.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
     /// Make a synthetic capture bundle with ground truth (truth/) from a scene.
     Synth {
         /// Scene file (datasets/scenes/*.toml) or bundled scene name.
@@ -815,6 +867,110 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Synth { scene, all, output, seed } => run_synth(choice, scene.as_deref(), all, &output, seed),
         Command::Info => print_info(&Backend::select(choice)?),
+        Command::Demogen {
+            trajectory,
+            robot,
+            hand,
+            target,
+            target_at,
+            segments,
+            n,
+            range,
+            yaw_range_deg,
+            target_range,
+            grid,
+            seed,
+            planner,
+            actions,
+            points,
+            output,
+        } => {
+            use vm_engine::demogen::{self, ActionForm, Planner, PlacementRange, Sampling, source};
+            let video = vm_engine::recon::Trajectory::read(&trajectory)?;
+            let robot_trajectory = vm_engine::retarget::RobotTrajectory::read(&robot)?;
+            let side_hand = side_hand_for(&hand, &video, &trajectory)?;
+            let target = match &target {
+                Some(spec) => {
+                    let at = match target_at.as_slice() {
+                        [x, y] => [*x, *y, 0.0],
+                        [x, y, yaw] => [*x, *y, *yaw],
+                        _ => anyhow::bail!("--target-at takes x,y or x,y,yaw_deg (got {} values)", target_at.len()),
+                    };
+                    Some(source::TargetObject {
+                        mesh: vm_engine::sim::objects::load_mesh(spec)?,
+                        world_T_target: vm_engine::glam::DAffine3::from_translation(vm_engine::glam::DVec3::new(at[0], at[1], 0.0))
+                            * vm_engine::glam::DAffine3::from_rotation_z(at[2].to_radians()),
+                    })
+                }
+                None => None,
+            };
+            let [object_points, target_points, hand_points] = points[..] else {
+                anyhow::bail!("--points takes object,target,hand counts (got {} values)", points.len());
+            };
+            let options = source::SourceOptions {
+                object_points,
+                target_points,
+                hand_points,
+                seed,
+                segmentation: if segments.is_empty() {
+                    source::Segmentation::default()
+                } else {
+                    source::Segmentation::Frames(segments)
+                },
+            };
+            let (source, filled) =
+                source::from_video(&side_hand.hand.model, &video, &robot_trajectory, target.as_ref(), &options)?;
+            if filled > 0 {
+                eprintln!("{}: {filled} frames without a retargeted hand take the nearest solved frame's", robot.display());
+            }
+            let object_range = PlacementRange::square(range, yaw_range_deg.to_radians());
+            let target_range = match target_range.as_slice() {
+                [] => object_range,
+                [xy, yaw] => PlacementRange::square(*xy, yaw.to_radians()),
+                _ => anyhow::bail!("--target-range takes xy_m,yaw_deg"),
+            };
+            let sampling = if grid { Sampling::Grid } else { Sampling::Random { seed } };
+            let placements =
+                demogen::placements(&source, &object_range, &target_range, n, sampling, &demogen::Table::default())?;
+            let planner = match planner.as_str() {
+                "linear" => Planner::Linear,
+                "stepped" => Planner::Stepped { vertical_step: 0.015 },
+                other => anyhow::bail!("--planner {other:?}: linear or stepped"),
+            };
+            let actions = match actions.as_str() {
+                "delta" => ActionForm::Delta { fingers: false },
+                "delta-fingers" => ActionForm::Delta { fingers: true },
+                "absolute" => ActionForm::Absolute,
+                other => anyhow::bail!("--actions {other:?}: delta, delta-fingers or absolute"),
+            };
+            let segments_text: Vec<String> =
+                source.segments.iter().map(|s| format!("{:?} {}..{}", s.kind, s.frames.start, s.frames.end)).collect();
+            eprintln!("{}: segments {}", trajectory.display(), segments_text.join(", "));
+            let (backend, reason) = Backend::select_for_lockstep(choice)?;
+            let started = std::time::Instant::now();
+            let report = demogen::generate(&backend, &source, &placements, planner, actions, &output, |done, total| {
+                use std::io::Write;
+                eprint!("\rdemos {done}/{total}");
+                if done == total {
+                    eprintln!();
+                }
+                let _ = std::io::stderr().flush();
+            })?;
+            println!(
+                "{} demos × {} frames, {} points, state {} / action {} wide in {:.2} s (poses {:.2} s, clouds {:.2} s on {reason}, zarr {:.2} s) -> {}",
+                report.demos,
+                report.frames,
+                report.points,
+                report.state_width,
+                report.action_width,
+                started.elapsed().as_secs_f64(),
+                report.seconds[0],
+                report.seconds[1],
+                report.seconds[2],
+                output.display()
+            );
+            Ok(())
+        }
         Command::Bench { json, output, filter, quick } => run_bench(choice, json, output.as_deref(), filter, quick),
     }
 }

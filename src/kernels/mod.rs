@@ -12,6 +12,7 @@
 //! | [`raster`] | `raster.wgsl` | depth and instance-id images of posed meshes |
 //! | [`sdf`] | `sdf_sample.wgsl` | signed distance samples of many points (the simulator's contacts) |
 //! | [`multilateration`] | `multilateration.wgsl` | points placed from their ranges to anchors (DRO's matrix → cloud) |
+//! | [`posed_points`] | `posed_points.wgsl` | points fixed on bodies placed by per-slot poses (DemoGen's edited clouds) |
 //! | [`memcopy`] | `memcopy.wgsl` | a plain copy: the bandwidth floor benchmarks compare against |
 
 pub mod contact;
@@ -19,6 +20,7 @@ pub mod distances;
 pub mod kinematics;
 pub mod memcopy;
 pub mod multilateration;
+pub mod posed_points;
 pub mod raster;
 pub mod sdf;
 
@@ -31,6 +33,7 @@ pub const SHADERS: &[ShaderSource] = &[
     kinematics::SHADER,
     memcopy::SHADER,
     multilateration::SHADER,
+    posed_points::SHADER,
     raster::SHADER,
     sdf::SHADER,
 ];

@@ -1,0 +1,352 @@
+//! DemoGen's invariants on a hand-made two-object source (LEAP: approach, grasp and lift,
+//! carry, pour), the zarr round trip through an independent reader, and the input errors.
+
+use glam::{DAffine3, DQuat, DVec3, Vec3};
+
+use super::*;
+use crate::robot::{Hand, LoadOptions};
+
+const FRAMES: usize = 60;
+
+/// Approach 0..15, grasp and lift 15..30 (object held from 20), carry 30..45, pour 45..60.
+fn source(with_target: bool) -> Source {
+    let hand = Hand::bundled("leap", &LoadOptions { floating_wrist: true, ..Default::default() }).unwrap();
+    let model = hand.model.clone();
+    let closed = model.configuration(&hand.closing).unwrap();
+    let open = model.configuration(&Default::default()).unwrap();
+    let wrist = model.wrist_indices().unwrap();
+    let object_rest = DAffine3::from_translation(DVec3::new(0.05, 0.0, 0.0));
+    let target = DAffine3::from_rotation_translation(DQuat::from_rotation_z(0.4), DVec3::new(0.25, 0.12, 0.0));
+    let palm = DQuat::from_rotation_y(std::f64::consts::FRAC_PI_2);
+    let at_object = DAffine3::from_rotation_translation(palm, DVec3::new(-0.03, 0.0, 0.08));
+    let home = DAffine3::from_rotation_translation(DQuat::from_rotation_z(-0.3) * palm, DVec3::new(-0.25, -0.1, 0.3));
+    let mut q = Vec::new();
+    let mut world_T_wrist = Vec::new();
+    for t in 0..FRAMES {
+        let w = match t {
+            0..15 => {
+                // A curved approach (the re-planning replaces it).
+                let f = t as f64 / 15.0;
+                let mut p = home.translation.lerp(at_object.translation, f);
+                p.z += 0.05 * (std::f64::consts::PI * f).sin();
+                DAffine3::from_rotation_translation(DQuat::from_mat3(&home.matrix3).slerp(palm, f), p)
+            }
+            15..20 => at_object,
+            20..30 => DAffine3::from_translation(DVec3::new(0.0, 0.0, 0.01 * (t - 19) as f64)) * at_object,
+            30..45 => {
+                let f = (t - 29) as f64 / 16.0;
+                DAffine3::from_translation(DVec3::new(0.12 * f, 0.06 * f, 0.1 + 0.04 * (std::f64::consts::PI * f).sin()))
+                    * at_object
+            }
+            _ => {
+                // Pour: turn about the wrist's x over the target.
+                let f = (t - 44) as f64 / 15.0;
+                DAffine3::from_translation(DVec3::new(0.12, 0.06, 0.1))
+                    * at_object
+                    * DAffine3::from_rotation_x(1.2 * f)
+            }
+        };
+        let mut row = if t < 17 { open.clone() } else { closed.clone() };
+        for (i, v) in wrist.into_iter().zip(crate::robot::wrist_values(&w)) {
+            row[i] = v;
+        }
+        q.push(row);
+        world_T_wrist.push(w);
+    }
+    // The object stands until frame 20, then moves rigidly with the wrist.
+    let held = world_T_wrist[19].inverse() * object_rest;
+    let world_T_object: Vec<DAffine3> =
+        (0..FRAMES).map(|t| if t < 20 { object_rest } else { world_T_wrist[t] * held }).collect();
+    let mut rng = crate::rng::Rng::new(3);
+    let object_cloud: Vec<Vec3> =
+        (0..200).map(|_| Vec3::new(rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.0, 0.15))).collect();
+    let target_cloud: Vec<Vec3> =
+        (0..100).map(|_| Vec3::new(rng.uniform(-0.08, 0.08), rng.uniform(-0.08, 0.08), rng.uniform(0.0, 0.05))).collect();
+    let surface = model.surface_points(&crate::robot::SurfaceOptions { count: 256, ..Default::default() }).unwrap();
+    let hand_points = surface.iter().map(|p| (p.link as usize, Vec3::from_array(p.position))).collect();
+    let segments = if with_target {
+        vec![
+            Segment::motion(0..15),
+            Segment::skill(15..30, Anchor::Object),
+            Segment::motion(30..45),
+            Segment::skill(45..60, Anchor::Target),
+        ]
+    } else {
+        vec![Segment::motion(0..15), Segment::skill(15..60, Anchor::Object)]
+    };
+    let (target_pose, target_cloud) = if with_target { (Some(target), target_cloud) } else { (None, Vec::new()) };
+    Source::new(model, q, world_T_object, target_pose, object_cloud, target_cloud, hand_points, segments, 30.0).unwrap()
+}
+
+fn close_poses(a: &DAffine3, b: &DAffine3, tolerance: f64) -> bool {
+    a.translation.distance(b.translation) <= tolerance && (a.matrix3 - b.matrix3).abs().to_cols_array().iter().all(|v| *v <= tolerance)
+}
+
+fn test_placement(source: &Source) -> Placement {
+    let (object_pivot, target_pivot) = source.pivots();
+    Placement {
+        object: Placement::about(object_pivot, DVec3::new(0.07, -0.05, 0.0), 0.6),
+        target: Placement::about(target_pivot.unwrap_or_default(), DVec3::new(-0.04, 0.09, 0.0), -0.8),
+    }
+}
+
+#[test]
+fn skills_keep_the_hand_object_relative_pose_and_motions_join_their_neighbours() {
+    let source = source(true);
+    let placement = test_placement(&source);
+    for planner in [Planner::Linear, Planner::Stepped { vertical_step: 0.015 }] {
+        let demo = synthesize(&source, &placement, planner);
+        // Skill 1: the hand relative to the grasped object as in the source; skill 2: relative
+        // to the target and to the held object.
+        let target_src = source.world_T_target.unwrap();
+        let target_new = demo.world_T_target.unwrap();
+        for t in 15..30 {
+            let src = source.world_T_wrist[t].inverse() * source.world_T_object[t];
+            let new = demo.world_T_wrist[t].inverse() * demo.world_T_object[t];
+            assert!(close_poses(&src, &new, 1e-9), "frame {t}: {src:?} vs {new:?}");
+            assert!(close_poses(&demo.world_T_object[t], &(placement.object * source.world_T_object[t]), 1e-9));
+        }
+        for t in 30..60 {
+            // Held from frame 20 on: the grasp never slips, in the carry either.
+            let src = source.world_T_wrist[t].inverse() * source.world_T_object[t];
+            let new = demo.world_T_wrist[t].inverse() * demo.world_T_object[t];
+            assert!(close_poses(&src, &new, 1e-9), "frame {t}");
+        }
+        for t in 45..60 {
+            let src = source.world_T_wrist[t].inverse() * target_src;
+            let new = demo.world_T_wrist[t].inverse() * target_new;
+            assert!(close_poses(&src, &new, 1e-9), "frame {t}");
+        }
+        // The first frame is the home pose; the approach ends one step from the skill.
+        assert!(close_poses(&demo.world_T_wrist[0], &source.world_T_wrist[0], 1e-12));
+        for (a, b) in [(0usize, 15usize), (29, 45)] {
+            let span = demo.world_T_wrist[b].translation - demo.world_T_wrist[a].translation;
+            let steps = (b - a) as f64;
+            for t in a..b {
+                let step = demo.world_T_wrist[t + 1].translation - demo.world_T_wrist[t].translation;
+                match planner {
+                    Planner::Linear => assert!((step - span / steps).length() < 1e-9, "{planner:?} frame {t}"),
+                    Planner::Stepped { vertical_step } => {
+                        // Steps of at most vertical_step, unless the segment has too few frames.
+                        let limit = vertical_step.max(span.z.abs() / (steps - 1.0));
+                        assert!(step.z.abs() <= limit + 1e-9, "{planner:?} frame {t}: {step}");
+                        // A frame moves either across or vertically.
+                        assert!(step.z.abs() < 1e-12 || step.truncate().length() < 1e-12, "frame {t}: {step}");
+                    }
+                }
+            }
+        }
+        // The grasped object stands at its new place until it is picked up.
+        for t in 0..20 {
+            assert!(close_poses(&demo.world_T_object[t], &(placement.object * source.world_T_object[t]), 1e-9));
+        }
+        // The stepped approach moves across first and then down; the carry lifts first.
+        if let Planner::Stepped { .. } = planner {
+            let p = |t: usize| demo.world_T_wrist[t].translation;
+            assert!((p(1).z - p(0).z).abs() < 1e-12, "the approach starts across");
+            assert!((p(15).truncate() - p(14).truncate()).length() < 1e-12, "and ends vertically");
+        }
+    }
+}
+
+#[test]
+fn every_edited_point_is_its_transformed_source_point_and_the_hand_is_forward_kinematics() {
+    let source = source(true);
+    let placement = test_placement(&source);
+    let demo = synthesize(&source, &placement, Planner::Stepped { vertical_step: 0.015 });
+    let points = source.body_points().unwrap();
+    let cloud = posed_points::place(&crate::Backend::Cpu, &points, &demo.body_poses(&source)).unwrap();
+    let n = points.len();
+    assert_eq!(n, 200 + 100 + 256);
+    for t in [0, 14, 20, 37, 59] {
+        // Independently: the edited configuration's own forward kinematics.
+        let links = source.model.forward(&demo.q[t]);
+        let at = |p: usize| {
+            let i = (t * n + p) * 3;
+            DVec3::new(cloud[i].into(), cloud[i + 1].into(), cloud[i + 2].into())
+        };
+        for (i, local) in source.object_cloud.iter().enumerate() {
+            assert!(at(i).distance(demo.world_T_object[t].transform_point3(local.as_dvec3())) < 1e-5);
+        }
+        for (i, local) in source.target_cloud.iter().enumerate() {
+            assert!(at(200 + i).distance(demo.world_T_target.unwrap().transform_point3(local.as_dvec3())) < 1e-5);
+        }
+        for (i, (link, local)) in source.hand_points.iter().enumerate() {
+            let want = links[*link].transform_point3(local.as_dvec3());
+            assert!(at(300 + i).distance(want) < 1e-5, "frame {t} hand point {i}: {} vs {want}", at(300 + i));
+        }
+    }
+}
+
+#[test]
+fn actions_integrate_to_the_states() {
+    let source = source(true);
+    let demo = synthesize(&source, &test_placement(&source), Planner::Linear);
+    let states = demo.states(&source);
+    let width = state_width(&source);
+    assert_eq!(width, 9 + 16);
+    let absolute = demo.actions(&source, ActionForm::Absolute);
+    assert_eq!(&absolute[..(FRAMES - 1) * width], &states[width..]);
+    let form = ActionForm::Delta { fingers: true };
+    let delta = demo.actions(&source, form);
+    let a_width = action_width(&source, form);
+    assert_eq!(a_width, 22, "DemoGen's 22-D with LEAP's 16 fingers");
+    for t in 0..FRAMES - 1 {
+        let a = &delta[t * a_width..(t + 1) * a_width];
+        let p = DVec3::new(states[t * width].into(), states[t * width + 1].into(), states[t * width + 2].into());
+        let next = DVec3::new(
+            states[(t + 1) * width].into(),
+            states[(t + 1) * width + 1].into(),
+            states[(t + 1) * width + 2].into(),
+        );
+        assert!((p + DVec3::new(a[0].into(), a[1].into(), a[2].into()) - next).length() < 1e-6, "frame {t}");
+        let step = DQuat::from_scaled_axis(DVec3::new(a[3].into(), a[4].into(), a[5].into()));
+        let rotated = DMat3::from_quat(step) * demo.world_T_wrist[t].matrix3;
+        let r6 = rotation_6d(&rotated);
+        for k in 0..6 {
+            assert!((r6[k] - f64::from(states[(t + 1) * width + 3 + k])).abs() < 1e-5, "frame {t} rotation {k}");
+        }
+        assert_eq!(&a[6..], &states[(t + 1) * width + 9..(t + 2) * width]);
+    }
+}
+
+#[test]
+fn placements_stay_on_the_table_and_grids_need_square_counts() {
+    let source = source(false);
+    let range = PlacementRange::square(0.1, 0.5);
+    let table = Table::default();
+    let grid = placements(&source, &range, &PlacementRange::fixed(), 9, Sampling::Grid, &table).unwrap();
+    assert_eq!(grid.len(), 9);
+    let (pivot, _) = source.pivots();
+    let moved: Vec<DVec3> = grid.iter().map(|p| p.object.transform_point3(pivot) - pivot).collect();
+    assert!(moved.contains(&DVec3::new(-0.1, -0.1, 0.0)) || moved.iter().any(|m| (*m - DVec3::new(-0.1, -0.1, 0.0)).length() < 1e-12));
+    assert!(moved.iter().any(|m| (*m - DVec3::new(0.1, 0.1, 0.0)).length() < 1e-12));
+    assert!(placements(&source, &range, &PlacementRange::fixed(), 10, Sampling::Grid, &table).unwrap_err().to_string().contains("square"));
+    let random = placements(&source, &range, &PlacementRange::fixed(), 50, Sampling::Random { seed: 4 }, &table).unwrap();
+    for p in &random {
+        let d = p.object.transform_point3(pivot) - pivot;
+        assert!(d.x.abs() <= 0.1 + 1e-12 && d.y.abs() <= 0.1 + 1e-12 && d.z == 0.0);
+        // A turn about gravity through the pivot: the pivot's height and the up axis are kept.
+        assert!((p.object.matrix3.z_axis - DVec3::Z).length() < 1e-12);
+    }
+    // A range that reaches off the table.
+    let far = PlacementRange::square(0.9, 0.0);
+    let e = placements(&source, &far, &PlacementRange::fixed(), 20, Sampling::Random { seed: 1 }, &table).unwrap_err();
+    assert!(e.to_string().contains("off the table"), "{e}");
+    let backwards = PlacementRange { translation_min: [0.1, 0.0, 0.0], translation_max: [0.0, 0.0, 0.0], yaw: [0.0; 2] };
+    assert!(placements(&source, &backwards, &PlacementRange::fixed(), 4, Sampling::Grid, &table).is_err());
+    let two = self::source(true);
+    assert!(placements(&two, &range, &range, 9, Sampling::Grid, &table).unwrap_err().to_string().contains("fourth power"));
+    assert_eq!(placements(&two, &range, &range, 16, Sampling::Grid, &table).unwrap().len(), 16);
+}
+
+#[test]
+fn bad_sources_are_refused_with_the_reason() {
+    let good = source(true);
+    let rebuild = |segments: Vec<Segment>, object_cloud: Vec<Vec3>| {
+        Source::new(
+            good.model.clone(),
+            good.q.clone(),
+            good.world_T_object.clone(),
+            good.world_T_target,
+            object_cloud,
+            good.target_cloud.clone(),
+            good.hand_points.clone(),
+            segments,
+            30.0,
+        )
+    };
+    let overlapping = vec![Segment::motion(0..20), Segment::skill(15..60, Anchor::Object)];
+    assert!(rebuild(overlapping, good.object_cloud.clone()).unwrap_err().to_string().contains("overlaps"));
+    let gap = vec![Segment::motion(0..10), Segment::skill(15..60, Anchor::Object)];
+    assert!(rebuild(gap, good.object_cloud.clone()).unwrap_err().to_string().contains("no segment"));
+    let short = vec![Segment::motion(0..10), Segment::skill(10..50, Anchor::Object)];
+    assert!(rebuild(short, good.object_cloud.clone()).unwrap_err().to_string().contains("60 frames"));
+    let two_skills = vec![Segment::skill(0..10, Anchor::Object), Segment::skill(10..60, Anchor::Target)];
+    assert!(rebuild(two_skills, good.object_cloud.clone()).unwrap_err().to_string().contains("alternate"));
+    let e = rebuild(good.segments.clone(), Vec::new()).unwrap_err();
+    assert!(e.to_string().contains("object cloud"), "{e}");
+    let mut nan = good.object_cloud.clone();
+    nan[3].y = f32::NAN;
+    assert!(rebuild(good.segments.clone(), nan).unwrap_err().to_string().contains("not finite"));
+    // Segment frames by hand: increasing, inside the source.
+    assert!(source::segments_of(&good, &source::Segmentation::Frames(vec![15, 15, 45])).unwrap_err().to_string().contains("overlap"));
+    assert!(source::segments_of(&good, &source::Segmentation::Frames(vec![15, 30, 70])).unwrap_err().to_string().contains("past"));
+    assert_eq!(source::segments_of(&good, &source::Segmentation::Frames(vec![15, 30, 45])).unwrap(), good.segments);
+}
+
+#[test]
+fn automatic_segmentation_finds_the_contact_the_carry_and_the_target() {
+    let good = source(true);
+    let automatic = source::Segmentation::Distances { contact: 0.02, carry: 0.03, near_target: 0.08 };
+    let found = source::segments_of(&good, &automatic).unwrap();
+    assert_eq!(found.len(), 4, "{found:?}");
+    // The carry starts once the object has moved 3 cm (the lift is 1 cm a frame from frame 20).
+    assert!((22..=23).contains(&found[2].frames.start), "{found:?}");
+    assert!(found[1].frames.start <= 17, "contact by the time the hand closes: {found:?}");
+    assert!(found[3].frames.start > 23 && found[3].frames.start < 60, "{found:?}");
+}
+
+#[test]
+fn the_zarr_has_dp3s_keys_shapes_and_dtypes_for_our_reader_and_for_python_zarr() {
+    let source = source(true);
+    let dir = std::env::temp_dir().join(format!("vm-demogen-zarr-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let output = dir.join("demos.zarr");
+    let placements = placements(
+        &source,
+        &PlacementRange::square(0.05, 0.3),
+        &PlacementRange::square(0.05, 0.3),
+        3,
+        Sampling::Random { seed: 2 },
+        &Table::default(),
+    )
+    .unwrap();
+    let form = ActionForm::Delta { fingers: false };
+    let report = generate(&crate::Backend::Cpu, &source, &placements, Planner::Linear, form, &output, |_, _| {}).unwrap();
+    assert_eq!((report.demos, report.frames, report.points), (3, FRAMES, 556));
+    let read = zarr::read_dp3(&output).unwrap();
+    assert_eq!(read.episode_ends, vec![60, 120, 180]);
+    assert_eq!((read.points, read.channels, read.state_width, read.action_width), (556, 3, 25, 6));
+    // The second demo's rows are exactly what synthesis gives.
+    let demo = synthesize(&source, &placements[1], Planner::Linear);
+    assert_eq!(&read.state[60 * 25..120 * 25], demo.states(&source).as_slice());
+    assert_eq!(&read.action[60 * 6..120 * 6], demo.actions(&source, form).as_slice());
+    let cloud = posed_points::place(&crate::Backend::Cpu, &source.body_points().unwrap(), &demo.body_poses(&source)).unwrap();
+    assert_eq!(&read.point_cloud[60 * 556 * 3..120 * 556 * 3], cloud.as_slice());
+    // No temporary folder is left beside it; writing again replaces it whole.
+    let names: Vec<String> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into()).collect();
+    assert_eq!(names, vec!["demos.zarr".to_string()]);
+    generate(&crate::Backend::Cpu, &source, &placements[..1], Planner::Linear, form, &output, |_, _| {}).unwrap();
+    assert_eq!(zarr::read_dp3(&output).unwrap().episode_ends, vec![60]);
+    generate(&crate::Backend::Cpu, &source, &placements, Planner::Linear, form, &output, |_, _| {}).unwrap();
+
+    // An independent reader: Python's zarr (v2), as DP3's ReplayBuffer opens it.
+    let script = r#"
+import sys, zarr, numpy as np
+root = zarr.open(sys.argv[1], mode="r")
+for key, shape, dtype in [("data/point_cloud", (180, 556, 3), "float32"), ("data/state", (180, 25), "float32"),
+                          ("data/agent_pos", (180, 25), "float32"), ("data/action", (180, 6), "float32"),
+                          ("meta/episode_ends", (3,), "int64")]:
+    a = root[key]
+    assert a.shape == shape and str(a.dtype) == dtype, (key, a.shape, a.dtype)
+    assert a.compressor.codec_id == "blosc" and a.compressor.cname == "zstd" and a.compressor.clevel == 3, a.compressor
+assert root["data/point_cloud"].chunks == (100, 556, 3), root["data/point_cloud"].chunks
+assert list(root["meta/episode_ends"][:]) == [60, 120, 180]
+assert np.array_equal(root["data/state"][:], root["data/agent_pos"][:])
+print(float(root["data/point_cloud"][61, 7, 2]), float(root["data/action"][75, 1]))
+"#;
+    let python = |args: &[&str]| std::process::Command::new("python3").args(args).output();
+    let has_zarr = python(&["-c", "import zarr, numcodecs, numpy"]).is_ok_and(|o| o.status.success());
+    if !has_zarr {
+        // The reader is a test dependency: install it (zarr 2, the format DP3 writes).
+        let pip = python(&["-m", "pip", "install", "--quiet", "zarr<3", "numcodecs", "numpy"]).expect("python3 runs");
+        assert!(pip.status.success(), "installing Python zarr failed: {}", String::from_utf8_lossy(&pip.stderr));
+    }
+    let out = python(&["-c", script, output.to_str().unwrap()]).expect("python3 runs");
+    assert!(out.status.success(), "Python zarr: {}", String::from_utf8_lossy(&out.stderr));
+    let printed = String::from_utf8_lossy(&out.stdout);
+    let values: Vec<f32> = printed.split_whitespace().map(|v| v.parse().unwrap()).collect();
+    assert_eq!(values, vec![read.point_cloud[(61 * 556 + 7) * 3 + 2], read.action[75 * 6 + 1]]);
+    std::fs::remove_dir_all(&dir).ok();
+}

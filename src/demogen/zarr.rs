@@ -1,0 +1,344 @@
+//! DP3's zarr layout (the `ReplayBuffer` of 3D Diffusion Policy), written and read with
+//! `zarrs`: zarr v2, Blosc zstd level 3 with byte shuffle, which DP3's and DemoGen's Python
+//! loaders open unchanged.
+//!
+//! ```text
+//! demos.zarr/
+//!   data/point_cloud   T × N × 3  float32, chunks (100, N, 3)
+//!   data/state         T × D      float32 (DP3's loaders)
+//!   data/agent_pos     T × D      float32 (the same rows: DemoGen's generated files and loaders)
+//!   data/action        T × Dₐ     float32
+//!   meta/episode_ends  E          int64, cumulative end (exclusive) of each episode
+//! ```
+//!
+//! `T` is the frames of all episodes together. The writer streams: rows are buffered until eight
+//! chunks of 100 frames are full and then compressed (in parallel) and stored, so memory stays
+//! at a few chunks per array whatever the dataset's size. It writes into a temporary folder beside the output and
+//! renames it into place at the end, so an interrupted run leaves no half-written dataset.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use zarrs::array::{Array, ArrayMetadata, ArraySubset};
+use zarrs::filesystem::FilesystemStore;
+use zarrs::group::Group;
+use zarrs::metadata::v2::{ArrayMetadataV2, GroupMetadataV2};
+
+use crate::error::{Error, Result};
+
+/// Frames per chunk (DP3's).
+pub const CHUNK_FRAMES: usize = 100;
+/// Chunks buffered per store call: `zarrs` compresses the chunks of one call in parallel.
+const FLUSH_CHUNKS: usize = 8;
+
+fn zarr_error(path: &Path, e: impl std::fmt::Display) -> Error {
+    Error::Format { path: path.to_path_buf(), message: e.to_string() }
+}
+
+/// One array being written: its rows buffered up to a chunk.
+struct RowWriter {
+    array: Array<FilesystemStore>,
+    /// Values per row (N × 3 for clouds, D for states).
+    row: usize,
+    /// The trailing dimensions of the array (after the frame axis).
+    trailing: Vec<u64>,
+    buffer: Vec<f32>,
+    /// Frames stored so far.
+    stored: u64,
+}
+
+impl RowWriter {
+    fn push(&mut self, rows: &[f32], path: &Path) -> Result<()> {
+        let mut rest = rows;
+        while !rest.is_empty() {
+            let room = FLUSH_CHUNKS * CHUNK_FRAMES * self.row - self.buffer.len();
+            let take = room.min(rest.len());
+            self.buffer.extend_from_slice(&rest[..take]);
+            rest = &rest[take..];
+            if self.buffer.len() == FLUSH_CHUNKS * CHUNK_FRAMES * self.row {
+                self.flush(path)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self, path: &Path) -> Result<()> {
+        if self.buffer.is_empty() {
+            return Ok(());
+        }
+        let frames = (self.buffer.len() / self.row) as u64;
+        let start = self.stored;
+        let mut ranges = vec![start..start + frames];
+        ranges.extend(self.trailing.iter().map(|&d| 0..d));
+        self.array
+            .store_array_subset(&ArraySubset::new_with_ranges(&ranges), self.buffer.as_slice())
+            .map_err(|e| zarr_error(path, e))?;
+        self.buffer.clear();
+        self.stored += frames;
+        Ok(())
+    }
+}
+
+/// The v2 metadata of a float32 array `shape` chunked by [`CHUNK_FRAMES`] frames, Blosc zstd 3
+/// with byte shuffle.
+fn metadata(shape: &[u64], dtype: &str) -> Result<ArrayMetadata> {
+    let mut chunks = shape.to_vec();
+    chunks[0] = (CHUNK_FRAMES as u64).min(shape[0].max(1));
+    let json = serde_json::json!({
+        "zarr_format": 2,
+        "shape": shape,
+        "chunks": chunks,
+        "dtype": dtype,
+        "compressor": { "id": "blosc", "cname": "zstd", "clevel": 3, "shuffle": 1, "blocksize": 0 },
+        "fill_value": 0,
+        "order": "C",
+        "filters": null,
+    });
+    let v2: ArrayMetadataV2 = serde_json::from_value(json)
+        .map_err(|e| Error::InvalidValue { what: "zarr array metadata".into(), problem: e.to_string() })?;
+    Ok(ArrayMetadata::V2(v2))
+}
+
+/// Shapes of a DP3 dataset to write.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Dp3Shape {
+    /// Frames of all episodes together.
+    pub frames: usize,
+    /// Points per cloud.
+    pub points: usize,
+    /// State width.
+    pub state: usize,
+    /// Action width.
+    pub action: usize,
+}
+
+/// A streaming writer of a DP3 zarr dataset (see the module doc).
+pub struct Dp3Writer {
+    output: PathBuf,
+    temporary: PathBuf,
+    shape: Dp3Shape,
+    cloud: RowWriter,
+    state: RowWriter,
+    agent_pos: RowWriter,
+    action: RowWriter,
+    episode_ends: Vec<i64>,
+    written: usize,
+}
+
+impl Dp3Writer {
+    /// Starts a dataset of `shape` that [`Dp3Writer::finish`] puts at `output` (a folder,
+    /// conventionally `*.zarr`; an existing one is replaced then). Errors: a zero dimension,
+    /// a folder that cannot be made.
+    pub fn create(output: &Path, shape: Dp3Shape) -> Result<Dp3Writer> {
+        if shape.frames == 0 || shape.points == 0 || shape.state == 0 || shape.action == 0 {
+            return Err(Error::InvalidValue { what: format!("zarr dataset {}", output.display()), problem: format!("{shape:?} has an empty dimension") });
+        }
+        let name = output.file_name().and_then(|n| n.to_str()).unwrap_or("dataset.zarr");
+        let temporary = output.with_file_name(format!(".{name}.partial-{}", std::process::id()));
+        if temporary.exists() {
+            std::fs::remove_dir_all(&temporary).map_err(|e| Error::io(&temporary, e))?;
+        }
+        std::fs::create_dir_all(&temporary).map_err(|e| Error::io(&temporary, e))?;
+        let store = Arc::new(FilesystemStore::new(&temporary).map_err(|e| zarr_error(&temporary, e))?);
+        for group in ["/", "/data", "/meta"] {
+            Group::new_with_metadata(store.clone(), group, GroupMetadataV2::new().into())
+                .map_err(|e| zarr_error(&temporary, e))?
+                .store_metadata()
+                .map_err(|e| zarr_error(&temporary, e))?;
+        }
+        let frames = shape.frames as u64;
+        let writer = |name: &str, trailing: Vec<u64>| -> Result<RowWriter> {
+            let mut full = vec![frames];
+            full.extend(&trailing);
+            let array = Array::new_with_metadata(store.clone(), name, metadata(&full, "<f4")?)
+                .map_err(|e| zarr_error(&temporary, e))?;
+            array.store_metadata().map_err(|e| zarr_error(&temporary, e))?;
+            let row = trailing.iter().product::<u64>() as usize;
+            Ok(RowWriter { array, row, trailing, buffer: Vec::with_capacity(FLUSH_CHUNKS * CHUNK_FRAMES * row), stored: 0 })
+        };
+        Ok(Dp3Writer {
+            cloud: writer("/data/point_cloud", vec![shape.points as u64, 3])?,
+            state: writer("/data/state", vec![shape.state as u64])?,
+            agent_pos: writer("/data/agent_pos", vec![shape.state as u64])?,
+            action: writer("/data/action", vec![shape.action as u64])?,
+            output: output.to_path_buf(),
+            temporary,
+            shape,
+            episode_ends: Vec::new(),
+            written: 0,
+        })
+    }
+
+    /// Appends one episode: `frames × points × 3` cloud values, `frames × state` states and
+    /// `frames × action` actions. Errors: lengths that disagree with the shape, more frames
+    /// than the dataset was created for.
+    pub fn push_episode(&mut self, clouds: &[f32], states: &[f32], actions: &[f32]) -> Result<()> {
+        let frames = states.len() / self.shape.state;
+        let mismatch = |what: &str, expected: usize, got: usize| Error::ShapeMismatch {
+            what: format!("zarr episode {} {what}", self.episode_ends.len()),
+            expected,
+            got,
+        };
+        if states.len() != frames * self.shape.state || frames == 0 {
+            return Err(mismatch("states", frames.max(1) * self.shape.state, states.len()));
+        }
+        if clouds.len() != frames * self.shape.points * 3 {
+            return Err(mismatch("clouds", frames * self.shape.points * 3, clouds.len()));
+        }
+        if actions.len() != frames * self.shape.action {
+            return Err(mismatch("actions", frames * self.shape.action, actions.len()));
+        }
+        if self.written + frames > self.shape.frames {
+            return Err(Error::InvalidValue {
+                what: format!("zarr dataset {}", self.output.display()),
+                problem: format!("{} frames written, created for {}", self.written + frames, self.shape.frames),
+            });
+        }
+        let path = self.temporary.clone();
+        self.cloud.push(clouds, &path)?;
+        self.state.push(states, &path)?;
+        self.agent_pos.push(states, &path)?;
+        self.action.push(actions, &path)?;
+        self.written += frames;
+        self.episode_ends.push(self.written as i64);
+        Ok(())
+    }
+
+    /// Stores the last chunks and `meta/episode_ends`, and moves the dataset into place.
+    /// Errors: fewer frames written than the dataset was created for.
+    pub fn finish(mut self) -> Result<()> {
+        if self.written != self.shape.frames {
+            return Err(Error::InvalidValue {
+                what: format!("zarr dataset {}", self.output.display()),
+                problem: format!("{} frames written, created for {}", self.written, self.shape.frames),
+            });
+        }
+        let path = self.temporary.clone();
+        for writer in [&mut self.cloud, &mut self.state, &mut self.agent_pos, &mut self.action] {
+            writer.flush(&path)?;
+        }
+        let store = Arc::new(FilesystemStore::new(&path).map_err(|e| zarr_error(&path, e))?);
+        let ends = Array::new_with_metadata(store, "/meta/episode_ends", metadata(&[self.episode_ends.len() as u64], "<i8")?)
+            .map_err(|e| zarr_error(&path, e))?;
+        ends.store_metadata().map_err(|e| zarr_error(&path, e))?;
+        ends.store_array_subset(&ArraySubset::new_with_ranges(&[0..self.episode_ends.len() as u64]), self.episode_ends.as_slice())
+            .map_err(|e| zarr_error(&path, e))?;
+        // Replace an existing dataset only once the new one is whole.
+        if self.output.exists() {
+            let old = self.output.with_file_name(format!(
+                ".{}.old-{}",
+                self.output.file_name().and_then(|n| n.to_str()).unwrap_or("dataset.zarr"),
+                std::process::id()
+            ));
+            std::fs::rename(&self.output, &old).map_err(|e| Error::io(&self.output, e))?;
+            std::fs::rename(&path, &self.output).map_err(|e| Error::io(&self.output, e))?;
+            std::fs::remove_dir_all(&old).map_err(|e| Error::io(&old, e))?;
+        } else {
+            std::fs::rename(&path, &self.output).map_err(|e| Error::io(&self.output, e))?;
+        }
+        Ok(())
+    }
+}
+
+/// A DP3 dataset read back: every array as f32 (int64 episode ends), row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Dp3Dataset {
+    /// `frames × points × channels` cloud values.
+    pub point_cloud: Vec<f32>,
+    /// Points per cloud.
+    pub points: usize,
+    /// Channels per point (3: xyz, 6: xyz + rgb).
+    pub channels: usize,
+    /// `frames × state_width` (`data/state`, else `data/agent_pos`).
+    pub state: Vec<f32>,
+    /// State width.
+    pub state_width: usize,
+    /// `frames × action_width`.
+    pub action: Vec<f32>,
+    /// Action width.
+    pub action_width: usize,
+    /// Cumulative episode ends (exclusive).
+    pub episode_ends: Vec<i64>,
+}
+
+impl Dp3Dataset {
+    /// Frames of all episodes.
+    pub fn frames(&self) -> usize {
+        self.episode_ends.last().map_or(0, |&e| e as usize)
+    }
+}
+
+/// Reads a DP3-layout zarr folder: ours, DP3's (`data/state`) or DemoGen's (`data/agent_pos`;
+/// its source demos carry 6-channel clouds), float32 or float64. Errors name the folder and
+/// the array: a missing key, an unsupported dtype, shapes that disagree, episode ends that do
+/// not increase or do not end at the frame count.
+pub fn read_dp3(path: &Path) -> Result<Dp3Dataset> {
+    if !path.join(".zgroup").exists() && !path.join("data").exists() {
+        return Err(Error::Format { path: path.to_path_buf(), message: "not a zarr v2 group (no .zgroup, no data/)".into() });
+    }
+    let store = Arc::new(FilesystemStore::new(path).map_err(|e| zarr_error(path, e))?);
+    let fail = |message: String| Error::Format { path: path.to_path_buf(), message };
+    let open = |key: &str| -> Result<(Vec<u64>, String, Array<FilesystemStore>)> {
+        let meta_path = path.join(key.trim_start_matches('/')).join(".zarray");
+        let text = std::fs::read_to_string(&meta_path).map_err(|e| fail(format!("{key}: {e}")))?;
+        let meta: serde_json::Value = serde_json::from_str(&text).map_err(|e| fail(format!("{key}/.zarray: {e}")))?;
+        let dtype = meta["dtype"].as_str().unwrap_or_default().to_string();
+        let array = Array::open(store.clone(), key).map_err(|e| fail(format!("{key}: {e}")))?;
+        Ok((array.shape().to_vec(), dtype, array))
+    };
+    let floats = |key: &str| -> Result<(Vec<u64>, Vec<f32>)> {
+        let (shape, dtype, array) = open(key)?;
+        let all = array.subset_all();
+        let values = match dtype.as_str() {
+            "<f4" => array.retrieve_array_subset::<Vec<f32>>(&all).map_err(|e| fail(format!("{key}: {e}")))?,
+            "<f8" => array
+                .retrieve_array_subset::<Vec<f64>>(&all)
+                .map_err(|e| fail(format!("{key}: {e}")))?
+                .into_iter()
+                .map(|v| v as f32)
+                .collect(),
+            other => return Err(fail(format!("{key}: dtype {other:?}; float32 or float64 expected"))),
+        };
+        Ok((shape, values))
+    };
+    let (cloud_shape, point_cloud) = floats("/data/point_cloud")?;
+    if cloud_shape.len() != 3 || !(cloud_shape[2] == 3 || cloud_shape[2] == 6) {
+        return Err(fail(format!("data/point_cloud: shape {cloud_shape:?}; T × N × 3 or × 6 expected")));
+    }
+    let state_key = if path.join("data/state/.zarray").exists() { "/data/state" } else { "/data/agent_pos" };
+    let (state_shape, state) = floats(state_key)?;
+    let (action_shape, action) = floats("/data/action")?;
+    let (ends_shape, ends_dtype, ends_array) = open("/meta/episode_ends")?;
+    let episode_ends: Vec<i64> = match ends_dtype.as_str() {
+        "<i8" => ends_array.retrieve_array_subset::<Vec<i64>>(&ends_array.subset_all()).map_err(|e| fail(format!("meta/episode_ends: {e}")))?,
+        "<i4" => ends_array
+            .retrieve_array_subset::<Vec<i32>>(&ends_array.subset_all())
+            .map_err(|e| fail(format!("meta/episode_ends: {e}")))?
+            .into_iter()
+            .map(i64::from)
+            .collect(),
+        other => return Err(fail(format!("meta/episode_ends: dtype {other:?}; int64 expected"))),
+    };
+    let frames = cloud_shape[0];
+    for (key, shape) in [(state_key, &state_shape), ("/data/action", &action_shape)] {
+        if shape.len() != 2 || shape[0] != frames {
+            return Err(fail(format!("{key}: shape {shape:?}; {frames} × D expected (as data/point_cloud)")));
+        }
+    }
+    if ends_shape.len() != 1 || episode_ends.windows(2).any(|w| w[0] >= w[1]) || episode_ends.first().is_some_and(|&e| e <= 0) {
+        return Err(fail(format!("meta/episode_ends: {episode_ends:?} do not increase from above 0")));
+    }
+    if episode_ends.last().copied() != Some(frames as i64) {
+        return Err(fail(format!("meta/episode_ends end at {:?}, the arrays have {frames} frames", episode_ends.last())));
+    }
+    Ok(Dp3Dataset {
+        point_cloud,
+        points: cloud_shape[1] as usize,
+        channels: cloud_shape[2] as usize,
+        state,
+        state_width: state_shape[1] as usize,
+        action,
+        action_width: action_shape[1] as usize,
+        episode_ends,
+    })
+}
