@@ -732,6 +732,89 @@ fn chain_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
     )])
 }
 
+/// Bytes of every file under `dir` (0 for what cannot be read).
+fn folder_bytes(dir: &std::path::Path) -> u64 {
+    std::fs::read_dir(dir).into_iter().flatten().flatten().map(|entry| {
+        let path = entry.path();
+        if path.is_dir() { folder_bytes(&path) } else { entry.metadata().map_or(0, |m| m.len()) }
+    }).sum()
+}
+
+/// DemoGen end to end: 1000 demos of 1024-point clouds (384 object, 128 target, 512 hand) from
+/// the 200-frame example source (two objects), random placements, written to a zarr folder in
+/// the temporary directory — the target is ≤ 5 s on the 2-core CPU. Then the cloud
+/// kernel alone (one batch of 16 demos) on every backend.
+fn demogen_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
+    use crate::demogen::{self, ActionForm, PlacementRange, Planner, Sampling, Table};
+    let source = demogen::example_source(200, [384, 128, 512], true)?;
+    let range = PlacementRange::square(0.1, 0.5);
+    let placements = demogen::placements(&source, &range, &range, 1000, Sampling::Random { seed: 7 }, &Table::default())?;
+    let output = std::env::temp_dir().join(format!("vm-engine-bench-demogen-{}.zarr", std::process::id()));
+    let planner = Planner::Stepped { vertical_step: 0.015 };
+    let threads = format!("{} threads", rayon::current_num_threads());
+    let mut rows = Vec::new();
+    if config.wants("demogen_zarr") {
+        // The default (zstd 1), then DP3's own level (3).
+        for zstd_level in [1, crate::demogen::zarr::DP3_ZSTD_LEVEL] {
+            let options = demogen::GenerateOptions { planner, actions: ActionForm::Delta { fingers: true }, zstd_level };
+            let demo_config = BenchConfig { warmup: 0, min_runs: config.min_runs.min(2), max_runs: 2, ..config.clone() };
+            let mut bytes = 0;
+            let measured = measure(&demo_config, || {
+                let started = Instant::now();
+                let _ = demogen::generate(&Backend::Cpu, &source, &placements, &options, &output, |_, _| {})?;
+                let ms = started.elapsed().as_secs_f64() * 1e3;
+                // Removing a dataset takes a while too: not part of writing the next.
+                bytes = folder_bytes(&output);
+                let _ = std::fs::remove_dir_all(&output);
+                Ok(ms)
+            });
+            let mut row = BenchRow::throughput(
+                "demogen_zarr",
+                format!("1000 demos x 200 frames x 1024 points, zstd {zstd_level} ({:.0} MB)", bytes as f64 / 1e6),
+                &Backend::Cpu,
+                threads.clone(),
+                measured?,
+                "wall (synthesis, clouds, Blosc zstd, files)",
+                1000.0,
+                "demos",
+            );
+            row.gbps = (1000u64 * 200 * 1024 * 12) as f64 / (row.median_ms * 1e-3) / 1e9;
+            rows.push(row);
+        }
+    }
+    if config.wants("posed_points") {
+        let points = source.body_points()?;
+        let poses: Vec<[[f32; 4]; 3]> = placements[..16]
+            .iter()
+            .flat_map(|p| demogen::synthesize(&source, p, planner).body_poses(&source))
+            .collect();
+        let out_bytes = (16 * 200 * points.len() * 12) as u64;
+        for backend in backends {
+            let measured = measure(config, || {
+                let started = Instant::now();
+                let placed = crate::kernels::posed_points::place(backend, &points, &poses)?;
+                std::hint::black_box(&placed);
+                Ok(started.elapsed().as_secs_f64() * 1e3)
+            })?;
+            let (floor_ms, _, _) = copy_floor(config, backend, out_bytes)?;
+            let mut row = BenchRow::throughput(
+                "posed_points.api",
+                format!("16 demos x 200 frames x {} points", points.len()),
+                backend,
+                backend.adapter_name(),
+                measured,
+                "wall (uploads and read-back included)",
+                (16 * 200 * points.len()) as f64,
+                "points",
+            );
+            row.gbps = out_bytes as f64 / (row.median_ms * 1e-3) / 1e9;
+            row.floor_ratio = Some(row.median_ms / floor_ms);
+            rows.push(row);
+        }
+    }
+    Ok(rows)
+}
+
 /// DRO's grasp prediction (network, multilateration, fits) with an untrained model (the weights
 /// do not change the work) of each size on the Inspire hand and the bundled mustard bottle:
 /// grasps per second, `batch` grasps per network call; burn on the engine's GPU where there is a
@@ -820,6 +903,9 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
     #[cfg(feature = "learn")]
     if config.wants("dro_predict") || config.wants("multilateration") {
         rows.extend(dro_rows(backends, config)?);
+    }
+    if config.wants("demogen_zarr") || config.wants("posed_points") {
+        rows.extend(demogen_rows(backends, config)?);
     }
     if config.wants("rasterize") {
         rows.extend(raster_rows(backends, config)?);

@@ -133,6 +133,9 @@ enum Command {
         /// Points per cloud: object, target, hand.
         #[arg(long, value_delimiter = ',', default_values_t = [384usize, 128, 512])]
         points: Vec<usize>,
+        /// zstd level of the zarr chunks (1 to 9; DP3's own files use 3).
+        #[arg(long, default_value_t = 1)]
+        zstd_level: u8,
         /// Output zarr folder.
         #[arg(short, long)]
         output: PathBuf,
@@ -883,6 +886,7 @@ fn main() -> anyhow::Result<()> {
             planner,
             actions,
             points,
+            zstd_level,
             output,
         } => {
             use vm_engine::demogen::{self, ActionForm, Planner, PlacementRange, Sampling, source};
@@ -948,7 +952,8 @@ fn main() -> anyhow::Result<()> {
             eprintln!("{}: segments {}", trajectory.display(), segments_text.join(", "));
             let (backend, reason) = Backend::select_for_lockstep(choice)?;
             let started = std::time::Instant::now();
-            let report = demogen::generate(&backend, &source, &placements, planner, actions, &output, |done, total| {
+            let options = demogen::GenerateOptions { planner, actions, zstd_level };
+            let report = demogen::generate(&backend, &source, &placements, &options, &output, |done, total| {
                 use std::io::Write;
                 eprint!("\rdemos {done}/{total}");
                 if done == total {

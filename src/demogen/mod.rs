@@ -714,15 +714,37 @@ pub struct GenerateReport {
 /// Cloud bytes per kernel call: demos are synthesised and placed in batches of this much output.
 const BATCH_BYTES: usize = 48 << 20;
 
+/// How [`generate`] synthesises and writes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GenerateOptions {
+    /// Motion re-planning.
+    pub planner: Planner,
+    /// Action form.
+    pub actions: ActionForm,
+    /// zstd level of the zarr chunks (see [`zarr::Dp3Shape::zstd_level`]).
+    pub zstd_level: u8,
+}
+
+impl Default for GenerateOptions {
+    /// DemoGen's stepped planner, 6-D wrist deltas with the fingers, zstd level 1.
+    fn default() -> GenerateOptions {
+        GenerateOptions {
+            planner: Planner::Stepped { vertical_step: 0.015 },
+            actions: ActionForm::Delta { fingers: true },
+            zstd_level: 1,
+        }
+    }
+}
+
 /// Synthesises one demo per placement, places their clouds on `backend` in batches and writes
-/// them as a DP3 zarr dataset at `output` (replaced atomically). `progress(done, total)` is
+/// them as a DP3 zarr dataset at `output` (built in `OUTPUT.partial` and renamed; an existing
+/// zarr folder is replaced, any other folder refused). `progress(done, total)` is
 /// called after every batch. Errors: no placements, a failing kernel or write (naming the file).
 pub fn generate(
     backend: &crate::Backend,
     source: &Source,
     placements: &[Placement],
-    planner: Planner,
-    actions: ActionForm,
+    options: &GenerateOptions,
     output: &std::path::Path,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<GenerateReport> {
@@ -730,42 +752,50 @@ pub fn generate(
     if placements.is_empty() {
         return Err(Error::Empty { what: "DemoGen placements".into() });
     }
+    let GenerateOptions { planner, actions, zstd_level } = *options;
     let points = source.body_points()?;
     let frames = source.frames();
     let shape = zarr::Dp3Shape {
+        zstd_level,
         frames: frames * placements.len(),
         points: points.len(),
         state: state_width(source),
         action: action_width(source, actions),
     };
-    let mut writer = zarr::Dp3Writer::create(output, shape)?;
     let per_demo = frames * points.len() * 12;
     let batch = (BATCH_BYTES / per_demo.max(1)).max(1);
     let mut seconds = [0.0f64; 3];
-    for (b, chunk) in placements.chunks(batch).enumerate() {
-        let started = std::time::Instant::now();
-        let synthesised: Vec<(Vec<[[f32; 4]; 3]>, Vec<f32>, Vec<f32>)> = chunk
-            .par_iter()
-            .map(|p| {
-                let demo = synthesize(source, p, planner);
-                (demo.body_poses(source), demo.states(source), demo.actions(source, actions))
-            })
-            .collect();
-        let poses: Vec<[[f32; 4]; 3]> = synthesised.iter().flat_map(|s| s.0.iter().copied()).collect();
-        seconds[0] += started.elapsed().as_secs_f64();
-        let started = std::time::Instant::now();
-        let clouds = posed_points::place(backend, &points, &poses)?;
-        seconds[1] += started.elapsed().as_secs_f64();
-        let started = std::time::Instant::now();
-        for (d, (_, states, acts)) in synthesised.iter().enumerate() {
-            writer.push_episode(&clouds[d * frames * points.len() * 3..(d + 1) * frames * points.len() * 3], states, acts)?;
+    // `.zgroup` marks a zarr folder: another folder of that name is never replaced.
+    crate::io::write_dir_atomically(output, ".zgroup", |folder| {
+        let mut writer = zarr::Dp3Writer::create(folder, shape)?;
+        let mut clouds = Vec::new();
+        for (b, chunk) in placements.chunks(batch).enumerate() {
+            let started = std::time::Instant::now();
+            let synthesised: Vec<(Vec<[[f32; 4]; 3]>, Vec<f32>, Vec<f32>)> = chunk
+                .par_iter()
+                .map(|p| {
+                    let demo = synthesize(source, p, planner);
+                    (demo.body_poses(source), demo.states(source), demo.actions(source, actions))
+                })
+                .collect();
+            let poses: Vec<[[f32; 4]; 3]> = synthesised.iter().flat_map(|s| s.0.iter().copied()).collect();
+            seconds[0] += started.elapsed().as_secs_f64();
+            let started = std::time::Instant::now();
+            posed_points::place_into(backend, &points, &poses, &mut clouds)?;
+            seconds[1] += started.elapsed().as_secs_f64();
+            let started = std::time::Instant::now();
+            let cloud_len = frames * points.len() * 3;
+            for (d, (_, states, acts)) in synthesised.iter().enumerate() {
+                writer.push_episode(&clouds[d * cloud_len..(d + 1) * cloud_len], states, acts)?;
+            }
+            seconds[2] += started.elapsed().as_secs_f64();
+            progress((b * batch + chunk.len()).min(placements.len()), placements.len());
         }
+        let started = std::time::Instant::now();
+        writer.finish()?;
         seconds[2] += started.elapsed().as_secs_f64();
-        progress((b * batch + chunk.len()).min(placements.len()), placements.len());
-    }
-    let started = std::time::Instant::now();
-    writer.finish()?;
-    seconds[2] += started.elapsed().as_secs_f64();
+        Ok(())
+    })?;
     Ok(GenerateReport {
         demos: placements.len(),
         frames,
@@ -775,3 +805,80 @@ pub fn generate(
         seconds,
     })
 }
+
+/// A hand-made source with known segments, for benchmarks and tests: LEAP (floating wrist)
+/// approaches a 15 cm object along a curved path (frames `0..F/4`), closes on it and lifts it
+/// 10 cm (`F/4..F/2`; held from `F/3`), carries it over a target (`F/2..3F/4`) and turns it to
+/// pour (`3F/4..F`). `points` = object, target, hand cloud sizes; without a target the last two
+/// phases are one skill on the object. Errors: fewer than 12 frames.
+pub fn example_source(frames: usize, points: [usize; 3], with_target: bool) -> Result<Source> {
+    use crate::robot::{Hand, LoadOptions};
+    if frames < 12 {
+        return Err(Error::InvalidValue { what: "example DemoGen source".into(), problem: format!("{frames} frames; at least 12") });
+    }
+    let (approach, hold, carry, pour) = (frames / 4, frames / 3, frames / 2, 3 * frames / 4);
+    let hand = Hand::bundled("leap", &LoadOptions { floating_wrist: true, ..Default::default() })?;
+    let model = hand.model.clone();
+    let closed = model.configuration(&hand.closing)?;
+    let open = model.configuration(&Default::default())?;
+    let wrist = model.wrist_indices().expect("loaded with a floating wrist");
+    let object_rest = DAffine3::from_translation(DVec3::new(0.05, 0.0, 0.0));
+    let target = DAffine3::from_rotation_translation(DQuat::from_rotation_z(0.4), DVec3::new(0.25, 0.12, 0.0));
+    let palm = DQuat::from_rotation_y(std::f64::consts::FRAC_PI_2);
+    let at_object = DAffine3::from_rotation_translation(palm, DVec3::new(-0.03, 0.0, 0.08));
+    let home = DAffine3::from_rotation_translation(DQuat::from_rotation_z(-0.3) * palm, DVec3::new(-0.25, -0.1, 0.3));
+    let mut q = Vec::new();
+    let mut world_T_wrist = Vec::new();
+    let lift_step = 0.1 / (carry - hold) as f64;
+    for t in 0..frames {
+        let w = if t < approach {
+                // A curved approach (the re-planning replaces it).
+                let f = t as f64 / approach as f64;
+                let mut p = home.translation.lerp(at_object.translation, f);
+                p.z += 0.05 * (std::f64::consts::PI * f).sin();
+                DAffine3::from_rotation_translation(DQuat::from_mat3(&home.matrix3).slerp(palm, f), p)
+            } else if t < hold {
+                at_object
+            } else if t < carry {
+                DAffine3::from_translation(DVec3::new(0.0, 0.0, lift_step * (t + 1 - hold) as f64)) * at_object
+            } else if t < pour {
+                let f = (t + 1 - carry) as f64 / (pour - carry + 1) as f64;
+                DAffine3::from_translation(DVec3::new(0.12 * f, 0.06 * f, 0.1 + 0.04 * (std::f64::consts::PI * f).sin()))
+                    * at_object
+            } else {
+                // Pour: turn about the wrist's x over the target.
+                let f = (t + 1 - pour) as f64 / (frames - pour) as f64;
+                DAffine3::from_translation(DVec3::new(0.12, 0.06, 0.1)) * at_object * DAffine3::from_rotation_x(1.2 * f)
+            };
+        let mut row = if t + 3 < hold { open.clone() } else { closed.clone() };
+        for (i, v) in wrist.into_iter().zip(crate::robot::wrist_values(&w)) {
+            row[i] = v;
+        }
+        q.push(row);
+        world_T_wrist.push(w);
+    }
+    // The object stands until frame 20, then moves rigidly with the wrist.
+    let held = world_T_wrist[hold - 1].inverse() * object_rest;
+    let world_T_object: Vec<DAffine3> =
+        (0..frames).map(|t| if t < hold { object_rest } else { world_T_wrist[t] * held }).collect();
+    let mut rng = crate::rng::Rng::new(3);
+    let object_cloud: Vec<Vec3> =
+        (0..points[0]).map(|_| Vec3::new(rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.0, 0.15))).collect();
+    let target_cloud: Vec<Vec3> =
+        (0..points[1]).map(|_| Vec3::new(rng.uniform(-0.08, 0.08), rng.uniform(-0.08, 0.08), rng.uniform(0.0, 0.05))).collect();
+    let surface = model.surface_points(&crate::robot::SurfaceOptions { count: points[2], ..Default::default() })?;
+    let hand_points = surface.iter().map(|p| (p.link as usize, Vec3::from_array(p.position))).collect();
+    let segments = if with_target {
+        vec![
+            Segment::motion(0..approach),
+            Segment::skill(approach..carry, Anchor::Object),
+            Segment::motion(carry..pour),
+            Segment::skill(pour..frames, Anchor::Target),
+        ]
+    } else {
+        vec![Segment::motion(0..approach), Segment::skill(approach..frames, Anchor::Object)]
+    };
+    let (target_pose, target_cloud) = if with_target { (Some(target), target_cloud) } else { (None, Vec::new()) };
+    Source::new(model, q, world_T_object, target_pose, object_cloud, target_cloud, hand_points, segments, 30.0)
+}
+

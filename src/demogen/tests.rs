@@ -4,78 +4,11 @@
 use glam::{DAffine3, DQuat, DVec3, Vec3};
 
 use super::*;
-use crate::robot::{Hand, LoadOptions};
 
 const FRAMES: usize = 60;
 
-/// Approach 0..15, grasp and lift 15..30 (object held from 20), carry 30..45, pour 45..60.
 fn source(with_target: bool) -> Source {
-    let hand = Hand::bundled("leap", &LoadOptions { floating_wrist: true, ..Default::default() }).unwrap();
-    let model = hand.model.clone();
-    let closed = model.configuration(&hand.closing).unwrap();
-    let open = model.configuration(&Default::default()).unwrap();
-    let wrist = model.wrist_indices().unwrap();
-    let object_rest = DAffine3::from_translation(DVec3::new(0.05, 0.0, 0.0));
-    let target = DAffine3::from_rotation_translation(DQuat::from_rotation_z(0.4), DVec3::new(0.25, 0.12, 0.0));
-    let palm = DQuat::from_rotation_y(std::f64::consts::FRAC_PI_2);
-    let at_object = DAffine3::from_rotation_translation(palm, DVec3::new(-0.03, 0.0, 0.08));
-    let home = DAffine3::from_rotation_translation(DQuat::from_rotation_z(-0.3) * palm, DVec3::new(-0.25, -0.1, 0.3));
-    let mut q = Vec::new();
-    let mut world_T_wrist = Vec::new();
-    for t in 0..FRAMES {
-        let w = match t {
-            0..15 => {
-                // A curved approach (the re-planning replaces it).
-                let f = t as f64 / 15.0;
-                let mut p = home.translation.lerp(at_object.translation, f);
-                p.z += 0.05 * (std::f64::consts::PI * f).sin();
-                DAffine3::from_rotation_translation(DQuat::from_mat3(&home.matrix3).slerp(palm, f), p)
-            }
-            15..20 => at_object,
-            20..30 => DAffine3::from_translation(DVec3::new(0.0, 0.0, 0.01 * (t - 19) as f64)) * at_object,
-            30..45 => {
-                let f = (t - 29) as f64 / 16.0;
-                DAffine3::from_translation(DVec3::new(0.12 * f, 0.06 * f, 0.1 + 0.04 * (std::f64::consts::PI * f).sin()))
-                    * at_object
-            }
-            _ => {
-                // Pour: turn about the wrist's x over the target.
-                let f = (t - 44) as f64 / 15.0;
-                DAffine3::from_translation(DVec3::new(0.12, 0.06, 0.1))
-                    * at_object
-                    * DAffine3::from_rotation_x(1.2 * f)
-            }
-        };
-        let mut row = if t < 17 { open.clone() } else { closed.clone() };
-        for (i, v) in wrist.into_iter().zip(crate::robot::wrist_values(&w)) {
-            row[i] = v;
-        }
-        q.push(row);
-        world_T_wrist.push(w);
-    }
-    // The object stands until frame 20, then moves rigidly with the wrist.
-    let held = world_T_wrist[19].inverse() * object_rest;
-    let world_T_object: Vec<DAffine3> =
-        (0..FRAMES).map(|t| if t < 20 { object_rest } else { world_T_wrist[t] * held }).collect();
-    let mut rng = crate::rng::Rng::new(3);
-    let object_cloud: Vec<Vec3> =
-        (0..200).map(|_| Vec3::new(rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.0, 0.15))).collect();
-    let target_cloud: Vec<Vec3> =
-        (0..100).map(|_| Vec3::new(rng.uniform(-0.08, 0.08), rng.uniform(-0.08, 0.08), rng.uniform(0.0, 0.05))).collect();
-    let surface = model.surface_points(&crate::robot::SurfaceOptions { count: 256, ..Default::default() }).unwrap();
-    let hand_points = surface.iter().map(|p| (p.link as usize, Vec3::from_array(p.position))).collect();
-    let segments = if with_target {
-        vec![
-            Segment::motion(0..15),
-            Segment::skill(15..30, Anchor::Object),
-            Segment::motion(30..45),
-            Segment::skill(45..60, Anchor::Target),
-        ]
-    } else {
-        vec![Segment::motion(0..15), Segment::skill(15..60, Anchor::Object)]
-    };
-    let (target_pose, target_cloud) = if with_target { (Some(target), target_cloud) } else { (None, Vec::new()) };
-    Source::new(model, q, world_T_object, target_pose, object_cloud, target_cloud, hand_points, segments, 30.0).unwrap()
+    example_source(FRAMES, [200, 100, 256], with_target).unwrap()
 }
 
 fn close_poses(a: &DAffine3, b: &DAffine3, tolerance: f64) -> bool {
@@ -303,7 +236,8 @@ fn the_zarr_has_dp3s_keys_shapes_and_dtypes_for_our_reader_and_for_python_zarr()
     )
     .unwrap();
     let form = ActionForm::Delta { fingers: false };
-    let report = generate(&crate::Backend::Cpu, &source, &placements, Planner::Linear, form, &output, |_, _| {}).unwrap();
+    let options = GenerateOptions { planner: Planner::Linear, actions: form, zstd_level: 3 };
+    let report = generate(&crate::Backend::Cpu, &source, &placements, &options, &output, |_, _| {}).unwrap();
     assert_eq!((report.demos, report.frames, report.points), (3, FRAMES, 556));
     let read = zarr::read_dp3(&output).unwrap();
     assert_eq!(read.episode_ends, vec![60, 120, 180]);
@@ -317,9 +251,17 @@ fn the_zarr_has_dp3s_keys_shapes_and_dtypes_for_our_reader_and_for_python_zarr()
     // No temporary folder is left beside it; writing again replaces it whole.
     let names: Vec<String> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into()).collect();
     assert_eq!(names, vec!["demos.zarr".to_string()]);
-    generate(&crate::Backend::Cpu, &source, &placements[..1], Planner::Linear, form, &output, |_, _| {}).unwrap();
+    // Python's zarr below checks the level this set asked for.
+    generate(&crate::Backend::Cpu, &source, &placements[..1], &options, &output, |_, _| {}).unwrap();
     assert_eq!(zarr::read_dp3(&output).unwrap().episode_ends, vec![60]);
-    generate(&crate::Backend::Cpu, &source, &placements, Planner::Linear, form, &output, |_, _| {}).unwrap();
+    generate(&crate::Backend::Cpu, &source, &placements, &options, &output, |_, _| {}).unwrap();
+    // A folder that is not a zarr is never replaced.
+    let other = dir.join("notes");
+    std::fs::create_dir_all(&other).unwrap();
+    std::fs::write(other.join("a.txt"), "mine").unwrap();
+    let e = generate(&crate::Backend::Cpu, &source, &placements, &options, &other, |_, _| {}).unwrap_err();
+    assert!(e.to_string().contains("not one of ours"), "{e}");
+    std::fs::remove_dir_all(&other).unwrap();
 
     // An independent reader: Python's zarr (v2), as DP3's ReplayBuffer opens it.
     let script = r#"
@@ -330,7 +272,7 @@ for key, shape, dtype in [("data/point_cloud", (180, 556, 3), "float32"), ("data
                           ("meta/episode_ends", (3,), "int64")]:
     a = root[key]
     assert a.shape == shape and str(a.dtype) == dtype, (key, a.shape, a.dtype)
-    assert a.compressor.codec_id == "blosc" and a.compressor.cname == "zstd" and a.compressor.clevel == 3, a.compressor
+    assert a.compressor.codec_id == "blosc" and a.compressor.cname == "zstd" and a.compressor.clevel == 3 and a.compressor.shuffle == 1, a.compressor
 assert root["data/point_cloud"].chunks == (100, 556, 3), root["data/point_cloud"].chunks
 assert list(root["meta/episode_ends"][:]) == [60, 120, 180]
 assert np.array_equal(root["data/state"][:], root["data/agent_pos"][:])

@@ -1,6 +1,6 @@
 //! DP3's zarr layout (the `ReplayBuffer` of 3D Diffusion Policy), written and read with
-//! `zarrs`: zarr v2, Blosc zstd level 3 with byte shuffle, which DP3's and DemoGen's Python
-//! loaders open unchanged.
+//! `zarrs`: zarr v2, Blosc zstd with byte shuffle (level 1 by default, DP3's own files use 3),
+//! which DP3's and DemoGen's Python loaders open unchanged.
 //!
 //! ```text
 //! demos.zarr/
@@ -13,14 +13,17 @@
 //!
 //! `T` is the frames of all episodes together. The writer streams: rows are buffered until eight
 //! chunks of 100 frames are full and then compressed (in parallel) and stored, so memory stays
-//! at a few chunks per array whatever the dataset's size. It writes into a temporary folder beside the output and
-//! renames it into place at the end, so an interrupted run leaves no half-written dataset.
+//! at a few chunks per array whatever the dataset's size. [`crate::demogen::generate`] writes it
+//! through [`crate::io::write_dir_atomically`], so an interrupted run leaves no half-written
+//! dataset.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use zarrs::array::{Array, ArrayMetadata, ArraySubset};
 use zarrs::filesystem::FilesystemStore;
+use zarrs::storage::store::MemoryStore;
+use zarrs::storage::{ReadableStorageTraits, WritableStorageTraits};
 use zarrs::group::Group;
 use zarrs::metadata::v2::{ArrayMetadataV2, GroupMetadataV2};
 
@@ -35,9 +38,18 @@ fn zarr_error(path: &Path, e: impl std::fmt::Display) -> Error {
     Error::Format { path: path.to_path_buf(), message: e.to_string() }
 }
 
-/// One array being written: its rows buffered up to a chunk.
+/// One array being written: its rows buffered up to [`FLUSH_CHUNKS`] chunks.
+///
+/// Chunks are encoded by `zarrs` into a memory store and then written as plain files:
+/// `zarrs`' filesystem store syncs every file to disk before returning (`fsync` per chunk),
+/// which made writing a thousand demos I/O-bound at a few hundred MB/s; like the engine's
+/// other output folders ([`crate::io::write_dir_atomically`]) the dataset is left to the OS
+/// to write back.
 struct RowWriter {
-    array: Array<FilesystemStore>,
+    array: Array<MemoryStore>,
+    store: Arc<MemoryStore>,
+    /// The dataset's folder (chunk keys are relative to it).
+    root: PathBuf,
     /// Values per row (N × 3 for clouds, D for states).
     row: usize,
     /// The trailing dimensions of the array (after the frame axis).
@@ -66,22 +78,53 @@ impl RowWriter {
         if self.buffer.is_empty() {
             return Ok(());
         }
+        use rayon::prelude::*;
         let frames = (self.buffer.len() / self.row) as u64;
         let start = self.stored;
-        let mut ranges = vec![start..start + frames];
-        ranges.extend(self.trailing.iter().map(|&d| 0..d));
-        self.array
-            .store_array_subset(&ArraySubset::new_with_ranges(&ranges), self.buffer.as_slice())
-            .map_err(|e| zarr_error(path, e))?;
+        debug_assert_eq!(start % CHUNK_FRAMES as u64, 0, "flushes start on chunk boundaries");
+        // Whole chunks are compressed in parallel (one rayon task each: Blosc runs on one
+        // thread per call); the last, partial chunk of the array goes through a subset write,
+        // which pads it with the fill value as zarr v2 stores edge chunks.
+        let chunk_len = CHUNK_FRAMES * self.row;
+        let whole = self.buffer.len() / chunk_len;
+        let first_chunk = start / CHUNK_FRAMES as u64;
+        let zeros = vec![0u64; self.trailing.len()];
+        let move_to_disk = |index: &[u64]| -> Result<()> {
+            let key = self.array.chunk_key(index);
+            let file = self.root.join(key.as_str());
+            let bytes = self.store.get(&key).map_err(|e| zarr_error(path, e))?.ok_or_else(|| zarr_error(path, "chunk not encoded"))?;
+            std::fs::write(&file, &bytes[..]).map_err(|e| Error::io(&file, e))?;
+            self.store.erase(&key).map_err(|e| zarr_error(path, e))
+        };
+        self.buffer[..whole * chunk_len].par_chunks(chunk_len).enumerate().try_for_each(|(c, data)| {
+            let mut index = vec![first_chunk + c as u64];
+            index.extend(&zeros);
+            self.array.store_chunk(&index, data).map_err(|e| zarr_error(path, e))?;
+            move_to_disk(&index)
+        })?;
+        if whole * chunk_len < self.buffer.len() {
+            let from = start + (whole * CHUNK_FRAMES) as u64;
+            let mut ranges = vec![from..start + frames];
+            ranges.extend(self.trailing.iter().map(|&d| 0..d));
+            self.array
+                .store_array_subset(&ArraySubset::new_with_ranges(&ranges), &self.buffer[whole * chunk_len..])
+                .map_err(|e| zarr_error(path, e))?;
+            let mut index = vec![first_chunk + whole as u64];
+            index.extend(&zeros);
+            move_to_disk(&index)?;
+        }
         self.buffer.clear();
         self.stored += frames;
         Ok(())
     }
 }
 
-/// The v2 metadata of a float32 array `shape` chunked by [`CHUNK_FRAMES`] frames, Blosc zstd 3
-/// with byte shuffle.
-fn metadata(shape: &[u64], dtype: &str) -> Result<ArrayMetadata> {
+/// The zstd level DP3's own datasets use.
+pub const DP3_ZSTD_LEVEL: u8 = 3;
+
+/// The v2 metadata of an array `shape` of `dtype` chunked by [`CHUNK_FRAMES`] frames, Blosc
+/// zstd at `level` with byte shuffle.
+fn metadata(shape: &[u64], dtype: &str, level: u8) -> Result<ArrayMetadata> {
     let mut chunks = shape.to_vec();
     chunks[0] = (CHUNK_FRAMES as u64).min(shape[0].max(1));
     let json = serde_json::json!({
@@ -89,7 +132,7 @@ fn metadata(shape: &[u64], dtype: &str) -> Result<ArrayMetadata> {
         "shape": shape,
         "chunks": chunks,
         "dtype": dtype,
-        "compressor": { "id": "blosc", "cname": "zstd", "clevel": 3, "shuffle": 1, "blocksize": 0 },
+        "compressor": { "id": "blosc", "cname": "zstd", "clevel": level, "shuffle": 1, "blocksize": 0 },
         "fill_value": 0,
         "order": "C",
         "filters": null,
@@ -99,9 +142,12 @@ fn metadata(shape: &[u64], dtype: &str) -> Result<ArrayMetadata> {
     Ok(ArrayMetadata::V2(v2))
 }
 
-/// Shapes of a DP3 dataset to write.
+/// Shapes (and compression) of a DP3 dataset to write.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Dp3Shape {
+    /// zstd level of the Blosc chunks (1–9; DP3's own files: [`DP3_ZSTD_LEVEL`]; 1 writes
+    /// about 1.7× faster for about 15 % more disk).
+    pub zstd_level: u8,
     /// Frames of all episodes together.
     pub frames: usize,
     /// Points per cloud.
@@ -112,10 +158,11 @@ pub struct Dp3Shape {
     pub action: usize,
 }
 
-/// A streaming writer of a DP3 zarr dataset (see the module doc).
+/// A streaming writer of a DP3 zarr dataset (see the module doc) into an empty folder; make
+/// the folder with [`crate::io::write_dir_atomically`] so that the dataset appears whole or not
+/// at all.
 pub struct Dp3Writer {
-    output: PathBuf,
-    temporary: PathBuf,
+    folder: PathBuf,
     shape: Dp3Shape,
     cloud: RowWriter,
     state: RowWriter,
@@ -126,19 +173,22 @@ pub struct Dp3Writer {
 }
 
 impl Dp3Writer {
-    /// Starts a dataset of `shape` that [`Dp3Writer::finish`] puts at `output` (a folder,
-    /// conventionally `*.zarr`; an existing one is replaced then). Errors: a zero dimension,
-    /// a folder that cannot be made.
-    pub fn create(output: &Path, shape: Dp3Shape) -> Result<Dp3Writer> {
+    /// Starts a dataset of `shape` in `folder` (existing and empty). Errors: a zero
+    /// dimension, a folder that cannot be written.
+    pub fn create(folder: &Path, shape: Dp3Shape) -> Result<Dp3Writer> {
         if shape.frames == 0 || shape.points == 0 || shape.state == 0 || shape.action == 0 {
-            return Err(Error::InvalidValue { what: format!("zarr dataset {}", output.display()), problem: format!("{shape:?} has an empty dimension") });
+            return Err(Error::InvalidValue {
+                what: format!("zarr dataset {}", folder.display()),
+                problem: format!("{shape:?} has an empty dimension"),
+            });
         }
-        let name = output.file_name().and_then(|n| n.to_str()).unwrap_or("dataset.zarr");
-        let temporary = output.with_file_name(format!(".{name}.partial-{}", std::process::id()));
-        if temporary.exists() {
-            std::fs::remove_dir_all(&temporary).map_err(|e| Error::io(&temporary, e))?;
+        if !(1..=9).contains(&shape.zstd_level) {
+            return Err(Error::InvalidValue {
+                what: format!("zarr dataset {}", folder.display()),
+                problem: format!("zstd level {} (1 to 9)", shape.zstd_level),
+            });
         }
-        std::fs::create_dir_all(&temporary).map_err(|e| Error::io(&temporary, e))?;
+        let temporary = folder.to_path_buf();
         let store = Arc::new(FilesystemStore::new(&temporary).map_err(|e| zarr_error(&temporary, e))?);
         for group in ["/", "/data", "/meta"] {
             Group::new_with_metadata(store.clone(), group, GroupMetadataV2::new().into())
@@ -150,19 +200,30 @@ impl Dp3Writer {
         let writer = |name: &str, trailing: Vec<u64>| -> Result<RowWriter> {
             let mut full = vec![frames];
             full.extend(&trailing);
-            let array = Array::new_with_metadata(store.clone(), name, metadata(&full, "<f4")?)
+            let meta = metadata(&full, "<f4", shape.zstd_level)?;
+            Array::new_with_metadata(store.clone(), name, meta.clone())
+                .and_then(|a| Ok(a.store_metadata()))
+                .map_err(|e| zarr_error(&temporary, e))?
                 .map_err(|e| zarr_error(&temporary, e))?;
-            array.store_metadata().map_err(|e| zarr_error(&temporary, e))?;
+            let memory = Arc::new(MemoryStore::new());
+            let array = Array::new_with_metadata(memory.clone(), name, meta).map_err(|e| zarr_error(&temporary, e))?;
             let row = trailing.iter().product::<u64>() as usize;
-            Ok(RowWriter { array, row, trailing, buffer: Vec::with_capacity(FLUSH_CHUNKS * CHUNK_FRAMES * row), stored: 0 })
+            Ok(RowWriter {
+                array,
+                store: memory,
+                root: temporary.clone(),
+                row,
+                trailing,
+                buffer: Vec::with_capacity(FLUSH_CHUNKS * CHUNK_FRAMES * row),
+                stored: 0,
+            })
         };
         Ok(Dp3Writer {
             cloud: writer("/data/point_cloud", vec![shape.points as u64, 3])?,
             state: writer("/data/state", vec![shape.state as u64])?,
             agent_pos: writer("/data/agent_pos", vec![shape.state as u64])?,
             action: writer("/data/action", vec![shape.action as u64])?,
-            output: output.to_path_buf(),
-            temporary,
+            folder: temporary,
             shape,
             episode_ends: Vec::new(),
             written: 0,
@@ -190,11 +251,11 @@ impl Dp3Writer {
         }
         if self.written + frames > self.shape.frames {
             return Err(Error::InvalidValue {
-                what: format!("zarr dataset {}", self.output.display()),
+                what: format!("zarr dataset {}", self.folder.display()),
                 problem: format!("{} frames written, created for {}", self.written + frames, self.shape.frames),
             });
         }
-        let path = self.temporary.clone();
+        let path = self.folder.clone();
         self.cloud.push(clouds, &path)?;
         self.state.push(states, &path)?;
         self.agent_pos.push(states, &path)?;
@@ -204,39 +265,25 @@ impl Dp3Writer {
         Ok(())
     }
 
-    /// Stores the last chunks and `meta/episode_ends`, and moves the dataset into place.
-    /// Errors: fewer frames written than the dataset was created for.
+    /// Stores the last chunks and `meta/episode_ends`. Errors: fewer frames written than the
+    /// dataset was created for.
     pub fn finish(mut self) -> Result<()> {
         if self.written != self.shape.frames {
             return Err(Error::InvalidValue {
-                what: format!("zarr dataset {}", self.output.display()),
+                what: format!("zarr dataset {}", self.folder.display()),
                 problem: format!("{} frames written, created for {}", self.written, self.shape.frames),
             });
         }
-        let path = self.temporary.clone();
+        let path = self.folder.clone();
         for writer in [&mut self.cloud, &mut self.state, &mut self.agent_pos, &mut self.action] {
             writer.flush(&path)?;
         }
         let store = Arc::new(FilesystemStore::new(&path).map_err(|e| zarr_error(&path, e))?);
-        let ends = Array::new_with_metadata(store, "/meta/episode_ends", metadata(&[self.episode_ends.len() as u64], "<i8")?)
+        let ends = Array::new_with_metadata(store, "/meta/episode_ends", metadata(&[self.episode_ends.len() as u64], "<i8", self.shape.zstd_level)?)
             .map_err(|e| zarr_error(&path, e))?;
         ends.store_metadata().map_err(|e| zarr_error(&path, e))?;
         ends.store_array_subset(&ArraySubset::new_with_ranges(&[0..self.episode_ends.len() as u64]), self.episode_ends.as_slice())
-            .map_err(|e| zarr_error(&path, e))?;
-        // Replace an existing dataset only once the new one is whole.
-        if self.output.exists() {
-            let old = self.output.with_file_name(format!(
-                ".{}.old-{}",
-                self.output.file_name().and_then(|n| n.to_str()).unwrap_or("dataset.zarr"),
-                std::process::id()
-            ));
-            std::fs::rename(&self.output, &old).map_err(|e| Error::io(&self.output, e))?;
-            std::fs::rename(&path, &self.output).map_err(|e| Error::io(&self.output, e))?;
-            std::fs::remove_dir_all(&old).map_err(|e| Error::io(&old, e))?;
-        } else {
-            std::fs::rename(&path, &self.output).map_err(|e| Error::io(&self.output, e))?;
-        }
-        Ok(())
+            .map_err(|e| zarr_error(&path, e))
     }
 }
 

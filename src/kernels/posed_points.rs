@@ -44,6 +44,8 @@ pub struct BodyPoints {
     /// Per point: x, y, z in its body's frame (m), w = the body index as f32 (exact below 2²⁴;
     /// the shader's layout).
     locals: Vec<[f32; 4]>,
+    /// Per point the body index (the CPU twin's copy of `w`).
+    body_index: Vec<u32>,
     bodies: usize,
 }
 
@@ -65,7 +67,8 @@ impl BodyPoints {
             return Err(Error::InvalidValue { what: format!("posed point {p}"), problem: "is not finite".into() });
         }
         let locals = points.iter().map(|(b, x)| [x.x, x.y, x.z, *b as f32]).collect();
-        Ok(BodyPoints { locals, bodies })
+        let body_index = points.iter().map(|(b, _)| *b).collect();
+        Ok(BodyPoints { locals, body_index, bodies })
     }
 
     /// Points per slot.
@@ -101,6 +104,14 @@ pub fn pose_rows(pose: &DAffine3) -> [[f32; 4]; 3] {
 /// Limits: on the GPU the output of one call must fit one storage binding (128 MiB on
 /// lavapipe); callers batch slots (one demo's frames at a time is a few MB).
 pub fn place(backend: &Backend, points: &BodyPoints, poses: &[[[f32; 4]; 3]]) -> Result<Vec<f32>> {
+    let mut placed = Vec::new();
+    place_into(backend, points, poses, &mut placed)?;
+    Ok(placed)
+}
+
+/// [`place`] into `placed` (resized; its allocation is reused across batches, which spares
+/// the page faults of a fresh output of tens of MB per call).
+pub fn place_into(backend: &Backend, points: &BodyPoints, poses: &[[[f32; 4]; 3]], placed: &mut Vec<f32>) -> Result<()> {
     if poses.len() % points.bodies != 0 {
         return Err(Error::ShapeMismatch {
             what: "posed-point poses (slots × bodies)".into(),
@@ -109,9 +120,9 @@ pub fn place(backend: &Backend, points: &BodyPoints, poses: &[[[f32; 4]; 3]]) ->
         });
     }
     let slots = poses.len() / points.bodies;
-    let mut placed = vec![0f32; slots * points.len() * 3];
+    placed.resize(slots * points.len() * 3, 0.0);
     match backend {
-        Backend::Cpu => place_cpu(points, poses, &mut placed),
+        Backend::Cpu => place_cpu(points, poses, placed),
         Backend::Gpu(ctx) => {
             let count = slots * points.len();
             let too_many = |what: &str| Error::LimitExceeded {
@@ -144,22 +155,22 @@ pub fn place(backend: &Backend, points: &BodyPoints, poses: &[[[f32; 4]; 3]]) ->
             let groups = count.div_ceil(WORKGROUP_SIZE as usize) as u32;
             let job = Dispatch { label: "place", pipeline, bind_group, grid: buffers::workgroup_grid(groups) };
             let _ = dispatch::run(ctx, KERNEL, &[&job], None)?;
-            buffers::read_back_into(ctx, KERNEL, &output, &mut placed)?;
+            buffers::read_back_into(ctx, KERNEL, &output, placed)?;
         }
     }
-    Ok(placed)
+    Ok(())
 }
 
-/// The CPU twin: slot `s` is one rayon task running the shader's work items for its points.
+/// The CPU twin: slot `s` is one rayon task running the shader's work items for its points
+/// (iterated as zipped chunks, so the loop has no bounds checks and streams its output).
 pub fn place_cpu(points: &BodyPoints, poses: &[[[f32; 4]; 3]], placed: &mut [f32]) {
     let n = points.len();
     assert_eq!(placed.len(), poses.len() / points.bodies * n * 3, "place_cpu needs slots × points × 3 outputs");
-    placed.par_chunks_mut(n * 3).enumerate().for_each(|(slot, out)| {
-        let slot_poses = &poses[slot * points.bodies..(slot + 1) * points.bodies];
-        for (point, local) in points.locals.iter().enumerate() {
-            let rows = &slot_poses[local[3] as usize];
-            for (axis, row) in rows.iter().enumerate() {
-                out[point * 3 + axis] = row[0] * local[0] + row[1] * local[1] + row[2] * local[2] + row[3];
+    placed.par_chunks_mut(n * 3).zip(poses.par_chunks(points.bodies)).for_each(|(out, slot_poses)| {
+        for ((xyz, local), &body) in out.chunks_exact_mut(3).zip(&points.locals).zip(&points.body_index) {
+            let rows = &slot_poses[body as usize];
+            for (value, row) in xyz.iter_mut().zip(rows) {
+                *value = row[0] * local[0] + row[1] * local[1] + row[2] * local[2] + row[3];
             }
         }
     });
