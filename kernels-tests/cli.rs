@@ -111,6 +111,30 @@ fn cli_synth_then_capture_check_and_render() {
         serde_json::from_slice(&std::fs::read(robot.join("robot_trajectory.json")).unwrap()).unwrap();
     assert_eq!(summary["frames"].as_array().unwrap().len(), 47);
     assert!(summary["joint_names"].as_array().unwrap().iter().any(|n| n == "wrist_rz"));
+    // DemoGen on the reconstructed, retargeted video: 16 placements on a grid.
+    let demos = dir.join("demos.zarr");
+    let demogen = |extra: &[&str]| {
+        let mut args =
+            vec!["demogen", traj.to_str().unwrap(), "--robot", robot.to_str().unwrap(), "--hand", "leap", "-o", demos.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        vm_engine(&args)
+    };
+    let strip = dir.join("strip.png");
+    let (ok, stdout, stderr) = demogen(&["--n", "16", "--grid", "--points", "300,0,200", "--strip", strip.to_str().unwrap()]);
+    assert!(ok, "{stderr}");
+    assert!(std::fs::read(&strip).unwrap().starts_with(b"\x89PNG"), "a PNG contact sheet");
+    assert!(stdout.contains("16 demos × 47 frames, 500 points"), "{stdout}");
+    assert!(stderr.contains("segments Motion 0.."), "{stderr}");
+    let read = vm_engine::demogen::zarr::read_dp3(&demos).unwrap();
+    assert_eq!(read.episode_ends.len(), 16);
+    assert_eq!((read.points, read.channels, read.action_width), (500, 3, 6 + 16));
+    let (ok, _, stderr) = demogen(&["--n", "10", "--grid"]);
+    assert!(!ok && stderr.contains("square"), "{stderr}");
+    let (ok, _, stderr) = demogen(&["--n", "10", "--range", "0.9"]);
+    assert!(!ok && stderr.contains("off the table"), "{stderr}");
+    let (ok, _, stderr) = demogen(&["--n", "4", "--segments", "50"]);
+    assert!(!ok && stderr.contains("past the source"), "{stderr}");
+    assert_eq!(vm_engine::demogen::zarr::read_dp3(&demos).unwrap().episode_ends.len(), 16, "failed runs leave it");
     let (ok, _, stderr) = vm_engine(&["retarget", cap.to_str().unwrap(), "-o", robot.to_str().unwrap()]);
     assert!(!ok && stderr.contains("trajectory.json"), "not a trajectory: {stderr}");
     let (ok, _, stderr) = vm_engine(&["synth", "teapot_pour", "-o", cap.to_str().unwrap()]);

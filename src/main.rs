@@ -136,6 +136,9 @@ enum Command {
         /// zstd level of the zarr chunks (1 to 9; DP3's own files use 3).
         #[arg(long, default_value_t = 1)]
         zstd_level: u8,
+        /// Also write a PNG contact sheet of the first demos (rows) at a few frames (columns).
+        #[arg(long)]
+        strip: Option<PathBuf>,
         /// Output zarr folder.
         #[arg(short, long)]
         output: PathBuf,
@@ -887,6 +890,7 @@ fn main() -> anyhow::Result<()> {
             actions,
             points,
             zstd_level,
+            strip,
             output,
         } => {
             use vm_engine::demogen::{self, ActionForm, Planner, PlacementRange, Sampling, source};
@@ -961,6 +965,12 @@ fn main() -> anyhow::Result<()> {
                 }
                 let _ = std::io::stderr().flush();
             })?;
+            if let Some(path) = &strip {
+                let shown: Vec<demogen::Demo> =
+                    placements.iter().take(4).map(|p| demogen::synthesize(&source, p, planner)).collect();
+                demogen::strip_png(&source, &shown, 5, path)?;
+                eprintln!("strip of {} demos -> {}", shown.len(), path.display());
+            }
             println!(
                 "{} demos × {} frames, {} points, state {} / action {} wide in {:.2} s (poses {:.2} s, clouds {:.2} s on {reason}, zarr {:.2} s) -> {}",
                 report.demos,

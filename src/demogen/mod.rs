@@ -882,3 +882,81 @@ pub fn example_source(frames: usize, points: [usize; 3], with_target: bool) -> R
     Source::new(model, q, world_T_object, target_pose, object_cloud, target_cloud, hand_points, segments, 30.0)
 }
 
+
+/// Pixels of one cell of [`strip_png`].
+const STRIP_CELL: [usize; 2] = [240, 180];
+
+/// A PNG contact sheet of synthesised demos: one row per demo (at most 6), `columns` frames
+/// spread evenly over the demo, each cell the frame's edited cloud seen from the front (world x
+/// to the right, z up, nearer points drawn over farther ones): the grasped object orange, the
+/// target blue, the hand grey. All cells share one scale, so placements can be compared by
+/// eye. Errors: no demos, zero columns, an unwritable file.
+pub fn strip_png(source: &Source, demos: &[Demo], columns: usize, path: &std::path::Path) -> Result<()> {
+    if demos.is_empty() || columns == 0 {
+        return Err(Error::InvalidValue { what: format!("strip {}", path.display()), problem: "no demos or no columns".into() });
+    }
+    let points = source.body_points()?;
+    let rows = demos.len().min(6);
+    let frames = source.frames();
+    let picked: Vec<usize> =
+        (0..columns).map(|c| if columns == 1 { frames - 1 } else { c * (frames - 1) / (columns - 1) }).collect();
+    let clouds: Vec<Vec<f32>> = demos[..rows]
+        .iter()
+        .map(|demo| {
+            let poses = demo.body_poses(source);
+            let bodies = source.body_points_bodies();
+            let wanted: Vec<[[f32; 4]; 3]> =
+                picked.iter().flat_map(|&t| poses[t * bodies..(t + 1) * bodies].iter().copied()).collect();
+            posed_points::place(&crate::Backend::Cpu, &points, &wanted)
+        })
+        .collect::<Result<_>>()?;
+    let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+    for cloud in &clouds {
+        for p in cloud.chunks_exact(3) {
+            for (k, v) in [p[0], p[2]].into_iter().enumerate() {
+                lo[k] = lo[k].min(v);
+                hi[k] = hi[k].max(v);
+            }
+        }
+    }
+    let [cw, ch] = STRIP_CELL;
+    let scale = ((cw - 16) as f32 / (hi[0] - lo[0]).max(1e-3)).min((ch - 16) as f32 / (hi[1] - lo[1]).max(1e-3));
+    let (width, height) = (cw * columns, ch * rows);
+    let mut image = vec![255u8; width * height * 3];
+    let colour = |p: usize| -> [u8; 3] {
+        let target_points = source.target_cloud.len();
+        if p < source.object_cloud.len() {
+            [230, 120, 20]
+        } else if p < source.object_cloud.len() + target_points {
+            [40, 90, 220]
+        } else {
+            [110, 110, 110]
+        }
+    };
+    for (r, cloud) in clouds.iter().enumerate() {
+        for c in 0..columns {
+            let slot = &cloud[c * points.len() * 3..(c + 1) * points.len() * 3];
+            // Farther (larger y) first, so that nearer points end on top.
+            let mut order: Vec<usize> = (0..points.len()).collect();
+            order.sort_by(|&a, &b| slot[b * 3 + 1].total_cmp(&slot[a * 3 + 1]));
+            for p in order {
+                let u = 8.0 + (slot[p * 3] - lo[0]) * scale;
+                let v = (ch - 8) as f32 - (slot[p * 3 + 2] - lo[1]) * scale;
+                let (x0, y0) = (c * cw + u as usize, r * ch + v.max(0.0) as usize);
+                for (x, y) in [(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)] {
+                    if x < width && y < height {
+                        image[(y * width + x) * 3..(y * width + x) * 3 + 3].copy_from_slice(&colour(p));
+                    }
+                }
+            }
+            // Cell borders.
+            for x in c * cw..(c + 1) * cw {
+                image[((r * ch) * width + x) * 3..((r * ch) * width + x) * 3 + 3].copy_from_slice(&[200; 3]);
+            }
+            for y in r * ch..(r + 1) * ch {
+                image[(y * width + c * cw) * 3..(y * width + c * cw) * 3 + 3].copy_from_slice(&[200; 3]);
+            }
+        }
+    }
+    crate::io::write_png(path, width as u32, height as u32, 3, &image)
+}

@@ -290,5 +290,34 @@ print(float(root["data/point_cloud"][61, 7, 2]), float(root["data/action"][75, 1
     let printed = String::from_utf8_lossy(&out.stdout);
     let values: Vec<f32> = printed.split_whitespace().map(|v| v.parse().unwrap()).collect();
     assert_eq!(values, vec![read.point_cloud[(61 * 556 + 7) * 3 + 2], read.action[75 * 6 + 1]]);
+
+    // DemoGen's own source demos, as its recorder writes them: `state` (not `agent_pos`),
+    // xyz + rgb clouds in float64, Blosc zstd; two episodes of 5 and 7 frames.
+    let source_zarr = dir.join("source.zarr");
+    let writer = r#"
+import sys, zarr, numpy as np, numcodecs
+root = zarr.open(sys.argv[1], mode="w")
+c = numcodecs.Blosc(cname="zstd", clevel=3, shuffle=1)
+t = np.arange(12, dtype=np.float64)
+cloud = np.stack([np.stack([t + i * 0.5 for i in range(6)], -1)] * 16, 1)
+root.create_dataset("data/point_cloud", data=cloud, chunks=(100, 16, 6), compressor=c)
+root.create_dataset("data/state", data=np.tile(t[:, None], (1, 7)).astype(np.float32), compressor=c)
+root.create_dataset("data/action", data=np.tile(-t[:, None], (1, 7)).astype(np.float32), compressor=c)
+root.create_dataset("meta/episode_ends", data=np.array([5, 12], dtype=np.int64), compressor=c)
+"#;
+    let out = python(&["-c", writer, source_zarr.to_str().unwrap()]).expect("python3 runs");
+    assert!(out.status.success(), "Python zarr: {}", String::from_utf8_lossy(&out.stderr));
+    let demogen_source = zarr::read_dp3(&source_zarr).unwrap();
+    assert_eq!(demogen_source.episode_ends, vec![5, 12]);
+    assert_eq!((demogen_source.points, demogen_source.channels, demogen_source.state_width), (16, 6, 7));
+    // Frame 3, point 2, channel 4 (an rgb channel): 3 + 4 × 0.5.
+    assert_eq!(demogen_source.point_cloud[(3 * 16 + 2) * 6 + 4], 5.0);
+    assert_eq!(demogen_source.action[11 * 7], -11.0);
+    // What is not a DP3 dataset is refused with the reason.
+    let e = zarr::read_dp3(&dir).unwrap_err().to_string();
+    assert!(e.contains("not a zarr"), "{e}");
+    std::fs::remove_dir_all(source_zarr.join("data/action")).unwrap();
+    let e = zarr::read_dp3(&source_zarr).unwrap_err().to_string();
+    assert!(e.contains("data/action"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
