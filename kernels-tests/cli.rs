@@ -128,13 +128,22 @@ fn cli_synth_then_capture_check_and_render() {
     let read = vm_engine::demogen::zarr::read_dp3(&demos).unwrap();
     assert_eq!(read.episode_ends.len(), 16);
     assert_eq!((read.points, read.channels, read.action_width), (500, 3, 6 + 16));
+    // With a target (a bundled bowl standing beside the can) and segments given by frame.
+    let (ok, stdout, stderr) = demogen(&[
+        "--target", "bowl", "--target-at", "0.25,0.1,30", "--segments", "20,30,40", "--n", "4", "--points", "100,50,100",
+    ]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.contains("4 demos × 47 frames, 250 points"), "{stdout}");
+    assert!(stderr.contains("Skill 40..47"), "{stderr}");
+    let (ok, _, stderr) = demogen(&["--target", "bowl", "--target-at", "0.25", "--n", "4"]);
+    assert!(!ok && stderr.contains("--target-at"), "{stderr}");
     let (ok, _, stderr) = demogen(&["--n", "10", "--grid"]);
     assert!(!ok && stderr.contains("square"), "{stderr}");
     let (ok, _, stderr) = demogen(&["--n", "10", "--range", "0.9"]);
     assert!(!ok && stderr.contains("off the table"), "{stderr}");
     let (ok, _, stderr) = demogen(&["--n", "4", "--segments", "50"]);
     assert!(!ok && stderr.contains("past the source"), "{stderr}");
-    assert_eq!(vm_engine::demogen::zarr::read_dp3(&demos).unwrap().episode_ends.len(), 16, "failed runs leave it");
+    assert_eq!(vm_engine::demogen::zarr::read_dp3(&demos).unwrap().episode_ends.len(), 4, "failed runs leave the last");
     let (ok, _, stderr) = vm_engine(&["retarget", cap.to_str().unwrap(), "-o", robot.to_str().unwrap()]);
     assert!(!ok && stderr.contains("trajectory.json"), "not a trajectory: {stderr}");
     let (ok, _, stderr) = vm_engine(&["synth", "teapot_pour", "-o", cap.to_str().unwrap()]);

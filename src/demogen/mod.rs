@@ -280,9 +280,8 @@ impl Source {
         for s in &self.segments {
             if s.kind == SegmentKind::Skill && s.anchor == Anchor::Object {
                 seen_skill = true;
-            } else if seen_skill && s.kind == SegmentKind::Motion {
-                return s.frames.start;
-            } else if seen_skill && s.anchor == Anchor::Target {
+            } else if seen_skill {
+                // A motion (the carry) or a skill on the target: the object is in the hand.
                 return s.frames.start;
             }
         }
@@ -569,7 +568,7 @@ pub fn synthesize(source: &Source, placement: &Placement, planner: Planner) -> D
         };
         let across = steps - vertical;
         let vertical_first = !(i == 0 && first_motion);
-        for t in start..end {
+        for (t, pose) in wrist.iter_mut().enumerate().take(end).skip(start) {
             let k = t - a_frame; // transitions done at frame t
             let f = k as f64 / steps as f64;
             let f_position = if vertical == 0 {
@@ -583,7 +582,7 @@ pub fn synthesize(source: &Source, placement: &Placement, planner: Planner) -> D
                 let fa = ka as f64 / across.max(1) as f64;
                 DVec3::new(fa, fa, kv as f64 / vertical as f64)
             };
-            wrist[t] = interpolate(&from, &to, f_position, f);
+            *pose = interpolate(&from, &to, f_position, f);
         }
         if start == 0 {
             wrist[0] = from;
@@ -771,7 +770,9 @@ pub fn generate(
         let mut clouds = Vec::new();
         for (b, chunk) in placements.chunks(batch).enumerate() {
             let started = std::time::Instant::now();
-            let synthesised: Vec<(Vec<[[f32; 4]; 3]>, Vec<f32>, Vec<f32>)> = chunk
+            // Per demo: body poses (frames × bodies), states, actions.
+            type Synthesised = (Vec<[[f32; 4]; 3]>, Vec<f32>, Vec<f32>);
+            let synthesised: Vec<Synthesised> = chunk
                 .par_iter()
                 .map(|p| {
                     let demo = synthesize(source, p, planner);

@@ -104,8 +104,8 @@ impl RowWriter {
         })?;
         if whole * chunk_len < self.buffer.len() {
             let from = start + (whole * CHUNK_FRAMES) as u64;
-            let mut ranges = vec![from..start + frames];
-            ranges.extend(self.trailing.iter().map(|&d| 0..d));
+            let ranges: Vec<std::ops::Range<u64>> =
+                std::iter::once(from..start + frames).chain(self.trailing.iter().map(|&d| 0..d)).collect();
             self.array
                 .store_array_subset(&ArraySubset::new_with_ranges(&ranges), &self.buffer[whole * chunk_len..])
                 .map_err(|e| zarr_error(path, e))?;
@@ -202,7 +202,7 @@ impl Dp3Writer {
             full.extend(&trailing);
             let meta = metadata(&full, "<f4", shape.zstd_level)?;
             Array::new_with_metadata(store.clone(), name, meta.clone())
-                .and_then(|a| Ok(a.store_metadata()))
+                .map(|a| a.store_metadata())
                 .map_err(|e| zarr_error(&temporary, e))?
                 .map_err(|e| zarr_error(&temporary, e))?;
             let memory = Arc::new(MemoryStore::new());
@@ -282,7 +282,7 @@ impl Dp3Writer {
         let ends = Array::new_with_metadata(store, "/meta/episode_ends", metadata(&[self.episode_ends.len() as u64], "<i8", self.shape.zstd_level)?)
             .map_err(|e| zarr_error(&path, e))?;
         ends.store_metadata().map_err(|e| zarr_error(&path, e))?;
-        ends.store_array_subset(&ArraySubset::new_with_ranges(&[0..self.episode_ends.len() as u64]), self.episode_ends.as_slice())
+        ends.store_array_subset(&ArraySubset::new_with_ranges(std::slice::from_ref(&(0..self.episode_ends.len() as u64))), self.episode_ends.as_slice())
             .map_err(|e| zarr_error(&path, e))
     }
 }

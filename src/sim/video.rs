@@ -765,10 +765,10 @@ mod tests {
         Hand::bundled("leap", &LoadOptions { floating_wrist: true, ..Default::default() }).unwrap()
     }
 
-    #[test]
-    fn a_grasp_pushed_into_the_object_is_backed_off_and_closed_onto_it() {
-        let hand = leap();
-        let sim_hand = SimHand::new(&hand.model, &hand.closing, 2048).unwrap();
+    /// `hand` with `points` simulator points, the soup can, and a generated side grasp of it
+    /// (closed onto the can, 3 mm clear).
+    fn can_grasp(hand: &Hand, points: usize) -> (SimHand<'_>, SimObject, Vec<f64>) {
+        let sim_hand = SimHand::new(&hand.model, &hand.closing, points).unwrap();
         let object = super::super::objects::load_object("soup_can").unwrap();
         let closed = hand.model.configuration(&hand.closing).unwrap();
         let placement = super::super::generate::Placement {
@@ -780,8 +780,15 @@ mod tests {
         };
         let grasp =
             super::super::generate::place_grasp(&sim_hand, &object, &DAffine3::IDENTITY, &closed, &placement).unwrap();
+        (sim_hand, object, grasp.q)
+    }
+
+    #[test]
+    fn a_grasp_pushed_into_the_object_is_backed_off_and_closed_onto_it() {
+        let hand = leap();
+        let (sim_hand, object, grasp_q) = can_grasp(&hand, 2048);
         // The whole hand 15 mm further in along the approach: the palm and fingers inside.
-        let mut deep = grasp.q.clone();
+        let mut deep = grasp_q.clone();
         shift_wrist(&sim_hand, &mut deep, DVec3::X * 0.015);
         let (placed, report) = place(&sim_hand, &object, &DAffine3::IDENTITY, &deep).unwrap();
         assert!(report.penetration_before > 0.01, "{report:?}");
@@ -805,22 +812,11 @@ mod tests {
     #[test]
     fn a_set_is_placed_grasp_by_grasp_and_an_unplaceable_grasp_is_kept_and_said_so() {
         let hand = leap();
-        let sim_hand = SimHand::new(&hand.model, &hand.closing, 1024).unwrap();
-        let object = super::super::objects::load_object("soup_can").unwrap();
-        let closed = hand.model.configuration(&hand.closing).unwrap();
-        let placement = super::super::generate::Placement {
-            direction: DVec3::X,
-            roll: 0.3,
-            offset: DVec3::ZERO,
-            standoff: 0.003,
-            close: true,
-        };
-        let grasp =
-            super::super::generate::place_grasp(&sim_hand, &object, &DAffine3::IDENTITY, &closed, &placement).unwrap();
-        let mut deep = grasp.q.clone();
+        let (sim_hand, object, grasp_q) = can_grasp(&hand, 1024);
+        let mut deep = grasp_q.clone();
         shift_wrist(&sim_hand, &mut deep, DVec3::X * 0.015);
         // The wrist at the can's axis, 10 cm further in: no back-off within the limit frees it.
-        let mut through = grasp.q.clone();
+        let mut through = grasp_q.clone();
         shift_wrist(&sim_hand, &mut through, DVec3::X * 0.1);
         let record = |q: &[f64], mesh: Option<&str>| super::super::grasps::GraspRecord {
             object: "soup_can".into(),
