@@ -114,13 +114,22 @@ fn cli_synth_then_capture_check_and_render() {
     // DemoGen on the reconstructed, retargeted video: 16 placements on a grid.
     let demos = dir.join("demos.zarr");
     let demogen = |extra: &[&str]| {
-        let mut args =
-            vec!["demogen", traj.to_str().unwrap(), "--robot", robot.to_str().unwrap(), "--hand", "leap", "-o", demos.to_str().unwrap()];
+        let mut args = vec![
+            "demogen",
+            traj.to_str().unwrap(),
+            "--robot",
+            robot.to_str().unwrap(),
+            "--hand",
+            "leap",
+            "-o",
+            demos.to_str().unwrap(),
+        ];
         args.extend_from_slice(extra);
         vm_engine(&args)
     };
     let strip = dir.join("strip.png");
-    let (ok, stdout, stderr) = demogen(&["--n", "16", "--grid", "--points", "300,0,200", "--strip", strip.to_str().unwrap()]);
+    let (ok, stdout, stderr) =
+        demogen(&["--n", "16", "--grid", "--points", "300,0,200", "--strip", strip.to_str().unwrap()]);
     assert!(ok, "{stderr}");
     assert!(std::fs::read(&strip).unwrap().starts_with(b"\x89PNG"), "a PNG contact sheet");
     assert!(stdout.contains("16 demos × 47 frames, 500 points"), "{stdout}");
@@ -130,7 +139,16 @@ fn cli_synth_then_capture_check_and_render() {
     assert_eq!((read.points, read.channels, read.action_width), (500, 3, 6 + 16));
     // With a target (a bundled bowl standing beside the can) and segments given by frame.
     let (ok, stdout, stderr) = demogen(&[
-        "--target", "bowl", "--target-at", "0.25,0.1,30", "--segments", "20,30,40", "--n", "4", "--points", "100,50,100",
+        "--target",
+        "bowl",
+        "--target-at",
+        "0.25,0.1,30",
+        "--segments",
+        "20,30,40",
+        "--n",
+        "4",
+        "--points",
+        "100,50,100",
     ]);
     assert!(ok, "{stderr}");
     assert!(stdout.contains("4 demos × 47 frames, 250 points"), "{stdout}");

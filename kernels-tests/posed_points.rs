@@ -13,7 +13,9 @@ fn posed_points_agree_with_the_reference_on_every_backend() {
     let bodies = 5;
     // 1000 points (not a multiple of the workgroup), 37 slots.
     let points: Vec<(u32, Vec3)> = (0..1000)
-        .map(|i| ((i % bodies) as u32, Vec3::new(rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.0, 0.2))))
+        .map(|i| {
+            ((i % bodies) as u32, Vec3::new(rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.0, 0.2)))
+        })
         .collect();
     let cloud = BodyPoints::new(&points, bodies).unwrap();
     let poses: Vec<DAffine3> = (0..37 * bodies)

@@ -734,10 +734,15 @@ fn chain_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
 
 /// Bytes of every file under `dir` (0 for what cannot be read).
 fn folder_bytes(dir: &std::path::Path) -> u64 {
-    std::fs::read_dir(dir).into_iter().flatten().flatten().map(|entry| {
-        let path = entry.path();
-        if path.is_dir() { folder_bytes(&path) } else { entry.metadata().map_or(0, |m| m.len()) }
-    }).sum()
+    std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|entry| {
+            let path = entry.path();
+            if path.is_dir() { folder_bytes(&path) } else { entry.metadata().map_or(0, |m| m.len()) }
+        })
+        .sum()
 }
 
 /// DemoGen end to end: 1000 demos of 1024-point clouds (384 object, 128 target, 512 hand) from
@@ -748,7 +753,8 @@ fn demogen_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchR
     use crate::demogen::{self, ActionForm, PlacementRange, Planner, Sampling, Table};
     let source = demogen::example_source(200, [384, 128, 512], true)?;
     let range = PlacementRange::square(0.1, 0.5);
-    let placements = demogen::placements(&source, &range, &range, 1000, Sampling::Random { seed: 7 }, &Table::default())?;
+    let placements =
+        demogen::placements(&source, &range, &range, 1000, Sampling::Random { seed: 7 }, &Table::default())?;
     let output = std::env::temp_dir().join(format!("vm-engine-bench-demogen-{}.zarr", std::process::id()));
     let planner = Planner::Stepped { vertical_step: 0.015 };
     let threads = format!("{} threads", rayon::current_num_threads());
@@ -756,8 +762,10 @@ fn demogen_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchR
     if config.wants("demogen_zarr") {
         // The default (zstd 1), then DP3's own level (3).
         for zstd_level in [1, crate::demogen::zarr::DP3_ZSTD_LEVEL] {
-            let options = demogen::GenerateOptions { planner, actions: ActionForm::Delta { fingers: true }, zstd_level };
-            let demo_config = BenchConfig { warmup: 0, min_runs: config.min_runs.min(2), max_runs: 2, ..config.clone() };
+            let options =
+                demogen::GenerateOptions { planner, actions: ActionForm::Delta { fingers: true }, zstd_level };
+            let demo_config =
+                BenchConfig { warmup: 0, min_runs: config.min_runs.min(2), max_runs: 2, ..config.clone() };
             let mut bytes = 0;
             let measured = measure(&demo_config, || {
                 let started = Instant::now();

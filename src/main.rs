@@ -893,7 +893,7 @@ fn main() -> anyhow::Result<()> {
             strip,
             output,
         } => {
-            use vm_engine::demogen::{self, ActionForm, Planner, PlacementRange, Sampling, source};
+            use vm_engine::demogen::{self, ActionForm, PlacementRange, Planner, Sampling, source};
             let video = vm_engine::recon::Trajectory::read(&trajectory)?;
             let robot_trajectory = vm_engine::retarget::RobotTrajectory::read(&robot)?;
             let side_hand = side_hand_for(&hand, &video, &trajectory)?;
@@ -906,8 +906,9 @@ fn main() -> anyhow::Result<()> {
                     };
                     Some(source::TargetObject {
                         mesh: vm_engine::sim::objects::load_mesh(spec)?,
-                        world_T_target: vm_engine::glam::DAffine3::from_translation(vm_engine::glam::DVec3::new(at[0], at[1], 0.0))
-                            * vm_engine::glam::DAffine3::from_rotation_z(at[2].to_radians()),
+                        world_T_target: vm_engine::glam::DAffine3::from_translation(vm_engine::glam::DVec3::new(
+                            at[0], at[1], 0.0,
+                        )) * vm_engine::glam::DAffine3::from_rotation_z(at[2].to_radians()),
                     })
                 }
                 None => None,
@@ -929,7 +930,10 @@ fn main() -> anyhow::Result<()> {
             let (source, filled) =
                 source::from_video(&side_hand.hand.model, &video, &robot_trajectory, target.as_ref(), &options)?;
             if filled > 0 {
-                eprintln!("{}: {filled} frames without a retargeted hand take the nearest solved frame's", robot.display());
+                eprintln!(
+                    "{}: {filled} frames without a retargeted hand take the nearest solved frame's",
+                    robot.display()
+                );
             }
             let object_range = PlacementRange::square(range, yaw_range_deg.to_radians());
             let target_range = match target_range.as_slice() {

@@ -169,7 +169,8 @@ impl Source {
         segments: Vec<Segment>,
         fps: f64,
     ) -> Result<Source> {
-        let bad = |what: &str, problem: String| Error::InvalidValue { what: format!("DemoGen source: {what}"), problem };
+        let bad =
+            |what: &str, problem: String| Error::InvalidValue { what: format!("DemoGen source: {what}"), problem };
         let wrist = model
             .wrist_indices()
             .ok_or_else(|| bad("hand", format!("{:?} has no floating wrist (load it with one)", model.name)))?;
@@ -186,7 +187,11 @@ impl Source {
         let dof = model.actuated_len();
         for (t, row) in q.iter().enumerate() {
             if row.len() != dof {
-                return Err(Error::ShapeMismatch { what: format!("DemoGen source: frame {t} joints"), expected: dof, got: row.len() });
+                return Err(Error::ShapeMismatch {
+                    what: format!("DemoGen source: frame {t} joints"),
+                    expected: dof,
+                    got: row.len(),
+                });
             }
             if let Some(i) = row.iter().position(|v| !v.is_finite()) {
                 return Err(bad(&format!("frame {t} joint {}", model.actuated_names()[i]), "is not finite".into()));
@@ -220,7 +225,9 @@ impl Source {
             return Err(bad(&format!("hand point {i}"), "is not finite".into()));
         }
         check_segments(&segments, q.len())?;
-        if world_T_target.is_none() && segments.iter().any(|s| s.kind == SegmentKind::Skill && s.anchor == Anchor::Target) {
+        if world_T_target.is_none()
+            && segments.iter().any(|s| s.kind == SegmentKind::Skill && s.anchor == Anchor::Target)
+        {
             return Err(bad("segments", "a skill is anchored to the target, but the source has no target".into()));
         }
         if !(fps.is_finite() && fps > 0.0) {
@@ -324,7 +331,11 @@ pub struct PlacementRange {
 impl PlacementRange {
     /// ±`half_xy` m in x and y, no height change, ±`half_yaw` rad.
     pub fn square(half_xy: f64, half_yaw: f64) -> PlacementRange {
-        PlacementRange { translation_min: [-half_xy, -half_xy, 0.0], translation_max: [half_xy, half_xy, 0.0], yaw: [-half_yaw, half_yaw] }
+        PlacementRange {
+            translation_min: [-half_xy, -half_xy, 0.0],
+            translation_max: [half_xy, half_xy, 0.0],
+            yaw: [-half_yaw, half_yaw],
+        }
     }
 
     /// No change.
@@ -392,7 +403,10 @@ pub fn placements(
     object.check("object")?;
     target.check("target")?;
     if n == 0 {
-        return Err(Error::InvalidValue { what: "demos to generate".into(), problem: "0; ask for at least one".into() });
+        return Err(Error::InvalidValue {
+            what: "demos to generate".into(),
+            problem: "0; ask for at least one".into(),
+        });
     }
     let with_target = source.world_T_target.is_some();
     let (object_pivot, target_pivot) = source.pivots();
@@ -815,7 +829,10 @@ pub fn generate(
 pub fn example_source(frames: usize, points: [usize; 3], with_target: bool) -> Result<Source> {
     use crate::robot::{Hand, LoadOptions};
     if frames < 12 {
-        return Err(Error::InvalidValue { what: "example DemoGen source".into(), problem: format!("{frames} frames; at least 12") });
+        return Err(Error::InvalidValue {
+            what: "example DemoGen source".into(),
+            problem: format!("{frames} frames; at least 12"),
+        });
     }
     let (approach, hold, carry, pour) = (frames / 4, frames / 3, frames / 2, 3 * frames / 4);
     let hand = Hand::bundled("leap", &LoadOptions { floating_wrist: true, ..Default::default() })?;
@@ -833,24 +850,24 @@ pub fn example_source(frames: usize, points: [usize; 3], with_target: bool) -> R
     let lift_step = 0.1 / (carry - hold) as f64;
     for t in 0..frames {
         let w = if t < approach {
-                // A curved approach (the re-planning replaces it).
-                let f = t as f64 / approach as f64;
-                let mut p = home.translation.lerp(at_object.translation, f);
-                p.z += 0.05 * (std::f64::consts::PI * f).sin();
-                DAffine3::from_rotation_translation(DQuat::from_mat3(&home.matrix3).slerp(palm, f), p)
-            } else if t < hold {
-                at_object
-            } else if t < carry {
-                DAffine3::from_translation(DVec3::new(0.0, 0.0, lift_step * (t + 1 - hold) as f64)) * at_object
-            } else if t < pour {
-                let f = (t + 1 - carry) as f64 / (pour - carry + 1) as f64;
-                DAffine3::from_translation(DVec3::new(0.12 * f, 0.06 * f, 0.1 + 0.04 * (std::f64::consts::PI * f).sin()))
-                    * at_object
-            } else {
-                // Pour: turn about the wrist's x over the target.
-                let f = (t + 1 - pour) as f64 / (frames - pour) as f64;
-                DAffine3::from_translation(DVec3::new(0.12, 0.06, 0.1)) * at_object * DAffine3::from_rotation_x(1.2 * f)
-            };
+            // A curved approach (the re-planning replaces it).
+            let f = t as f64 / approach as f64;
+            let mut p = home.translation.lerp(at_object.translation, f);
+            p.z += 0.05 * (std::f64::consts::PI * f).sin();
+            DAffine3::from_rotation_translation(DQuat::from_mat3(&home.matrix3).slerp(palm, f), p)
+        } else if t < hold {
+            at_object
+        } else if t < carry {
+            DAffine3::from_translation(DVec3::new(0.0, 0.0, lift_step * (t + 1 - hold) as f64)) * at_object
+        } else if t < pour {
+            let f = (t + 1 - carry) as f64 / (pour - carry + 1) as f64;
+            DAffine3::from_translation(DVec3::new(0.12 * f, 0.06 * f, 0.1 + 0.04 * (std::f64::consts::PI * f).sin()))
+                * at_object
+        } else {
+            // Pour: turn about the wrist's x over the target.
+            let f = (t + 1 - pour) as f64 / (frames - pour) as f64;
+            DAffine3::from_translation(DVec3::new(0.12, 0.06, 0.1)) * at_object * DAffine3::from_rotation_x(1.2 * f)
+        };
         let mut row = if t + 3 < hold { open.clone() } else { closed.clone() };
         for (i, v) in wrist.into_iter().zip(crate::robot::wrist_values(&w)) {
             row[i] = v;
@@ -863,10 +880,12 @@ pub fn example_source(frames: usize, points: [usize; 3], with_target: bool) -> R
     let world_T_object: Vec<DAffine3> =
         (0..frames).map(|t| if t < hold { object_rest } else { world_T_wrist[t] * held }).collect();
     let mut rng = crate::rng::Rng::new(3);
-    let object_cloud: Vec<Vec3> =
-        (0..points[0]).map(|_| Vec3::new(rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.0, 0.15))).collect();
-    let target_cloud: Vec<Vec3> =
-        (0..points[1]).map(|_| Vec3::new(rng.uniform(-0.08, 0.08), rng.uniform(-0.08, 0.08), rng.uniform(0.0, 0.05))).collect();
+    let object_cloud: Vec<Vec3> = (0..points[0])
+        .map(|_| Vec3::new(rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.0, 0.15)))
+        .collect();
+    let target_cloud: Vec<Vec3> = (0..points[1])
+        .map(|_| Vec3::new(rng.uniform(-0.08, 0.08), rng.uniform(-0.08, 0.08), rng.uniform(0.0, 0.05)))
+        .collect();
     let surface = model.surface_points(&crate::robot::SurfaceOptions { count: points[2], ..Default::default() })?;
     let hand_points = surface.iter().map(|p| (p.link as usize, Vec3::from_array(p.position))).collect();
     let segments = if with_target {
@@ -883,7 +902,6 @@ pub fn example_source(frames: usize, points: [usize; 3], with_target: bool) -> R
     Source::new(model, q, world_T_object, target_pose, object_cloud, target_cloud, hand_points, segments, 30.0)
 }
 
-
 /// Pixels of one cell of [`strip_png`].
 const STRIP_CELL: [usize; 2] = [240, 180];
 
@@ -894,7 +912,10 @@ const STRIP_CELL: [usize; 2] = [240, 180];
 /// eye. Errors: no demos, zero columns, an unwritable file.
 pub fn strip_png(source: &Source, demos: &[Demo], columns: usize, path: &std::path::Path) -> Result<()> {
     if demos.is_empty() || columns == 0 {
-        return Err(Error::InvalidValue { what: format!("strip {}", path.display()), problem: "no demos or no columns".into() });
+        return Err(Error::InvalidValue {
+            what: format!("strip {}", path.display()),
+            problem: "no demos or no columns".into(),
+        });
     }
     let points = source.body_points()?;
     let rows = demos.len().min(6);

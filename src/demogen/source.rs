@@ -62,7 +62,13 @@ pub struct SourceOptions {
 impl Default for SourceOptions {
     /// 1024 points a frame (DP3's size): 384 object, 128 target, 512 hand.
     fn default() -> SourceOptions {
-        SourceOptions { object_points: 384, target_points: 128, hand_points: 512, seed: 0, segmentation: Segmentation::default() }
+        SourceOptions {
+            object_points: 384,
+            target_points: 128,
+            hand_points: 512,
+            seed: 0,
+            segmentation: Segmentation::default(),
+        }
     }
 }
 
@@ -116,7 +122,11 @@ pub fn from_video(
         Some(t) => (Some(t.world_T_target), sample(&t.mesh, options.target_points, &mut rng)),
         None => (None, Vec::new()),
     };
-    let surface = model.surface_points(&SurfaceOptions { count: options.hand_points, seed: options.seed, ..Default::default() })?;
+    let surface = model.surface_points(&SurfaceOptions {
+        count: options.hand_points,
+        seed: options.seed,
+        ..Default::default()
+    })?;
     let hand_points: Vec<(usize, Vec3)> =
         surface.iter().map(|p| (p.link as usize, Vec3::from_array(p.position))).collect();
     let world_T_object = video.world_T_object.clone();
@@ -133,7 +143,8 @@ pub fn from_video(
         video.fps,
     )?;
     let segments = segments_of(&provisional, &options.segmentation)?;
-    let Source { model, q, world_T_object, world_T_target, object_cloud, target_cloud, hand_points, fps, .. } = provisional;
+    let Source { model, q, world_T_object, world_T_target, object_cloud, target_cloud, hand_points, fps, .. } =
+        provisional;
     let source =
         Source::new(model, q, world_T_object, world_T_target, object_cloud, target_cloud, hand_points, segments, fps)?;
     Ok((source, filled))
@@ -162,10 +173,12 @@ pub fn segments_of(source: &Source, segmentation: &Segmentation) -> Result<Vec<S
                     .map(|(l, p)| source.world_T_link[t][*l].transform_point3(p.as_dvec3()).as_vec3())
                     .collect()
             };
-            let not_found = |what: String| Error::InvalidValue { what: "DemoGen automatic segmentation".into(), problem: what };
-            let s1 = (0..frames)
-                .find(|&t| f64::from(closest(&hand_at(t), &object_at(t))) < *contact)
-                .ok_or_else(|| not_found(format!("the hand never comes within {:.0} mm of the object", 1e3 * contact)))?;
+            let not_found =
+                |what: String| Error::InvalidValue { what: "DemoGen automatic segmentation".into(), problem: what };
+            let s1 =
+                (0..frames).find(|&t| f64::from(closest(&hand_at(t), &object_at(t))) < *contact).ok_or_else(|| {
+                    not_found(format!("the hand never comes within {:.0} mm of the object", 1e3 * contact))
+                })?;
             if with_target {
                 let rest = source.world_T_object[0].translation;
                 let m2 = (s1..frames)
@@ -174,11 +187,9 @@ pub fn segments_of(source: &Source, segmentation: &Segmentation) -> Result<Vec<S
                 let target_pose = source.world_T_target.expect("with a target");
                 let target: Vec<Vec3> =
                     source.target_cloud.iter().map(|p| target_pose.transform_point3(p.as_dvec3()).as_vec3()).collect();
-                let s2 = (m2..frames)
-                    .find(|&t| f64::from(closest(&object_at(t), &target)) < *near_target)
-                    .ok_or_else(|| {
-                        not_found(format!("the object never comes within {:.0} mm of the target", 1e3 * near_target))
-                    })?;
+                let s2 = (m2..frames).find(|&t| f64::from(closest(&object_at(t), &target)) < *near_target).ok_or_else(
+                    || not_found(format!("the object never comes within {:.0} mm of the target", 1e3 * near_target)),
+                )?;
                 vec![s1, m2, s2]
             } else {
                 vec![s1]

@@ -12,7 +12,8 @@ fn source(with_target: bool) -> Source {
 }
 
 fn close_poses(a: &DAffine3, b: &DAffine3, tolerance: f64) -> bool {
-    a.translation.distance(b.translation) <= tolerance && (a.matrix3 - b.matrix3).abs().to_cols_array().iter().all(|v| *v <= tolerance)
+    a.translation.distance(b.translation) <= tolerance
+        && (a.matrix3 - b.matrix3).abs().to_cols_array().iter().all(|v| *v <= tolerance)
 }
 
 fn test_placement(source: &Source) -> Placement {
@@ -152,10 +153,19 @@ fn placements_stay_on_the_table_and_grids_need_square_counts() {
     assert_eq!(grid.len(), 9);
     let (pivot, _) = source.pivots();
     let moved: Vec<DVec3> = grid.iter().map(|p| p.object.transform_point3(pivot) - pivot).collect();
-    assert!(moved.contains(&DVec3::new(-0.1, -0.1, 0.0)) || moved.iter().any(|m| (*m - DVec3::new(-0.1, -0.1, 0.0)).length() < 1e-12));
+    assert!(
+        moved.contains(&DVec3::new(-0.1, -0.1, 0.0))
+            || moved.iter().any(|m| (*m - DVec3::new(-0.1, -0.1, 0.0)).length() < 1e-12)
+    );
     assert!(moved.iter().any(|m| (*m - DVec3::new(0.1, 0.1, 0.0)).length() < 1e-12));
-    assert!(placements(&source, &range, &PlacementRange::fixed(), 10, Sampling::Grid, &table).unwrap_err().to_string().contains("square"));
-    let random = placements(&source, &range, &PlacementRange::fixed(), 50, Sampling::Random { seed: 4 }, &table).unwrap();
+    assert!(
+        placements(&source, &range, &PlacementRange::fixed(), 10, Sampling::Grid, &table)
+            .unwrap_err()
+            .to_string()
+            .contains("square")
+    );
+    let random =
+        placements(&source, &range, &PlacementRange::fixed(), 50, Sampling::Random { seed: 4 }, &table).unwrap();
     for p in &random {
         let d = p.object.transform_point3(pivot) - pivot;
         assert!(d.x.abs() <= 0.1 + 1e-12 && d.y.abs() <= 0.1 + 1e-12 && d.z == 0.0);
@@ -166,10 +176,13 @@ fn placements_stay_on_the_table_and_grids_need_square_counts() {
     let far = PlacementRange::square(0.9, 0.0);
     let e = placements(&source, &far, &PlacementRange::fixed(), 20, Sampling::Random { seed: 1 }, &table).unwrap_err();
     assert!(e.to_string().contains("off the table"), "{e}");
-    let backwards = PlacementRange { translation_min: [0.1, 0.0, 0.0], translation_max: [0.0, 0.0, 0.0], yaw: [0.0; 2] };
+    let backwards =
+        PlacementRange { translation_min: [0.1, 0.0, 0.0], translation_max: [0.0, 0.0, 0.0], yaw: [0.0; 2] };
     assert!(placements(&source, &backwards, &PlacementRange::fixed(), 4, Sampling::Grid, &table).is_err());
     let two = self::source(true);
-    assert!(placements(&two, &range, &range, 9, Sampling::Grid, &table).unwrap_err().to_string().contains("fourth power"));
+    assert!(
+        placements(&two, &range, &range, 9, Sampling::Grid, &table).unwrap_err().to_string().contains("fourth power")
+    );
     assert_eq!(placements(&two, &range, &range, 16, Sampling::Grid, &table).unwrap().len(), 16);
 }
 
@@ -203,8 +216,18 @@ fn bad_sources_are_refused_with_the_reason() {
     nan[3].y = f32::NAN;
     assert!(rebuild(good.segments.clone(), nan).unwrap_err().to_string().contains("not finite"));
     // Segment frames by hand: increasing, inside the source.
-    assert!(source::segments_of(&good, &source::Segmentation::Frames(vec![15, 15, 45])).unwrap_err().to_string().contains("overlap"));
-    assert!(source::segments_of(&good, &source::Segmentation::Frames(vec![15, 30, 70])).unwrap_err().to_string().contains("past"));
+    assert!(
+        source::segments_of(&good, &source::Segmentation::Frames(vec![15, 15, 45]))
+            .unwrap_err()
+            .to_string()
+            .contains("overlap")
+    );
+    assert!(
+        source::segments_of(&good, &source::Segmentation::Frames(vec![15, 30, 70]))
+            .unwrap_err()
+            .to_string()
+            .contains("past")
+    );
     assert_eq!(source::segments_of(&good, &source::Segmentation::Frames(vec![15, 30, 45])).unwrap(), good.segments);
 }
 
@@ -246,10 +269,12 @@ fn the_zarr_has_dp3s_keys_shapes_and_dtypes_for_our_reader_and_for_python_zarr()
     let demo = synthesize(&source, &placements[1], Planner::Linear);
     assert_eq!(&read.state[60 * 25..120 * 25], demo.states(&source).as_slice());
     assert_eq!(&read.action[60 * 6..120 * 6], demo.actions(&source, form).as_slice());
-    let cloud = posed_points::place(&crate::Backend::Cpu, &source.body_points().unwrap(), &demo.body_poses(&source)).unwrap();
+    let cloud =
+        posed_points::place(&crate::Backend::Cpu, &source.body_points().unwrap(), &demo.body_poses(&source)).unwrap();
     assert_eq!(&read.point_cloud[60 * 556 * 3..120 * 556 * 3], cloud.as_slice());
     // No temporary folder is left beside it; writing again replaces it whole.
-    let names: Vec<String> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into()).collect();
+    let names: Vec<String> =
+        std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into()).collect();
     assert_eq!(names, vec!["demos.zarr".to_string()]);
     // Python's zarr below checks the level this set asked for.
     generate(&crate::Backend::Cpu, &source, &placements[..1], &options, &output, |_, _| {}).unwrap();

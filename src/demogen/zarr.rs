@@ -22,10 +22,10 @@ use std::sync::Arc;
 
 use zarrs::array::{Array, ArrayMetadata, ArraySubset};
 use zarrs::filesystem::FilesystemStore;
-use zarrs::storage::store::MemoryStore;
-use zarrs::storage::{ReadableStorageTraits, WritableStorageTraits};
 use zarrs::group::Group;
 use zarrs::metadata::v2::{ArrayMetadataV2, GroupMetadataV2};
+use zarrs::storage::store::MemoryStore;
+use zarrs::storage::{ReadableStorageTraits, WritableStorageTraits};
 
 use crate::error::{Error, Result};
 
@@ -92,7 +92,11 @@ impl RowWriter {
         let move_to_disk = |index: &[u64]| -> Result<()> {
             let key = self.array.chunk_key(index);
             let file = self.root.join(key.as_str());
-            let bytes = self.store.get(&key).map_err(|e| zarr_error(path, e))?.ok_or_else(|| zarr_error(path, "chunk not encoded"))?;
+            let bytes = self
+                .store
+                .get(&key)
+                .map_err(|e| zarr_error(path, e))?
+                .ok_or_else(|| zarr_error(path, "chunk not encoded"))?;
             std::fs::write(&file, &bytes[..]).map_err(|e| Error::io(&file, e))?;
             self.store.erase(&key).map_err(|e| zarr_error(path, e))
         };
@@ -279,11 +283,18 @@ impl Dp3Writer {
             writer.flush(&path)?;
         }
         let store = Arc::new(FilesystemStore::new(&path).map_err(|e| zarr_error(&path, e))?);
-        let ends = Array::new_with_metadata(store, "/meta/episode_ends", metadata(&[self.episode_ends.len() as u64], "<i8", self.shape.zstd_level)?)
-            .map_err(|e| zarr_error(&path, e))?;
+        let ends = Array::new_with_metadata(
+            store,
+            "/meta/episode_ends",
+            metadata(&[self.episode_ends.len() as u64], "<i8", self.shape.zstd_level)?,
+        )
+        .map_err(|e| zarr_error(&path, e))?;
         ends.store_metadata().map_err(|e| zarr_error(&path, e))?;
-        ends.store_array_subset(&ArraySubset::new_with_ranges(std::slice::from_ref(&(0..self.episode_ends.len() as u64))), self.episode_ends.as_slice())
-            .map_err(|e| zarr_error(&path, e))
+        ends.store_array_subset(
+            &ArraySubset::new_with_ranges(std::slice::from_ref(&(0..self.episode_ends.len() as u64))),
+            self.episode_ends.as_slice(),
+        )
+        .map_err(|e| zarr_error(&path, e))
     }
 }
 
@@ -321,7 +332,10 @@ impl Dp3Dataset {
 /// not increase or do not end at the frame count.
 pub fn read_dp3(path: &Path) -> Result<Dp3Dataset> {
     if !path.join(".zgroup").exists() && !path.join("data").exists() {
-        return Err(Error::Format { path: path.to_path_buf(), message: "not a zarr v2 group (no .zgroup, no data/)".into() });
+        return Err(Error::Format {
+            path: path.to_path_buf(),
+            message: "not a zarr v2 group (no .zgroup, no data/)".into(),
+        });
     }
     let store = Arc::new(FilesystemStore::new(path).map_err(|e| zarr_error(path, e))?);
     let fail = |message: String| Error::Format { path: path.to_path_buf(), message };
@@ -357,7 +371,9 @@ pub fn read_dp3(path: &Path) -> Result<Dp3Dataset> {
     let (action_shape, action) = floats("/data/action")?;
     let (ends_shape, ends_dtype, ends_array) = open("/meta/episode_ends")?;
     let episode_ends: Vec<i64> = match ends_dtype.as_str() {
-        "<i8" => ends_array.retrieve_array_subset::<Vec<i64>>(&ends_array.subset_all()).map_err(|e| fail(format!("meta/episode_ends: {e}")))?,
+        "<i8" => ends_array
+            .retrieve_array_subset::<Vec<i64>>(&ends_array.subset_all())
+            .map_err(|e| fail(format!("meta/episode_ends: {e}")))?,
         "<i4" => ends_array
             .retrieve_array_subset::<Vec<i32>>(&ends_array.subset_all())
             .map_err(|e| fail(format!("meta/episode_ends: {e}")))?
@@ -372,11 +388,17 @@ pub fn read_dp3(path: &Path) -> Result<Dp3Dataset> {
             return Err(fail(format!("{key}: shape {shape:?}; {frames} × D expected (as data/point_cloud)")));
         }
     }
-    if ends_shape.len() != 1 || episode_ends.windows(2).any(|w| w[0] >= w[1]) || episode_ends.first().is_some_and(|&e| e <= 0) {
+    if ends_shape.len() != 1
+        || episode_ends.windows(2).any(|w| w[0] >= w[1])
+        || episode_ends.first().is_some_and(|&e| e <= 0)
+    {
         return Err(fail(format!("meta/episode_ends: {episode_ends:?} do not increase from above 0")));
     }
     if episode_ends.last().copied() != Some(frames as i64) {
-        return Err(fail(format!("meta/episode_ends end at {:?}, the arrays have {frames} frames", episode_ends.last())));
+        return Err(fail(format!(
+            "meta/episode_ends end at {:?}, the arrays have {frames} frames",
+            episode_ends.last()
+        )));
     }
     Ok(Dp3Dataset {
         point_cloud,

@@ -111,7 +111,12 @@ pub fn place(backend: &Backend, points: &BodyPoints, poses: &[[[f32; 4]; 3]]) ->
 
 /// [`place`] into `placed` (resized; its allocation is reused across batches, which spares
 /// the page faults of a fresh output of tens of MB per call).
-pub fn place_into(backend: &Backend, points: &BodyPoints, poses: &[[[f32; 4]; 3]], placed: &mut Vec<f32>) -> Result<()> {
+pub fn place_into(
+    backend: &Backend,
+    points: &BodyPoints,
+    poses: &[[[f32; 4]; 3]],
+    placed: &mut Vec<f32>,
+) -> Result<()> {
     if !poses.len().is_multiple_of(points.bodies) {
         return Err(Error::ShapeMismatch {
             what: "posed-point poses (slots × bodies)".into(),

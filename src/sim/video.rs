@@ -836,8 +836,7 @@ mod tests {
         let objects: std::collections::BTreeMap<String, SimObject> = [("soup_can".to_string(), object)].into();
         let input = dir.join("in/set.json");
         let output = dir.join("out/placed.json");
-        let (placed, reports) =
-            place_set(&sim_hand, &objects, &set, &input, &VideoPlacement::Place, &output).unwrap();
+        let (placed, reports) = place_set(&sim_hand, &objects, &set, &input, &VideoPlacement::Place, &output).unwrap();
         assert_eq!(placed.grasps.len(), 2);
         let first = reports[0].outcome.as_ref().unwrap();
         assert!(first.penetration_before > 0.01 && first.penetration_after < 1e-4, "{first:?}");
