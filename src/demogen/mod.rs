@@ -29,10 +29,11 @@
 //! so actions are recomputed from the edited poses: absolute (the next state) or deltas (the
 //! position step and the rotation step as a world-frame rotation vector, fingers optional).
 //!
-//! Modules: [`source`] builds a [`Source`] from a reconstructed and retargeted video; [`zarr`]
-//! writes and reads DP3's zarr layout.
+//! Modules: [`source`] builds a [`Source`] from a reconstructed and retargeted video; [`task`]
+//! holds the tasks' success tests as data; [`zarr`] writes and reads DP3's zarr layout.
 
 pub mod source;
+pub mod task;
 #[cfg(test)]
 mod tests;
 pub mod zarr;
@@ -864,9 +865,10 @@ pub fn example_source(frames: usize, points: [usize; 3], with_target: bool) -> R
             DAffine3::from_translation(DVec3::new(0.12 * f, 0.06 * f, 0.1 + 0.04 * (std::f64::consts::PI * f).sin()))
                 * at_object
         } else {
-            // Pour: turn about the wrist's x over the target.
+            // Pour: turn about the wrist's z (world x here), tilting the object 69° over the
+            // target.
             let f = (t + 1 - pour) as f64 / (frames - pour) as f64;
-            DAffine3::from_translation(DVec3::new(0.12, 0.06, 0.1)) * at_object * DAffine3::from_rotation_x(1.2 * f)
+            DAffine3::from_translation(DVec3::new(0.12, 0.06, 0.1)) * at_object * DAffine3::from_rotation_z(1.2 * f)
         };
         let mut row = if t + 3 < hold { open.clone() } else { closed.clone() };
         for (i, v) in wrist.into_iter().zip(crate::robot::wrist_values(&w)) {

@@ -346,3 +346,85 @@ root.create_dataset("meta/episode_ends", data=np.array([5, 12], dtype=np.int64),
     assert!(e.contains("data/action"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn success_tests_judge_final_states_and_parse_from_toml() {
+    use task::{SuccessTest, check_all};
+    let target = DAffine3::from_translation(DVec3::new(0.3, 0.1, 0.0));
+    // A 15 cm bottle held over the target's opening, tilted about world x.
+    let tilted = |deg: f64, at: DVec3| {
+        DAffine3::from_translation(at)
+            * DAffine3::from_rotation_x(deg.to_radians())
+            * DAffine3::from_translation(DVec3::new(0.0, 0.0, -0.15))
+    };
+    let over = DVec3::new(0.3, 0.1, 0.2);
+    let pour =
+        SuccessTest::Pour { spout: [0.0, 0.0, 0.15], opening: [0.0, 0.0, 0.05], radius: 0.05, min_tilt_deg: 60.0 };
+    assert!(pour.check(&[tilted(70.0, over)], &target).unwrap().success);
+    assert!(!pour.check(&[tilted(30.0, over)], &target).unwrap().success, "not tilted enough");
+    let moved = DAffine3::from_translation(DVec3::new(0.1, 0.0, 0.0)) * target;
+    let verdict = pour.check(&[tilted(70.0, over)], &moved).unwrap();
+    assert!(!verdict.success && verdict.measured.contains("100.0 mm across"), "{verdict:?}");
+    // Inside a box, near a peg.
+    let inside = SuccessTest::Inside { point: [0.0; 3], centre: [0.0, 0.0, 0.05], half_extent: [0.05, 0.05, 0.05] };
+    assert!(inside.check(&[DAffine3::from_translation(DVec3::new(0.32, 0.09, 0.02))], &target).unwrap().success);
+    assert!(!inside.check(&[DAffine3::from_translation(DVec3::new(0.4, 0.09, 0.02))], &target).unwrap().success);
+    let near = SuccessTest::Near { point: [0.0; 3], target_point: [0.0, 0.0, 0.1], distance: 0.01 };
+    assert!(near.check(&[DAffine3::from_translation(DVec3::new(0.305, 0.1, 0.1))], &target).unwrap().success);
+    // Turning: one and a half turns about the target's vertical, whatever the wrap-around.
+    let turning: Vec<DAffine3> =
+        (0..=60).map(|t| DAffine3::from_rotation_z(1.5 * std::f64::consts::TAU * t as f64 / 60.0)).collect();
+    let turned = |min_turns: f64| SuccessTest::Turned { axis: [0.0, 0.0, 1.0], min_turns };
+    let verdict = turned(1.0).check(&turning, &target).unwrap();
+    assert!(verdict.success && verdict.measured.starts_with("1.50 turns"), "{verdict:?}");
+    assert!(!turned(2.0).check(&turning, &target).unwrap().success);
+    // All must pass; none is an error; bad values are errors.
+    assert!(!check_all(&[near.clone(), turned(2.0)], &turning, &target).unwrap().0);
+    assert!(check_all(&[], &turning, &target).is_err());
+    assert!(turned(1.0).check(&[], &target).is_err());
+    assert!(SuccessTest::Turned { axis: [0.0; 3], min_turns: 1.0 }.validate().is_err());
+    assert!(SuccessTest::Near { point: [0.0; 3], target_point: [f64::NAN; 3], distance: 0.01 }.validate().is_err());
+    // As a scene states them.
+    #[derive(serde::Deserialize)]
+    struct Task {
+        success: Vec<SuccessTest>,
+    }
+    let parsed: Task = toml::from_str(
+        "[[success]]\nkind = \"pour\"\nspout = [0.0, 0.0, 0.15]\nopening = [0.0, 0.0, 0.05]\nradius = 0.05\nmin_tilt_deg = 60.0\n",
+    )
+    .unwrap();
+    assert_eq!(parsed.success, vec![pour]);
+    assert!(toml::from_str::<Task>("[[success]]\nkind = \"levitate\"\n").is_err());
+}
+
+#[test]
+fn a_task_done_in_the_source_is_done_in_every_synthesised_demo_and_not_with_the_target_moved() {
+    use task::SuccessTest;
+    let source = source(true);
+    let target = source.world_T_target.unwrap();
+    let last = *source.world_T_object.last().unwrap();
+    // The source's own end state: the object within 1 cm of where it ended relative to the
+    // target, and its spout (the top of its 15 cm cloud) within 2 cm over the place the source
+    // poured into, tilted past 60° (the example pours at 69°).
+    let end = (target.inverse() * last).translation;
+    let poured_at = target.inverse().transform_point3(last.transform_point3(DVec3::new(0.0, 0.0, 0.15)));
+    let tests = vec![
+        SuccessTest::Near { point: [0.0; 3], target_point: end.to_array(), distance: 0.01 },
+        SuccessTest::Pour {
+            spout: [0.0, 0.0, 0.15],
+            opening: [poured_at.x, poured_at.y, 0.0],
+            radius: 0.02,
+            min_tilt_deg: 60.0,
+        },
+    ];
+    let (ok, verdicts) = task::check_all(&tests, &source.world_T_object, &target).unwrap();
+    assert!(ok, "{verdicts:?}");
+    let range = PlacementRange::square(0.08, 0.5);
+    for placement in placements(&source, &range, &range, 20, Sampling::Random { seed: 9 }, &Table::default()).unwrap() {
+        let demo = synthesize(&source, &placement, Planner::Stepped { vertical_step: 0.015 });
+        let (ok, verdicts) = task::check_all(&tests, &demo.world_T_object, &demo.world_T_target.unwrap()).unwrap();
+        assert!(ok, "{verdicts:?}");
+    }
+    let moved = DAffine3::from_translation(DVec3::new(0.1, 0.0, 0.0)) * target;
+    assert!(!task::check_all(&tests, &source.world_T_object, &moved).unwrap().0);
+}
