@@ -189,6 +189,9 @@ mod tests {
     fn bundled_objects_are_many_watertight_small_and_plausibly_dense() {
         let objects = bundled_objects().unwrap();
         assert!(objects.len() >= 20, "{} objects", objects.len());
+        for target in ["storage_box", "hat_rack", "shelf", "jenga_box", "bulb_socket", "drawer_cabinet"] {
+            assert!(objects.iter().any(|o| o.name == target), "no {target}");
+        }
         let mut categories: Vec<&str> = objects.iter().map(|o| o.category.as_str()).collect();
         categories.dedup();
         for category in [
@@ -206,6 +209,11 @@ mod tests {
             "bag",
             "bulb",
             "drawer",
+            // The manipulation tasks' targets.
+            "rack",
+            "shelf",
+            "socket",
+            "cabinet",
         ] {
             assert!(categories.contains(&category), "no {category}");
         }
