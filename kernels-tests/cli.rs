@@ -155,13 +155,28 @@ fn cli_synth_then_capture_check_and_render() {
     assert!(stderr.contains("Skill 40..47"), "{stderr}");
     let (ok, _, stderr) = demogen(&["--target", "bowl", "--target-at", "0.25", "--n", "4"]);
     assert!(!ok && stderr.contains("--target-at"), "{stderr}");
+    // Any rigid placement from a file: the object raised 2 cm and tipped 10° about x.
+    let file = dir.join("placements.json");
+    let (c, s) = (10f64.to_radians().cos(), 10f64.to_radians().sin());
+    let tipped = format!("[[1,0,0,0.05],[0,{c},{},0],[0,{s},{c},0.02],[0,0,0,1]]", -s);
+    std::fs::write(
+        &file,
+        format!("[{{\"object\": {tipped}}}, {{\"object\": [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}}]"),
+    )
+    .unwrap();
+    let (ok, stdout, stderr) = demogen(&["--placements", file.to_str().unwrap(), "--points", "100,0,100"]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.contains("2 demos × 47 frames"), "{stdout}");
+    std::fs::write(&file, "[{\"object\": [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}]").unwrap();
+    let (ok, _, stderr) = demogen(&["--placements", file.to_str().unwrap()]);
+    assert!(!ok && stderr.contains("placement 0: object is not a rotation"), "{stderr}");
     let (ok, _, stderr) = demogen(&["--n", "10", "--grid"]);
     assert!(!ok && stderr.contains("square"), "{stderr}");
     let (ok, _, stderr) = demogen(&["--n", "10", "--range", "0.9"]);
     assert!(!ok && stderr.contains("off the table"), "{stderr}");
     let (ok, _, stderr) = demogen(&["--n", "4", "--segments", "50"]);
     assert!(!ok && stderr.contains("past the source"), "{stderr}");
-    assert_eq!(vm_engine::demogen::zarr::read_dp3(&demos).unwrap().episode_ends.len(), 4, "failed runs leave the last");
+    assert_eq!(vm_engine::demogen::zarr::read_dp3(&demos).unwrap().episode_ends.len(), 2, "failed runs leave the last");
     let (ok, _, stderr) = vm_engine(&["retarget", cap.to_str().unwrap(), "-o", robot.to_str().unwrap()]);
     assert!(!ok && stderr.contains("trajectory.json"), "not a trajectory: {stderr}");
     let (ok, _, stderr) = vm_engine(&["synth", "teapot_pour", "-o", cap.to_str().unwrap()]);

@@ -121,6 +121,10 @@ enum Command {
         /// An even grid (n a square, a fourth power with a target) instead of random draws.
         #[arg(long)]
         grid: bool,
+        /// Placements as any rigid transforms instead: a JSON array of {"object": 4×4 rows,
+        /// "target": 4×4 rows (optional)}, world frame (--n, --range and --grid then unused).
+        #[arg(long, conflicts_with = "grid")]
+        placements: Option<PathBuf>,
         /// Seed of the placements and the clouds.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -885,6 +889,7 @@ fn main() -> anyhow::Result<()> {
             yaw_range_deg,
             target_range,
             grid,
+            placements,
             seed,
             planner,
             actions,
@@ -942,8 +947,11 @@ fn main() -> anyhow::Result<()> {
                 _ => anyhow::bail!("--target-range takes xy_m,yaw_deg"),
             };
             let sampling = if grid { Sampling::Grid } else { Sampling::Random { seed } };
-            let placements =
-                demogen::placements(&source, &object_range, &target_range, n, sampling, &demogen::Table::default())?;
+            let table = demogen::Table::default();
+            let placements = match &placements {
+                Some(path) => demogen::read_placements(path, &source, &table)?,
+                None => demogen::placements(&source, &object_range, &target_range, n, sampling, &table)?,
+            };
             let planner = match planner.as_str() {
                 "linear" => Planner::Linear,
                 "stepped" => Planner::Stepped { vertical_step: 0.015 },

@@ -488,6 +488,73 @@ pub fn placements(
         .collect()
 }
 
+/// One entry of a placements file ([`read_placements`]): row-major 4 × 4 rigid transforms
+/// (world frame, m), the target's optional.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlacementRecord {
+    /// Applied to the grasped object.
+    pub object: [[f64; 4]; 4],
+    /// Applied to the target (identity when absent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target: Option<[[f64; 4]; 4]>,
+}
+
+/// Placements given as any SE(3) transforms: a JSON array of [`PlacementRecord`]s in `path`,
+/// each checked rigid (a rotation to 1e-6, bottom row 0 0 0 1) and, moving the source's pivots,
+/// on `table`. Errors name the file and the entry.
+pub fn read_placements(path: &std::path::Path, source: &Source, table: &Table) -> Result<Vec<Placement>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let records: Vec<PlacementRecord> =
+        serde_json::from_str(&text).map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })?;
+    if records.is_empty() {
+        return Err(Error::Format { path: path.to_path_buf(), message: "no placements".into() });
+    }
+    let (object_pivot, target_pivot) = source.pivots();
+    let rigid = |i: usize, what: &str, rows: &[[f64; 4]; 4]| -> Result<DAffine3> {
+        let fail = |problem: &str| Error::Format {
+            path: path.to_path_buf(),
+            message: format!("placement {i}: {what} {problem}"),
+        };
+        if rows.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(fail("is not finite"));
+        }
+        if rows[3] != [0.0, 0.0, 0.0, 1.0] {
+            return Err(fail("has a bottom row other than 0 0 0 1"));
+        }
+        let pose = crate::geom::affine_from_rows(rows);
+        let gram = pose.matrix3.transpose() * pose.matrix3;
+        if (gram - DMat3::IDENTITY).abs().to_cols_array().iter().any(|v| *v > 1e-6) || pose.matrix3.determinant() < 0.0
+        {
+            return Err(fail("is not a rotation and translation (rigid)"));
+        }
+        Ok(pose)
+    };
+    records
+        .iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let object = rigid(i, "object", &r.object)?;
+            let target = match &r.target {
+                Some(rows) => rigid(i, "target", rows)?,
+                None => DAffine3::IDENTITY,
+            };
+            for (what, pose, pivot) in [("object", &object, Some(object_pivot)), ("target", &target, target_pivot)] {
+                let Some(pivot) = pivot else { continue };
+                let p = pose.transform_point3(pivot);
+                let d = (p.truncate() - table.centre).abs();
+                if d.x > table.half_extent.x || d.y > table.half_extent.y {
+                    return Err(Error::Format {
+                        path: path.to_path_buf(),
+                        message: format!("placement {i} puts the {what} at ({:.3}, {:.3}) m, off the table", p.x, p.y),
+                    });
+                }
+            }
+            Ok(Placement { object, target })
+        })
+        .collect()
+}
+
 /// How motion segments are re-planned.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Planner {
