@@ -389,6 +389,14 @@ impl Default for Table {
     }
 }
 
+impl Table {
+    /// Whether `p` (world, m) stands over the table top.
+    pub fn holds(&self, p: DVec3) -> bool {
+        let d = (p.truncate() - self.centre).abs();
+        d.x <= self.half_extent.x && d.y <= self.half_extent.y
+    }
+}
+
 /// `n` placements of the source's objects drawn from the ranges (`target` ignored without a
 /// target). Errors: `n` = 0, a grid count that is not a square (fourth power with a target), a
 /// range that is not ordered, a placement that puts an object's pivot off `table` (named with
@@ -451,8 +459,7 @@ pub fn placements(
         }
     }
     let on_table = |what: &str, i: usize, p: DVec3| -> Result<()> {
-        let d = (p.truncate() - table.centre).abs();
-        if d.x > table.half_extent.x || d.y > table.half_extent.y {
+        if !table.holds(p) {
             return Err(Error::InvalidValue {
                 what: format!("placement {i} of the {what}"),
                 problem: format!(
@@ -542,8 +549,7 @@ pub fn read_placements(path: &std::path::Path, source: &Source, table: &Table) -
             for (what, pose, pivot) in [("object", &object, Some(object_pivot)), ("target", &target, target_pivot)] {
                 let Some(pivot) = pivot else { continue };
                 let p = pose.transform_point3(pivot);
-                let d = (p.truncate() - table.centre).abs();
-                if d.x > table.half_extent.x || d.y > table.half_extent.y {
+                if !table.holds(p) {
                     return Err(Error::Format {
                         path: path.to_path_buf(),
                         message: format!("placement {i} puts the {what} at ({:.3}, {:.3}) m, off the table", p.x, p.y),
