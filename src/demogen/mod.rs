@@ -262,9 +262,14 @@ impl Source {
         (0..self.model.actuated_len()).filter(|i| !wrist.contains(i)).collect()
     }
 
-    /// The bodies of a cloud slot: 0 the grasped object, 1 the target (if any), then the links.
-    fn link_body(&self, link: usize) -> u32 {
-        (1 + usize::from(self.world_T_target.is_some()) + link) as u32
+    /// Bodies per cloud slot: 0 the grasped object, 1 the target (if any), then the links.
+    pub fn body_points_bodies(&self) -> usize {
+        self.first_link_body() + self.model.links.len()
+    }
+
+    /// The body index of link 0.
+    fn first_link_body(&self) -> usize {
+        1 + usize::from(self.world_T_target.is_some())
     }
 
     /// The cloud's points on their bodies: object points, target points, hand points, in that
@@ -272,8 +277,8 @@ impl Source {
     pub fn body_points(&self) -> Result<BodyPoints> {
         let mut points: Vec<(u32, Vec3)> = self.object_cloud.iter().map(|p| (0, *p)).collect();
         points.extend(self.target_cloud.iter().map(|p| (1, *p)));
-        points.extend(self.hand_points.iter().map(|(link, p)| (self.link_body(*link), *p)));
-        BodyPoints::new(&points, 1 + usize::from(self.world_T_target.is_some()) + self.model.links.len())
+        points.extend(self.hand_points.iter().map(|(link, p)| ((self.first_link_body() + link) as u32, *p)));
+        BodyPoints::new(&points, self.body_points_bodies())
     }
 
     /// Where the grasped and target objects' placements pivot: their positions at frame 0.
@@ -632,7 +637,6 @@ pub fn synthesize(source: &Source, placement: &Placement, planner: Planner) -> D
             wrist[t] = x * source.world_T_wrist[t];
         }
     }
-    let first_motion = source.segments.first().is_some_and(|s| s.kind == SegmentKind::Motion);
     for (i, s) in source.segments.iter().enumerate().filter(|(_, s)| s.kind == SegmentKind::Motion) {
         let (start, end) = (s.frames.start, s.frames.end);
         // From the frame before (the home pose, unedited, for the first) to the frame after.
@@ -655,7 +659,8 @@ pub fn synthesize(source: &Source, placement: &Placement, planner: Planner) -> D
             }
         };
         let across = steps - vertical;
-        let vertical_first = !(i == 0 && first_motion);
+        // Only the first segment (a motion at index 0) is an approach: across, then down.
+        let vertical_first = i != 0;
         for (t, pose) in wrist.iter_mut().enumerate().take(end).skip(start) {
             let k = t - a_frame; // transitions done at frame t
             let f = k as f64 / steps as f64;
@@ -734,9 +739,13 @@ impl Demo {
     /// Per frame the action row of `form` (the last frame's action holds still: its own state,
     /// or a zero step).
     pub fn actions(&self, source: &Source, form: ActionForm) -> Vec<f32> {
+        self.actions_of_states(source, form, &self.states(source))
+    }
+
+    /// [`Demo::actions`] from this demo's `states` ([`Demo::states`]) already computed.
+    fn actions_of_states(&self, source: &Source, form: ActionForm, states: &[f32]) -> Vec<f32> {
         let fingers = source.finger_indices();
         let frames = self.q.len();
-        let states = self.states(source);
         let width = state_width(source);
         let mut out = Vec::with_capacity(frames * action_width(source, form));
         for t in 0..frames {
@@ -771,13 +780,6 @@ impl Demo {
             }
         }
         out
-    }
-}
-
-impl Source {
-    /// Bodies per cloud slot (object, target if any, links).
-    pub fn body_points_bodies(&self) -> usize {
-        1 + usize::from(self.world_T_target.is_some()) + self.model.links.len()
     }
 }
 
@@ -864,7 +866,9 @@ pub fn generate(
                 .par_iter()
                 .map(|p| {
                     let demo = synthesize(source, p, planner);
-                    (demo.body_poses(source), demo.states(source), demo.actions(source, actions))
+                    let states = demo.states(source);
+                    let acts = demo.actions_of_states(source, actions, &states);
+                    (demo.body_poses(source), states, acts)
                 })
                 .collect();
             let poses: Vec<[[f32; 4]; 3]> = synthesised.iter().flat_map(|s| s.0.iter().copied()).collect();

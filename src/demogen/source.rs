@@ -130,8 +130,9 @@ pub fn from_video(
     let hand_points: Vec<(usize, Vec3)> =
         surface.iter().map(|p| (p.link as usize, Vec3::from_array(p.position))).collect();
     let world_T_object = video.world_T_object.clone();
-    // Segments need the hand posed: a first source with one placeholder skill gives the FK.
-    let provisional = Source::new(
+    // Segments need the hand posed: the source is built (and its FK computed) once with one
+    // placeholder skill, then given the segments found (checked by segments_of).
+    let mut source = Source::new(
         model.clone(),
         q,
         world_T_object,
@@ -142,11 +143,7 @@ pub fn from_video(
         vec![Segment::skill(0..video.frames, Anchor::Object)],
         video.fps,
     )?;
-    let segments = segments_of(&provisional, &options.segmentation)?;
-    let Source { model, q, world_T_object, world_T_target, object_cloud, target_cloud, hand_points, fps, .. } =
-        provisional;
-    let source =
-        Source::new(model, q, world_T_object, world_T_target, object_cloud, target_cloud, hand_points, segments, fps)?;
+    source.segments = segments_of(&source, &options.segmentation)?;
     Ok((source, filled))
 }
 
