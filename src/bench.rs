@@ -762,8 +762,12 @@ fn demogen_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchR
     if config.wants("demogen_zarr") {
         // The default (zstd 1), then DP3's own level (3).
         for zstd_level in [1, crate::demogen::zarr::DP3_ZSTD_LEVEL] {
-            let options =
-                demogen::GenerateOptions { planner, actions: ActionForm::Delta { fingers: true }, zstd_level };
+            let options = demogen::GenerateOptions {
+                planner,
+                actions: ActionForm::Delta { fingers: true },
+                zstd_level,
+                task: None,
+            };
             let demo_config =
                 BenchConfig { warmup: 0, min_runs: config.min_runs.min(2), max_runs: 2, ..config.clone() };
             let mut bytes = 0;

@@ -32,6 +32,7 @@
 //! | [`geom`] | triangle meshes (OBJ, STL, PLY, glTF/GLB, primitives), surface sampling, SE(3) |
 //! | [`robot`] | URDF hands: kinematic model, FK, Jacobians, surface points, bundled hands; the Levenberg–Marquardt IK recon and retarget share ([`robot::ik`]) |
 //! | [`human`] | the 21-keypoint human hand skeleton with a capsule surface |
+//! | [`task`] | task success tests as data (pour, inside, near, turned), stated by scenes, checked on demos and rollouts |
 //! | [`capture`] | capture bundles: manifest, perception-output loaders, checks, pictures |
 //! | [`synth`] | synthetic captures with ground truth from scene specs |
 //! | [`recon`] | capture → hand–object trajectory ([`recon::Trajectory`]: hand depth, object scale and pose, gravity, segments) |
@@ -39,14 +40,14 @@
 //! | [`contactopt`] | ContactOpt grasp refinement (contact and penetration terms, Adam, restarts; [`contactopt::RefinedTrajectory`]) |
 //! | [`sim`] | batched grasp disturbance checks (hand holds object, pushes, protocols as data); grasps from videos placed to start clear and settle ([`sim::video`]); the video-to-grasp chain evaluation ([`sim::chain`]) |
 //! | [`dro`] | DRO grasp synthesis: robot cloud, link rigid fits and the joint fit after multilateration, DRO's initial configuration |
-//! | [`demogen`] | DemoGen: one manipulation → many demos for new object placements (SE(3)), edited clouds, DP3 zarr |
+//! | [`demogen`] | DemoGen: one manipulation → many demos for new object placements (SE(3)), edited clouds, DP3 zarr; the seven task scenes through the chain ([`demogen::scenes`]) |
 //! | [`linalg`] | small dense solvers (Cholesky, symmetric eigen, box-limited quadratic programs) |
 //! | [`io`] | atomic output files, PLY point clouds, PNG, `.npy`, OBJ |
 //! | [`mod@bench`] | the measurements behind `vm-engine bench` |
 //! | [`rng`] | the seeded generator every random draw comes from |
 //!
 //! Modules import only leftward in the data flow (error, rng, linalg, gpu, geom, io, robot,
-//! kernels, human, capture, synth, recon, retarget, contactopt, sim, dro, demogen, bench; checked by
+//! kernels, human, task, capture, synth, recon, retarget, contactopt, sim, dro, demogen, bench; checked by
 //! `kernels-tests/layers.rs`). The folders stages hand each other are typed values with `read` /
 //! `write`, documented in `docs/formats.md`.
 //!
@@ -85,6 +86,7 @@ pub mod rng;
 pub mod robot;
 pub mod sim;
 pub mod synth;
+pub mod task;
 
 #[cfg(feature = "learn")]
 pub use burn;

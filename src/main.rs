@@ -96,7 +96,8 @@ enum Command {
         /// Bundled hand name or hand.toml (the one retargeted onto).
         #[arg(long, default_value = "leap")]
         hand: String,
-        /// A target object (bundled name or mesh file) for two-object tasks.
+        /// A target object (bundled name or mesh file) for two-object tasks (default: the
+        /// trajectory's reconstructed target, if it has one).
         #[arg(long)]
         target: Option<String>,
         /// Where the target stands: x,y (m) and optionally its turn about gravity (degrees).
@@ -143,6 +144,11 @@ enum Command {
         /// Also write a PNG contact sheet of the first demos (rows) at a few frames (columns).
         #[arg(long)]
         strip: Option<PathBuf>,
+        /// The task's success tests: a task TOML (in the trajectory's mesh frames) or the
+        /// synthetic capture the trajectory was reconstructed from (its scene's task). Checked
+        /// on the source and on every demo, and stored in the zarr's attributes.
+        #[arg(long)]
+        task: Option<PathBuf>,
         /// Output zarr folder.
         #[arg(short, long)]
         output: PathBuf,
@@ -284,6 +290,22 @@ enum EvalCommand {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// The seven task scenes (or those named) through synth → reconstruct → retarget →
+    /// DemoGen source; prints per scene whether its task is done on the source and not done
+    /// with the target moved 10 cm, and the target's reconstruction error.
+    Tasks {
+        /// Only these scenes (bundled names or scene files with a [task]).
+        scenes: Vec<String>,
+        /// Bundled hand name or hand.toml.
+        #[arg(long, default_value = "leap")]
+        hand: String,
+        /// Folder for the captures, trajectories and robot trajectories (kept).
+        #[arg(long, default_value = "target/eval-tasks")]
+        work: PathBuf,
+        /// Also write the rows as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Synthesize every bundled scene (or those named), reconstruct it and print errors
     /// against its truth, with medians over scenes.
     Recon {
@@ -295,6 +317,10 @@ enum EvalCommand {
         /// Also write the rows as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Reconstruction options as JSON (the `options` of a trajectory.json; missing fields
+        /// take their defaults).
+        #[arg(long)]
+        options: Option<PathBuf>,
     },
     /// Retarget smooth synthetic human motion (and the truth joints of synthesized captures in
     /// --captures) onto the bundled hands; print per-finger keypoint errors, limit violations and
@@ -603,12 +629,47 @@ fn main() -> anyhow::Result<()> {
                 started.elapsed().as_secs_f64(),
                 output.display()
             );
+            if let Some(target) = &trajectory.target {
+                let at = target.world_T_target().translation;
+                println!(
+                    "target {}: scale {:.4} m/unit, at {:.3}, {:.3}, {:.3} m, IoU {:.2}, depth residual {:.1} mm",
+                    target.mesh_file,
+                    target.scale,
+                    at.x,
+                    at.y,
+                    at.z,
+                    target.iou,
+                    1e3 * target.depth_residual
+                );
+            }
             Ok(())
         }
-        Command::Eval { command: EvalCommand::Recon { scenes, work, json } } => {
+        Command::Eval { command: EvalCommand::Tasks { scenes, hand, work, json } } => {
+            let backend = Backend::select(choice)?.backend;
+            let scenes = vm_engine::synth::Scene::find_each(&scenes, vm_engine::synth::Scene::bundled_tasks)?;
+            let rows = vm_engine::demogen::scenes::evaluate_all(&backend, &scenes, &hand, &work, |row| {
+                eprintln!(
+                    "{}: source {} ({}), {:.1} s",
+                    row.scene,
+                    if row.source_done { "done" } else { "NOT done" },
+                    row.measured.join("; "),
+                    row.seconds
+                )
+            })?;
+            print!("{}", vm_engine::demogen::scenes::table(&rows));
+            if let Some(path) = json {
+                vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&rows)?.as_bytes())?;
+            }
+            Ok(())
+        }
+        Command::Eval { command: EvalCommand::Recon { scenes, work, json, options } } => {
             let backend = Backend::select(choice)?.backend;
             let scenes = vm_engine::synth::Scene::find_each(&scenes, vm_engine::synth::Scene::bundled)?;
-            let rows = vm_engine::recon::eval::eval_scenes(&backend, &scenes, &work, &Default::default())?;
+            let options = match &options {
+                Some(path) => vm_engine::recon::ReconOptions::load(path)?,
+                None => Default::default(),
+            };
+            let rows = vm_engine::recon::eval::eval_scenes(&backend, &scenes, &work, &options)?;
             print!("{}", vm_engine::recon::eval::format_table(&rows));
             if let Some(path) = json {
                 vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&rows)?.as_bytes())?;
@@ -896,6 +957,7 @@ fn main() -> anyhow::Result<()> {
             points,
             zstd_level,
             strip,
+            task,
             output,
         } => {
             use vm_engine::demogen::{self, ActionForm, PlacementRange, Planner, Sampling, source};
@@ -916,6 +978,14 @@ fn main() -> anyhow::Result<()> {
                         )) * vm_engine::glam::DAffine3::from_rotation_z(at[2].to_radians()),
                     })
                 }
+                None => video
+                    .target
+                    .as_ref()
+                    .map(|t| source::TargetObject { mesh: t.mesh.clone(), world_T_target: t.world_T_target() }),
+            };
+            let task = match &task {
+                Some(path) if path.is_dir() => Some(demogen::task::Task::for_capture(path, &video)?),
+                Some(path) => Some(demogen::task::Task::load(path)?),
                 None => None,
             };
             let [object_points, target_points, hand_points] = points[..] else {
@@ -966,9 +1036,19 @@ fn main() -> anyhow::Result<()> {
             let segments_text: Vec<String> =
                 source.segments.iter().map(|s| format!("{:?} {}..{}", s.kind, s.frames.start, s.frames.end)).collect();
             eprintln!("{}: segments {}", trajectory.display(), segments_text.join(", "));
+            if let (Some(task), Some(target_pose)) = (&task, source.world_T_target) {
+                let (done, verdicts) = task.check(&source.world_T_object, &target_pose)?;
+                let measured: Vec<&str> = verdicts.iter().map(|v| v.measured.as_str()).collect();
+                eprintln!(
+                    "task {:?} on the source: {} ({})",
+                    task.name,
+                    if done { "done" } else { "NOT done" },
+                    measured.join("; ")
+                );
+            }
             let (backend, reason) = Backend::select_for_lockstep(choice)?;
             let started = std::time::Instant::now();
-            let options = demogen::GenerateOptions { planner, actions, zstd_level };
+            let options = demogen::GenerateOptions { planner, actions, zstd_level, task };
             let report = demogen::generate(&backend, &source, &placements, &options, &output, |done, total| {
                 use std::io::Write;
                 eprint!("\rdemos {done}/{total}");
@@ -982,6 +1062,9 @@ fn main() -> anyhow::Result<()> {
                     placements.iter().take(4).map(|p| demogen::synthesize(&source, p, planner)).collect();
                 demogen::strip_png(&source, &shown, 5, path)?;
                 eprintln!("strip of {} demos -> {}", shown.len(), path.display());
+            }
+            if let Some(successes) = report.task_successes {
+                println!("task done in {successes} of {} demos", report.demos);
             }
             println!(
                 "{} demos × {} frames, {} points, state {} / action {} wide in {:.2} s (poses {:.2} s, clouds {:.2} s on {reason}, zarr {:.2} s) -> {}",

@@ -22,12 +22,16 @@
 //! mass = 0.35              # optional, kilograms
 //! category = "bottle"      # optional
 //!
+//! [target]                 # optional: the static second object of a task (the bowl poured into)
+//! mesh = "target.obj"      # as [object]: unknown scale and frame; size_hint, mass, category too
+//!
 //! [files]                  # per-frame paths; {frame} is the frame number, zero-padded to 5 digits
 //! depth = "depth/{frame}.npy"        # H × W float32 metres (MoGe-2 style); 0 or NaN = invalid
 //! object_mask = "mask/{frame}.png"   # SAM2 mask: nonzero = object
 //! hand = "hand/{frame}.json"         # hand outputs, see below
 //! rgb = "rgb/{frame}.png"            # optional
 //! hand_mask = "hand_mask/{frame}.png" # optional
+//! target_mask = "target_mask/{frame}.png" # with a [target]: its SAM2 mask
 //! ```
 //!
 //! Hand files hold `{"hands": [...]}`. HaMeR entries: `is_right`, `global_orient` (3×3),
@@ -143,6 +147,9 @@ pub struct FileSpec {
     /// Hand mask PNG.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub hand_mask: Option<String>,
+    /// Target object mask PNG (captures with a `[target]`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_mask: Option<String>,
 }
 
 /// `capture.toml`.
@@ -169,8 +176,12 @@ pub struct Manifest {
     pub gravity_cam: Option<[f64; 3]>,
     /// The hand.
     pub hand: HandSpec,
-    /// The object.
+    /// The grasped object.
     pub object: ObjectSpec,
+    /// The static target object of a two-object task (the bowl poured into), if any: its mesh
+    /// (unknown scale, like the object's) and, in `[files]`, `target_mask`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target: Option<ObjectSpec>,
     /// Per-frame files.
     pub files: FileSpec,
 }
@@ -345,6 +356,18 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
             && !(v.is_finite() && v > 0.0)
         {
             return fail(format!("object.{name} {v} must be positive"));
+        }
+    }
+    if let Some(target) = &manifest.target {
+        if manifest.files.target_mask.is_none() {
+            return fail("a [target] needs files.target_mask (its masks)".into());
+        }
+        for (name, value) in [("size_hint", target.size_hint), ("mass", target.mass)] {
+            if let Some(v) = value
+                && !(v.is_finite() && v > 0.0)
+            {
+                return fail(format!("target.{name} {v} must be positive"));
+            }
         }
     }
     Ok(manifest)

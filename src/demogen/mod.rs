@@ -32,6 +32,7 @@
 //! Modules: [`source`] builds a [`Source`] from a reconstructed and retargeted video; [`task`]
 //! holds the tasks' success tests as data; [`zarr`] writes and reads DP3's zarr layout.
 
+pub mod scenes;
 pub mod source;
 pub mod task;
 #[cfg(test)]
@@ -281,6 +282,14 @@ impl Source {
         BodyPoints::new(&points, self.body_points_bodies())
     }
 
+    /// Whether the grasped object moves with its target: with a target, when no skill is
+    /// anchored to the object (it rests in the target until it is moved there, as a drawer in
+    /// its cabinet). Its placement is then the target's.
+    pub fn object_follows_target(&self) -> bool {
+        self.world_T_target.is_some()
+            && !self.segments.iter().any(|s| s.kind == SegmentKind::Skill && s.anchor == Anchor::Object)
+    }
+
     /// Where the grasped and target objects' placements pivot: their positions at frame 0.
     pub fn pivots(&self) -> (DVec3, Option<DVec3>) {
         (self.world_T_object[0].translation, self.world_T_target.map(|t| t.translation))
@@ -480,13 +489,11 @@ pub fn placements(
         }
         Ok(())
     };
+    let follows = source.object_follows_target();
     fractions
         .into_iter()
         .enumerate()
         .map(|(i, (fo, ft))| {
-            let (to, yo) = lerp(object, fo);
-            let placed_object = Placement::about(object_pivot, to, yo);
-            on_table("object", i, placed_object.transform_point3(object_pivot))?;
             let placed_target = if with_target {
                 let (tt, yt) = lerp(target, ft);
                 let t = Placement::about(target_pivot, tt, yt);
@@ -495,6 +502,13 @@ pub fn placements(
             } else {
                 DAffine3::IDENTITY
             };
+            let placed_object = if follows {
+                placed_target
+            } else {
+                let (to, yo) = lerp(object, fo);
+                Placement::about(object_pivot, to, yo)
+            };
+            on_table("object", i, placed_object.transform_point3(object_pivot))?;
             Ok(Placement { object: placed_object, target: placed_target })
         })
         .collect()
@@ -528,19 +542,10 @@ pub fn read_placements(path: &std::path::Path, source: &Source, table: &Table) -
             path: path.to_path_buf(),
             message: format!("placement {i}: {what} {problem}"),
         };
-        if rows.iter().flatten().any(|v| !v.is_finite()) {
-            return Err(fail("is not finite"));
+        if let Some(problem) = crate::geom::rigid_problem(rows, 1e-6) {
+            return Err(fail(problem));
         }
-        if rows[3] != [0.0, 0.0, 0.0, 1.0] {
-            return Err(fail("has a bottom row other than 0 0 0 1"));
-        }
-        let pose = crate::geom::affine_from_rows(rows);
-        let gram = pose.matrix3.transpose() * pose.matrix3;
-        if (gram - DMat3::IDENTITY).abs().to_cols_array().iter().any(|v| *v > 1e-6) || pose.matrix3.determinant() < 0.0
-        {
-            return Err(fail("is not a rotation and translation (rigid)"));
-        }
-        Ok(pose)
+        Ok(crate::geom::affine_from_rows(rows))
     };
     records
         .iter()
@@ -551,6 +556,14 @@ pub fn read_placements(path: &std::path::Path, source: &Source, table: &Table) -
                 Some(rows) => rigid(i, "target", rows)?,
                 None => DAffine3::IDENTITY,
             };
+            if source.object_follows_target() && !object.abs_diff_eq(target, 1e-9) {
+                return Err(Error::Format {
+                    path: path.to_path_buf(),
+                    message: format!(
+                        "placement {i}: the object moves with its target in this source; give both the same transform"
+                    ),
+                });
+            }
             for (what, pose, pivot) in [("object", &object, Some(object_pivot)), ("target", &target, target_pivot)] {
                 let Some(pivot) = pivot else { continue };
                 let p = pose.transform_point3(pivot);
@@ -798,13 +811,15 @@ pub struct GenerateReport {
     pub action_width: usize,
     /// Seconds synthesising poses, placing points (the kernel) and writing.
     pub seconds: [f64; 3],
+    /// Demos whose final state passes the task's success tests (with a task).
+    pub task_successes: Option<usize>,
 }
 
 /// Cloud bytes per kernel call: demos are synthesised and placed in batches of this much output.
 const BATCH_BYTES: usize = 48 << 20;
 
 /// How [`generate`] synthesises and writes.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct GenerateOptions {
     /// Motion re-planning.
     pub planner: Planner,
@@ -812,6 +827,9 @@ pub struct GenerateOptions {
     pub actions: ActionForm,
     /// zstd level of the zarr chunks (see [`zarr::Dp3Shape::zstd_level`]).
     pub zstd_level: u8,
+    /// The task: checked on every demo (counted in the report) and written into the zarr
+    /// root's attributes (`.zattrs`, key `vm_engine_task`) for the rollout evaluation.
+    pub task: Option<task::Task>,
 }
 
 impl Default for GenerateOptions {
@@ -821,6 +839,7 @@ impl Default for GenerateOptions {
             planner: Planner::Stepped { vertical_step: 0.015 },
             actions: ActionForm::Delta { fingers: true },
             zstd_level: 1,
+            task: None,
         }
     }
 }
@@ -841,7 +860,18 @@ pub fn generate(
     if placements.is_empty() {
         return Err(Error::Empty { what: "DemoGen placements".into() });
     }
-    let GenerateOptions { planner, actions, zstd_level } = *options;
+    let GenerateOptions { planner, actions, zstd_level, ref task } = *options;
+    let task_target = match (task, source.world_T_target) {
+        (Some(task), Some(target)) => Some((task, target)),
+        (Some(task), None) => {
+            return Err(Error::InvalidValue {
+                what: format!("task {:?}", task.name),
+                problem: "the source has no target object to check it against".into(),
+            });
+        }
+        (None, _) => None,
+    };
+    let mut successes = 0usize;
     let points = source.body_points()?;
     let frames = source.frames();
     let shape = zarr::Dp3Shape {
@@ -861,16 +891,21 @@ pub fn generate(
         for (b, chunk) in placements.chunks(batch).enumerate() {
             let started = std::time::Instant::now();
             // Per demo: body poses (frames × bodies), states, actions.
-            type Synthesised = (Vec<[[f32; 4]; 3]>, Vec<f32>, Vec<f32>);
+            type Synthesised = (Vec<[[f32; 4]; 3]>, Vec<f32>, Vec<f32>, bool);
             let synthesised: Vec<Synthesised> = chunk
                 .par_iter()
                 .map(|p| {
                     let demo = synthesize(source, p, planner);
                     let states = demo.states(source);
                     let acts = demo.actions_of_states(source, actions, &states);
-                    (demo.body_poses(source), states, acts)
+                    let done = match (&task_target, demo.world_T_target) {
+                        (Some((task, _)), Some(target)) => task.check(&demo.world_T_object, &target)?.0,
+                        _ => false,
+                    };
+                    Ok((demo.body_poses(source), states, acts, done))
                 })
-                .collect();
+                .collect::<Result<_>>()?;
+            successes += synthesised.iter().filter(|s| s.3).count();
             let poses: Vec<[[f32; 4]; 3]> = synthesised.iter().flat_map(|s| s.0.iter().copied()).collect();
             seconds[0] += started.elapsed().as_secs_f64();
             let started = std::time::Instant::now();
@@ -878,7 +913,7 @@ pub fn generate(
             seconds[1] += started.elapsed().as_secs_f64();
             let started = std::time::Instant::now();
             let cloud_len = frames * points.len() * 3;
-            for (d, (_, states, acts)) in synthesised.iter().enumerate() {
+            for (d, (_, states, acts, _)) in synthesised.iter().enumerate() {
                 writer.push_episode(&clouds[d * cloud_len..(d + 1) * cloud_len], states, acts)?;
             }
             seconds[2] += started.elapsed().as_secs_f64();
@@ -886,6 +921,13 @@ pub fn generate(
         }
         let started = std::time::Instant::now();
         writer.finish()?;
+        if let Some(task) = task {
+            let attributes = serde_json::json!({ "vm_engine_task": task });
+            let path = folder.join(".zattrs");
+            let text = serde_json::to_string_pretty(&attributes)
+                .map_err(|e| Error::Format { path: path.clone(), message: e.to_string() })?;
+            crate::io::write_atomically(&path, text.as_bytes())?;
+        }
         seconds[2] += started.elapsed().as_secs_f64();
         Ok(())
     })?;
@@ -896,6 +938,7 @@ pub fn generate(
         state_width: shape.state,
         action_width: shape.action,
         seconds,
+        task_successes: task.as_ref().map(|_| successes),
     })
 }
 

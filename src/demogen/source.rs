@@ -22,12 +22,15 @@ pub struct TargetObject {
 #[derive(Clone, Debug, PartialEq)]
 pub enum Segmentation {
     /// DemoGen's parsing frames: `[skill-1 start]` for one object, `[skill-1 start, motion-2
-    /// start, skill-2 start]` with a target.
+    /// start, skill-2 start]` with a target, or `[skill start]` with a target for an object that
+    /// moves with its target (one skill anchored to the target: a drawer in its cabinet).
     Frames(Vec<usize>),
     /// From distances, as DemoGen's automatic parsing: skill 1 starts when a hand point comes
     /// within `contact` (m) of the object's cloud; with a target, motion 2 (the carry) starts
     /// when the object has moved `carry` (m) from where it stood, and skill 2 when the object's
-    /// cloud comes within `near_target` (m) of the target's.
+    /// cloud comes (back) within `near_target` (m) of the target's. An object within
+    /// `near_target` of the target from its rest until the carry (it rests in it) moves with
+    /// the target: one skill, anchored to the target, from the contact on.
     Distances {
         /// Hand–object distance that starts the first skill, m.
         contact: f64,
@@ -184,23 +187,41 @@ pub fn segments_of(source: &Source, segmentation: &Segmentation) -> Result<Vec<S
                 let target_pose = source.world_T_target.expect("with a target");
                 let target: Vec<Vec3> =
                     source.target_cloud.iter().map(|p| target_pose.transform_point3(p.as_dvec3()).as_vec3()).collect();
-                let s2 = (m2..frames).find(|&t| f64::from(closest(&object_at(t), &target)) < *near_target).ok_or_else(
-                    || not_found(format!("the object never comes within {:.0} mm of the target", 1e3 * near_target)),
-                )?;
-                vec![s1, m2, s2]
+                let near = |t: usize| f64::from(closest(&object_at(t), &target)) < *near_target;
+                if (0..=m2).all(near) {
+                    // The object rests at its target until it moves there (a drawer pushed
+                    // into its cabinet): one skill on the target from the contact on.
+                    vec![s1]
+                } else {
+                    // The carry ends where the object comes (back) near the target.
+                    let s2 = (m2 + 1..frames)
+                        .find(|&t| near(t) && !near(t - 1))
+                        .or_else(|| (m2 + 1..frames).find(|&t| near(t)))
+                        .ok_or_else(|| {
+                            not_found(format!(
+                                "the object never comes within {:.0} mm of the target",
+                                1e3 * near_target
+                            ))
+                        })?;
+                    vec![s1, m2, s2]
+                }
             } else {
                 vec![s1]
             }
         }
     };
-    let expected = if with_target { 3 } else { 1 };
-    if boundaries.len() != expected {
+    let expected = if with_target { [1, 3].contains(&boundaries.len()) } else { boundaries.len() == 1 };
+    if !expected {
         return Err(Error::InvalidValue {
             what: "DemoGen segment frames".into(),
             problem: format!(
-                "{} given; {expected} expected ({})",
+                "{} given; expected {}",
                 boundaries.len(),
-                if with_target { "skill-1 start, motion-2 start, skill-2 start" } else { "skill-1 start" }
+                if with_target {
+                    "skill-1 start, motion-2 start, skill-2 start (or a skill start alone: the object moves with its target)"
+                } else {
+                    "skill-1 start"
+                }
             ),
         });
     }
@@ -220,10 +241,12 @@ pub fn segments_of(source: &Source, segmentation: &Segmentation) -> Result<Vec<S
     if boundaries[0] > 0 {
         segments.push(Segment::motion(0..boundaries[0]));
     }
-    if with_target {
+    if with_target && boundaries.len() == 3 {
         segments.push(Segment::skill(boundaries[0]..boundaries[1], Anchor::Object));
         segments.push(Segment::motion(boundaries[1]..boundaries[2]));
         segments.push(Segment::skill(boundaries[2]..frames, Anchor::Target));
+    } else if with_target {
+        segments.push(Segment::skill(boundaries[0]..frames, Anchor::Target));
     } else {
         segments.push(Segment::skill(boundaries[0]..frames, Anchor::Object));
     }

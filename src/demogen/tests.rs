@@ -259,7 +259,7 @@ fn the_zarr_has_dp3s_keys_shapes_and_dtypes_for_our_reader_and_for_python_zarr()
     )
     .unwrap();
     let form = ActionForm::Delta { fingers: false };
-    let options = GenerateOptions { planner: Planner::Linear, actions: form, zstd_level: 3 };
+    let options = GenerateOptions { planner: Planner::Linear, actions: form, zstd_level: 3, task: None };
     let report = generate(&crate::Backend::Cpu, &source, &placements, &options, &output, |_, _| {}).unwrap();
     assert_eq!((report.demos, report.frames, report.points), (3, FRAMES, 556));
     let read = zarr::read_dp3(&output).unwrap();
@@ -397,26 +397,30 @@ fn success_tests_judge_final_states_and_parse_from_toml() {
     assert!(toml::from_str::<Task>("[[success]]\nkind = \"levitate\"\n").is_err());
 }
 
-#[test]
-fn a_task_done_in_the_source_is_done_in_every_synthesised_demo_and_not_with_the_target_moved() {
-    use task::SuccessTest;
-    let source = source(true);
+/// Tests the example source's own end state passes: the object within 1 cm of where it ended
+/// relative to the target, and its spout (the top of its 15 cm cloud) within 2 cm over the place
+/// the source poured into, tilted past 60° (the example pours at 69°).
+fn example_end_tests(source: &Source) -> Vec<task::SuccessTest> {
     let target = source.world_T_target.unwrap();
     let last = *source.world_T_object.last().unwrap();
-    // The source's own end state: the object within 1 cm of where it ended relative to the
-    // target, and its spout (the top of its 15 cm cloud) within 2 cm over the place the source
-    // poured into, tilted past 60° (the example pours at 69°).
     let end = (target.inverse() * last).translation;
     let poured_at = target.inverse().transform_point3(last.transform_point3(DVec3::new(0.0, 0.0, 0.15)));
-    let tests = vec![
-        SuccessTest::Near { point: [0.0; 3], target_point: end.to_array(), distance: 0.01 },
-        SuccessTest::Pour {
+    vec![
+        task::SuccessTest::Near { point: [0.0; 3], target_point: end.to_array(), distance: 0.01 },
+        task::SuccessTest::Pour {
             spout: [0.0, 0.0, 0.15],
             opening: [poured_at.x, poured_at.y, 0.0],
             radius: 0.02,
             min_tilt_deg: 60.0,
         },
-    ];
+    ]
+}
+
+#[test]
+fn a_task_done_in_the_source_is_done_in_every_synthesised_demo_and_not_with_the_target_moved() {
+    let source = source(true);
+    let target = source.world_T_target.unwrap();
+    let tests = example_end_tests(&source);
     let (ok, verdicts) = task::check_all(&tests, &source.world_T_object, &target).unwrap();
     assert!(ok, "{verdicts:?}");
     let range = PlacementRange::square(0.08, 0.5);
@@ -427,4 +431,83 @@ fn a_task_done_in_the_source_is_done_in_every_synthesised_demo_and_not_with_the_
     }
     let moved = DAffine3::from_translation(DVec3::new(0.1, 0.0, 0.0)) * target;
     assert!(!task::check_all(&tests, &source.world_T_object, &moved).unwrap().0);
+}
+
+#[test]
+fn a_task_stated_in_other_frames_checks_the_same_and_travels_in_the_zarr() {
+    use crate::geom::pose_rows;
+    let source = source(true);
+    let target = source.world_T_target.unwrap();
+    let tests = example_end_tests(&source);
+    // The tests' frames turned and offset from the meshes' whose poses an episode gives.
+    let mesh_T_object = DAffine3::from_rotation_translation(DQuat::from_rotation_x(0.7), DVec3::new(0.01, -0.02, 0.03));
+    let mesh_T_target = DAffine3::from_rotation_translation(DQuat::from_rotation_z(-1.1), DVec3::new(0.05, 0.0, -0.01));
+    let task = task::Task {
+        name: "pour".into(),
+        success: tests.clone(),
+        mesh_t_object: pose_rows(&mesh_T_object),
+        mesh_t_target: pose_rows(&mesh_T_target),
+    };
+    let mesh_poses: Vec<DAffine3> = source.world_T_object.iter().map(|p| *p * mesh_T_object.inverse()).collect();
+    let target_mesh = target * mesh_T_target.inverse();
+    let (ok, verdicts) = task.check(&mesh_poses, &target_mesh).unwrap();
+    assert!(ok, "{verdicts:?}");
+    // The same tests taken in the meshes' frames judge another state.
+    let plain = task::Task { mesh_t_object: pose_rows(&DAffine3::IDENTITY), ..task.clone() };
+    assert!(!plain.check(&mesh_poses, &target_mesh).unwrap().0);
+    let tilted = task::Task {
+        mesh_t_object: [[1.0, 0.0, 0.0, 0.0], [0.0, 2.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+        ..task.clone()
+    };
+    assert!(tilted.validate().unwrap_err().to_string().contains("rigid"));
+
+    // Generated with the task (in the source's frames): every demo does it, and the zarr keeps it.
+    let dir = std::env::temp_dir().join(format!("vm-demogen-task-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let output = dir.join("demos.zarr");
+    let range = PlacementRange::square(0.05, 0.3);
+    let chosen = placements(&source, &range, &range, 4, Sampling::Random { seed: 5 }, &Table::default()).unwrap();
+    let options = GenerateOptions {
+        task: Some(task::Task {
+            name: "pour".into(),
+            success: tests,
+            mesh_t_object: pose_rows(&DAffine3::IDENTITY),
+            mesh_t_target: pose_rows(&DAffine3::IDENTITY),
+        }),
+        ..Default::default()
+    };
+    let report = generate(&crate::Backend::Cpu, &source, &chosen, &options, &output, |_, _| {}).unwrap();
+    assert_eq!(report.task_successes, Some(4));
+    assert_eq!(zarr::read_task(&output).unwrap(), options.task);
+    // As a task file.
+    let file = dir.join("task.toml");
+    std::fs::write(&file, toml::to_string(options.task.as_ref().unwrap()).unwrap()).unwrap();
+    assert_eq!(task::Task::load(&file).unwrap(), *options.task.as_ref().unwrap());
+    std::fs::write(&file, "name = \"empty\"\nsuccess = []\n").unwrap();
+    assert!(task::Task::load(&file).unwrap_err().to_string().contains("success tests"));
+    // Without a target there is nothing to check it against.
+    let alone = super::example_source(FRAMES, [64, 0, 64], false).unwrap();
+    let one = placements(&alone, &range, &range, 1, Sampling::Random { seed: 5 }, &Table::default()).unwrap();
+    let e = generate(&crate::Backend::Cpu, &alone, &one, &options, &dir.join("alone.zarr"), |_, _| {}).unwrap_err();
+    assert!(e.to_string().contains("no target"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The seven task scenes through synth → reconstruct → retarget → source: each task is done on
+/// the source from the reconstructed video and not done with its target moved 10 cm.
+#[test]
+fn every_task_scene_is_done_on_its_reconstructed_source_and_not_with_the_target_moved() {
+    let scenes = crate::synth::Scene::bundled_tasks().unwrap();
+    let work = std::env::temp_dir().join(format!("vm-task-scenes-{}", std::process::id()));
+    let rows = scenes::evaluate_all(&crate::Backend::Cpu, &scenes, "leap", &work, |row| {
+        eprintln!("{} {:.1} s: {:?}", row.scene, row.seconds, row.measured)
+    })
+    .unwrap();
+    let table = scenes::table(&rows);
+    eprintln!("{table}");
+    assert_eq!(rows.len(), 7);
+    for row in &rows {
+        assert!(row.passes(), "{}\n{table}", row.scene);
+    }
+    std::fs::remove_dir_all(&work).ok();
 }

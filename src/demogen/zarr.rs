@@ -411,3 +411,20 @@ pub fn read_dp3(path: &Path) -> Result<Dp3Dataset> {
         episode_ends,
     })
 }
+
+/// The task [`super::generate`] wrote into the zarr root's attributes (`.zattrs`, key
+/// `vm_engine_task`), or `None` when there is none (a dataset written without a task, or by
+/// DP3 or DemoGen). Errors name the file: malformed JSON, an invalid task.
+pub fn read_task(folder: &Path) -> Result<Option<super::task::Task>> {
+    let path = folder.join(".zattrs");
+    if !path.exists() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+    let bad = |message: String| Error::Format { path: path.clone(), message };
+    let attributes: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+    let Some(value) = attributes.get("vm_engine_task") else { return Ok(None) };
+    let task: super::task::Task = serde_json::from_value(value.clone()).map_err(|e| bad(e.to_string()))?;
+    task.validate().map_err(|e| bad(e.to_string()))?;
+    Ok(Some(task))
+}

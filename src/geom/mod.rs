@@ -88,6 +88,25 @@ pub fn affine_from_rows(rows: &[[f64; 4]; 4]) -> DAffine3 {
     DAffine3 { matrix3: glam::DMat3::from_cols(column(0), column(1), column(2)), translation: column(3) }
 }
 
+/// What keeps row-major `rows` from being a rigid transform (rotation and translation, the
+/// rotation orthonormal to `tolerance` with determinant +1), or `None` when it is one.
+pub fn rigid_problem(rows: &[[f64; 4]; 4], tolerance: f64) -> Option<&'static str> {
+    if rows.iter().flatten().any(|v| !v.is_finite()) {
+        return Some("is not finite");
+    }
+    if rows[3] != [0.0, 0.0, 0.0, 1.0] {
+        return Some("has a bottom row other than 0 0 0 1");
+    }
+    let pose = affine_from_rows(rows);
+    let gram = pose.matrix3.transpose() * pose.matrix3;
+    if (gram - glam::DMat3::IDENTITY).abs().to_cols_array().iter().any(|v| *v > tolerance)
+        || pose.matrix3.determinant() < 0.0
+    {
+        return Some("is not a rotation and translation (rigid)");
+    }
+    None
+}
+
 /// The rigid pose of a row-major 4 × 4 matrix (rotation re-orthonormalised through a quaternion).
 pub fn pose_from_rows(rows: &[[f64; 4]; 4]) -> DAffine3 {
     let m = glam::DMat3::from_cols(

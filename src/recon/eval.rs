@@ -215,5 +215,21 @@ pub fn truth_trajectory(dir: &Path) -> Result<super::Trajectory> {
         hand_q: vec![None; frame_count],
         world_T_object,
         object_mesh: mesh.transformed(glam::Vec3::splat(scale as f32), &glam::DAffine3::IDENTITY),
+        target: match (&truth.target, &manifest.target) {
+            (Some(t), Some(spec)) => {
+                let target_mesh = crate::geom::TriMesh::load(&dir.join(&spec.mesh))?;
+                let world_T_mesh =
+                    crate::geom::pose_from_rows(&t.world_t_target) * crate::geom::pose_from_rows(&t.target_t_mesh);
+                Some(super::trajectory::TargetFit {
+                    mesh_file: spec.mesh.clone(),
+                    scale: t.mesh_scale,
+                    iou: 1.0,
+                    depth_residual: 0.0,
+                    world_t_target: crate::geom::pose_rows(&world_T_mesh),
+                    mesh: target_mesh.transformed(glam::Vec3::splat(t.mesh_scale as f32), &glam::DAffine3::IDENTITY),
+                })
+            }
+            _ => None,
+        },
     })
 }

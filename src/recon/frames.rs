@@ -26,6 +26,9 @@ pub struct Frame {
     pub object_mask: Vec<bool>,
     /// Hand mask, if the capture has one.
     pub hand_mask: Option<Vec<bool>>,
+    /// Mask of the other known object (the target of a two-object task; when fitting the
+    /// target, the grasped object): it may hide parts of this frame's object.
+    pub other_mask: Option<Vec<bool>>,
     /// The followed hand, if detected.
     pub hand: Option<HandObservation>,
     /// What is missing or unusable in this frame (the frame is flagged, not dropped).
@@ -41,6 +44,31 @@ fn read_mask(path: &Path, width: usize, height: usize) -> Result<Vec<bool>> {
         });
     }
     Ok(image.data.chunks(image.channels as usize).map(|p| p.iter().take(3).any(|&c| c > 0)).collect())
+}
+
+impl Frame {
+    /// Pixels where something known stands in front of or beside the object: the hand and the
+    /// other object (`None`: neither mask exists).
+    pub fn occluders(&self) -> Option<Vec<bool>> {
+        match (&self.hand_mask, &self.other_mask) {
+            (Some(a), Some(b)) => Some(a.iter().zip(b).map(|(a, b)| *a || *b).collect()),
+            (a, b) => a.clone().or_else(|| b.clone()),
+        }
+    }
+
+    /// This frame seen for the other object: its mask becomes the object's, the object's the
+    /// occluding other (fitting a static target with the object fitting machinery). `None`
+    /// without an other mask.
+    pub fn for_other(&self) -> Option<Frame> {
+        Some(Frame {
+            depth: self.depth.clone(),
+            object_mask: self.other_mask.clone()?,
+            hand_mask: self.hand_mask.clone(),
+            other_mask: Some(self.object_mask.clone()),
+            hand: None,
+            flags: Vec::new(),
+        })
+    }
 }
 
 /// Reads frame `frame` of the capture in `dir`. A missing depth or mask file flags the frame
@@ -104,7 +132,19 @@ pub fn read_frame(dir: &Path, manifest: &Manifest, frame: usize) -> Result<Frame
     if hand.is_none() {
         flags.push("hand not detected".to_string());
     }
-    Ok(Frame { depth, object_mask, hand_mask, hand, flags })
+    let other_mask = match &manifest.files.target_mask {
+        Some(pattern) => {
+            let path = frame_path(dir, pattern, frame);
+            if path.exists() {
+                Some(read_mask(&path, w, h)?)
+            } else {
+                flags.push("target mask missing".to_string());
+                Some(vec![false; w * h])
+            }
+        }
+        None => None,
+    };
+    Ok(Frame { depth, object_mask, hand_mask, other_mask, hand, flags })
 }
 
 /// The camera-frame point of pixel centre `(i, j)` at depth `z`.

@@ -92,6 +92,46 @@ pub struct ReconOptions {
     /// Range of the fitted hand size relative to the default adult hand. Default 0.6–1.5
     /// (children to large adults).
     pub hand_scale_range: (f64, f64),
+    /// Track a frame from the pose the hand's rigid motion predicts when the hand is at the
+    /// object (within `hand_carry_distance`), not from the previous pose. Default true: depth
+    /// cannot see a body of revolution turn about its axis (a bulb screwed in), the hand can.
+    pub track_with_hand: bool,
+    /// Keep a body of revolution's turn about its axis out of ICP (left to the start pose).
+    /// Default true: the data cannot see it, and without this it random-walks.
+    pub revolution_symmetry: bool,
+    /// With a size hint in the manifest, the scale search spans this many steps of 2^(1/6)
+    /// either side of the hint's scale (2: ±26 %; without a hint 6: 0.5–2×). Default 2: a hint
+    /// within a few per cent need not compete with scales a third off, which a mostly hidden
+    /// object (a drawer in its cabinet) can fit as well.
+    pub hinted_scale_steps: i32,
+    /// ICP matches observed points only to surface facing the camera. Default true: the inside
+    /// of a thin wall is a centimetre from its outside, and matching to it pulls the fit
+    /// through the wall.
+    pub front_faces_only: bool,
+    /// Scale candidates that sink more than 1 cm into the table are dropped. Default true.
+    pub on_the_table: bool,
+}
+
+impl ReconOptions {
+    /// `model` with these options' fitting switches applied.
+    fn prepare(&self, mut model: ObjectModel) -> ObjectModel {
+        if !self.revolution_symmetry {
+            model.revolution_axis = None;
+        }
+        model.front_faces_only = self.front_faces_only;
+        model
+    }
+
+    /// The support for [`object::fit_scale`]: `world_T_cam` when fits must stand on the table.
+    fn support<'a>(&self, world_T_cam: &'a DAffine3) -> Option<&'a DAffine3> {
+        self.on_the_table.then_some(world_T_cam)
+    }
+
+    /// Reads options from a JSON file (missing fields take their defaults). Errors name the file.
+    pub fn load(path: &Path) -> Result<ReconOptions> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        serde_json::from_str(&text).map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })
+    }
 }
 
 impl Default for ReconOptions {
@@ -115,6 +155,11 @@ impl Default for ReconOptions {
             track_max_turn_deg: 30.0,
             hand_carry_distance: 0.03,
             hand_scale_range: (0.6, 1.5),
+            track_with_hand: true,
+            revolution_symmetry: true,
+            hinted_scale_steps: 2,
+            front_faces_only: true,
+            on_the_table: true,
         }
     }
 }
@@ -137,7 +182,7 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
     let (w, h) = (manifest.width as usize, manifest.height as usize);
     let mesh_path = dir.join(&manifest.object.mesh);
     let mesh = TriMesh::load(&mesh_path)?;
-    let model = ObjectModel::new(mesh.clone())?;
+    let model = options.prepare(ObjectModel::new(mesh.clone())?);
     let mut frames: Vec<Frame> =
         (0..manifest.frames).into_par_iter().map(|f| frames::read_frame(dir, &manifest, f)).collect::<Result<_>>()?;
     let camera = k.camera(manifest.width, manifest.height, 0.02);
@@ -145,10 +190,11 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
     // Key frames: early frames where most of the object is visible (the object rests until the
     // grasp; the hand is farther away early on).
     let visible = |f: &Frame| {
+        let occluders = f.occluders();
         f.object_mask
             .iter()
             .zip(0..)
-            .filter(|(m, at)| **m && f.hand_mask.as_ref().is_none_or(|h| !h[*at]) && f.depth[*at].is_finite())
+            .filter(|(m, at)| **m && occluders.as_ref().is_none_or(|h| !h[*at]) && f.depth[*at].is_finite())
             .count()
     };
     let early = (manifest.frames / 4).max(3).min(manifest.frames);
@@ -170,7 +216,7 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
     // Support plane in the first key frame, from pixels away from object and hand.
     let plane_points = |frame: &Frame, object_depth: f64| -> Vec<DVec3> {
         let object = dilate(&frame.object_mask, w, h, 4);
-        let hand = frame.hand_mask.as_ref().map(|m| dilate(m, w, h, 4));
+        let hand = frame.occluders().map(|m| dilate(&m, w, h, 4));
         (0..w * h)
             .step_by(3)
             .filter(|&at| !object[at] && hand.as_ref().is_none_or(|m| !m[at]) && frame.depth[at].is_finite())
@@ -263,13 +309,19 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
     // Object scale and pose.
     let hint = manifest.object.size_hint.unwrap_or_else(|| object::typical_size(manifest.object.category.as_deref()));
     let coarse = hint / model.extent;
+    let steps = if manifest.object.size_hint.is_some() { options.hinted_scale_steps.clamp(1, 6) } else { 6 };
     let key_refs: Vec<&Frame> = keyframes.iter().map(|&f| &frames[f]).collect();
     let scale_fit =
-        object::fit_scale(backend, &camera, &k, &model, &key_refs, coarse)?.ok_or_else(|| Error::InvalidValue {
-            what: format!("capture {}", dir.display()),
-            problem: "too few object points in the key frames to fit the mesh".into(),
-        })?;
+        object::fit_scale(backend, &camera, &k, &model, &key_refs, coarse, steps, options.support(&world_T_cam))?
+            .ok_or_else(|| Error::InvalidValue {
+                what: format!("capture {}", dir.display()),
+                problem: "too few object points in the key frames to fit the mesh".into(),
+            })?;
     let scale = scale_fit.scale;
+    let target = match &manifest.target {
+        Some(spec) => Some(fit_target(backend, dir, spec, &frames, &camera, &k, &world_T_cam, options)?),
+        None => None,
+    };
 
     // Tracking, forwards and backwards from the first key frame.
     let n = manifest.frames;
@@ -288,13 +340,26 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
     }
     for (previous, frame) in order {
         let prior = poses[previous];
+        // Where the hand's rigid motion takes the object when the hand is at it.
+        let carried = hand_cam[frame]
+            .zip(hand_cam[previous])
+            .filter(|(a, _)| {
+                a.iter().any(|p| {
+                    object::placed_distance(&model, scale, &prior, *p).is_some_and(|d| d < options.hand_carry_distance)
+                })
+            })
+            .map(|(now, before)| crate::geom::rigid_fit(&PALM.map(|j| before[j]), &PALM.map(|j| now[j])) * prior);
+        let start = match carried {
+            Some(pose) if options.track_with_hand => pose,
+            _ => prior,
+        };
         let points = object::observed_points(&frames[frame], &k, w, h, options.icp_points);
         let fit = (points.len() >= options.min_fit_points)
-            .then(|| object::icp(&model, scale, &points, prior, options.icp_iterations, options.icp_trim));
+            .then(|| object::icp(&model, scale, &points, start, options.icp_iterations, options.icp_trim));
         let plausible = fit.is_some_and(|f| {
-            let moved = (f.cam_T_mesh.translation - prior.translation).length();
+            let moved = (f.cam_T_mesh.translation - start.translation).length();
             let turned =
-                crate::geom::rotation_angle_between(DQuat::from_affine3(&f.cam_T_mesh), DQuat::from_affine3(&prior));
+                crate::geom::rotation_angle_between(DQuat::from_affine3(&f.cam_T_mesh), DQuat::from_affine3(&start));
             f.inliers > options.track_min_inliers
                 && moved < options.track_max_step
                 && turned < options.track_max_turn_deg.to_radians()
@@ -305,15 +370,9 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
             continue;
         }
         // Follow the hand's rigid motion when it is at the object, else keep the pose.
-        let near = hand_cam[frame].zip(hand_cam[previous]).filter(|(a, _)| {
-            a.iter().any(|p| {
-                object::placed_distance(&model, scale, &prior, *p).is_some_and(|d| d < options.hand_carry_distance)
-            })
-        });
-        match near {
-            Some((now, before)) => {
-                let motion = crate::geom::rigid_fit(&PALM.map(|j| before[j]), &PALM.map(|j| now[j]));
-                poses[frame] = motion * prior;
+        match carried {
+            Some(pose) => {
+                poses[frame] = pose;
                 sources[frame] = "hand";
             }
             None => {
@@ -427,6 +486,72 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
         hand_q: fits.into_iter().map(|s| s.map(|s| s.q)).collect(),
         hand_world,
         world_T_object,
+        target,
+    })
+}
+
+/// The static target object of `spec`: scale and pose fitted as the object's are (render and
+/// compare over candidate scales, ICP), over the frames where most of it is seen (anywhere in
+/// the video: it does not move), with the hand and the grasped object as occluders.
+#[allow(clippy::too_many_arguments)]
+fn fit_target(
+    backend: &Backend,
+    dir: &Path,
+    spec: &crate::capture::ObjectSpec,
+    frames: &[Frame],
+    camera: &crate::kernels::raster::Camera,
+    k: &Intrinsics,
+    world_T_cam: &DAffine3,
+    options: &ReconOptions,
+) -> Result<trajectory::TargetFit> {
+    let mesh = TriMesh::load(&dir.join(&spec.mesh))?;
+    let model = options.prepare(ObjectModel::new(mesh.clone())?);
+    let seen: Vec<Frame> = frames.iter().filter_map(Frame::for_other).collect();
+    let visible = |f: &Frame| {
+        let occluders = f.occluders();
+        (0..f.object_mask.len())
+            .filter(|&at| f.object_mask[at] && occluders.as_ref().is_none_or(|o| !o[at]) && f.depth[at].is_finite())
+            .count()
+    };
+    let mut ranked: Vec<(usize, usize)> = seen.iter().enumerate().map(|(f, frame)| (visible(frame), f)).collect();
+    ranked.sort_by(|a, b| b.cmp(a));
+    let keyframes: Vec<&Frame> = ranked
+        .iter()
+        .take(options.key_frames.max(1))
+        .filter(|r| r.0 >= options.min_object_pixels)
+        .map(|r| &seen[r.1])
+        .collect();
+    let not_seen = || Error::InvalidValue {
+        what: format!("capture {}: target {}", dir.display(), spec.mesh),
+        problem: "too few target pixels with depth in any frame to fit its mesh".into(),
+    };
+    if keyframes.is_empty() {
+        return Err(not_seen());
+    }
+    let hint = spec.size_hint.unwrap_or_else(|| object::typical_size(spec.category.as_deref()));
+    let steps = if spec.size_hint.is_some() { options.hinted_scale_steps.clamp(1, 6) } else { 6 };
+    let fit = object::fit_scale(
+        backend,
+        camera,
+        k,
+        &model,
+        &keyframes,
+        hint / model.extent,
+        steps,
+        options.support(world_T_cam),
+    )?
+    .ok_or_else(not_seen)?;
+    let points = object::observed_points(keyframes[0], k, camera.width as usize, camera.height as usize, 2000);
+    let refined =
+        object::icp(&model, fit.scale, &points, fit.cam_T_mesh, options.icp_iterations_first, options.icp_trim);
+    tracing::debug!(scale = fit.scale, iou = fit.agreement.iou, inliers = refined.inliers, "target fitted");
+    Ok(trajectory::TargetFit {
+        mesh_file: spec.mesh.clone(),
+        scale: fit.scale,
+        iou: fit.agreement.iou,
+        depth_residual: fit.agreement.depth_residual,
+        world_t_target: crate::geom::pose_rows(&(*world_T_cam * refined.cam_T_mesh)),
+        mesh: mesh.transformed(Vec3::splat(fit.scale as f32), &DAffine3::IDENTITY),
     })
 }
 

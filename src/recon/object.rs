@@ -33,6 +33,14 @@ pub struct ObjectModel {
     pub extent: f64,
     /// Centroid of the surface samples, mesh units.
     pub centroid: DVec3,
+    /// Principal axes of the surface (unit, mesh frame; exact, from the triangles).
+    pub principal_axes: [DVec3; 3],
+    /// The axis of a body of revolution (unit, mesh frame, through `centroid`), if the mesh is
+    /// one: depth cannot see it turn about that axis, so ICP leaves that turn to its start pose
+    /// (the previous frame's, or where the hand carried it).
+    pub revolution_axis: Option<DVec3>,
+    /// Match observed points only to surface facing the camera (default true).
+    pub front_faces_only: bool,
 }
 
 impl ObjectModel {
@@ -54,8 +62,71 @@ impl ObjectModel {
             })
             .fold(0.0, f64::max);
         let area = mesh.total_area();
-        Ok(ObjectModel { index: SurfaceIndex::new(samples, area)?, mesh, extent, centroid })
+        let index = SurfaceIndex::new(samples, area)?;
+        // The axis test needs exact axes: those of 6000 random samples are off by about half a
+        // degree, which turns a bottle's top a millimetre off itself.
+        let (centre, principal_axes) = surface_axes(&mesh).unwrap_or((centroid, axes));
+        let revolution_axis = principal_axes.into_iter().find(|axis| is_revolution_axis(&index, centre, *axis, extent));
+        Ok(ObjectModel { index, mesh, extent, centroid, principal_axes, revolution_axis, front_faces_only: true })
     }
+}
+
+/// Whether a tenth or more of the object mask's boundary in `frame` lies along (within 3
+/// pixels of) the other object's mask: the object may stand partly behind it.
+fn runs_along_other(frame: &Frame, width: usize, height: usize) -> bool {
+    let Some(other) = &frame.other_mask else { return false };
+    let near_other = dilate(other, width, height, 3);
+    let inner = erode(&frame.object_mask, width, height, 1);
+    let boundary: Vec<usize> = (0..width * height).filter(|&at| frame.object_mask[at] && !inner[at]).collect();
+    let along = boundary.iter().filter(|&&at| near_other[at]).count();
+    !boundary.is_empty() && along * 10 >= boundary.len()
+}
+
+/// Area-weighted centroid and principal axes of `mesh`'s surface, exactly from its triangles
+/// (`∫ x dA` and `∫ x xᵀ dA` per triangle); `None` for a mesh without area.
+fn surface_axes(mesh: &TriMesh) -> Option<(DVec3, [DVec3; 3])> {
+    let (mut area, mut first, mut second) = (0.0, DVec3::ZERO, DMat3::ZERO);
+    for t in &mesh.triangles {
+        let [a, b, c] = t.map(|i| mesh.vertices[i as usize].as_dvec3());
+        let da = 0.5 * (b - a).cross(c - a).length();
+        let sum = a + b + c;
+        let outer = |v: DVec3| DMat3::from_cols(v * v.x, v * v.y, v * v.z);
+        area += da;
+        first += da / 3.0 * sum;
+        second += (outer(a) + outer(b) + outer(c) + outer(sum)) * (da / 12.0);
+    }
+    if !(area.is_finite() && area > 0.0) {
+        return None;
+    }
+    let centroid = first / area;
+    let covariance =
+        second * (1.0 / area) - DMat3::from_cols(centroid * centroid.x, centroid * centroid.y, centroid * centroid.z);
+    let flat: [f64; 9] = std::array::from_fn(|k| covariance.col(k % 3)[k / 3]);
+    let (_, vectors) = crate::linalg::symmetric_eigen(&flat, 3);
+    Some((centroid, [0, 1, 2].map(|c| DVec3::new(vectors[c], vectors[3 + c], vectors[6 + c]).normalize())))
+}
+
+/// Whether the surface of `index` maps onto itself turned about `axis` through `centroid`:
+/// samples turned by 40°, 100° and 160° (no multiple of a square's or a hexagon's symmetry)
+/// lie on the surface, 95 % of them within 0.5 % of the `extent` (the facets of a tessellated
+/// revolve are far closer; a turned box's faces are centimetres off, a mug's handle as much).
+fn is_revolution_axis(index: &SurfaceIndex, centroid: DVec3, axis: DVec3, extent: f64) -> bool {
+    let tolerance = 0.005 * extent;
+    let stride = (index.points.len() / 400).max(1);
+    [40f64, 100.0, 160.0].iter().all(|degrees| {
+        let turn = DQuat::from_axis_angle(axis, degrees.to_radians());
+        let mut distances: Vec<f64> = index
+            .points
+            .iter()
+            .step_by(stride)
+            .map(|s| {
+                let p = centroid + turn * (s.position.as_dvec3() - centroid);
+                index.signed_distance(p.as_vec3(), (0.2 * extent) as f32).map_or(f64::INFINITY, |d| f64::from(d).abs())
+            })
+            .collect();
+        distances.sort_by(f64::total_cmp);
+        distances[distances.len() * 19 / 20] < tolerance
+    })
 }
 
 /// Camera-frame points of the object in `frame`: object-mask pixels eroded by 2 (boundary noise,
@@ -63,7 +134,7 @@ impl ObjectModel {
 /// median; every `stride`-th kept so that at most `max_points` remain.
 pub fn observed_points(frame: &Frame, k: &Intrinsics, width: usize, height: usize, max_points: usize) -> Vec<DVec3> {
     let core = erode(&frame.object_mask, width, height, 2);
-    let hand = frame.hand_mask.as_ref().map(|m| dilate(m, width, height, 3));
+    let hand = frame.occluders().map(|m| dilate(&m, width, height, 3));
     let mut points: Vec<DVec3> = (0..width * height)
         .filter(|&at| core[at] && hand.as_ref().is_none_or(|h| !h[at]) && frame.depth[at].is_finite())
         .map(|at| back_project(k, (at % width) as f64 + 0.5, (at / width) as f64 + 0.5, f64::from(frame.depth[at])))
@@ -110,6 +181,12 @@ pub fn icp(model: &ObjectModel, scale: f64, points: &[DVec3], init: DAffine3, it
                 let sample = &model.index.points[i];
                 let x = pose.transform_point3(sample.position.as_dvec3() * scale);
                 let n = pose.transform_vector3(sample.normal.as_dvec3());
+                // What the camera sees faces it: a point matched to a face turned away (the
+                // inside of a thin wall, a centimetre behind the outside it was seen on) would
+                // pull the fit through the wall.
+                if model.front_faces_only && n.dot(x.normalize_or_zero()) > 0.2 {
+                    continue;
+                }
                 matches.push((o, x, n, (o - x).dot(n)));
             }
         }
@@ -139,7 +216,13 @@ pub fn icp(model: &ObjectModel, scale: f64, points: &[DVec3], init: DAffine3, it
             }
         }
         let Some(step) = solve_spd(&a, &b, 1e-6) else { break };
-        let omega = DVec3::new(step[0], step[1], step[2]);
+        let mut omega = DVec3::new(step[0], step[1], step[2]);
+        if let Some(axis) = model.revolution_axis {
+            // The data say nothing about a turn about the axis: whatever the solve puts there
+            // is noise (a random walk over frames), so the start pose's turn is kept.
+            let axis_cam = pose.transform_vector3(axis).normalize();
+            omega -= omega.dot(axis_cam) * axis_cam;
+        }
         let rotation = if omega.length() > 1e-12 {
             DQuat::from_axis_angle(omega.normalize(), omega.length())
         } else {
@@ -181,16 +264,26 @@ pub fn cube_rotations() -> Vec<DQuat> {
 }
 
 /// Fits of the mesh at `scale` to `points` from every start rotation (coarse), the best `keep`
-/// refined.
-pub fn global_fits(model: &ObjectModel, scale: f64, points: &[DVec3], keep: usize) -> Vec<Fit> {
+/// refined. `partly_hidden`: the object stands partly behind something known (its mask runs
+/// along another object's), so what is seen may be one end of it: each rotation is also tried
+/// with the model shifted a quarter of its extent either way along each of its principal axes.
+pub fn global_fits(model: &ObjectModel, scale: f64, points: &[DVec3], keep: usize, partly_hidden: bool) -> Vec<Fit> {
     let centroid = points.iter().copied().sum::<DVec3>() / points.len().max(1) as f64;
     // The visible surface is the near side: the centre lies about a third of the size behind it.
     let centre = centroid + centroid.normalize_or_zero() * (0.3 * scale * model.extent);
     let coarse_points: Vec<DVec3> = points.iter().copied().step_by(points.len().div_ceil(250).max(1)).collect();
-    let mut coarse: Vec<Fit> = start_rotations()
+    let mut shifts = vec![DVec3::ZERO];
+    if partly_hidden {
+        for axis in model.principal_axes {
+            shifts.extend([1.0, -1.0].map(|sign| sign * 0.25 * model.extent * axis));
+        }
+    }
+    let starts: Vec<(DQuat, DVec3)> =
+        start_rotations().into_iter().flat_map(|r| shifts.iter().map(move |s| (r, *s))).collect();
+    let mut coarse: Vec<Fit> = starts
         .into_iter()
-        .map(|r| {
-            let init = DAffine3::from_rotation_translation(r, centre - r * (model.centroid * scale));
+        .map(|(r, shift)| {
+            let init = DAffine3::from_rotation_translation(r, centre - r * ((model.centroid + shift) * scale));
             icp(model, scale, &coarse_points, init, 12, 0.05)
         })
         .collect();
@@ -230,8 +323,7 @@ pub fn agreements(
     let mut meshes = MeshSet::new();
     let mesh = meshes.add(&model.mesh)?;
     let (w, h) = (camera.width as usize, camera.height as usize);
-    let ignored: Vec<Option<Vec<bool>>> =
-        frames.iter().map(|f| f.hand_mask.as_ref().map(|m| dilate(m, w, h, 2))).collect();
+    let ignored: Vec<Option<Vec<bool>>> = frames.iter().map(|f| f.occluders().map(|m| dilate(&m, w, h, 2))).collect();
     let mut out = Vec::with_capacity(views.len());
     for batch in views.chunks(16) {
         let instances: Vec<Instance> = batch
@@ -291,8 +383,13 @@ pub struct ScaleFit {
     pub candidates: Vec<(f64, f64)>,
 }
 
-/// Searches scale over 0.5–2× `coarse` (13 steps of 2^(1/6)), then ±3 steps of 2^(1/24) around the
-/// best, fitting the pose in `keyframes[0]` and scoring renders against all key frames.
+/// Searches scale over `coarse` · 2^(k/6) for k in −`steps`..=`steps` (6: 0.5–2×, 13 steps),
+/// then ±3 steps of 2^(1/24) around the best, fitting the pose in `keyframes[0]` and scoring
+/// renders against all key frames. With `support` (`world_T_cam` of a world whose z = 0 is the
+/// table the object stands on in the key frames), fits that sink more than 1 cm into the table
+/// are not candidates (unless every fit does): a shell seen from one side fits upside down,
+/// half under the table, nearly as well as upright.
+#[allow(clippy::too_many_arguments)]
 pub fn fit_scale(
     backend: &Backend,
     camera: &Camera,
@@ -300,18 +397,33 @@ pub fn fit_scale(
     model: &ObjectModel,
     keyframes: &[&Frame],
     coarse: f64,
+    steps: i32,
+    support: Option<&DAffine3>,
 ) -> Result<Option<ScaleFit>> {
     let (w, h) = (camera.width as usize, camera.height as usize);
     let points = observed_points(keyframes[0], k, w, h, 1000);
     if points.len() < 30 {
         return Ok(None);
     }
+    let partly_hidden = runs_along_other(keyframes[0], w, h);
+    // A partly hidden object has more poses that fit what is seen: more of them are rendered.
+    let per_scale = if partly_hidden { 4 } else { 2 };
+    let stands = |scale: f64, fit: &Fit| {
+        support.is_none_or(|world_T_cam| {
+            let world_T_mesh = *world_T_cam * fit.cam_T_mesh;
+            model.mesh.vertices.iter().all(|v| world_T_mesh.transform_point3(v.as_dvec3() * scale).z > -0.01)
+        })
+    };
+    let mut all: Vec<(f64, Fit)> = Vec::new();
     let mut candidates: Vec<(f64, Fit)> = Vec::new();
-    for step in -6..=6 {
+    for step in -steps..=steps {
         let scale = coarse * 2f64.powf(f64::from(step) / 6.0);
-        for fit in global_fits(model, scale, &points, 3).into_iter().take(2) {
-            candidates.push((scale, fit));
-        }
+        let fits = global_fits(model, scale, &points, 3 * per_scale, partly_hidden);
+        candidates.extend(fits.iter().filter(|f| stands(scale, f)).take(per_scale).map(|f| (scale, *f)));
+        all.extend(fits.into_iter().take(per_scale).map(|f| (scale, f)));
+    }
+    if candidates.is_empty() {
+        candidates = all;
     }
     let score_all = |candidates: &[(f64, Fit)]| -> Result<Vec<Agreement>> {
         let views: Vec<(f64, DAffine3, usize)> =
@@ -411,7 +523,7 @@ mod tests {
             .collect();
         let at_truth = icp(&model, 1.0, &points, truth, 5, 0.02);
         assert!(at_truth.rms < 1e-4 && at_truth.inliers > 0.99, "{at_truth:?}");
-        let fits = global_fits(&model, 1.0, &points, 3);
+        let fits = global_fits(&model, 1.0, &points, 3, false);
         let fit = &fits[0];
         assert!(fit.rms < 1e-3 && fit.inliers > 0.95, "{fit:?}");
         let error =

@@ -241,3 +241,23 @@ fn grasp_end_with_an_onset_right_after_t1() {
     let t2 = grasp_end(&model, 1.0, &poses, &hands, t1, &ReconOptions::default());
     assert_eq!(t2, t1 + 1);
 }
+
+#[test]
+fn bodies_of_revolution_are_told_from_boxes_and_square_prisms() {
+    let axis_of = |name: &str| {
+        let mesh = crate::geom::objects::bundled_object(name).unwrap().mesh;
+        // Turned and offset as an exported mesh is: the axis is found wherever it points.
+        let turn = glam::DQuat::from_euler(glam::EulerRot::XYZ, 0.4, -1.1, 0.3);
+        let mesh =
+            mesh.transformed(Vec3::splat(2.0), &DAffine3::from_rotation_translation(turn, DVec3::new(0.1, 0.0, -0.2)));
+        (object::ObjectModel::new(mesh).unwrap().revolution_axis, turn * DVec3::Z)
+    };
+    for name in ["water_bottle", "light_bulb", "soda_can", "hat", "bowl"] {
+        let (axis, up) = axis_of(name);
+        let axis = axis.unwrap_or_else(|| panic!("{name}: no revolution axis found"));
+        assert!(axis.dot(up).abs() > 0.999, "{name}: axis {axis} vs {up}");
+    }
+    for name in ["cracker_box", "jenga_box", "drawer", "mug", "storage_box"] {
+        assert_eq!(axis_of(name).0, None, "{name} is no body of revolution");
+    }
+}

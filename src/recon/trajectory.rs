@@ -119,6 +119,36 @@ pub struct Trajectory {
     /// The object mesh in metres, its own frame (`object.obj`).
     #[serde(skip)]
     pub object_mesh: TriMesh,
+    /// The static target object of a two-object task, if the capture has one (`target.obj`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target: Option<TargetFit>,
+}
+
+/// A static target object as reconstructed: scale, one pose for the whole video, and how well
+/// its render agrees with its masks.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TargetFit {
+    /// The capture's mesh file it was fitted from.
+    pub mesh_file: String,
+    /// Metres per unit of that mesh.
+    pub scale: f64,
+    /// Silhouette IoU with the target's masks over its key frames.
+    pub iou: f64,
+    /// Median depth residual there, metres.
+    pub depth_residual: f64,
+    /// `world_T_target` of [`TargetFit::mesh`] (row-major).
+    #[serde(rename = "world_T_target")]
+    pub world_t_target: [[f64; 4]; 4],
+    /// The target mesh in metres, its own frame (`target.obj`).
+    #[serde(skip)]
+    pub mesh: TriMesh,
+}
+
+impl TargetFit {
+    /// `world_T_target` (rigid).
+    pub fn world_T_target(&self) -> DAffine3 {
+        pose_from_rows(&self.world_t_target)
+    }
 }
 
 #[derive(Serialize)]
@@ -213,6 +243,9 @@ impl Trajectory {
                 }
             }
             write_npy_f32(&staging.join("hand_surface.npy"), &[self.frames, surface.len(), 6], &values)?;
+            if let Some(target) = &self.target {
+                write_obj(&staging.join("target.obj"), &target.mesh)?;
+            }
             write_obj(&staging.join("object.obj"), &self.object_mesh)
         })
     }
@@ -253,6 +286,9 @@ impl Trajectory {
             result.cam_T_mesh = cam_T_world * *world_T_object;
         }
         trajectory.object_mesh = TriMesh::load(&dir.join("object.obj"))?;
+        if let Some(target) = &mut trajectory.target {
+            target.mesh = TriMesh::load(&dir.join("target.obj"))?;
+        }
         let model_dof = trajectory.human()?.model.actuated_len();
         if model_dof != dof && dof != 0 {
             return Err(Error::Format {

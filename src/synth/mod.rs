@@ -16,6 +16,9 @@
 //!   error, per frame `world_T_mesh` and `cam_T_mesh` (rigid, row-major; apply
 //!   after scaling the exported mesh by `mesh_scale`), the hand's joint values by name and its
 //!   least clearance from the object (metres, negative = penetration).
+//! * with a `[target]` (a task scene): `target.obj` (exported as the object's mesh is), its masks
+//!   in `target_mask/`, and in `truth.json` `target` (`mesh_scale`, `target_T_mesh`,
+//!   `world_T_target`) and the scene's `task`.
 //! * `truth/hand_joints.npy`: `frames × 21 × 3` float32, world frame, metres.
 //! * `truth/hand_surface.npy`: `frames × N × 6` float32, world-frame points and unit normals of
 //!   the hand's surface (N ≈ 800).
@@ -49,7 +52,7 @@ use crate::io::{write_atomically, write_npy_f32, write_obj, write_png};
 use crate::kernels::raster::{self, Instance, MeshSet};
 use crate::rng::Rng;
 use crate::robot::Shape;
-use sensors::{Biases, HAND_ID, HandView, OBJECT_ID, ROOM_ID, TABLE_ID};
+use sensors::{Biases, HAND_ID, HandView, OBJECT_ID, ROOM_ID, TABLE_ID, TARGET_ID};
 
 /// Frames rendered per rasterizer dispatch (bounds memory: 8 × 640 × 480 × 8 bytes ≈ 20 MB).
 const FRAMES_PER_BATCH: usize = 8;
@@ -136,9 +139,39 @@ pub struct CaptureTruth {
     pub backend: String,
     /// Per frame.
     pub frames: Vec<TruthFrame>,
+    /// The static target object, if the scene has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target: Option<TargetTruth>,
+    /// The scene's task (success tests in the bundled objects' frames), if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task: Option<scene::SceneTask>,
     /// The true hand joints per frame, world frame (`truth/hand_joints.npy`).
     #[serde(skip)]
     pub hand_joints: Vec<Option<[DVec3; 21]>>,
+}
+
+/// The truth of a capture's static target object.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TargetTruth {
+    /// Bundled object name.
+    pub name: String,
+    /// Metres per unit of the exported `target.obj`.
+    pub mesh_scale: f64,
+    /// The bundled object's own frame from the (metric) mesh frame.
+    #[serde(rename = "target_T_mesh")]
+    pub target_t_mesh: [[f64; 4]; 4],
+    /// Where the bundled target stands (its own frame), world.
+    #[serde(rename = "world_T_target")]
+    pub world_t_target: [[f64; 4]; 4],
+}
+
+impl CaptureTruth {
+    /// `world_T_object` of the bundled object's own frame (the frame scene tasks are stated
+    /// in) at every frame.
+    pub fn world_T_object(&self) -> Vec<DAffine3> {
+        let mesh_T_object = crate::geom::pose_from_rows(&self.object_t_mesh).inverse();
+        self.frames.iter().map(|f| crate::geom::pose_from_rows(&f.world_t_mesh) * mesh_T_object).collect()
+    }
 }
 
 impl CaptureTruth {
@@ -185,6 +218,27 @@ fn colour_of(name: &str) -> [u8; 3] {
         _ => (c, 0.0, x),
     };
     [(r + 60.0) as u8, (g + 60.0) as u8, (b + 60.0) as u8]
+}
+
+/// A mesh's size relative to the truth as an image-to-mesh model gets it wrong: log-uniform over
+/// 0.5…2, away from 1 so that scale must really be recovered.
+fn draw_export_scale(rng: &mut Rng) -> f64 {
+    let magnitude = (1.15f64.ln() + rng.next_f64() * (2f64.ln() - 1.15f64.ln())).exp();
+    if rng.next_f64() < 0.5 { 1.0 / magnitude } else { magnitude }
+}
+
+/// `mesh` (bundled frame, metres) as an image-to-mesh model exports it: centred on its
+/// bounding-box centre, turned by `rotation`, scaled by `export_scale`. Returns the exported
+/// mesh and `object_T_mesh` (metric, rigid: exported coordinates / `export_scale` → the
+/// bundled frame).
+fn exported_mesh(mesh: &TriMesh, export_scale: f64, rotation: DQuat) -> (TriMesh, DAffine3) {
+    let (lo, hi) = mesh.bounds();
+    let centre = (0.5 * (lo + hi)).as_dvec3();
+    let object_T_mesh = DAffine3::from_rotation_translation(rotation.inverse(), centre);
+    let exported = mesh
+        .transformed(Vec3::splat(export_scale as f32), &DAffine3::from_quat(rotation))
+        .transformed(Vec3::ONE, &DAffine3::from_translation(-(rotation * centre) * export_scale));
+    (exported, object_T_mesh)
 }
 
 /// A uniformly random rotation (Shoemake's method).
@@ -257,23 +311,60 @@ fn room_meshes() -> Vec<(u32, TriMesh)> {
     ]
 }
 
+/// A scene's script without its video: the bundled object, its surface at rest (world frame),
+/// the person's hand and every frame's motion ([`motion::script`]).
+pub struct Scripted {
+    /// The grasped bundled object.
+    pub object: objects::BundledObject,
+    /// Its surface at its resting pose, world frame.
+    pub surface_index: SurfaceIndex,
+    /// The person's hand.
+    pub hand: HumanHand,
+    /// Where everything is in every frame.
+    pub motion: motion::Motion,
+}
+
+impl Scripted {
+    /// Scripts `scene` with the surface samples of `seed` (as [`synthesize`] does). Errors: an
+    /// unknown object, a hand that cannot reach it.
+    pub fn new(scene: &Scene, seed: u64) -> Result<Scripted> {
+        let object = objects::bundled_object(&scene.object.name)?;
+        let (lo, hi) = object.mesh.bounds();
+        let height = f64::from(hi.z - lo.z);
+        let world_T_rest = scene.object.world_T_rest();
+        let samples = sample_surface(&object.mesh, 20_000, &mut Rng::stream(seed, 1))
+            .into_iter()
+            .map(|s| s.transformed(&world_T_rest))
+            .collect();
+        let surface_index = SurfaceIndex::new(samples, object.mesh.total_area())?;
+        let hand = HumanHand::new(&HandShape::default().scaled(scene.hand.scale), scene.hand.side)?;
+        let motion = motion::script(scene, &hand, &surface_index, &world_T_rest, height)?;
+        Ok(Scripted { object, surface_index, hand, motion })
+    }
+
+    /// The scene's task on the scripted motion, with the target shifted by `target_shift`
+    /// (world, m; zero for the scene as written). Errors: a scene without a task.
+    pub fn task_verdict(&self, scene: &Scene, target_shift: DVec3) -> Result<(bool, Vec<crate::task::Verdict>)> {
+        let (Some(task), Some(target)) = (&scene.task, &scene.target) else {
+            return Err(Error::InvalidValue {
+                what: format!("scene {:?}", scene.name),
+                problem: "has no [task] and [target]".into(),
+            });
+        };
+        let world_T_target = DAffine3::from_translation(target_shift) * target.world_T_target();
+        crate::task::check_all(&task.success, &self.motion.world_T_object, &world_T_target)
+    }
+}
+
 fn write_bundle(backend: &Backend, scene: &Scene, dir: &Path, seed: u64) -> Result<SynthSummary> {
     let mkdir = |p: PathBuf| std::fs::create_dir_all(&p).map_err(|e| Error::io(&p, e));
     for sub in ["depth", "mask", "hand_mask", "rgb", "hand", "truth"] {
         mkdir(dir.join(sub))?;
     }
     let mut scene_rng = Rng::stream(seed, 0);
-    let object = objects::bundled_object(&scene.object.name)?;
+    let Scripted { object, surface_index, hand, motion } = Scripted::new(scene, seed)?;
     let (lo, hi) = object.mesh.bounds();
-    let height = f64::from(hi.z - lo.z);
     let world_T_rest = scene.object.world_T_rest();
-    let samples = sample_surface(&object.mesh, 20_000, &mut Rng::stream(seed, 1))
-        .into_iter()
-        .map(|s| s.transformed(&world_T_rest))
-        .collect();
-    let surface_index = SurfaceIndex::new(samples, object.mesh.total_area())?;
-    let hand = HumanHand::new(&HandShape::default().scaled(scene.hand.scale), scene.hand.side)?;
-    let motion = motion::script(scene, &hand, &surface_index, &world_T_rest, height)?;
     let frames = motion.hand_q.len();
 
     // Camera and intrinsics.
@@ -284,20 +375,9 @@ fn write_bundle(backend: &Backend, scene: &Scene, dir: &Path, seed: u64) -> Resu
         Intrinsics { fx: c.focal, fy: c.focal, cx: 0.5 * f64::from(scene.width), cy: 0.5 * f64::from(scene.height) };
     let camera = intrinsics.camera(scene.width, scene.height, 0.02);
 
-    // The exported mesh: centred on the object's bounding-box centre, turned at random, scaled.
-    let export_scale = scene.object.export_scale.unwrap_or_else(|| {
-        // Log-uniform over 0.5…2, away from 1 so that scale must really be recovered.
-        let magnitude = (1.15f64.ln() + scene_rng.next_f64() * (2f64.ln() - 1.15f64.ln())).exp();
-        if scene_rng.next_f64() < 0.5 { 1.0 / magnitude } else { magnitude }
-    });
+    let export_scale = scene.object.export_scale.unwrap_or_else(|| draw_export_scale(&mut scene_rng));
     let export_rotation = random_rotation(&mut scene_rng);
-    let centre = (0.5 * (lo + hi)).as_dvec3();
-    // object_T_mesh (metric, rigid): mesh coordinates / export_scale → object frame.
-    let object_T_mesh = DAffine3::from_rotation_translation(export_rotation.inverse(), centre);
-    let exported = object
-        .mesh
-        .transformed(Vec3::splat(export_scale as f32), &DAffine3::from_quat(export_rotation))
-        .transformed(Vec3::ONE, &DAffine3::from_translation(-(export_rotation * centre) * export_scale));
+    let (exported, object_T_mesh) = exported_mesh(&object.mesh, export_scale, export_rotation);
     write_obj(&dir.join("object.obj"), &exported)?;
     let biases = Biases::draw(&scene.noise, scene.hand.scale, &mut scene_rng);
     let size_hint = scene.object.size_hint.then(|| {
@@ -305,9 +385,26 @@ fn write_bundle(backend: &Backend, scene: &Scene, dir: &Path, seed: u64) -> Resu
         extent * (1.0 + 0.03 * scene_rng.normal())
     });
 
+    // The target: its own random stream, so that scenes without one draw what they always did.
+    let target = match &scene.target {
+        Some(spec) => {
+            let mut rng = Rng::stream(seed, 2);
+            let bundled = objects::bundled_object(&spec.name)?;
+            let export_scale = spec.export_scale.unwrap_or_else(|| draw_export_scale(&mut rng));
+            let (exported, target_T_mesh) = exported_mesh(&bundled.mesh, export_scale, random_rotation(&mut rng));
+            write_obj(&dir.join("target.obj"), &exported)?;
+            mkdir(dir.join("target_mask"))?;
+            let (lo, hi) = bundled.mesh.bounds();
+            let size_hint = f64::from((hi - lo).max_element()) * (1.0 + 0.03 * rng.normal());
+            Some((bundled, spec.world_T_target(), target_T_mesh, export_scale, size_hint))
+        }
+        None => None,
+    };
+
     // Meshes for the rasterizer.
     let mut meshes = MeshSet::new();
     let object_mesh = meshes.add(&object.mesh)?;
+    let target_mesh = target.as_ref().map(|t| meshes.add(&t.0.mesh)).transpose()?;
     let hand_parts: Vec<(usize, DAffine3, usize)> = link_meshes(&hand)
         .into_iter()
         .map(|(l, origin, mesh)| meshes.add(&mesh).map(|m| (l, origin, m)))
@@ -357,6 +454,9 @@ fn write_bundle(backend: &Backend, scene: &Scene, dir: &Path, seed: u64) -> Resu
             for &(id, mesh) in &room {
                 instances.push(Instance { view, mesh, id, cam_T_mesh: to_affine(DAffine3::IDENTITY) });
             }
+            if let (Some(mesh), Some((_, world_T_target, ..))) = (target_mesh, &target) {
+                instances.push(Instance { view, mesh, id: TARGET_ID, cam_T_mesh: to_affine(*world_T_target) });
+            }
         }
         let renders = raster::rasterize(backend, &camera, batch.len() as u32, &meshes, &instances)?;
         let pixels = (scene.width * scene.height) as usize;
@@ -380,6 +480,17 @@ fn write_bundle(backend: &Backend, scene: &Scene, dir: &Path, seed: u64) -> Resu
                 write_png(&dir.join(format!("mask/{name}.png")), scene.width, scene.height, 1, &mask)?;
                 let hand_mask = sensors::observe_mask(ids, scene.width, scene.height, HAND_ID, &scene.noise, &mut rng);
                 write_png(&dir.join(format!("hand_mask/{name}.png")), scene.width, scene.height, 1, &hand_mask)?;
+                if target.is_some() {
+                    let target_mask =
+                        sensors::observe_mask(ids, scene.width, scene.height, TARGET_ID, &scene.noise, &mut rng);
+                    write_png(
+                        &dir.join(format!("target_mask/{name}.png")),
+                        scene.width,
+                        scene.height,
+                        1,
+                        &target_mask,
+                    )?;
+                }
                 let rgb = sensors::shade_rgb(
                     depth_true,
                     ids,
@@ -487,12 +598,19 @@ fn write_bundle(backend: &Backend, scene: &Scene, dir: &Path, seed: u64) -> Resu
             mass: Some(object.mass),
             category: Some(object.category.clone()),
         },
+        target: target.as_ref().map(|(bundled, _, _, _, size_hint)| ObjectSpec {
+            mesh: "target.obj".into(),
+            size_hint: Some(*size_hint),
+            mass: Some(bundled.mass),
+            category: Some(bundled.category.clone()),
+        }),
         files: FileSpec {
             depth: "depth/{frame}.npy".into(),
             object_mask: "mask/{frame}.png".into(),
             hand: "hand/{frame}.json".into(),
             rgb: Some("rgb/{frame}.png".into()),
             hand_mask: Some("hand_mask/{frame}.png".into()),
+            target_mask: target.is_some().then(|| "target_mask/{frame}.png".into()),
         },
     };
     let text = toml::to_string(&manifest)
@@ -522,6 +640,13 @@ fn write_bundle(backend: &Backend, scene: &Scene, dir: &Path, seed: u64) -> Resu
         fingers_in_contact: fingers_in_contact.clone(),
         backend: format!("{} ({})", backend.kind(), backend.adapter_name()),
         frames: truth_frames,
+        target: target.as_ref().map(|(bundled, world_T_target, target_T_mesh, export_scale, _)| TargetTruth {
+            name: bundled.name.clone(),
+            mesh_scale: 1.0 / export_scale,
+            target_t_mesh: pose_rows(target_T_mesh),
+            world_t_target: pose_rows(world_T_target),
+        }),
+        task: scene.task.clone(),
         hand_joints: Vec::new(),
     };
     let json = serde_json::to_string_pretty(&truth)

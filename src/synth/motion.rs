@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 
 use glam::{DAffine3, DQuat, DVec3, Vec3};
 
-use super::scene::{GraspKind, Scene};
+use super::scene::{GraspKind, Manipulation, Scene};
 use crate::error::{Error, Result};
 use crate::geom::grid::SurfaceIndex;
 use crate::geom::min_jerk;
@@ -220,18 +220,21 @@ pub fn script(
             let fingers = std::array::from_fn(|f| preshape[f] + s * (closure[f] - preshape[f]));
             (world_T_grasp, fingers, DAffine3::IDENTITY)
         } else {
-            let moved = match &scene.manipulation {
-                Some(m) if frame > t2 => {
-                    let s = ((frame - t2) as f64 / m.frames as f64).min(1.0);
-                    let shift = DVec3::new(m.displacement[0], m.displacement[1], m.lift) * min_jerk(s);
-                    let tilt = DQuat::from_axis_angle(approach, m.tilt_deg.to_radians() * min_jerk(2.0 * s - 1.0));
-                    DAffine3::from_translation(grasp_point + shift)
-                        * DAffine3::from_quat(tilt)
-                        * DAffine3::from_translation(-grasp_point)
+            match scene.manipulation.as_ref().map(|m| held_motion(m, frame.saturating_sub(t2), approach, grasp_point)) {
+                Some(Held::Carried(moved)) => (moved * world_T_grasp, closure, moved),
+                Some(Held::Released { placed, progress }) => {
+                    // The object stays where it was put; the hand opens and withdraws, back
+                    // along its (turned) approach and up.
+                    let back = (placed.transform_vector3(-motion_direction) + 0.5 * up).normalize();
+                    let retreat =
+                        scene.manipulation.as_ref().and_then(|m| m.release.as_ref()).map_or(0.0, |r| r.retreat);
+                    let s = min_jerk(progress);
+                    let wrist = DAffine3::from_translation(back * retreat * s) * placed * world_T_grasp;
+                    let fingers = std::array::from_fn(|f| closure[f] + s * (preshape[f] - closure[f]));
+                    (wrist, fingers, placed)
                 }
-                _ => DAffine3::IDENTITY,
-            };
-            (moved * world_T_grasp, closure, moved)
+                None => (world_T_grasp, closure, DAffine3::IDENTITY),
+            }
         };
         world_T_object.push(object_motion * *world_T_rest);
         hand_q.push(hand_configuration(hand, &wrist, fingers)?);
@@ -244,6 +247,54 @@ pub fn script(
         finger_contact,
         finger_closure: closure,
     })
+}
+
+/// Where the manipulation has taken the object `k` frames after the grasp's hold.
+enum Held {
+    /// Still in the hand: the object's world motion since the grasp.
+    Carried(DAffine3),
+    /// Let go: the object's final motion, and how far the release has gone (0…1).
+    Released { placed: DAffine3, progress: f64 },
+}
+
+/// The object's world motion `k` frames (k ≥ 0) after the hold: rotations about axes through
+/// `grasp_point` (tilts about `approach`, turns about the vertical), then the displacement.
+fn held_motion(m: &Manipulation, k: usize, approach: DVec3, grasp_point: DVec3) -> Held {
+    let about_grasp = |displacement: DVec3, rotation: DQuat| {
+        DAffine3::from_translation(grasp_point + displacement)
+            * DAffine3::from_quat(rotation)
+            * DAffine3::from_translation(-grasp_point)
+    };
+    let motion_at = |k: usize| -> DAffine3 {
+        if m.steps.is_empty() {
+            // The one-move form: lift and move over all frames, tilt over the second half.
+            let s = (k as f64 / m.frames as f64).min(1.0);
+            let shift = DVec3::new(m.displacement[0], m.displacement[1], m.lift) * min_jerk(s);
+            let tilt = DQuat::from_axis_angle(approach, m.tilt_deg.to_radians() * min_jerk(2.0 * s - 1.0));
+            return about_grasp(shift, tilt);
+        }
+        let (mut displacement, mut rotation) = (DVec3::ZERO, DQuat::IDENTITY);
+        let mut start = 0;
+        for step in &m.steps {
+            let s = min_jerk(((k - start.min(k)) as f64 / step.frames as f64).min(1.0));
+            displacement += DVec3::from_array(step.displacement) * s;
+            rotation = DQuat::from_rotation_z(step.turn_deg.to_radians() * s)
+                * DQuat::from_axis_angle(approach, step.tilt_deg.to_radians() * s)
+                * rotation;
+            start += step.frames;
+            if k < start {
+                break;
+            }
+        }
+        about_grasp(displacement, rotation.normalize())
+    };
+    let moving = m.moving_frames();
+    match &m.release {
+        Some(r) if k > moving => {
+            Held::Released { placed: motion_at(moving), progress: ((k - moving) as f64 / r.frames as f64).min(1.0) }
+        }
+        _ => Held::Carried(motion_at(k)),
+    }
 }
 
 #[cfg(test)]

@@ -27,8 +27,13 @@ pub struct Scene {
     pub width: u32,
     /// Image height, pixels.
     pub height: u32,
-    /// The object.
+    /// The grasped object.
     pub object: SceneObject,
+    /// A second, static object the task is about (the bowl poured into, the box the can goes
+    /// in): rendered with its own mask and reconstructed from it.
+    pub target: Option<SceneTarget>,
+    /// The task and its success tests on the final state (manipulation scenes with a target).
+    pub task: Option<SceneTask>,
     /// The camera.
     pub camera: SceneCamera,
     /// The hand and its script up to the grasp.
@@ -56,6 +61,10 @@ pub struct SceneObject {
     /// Rotation about the vertical, degrees.
     #[serde(default)]
     pub yaw_deg: f64,
+    /// Height of its base above the table top, metres (0: on the table; a drawer resting in
+    /// its cabinet stands on the cabinet's floor).
+    #[serde(default)]
+    pub z: f64,
     /// The exported mesh is this many times the true size (0.5…2; drawn from the seed if absent).
     pub export_scale: Option<f64>,
     /// Write a size hint (largest extent, with a few per cent error) into the manifest.
@@ -72,9 +81,46 @@ impl SceneObject {
     pub fn world_T_rest(&self) -> glam::DAffine3 {
         glam::DAffine3::from_rotation_translation(
             glam::DQuat::from_rotation_z(self.yaw_deg.to_radians()),
+            glam::DVec3::new(self.xy[0], self.xy[1], self.z),
+        )
+    }
+}
+
+/// `[target]`: the static object of a two-object task, standing on the table.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SceneTarget {
+    /// Bundled object name.
+    pub name: String,
+    /// Position on the table, metres.
+    #[serde(default)]
+    pub xy: [f64; 2],
+    /// Rotation about the vertical, degrees.
+    #[serde(default)]
+    pub yaw_deg: f64,
+    /// The exported mesh is this many times the true size (0.5…2; drawn from the seed if absent).
+    pub export_scale: Option<f64>,
+}
+
+impl SceneTarget {
+    /// `world_T_target`: where it stands for the whole video.
+    pub fn world_T_target(&self) -> glam::DAffine3 {
+        glam::DAffine3::from_rotation_translation(
+            glam::DQuat::from_rotation_z(self.yaw_deg.to_radians()),
             glam::DVec3::new(self.xy[0], self.xy[1], 0.0),
         )
     }
+}
+
+/// `[task]`: what the manipulation is for, and how success is judged on the final state (tests
+/// in the bundled objects' own frames: the grasped object's and the target's).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SceneTask {
+    /// Task name (`pour_tea`, `close_drawer`, …).
+    pub name: String,
+    /// Every test must pass ([`crate::task::check_all`]).
+    pub success: Vec<crate::task::SuccessTest>,
 }
 
 /// How the video was filmed.
@@ -180,12 +226,17 @@ fn hold_frames() -> usize {
     3
 }
 
-/// `[manipulation]`: the held object moves with the hand (min-jerk timing). Lifting and moving
-/// run over all `frames`; tilting (pouring) over the second half.
+/// `[manipulation]`: the held object moves with the hand (min-jerk timing).
+///
+/// Either the one-move form (`frames`, `lift`, `move`, `tilt_deg`: lifting and moving run over
+/// all `frames`, tilting over the second half) or a sequence of `[[manipulation.steps]]` run one
+/// after the other (carry over, lower into, turn); then optionally a release (the fingers open
+/// and the hand withdraws, the object stays where it was put) and `tail_frames` held still.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct Manipulation {
-    /// Frames of motion.
+    /// Frames of motion of the one-move form (0 with steps).
+    #[serde(default)]
     pub frames: usize,
     /// Rise, metres (0 for a push along the table).
     #[serde(default)]
@@ -196,9 +247,59 @@ pub struct Manipulation {
     /// Rotation about the approach direction through the grasp point, degrees (pouring).
     #[serde(default)]
     pub tilt_deg: f64,
+    /// Steps in turn, instead of the one-move form.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub steps: Vec<ManipulationStep>,
+    /// Let go at the end.
+    pub release: Option<Release>,
     /// Frames held still at the end.
     #[serde(default = "hold_frames")]
     pub tail_frames: usize,
+}
+
+/// `[[manipulation.steps]]`: one move of the held object, min-jerk over its frames, starting
+/// where the previous step ended. Rotations are about axes through the grasp point.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ManipulationStep {
+    /// Frames of the step.
+    pub frames: usize,
+    /// Displacement of the grasp point, world x, y, z, metres.
+    #[serde(default, rename = "move")]
+    pub displacement: [f64; 3],
+    /// Rotation about the approach direction, degrees (tipping, pouring).
+    #[serde(default)]
+    pub tilt_deg: f64,
+    /// Rotation about the vertical, degrees (screwing, turning).
+    #[serde(default)]
+    pub turn_deg: f64,
+}
+
+/// `[manipulation.release]`: the fingers open back to the pre-shape while the hand withdraws.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Release {
+    /// Frames of the release.
+    pub frames: usize,
+    /// How far the hand withdraws (back along the approach and up), metres.
+    #[serde(default = "retreat")]
+    pub retreat: f64,
+}
+
+fn retreat() -> f64 {
+    0.08
+}
+
+impl Manipulation {
+    /// Frames of motion with the object held (the one-move form's or the steps' sum).
+    pub fn moving_frames(&self) -> usize {
+        if self.steps.is_empty() { self.frames } else { self.steps.iter().map(|s| s.frames).sum() }
+    }
+
+    /// Frames after the grasp's hold: motion, release and tail.
+    pub fn total_frames(&self) -> usize {
+        self.moving_frames() + self.release.as_ref().map_or(0, |r| r.frames) + self.tail_frames
+    }
 }
 
 /// `[noise]`: how far the perception outputs are from the truth. Defaults are typical of MoGe-2,
@@ -267,6 +368,12 @@ impl Scene {
         Scene::parse_bundled(BUNDLED_GRASPS)
     }
 
+    /// The bundled task scenes (`datasets/scenes/tasks/*.toml`, compiled in): the paper's seven
+    /// manipulation tasks, each with its target object and success tests (DemoGen's sources).
+    pub fn bundled_tasks() -> Result<Vec<Scene>> {
+        Scene::parse_bundled(BUNDLED_TASKS)
+    }
+
     fn parse_bundled(files: &[(&str, &str)]) -> Result<Vec<Scene>> {
         files
             .iter()
@@ -293,6 +400,7 @@ impl Scene {
         }
         let mut bundled = Scene::bundled()?;
         bundled.extend(Scene::bundled_grasps()?);
+        bundled.extend(Scene::bundled_tasks()?);
         let names: Vec<&str> = bundled.iter().map(|s| s.name.as_str()).collect();
         let names = names.join(", ");
         bundled.iter().find(|s| s.name == name_or_path).cloned().ok_or_else(|| Error::InvalidValue {
@@ -307,7 +415,7 @@ impl Scene {
         h.approach_frames
             + h.close_frames
             + h.hold_frames
-            + self.manipulation.as_ref().map_or(0, |m| m.frames + m.tail_frames)
+            + self.manipulation.as_ref().map_or(0, Manipulation::total_frames)
             + 1
     }
 
@@ -340,13 +448,51 @@ impl Scene {
         if h.approach_frames == 0 || h.close_frames == 0 {
             return Err("hand.approach_frames and hand.close_frames must be positive".into());
         }
+        range("object.z", self.object.z, 0.0, 1.0)?;
         if let Some(m) = &self.manipulation {
-            if m.frames == 0 {
-                return Err("manipulation.frames must be positive".into());
+            if m.steps.is_empty() {
+                if m.frames == 0 {
+                    return Err("manipulation.frames must be positive (or give manipulation.steps)".into());
+                }
+            } else if m.frames != 0 || m.lift != 0.0 || m.displacement != [0.0; 2] || m.tilt_deg != 0.0 {
+                return Err("manipulation: give either frames/lift/move/tilt_deg or steps, not both".into());
             }
             range("manipulation.lift", m.lift, 0.0, 1.0)?;
             range("manipulation.tilt_deg", m.tilt_deg, -180.0, 180.0)?;
             finite("manipulation.move", m.displacement[0] + m.displacement[1])?;
+            for (i, step) in m.steps.iter().enumerate() {
+                if step.frames == 0 {
+                    return Err(format!("manipulation.steps[{i}].frames must be positive"));
+                }
+                if step.displacement.iter().any(|v| v.is_nan() || v.abs() > 1.0) {
+                    return Err(format!("manipulation.steps[{i}].move must be within 1 m each way"));
+                }
+                range(&format!("manipulation.steps[{i}].tilt_deg"), step.tilt_deg, -180.0, 180.0)?;
+                range(&format!("manipulation.steps[{i}].turn_deg"), step.turn_deg, -1080.0, 1080.0)?;
+            }
+            if let Some(r) = &m.release {
+                if r.frames == 0 {
+                    return Err("manipulation.release.frames must be positive".into());
+                }
+                range("manipulation.release.retreat", r.retreat, 0.0, 0.5)?;
+            }
+        }
+        if let Some(t) = &self.target {
+            if let Some(k) = t.export_scale {
+                range("target.export_scale", k, 0.5, 2.0)?;
+            }
+            finite("target.yaw_deg", t.yaw_deg + t.xy[0] + t.xy[1])?;
+        }
+        if let Some(task) = &self.task {
+            if self.target.is_none() {
+                return Err(format!("task {:?} needs a [target]", task.name));
+            }
+            if task.success.is_empty() {
+                return Err(format!("task {:?} has no [[task.success]] test", task.name));
+            }
+            for test in &task.success {
+                test.validate().map_err(|e| e.to_string())?;
+            }
         }
         let n = &self.noise;
         if let Some(s) = n.depth_scale {
@@ -389,6 +535,17 @@ const BUNDLED: &[(&str, &str)] = bundled_scenes!(
     "mustard_move.toml",
     "ball_grasp_left_wild.toml",
     "cup_lift_wild_gravity.toml",
+);
+
+/// The bundled task scenes (`datasets/scenes/tasks/`), the paper's seven manipulation tasks.
+const BUNDLED_TASKS: &[(&str, &str)] = bundled_scenes!(
+    "tasks/pour_tea.toml",
+    "tasks/pour_tea_wild.toml",
+    "tasks/close_drawer.toml",
+    "tasks/can_place.toml",
+    "tasks/hang_hat.toml",
+    "tasks/jenga_shelf.toml",
+    "tasks/screw_bulb.toml",
 );
 
 /// The bundled grasp-only scenes (`datasets/scenes/grasps/`), one per object category of the

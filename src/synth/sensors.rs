@@ -22,6 +22,8 @@ pub const HAND_ID: u32 = 2;
 pub const TABLE_ID: u32 = 3;
 /// Room (floor and walls) id.
 pub const ROOM_ID: u32 = 4;
+/// Target object id (the static second object of a task).
+pub const TARGET_ID: u32 = 5;
 
 /// Per-scene perception biases, drawn once.
 #[derive(Clone, Debug)]
@@ -178,6 +180,7 @@ pub fn shade_rgb(
                 HAND_ID => [222, 170, 140],
                 TABLE_ID => [150, 112, 80],
                 ROOM_ID => [196, 198, 204],
+                TARGET_ID => [96, 132, 186],
                 _ => [0, 0, 0],
             };
             let (i2, j2) = ((i + 1).min(w - 1), (j + 1).min(h - 1));

@@ -253,3 +253,37 @@ fn grasp_scenes_cover_the_categories_and_each_grasp_touches_with_the_thumb_and_a
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
+
+#[test]
+fn task_scenes_do_their_task_in_the_script_and_not_with_the_target_moved_10_cm() {
+    let scenes = Scene::bundled_tasks().unwrap();
+    let names: Vec<&str> = scenes.iter().map(|s| s.task.as_ref().unwrap().name.as_str()).collect();
+    for task in ["pour_tea", "close_drawer", "pick_place_can", "hang_hat", "move_jenga_box", "screw_bulb"] {
+        assert!(names.contains(&task), "{task} missing from {names:?}");
+    }
+    let pours: Vec<&Scene> = scenes.iter().filter(|s| s.task.as_ref().unwrap().name == "pour_tea").collect();
+    assert!(pours.iter().any(|s| s.camera.kind == scene::CameraKind::InScene));
+    assert!(pours.iter().any(|s| s.camera.kind == scene::CameraKind::InTheWild));
+    for scene in &scenes {
+        let scripted = Scripted::new(scene, scene.seed).unwrap();
+        let (done, verdicts) = scripted.task_verdict(scene, DVec3::ZERO).unwrap();
+        assert!(done, "{}: {verdicts:?}", scene.name);
+        for shift in [DVec3::X, DVec3::Y, -DVec3::X, -DVec3::Y] {
+            let (done, verdicts) = scripted.task_verdict(scene, 0.1 * shift).unwrap();
+            assert!(!done, "{} with the target moved 10 cm along {shift}: {verdicts:?}", scene.name);
+        }
+        // A grasp that lifts the object holds it: the thumb and another finger touch (a push
+        // needs only the palm).
+        let rest_z = scripted.motion.world_T_object[0].translation.z;
+        if scripted.motion.world_T_object.iter().all(|p| p.translation.z < rest_z + 0.01) {
+            continue;
+        }
+        let touching = scripted.motion.finger_contact.iter().filter(|c| **c).count();
+        assert!(
+            scripted.motion.finger_contact[0] && touching >= 2,
+            "{}: {:?}",
+            scene.name,
+            scripted.motion.finger_contact
+        );
+    }
+}
