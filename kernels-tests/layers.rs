@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 #[rustfmt::skip]
 const LAYERS: &[&str] = &[
     "error", "rng", "linalg", "gpu", "geom", "io", "robot", "kernels", "human", "task", // foundations
-    "capture", "synth", "recon", "retarget", "contactopt", "sim", "dro", "demogen", // stages, in data-flow order
+    "capture", "synth", "recon", "retarget", "contactopt", "sim", "dro", "demogen", "policy", // stages, in data-flow order
     "bench", // measures every stage
 ];
 

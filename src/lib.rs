@@ -85,6 +85,7 @@ pub mod retarget;
 pub mod rng;
 pub mod robot;
 pub mod sim;
+pub mod policy;
 pub mod synth;
 pub mod task;
 
