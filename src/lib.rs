@@ -80,12 +80,12 @@ pub mod human;
 pub mod io;
 pub mod kernels;
 pub mod linalg;
+pub mod policy;
 pub mod recon;
 pub mod retarget;
 pub mod rng;
 pub mod robot;
 pub mod sim;
-pub mod policy;
 pub mod synth;
 pub mod task;
 

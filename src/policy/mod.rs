@@ -16,10 +16,18 @@
 //! * [`normalize`]: DP3's "limits" normaliser, fitted on a dataset, applied and inverted;
 //! * [`windows`]: the training windows over episodes (`horizon` frames, padded at the start by
 //!   `n_obs_steps − 1` and at the end by `n_action_steps − 1` frames by repeating the first and
-//!   last frame), as DP3's sequence sampler cuts them.
+//!   last frame), as DP3's sequence sampler cuts them;
+//! * [`net`] (feature `learn`): the network in burn, the observation encoder and the
+//!   conditional 1-D U-Net;
+//! * [`train`] (feature `learn`): datasets normalised and windowed, AdamW steps with DP3's EMA,
+//!   and batched DDIM prediction.
 
 pub mod diffusion;
+#[cfg(feature = "learn")]
+pub mod net;
 pub mod normalize;
+#[cfg(feature = "learn")]
+pub mod train;
 pub mod windows;
 
 #[cfg(test)]

@@ -89,3 +89,153 @@ fn windows_pad_each_episode_with_its_own_end_frames_as_dp3s_sampler() {
     assert!(Steps { n_action_steps: 8, ..steps }.validate().is_err());
     assert!(Steps { n_obs_steps: 0, ..steps }.validate().is_err());
 }
+
+#[cfg(feature = "learn")]
+mod network {
+    use burn::module::Module;
+    use burn::tensor::{Device, Distribution, Tensor};
+
+    use crate::policy::net::{Dp3Net, UnetConfig};
+
+    #[test]
+    fn the_network_maps_a_noisy_action_sequence_to_one_of_the_same_shape_conditioned_on_observations() {
+        let device = Device::flex();
+        let config = UnetConfig { down_dims: vec![16, 32, 48], ..UnetConfig::small(22, 25) };
+        let net = Dp3Net::new(&config, &device).unwrap();
+        let (batch, horizon, points) = (3, 8, 64);
+        let cloud = Tensor::<4>::random([batch, 2, points, 3], Distribution::Uniform(-1.0, 1.0), &device);
+        let state = Tensor::<3>::random([batch, 2, 25], Distribution::Uniform(-1.0, 1.0), &device);
+        let condition = net.condition(cloud.clone(), state.clone());
+        assert_eq!(condition.dims(), [batch, config.global_condition()]);
+        let sample = Tensor::<3>::random([batch, horizon, 22], Distribution::Normal(0.0, 1.0), &device);
+        let out = net.forward(sample.clone(), &[90, 40, 0], condition.clone());
+        assert_eq!(out.dims(), [batch, horizon, 22]);
+        let values: Vec<f32> = out.clone().into_data().try_to_vec::<f32>().unwrap();
+        assert!(values.iter().all(|v| v.is_finite()));
+        // The condition and the step matter: other observations or another step, another output.
+        let other = net.condition(cloud.clone() * 0.5, state);
+        let moved: Vec<f32> = net.forward(sample.clone(), &[90, 40, 0], other).into_data().try_to_vec::<f32>().unwrap();
+        assert!(values.iter().zip(&moved).any(|(a, b)| (a - b).abs() > 1e-4));
+        let stepped: Vec<f32> = net.forward(sample, &[10, 40, 0], condition).into_data().try_to_vec::<f32>().unwrap();
+        assert!(values[..8 * 22].iter().zip(&stepped[..8 * 22]).any(|(a, b)| (a - b).abs() > 1e-4));
+        assert!(values[8 * 22..].iter().zip(&stepped[8 * 22..]).all(|(a, b)| (a - b).abs() < 1e-5));
+        // The point feature is a maximum over points: their order does not matter.
+        let reversed = cloud.clone().flip([2]);
+        let a: Vec<f32> = net
+            .encoder
+            .forward(cloud.narrow(1, 0, 1).squeeze_dim::<3>(1), Tensor::zeros([batch, 25], &device))
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let b: Vec<f32> = net
+            .encoder
+            .forward(reversed.narrow(1, 0, 1).squeeze_dim::<3>(1), Tensor::zeros([batch, 25], &device))
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-5));
+        // Sizes: SimpleDP3's U-Net is about 13 M parameters as the spec counts it.
+        let simple = Dp3Net::new(&UnetConfig::simple(22, 25), &device).unwrap();
+        let count = simple.num_params();
+        assert!((10_000_000..16_000_000).contains(&count), "{count} parameters");
+        assert!(Dp3Net::new(&UnetConfig { down_dims: vec![12, 30], ..config.clone() }, &device).is_err());
+        assert!(Dp3Net::new(&UnetConfig { kernel: 4, ..config }, &device).is_err());
+    }
+}
+
+#[cfg(feature = "learn")]
+mod training {
+    use burn::tensor::{Device, Tensor, TensorData};
+
+    use crate::demogen::zarr::Dp3Dataset;
+    use crate::policy::net::UnetConfig;
+    use crate::policy::train::{PolicyData, PolicyTrainer, TrainOptions, predict};
+    use crate::policy::windows::Steps;
+    use crate::rng::Rng;
+
+    /// Two episodes of 16 frames: a 32-point cloud offset per episode, a 4-D state moving along
+    /// a line, 3-D actions that depend on the episode's offset and the time.
+    fn tiny() -> Dp3Dataset {
+        let (frames, points) = (16usize, 32usize);
+        let (mut point_cloud, mut state, mut action) = (Vec::new(), Vec::new(), Vec::new());
+        for episode in 0..2 {
+            let offset = if episode == 0 { -0.1f32 } else { 0.15 };
+            for t in 0..frames {
+                let s = t as f32 / frames as f32;
+                for p in 0..points {
+                    let a = p as f32 * 0.7;
+                    point_cloud.extend([offset + 0.02 * a.cos(), 0.02 * a.sin(), 0.05 + 0.001 * p as f32]);
+                }
+                state.extend([offset + 0.1 * s, 0.2 * s, 0.1, s]);
+                action.extend([offset * (1.0 - s), 0.05 * (6.0 * s).sin(), if episode == 0 { s } else { -s }]);
+            }
+        }
+        Dp3Dataset {
+            point_cloud,
+            points,
+            channels: 3,
+            state,
+            state_width: 4,
+            action,
+            action_width: 3,
+            episode_ends: vec![16, 32],
+        }
+    }
+
+    #[test]
+    fn on_a_tiny_dataset_the_loss_goes_near_zero_and_prediction_gives_the_demos_actions() {
+        let dataset = tiny();
+        let steps = Steps::default();
+        let data = PolicyData::new(&dataset, &steps).unwrap();
+        assert_eq!(data.windows.len(), 2 * (16 - 8 + 1 + 4 + 1));
+        let config = UnetConfig { down_dims: vec![32, 64], ..UnetConfig::small(3, 4) };
+        let options = TrainOptions { batch: 32, learning_rate: 2e-3, warmup: 20, seed: 3 };
+        let mut trainer = PolicyTrainer::new(config, &Device::flex(), options).unwrap();
+        let losses: Vec<f64> = (0..500).map(|_| trainer.step(&data).unwrap()).collect();
+        let mean = |l: &[f64]| l.iter().sum::<f64>() / l.len() as f64;
+        let (first, last) = (mean(&losses[..20]), mean(&losses[losses.len() - 50..]));
+        eprintln!("loss {first:.4} (first 20 steps) → {last:.4} (last 50 of 500)");
+        assert!(first > 0.1 && last < 0.02, "loss {first:.4} → {last:.4}");
+        // The EMA weights predict each episode's first window from its first observations.
+        let model = trainer.inference_model();
+        let device = Device::flex();
+        for (episode, window) in [(0, 0), (1, data.windows.len() / 2)] {
+            let chosen = &data.windows[window];
+            let n3 = data.points * 3;
+            let clouds: Vec<f32> =
+                chosen[..2].iter().flat_map(|&f| data.clouds[f * n3..(f + 1) * n3].iter().copied()).collect();
+            let states: Vec<f32> =
+                chosen[..2].iter().flat_map(|&f| data.states[f * 4..(f + 1) * 4].iter().copied()).collect();
+            let clouds = Tensor::<4>::from_data(TensorData::new(clouds, [1, 2, data.points, 3]), &device);
+            let states = Tensor::<3>::from_data(TensorData::new(states, [1, 2, 4]), &device);
+            let mut predicted = predict(&model, &trainer.ddim, clouds, states, 8, 3, &mut Rng::new(11)).unwrap();
+            data.normalizers.action.invert(&mut predicted);
+            let truth: Vec<f32> =
+                chosen.iter().flat_map(|&f| dataset.action[f * 3..(f + 1) * 3].iter().copied()).collect();
+            let worst = predicted.iter().zip(&truth).map(|(p, t)| (p - t).abs()).fold(0.0f32, f32::max);
+            eprintln!("episode {episode}: worst predicted action error {worst:.4} (actions span about 0.5)");
+            assert!(worst < 0.05, "episode {episode}: worst action error {worst}\n{predicted:?}\n{truth:?}");
+        }
+    }
+
+    #[test]
+    fn datasets_that_do_not_add_up_are_refused_with_the_reason() {
+        let mut short = tiny();
+        short.action.truncate(short.action.len() - 3);
+        let e = PolicyData::new(&short, &Steps::default()).unwrap_err().to_string();
+        assert!(e.contains("action"), "{e}");
+        let mut nan = tiny();
+        nan.action[7] = f32::NAN;
+        let e = PolicyData::new(&nan, &Steps::default()).unwrap_err().to_string();
+        assert!(e.contains("action row 2 channel 1"), "{e}");
+        let data = PolicyData::new(&tiny(), &Steps::default()).unwrap();
+        let mut trainer = PolicyTrainer::new(
+            UnetConfig { down_dims: vec![16], ..UnetConfig::small(5, 4) },
+            &Device::flex(),
+            TrainOptions::default(),
+        )
+        .unwrap();
+        let e = trainer.step(&data).unwrap_err().to_string();
+        assert!(e.contains("actions 3"), "{e}");
+    }
+}

@@ -68,9 +68,7 @@ pub fn windows(episode_ends: &[usize], steps: &Steps) -> Result<Vec<Window>> {
         let last = length as isize - steps.horizon as isize + steps.n_action_steps as isize - 1;
         for w in first..=last {
             out.push(
-                (0..steps.horizon as isize)
-                    .map(|k| start + (w + k).clamp(0, length as isize - 1) as usize)
-                    .collect(),
+                (0..steps.horizon as isize).map(|k| start + (w + k).clamp(0, length as isize - 1) as usize).collect(),
             );
         }
         start = end;
