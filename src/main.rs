@@ -29,6 +29,12 @@ enum Command {
         #[command(subcommand)]
         command: GraspCommand,
     },
+    /// DP3 policies: train one on a DemoGen (or DP3) zarr dataset.
+    #[cfg(feature = "learn")]
+    Policy {
+        #[command(subcommand)]
+        command: PolicyCommand,
+    },
     /// Grasp sets: generate a labelled test set.
     Grasps {
         #[command(subcommand)]
@@ -363,6 +369,44 @@ enum EvalCommand {
 
 #[cfg(feature = "learn")]
 #[derive(Subcommand)]
+enum PolicyCommand {
+    /// Train DP3 on a zarr dataset (ours, DemoGen's or DP3's); resumes from the checkpoint in
+    /// OUTPUT if there is one (same sizes), writing one every --checkpoint-every steps.
+    Train {
+        /// The zarr dataset.
+        data: PathBuf,
+        /// Network widths: small (the 2-core CPU default), simple (SimpleDP3) or dp3.
+        #[arg(long, default_value = "small")]
+        size: String,
+        /// Steps to train to (counting a resumed run's).
+        #[arg(long, default_value_t = 2000)]
+        steps: u64,
+        /// Windows per step.
+        #[arg(long, default_value_t = 128)]
+        batch: usize,
+        /// Learning rate after warm-up.
+        #[arg(long, default_value_t = 1e-4)]
+        learning_rate: f64,
+        /// Warm-up steps.
+        #[arg(long, default_value_t = 500)]
+        warmup: u64,
+        /// Horizon, observation steps, action steps.
+        #[arg(long, value_delimiter = ',', default_values_t = [8usize, 2, 5])]
+        window: Vec<usize>,
+        /// Steps between checkpoints.
+        #[arg(long, default_value_t = 200)]
+        checkpoint_every: u64,
+        /// Seed of the weights, batches and noise.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output policy folder.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+}
+
+#[cfg(feature = "learn")]
+#[derive(Subcommand)]
 enum GraspCommand {
     /// Train a DRO model on grasp sets (grasps labelled "bad" left out); resumes from the
     /// checkpoint in OUTPUT if there is one, writing it after every epoch.
@@ -600,6 +644,8 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         #[cfg(feature = "learn")]
         Command::Grasp { command } => run_grasp(command, choice),
+        #[cfg(feature = "learn")]
+        Command::Policy { command } => run_policy(command, choice),
         Command::Robot { command } => run_robot(&command, choice),
         Command::Objects { export, output } => run_objects(export.as_deref(), output.as_deref()),
         Command::Render { dir, frame, rgb, output } => {
@@ -1082,6 +1128,81 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench { json, output, filter, quick } => run_bench(choice, json, output.as_deref(), filter, quick),
+    }
+}
+
+#[cfg(feature = "learn")]
+fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<()> {
+    use std::io::Write;
+    use vm_engine::policy::net::UnetConfig;
+    use vm_engine::policy::train::{PolicyData, TrainOptions};
+    use vm_engine::policy::windows::Steps;
+    let (backend, _) = Backend::select_for_lockstep(choice)?;
+    let (device, reason) = vm_engine::dro::model::burn_device(&backend);
+    match command {
+        PolicyCommand::Train {
+            data,
+            size,
+            steps,
+            batch,
+            learning_rate,
+            warmup,
+            window,
+            checkpoint_every,
+            seed,
+            output,
+        } => {
+            let [horizon, n_obs_steps, n_action_steps] = window[..] else {
+                anyhow::bail!("--window takes horizon,observations,actions (got {} values)", window.len());
+            };
+            let window = Steps { horizon, n_obs_steps, n_action_steps };
+            let dataset = vm_engine::demogen::zarr::read_dp3(&data)?;
+            let prepared = PolicyData::new(&dataset, &window)?;
+            let (a, d) = (prepared.action_dim, prepared.state_dim);
+            let mut config = match size.as_str() {
+                "small" => UnetConfig::small(a, d),
+                "simple" => UnetConfig::simple(a, d),
+                "dp3" => UnetConfig::dp3(a, d),
+                other => anyhow::bail!("--size {other:?}: small, simple or dp3"),
+            };
+            config.n_obs_steps = n_obs_steps;
+            println!(
+                "training DP3 ({size}: {:?}) on {} episodes, {} windows, {} points, state {d}, action {a} ({reason}) -> {}",
+                config.down_dims,
+                dataset.episode_ends.len(),
+                prepared.windows.len(),
+                prepared.points,
+                output.display()
+            );
+            let options = TrainOptions { batch, learning_rate, warmup, seed };
+            let started = std::time::Instant::now();
+            let info = vm_engine::policy::model::train(
+                &prepared,
+                &data.display().to_string(),
+                config,
+                options,
+                steps,
+                checkpoint_every,
+                &output,
+                &device,
+                |step, total, loss| {
+                    eprint!("\rstep {step}/{total}: loss {loss:.5}");
+                    if step == total {
+                        eprintln!();
+                    }
+                    let _ = std::io::stderr().flush();
+                },
+            )?;
+            let last = info.history.last().map_or(f64::NAN, |h| h.1);
+            println!(
+                "{} steps in {:.0} s; mean loss of the last {} steps {last:.5} -> {}",
+                info.step,
+                started.elapsed().as_secs_f64(),
+                checkpoint_every.min(info.step),
+                output.display()
+            );
+            Ok(())
+        }
     }
 }
 

@@ -20,9 +20,12 @@
 //! * [`net`] (feature `learn`): the network in burn, the observation encoder and the
 //!   conditional 1-D U-Net;
 //! * [`train`] (feature `learn`): datasets normalised and windowed, AdamW steps with DP3's EMA,
-//!   and batched DDIM prediction.
+//!   and batched DDIM prediction;
+//! * [`model`] (feature `learn`): a policy folder (checkpoints, resuming) and training into one.
 
 pub mod diffusion;
+#[cfg(feature = "learn")]
+pub mod model;
 #[cfg(feature = "learn")]
 pub mod net;
 pub mod normalize;

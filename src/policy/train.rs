@@ -146,6 +146,11 @@ impl Default for TrainOptions {
     }
 }
 
+/// AdamW with DP3's settings.
+fn adamw() -> burn::optim::ModuleOptimizer {
+    AdamWConfig::new().with_beta_1(0.95).with_beta_2(0.999).with_epsilon(1e-8).with_weight_decay(1e-6).init()
+}
+
 /// A network, its EMA copy and AdamW's state.
 pub struct PolicyTrainer {
     model: Option<Dp3Net>,
@@ -196,8 +201,7 @@ impl PolicyTrainer {
         let device = device.clone().autodiff();
         device.seed(options.seed);
         let model = Dp3Net::new(&config, &device)?;
-        let optimizer =
-            AdamWConfig::new().with_beta_1(0.95).with_beta_2(0.999).with_epsilon(1e-8).with_weight_decay(1e-6).init();
+        let optimizer = adamw();
         Ok(PolicyTrainer {
             ema: model.clone(),
             model: Some(model),
@@ -276,6 +280,38 @@ impl PolicyTrainer {
         self.ema = ema.map(&mut Blend { model: collect.0.into_iter(), decay });
         self.model = Some(model);
         Ok(value)
+    }
+
+    /// Writes AdamW's state to `path`.
+    pub fn save_optimizer(&self, path: &std::path::Path) -> std::result::Result<(), burn::store::RecordError> {
+        self.optimizer.save(path)
+    }
+
+    /// Takes up training from the checkpoint in `dir` ([`super::model`]): raw and EMA weights,
+    /// AdamW's state and the step count. Errors name the file.
+    pub fn resume(&mut self, dir: &std::path::Path) -> Result<()> {
+        let failed = |path: &std::path::Path, e: &dyn std::fmt::Display| Error::Format {
+            path: path.to_path_buf(),
+            message: format!("cannot resume from it: {e}"),
+        };
+        let load = |module: Dp3Net, name: &str| -> Result<Dp3Net> {
+            let path = dir.join(name);
+            let record = burn::store::ModuleRecord::load(&path).map_err(|e| failed(&path, &e))?;
+            module.try_load_record(record).map_err(|e| failed(&path, &e))
+        };
+        let model = load(self.model().clone(), "model.bpk")?;
+        self.ema = load(self.ema.clone(), "weights.bpk")?;
+        self.model = Some(model);
+        let path = dir.join("optimizer.bpk");
+        let fresh = std::mem::replace(&mut self.optimizer, adamw());
+        self.optimizer = fresh.load(&path).map_err(|e| failed(&path, &e))?;
+        let info: super::model::PolicyInfo = crate::io::read_versioned_json(
+            &dir.join("policy.json"),
+            super::model::FORMAT,
+            |i: &super::model::PolicyInfo| &i.format,
+        )?;
+        self.step = info.step;
+        Ok(())
     }
 
     /// The EMA weights without autodiff, for prediction.
