@@ -894,6 +894,80 @@ fn dro_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>>
     Ok(rows)
 }
 
+/// DP3 (the small network, 1024 points, 22-D actions, 25-D state, horizon 8, 2 observations):
+/// one action chunk (10 DDIM steps) for batch 1 and 256, and one training step of batch 128.
+#[cfg(feature = "learn")]
+fn policy_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
+    use crate::policy::diffusion::Ddim;
+    use crate::policy::net::{Dp3Net, UnetConfig};
+    use burn::tensor::{Distribution, Tensor};
+    let mut rows = Vec::new();
+    let backend = backends.last().unwrap_or(&Backend::Cpu);
+    let (device, reason) = crate::dro::model::burn_device(backend);
+    let threads = format!("{} threads; {reason}", rayon::current_num_threads());
+    let slow = BenchConfig { warmup: 1, min_runs: config.min_runs.min(5), max_runs: 5, ..config.clone() };
+    let net_config = UnetConfig::small(22, 25);
+    let net = Dp3Net::new(&net_config, &device)?;
+    let ddim = Ddim::dp3();
+    if config.wants("dp3_predict") {
+        for batch in [1usize, 256] {
+            let clouds = Tensor::<4>::random([batch, 2, 1024, 3], Distribution::Uniform(-1.0, 1.0), &device);
+            let states = Tensor::<3>::random([batch, 2, 25], Distribution::Uniform(-1.0, 1.0), &device);
+            let mut rng = crate::rng::Rng::new(1);
+            let measured = measure(&slow, || {
+                let started = Instant::now();
+                let _ = crate::policy::train::predict(&net, &ddim, clouds.clone(), states.clone(), 8, 22, &mut rng)?;
+                Ok(started.elapsed().as_secs_f64() * 1e3)
+            })?;
+            rows.push(BenchRow::throughput(
+                "dp3_predict",
+                format!("small {:?}, 1024 points, 10 DDIM steps, batch {batch}", net_config.down_dims),
+                backend,
+                threads.clone(),
+                measured,
+                "wall",
+                batch as f64,
+                "action chunks",
+            ));
+        }
+    }
+    if config.wants("dp3_train_step") {
+        // A dataset of 20 demos × 50 frames of random clouds and smooth actions.
+        let (episodes, frames) = (20usize, 50usize);
+        let total = episodes * frames;
+        let mut rng = crate::rng::Rng::new(2);
+        let dataset = crate::demogen::zarr::Dp3Dataset {
+            point_cloud: (0..total * 1024 * 3).map(|_| rng.next_f64() as f32).collect(),
+            points: 1024,
+            channels: 3,
+            state: (0..total * 25).map(|i| ((i % 97) as f32 * 0.1).sin()).collect(),
+            state_width: 25,
+            action: (0..total * 22).map(|i| ((i % 89) as f32 * 0.1).cos()).collect(),
+            action_width: 22,
+            episode_ends: (1..=episodes).map(|e| (e * frames) as i64).collect(),
+        };
+        let data = crate::policy::train::PolicyData::new(&dataset, &Default::default())?;
+        let options = crate::policy::train::TrainOptions { batch: 128, ..Default::default() };
+        let mut trainer = crate::policy::train::PolicyTrainer::new(net_config.clone(), &device, options)?;
+        let measured = measure(&slow, || {
+            let started = Instant::now();
+            trainer.step(&data)?;
+            Ok(started.elapsed().as_secs_f64() * 1e3)
+        })?;
+        rows.push(BenchRow::throughput(
+            "dp3_train_step",
+            format!("small {:?}, 1024 points, batch 128", net_config.down_dims),
+            backend,
+            threads,
+            measured,
+            "wall",
+            128.0,
+            "windows",
+        ));
+    }
+    Ok(rows)
+}
+
 /// Every kernel on every backend in `backends`, in one run.
 pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
     let mut rows = Vec::new();
@@ -918,6 +992,10 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
     }
     if config.wants("demogen_zarr") || config.wants("posed_points") {
         rows.extend(demogen_rows(backends, config)?);
+    }
+    #[cfg(feature = "learn")]
+    if config.wants("dp3_predict") || config.wants("dp3_train_step") {
+        rows.extend(policy_rows(backends, config)?);
     }
     if config.wants("rasterize") {
         rows.extend(raster_rows(backends, config)?);
