@@ -97,7 +97,7 @@ impl UnetConfig {
                 self.down_dims, self.groups
             )));
         }
-        if self.kernel % 2 == 0 || self.step_embedding % 2 == 1 || self.point_widths.is_empty() {
+        if self.kernel.is_multiple_of(2) || !self.step_embedding.is_multiple_of(2) || self.point_widths.is_empty() {
             return Err(bad("the kernel must be odd, the step embedding even, the point encoder have layers".into()));
         }
         Ok(())

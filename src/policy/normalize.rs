@@ -23,7 +23,7 @@ impl Normalizer {
     /// `channels`). Errors: no rows, a length that is not a multiple, a non-finite value (named
     /// by `what`, its row and channel).
     pub fn fit(what: &str, values: &[f32], channels: usize) -> Result<Normalizer> {
-        if channels == 0 || values.is_empty() || values.len() % channels != 0 {
+        if channels == 0 || values.is_empty() || !values.len().is_multiple_of(channels) {
             return Err(Error::InvalidValue {
                 what: format!("{what} to normalise"),
                 problem: format!("{} values are not rows of {channels} channels", values.len()),

@@ -29,7 +29,7 @@ impl Steps {
     /// action, and the executed actions within the horizon (from `n_obs_steps − 1`).
     pub fn validate(&self) -> Result<()> {
         let bad = |problem: String| Error::InvalidValue { what: format!("policy steps {self:?}"), problem };
-        if self.horizon == 0 || self.horizon % 4 != 0 {
+        if self.horizon == 0 || !self.horizon.is_multiple_of(4) {
             return Err(bad(format!("horizon {} must be a positive multiple of 4", self.horizon)));
         }
         if self.n_obs_steps == 0 || self.n_action_steps == 0 {
