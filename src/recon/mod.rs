@@ -506,21 +506,29 @@ fn fit_target(
 ) -> Result<trajectory::TargetFit> {
     let mesh = TriMesh::load(&dir.join(&spec.mesh))?;
     let model = options.prepare(ObjectModel::new(mesh.clone())?);
-    let seen: Vec<Frame> = frames.iter().filter_map(Frame::for_other).collect();
+    // Target pixels with depth that neither the hand nor the grasped object covers; only the
+    // key frames are copied for the fit.
     let visible = |f: &Frame| {
-        let occluders = f.occluders();
-        (0..f.object_mask.len())
-            .filter(|&at| f.object_mask[at] && occluders.as_ref().is_none_or(|o| !o[at]) && f.depth[at].is_finite())
-            .count()
+        f.other_mask.as_ref().map_or(0, |target| {
+            (0..target.len())
+                .filter(|&at| {
+                    target[at]
+                        && !f.object_mask[at]
+                        && f.hand_mask.as_ref().is_none_or(|h| !h[at])
+                        && f.depth[at].is_finite()
+                })
+                .count()
+        })
     };
-    let mut ranked: Vec<(usize, usize)> = seen.iter().enumerate().map(|(f, frame)| (visible(frame), f)).collect();
+    let mut ranked: Vec<(usize, usize)> = frames.iter().enumerate().map(|(i, frame)| (visible(frame), i)).collect();
     ranked.sort_by(|a, b| b.cmp(a));
-    let keyframes: Vec<&Frame> = ranked
+    let seen: Vec<Frame> = ranked
         .iter()
         .take(options.key_frames.max(1))
         .filter(|r| r.0 >= options.min_object_pixels)
-        .map(|r| &seen[r.1])
+        .filter_map(|r| frames[r.1].for_other())
         .collect();
+    let keyframes: Vec<&Frame> = seen.iter().collect();
     let not_seen = || Error::InvalidValue {
         what: format!("capture {}: target {}", dir.display(), spec.mesh),
         problem: "too few target pixels with depth in any frame to fit its mesh".into(),
