@@ -703,6 +703,7 @@ fn chain_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
         protocol: crate::sim::Protocol::videomanip(),
         contactopt: Default::default(),
         work: work.clone(),
+        recon: Default::default(),
     };
     // A video takes seconds: a few runs, whatever the configuration asks for short kernels.
     let chain_config = BenchConfig { warmup: 0, min_runs: config.min_runs.min(3), max_runs: 3, ..config.clone() };
@@ -767,6 +768,7 @@ fn demogen_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchR
                 actions: ActionForm::Delta { fingers: true },
                 zstd_level,
                 task: None,
+                setup: None,
             };
             let demo_config =
                 BenchConfig { warmup: 0, min_runs: config.min_runs.min(2), max_runs: 2, ..config.clone() };

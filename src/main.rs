@@ -295,6 +295,9 @@ enum EvalCommand {
         /// Also write the report (rows, overall, every video) as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Reconstruction options as JSON (missing fields take their defaults).
+        #[arg(long)]
+        recon_options: Option<PathBuf>,
     },
     /// The seven task scenes (or those named) through synth → reconstruct → retarget →
     /// DemoGen source; prints per scene whether its task is done on the source and not done
@@ -402,6 +405,39 @@ enum PolicyCommand {
         /// Output policy folder.
         #[arg(short, long)]
         output: PathBuf,
+    },
+    /// Roll a trained policy out in closed loop on its task from new placements, all episodes
+    /// together, and print the success table (the scene is the DemoGen source the policy's
+    /// dataset carried).
+    Eval {
+        /// The policy folder.
+        policy: PathBuf,
+        /// The task's success tests: a task TOML or the synthetic capture (default: the task
+        /// the dataset was generated with).
+        #[arg(long)]
+        task: Option<PathBuf>,
+        /// Evaluation placements.
+        #[arg(long, default_value_t = 10)]
+        placements: usize,
+        /// Half range of the grasped object's placement in x and y, m (default: the dataset's).
+        #[arg(long)]
+        range: Option<f64>,
+        /// Half range of the target's placement in x and y, m (default: the dataset's).
+        #[arg(long)]
+        target_range: Option<f64>,
+        /// Half range of both objects' turn about gravity, degrees (default: the dataset's).
+        #[arg(long)]
+        yaw_range_deg: Option<f64>,
+        /// Seed of the placements and the denoising noise. The placements come from another
+        /// stream than DemoGen's, so they are not the training demos'.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Also write a PNG of the rolled-out episodes seen from above.
+        #[arg(long)]
+        png: Option<PathBuf>,
+        /// Also write the rows as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
 }
 
@@ -711,10 +747,7 @@ fn main() -> anyhow::Result<()> {
         Command::Eval { command: EvalCommand::Recon { scenes, work, json, options } } => {
             let backend = Backend::select(choice)?.backend;
             let scenes = vm_engine::synth::Scene::find_each(&scenes, vm_engine::synth::Scene::bundled)?;
-            let options = match &options {
-                Some(path) => vm_engine::recon::ReconOptions::load(path)?,
-                None => Default::default(),
-            };
+            let options = vm_engine::recon::ReconOptions::load(options.as_deref())?;
             let rows = vm_engine::recon::eval::eval_scenes(&backend, &scenes, &work, &options)?;
             print!("{}", vm_engine::recon::eval::format_table(&rows));
             if let Some(path) = json {
@@ -722,7 +755,7 @@ fn main() -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Eval { command: EvalCommand::Grasps { scenes, hand, seeds, protocol, work, json } } => {
+        Command::Eval { command: EvalCommand::Grasps { scenes, hand, seeds, protocol, work, json, recon_options } } => {
             let backend = Backend::select(choice)?.backend;
             let scenes = vm_engine::synth::Scene::find_each(&scenes, vm_engine::synth::Scene::bundled_grasps)?;
             let hand_file = vm_engine::robot::Hand::find(&hand)?;
@@ -731,6 +764,7 @@ fn main() -> anyhow::Result<()> {
                 protocol: vm_engine::sim::Protocol::find(&protocol)?,
                 contactopt: vm_engine::contactopt::ContactOptOptions::default(),
                 work,
+                recon: vm_engine::recon::ReconOptions::load(recon_options.as_deref())?,
             };
             let total = scenes.len() * seeds;
             let mut done = 0;
@@ -1094,7 +1128,9 @@ fn main() -> anyhow::Result<()> {
             }
             let (backend, reason) = Backend::select_for_lockstep(choice)?;
             let started = std::time::Instant::now();
-            let options = demogen::GenerateOptions { planner, actions, zstd_level, task };
+            let setup =
+                demogen::record::DemoSetup { hand: hand.clone(), side: video.hand_side, object_range, target_range };
+            let options = demogen::GenerateOptions { planner, actions, zstd_level, task, setup: Some(setup) };
             let report = demogen::generate(&backend, &source, &placements, &options, &output, |done, total| {
                 use std::io::Write;
                 eprint!("\rdemos {done}/{total}");
@@ -1175,6 +1211,11 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
                 output.display()
             );
             let options = TrainOptions { batch, learning_rate, warmup, seed };
+            let record = if data.join(vm_engine::demogen::record::FILE).exists() {
+                Some(vm_engine::demogen::record::SourceRecord::read(&data)?)
+            } else {
+                None
+            };
             let started = std::time::Instant::now();
             let info = vm_engine::policy::model::train(
                 &prepared,
@@ -1184,6 +1225,7 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
                 steps,
                 checkpoint_every,
                 &output,
+                record.as_ref(),
                 &device,
                 |step, total, loss| {
                     eprint!("\rstep {step}/{total}: loss {loss:.5}");
@@ -1201,6 +1243,84 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
                 checkpoint_every.min(info.step),
                 output.display()
             );
+            Ok(())
+        }
+        PolicyCommand::Eval { policy, task, placements, range, target_range, yaw_range_deg, seed, png, json } => {
+            use vm_engine::demogen::{self, Sampling};
+            let loaded = vm_engine::policy::model::Policy::read(&policy, &device)?;
+            let Some(record) = &loaded.source else {
+                anyhow::bail!(
+                    "{}: no {} (the policy's dataset carried no DemoGen source, so there is no scene to roll it out in)",
+                    policy.display(),
+                    demogen::record::FILE
+                );
+            };
+            let source = record.source()?;
+            let task = match &task {
+                Some(path) if path.is_dir() => {
+                    anyhow::bail!(
+                        "--task {}: a capture's task is stated in its reconstruction's mesh frames; give the task the dataset was made with (the default) or a task TOML",
+                        path.display()
+                    )
+                }
+                Some(path) => demogen::task::Task::load(path)?,
+                None => record.task.clone().ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "{}: the dataset was generated without a task; give --task FILE.toml",
+                        policy.display()
+                    )
+                })?,
+            };
+            let mut object_box = record.setup.object_range;
+            let mut target_box = record.setup.target_range;
+            if let Some(half) = range {
+                object_box =
+                    demogen::PlacementRange { yaw: object_box.yaw, ..demogen::PlacementRange::square(half, 0.0) };
+            }
+            if let Some(half) = target_range {
+                target_box =
+                    demogen::PlacementRange { yaw: target_box.yaw, ..demogen::PlacementRange::square(half, 0.0) };
+            }
+            if let Some(degrees) = yaw_range_deg {
+                let half = degrees.to_radians();
+                (object_box.yaw, target_box.yaw) = ([-half, half], [-half, half]);
+            }
+            // Another stream than DemoGen's placements of the same seed.
+            let sampling = Sampling::Random { seed: seed ^ 0x5EED_E7A1_0000_0000 };
+            let chosen = demogen::placements(
+                &source,
+                &object_box,
+                &target_box,
+                placements,
+                sampling,
+                &demogen::Table::default(),
+            )?;
+            println!(
+                "rolling out {} ({} steps trained) on {:?}: {placements} placements, {reason}",
+                policy.display(),
+                loaded.info.step,
+                task.name
+            );
+            let evaluation = vm_engine::policy::eval::evaluate(
+                &loaded,
+                &source,
+                record.actions,
+                record.planner,
+                &task,
+                &chosen,
+                seed,
+                &device,
+            )?;
+            print!("{}", vm_engine::policy::eval::table(&evaluation));
+            if let Some(path) = &png {
+                let done: Vec<bool> = evaluation.rows.iter().map(|r| r.done).collect();
+                vm_engine::policy::rollout::rollout_png(&source, &evaluation.episodes, &done, path)?;
+                println!("picture -> {}", path.display());
+            }
+            if let Some(path) = &json {
+                let text = serde_json::to_string_pretty(&evaluation.rows)?;
+                vm_engine::io::write_atomically(path, text.as_bytes())?;
+            }
             Ok(())
         }
     }

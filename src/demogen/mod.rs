@@ -32,11 +32,12 @@
 //! Modules: [`source`] builds a [`Source`] from a reconstructed and retargeted video; [`task`]
 //! holds the tasks' success tests as data; [`zarr`] writes and reads DP3's zarr layout.
 
+pub mod record;
 pub mod scenes;
 pub mod source;
 pub mod task;
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;
 pub mod zarr;
 
 use std::ops::Range;
@@ -580,7 +581,8 @@ pub fn read_placements(path: &std::path::Path, source: &Source, table: &Table) -
 }
 
 /// How motion segments are re-planned.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Planner {
     /// Position and rotation interpolated evenly over the segment's frames.
     Linear,
@@ -597,7 +599,8 @@ pub enum Planner {
 }
 
 /// How actions are written.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
 pub enum ActionForm {
     /// The next frame's state (position, 6-D rotation, fingers).
     Absolute,
@@ -830,6 +833,9 @@ pub struct GenerateOptions {
     /// The task: checked on every demo (counted in the report) and written into the zarr
     /// root's attributes (`.zattrs`, key `vm_engine_task`) for the rollout evaluation.
     pub task: Option<task::Task>,
+    /// How the source's hand is loaded again and where placements were drawn: with it, the
+    /// source is written beside the arrays ([`record::FILE`]) for policy rollouts.
+    pub setup: Option<record::DemoSetup>,
 }
 
 impl Default for GenerateOptions {
@@ -840,6 +846,7 @@ impl Default for GenerateOptions {
             actions: ActionForm::Delta { fingers: true },
             zstd_level: 1,
             task: None,
+            setup: None,
         }
     }
 }
@@ -860,17 +867,13 @@ pub fn generate(
     if placements.is_empty() {
         return Err(Error::Empty { what: "DemoGen placements".into() });
     }
-    let GenerateOptions { planner, actions, zstd_level, ref task } = *options;
-    let task_target = match (task, source.world_T_target) {
-        (Some(task), Some(target)) => Some((task, target)),
-        (Some(task), None) => {
-            return Err(Error::InvalidValue {
-                what: format!("task {:?}", task.name),
-                problem: "the source has no target object to check it against".into(),
-            });
-        }
-        (None, _) => None,
-    };
+    let GenerateOptions { planner, actions, zstd_level, ref task, ref setup } = *options;
+    if let (Some(task), None) = (task, source.world_T_target) {
+        return Err(Error::InvalidValue {
+            what: format!("task {:?}", task.name),
+            problem: "the source has no target object to check it against".into(),
+        });
+    }
     let mut successes = 0usize;
     let points = source.body_points()?;
     let frames = source.frames();
@@ -898,8 +901,8 @@ pub fn generate(
                     let demo = synthesize(source, p, planner);
                     let states = demo.states(source);
                     let acts = demo.actions_of_states(source, actions, &states);
-                    let done = match (&task_target, demo.world_T_target) {
-                        (Some((task, _)), Some(target)) => task.check(&demo.world_T_object, &target)?.0,
+                    let done = match (task, demo.world_T_target) {
+                        (Some(task), Some(target)) => task.check(&demo.world_T_object, &target)?.0,
                         _ => false,
                     };
                     Ok((demo.body_poses(source), states, acts, done))
@@ -927,6 +930,9 @@ pub fn generate(
             let text = serde_json::to_string_pretty(&attributes)
                 .map_err(|e| Error::Format { path: path.clone(), message: e.to_string() })?;
             crate::io::write_atomically(&path, text.as_bytes())?;
+        }
+        if let Some(setup) = setup {
+            record::SourceRecord::new(source, setup.clone(), planner, actions, task.clone()).write(folder)?;
         }
         seconds[2] += started.elapsed().as_secs_f64();
         Ok(())

@@ -259,7 +259,19 @@ fn the_zarr_has_dp3s_keys_shapes_and_dtypes_for_our_reader_and_for_python_zarr()
     )
     .unwrap();
     let form = ActionForm::Delta { fingers: false };
-    let options = GenerateOptions { planner: Planner::Linear, actions: form, zstd_level: 3, task: None };
+    let setup = record::DemoSetup {
+        hand: "leap".into(),
+        side: crate::human::Side::Right,
+        object_range: PlacementRange::square(0.05, 0.3),
+        target_range: PlacementRange::square(0.05, 0.3),
+    };
+    let options = GenerateOptions {
+        planner: Planner::Linear,
+        actions: form,
+        zstd_level: 3,
+        task: None,
+        setup: Some(setup.clone()),
+    };
     let report = generate(&crate::Backend::Cpu, &source, &placements, &options, &output, |_, _| {}).unwrap();
     assert_eq!((report.demos, report.frames, report.points), (3, FRAMES, 556));
     let read = zarr::read_dp3(&output).unwrap();
@@ -272,6 +284,21 @@ fn the_zarr_has_dp3s_keys_shapes_and_dtypes_for_our_reader_and_for_python_zarr()
     let cloud =
         posed_points::place(&crate::Backend::Cpu, &source.body_points().unwrap(), &demo.body_poses(&source)).unwrap();
     assert_eq!(&read.point_cloud[60 * 556 * 3..120 * 556 * 3], cloud.as_slice());
+    // The source beside the arrays comes back as it was, for rollouts.
+    let written = record::SourceRecord::read(&output).unwrap();
+    assert_eq!((&written.setup, written.planner, written.actions), (&setup, Planner::Linear, form));
+    let again = written.source().unwrap();
+    // JSON gives the values back to the last bit or nearly (serde_json's parser may round it).
+    let close_q = again.q.iter().flatten().zip(source.q.iter().flatten()).all(|(a, b)| (a - b).abs() < 1e-12);
+    let same_poses = again.world_T_object.iter().zip(&source.world_T_object).all(|(a, b)| close_poses(a, b, 1e-12));
+    let same_target = close_poses(&again.world_T_target.unwrap(), &source.world_T_target.unwrap(), 1e-12);
+    assert!(again.q.len() == source.q.len() && close_q && same_poses && same_target);
+    assert!(again.hand_points == source.hand_points && again.object_cloud == source.object_cloud);
+    assert_eq!(again.segments, source.segments);
+    let other_hand =
+        record::SourceRecord { setup: record::DemoSetup { hand: "inspire".into(), ..setup.clone() }, ..written };
+    let e = other_hand.source().unwrap_err().to_string();
+    assert!(e.contains("inspire") && e.contains("joints"), "{e}");
     // No temporary folder is left beside it; writing again replaces it whole.
     let names: Vec<String> =
         std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into()).collect();
@@ -400,7 +427,9 @@ fn success_tests_judge_final_states_and_parse_from_toml() {
 /// Tests the example source's own end state passes: the object within 1 cm of where it ended
 /// relative to the target, and its spout (the top of its 15 cm cloud) within 2 cm over the place
 /// the source poured into, tilted past 60° (the example pours at 69°).
-fn example_end_tests(source: &Source) -> Vec<task::SuccessTest> {
+/// Tests the example source's own end state passes: the object within 1 cm of where it ends
+/// relative to the target, poured over the target's opening.
+pub(crate) fn example_end_tests(source: &Source) -> Vec<task::SuccessTest> {
     let target = source.world_T_target.unwrap();
     let last = *source.world_T_object.last().unwrap();
     let end = (target.inverse() * last).translation;

@@ -36,9 +36,35 @@ pub fn principal_axes(points: &[DVec3]) -> Option<(DVec3, [DVec3; 3])> {
             }
         }
     }
-    let (_, vectors) = crate::linalg::symmetric_eigen(&covariance, 3);
-    let axes = [0, 1, 2].map(|c| DVec3::new(vectors[c], vectors[3 + c], vectors[6 + c]).normalize());
-    Some((centroid, axes))
+    Some((centroid, eigen_axes(&covariance)))
+}
+
+/// The eigenvectors of a symmetric row-major 3 × 3 matrix, by decreasing eigenvalue (unit).
+fn eigen_axes(covariance: &[f64; 9]) -> [DVec3; 3] {
+    let (_, vectors) = crate::linalg::symmetric_eigen(covariance, 3);
+    [0, 1, 2].map(|c| DVec3::new(vectors[c], vectors[3 + c], vectors[6 + c]).normalize())
+}
+
+/// Area-weighted centroid and principal axes (by decreasing spread) of `mesh`'s surface, exactly
+/// from its triangles (`∫ x dA` and `∫ x xᵀ dA` per triangle), unlike [`principal_axes`] of
+/// samples; `None` for a mesh without area.
+pub fn surface_axes(mesh: &TriMesh) -> Option<(DVec3, [DVec3; 3])> {
+    let (mut area, mut first, mut second) = (0.0, DVec3::ZERO, glam::DMat3::ZERO);
+    let outer = |v: DVec3| glam::DMat3::from_cols(v * v.x, v * v.y, v * v.z);
+    for t in &mesh.triangles {
+        let [a, b, c] = t.map(|i| mesh.vertices[i as usize].as_dvec3());
+        let da = 0.5 * (b - a).cross(c - a).length();
+        let sum = a + b + c;
+        area += da;
+        first += da / 3.0 * sum;
+        second += (outer(a) + outer(b) + outer(c) + outer(sum)) * (da / 12.0);
+    }
+    if !(area.is_finite() && area > 0.0) {
+        return None;
+    }
+    let centroid = first / area;
+    let covariance = second * (1.0 / area) - outer(centroid);
+    Some((centroid, eigen_axes(&std::array::from_fn(|k| covariance.col(k % 3)[k / 3]))))
 }
 
 /// Rigid transform taking points `a` onto `b` in the least-squares sense (Horn's quaternion

@@ -21,14 +21,21 @@
 //!   conditional 1-D U-Net;
 //! * [`train`] (feature `learn`): datasets normalised and windowed, AdamW steps with DP3's EMA,
 //!   and batched DDIM prediction;
-//! * [`model`] (feature `learn`): a policy folder (checkpoints, resuming) and training into one.
+//! * [`model`] (feature `learn`): a policy folder (checkpoints, resuming) and training into one;
+//! * [`rollout`]: closed-loop episodes on a DemoGen source's scene, the hand moved by the
+//!   actions and the grasped object with it, clouds made as DemoGen made them;
+//! * [`eval`] (feature `learn`): a trained policy rolled out from new placements, batched, and
+//!   the task's success tests on every episode.
 
 pub mod diffusion;
+#[cfg(feature = "learn")]
+pub mod eval;
 #[cfg(feature = "learn")]
 pub mod model;
 #[cfg(feature = "learn")]
 pub mod net;
 pub mod normalize;
+pub mod rollout;
 #[cfg(feature = "learn")]
 pub mod train;
 pub mod windows;

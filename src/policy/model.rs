@@ -4,6 +4,8 @@
 //! history), `weights.bpk` (the EMA weights, what prediction loads), and for resuming
 //! `model.bpk` (the raw weights) and `optimizer.bpk` (AdamW's state). A checkpoint is written
 //! every `checkpoint_every` steps and at the end, each file under a temporary name and renamed.
+//! A policy trained on a DemoGen dataset also holds the dataset's source
+//! ([`crate::demogen::record::FILE`]), the scene its rollouts run in.
 
 use std::path::Path;
 
@@ -14,6 +16,7 @@ use serde::{Deserialize, Serialize};
 use super::net::{Dp3Net, UnetConfig};
 use super::train::{Normalizers, PolicyData, PolicyTrainer, TrainOptions};
 use super::windows::Steps;
+use crate::demogen::record::SourceRecord;
 use crate::error::{Error, Result};
 
 /// The format string of `policy.json`.
@@ -48,6 +51,8 @@ pub struct Policy {
     pub info: PolicyInfo,
     /// The EMA weights.
     pub net: Dp3Net,
+    /// The DemoGen source of its training data, if the dataset carried one: its rollout scene.
+    pub source: Option<SourceRecord>,
 }
 
 fn record_error(path: &Path, e: impl std::fmt::Display) -> Error {
@@ -68,7 +73,9 @@ impl Policy {
         let net = Dp3Net::new(&info.config, device)?.try_load_record(record).map_err(|e| {
             record_error(&weights, format!("{e} (weights of another configuration than policy.json's?)"))
         })?;
-        Ok(Policy { info, net })
+        let source =
+            if dir.join(crate::demogen::record::FILE).exists() { Some(SourceRecord::read(dir)?) } else { None };
+        Ok(Policy { info, net, source })
     }
 }
 
@@ -89,7 +96,8 @@ fn write_checkpoint(trainer: &PolicyTrainer, info: &PolicyInfo, dir: &Path) -> R
 }
 
 /// Trains a policy of `config` on `data` (from `dataset`, its name recorded) into `dir` until
-/// `total_steps` steps, checkpointing every `checkpoint_every`; a `dir` holding a policy of the
+/// `total_steps` steps, checkpointing every `checkpoint_every` (with `source`, the dataset's
+/// DemoGen source, written into `dir` once); a `dir` holding a policy of the
 /// same sizes and steps resumes from it (weights, EMA, AdamW, step count; the batches continue
 /// from a fresh stream). `progress(step, total, loss)` after every step. Errors: a `dir` that
 /// holds something else, a policy of other sizes there, a failing step or write.
@@ -102,6 +110,7 @@ pub fn train(
     total_steps: u64,
     checkpoint_every: u64,
     dir: &Path,
+    source: Option<&SourceRecord>,
     device: &Device,
     mut progress: impl FnMut(u64, u64, f64),
 ) -> Result<PolicyInfo> {
@@ -133,6 +142,10 @@ pub fn train(
             what: format!("output folder {}", dir.display()),
             problem: "is not empty and holds no policy.json: not replaced".into(),
         });
+    }
+    if let Some(record) = source {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        record.write(dir)?;
     }
     let (mut sum, mut count) = (0.0, 0u64);
     while trainer.step < total_steps {

@@ -239,3 +239,248 @@ mod training {
         assert!(e.contains("actions 3"), "{e}");
     }
 }
+
+/// `source` with other per-frame joints and object poses (checked again).
+fn remade(
+    source: &crate::demogen::Source,
+    q: Vec<Vec<f64>>,
+    world_T_object: Vec<glam::DAffine3>,
+) -> crate::demogen::Source {
+    crate::demogen::Source::new(
+        source.model.clone(),
+        q,
+        world_T_object,
+        source.world_T_target,
+        source.object_cloud.clone(),
+        source.target_cloud.clone(),
+        source.hand_points.clone(),
+        source.segments.clone(),
+        source.fps,
+    )
+    .unwrap()
+}
+
+mod rollouts {
+    use glam::DVec3;
+
+    use crate::demogen::{self, ActionForm, Placement, Planner, Source, example_source, synthesize};
+    use crate::kernels::posed_points;
+    use crate::policy::rollout::{Scene, start_frame};
+    use crate::policy::windows::Steps;
+
+    fn moved_placement(source: &Source) -> Placement {
+        let (object_pivot, target_pivot) = source.pivots();
+        Placement {
+            object: Placement::about(object_pivot, DVec3::new(0.05, -0.03, 0.0), 0.4),
+            target: Placement::about(target_pivot.unwrap(), DVec3::new(-0.04, 0.06, 0.0), -0.3),
+        }
+    }
+
+    fn worst_difference(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    }
+
+    /// The rollout loop fed a demo's own actions, cut into windows as training cuts them, must
+    /// give the demo back: the start, the observations and the integration of every action
+    /// form agree with how DemoGen wrote them.
+    #[test]
+    fn replaying_a_demos_own_actions_gives_the_demo_back_in_every_action_form() {
+        let source = example_source(40, [64, 32, 96], true).unwrap();
+        let placement = moved_placement(&source);
+        let planner = Planner::Stepped { vertical_step: 0.015 };
+        let demo = synthesize(&source, &placement, planner);
+        let start = start_frame(&source).unwrap();
+        // The example's object rests until frame 40/3 = 13, then rises with the hand.
+        assert_eq!(start, 12);
+        let steps = Steps::default();
+        let total = source.frames();
+        let (d, bodies) = (demogen::state_width(&source), source.body_points_bodies());
+        let points = source.body_points().unwrap();
+        for form in [ActionForm::Delta { fingers: true }, ActionForm::Delta { fingers: false }, ActionForm::Absolute] {
+            let actions = demo.actions(&source, form);
+            let width = demogen::action_width(&source, form);
+            let scene = Scene::new(&source, form, steps).unwrap();
+            let mut episodes = scene.starts(&[placement], planner).unwrap();
+            // The first observation is the demo's frame as written (both history slots).
+            let observed = scene.observe(&episodes).unwrap();
+            let states = demo.states(&source);
+            assert!(worst_difference(&observed.states[..d], &states[start * d..(start + 1) * d]) < 1e-6);
+            assert_eq!(&observed.states[..d], &observed.states[d..2 * d]);
+            let poses = demo.body_poses(&source);
+            let cloud =
+                posed_points::place(&crate::Backend::Cpu, &points, &poses[start * bodies..(start + 1) * bodies])
+                    .unwrap();
+            assert!(worst_difference(&observed.clouds[..points.len() * 3], &cloud) < 1e-5);
+            let mut calls = 0;
+            scene
+                .roll_out(&mut episodes, total - 1 - start, |observations| {
+                    assert_eq!(observations.batch, 1);
+                    let now = start + calls * steps.n_action_steps;
+                    calls += 1;
+                    Ok((0..steps.horizon)
+                        .flat_map(|k| {
+                            let f = (now + k).saturating_sub(steps.n_obs_steps - 1).min(total - 1);
+                            actions[f * width..(f + 1) * width].iter().copied()
+                        })
+                        .collect())
+                })
+                .unwrap();
+            let episode = &episodes[0];
+            assert_eq!(episode.world_T_wrist.len(), total - start + 1);
+            for (i, (wrist, object)) in episode.world_T_wrist.iter().zip(&episode.world_T_object).enumerate() {
+                let t = episode.first_frame + i;
+                let (want_wrist, want_object) = (demo.world_T_wrist[t], demo.world_T_object[t]);
+                assert!(wrist.translation.distance(want_wrist.translation) < 1e-5, "{form:?} frame {t}");
+                assert!(
+                    (wrist.matrix3 - want_wrist.matrix3).to_cols_array().iter().all(|v| v.abs() < 1e-5),
+                    "{form:?} frame {t}"
+                );
+                assert!(object.translation.distance(want_object.translation) < 1e-5, "{form:?} frame {t}");
+                for &j in &source.finger_indices() {
+                    assert!((episode.q[i][j] - demo.q[t][j]).abs() < 1e-6, "{form:?} frame {t} joint {j}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn rollouts_refuse_bad_answers_and_sources_without_a_grasp() {
+        let source = example_source(24, [16, 8, 32], true).unwrap();
+        let scene = Scene::new(&source, ActionForm::Delta { fingers: true }, Steps::default()).unwrap();
+        let mut episodes = scene.starts(&[moved_placement(&source)], Planner::Linear).unwrap();
+        let e = scene.roll_out(&mut episodes, 5, |_| Ok(vec![0.0; 7])).unwrap_err().to_string();
+        assert!(e.contains("policy actions"), "{e}");
+        let width = demogen::action_width(&source, ActionForm::Delta { fingers: true });
+        let e = scene
+            .roll_out(&mut episodes, 5, |_| {
+                let mut a = vec![0.0; 8 * width];
+                a[width + 2] = f32::NAN;
+                Ok(a)
+            })
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("value 2 is NaN"), "{e}");
+        let still = super::remade(&source, source.q.clone(), vec![source.world_T_object[0]; source.frames()]);
+        let e = start_frame(&still).unwrap_err().to_string();
+        assert!(e.contains("never moves"), "{e}");
+    }
+}
+
+#[cfg(feature = "learn")]
+mod evaluation {
+    use burn::tensor::Device;
+    use glam::DVec3;
+
+    use crate::demogen::record::DemoSetup;
+    use crate::demogen::{self, ActionForm, GenerateOptions, Placement, PlacementRange, example_source};
+    use crate::policy::eval::evaluate;
+    use crate::policy::model::{Policy, train};
+    use crate::policy::net::UnetConfig;
+    use crate::policy::train::{PolicyData, TrainOptions};
+    use crate::policy::windows::Steps;
+
+    /// The overfit check on the chain: one DemoGen demo written as zarr (with its
+    /// source and task), a policy trained on it to a near-zero loss, rolled out in closed loop
+    /// from the demo's grasp: it follows the demo within 1 cm and does the task.
+    #[test]
+    fn a_policy_overfit_on_one_demo_rolls_it_out_within_a_centimetre_and_does_its_task() {
+        // The example closes its fingers at once and then holds still for three frames before
+        // the lift: observations that cannot tell when the lift begins. Here the fingers close
+        // over the frames at the object instead, so every frame's observation is its own.
+        let example = example_source(24, [24, 12, 32], true).unwrap();
+        let (approach, hold) = (24 / 4, 24 / 3);
+        let (open, closed) = (example.q[0].clone(), example.q[hold].clone());
+        let mut q = example.q.clone();
+        for (t, row) in q.iter_mut().enumerate().take(hold).skip(approach) {
+            let f = (t + 1 - approach) as f64 / (hold - approach) as f64;
+            for j in example.finger_indices() {
+                row[j] = open[j] + (closed[j] - open[j]) * f;
+            }
+        }
+        let source = super::remade(&example, q, example.world_T_object.clone());
+        let (object_pivot, target_pivot) = source.pivots();
+        let placement = Placement {
+            object: Placement::about(object_pivot, DVec3::new(0.03, 0.02, 0.0), 0.2),
+            target: Placement::about(target_pivot.unwrap(), DVec3::new(-0.02, 0.04, 0.0), -0.2),
+        };
+        let task = demogen::task::Task {
+            name: "example pour".into(),
+            success: crate::demogen::tests::example_end_tests(&source),
+            mesh_t_object: crate::geom::pose_rows(&glam::DAffine3::IDENTITY),
+            mesh_t_target: crate::geom::pose_rows(&glam::DAffine3::IDENTITY),
+        };
+        let dir = std::env::temp_dir().join(format!("vm-policy-overfit-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let zarr = dir.join("demo.zarr");
+        let setup = DemoSetup {
+            hand: "leap".into(),
+            side: crate::human::Side::Right,
+            object_range: PlacementRange::square(0.05, 0.3),
+            target_range: PlacementRange::square(0.05, 0.3),
+        };
+        // Absolute actions (DP3's advice): errors of a step do not carry into the next.
+        let options = GenerateOptions {
+            task: Some(task.clone()),
+            setup: Some(setup),
+            actions: ActionForm::Absolute,
+            ..Default::default()
+        };
+        let report =
+            demogen::generate(&crate::Backend::Cpu, &source, &[placement], &options, &zarr, |_, _| {}).unwrap();
+        assert_eq!(report.task_successes, Some(1));
+        let dataset = demogen::zarr::read_dp3(&zarr).unwrap();
+        let data = PolicyData::new(&dataset, &Steps::default()).unwrap();
+        let config = UnetConfig { down_dims: vec![32, 64], ..UnetConfig::small(data.action_dim, data.state_dim) };
+        let options = TrainOptions { batch: 32, learning_rate: 2e-3, warmup: 20, seed: 1 };
+        let record = demogen::record::SourceRecord::read(&zarr).unwrap();
+        let folder = dir.join("policy");
+        let device = Device::flex();
+        let info = train(&data, "demo.zarr", config, options, 800, 100, &folder, Some(&record), &device, |_, _, _| {})
+            .unwrap();
+        let (first, last) = (info.history[0].1, info.history.last().unwrap().1);
+        eprintln!("loss {first:.4} (first 100 steps) → {last:.5} (last 100 of {})", info.step);
+        assert!(last < 0.01, "loss {first} → {last}");
+        let policy = Policy::read(&folder, &device).unwrap();
+        let scene_source = policy.source.as_ref().unwrap().source().unwrap();
+        let planner = record.planner;
+        let evaluation =
+            evaluate(&policy, &scene_source, record.actions, planner, &task, &[placement], 4, &device).unwrap();
+        let demo = demogen::synthesize(&source, &placement, planner);
+        let episode = &evaluation.episodes[0];
+        let worst = episode
+            .world_T_wrist
+            .iter()
+            .enumerate()
+            .map(|(i, w)| w.translation.distance(demo.world_T_wrist[episode.first_frame + i].translation))
+            .fold(0.0, f64::max);
+        let each: Vec<String> = episode
+            .world_T_wrist
+            .iter()
+            .enumerate()
+            .map(|(i, w)| {
+                format!("{:.1}", 1e3 * w.translation.distance(demo.world_T_wrist[episode.first_frame + i].translation))
+            })
+            .collect();
+        eprintln!("per frame mm: {}", each.join(" "));
+        eprintln!("rollout: worst wrist distance from the demo {:.2} mm; {:?}", 1e3 * worst, evaluation.rows[0]);
+        assert!(worst < 0.01, "the rollout leaves the demo by {:.1} mm", 1e3 * worst);
+        assert!(evaluation.rows[0].done, "{:?}", evaluation.rows[0]);
+        // A policy for another action space is refused with the reason.
+        let e = evaluate(
+            &policy,
+            &scene_source,
+            ActionForm::Delta { fingers: true },
+            planner,
+            &task,
+            &[placement],
+            4,
+            &device,
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(e.contains("another hand or action space"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

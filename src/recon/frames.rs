@@ -56,6 +56,27 @@ impl Frame {
         }
     }
 
+    /// Pixels with depth of the object's mask (or, with `other`, the other object's) that
+    /// neither the hand nor the other one (the object) covers: how much of it is seen.
+    pub fn seen(&self, other: bool) -> usize {
+        let (mask, cover) = if other {
+            match &self.other_mask {
+                Some(mask) => (mask, Some(&self.object_mask)),
+                None => return 0,
+            }
+        } else {
+            (&self.object_mask, self.other_mask.as_ref())
+        };
+        (0..mask.len())
+            .filter(|&at| {
+                mask[at]
+                    && cover.is_none_or(|c| !c[at])
+                    && self.hand_mask.as_ref().is_none_or(|h| !h[at])
+                    && self.depth[at].is_finite()
+            })
+            .count()
+    }
+
     /// This frame seen for the other object: its mask becomes the object's, the object's the
     /// occluding other (fitting a static target with the object fitting machinery). `None`
     /// without an other mask.

@@ -127,8 +127,10 @@ impl ReconOptions {
         self.on_the_table.then_some(world_T_cam)
     }
 
-    /// Reads options from a JSON file (missing fields take their defaults). Errors name the file.
-    pub fn load(path: &Path) -> Result<ReconOptions> {
+    /// Reads options from a JSON file (missing fields take their defaults); the defaults
+    /// without a file. Errors name the file.
+    pub fn load(path: Option<&Path>) -> Result<ReconOptions> {
+        let Some(path) = path else { return Ok(ReconOptions::default()) };
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
         serde_json::from_str(&text).map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })
     }
@@ -189,14 +191,7 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
 
     // Key frames: early frames where most of the object is visible (the object rests until the
     // grasp; the hand is farther away early on).
-    let visible = |f: &Frame| {
-        let occluders = f.occluders();
-        f.object_mask
-            .iter()
-            .zip(0..)
-            .filter(|(m, at)| **m && occluders.as_ref().is_none_or(|h| !h[*at]) && f.depth[*at].is_finite())
-            .count()
-    };
+    let visible = |f: &Frame| f.seen(false);
     let early = (manifest.frames / 4).max(3).min(manifest.frames);
     let mut ranked: Vec<(usize, usize)> = (0..early).map(|f| (visible(&frames[f]), f)).collect();
     ranked.sort_by(|a, b| b.cmp(a));
@@ -506,21 +501,8 @@ fn fit_target(
 ) -> Result<trajectory::TargetFit> {
     let mesh = TriMesh::load(&dir.join(&spec.mesh))?;
     let model = options.prepare(ObjectModel::new(mesh.clone())?);
-    // Target pixels with depth that neither the hand nor the grasped object covers; only the
-    // key frames are copied for the fit.
-    let visible = |f: &Frame| {
-        f.other_mask.as_ref().map_or(0, |target| {
-            (0..target.len())
-                .filter(|&at| {
-                    target[at]
-                        && !f.object_mask[at]
-                        && f.hand_mask.as_ref().is_none_or(|h| !h[at])
-                        && f.depth[at].is_finite()
-                })
-                .count()
-        })
-    };
-    let mut ranked: Vec<(usize, usize)> = frames.iter().enumerate().map(|(i, frame)| (visible(frame), i)).collect();
+    // Ranked on the frames as read: only the key frames are copied for the fit.
+    let mut ranked: Vec<(usize, usize)> = frames.iter().enumerate().map(|(i, frame)| (frame.seen(true), i)).collect();
     ranked.sort_by(|a, b| b.cmp(a));
     let seen: Vec<Frame> = ranked
         .iter()

@@ -35,8 +35,8 @@ pub struct ObjectModel {
     pub centroid: DVec3,
     /// Principal axes of the surface (unit, mesh frame; exact, from the triangles).
     pub principal_axes: [DVec3; 3],
-    /// The axis of a body of revolution (unit, mesh frame, through `centroid`), if the mesh is
-    /// one: depth cannot see it turn about that axis, so ICP leaves that turn to its start pose
+    /// The axis of a body of revolution (unit, mesh frame, through the surface's centre), if
+    /// the mesh is one: depth cannot see it turn about that axis, so ICP leaves that turn to its start pose
     /// (the previous frame's, or where the hand carried it).
     pub revolution_axis: Option<DVec3>,
     /// Match observed points only to surface facing the camera (default true).
@@ -65,7 +65,7 @@ impl ObjectModel {
         let index = SurfaceIndex::new(samples, area)?;
         // The axis test needs exact axes: those of 6000 random samples are off by about half a
         // degree, which turns a bottle's top a millimetre off itself.
-        let (centre, principal_axes) = surface_axes(&mesh).unwrap_or((centroid, axes));
+        let (centre, principal_axes) = crate::geom::surface_axes(&mesh).unwrap_or((centroid, axes));
         let revolution_axis = principal_axes.into_iter().find(|axis| is_revolution_axis(&index, centre, *axis, extent));
         Ok(ObjectModel { index, mesh, extent, centroid, principal_axes, revolution_axis, front_faces_only: true })
     }
@@ -80,30 +80,6 @@ fn runs_along_other(frame: &Frame, width: usize, height: usize) -> bool {
     let boundary: Vec<usize> = (0..width * height).filter(|&at| frame.object_mask[at] && !inner[at]).collect();
     let along = boundary.iter().filter(|&&at| near_other[at]).count();
     !boundary.is_empty() && along * 10 >= boundary.len()
-}
-
-/// Area-weighted centroid and principal axes of `mesh`'s surface, exactly from its triangles
-/// (`∫ x dA` and `∫ x xᵀ dA` per triangle); `None` for a mesh without area.
-fn surface_axes(mesh: &TriMesh) -> Option<(DVec3, [DVec3; 3])> {
-    let (mut area, mut first, mut second) = (0.0, DVec3::ZERO, DMat3::ZERO);
-    for t in &mesh.triangles {
-        let [a, b, c] = t.map(|i| mesh.vertices[i as usize].as_dvec3());
-        let da = 0.5 * (b - a).cross(c - a).length();
-        let sum = a + b + c;
-        let outer = |v: DVec3| DMat3::from_cols(v * v.x, v * v.y, v * v.z);
-        area += da;
-        first += da / 3.0 * sum;
-        second += (outer(a) + outer(b) + outer(c) + outer(sum)) * (da / 12.0);
-    }
-    if !(area.is_finite() && area > 0.0) {
-        return None;
-    }
-    let centroid = first / area;
-    let covariance =
-        second * (1.0 / area) - DMat3::from_cols(centroid * centroid.x, centroid * centroid.y, centroid * centroid.z);
-    let flat: [f64; 9] = std::array::from_fn(|k| covariance.col(k % 3)[k / 3]);
-    let (_, vectors) = crate::linalg::symmetric_eigen(&flat, 3);
-    Some((centroid, [0, 1, 2].map(|c| DVec3::new(vectors[c], vectors[3 + c], vectors[6 + c]).normalize())))
 }
 
 /// Whether the surface of `index` maps onto itself turned about `axis` through `centroid`:

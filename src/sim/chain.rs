@@ -49,6 +49,8 @@ pub struct ChainOptions {
     pub contactopt: crate::contactopt::ContactOptOptions,
     /// Folder the chain writes into (one folder per scene and seed).
     pub work: PathBuf,
+    /// Reconstruction options.
+    pub recon: crate::recon::ReconOptions,
 }
 
 /// One video through the chain.
@@ -182,7 +184,7 @@ pub fn chain_from_capture(
     };
     let mut entries = BTreeMap::new();
     let recon = dir.join("trajectory");
-    let reconstructed = crate::recon::reconstruct(backend, capture, &Default::default())
+    let reconstructed = crate::recon::reconstruct(backend, capture, &options.recon)
         .and_then(|t| t.write(&recon))
         .and_then(|()| retarget(hand, &recon, &dir.join("robot")));
     match reconstructed {

@@ -755,6 +755,7 @@ fn the_chain_runs_end_to_end_and_leaves_a_loadable_grasp_set() {
         protocol: Protocol::videomanip(),
         contactopt: crate::contactopt::ContactOptOptions { iterations: 40, restarts: 2, ..Default::default() },
         work: work.clone(),
+        recon: Default::default(),
     };
     let mut seen = 0;
     let report =
