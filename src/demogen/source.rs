@@ -47,7 +47,8 @@ impl Default for Segmentation {
     }
 }
 
-/// Cloud sizes and seed of a source built from a video.
+/// Cloud sizes and seed of a source built from a video. Automatic segmentation measures its
+/// distances on clouds of at least the default sizes, whatever sizes are written.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SourceOptions {
     /// Points sampled on the grasped object's surface.
@@ -116,37 +117,46 @@ pub fn from_video(
             }
         })
         .collect();
-    let mut rng = crate::rng::Rng::new(options.seed);
-    let sample = |mesh: &TriMesh, count: usize, rng: &mut crate::rng::Rng| -> Vec<Vec3> {
-        crate::geom::sampling::sample_surface(mesh, count, rng).into_iter().map(|p| p.position).collect()
-    };
-    let object_cloud = sample(&video.object_mesh, options.object_points, &mut rng);
-    let (world_T_target, target_cloud) = match target {
-        Some(t) => (Some(t.world_T_target), sample(&t.mesh, options.target_points, &mut rng)),
-        None => (None, Vec::new()),
-    };
-    let surface = model.surface_points(&SurfaceOptions {
-        count: options.hand_points,
-        seed: options.seed,
-        ..Default::default()
-    })?;
-    let hand_points: Vec<(usize, Vec3)> =
-        surface.iter().map(|p| (p.link as usize, Vec3::from_array(p.position))).collect();
-    let world_T_object = video.world_T_object.clone();
-    // Segments need the hand posed: the source is built (and its FK computed) once with one
+    // Segments need the hand posed: the source is built (and its FK computed) with one
     // placeholder skill, then given the segments found (checked by segments_of).
-    let mut source = Source::new(
-        model.clone(),
-        q,
-        world_T_object,
-        world_T_target,
-        object_cloud,
-        target_cloud,
-        hand_points,
-        vec![Segment::skill(0..video.frames, Anchor::Object)],
-        video.fps,
-    )?;
-    source.segments = segments_of(&source, &options.segmentation)?;
+    let build = |[object_points, target_points, hand_points]: [usize; 3]| -> Result<Source> {
+        let mut rng = crate::rng::Rng::new(options.seed);
+        let sample = |mesh: &TriMesh, count: usize, rng: &mut crate::rng::Rng| -> Vec<Vec3> {
+            crate::geom::sampling::sample_surface(mesh, count, rng).into_iter().map(|p| p.position).collect()
+        };
+        let object_cloud = sample(&video.object_mesh, object_points, &mut rng);
+        let (world_T_target, target_cloud) = match target {
+            Some(t) => (Some(t.world_T_target), sample(&t.mesh, target_points, &mut rng)),
+            None => (None, Vec::new()),
+        };
+        let surface =
+            model.surface_points(&SurfaceOptions { count: hand_points, seed: options.seed, ..Default::default() })?;
+        let hand_points = surface.iter().map(|p| (p.link as usize, Vec3::from_array(p.position))).collect();
+        Source::new(
+            model.clone(),
+            q.clone(),
+            video.world_T_object.clone(),
+            world_T_target,
+            object_cloud,
+            target_cloud,
+            hand_points,
+            vec![Segment::skill(0..video.frames, Anchor::Object)],
+            video.fps,
+        )
+    };
+    let counts = [options.object_points, options.target_points, options.hand_points];
+    let mut source = build(counts)?;
+    // Distances are measured on clouds at least as dense as the default ones: sparse written
+    // clouds (a few dozen target points) would otherwise hide a contact or an approach.
+    let defaults = SourceOptions::default();
+    let dense = [defaults.object_points, defaults.target_points, defaults.hand_points];
+    let measured = match options.segmentation {
+        Segmentation::Distances { .. } if counts.iter().zip(&dense).any(|(c, d)| c < d) => {
+            Some(build([0, 1, 2].map(|i| counts[i].max(dense[i])))?)
+        }
+        _ => None,
+    };
+    source.segments = segments_of(measured.as_ref().unwrap_or(&source), &options.segmentation)?;
     Ok((source, filled))
 }
 

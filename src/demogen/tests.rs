@@ -538,5 +538,19 @@ fn every_task_scene_is_done_on_its_reconstructed_source_and_not_with_the_target_
     for row in &rows {
         assert!(row.passes(), "{}\n{table}", row.scene);
     }
+    // Sparse written clouds find the same segments (distances are measured on dense ones).
+    let pour = &rows[0];
+    let folder = work.join(&pour.scene);
+    let trajectory = crate::recon::Trajectory::read(&folder.join("trajectory")).unwrap();
+    let robot = crate::retarget::RobotTrajectory::read(&folder.join("robot")).unwrap();
+    let hand = crate::retarget::hand_for_trajectory("leap", trajectory.hand_side).unwrap().hand;
+    let fitted = trajectory.target.as_ref().unwrap();
+    let target = source::TargetObject { mesh: fitted.mesh.clone(), world_T_target: fitted.world_T_target() };
+    let sparse = source::SourceOptions { object_points: 96, target_points: 32, hand_points: 128, ..Default::default() };
+    let (sparse_source, _) = source::from_video(&hand.model, &trajectory, &robot, Some(&target), &sparse).unwrap();
+    assert_eq!(sparse_source.body_points().unwrap().len(), 256);
+    let segments: Vec<String> =
+        sparse_source.segments.iter().map(|s| format!("{:?} {}..{}", s.kind, s.frames.start, s.frames.end)).collect();
+    assert_eq!(segments, pour.segments);
     std::fs::remove_dir_all(&work).ok();
 }
