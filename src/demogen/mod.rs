@@ -726,6 +726,14 @@ pub fn rotation_6d(m: &DMat3) -> [f64; 6] {
     [m.x_axis.x, m.x_axis.y, m.x_axis.z, m.y_axis.x, m.y_axis.y, m.y_axis.z]
 }
 
+/// Appends the state row of `world_T_wrist` and configuration `q`: wrist position (m, world),
+/// 6-D rotation, the joints at `fingers`.
+pub fn push_state(world_T_wrist: &DAffine3, q: &[f64], fingers: &[usize], out: &mut Vec<f32>) {
+    out.extend(world_T_wrist.translation.to_array().map(|v| v as f32));
+    out.extend(rotation_6d(&world_T_wrist.matrix3).map(|v| v as f32));
+    out.extend(fingers.iter().map(|&i| q[i] as f32));
+}
+
 /// Width of a state row: position (3) + 6-D rotation (6) + finger joints.
 pub fn state_width(source: &Source) -> usize {
     9 + source.finger_indices().len()
@@ -745,9 +753,7 @@ impl Demo {
         let fingers = source.finger_indices();
         let mut out = Vec::with_capacity(self.q.len() * state_width(source));
         for (w, q) in self.world_T_wrist.iter().zip(&self.q) {
-            out.extend(w.translation.to_array().map(|v| v as f32));
-            out.extend(rotation_6d(&w.matrix3).map(|v| v as f32));
-            out.extend(fingers.iter().map(|&i| q[i] as f32));
+            push_state(w, q, &fingers, &mut out);
         }
         out
     }

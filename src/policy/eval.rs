@@ -111,9 +111,9 @@ pub fn evaluate(
     }
     let scene = Scene::new(source, form, policy.info.steps)?;
     check_fits(policy, source, form, scene.points())?;
-    let start = super::rollout::start_frame(source)?;
-    let frames = source.frames() - 1 - start;
     let mut episodes = scene.starts(placements, planner)?;
+    let start = episodes[0].first_frame + episodes[0].start;
+    let frames = source.frames() - 1 - start;
     let mut rng = Rng::stream(seed, 0xE7A1);
     let mut predicting = 0.0;
     scene.roll_out(&mut episodes, frames, |observations| {

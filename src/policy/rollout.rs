@@ -28,7 +28,7 @@
 use glam::{DAffine3, DMat3, DQuat, DVec3};
 
 use super::windows::Steps;
-use crate::demogen::{ActionForm, Placement, Planner, Source, action_width, rotation_6d, state_width, synthesize};
+use crate::demogen::{ActionForm, Placement, Planner, Source, action_width, push_state, state_width, synthesize};
 use crate::error::{Error, Result};
 use crate::kernels::posed_points::{self, BodyPoints};
 
@@ -164,10 +164,7 @@ impl<'a> Scene<'a> {
 
     /// The state row of frame `t` of `episode`: wrist position, 6-D rotation, fingers.
     fn state(&self, episode: &Episode, t: usize, out: &mut Vec<f32>) {
-        let w = &episode.world_T_wrist[t];
-        out.extend(w.translation.to_array().map(|v| v as f32));
-        out.extend(rotation_6d(&w.matrix3).map(|v| v as f32));
-        out.extend(self.fingers.iter().map(|&i| episode.q[t][i] as f32));
+        push_state(&episode.world_T_wrist[t], &episode.q[t], &self.fingers, out);
     }
 
     /// The body poses of frame `t` of `episode` in the cloud's order (object, target, links).
