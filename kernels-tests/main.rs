@@ -12,6 +12,7 @@ mod cli;
 mod contact;
 mod contactopt;
 mod distances;
+mod dp3;
 #[cfg(feature = "learn")]
 mod dro;
 mod kinematics;

@@ -12,7 +12,9 @@
 //!   bytes ([`crate::kernels::memcopy`]), measured in the same run: 1.0 means the kernel runs as
 //!   fast as memory can take its output; compute-bound kernels with small outputs sit far above.
 //! * `baseline_ratio`: CPU rows only: how many times faster the CPU twin is than a plain
-//!   single-threaded loop ([`crate::kernels::distances::reference`]) on the same input.
+//!   single-threaded loop ([`crate::kernels::distances::reference`]) on the same input; on
+//!   `dp3_chunk` rows (any backend), how many times faster the engine's kernels are than burn's
+//!   forward of the same network (`dp3_predict`, same batch, same run).
 //! * `items_per_s`, `unit`: throughput in the kernel's natural unit.
 //! * `vs_matrix`: nearest-neighbour rows only: their time over the full matrix's time for the same
 //!   shape and backend (below 1.0: cheaper than materialising `D`).
@@ -911,6 +913,8 @@ fn policy_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRo
     let net_config = UnetConfig::small(22, 25);
     let net = Dp3Net::new(&net_config, &device)?;
     let ddim = Ddim::dp3();
+    // burn's chunk time per batch, for the engine rows' ratio.
+    let mut burn_ms = std::collections::HashMap::new();
     if config.wants("dp3_predict") {
         for batch in [1usize, 256] {
             let clouds = Tensor::<4>::random([batch, 2, 1024, 3], Distribution::Uniform(-1.0, 1.0), &device);
@@ -921,9 +925,10 @@ fn policy_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRo
                 let _ = crate::policy::train::predict(&net, &ddim, clouds.clone(), states.clone(), 8, 22, &mut rng)?;
                 Ok(started.elapsed().as_secs_f64() * 1e3)
             })?;
+            burn_ms.insert(batch, measured.0);
             rows.push(BenchRow::throughput(
                 "dp3_predict",
-                format!("small {:?}, 1024 points, 10 DDIM steps, batch {batch}", net_config.down_dims),
+                format!("burn, small {:?}, 1024 points, 10 DDIM steps, batch {batch}", net_config.down_dims),
                 backend,
                 threads.clone(),
                 measured,
@@ -931,6 +936,53 @@ fn policy_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRo
                 batch as f64,
                 "action chunks",
             ));
+        }
+    }
+    if config.wants("dp3_chunk") {
+        // The same network on the engine's kernels, every backend.
+        let weights = net.weights()?;
+        let schedule = ddim.schedule();
+        for engine_backend in backends {
+            let predictor = crate::kernels::dp3::Dp3Predictor::new(engine_backend, &weights)?;
+            let adapter = match engine_backend {
+                Backend::Cpu => format!("{} threads", rayon::current_num_threads()),
+                Backend::Gpu(ctx) => ctx.info.name.clone(),
+            };
+            for batch in [1usize, 256] {
+                if batch > 1 && engine_backend.gpu().is_some_and(|ctx| ctx.is_software()) {
+                    continue; // minutes on a software adapter, and its timings mean nothing
+                }
+                let mut rng = crate::rng::Rng::new(3);
+                let clouds: Vec<f32> = (0..batch * 2 * 1024 * 3).map(|_| rng.uniform(-1.0, 1.0)).collect();
+                let states: Vec<f32> = (0..batch * 2 * 25).map(|_| rng.uniform(-1.0, 1.0)).collect();
+                let noise: Vec<f32> = (0..batch * 8 * 22).map(|_| rng.normal() as f32).collect();
+                let inputs = crate::kernels::dp3::ChunkInputs {
+                    batch,
+                    points: 1024,
+                    horizon: 8,
+                    clouds: &clouds,
+                    states: &states,
+                    noise: &noise,
+                };
+                let runs = if batch == 1 { config.clone() } else { slow.clone() };
+                let measured = measure(&runs, || {
+                    let started = Instant::now();
+                    let _ = predictor.predict(&schedule, &inputs)?;
+                    Ok(started.elapsed().as_secs_f64() * 1e3)
+                })?;
+                let mut row = BenchRow::throughput(
+                    "dp3_chunk",
+                    format!("engine, small {:?}, 1024 points, 10 DDIM steps, batch {batch}", net_config.down_dims),
+                    engine_backend,
+                    adapter.clone(),
+                    measured,
+                    "wall",
+                    batch as f64,
+                    "action chunks",
+                );
+                row.baseline_ratio = burn_ms.get(&batch).map(|b| b / measured.0);
+                rows.push(row);
+            }
         }
     }
     if config.wants("dp3_train_step") {
@@ -996,7 +1048,7 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
         rows.extend(demogen_rows(backends, config)?);
     }
     #[cfg(feature = "learn")]
-    if config.wants("dp3_predict") || config.wants("dp3_train_step") {
+    if ["dp3_predict", "dp3_chunk", "dp3_train_step"].iter().any(|k| config.wants(k)) {
         rows.extend(policy_rows(backends, config)?);
     }
     if config.wants("rasterize") {

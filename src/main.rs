@@ -1309,7 +1309,7 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
                 &task,
                 &chosen,
                 seed,
-                &device,
+                &backend,
             )?;
             print!("{}", vm_engine::policy::eval::table(&evaluation));
             if let Some(path) = &png {

@@ -11,12 +11,14 @@
 //! | [`kinematics`] | `kinematics.wgsl` | batched forward kinematics and robot point clouds |
 //! | [`raster`] | `raster.wgsl` | depth and instance-id images of posed meshes |
 //! | [`sdf`] | `sdf_sample.wgsl` | signed distance samples of many points (the simulator's contacts) |
+//! | [`dp3`] | `dp3.wgsl` | DP3's observation encoder and DDIM denoising, batched |
 //! | [`multilateration`] | `multilateration.wgsl` | points placed from their ranges to anchors (DRO's matrix → cloud) |
 //! | [`posed_points`] | `posed_points.wgsl` | points fixed on bodies placed by per-slot poses (DemoGen's edited clouds) |
 //! | [`memcopy`] | `memcopy.wgsl` | a plain copy: the bandwidth floor benchmarks compare against |
 
 pub mod contact;
 pub mod distances;
+pub mod dp3;
 pub mod kinematics;
 pub mod memcopy;
 pub mod multilateration;
@@ -30,6 +32,7 @@ use crate::gpu::ShaderSource;
 pub const SHADERS: &[ShaderSource] = &[
     contact::SHADER,
     distances::gpu::SHADER,
+    dp3::gpu::SHADER,
     kinematics::SHADER,
     memcopy::SHADER,
     multilateration::SHADER,

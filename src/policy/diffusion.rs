@@ -10,6 +10,7 @@
 //! `x_prev = √ᾱ_prev x₀ + √(1 − ᾱ_prev) ε`, with `ᾱ` of "before the first step" taken as 1.
 
 use crate::error::{Error, Result};
+use crate::kernels::dp3::{DenoiseStep, Schedule, denoise_update};
 
 /// A DDIM noise schedule and its inference timesteps.
 #[derive(Clone, Debug, PartialEq)]
@@ -69,22 +70,30 @@ impl Ddim {
         out.extend(clean.iter().zip(noise).map(|(x, e)| s * x + n * e));
     }
 
+    /// The inference steps' coefficients, for the engine's denoising kernels.
+    pub fn schedule(&self) -> Schedule {
+        let steps = (0..self.timesteps.len()).map(|index| self.denoise_step(index)).collect();
+        Schedule { steps, clip_sample: self.clip_sample }
+    }
+
+    fn denoise_step(&self, index: usize) -> DenoiseStep {
+        let t = self.timesteps[index];
+        let a_t = self.alphas_cumprod[t];
+        // Before the first step ᾱ is 1 (set_alpha_to_one): the last step returns x₀ itself.
+        let a_prev = self.timesteps.get(index + 1).map_or(1.0, |&p| self.alphas_cumprod[p]);
+        DenoiseStep {
+            timestep: t,
+            sqrt_alpha: a_t.sqrt(),
+            sqrt_one_minus_alpha: (1.0 - a_t).sqrt(),
+            sqrt_alpha_prev: a_prev.sqrt(),
+            sqrt_one_minus_alpha_prev: (1.0 - a_prev).sqrt(),
+        }
+    }
+
     /// One deterministic DDIM step from `sample` at timestep `timesteps[index]` given the
     /// network's clean-sample prediction, in place: `sample` becomes the sample at the next
     /// (lower) timestep.
     pub fn step(&self, index: usize, predicted_clean: &[f32], sample: &mut [f32]) {
-        let t = self.timesteps[index];
-        let previous = self.timesteps.get(index + 1).copied();
-        let a_t = self.alphas_cumprod[t];
-        // Before the first step ᾱ is 1 (set_alpha_to_one): the last step returns x₀ itself.
-        let a_prev = previous.map_or(1.0, |p| self.alphas_cumprod[p]);
-        let (sqrt_a, sqrt_b) = (a_t.sqrt(), (1.0 - a_t).sqrt());
-        let (sqrt_a_prev, sqrt_b_prev) = (a_prev.sqrt(), (1.0 - a_prev).sqrt());
-        for (x, &x0) in sample.iter_mut().zip(predicted_clean) {
-            let x0 = f64::from(x0);
-            let epsilon = (f64::from(*x) - sqrt_a * x0) / sqrt_b;
-            let x0 = if self.clip_sample { x0.clamp(-1.0, 1.0) } else { x0 };
-            *x = (sqrt_a_prev * x0 + sqrt_b_prev * epsilon) as f32;
-        }
+        denoise_update(&self.denoise_step(index), self.clip_sample, predicted_clean, sample);
     }
 }

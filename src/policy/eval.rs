@@ -2,16 +2,16 @@
 //! together ([`super::rollout`]), each action chunk one batched DDIM prediction, and the task's
 //! success tests on each episode.
 
-use burn::tensor::{Device, Tensor, TensorData};
 use serde::Serialize;
 
 use super::diffusion::Ddim;
 use super::model::Policy;
 use super::rollout::{Episode, Observations, Scene};
-use super::train::predict;
+use crate::Backend;
 use crate::demogen::task::Task;
 use crate::demogen::{ActionForm, Placement, Planner, Source, action_width, state_width};
 use crate::error::{Error, Result};
+use crate::kernels::dp3::{ChunkInputs, Dp3Predictor, Schedule};
 use crate::rng::Rng;
 
 /// One evaluated episode.
@@ -68,26 +68,44 @@ pub fn check_fits(policy: &Policy, source: &Source, form: ActionForm, points: us
 }
 
 /// The policy as a rollout closure: observations normalised with its training limits, one
-/// batched DDIM prediction (noise from `rng`), actions back in world units.
-pub fn act(policy: &Policy, device: &Device, rng: &mut Rng, observations: &Observations) -> Result<Vec<f32>> {
+/// batched DDIM chunk on `predictor` (the policy's network on the engine's kernels; noise from
+/// `rng`, drawn as `crate::policy::train::predict` draws it), actions back in world units.
+pub fn act(
+    policy: &Policy,
+    predictor: &Dp3Predictor,
+    schedule: &Schedule,
+    rng: &mut Rng,
+    observations: &Observations,
+) -> Result<Vec<f32>> {
     let info = &policy.info;
-    let Observations { batch, n_obs, points, state_dim, .. } = *observations;
+    let Observations { batch, points, .. } = *observations;
     let mut clouds = observations.clouds.clone();
     let mut states = observations.states.clone();
     info.normalizers.points.apply(&mut clouds);
     info.normalizers.state.apply(&mut states);
-    let clouds = Tensor::<4>::from_data(TensorData::new(clouds, [batch, n_obs, points, 3]), device);
-    let states = Tensor::<3>::from_data(TensorData::new(states, [batch, n_obs, state_dim]), device);
-    let mut actions =
-        predict(&policy.net, &Ddim::dp3(), clouds, states, info.steps.horizon, info.config.action_dim, rng)?;
+    let horizon = info.steps.horizon;
+    let noise: Vec<f32> = (0..batch * horizon * info.config.action_dim).map(|_| rng.normal() as f32).collect();
+    let inputs = ChunkInputs { batch, points, horizon, clouds: &clouds, states: &states, noise: &noise };
+    let mut actions = predictor.predict(schedule, &inputs)?;
     info.normalizers.action.invert(&mut actions);
     Ok(actions)
 }
 
+/// Where a policy's chunks run: on a hardware GPU the engine's shaders, elsewhere (a software
+/// adapter included, slower than the CPU twin) the CPU twin.
+pub fn predictor(policy: &Policy, backend: &Backend) -> Result<Dp3Predictor> {
+    let chosen = match backend {
+        Backend::Gpu(ctx) if !ctx.is_software() => backend.clone(),
+        _ => Backend::Cpu,
+    };
+    Dp3Predictor::new(&chosen, &policy.net.weights()?)
+}
+
 /// Rolls `policy` out from every placement of `placements` (starts as [`Scene::starts`] with
 /// `planner`) for the source's remaining frames, all episodes together, and checks `task` on
-/// each. Errors: a policy that does not fit the scene ([`check_fits`]), no placements, a
-/// source without a target for the task, what the rollout returns.
+/// each; the chunks run on [`predictor`]'s choice for `backend`. Errors: a policy that does not
+/// fit the scene ([`check_fits`]), no placements, a source without a target for the task, what
+/// the rollout returns.
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     policy: &Policy,
@@ -97,7 +115,7 @@ pub fn evaluate(
     task: &Task,
     placements: &[Placement],
     seed: u64,
-    device: &Device,
+    backend: &Backend,
 ) -> Result<Evaluation> {
     let started = std::time::Instant::now();
     if placements.is_empty() {
@@ -114,11 +132,13 @@ pub fn evaluate(
     let mut episodes = scene.starts(placements, planner)?;
     let start = episodes[0].first_frame + episodes[0].start;
     let frames = source.frames() - 1 - start;
+    let predictor = predictor(policy, backend)?;
+    let schedule = Ddim::dp3().schedule();
     let mut rng = Rng::stream(seed, 0xE7A1);
     let mut predicting = 0.0;
     scene.roll_out(&mut episodes, frames, |observations| {
         let began = std::time::Instant::now();
-        let actions = act(policy, device, &mut rng, observations);
+        let actions = act(policy, &predictor, &schedule, &mut rng, observations);
         predicting += began.elapsed().as_secs_f64();
         actions
     })?;

@@ -29,6 +29,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::kernels::dp3;
 
 /// The sizes of a DP3 network.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -367,5 +368,136 @@ impl Dp3Net {
     /// Observation steps the condition stacks.
     pub fn n_obs_steps(&self) -> usize {
         self.n_obs_steps
+    }
+}
+
+/// The values of a parameter tensor.
+fn values<const D: usize>(tensor: Tensor<D>) -> Result<Vec<f32>> {
+    tensor
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| Error::InvalidValue { what: "DP3 weights".into(), problem: format!("{e:?}") })
+}
+
+fn dense(linear: &Linear) -> Result<dp3::Dense> {
+    let [input, output] = linear.weight.val().dims();
+    let bias = match &linear.bias {
+        Some(b) => values(b.val())?,
+        None => vec![0.0; output],
+    };
+    Ok(dp3::Dense { input, output, weight: values(linear.weight.val())?, bias })
+}
+
+fn layer_norm(norm: &LayerNorm) -> Result<dp3::Norm> {
+    let gamma = values(norm.gamma.val())?;
+    let beta = match &norm.beta {
+        Some(b) => values(b.val())?,
+        None => vec![0.0; gamma.len()],
+    };
+    // LayerNorm keeps its ε private; every one here is built with the config's default.
+    Ok(dp3::Norm { gamma, beta, epsilon: LayerNormConfig::new(1).epsilon as f32 })
+}
+
+fn group_norm(norm: &GroupNorm) -> Result<dp3::Norm> {
+    let c = norm.num_channels;
+    let gamma = match &norm.gamma {
+        Some(g) => values(g.val())?,
+        None => vec![1.0; c],
+    };
+    let beta = match &norm.beta {
+        Some(b) => values(b.val())?,
+        None => vec![0.0; c],
+    };
+    Ok(dp3::Norm { gamma, beta, epsilon: norm.epsilon as f32 })
+}
+
+fn conv(conv: &Conv1d) -> Result<dp3::Conv> {
+    let [output, input, kernel] = conv.weight.val().dims();
+    let padding = match conv.padding {
+        PaddingConfig1d::Valid => 0,
+        PaddingConfig1d::Explicit(left, right) if left == right => left,
+        ref other => {
+            return Err(Error::InvalidValue {
+                what: "DP3 convolution".into(),
+                problem: format!("padding {other:?} is not symmetric"),
+            });
+        }
+    };
+    let bias = match &conv.bias {
+        Some(b) => values(b.val())?,
+        None => vec![0.0; output],
+    };
+    let weight = values(conv.weight.val())?;
+    Ok(dp3::Conv { input, output, kernel, stride: conv.stride, padding, weight, bias, transposed: Default::default() })
+}
+
+fn conv_transpose(conv: &ConvTranspose1d) -> Result<dp3::ConvTranspose> {
+    let [input, output, kernel] = conv.weight.val().dims();
+    let bias = match &conv.bias {
+        Some(b) => values(b.val())?,
+        None => vec![0.0; output],
+    };
+    Ok(dp3::ConvTranspose {
+        input,
+        output,
+        kernel,
+        stride: conv.stride,
+        padding: conv.padding,
+        weight: values(conv.weight.val())?,
+        bias,
+    })
+}
+
+fn res_block(block: &ResidualBlock) -> Result<dp3::ResBlock> {
+    Ok(dp3::ResBlock {
+        first: conv(&block.first.conv)?,
+        first_norm: group_norm(&block.first.norm)?,
+        second: conv(&block.second.conv)?,
+        second_norm: group_norm(&block.second.norm)?,
+        film: dense(&block.film)?,
+        residual: block.residual.as_ref().map(conv).transpose()?,
+    })
+}
+
+impl Dp3Net {
+    /// The network as plain arrays for the engine's own inference kernels
+    /// ([`crate::kernels::dp3`]), read from wherever its tensors live.
+    pub fn weights(&self) -> Result<dp3::Dp3Weights> {
+        let blocks = |blocks: &[ResidualBlock]| blocks.iter().map(res_block).collect::<Result<Vec<_>>>();
+        let encoder = &self.encoder;
+        let groups = self.last_block.norm.num_groups;
+        Ok(dp3::Dp3Weights {
+            action_dim: self.last.weight.val().dims()[0],
+            state_dim: encoder.state_in.weight.val().dims()[0],
+            n_obs_steps: self.n_obs_steps,
+            groups,
+            step_embedding: self.step_embedding,
+            encoder: dp3::EncoderWeights {
+                point_layers: encoder
+                    .layers
+                    .iter()
+                    .map(|l| Ok((dense(&l.linear)?, layer_norm(&l.norm)?)))
+                    .collect::<Result<Vec<_>>>()?,
+                projection: (dense(&encoder.projection)?, layer_norm(&encoder.projection_norm)?),
+                state_in: dense(&encoder.state_in)?,
+                state_out: dense(&encoder.state_out)?,
+            },
+            step_in: dense(&self.step_in)?,
+            step_out: dense(&self.step_out)?,
+            down: self
+                .down
+                .iter()
+                .map(|level| Ok((blocks(&level.blocks)?, level.downsample.as_ref().map(conv).transpose()?)))
+                .collect::<Result<Vec<_>>>()?,
+            middle: blocks(&self.middle)?,
+            up: self
+                .up
+                .iter()
+                .map(|level| Ok((blocks(&level.blocks)?, conv_transpose(&level.upsample)?)))
+                .collect::<Result<Vec<_>>>()?,
+            last_block: (conv(&self.last_block.conv)?, group_norm(&self.last_block.norm)?),
+            last: conv(&self.last)?,
+        })
     }
 }

@@ -445,7 +445,8 @@ mod evaluation {
         let scene_source = policy.source.as_ref().unwrap().source().unwrap();
         let planner = record.planner;
         let evaluation =
-            evaluate(&policy, &scene_source, record.actions, planner, &task, &[placement], 4, &device).unwrap();
+            evaluate(&policy, &scene_source, record.actions, planner, &task, &[placement], 4, &crate::Backend::Cpu)
+                .unwrap();
         let demo = demogen::synthesize(&source, &placement, planner);
         let episode = &evaluation.episodes[0];
         let worst = episode
@@ -475,7 +476,7 @@ mod evaluation {
             &task,
             &[placement],
             4,
-            &device,
+            &crate::Backend::Cpu,
         )
         .err()
         .unwrap()
