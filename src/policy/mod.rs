@@ -24,8 +24,9 @@
 //! * [`model`] (feature `learn`): a policy folder (checkpoints, resuming) and training into one;
 //! * [`rollout`]: closed-loop episodes on a DemoGen source's scene, the hand moved by the
 //!   actions and the grasped object with it, clouds made as DemoGen made them;
-//! * [`eval`] (feature `learn`): a trained policy rolled out from new placements, batched, and
-//!   the task's success tests on every episode.
+//! * [`eval`] (feature `learn`): a trained policy rolled out from new placements, batched, its
+//!   chunks predicted on the engine's DP3 kernels ([`crate::kernels::dp3`], loaded from the
+//!   trained weights), and the task's success tests on every episode.
 
 pub mod diffusion;
 #[cfg(feature = "learn")]

@@ -232,10 +232,10 @@ unsafe fn narrow_avx2<const BLOCKS: usize, const COLS: usize>(
                     }
                 }
             }
-            for blk in 0..BLOCKS {
-                for j in 0..n {
+            for (blk, sums) in acc.iter().enumerate() {
+                for (j, sum) in sums.iter().enumerate().take(n) {
                     let mut lanes = [0.0f32; 8];
-                    _mm256_storeu_ps(lanes.as_mut_ptr(), acc[blk][j]);
+                    _mm256_storeu_ps(lanes.as_mut_ptr(), *sum);
                     for (l, value) in lanes.iter().enumerate() {
                         let i = first + 8 * blk + l;
                         if i < m {

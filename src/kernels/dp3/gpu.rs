@@ -303,15 +303,21 @@ impl Dp3Gpu {
         let mut ops = Vec::new();
         let b = batch as u32;
         let alloc = |arena: &mut Vec<f32>, len: usize| place(arena, &vec![0.0; len]);
-        let conv_op = |conv: &Conv, at: At, x: Source, t_in: usize, out: u32| Op {
+        // A convolution or transposed convolution: sizes (c_out, kernel, stride, padding), its
+        // weights, its source, lengths in and out, its output.
+        let layer_op = |(c_out, kernel, stride, padding): (usize, usize, usize, usize),
+                        at: At,
+                        x: Source,
+                        (t_in, t_out): (usize, usize),
+                        out: u32| Op {
             batch: b,
             c_in: x.channels,
-            c_out: conv.output as u32,
-            kernel: conv.kernel as u32,
-            stride: conv.stride as u32,
-            padding: conv.padding as u32,
+            c_out: c_out as u32,
+            kernel: kernel as u32,
+            stride: stride as u32,
+            padding: padding as u32,
             t_in: t_in as u32,
-            t_out: conv.out_length(t_in) as u32,
+            t_out: t_out as u32,
             in_offset: x.offset,
             in_split: x.split,
             in_offset_b: x.offset_b,
@@ -319,6 +325,10 @@ impl Dp3Gpu {
             weight_offset: at.weight,
             bias_offset: at.bias,
             ..Op::default()
+        };
+        let conv_op = |conv: &Conv, at: At, x: Source, t_in: usize, out: u32| {
+            let sizes = (conv.output, conv.kernel, conv.stride, conv.padding);
+            layer_op(sizes, at, x, (t_in, conv.out_length(t_in)), out)
         };
         let norm_op = |norm: &Norm, at: At, offset: u32, t: usize| Op {
             batch: b,
@@ -403,26 +413,8 @@ impl Dp3Gpu {
             }
             let t_out = upsample.out_length(t);
             let out = alloc(&mut arena, upsample.output * batch * t_out)?;
-            ops.push((
-                "conv_transpose",
-                Op {
-                    batch: b,
-                    c_in: x.channels,
-                    c_out: upsample.output as u32,
-                    kernel: upsample.kernel as u32,
-                    stride: upsample.stride as u32,
-                    padding: upsample.padding as u32,
-                    t_in: t as u32,
-                    t_out: t_out as u32,
-                    in_offset: x.offset,
-                    in_split: x.split,
-                    in_offset_b: x.offset_b,
-                    out_offset: out,
-                    weight_offset: at.weight,
-                    bias_offset: at.bias,
-                    ..Op::default()
-                },
-            ));
+            let sizes = (upsample.output, upsample.kernel, upsample.stride, upsample.padding);
+            ops.push(("conv_transpose", layer_op(sizes, *at, x, (t, t_out), out)));
             x = Source::whole(out, upsample.output);
             t = t_out;
         }

@@ -485,7 +485,7 @@ impl ChunkInputs<'_> {
 /// between chunks.
 pub enum Dp3Predictor {
     /// The CPU twin.
-    Cpu(Dp3Weights),
+    Cpu(Box<Dp3Weights>),
     /// The weights on a GPU.
     Gpu(Box<gpu::Dp3Gpu>),
 }
@@ -494,7 +494,7 @@ impl Dp3Predictor {
     /// `weights` on `backend` (uploaded once on a GPU).
     pub fn new(backend: &Backend, weights: &Dp3Weights) -> Result<Dp3Predictor> {
         Ok(match backend {
-            Backend::Cpu => Dp3Predictor::Cpu(weights.clone()),
+            Backend::Cpu => Dp3Predictor::Cpu(Box::new(weights.clone())),
             Backend::Gpu(ctx) => Dp3Predictor::Gpu(Box::new(gpu::Dp3Gpu::new(ctx, weights)?)),
         })
     }
