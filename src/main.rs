@@ -1296,10 +1296,14 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
                 &demogen::Table::default(),
             )?;
             println!(
-                "rolling out {} ({} steps trained) on {:?}: {placements} placements, {reason}",
+                "rolling out {} ({} steps trained) on {:?}: {placements} placements, chunks on the engine's DP3 kernels ({})",
                 policy.display(),
                 loaded.info.step,
-                task.name
+                task.name,
+                match vm_engine::policy::eval::predictor_backend(&backend) {
+                    Backend::Gpu(ctx) => ctx.info.name.clone(),
+                    Backend::Cpu => "CPU twin".to_string(),
+                }
             );
             let evaluation = vm_engine::policy::eval::evaluate(
                 &loaded,

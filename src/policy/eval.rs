@@ -94,11 +94,15 @@ pub fn act(
 /// Where a policy's chunks run: on a hardware GPU the engine's shaders, elsewhere (a software
 /// adapter included, slower than the CPU twin) the CPU twin.
 pub fn predictor(policy: &Policy, backend: &Backend) -> Result<Dp3Predictor> {
-    let chosen = match backend {
+    Dp3Predictor::new(&predictor_backend(backend), &policy.net.weights()?)
+}
+
+/// [`predictor`]'s choice of backend for `backend`.
+pub fn predictor_backend(backend: &Backend) -> Backend {
+    match backend {
         Backend::Gpu(ctx) if !ctx.is_software() => backend.clone(),
         _ => Backend::Cpu,
-    };
-    Dp3Predictor::new(&chosen, &policy.net.weights()?)
+    }
 }
 
 /// Rolls `policy` out from every placement of `placements` (starts as [`Scene::starts`] with
