@@ -41,13 +41,14 @@
 //! | [`sim`] | batched grasp disturbance checks (hand holds object, pushes, protocols as data); grasps from videos placed to start clear and settle ([`sim::video`]); the video-to-grasp chain evaluation ([`sim::chain`]) |
 //! | [`dro`] | DRO grasp synthesis: robot cloud, link rigid fits and the joint fit after multilateration, DRO's initial configuration |
 //! | [`demogen`] | DemoGen: one manipulation → many demos for new object placements (SE(3)), edited clouds, DP3 zarr; the seven task scenes through the chain ([`demogen::scenes`]) |
+//! | [`policy`] | DP3: the point-cloud diffusion policy trained on DemoGen's demos (burn, feature `learn`) and rolled out on the task scenes, its chunks on the engine's DP3 kernels ([`kernels::dp3`]) |
 //! | [`linalg`] | small dense solvers (Cholesky, symmetric eigen, box-limited quadratic programs) |
 //! | [`io`] | atomic output files, PLY point clouds, PNG, `.npy`, OBJ |
 //! | [`mod@bench`] | the measurements behind `vm-engine bench` |
 //! | [`rng`] | the seeded generator every random draw comes from |
 //!
 //! Modules import only leftward in the data flow (error, rng, linalg, gpu, geom, io, robot,
-//! kernels, human, task, capture, synth, recon, retarget, contactopt, sim, dro, demogen, bench; checked by
+//! kernels, human, task, capture, synth, recon, retarget, contactopt, sim, dro, demogen, policy, bench; checked by
 //! `kernels-tests/layers.rs`). The folders stages hand each other are typed values with `read` /
 //! `write`, documented in `docs/formats.md`.
 //!
