@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use vm_engine::kernels::{self, contact, distances, kinematics, memcopy, multilateration, raster, sdf};
+use vm_engine::kernels::{self, contact, distances, dp3, kinematics, memcopy, multilateration, raster, sdf};
 
 fn shader_dir() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders")
@@ -83,12 +83,16 @@ fn shaders_constants_match_their_cpu_twins() {
     assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), sdf::WORKGROUP_SIZE);
     let module = parse("multilateration.wgsl", multilateration::SHADER.wgsl);
     assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), multilateration::WORKGROUP_SIZE);
+    let module = parse("dp3.wgsl", dp3::gpu::SHADER.wgsl);
+    assert_eq!(u32_constant(&module, "WORKGROUP_SIZE"), dp3::gpu::WORKGROUP_SIZE);
+    assert_eq!(u32_constant(&module, "POINT_TILE") as usize, dp3::POINT_TILE);
+    assert_eq!(u32_constant(&module, "MAX_WIDTH") as usize, dp3::MAX_POINT_WIDTH);
 }
 
 #[test]
 fn shaders_struct_layouts_match_the_rust_mirrors() {
     use std::mem::size_of;
-    let cases: [(&vm_engine::gpu::ShaderSource, &[(&str, usize)]); 5] = [
+    let cases: [(&vm_engine::gpu::ShaderSource, &[(&str, usize)]); 6] = [
         (
             &contact::SHADER,
             &[
@@ -124,6 +128,7 @@ fn shaders_struct_layouts_match_the_rust_mirrors() {
                 ("Item", size_of::<multilateration::Item>()),
             ],
         ),
+        (&dp3::gpu::SHADER, &[("Op", size_of::<dp3::gpu::Op>())]),
     ];
     for (shader, structs) in cases {
         let module = parse(shader.name, shader.wgsl);

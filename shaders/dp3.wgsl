@@ -243,7 +243,10 @@ fn conv_input(ci: u32, b: u32, s: u32) -> f32 {
     return arena[op.in_offset_b + (ci - op.in_split) * n_in + b * op.t_in + s];
 }
 
-// ---- convolution: one output element per invocation ----
+// ---- convolution (op.mode 0) or transposed convolution (op.mode 1): one output element per
+// invocation. A convolution's output t reads input t * stride - padding + j through tap j; a
+// transposed convolution's output t' gets input t through tap j where t' = t * stride - padding + j.
+// Weights: [c_out][c_in][kernel] and [c_in][c_out][kernel].
 @compute @workgroup_size(64)
 fn conv(
     @builtin(workgroup_id) workgroup: vec3<u32>,
@@ -260,42 +263,21 @@ fn conv(
     let t = idx % op.t_out;
     var acc = weights[op.bias_offset + co];
     for (var ci = 0u; ci < op.c_in; ci++) {
-        let w = op.weight_offset + (co * op.c_in + ci) * op.kernel;
-        for (var j = 0u; j < op.kernel; j++) {
-            let s = i32(t * op.stride + j) - i32(op.padding);
-            if s >= 0 && s < i32(op.t_in) {
-                acc += weights[w + j] * conv_input(ci, b, u32(s));
-            }
+        var w = op.weight_offset + (co * op.c_in + ci) * op.kernel;
+        if op.mode == 1u {
+            w = op.weight_offset + (ci * op.c_out + co) * op.kernel;
         }
-    }
-    arena[op.out_offset + idx] = acc;
-}
-
-// ---- transposed convolution: output t' gets input t through tap j where t' = t*stride - pad + j ----
-@compute @workgroup_size(64)
-fn conv_transpose(
-    @builtin(workgroup_id) workgroup: vec3<u32>,
-    @builtin(num_workgroups) grid: vec3<u32>,
-    @builtin(local_invocation_index) lane: u32,
-) {
-    let idx = linear_index(workgroup, grid, lane);
-    let n_out = op.batch * op.t_out;
-    if idx >= op.c_out * n_out {
-        return;
-    }
-    let co = idx / n_out;
-    let b = (idx % n_out) / op.t_out;
-    let t_out = idx % op.t_out;
-    var acc = weights[op.bias_offset + co];
-    for (var ci = 0u; ci < op.c_in; ci++) {
-        let w = op.weight_offset + (ci * op.c_out + co) * op.kernel;
         for (var j = 0u; j < op.kernel; j++) {
-            let shifted = i32(t_out + op.padding) - i32(j);
-            if shifted >= 0 && shifted % i32(op.stride) == 0 {
-                let t = u32(shifted) / op.stride;
-                if t < op.t_in {
-                    acc += weights[w + j] * conv_input(ci, b, t);
+            var source = i32(t * op.stride + j) - i32(op.padding);
+            if op.mode == 1u {
+                let shifted = i32(t + op.padding) - i32(j);
+                source = -1;
+                if shifted >= 0 && shifted % i32(op.stride) == 0 {
+                    source = shifted / i32(op.stride);
                 }
+            }
+            if source >= 0 && source < i32(op.t_in) {
+                acc += weights[w + j] * conv_input(ci, b, u32(source));
             }
         }
     }

@@ -414,7 +414,7 @@ impl Dp3Gpu {
             let t_out = upsample.out_length(t);
             let out = alloc(&mut arena, upsample.output * batch * t_out)?;
             let sizes = (upsample.output, upsample.kernel, upsample.stride, upsample.padding);
-            ops.push(("conv_transpose", layer_op(sizes, *at, x, (t, t_out), out)));
+            ops.push(("conv", Op { mode: 1, ..layer_op(sizes, *at, x, (t, t_out), out) }));
             x = Source::whole(out, upsample.output);
             t = t_out;
         }
