@@ -8,7 +8,8 @@
 use rayon::prelude::*;
 
 use super::{
-    ChunkInputs, Conv, ConvTranspose, Dense, Dp3Weights, Norm, ResBlock, Schedule, denoise_update, mish, step_features,
+    ChunkInputs, Conv, ConvTranspose, Dense, Dp3Weights, Norm, ResBlock, Schedule, denoise_update, from_channel_major,
+    mish, step_features, to_channel_major,
 };
 
 /// Points per tile on the CPU: large enough for the products to run at full speed, small
@@ -28,7 +29,8 @@ fn small_tasks(chunk: usize) -> usize {
 
 /// `c[m × n] (+)= a · b`: `a`'s element (i, p) at `a[i · a_rs + p · a_cs]`, `b` row-major
 /// `[k, n]` with row stride `b_rs`, `c` row-major with row stride `c_rs`; with `accumulate`
-/// the product is added to `c`. Split by rows of `c` over rayon when `parallel` and worth it.
+/// the product is added to `c`. With `parallel` and enough work, split over rayon by columns
+/// (each task packs only its part of `b`) or, when `c` is taller than wide, by rows.
 #[allow(clippy::too_many_arguments)]
 fn matmul(
     (m, n, k): (usize, usize, usize),
@@ -696,21 +698,12 @@ pub fn predict(weights: &Dp3Weights, schedule: &Schedule, inputs: &ChunkInputs) 
     let (batch, horizon, a) = (inputs.batch, inputs.horizon, weights.action_dim);
     let global = encode(weights, inputs);
     let films = Films::new(weights, &global, batch);
-    let mut sample = inputs.noise.to_vec();
-    let n = batch * horizon;
-    let mut channel_major = vec![0.0f32; a * n];
-    let mut clean = vec![0.0f32; sample.len()];
+    // The sample stays channel-major through the steps, as on the GPU (the DDIM update is
+    // element by element, so the layout does not matter to it).
+    let mut sample = to_channel_major(inputs.noise, a);
     for step in &schedule.steps {
-        for (i, v) in sample.iter().enumerate() {
-            let (row, c) = (i / a, i % a);
-            channel_major[c * n + row] = *v;
-        }
-        let predicted = unet(weights, &channel_major, batch, horizon, &films.at_step(weights, step.timestep));
-        for (i, v) in clean.iter_mut().enumerate() {
-            let (row, c) = (i / a, i % a);
-            *v = predicted[c * n + row];
-        }
+        let clean = unet(weights, &sample, batch, horizon, &films.at_step(weights, step.timestep));
         denoise_update(step, schedule.clip_sample, &clean, &mut sample);
     }
-    sample
+    from_channel_major(&sample, a)
 }

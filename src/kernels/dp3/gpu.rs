@@ -264,11 +264,7 @@ impl Dp3Gpu {
         let global = place(&mut arena, &vec![0.0; batch * w.global_condition()])?;
         let film_global = place(&mut arena, &vec![0.0; batch * columns])?;
         let n = batch * horizon;
-        let mut channel_major = vec![0.0f32; a * n];
-        for (i, v) in inputs.noise.iter().enumerate() {
-            channel_major[(i % a) * n + i / a] = *v;
-        }
-        let sample = place(&mut arena, &channel_major)?;
+        let sample = place(&mut arena, &super::to_channel_major(inputs.noise, a))?;
 
         let cloud_count = (batch * w.n_obs_steps) as u32;
         let prepare = vec![
@@ -521,7 +517,6 @@ impl Dp3Gpu {
             Ok(())
         })?;
         let channel_major: Vec<f32> = buffers::read_back(ctx, KERNEL, &output, len)?;
-        let (a, n) = (self.weights.action_dim, inputs.batch * inputs.horizon);
-        Ok((0..len).map(|i| channel_major[(i % a) * n + i / a]).collect())
+        Ok(super::from_channel_major(&channel_major, self.weights.action_dim))
     }
 }

@@ -435,6 +435,22 @@ pub fn mish(x: f32) -> f32 {
     x * n / (n + 2.0)
 }
 
+/// `[rows, channels]` row-major → channel-major `[channels][rows]` (the U-Net's layout).
+pub(crate) fn to_channel_major(values: &[f32], channels: usize) -> Vec<f32> {
+    let rows = values.len() / channels;
+    let mut out = vec![0.0f32; values.len()];
+    for (i, v) in values.iter().enumerate() {
+        out[(i % channels) * rows + i / channels] = *v;
+    }
+    out
+}
+
+/// Undoes [`to_channel_major`].
+pub(crate) fn from_channel_major(values: &[f32], channels: usize) -> Vec<f32> {
+    let rows = values.len() / channels;
+    (0..values.len()).map(|i| values[(i % channels) * rows + i / channels]).collect()
+}
+
 /// One chunk's inputs, checked: batch rows and their arrays in the module's layouts.
 #[derive(Clone, Copy, Debug)]
 pub struct ChunkInputs<'a> {
