@@ -429,7 +429,7 @@ fn conv(conv: &Conv1d) -> Result<dp3::Conv> {
         None => vec![0.0; output],
     };
     let weight = values(conv.weight.val())?;
-    Ok(dp3::Conv { input, output, kernel, stride: conv.stride, padding, weight, bias, transposed: Default::default() })
+    Ok(dp3::Conv { input, output, kernel, stride: conv.stride, padding, weight, bias, panels: Default::default() })
 }
 
 fn conv_transpose(conv: &ConvTranspose1d) -> Result<dp3::ConvTranspose> {
@@ -446,6 +446,7 @@ fn conv_transpose(conv: &ConvTranspose1d) -> Result<dp3::ConvTranspose> {
         padding: conv.padding,
         weight: values(conv.weight.val())?,
         bias,
+        panels: Default::default(),
     })
 }
 
@@ -498,6 +499,7 @@ impl Dp3Net {
                 .collect::<Result<Vec<_>>>()?,
             last_block: (conv(&self.last_block.conv)?, group_norm(&self.last_block.norm)?),
             last: conv(&self.last)?,
+            step_parts: Default::default(),
         })
     }
 }

@@ -2,14 +2,16 @@
 //! matrix product done by the `gemm` crate and rayon across cores.
 //!
 //! Parallelism: the point encoder runs one cloud per task; a convolution's product is split
-//! by output channels; GroupNorm by groups. At batch 1 the two observation clouds already give
-//! two tasks, and the U-Net's products are split by channels, so both cores work at every size.
+//! by output channels; GroupNorm by groups. At batch 1 (eight columns: the horizon) the products
+//! run instead on one thread through [`narrow_matmul`], from weights packed once into panels of
+//! eight rows ([`super::Panels`]): a pass then reads its 15 MB of weights front to back, once,
+//! and splitting products of 0.1 ms across cores cost more in wake-ups than it saved.
 
 use rayon::prelude::*;
 
 use super::{
-    ChunkInputs, Conv, ConvTranspose, Dense, Dp3Weights, Norm, ResBlock, Schedule, denoise_update, from_channel_major,
-    mish, step_features, to_channel_major,
+    ChunkInputs, Conv, ConvTranspose, Dense, Dp3Weights, Norm, PANEL_ROWS, Panels, ResBlock, Schedule, denoise_update,
+    from_channel_major, mish, step_features, to_channel_major,
 };
 
 /// Points per tile on the CPU: large enough for the products to run at full speed, small
@@ -114,75 +116,44 @@ fn matmul(
 /// Widest product the narrow kernel takes (columns: batch × time; 8 at batch 1).
 const NARROW: usize = 8;
 
-/// `c[m × n] (+)= aᵀ · b` for `n ≤ NARROW` columns with `a` stored transposed (`at[p][i]` =
-/// `a`'s element (i, p), row stride `at_rs`): vectors run along `c`'s rows, so every weight is
-/// loaded once, contiguously, and used for all `n` columns. Split by rows over rayon when
-/// `parallel`.
-#[allow(clippy::too_many_arguments)]
-fn narrow_matmul(
-    (m, n, k): (usize, usize, usize),
-    at: &[f32],
-    at_rs: usize,
-    b: &[f32],
-    b_rs: usize,
-    c: &mut [f32],
-    c_rs: usize,
-    accumulate: bool,
-    parallel: bool,
-) {
+/// `c[m × n] (+)= a · b` for `n ≤ NARROW` columns with `a` `[m × k]` packed in [`Panels`]:
+/// vectors run along `c`'s rows, so every weight is loaded once, in order, and used for all `n`
+/// columns. AVX2 + FMA where the CPU has them, else scalar loops.
+///
+/// One thread: at batch 1 a U-Net pass is a chain of some thirty products of 0.1 ms or less, and
+/// waking a second worker for each cost more than it saved (measured: a chunk's best time 14.1
+/// ms on one thread against 14.8–22.5 ms split across two, in the same runs).
+fn narrow_matmul(n: usize, a: &Panels, b: &[f32], b_rs: usize, c: &mut [f32], c_rs: usize, accumulate: bool) {
+    let (m, k) = (a.rows, a.depth);
     assert!(n <= NARROW && m > 0 && k > 0);
-    assert!(at.len() >= (k - 1) * at_rs + m && b.len() >= (k - 1) * b_rs + n && c.len() >= (m - 1) * c_rs + n);
-    let threads = rayon::current_num_threads();
-    let per_task =
-        if parallel && threads > 1 && m * n * k >= PARALLEL_WORK { m.div_ceil(threads).next_multiple_of(8) } else { m };
-    let tasks: Vec<usize> = (0..m).step_by(per_task).collect();
-    let (c_ptr, at_len, c_len) = (SendPtr(c.as_mut_ptr()), at.len(), c.len());
-    let run = |first: usize| {
-        let rows = per_task.min(m - first);
-        // SAFETY: rows `first..first + rows` of `c` belong to this task alone; in bounds by the
-        // asserts above.
-        let c_block = unsafe { std::slice::from_raw_parts_mut(c_ptr.get().add(first * c_rs), c_len - first * c_rs) };
-        narrow_rows(rows, n, k, &at[first..at_len], at_rs, b, b_rs, c_block, c_rs, accumulate);
-    };
-    if tasks.len() == 1 {
-        run(0);
-    } else {
-        tasks.into_par_iter().for_each(run);
-    }
-}
-
-/// [`narrow_matmul`] on one thread: AVX2 + FMA where the CPU has them, else scalar loops.
-#[allow(clippy::too_many_arguments)]
-fn narrow_rows(
-    m: usize,
-    n: usize,
-    k: usize,
-    at: &[f32],
-    at_rs: usize,
-    b: &[f32],
-    b_rs: usize,
-    c: &mut [f32],
-    c_rs: usize,
-    accumulate: bool,
-) {
+    assert!(a.data.len() >= m.div_ceil(PANEL_ROWS) * k * PANEL_ROWS);
+    assert!(b.len() >= (k - 1) * b_rs + n && c.len() >= (m - 1) * c_rs + n);
     #[cfg(target_arch = "x86_64")]
     if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        let panels = &a.data;
         // SAFETY: the features the functions are compiled for are present.
         unsafe {
             match n {
-                1 => narrow_avx2::<8, 1>(m, n, k, at, at_rs, b, b_rs, c, c_rs, accumulate),
-                2 => narrow_avx2::<4, 2>(m, n, k, at, at_rs, b, b_rs, c, c_rs, accumulate),
-                3 | 4 => narrow_avx2::<2, 4>(m, n, k, at, at_rs, b, b_rs, c, c_rs, accumulate),
-                _ => narrow_avx2::<1, 8>(m, n, k, at, at_rs, b, b_rs, c, c_rs, accumulate),
+                1 => narrow_avx2::<4, 1>(m, n, k, panels, b, b_rs, c, c_rs, accumulate),
+                2 => narrow_avx2::<4, 2>(m, n, k, panels, b, b_rs, c, c_rs, accumulate),
+                3 | 4 => narrow_avx2::<2, 4>(m, n, k, panels, b, b_rs, c, c_rs, accumulate),
+                _ => narrow_avx2::<1, 8>(m, n, k, panels, b, b_rs, c, c_rs, accumulate),
             }
         }
         return;
     }
-    for i in 0..m {
+    narrow_scalar(n, a, b, b_rs, c, c_rs, accumulate);
+}
+
+/// [`narrow_matmul`] without vector instructions (CPUs without AVX2 and FMA).
+fn narrow_scalar(n: usize, a: &Panels, b: &[f32], b_rs: usize, c: &mut [f32], c_rs: usize, accumulate: bool) {
+    let k = a.depth;
+    for i in 0..a.rows {
+        let panel = &a.data[(i / PANEL_ROWS) * k * PANEL_ROWS..];
         for j in 0..n {
             let mut sum = 0.0f32;
             for p in 0..k {
-                sum += at[p * at_rs + i] * b[p * b_rs + j];
+                sum += panel[p * PANEL_ROWS + i % PANEL_ROWS] * b[p * b_rs + j];
             }
             let out = &mut c[i * c_rs + j];
             *out = if accumulate { *out + sum } else { sum };
@@ -190,9 +161,10 @@ fn narrow_rows(
     }
 }
 
-/// `BLOCKS` blocks of eight rows × `COLS` columns in registers (`BLOCKS · COLS` = 8
-/// accumulators, enough to hide the multiply-add latency). Rows past `m` are masked in loads
-/// and stores; columns past `n` repeat column `n − 1` and are not stored.
+/// `BLOCKS` panels (eight rows each) × `COLS` columns in registers (`BLOCKS · COLS` ≥ 4
+/// accumulators, enough to hide the multiply-add latency). Panels are zero-padded, so loads
+/// need no mask; rows past `m` are not stored; columns past `n` repeat column `n − 1` and are
+/// not stored.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
@@ -200,8 +172,7 @@ unsafe fn narrow_avx2<const BLOCKS: usize, const COLS: usize>(
     m: usize,
     n: usize,
     k: usize,
-    at: &[f32],
-    at_rs: usize,
+    panels: &[f32],
     b: &[f32],
     b_rs: usize,
     c: &mut [f32],
@@ -209,23 +180,23 @@ unsafe fn narrow_avx2<const BLOCKS: usize, const COLS: usize>(
     accumulate: bool,
 ) {
     use std::arch::x86_64::*;
-    assert!(n <= COLS && at.len() >= (k - 1) * at_rs + m && b.len() >= (k - 1) * b_rs + n);
+    let panel_count = m.div_ceil(PANEL_ROWS);
+    assert!(n <= COLS && panels.len() >= panel_count * k * PANEL_ROWS && b.len() >= (k - 1) * b_rs + n);
     assert!(c.len() >= (m - 1) * c_rs + n);
     let column: [usize; COLS] = std::array::from_fn(|j| j.min(n - 1));
-    // SAFETY: AVX2 is enabled here; masked loads touch rows below `m` only, scalar loads columns
-    // below `n`, stores rows below `m` and columns below `n`: in bounds by the asserts.
+    let panel_len = k * PANEL_ROWS;
+    // SAFETY: AVX2 is enabled here; loads touch panels below `panel_count` (a block's panels past
+    // it are clamped to the last one and not stored), scalar loads columns below `n`, stores
+    // rows below `m` and columns below `n`: in bounds by the asserts.
     unsafe {
-        let (at, b) = (at.as_ptr(), b.as_ptr());
-        for first in (0..m).step_by(8 * BLOCKS) {
-            let masks: [__m256i; BLOCKS] = std::array::from_fn(|blk| {
-                let lanes: [i32; 8] = std::array::from_fn(|l| if first + 8 * blk + l < m { -1 } else { 0 });
-                _mm256_loadu_si256(lanes.as_ptr().cast())
-            });
+        let b = b.as_ptr();
+        for first_panel in (0..panel_count).step_by(BLOCKS) {
+            let starts: [*const f32; BLOCKS] =
+                std::array::from_fn(|blk| panels.as_ptr().add((first_panel + blk).min(panel_count - 1) * panel_len));
             let mut acc = [[_mm256_setzero_ps(); COLS]; BLOCKS];
             for p in 0..k {
-                let row = at.add(p * at_rs + first);
                 let weights: [__m256; BLOCKS] =
-                    std::array::from_fn(|blk| _mm256_maskload_ps(row.add(8 * blk), masks[blk]));
+                    std::array::from_fn(|blk| _mm256_loadu_ps(starts[blk].add(p * PANEL_ROWS)));
                 let b_row = b.add(p * b_rs);
                 for j in 0..COLS {
                     let value = _mm256_set1_ps(*b_row.add(column[j]));
@@ -239,7 +210,7 @@ unsafe fn narrow_avx2<const BLOCKS: usize, const COLS: usize>(
                     let mut lanes = [0.0f32; 8];
                     _mm256_storeu_ps(lanes.as_mut_ptr(), *sum);
                     for (l, value) in lanes.iter().enumerate() {
-                        let i = first + 8 * blk + l;
+                        let i = (first_panel + blk) * PANEL_ROWS + l;
                         if i < m {
                             let out = &mut c[i * c_rs + j];
                             *out = if accumulate { *out + value } else { *value };
@@ -404,7 +375,7 @@ fn conv(conv: &Conv, x: &[f32], batch: usize, t_in: usize, col: &mut Vec<f32>) -
     let k = conv.input * conv.kernel;
     if conv.kernel == 1 && conv.stride == 1 && conv.padding == 0 {
         if n <= NARROW {
-            narrow_matmul((conv.output, n, k), conv.transposed_weight(), conv.output, x, n_in, &mut out, n, true, true);
+            narrow_matmul(n, conv.panels(), x, n_in, &mut out, n, true);
         } else {
             matmul((conv.output, n, conv.input), &conv.weight, (k, 1), x, n_in, &mut out, n, true, true);
         }
@@ -454,7 +425,7 @@ fn conv(conv: &Conv, x: &[f32], batch: usize, t_in: usize, col: &mut Vec<f32>) -
         },
     );
     if n <= NARROW {
-        narrow_matmul((conv.output, n, k), conv.transposed_weight(), conv.output, col, n, &mut out, n, true, true);
+        narrow_matmul(n, conv.panels(), col, n, &mut out, n, true);
     } else {
         matmul((conv.output, n, k), &conv.weight, (k, 1), col, n, &mut out, n, true, true);
     }
@@ -471,7 +442,7 @@ fn conv_transpose(conv: &ConvTranspose, x: &[f32], batch: usize, t_in: usize, z:
     z.clear();
     z.resize(taps * n_in, 0.0);
     if n_in <= NARROW {
-        narrow_matmul((taps, n_in, conv.input), &conv.weight, taps, x, n_in, z, n_in, false, true);
+        narrow_matmul(n_in, conv.panels(), x, n_in, z, n_in, false);
     } else {
         matmul((taps, n_in, conv.input), &conv.weight, (1, taps), x, n_in, z, n_in, false, true);
     }
@@ -607,10 +578,15 @@ impl Films {
     }
 }
 
-/// The step's part of every block's FiLM, blocks side by side (`Σ 2C` values):
+/// The step's part of every block's FiLM, blocks side by side (`Σ 2C` values), made once per
+/// timestep:
 /// `Mish(step feature) · W[..step_embedding]` with the step feature the embedding MLP's output
 /// for diffusion step `t`. The same for every row of a batch.
-pub(super) fn step_parts(weights: &Dp3Weights, t: usize) -> Vec<f32> {
+pub(super) fn step_parts(weights: &Dp3Weights, t: usize) -> std::sync::Arc<Vec<f32>> {
+    weights.step_parts.get_or_make(t, || make_step_parts(weights, t))
+}
+
+fn make_step_parts(weights: &Dp3Weights, t: usize) -> Vec<f32> {
     let embedding = step_features(t, weights.step_embedding);
     let mut hidden = Vec::new();
     linear(&weights.step_in, &embedding, 1, &mut hidden, false);
@@ -706,4 +682,48 @@ pub fn predict(weights: &Dp3Weights, schedule: &Schedule, inputs: &ChunkInputs) 
         denoise_update(step, schedule.clip_sample, &clean, &mut sample);
     }
     from_channel_major(&sample, a)
+}
+
+#[cfg(test)]
+mod narrow_tests {
+    use super::*;
+
+    /// Every column count and a row count off the panel size, with a stride wider than the
+    /// columns: the packed products (vector and scalar) equal the plain sum, and `accumulate`
+    /// adds to what `c` held.
+    #[test]
+    fn packed_products_match_the_plain_sum() {
+        let mut rng = crate::rng::Rng::new(5);
+        for (m, k) in [(1usize, 3usize), (7, 10), (8, 1), (13, 40), (40, 17)] {
+            let a: Vec<f32> = (0..m * k).map(|_| rng.uniform(-1.0, 1.0)).collect();
+            let panels = Panels::pack(m, k, |i, p| a[i * k + p]);
+            for n in 1..=NARROW {
+                let (b_rs, c_rs) = (n + 3, n + 2);
+                let b: Vec<f32> = (0..k * b_rs).map(|_| rng.uniform(-1.0, 1.0)).collect();
+                let start: Vec<f32> = (0..m * c_rs).map(|_| rng.uniform(-1.0, 1.0)).collect();
+                let plain = |i: usize, j: usize| (0..k).map(|p| a[i * k + p] * b[p * b_rs + j]).sum::<f32>();
+                for accumulate in [false, true] {
+                    let (mut vector, mut scalar) = (start.clone(), start.clone());
+                    narrow_matmul(n, &panels, &b, b_rs, &mut vector, c_rs, accumulate);
+                    narrow_scalar(n, &panels, &b, b_rs, &mut scalar, c_rs, accumulate);
+                    for i in 0..m {
+                        for j in 0..c_rs {
+                            let at = i * c_rs + j;
+                            let expected = match (j < n, accumulate) {
+                                (false, _) => start[at],
+                                (true, false) => plain(i, j),
+                                (true, true) => start[at] + plain(i, j),
+                            };
+                            for got in [vector[at], scalar[at]] {
+                                assert!(
+                                    (got - expected).abs() < 1e-5,
+                                    "m {m} k {k} n {n} ({i}, {j}): {got} vs {expected}"
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
 }

@@ -256,7 +256,8 @@ impl Dp3Gpu {
             coefficients.extend(values.map(|v| v as f32));
         }
         let coefficients = place(&mut arena, &coefficients)?;
-        let step_films: Vec<f32> = schedule.steps.iter().flat_map(|s| cpu::step_parts(w, s.timestep)).collect();
+        let step_films: Vec<f32> =
+            schedule.steps.iter().flat_map(|s| cpu::step_parts(w, s.timestep).to_vec()).collect();
         debug_assert_eq!(step_films.len(), steps * columns);
         let step_films = place(&mut arena, &step_films)?;
         let clouds = place(&mut arena, inputs.clouds)?;

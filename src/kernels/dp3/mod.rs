@@ -101,34 +101,69 @@ pub struct Conv {
     pub weight: Vec<f32>,
     /// `[output]`.
     pub bias: Vec<f32>,
-    /// The weights as `[input · kernel, output]`, made on first use by the CPU twin's narrow
-    /// products (batch 1).
+    /// The weights packed for the CPU twin's narrow products (batch 1), made on first use.
     #[serde(skip)]
-    pub transposed: TransposedCache,
+    pub panels: PanelCache,
 }
 
-/// A lazily made transposed copy of a weight matrix. Never part of a comparison.
-#[derive(Clone, Debug, Default)]
-pub struct TransposedCache(std::sync::OnceLock<Vec<f32>>);
+/// Rows per panel of [`Panels`]: one AVX2 vector of `f32`.
+pub const PANEL_ROWS: usize = 8;
 
-impl PartialEq for TransposedCache {
-    fn eq(&self, _: &TransposedCache) -> bool {
+/// A matrix `a` `[rows × depth]` packed for products with a few columns: panel `q` holds rows
+/// `8q .. 8q + 8` as `[depth][8]`, contiguous, the last panel's missing rows zero. A product
+/// then streams each panel once, front to back, and uses every weight it loads for all columns
+/// (at batch 1 a chunk is bound by streaming the weights ten times, so their layout is its
+/// speed).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Panels {
+    /// Rows of `a` (the product's output rows).
+    pub rows: usize,
+    /// Columns of `a` (the product's reduction length).
+    pub depth: usize,
+    /// `[rows.div_ceil(8)][depth][8]`.
+    pub data: Vec<f32>,
+}
+
+impl Panels {
+    /// Packs the matrix whose element `(row, p)` is `element(row, p)`.
+    pub fn pack(rows: usize, depth: usize, element: impl Fn(usize, usize) -> f32) -> Panels {
+        let mut data = vec![0.0f32; rows.div_ceil(PANEL_ROWS) * depth * PANEL_ROWS];
+        for (q, panel) in data.chunks_mut(depth * PANEL_ROWS).enumerate() {
+            for (p, lanes) in panel.chunks_mut(PANEL_ROWS).enumerate() {
+                for (l, lane) in lanes.iter_mut().enumerate() {
+                    let row = q * PANEL_ROWS + l;
+                    if row < rows {
+                        *lane = element(row, p);
+                    }
+                }
+            }
+        }
+        Panels { rows, depth, data }
+    }
+}
+
+/// Lazily packed [`Panels`] of a layer's weights. Never part of a comparison.
+#[derive(Clone, Debug, Default)]
+pub struct PanelCache(std::sync::OnceLock<Panels>);
+
+impl PartialEq for PanelCache {
+    fn eq(&self, _: &PanelCache) -> bool {
         true
     }
 }
 
+impl PanelCache {
+    fn get_or_pack(&self, pack: impl FnOnce() -> Panels) -> &Panels {
+        self.0.get_or_init(pack)
+    }
+}
+
 impl Conv {
-    /// `weight` as `[input · kernel][output]` (made once).
-    pub fn transposed_weight(&self) -> &[f32] {
-        self.transposed.0.get_or_init(|| {
-            let k = self.input * self.kernel;
-            let mut out = vec![0.0f32; k * self.output];
-            for (o, row) in self.weight.chunks(k).enumerate() {
-                for (p, w) in row.iter().enumerate() {
-                    out[p * self.output + o] = *w;
-                }
-            }
-            out
+    /// `weight` as the matrix `[output, input · kernel]` in panels (packed once).
+    pub fn panels(&self) -> &Panels {
+        self.panels.get_or_pack(|| {
+            let depth = self.input * self.kernel;
+            Panels::pack(self.output, depth, |row, p| self.weight[row * depth + p])
         })
     }
 
@@ -156,9 +191,21 @@ pub struct ConvTranspose {
     pub weight: Vec<f32>,
     /// `[output]`.
     pub bias: Vec<f32>,
+    /// The weights packed for the CPU twin's narrow products (batch 1), made on first use.
+    #[serde(skip)]
+    pub panels: PanelCache,
 }
 
 impl ConvTranspose {
+    /// `weight` as the matrix `[output · kernel, input]` (row `co · kernel + j`: tap `j` of
+    /// output channel `co`) in panels (packed once).
+    pub fn panels(&self) -> &Panels {
+        self.panels.get_or_pack(|| {
+            let taps = self.output * self.kernel;
+            Panels::pack(taps, self.input, |row, p| self.weight[p * taps + row])
+        })
+    }
+
     /// Output length for an input of `length`.
     pub fn out_length(&self, length: usize) -> usize {
         (length - 1) * self.stride + self.kernel - 2 * self.padding
@@ -226,6 +273,36 @@ pub struct Dp3Weights {
     pub last_block: (Conv, Norm),
     /// The final 1 × 1 convolution to the action channels.
     pub last: Conv,
+    /// FiLM's step parts per diffusion timestep, made on first use (see `cpu::step_parts`).
+    #[serde(skip)]
+    pub step_parts: StepPartsCache,
+}
+
+/// Per diffusion timestep, the step's part of every block's FiLM (blocks side by side): it
+/// depends on the weights and the timestep only, and a sampler visits the same ten timesteps
+/// in every chunk. Never part of a comparison; a clone starts empty.
+#[derive(Debug, Default)]
+pub struct StepPartsCache(std::sync::Mutex<std::collections::HashMap<usize, std::sync::Arc<Vec<f32>>>>);
+
+impl Clone for StepPartsCache {
+    fn clone(&self) -> StepPartsCache {
+        StepPartsCache::default()
+    }
+}
+
+impl PartialEq for StepPartsCache {
+    fn eq(&self, _: &StepPartsCache) -> bool {
+        true
+    }
+}
+
+impl StepPartsCache {
+    /// The parts for `timestep`, made by `make` the first time.
+    pub fn get_or_make(&self, timestep: usize, make: impl FnOnce() -> Vec<f32>) -> std::sync::Arc<Vec<f32>> {
+        // A poisoned lock only means another thread panicked mid-insert; the map is still valid.
+        let mut map = self.0.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        map.entry(timestep).or_insert_with(|| std::sync::Arc::new(make())).clone()
+    }
 }
 
 /// Sizes for [`Dp3Weights::random`]: DP3's structure (module docs of `crate::policy::net`).
@@ -285,6 +362,7 @@ impl Dp3Weights {
                 padding: 1,
                 weight: c.weight,
                 bias: c.bias,
+                panels: PanelCache::default(),
             };
             up.push((blocks, upsample));
         }
@@ -303,6 +381,7 @@ impl Dp3Weights {
             up,
             last_block: (m.conv(first, first, kernel, 1, kernel / 2), m.norm(first)),
             last: m.conv(first, sizes.action_dim, 1, 1, 0),
+            step_parts: StepPartsCache::default(),
         }
     }
 
@@ -399,7 +478,7 @@ impl RandomLayers {
     fn conv(&mut self, input: usize, output: usize, kernel: usize, stride: usize, padding: usize) -> Conv {
         let weight = self.values(output * input * kernel, input * kernel);
         let bias = self.values(output, input * kernel);
-        Conv { input, output, kernel, stride, padding, weight, bias, transposed: TransposedCache::default() }
+        Conv { input, output, kernel, stride, padding, weight, bias, panels: PanelCache::default() }
     }
 
     fn block(&mut self, input: usize, output: usize, condition: usize) -> ResBlock {
