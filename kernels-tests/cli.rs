@@ -183,3 +183,97 @@ fn cli_synth_then_capture_check_and_render() {
     assert!(!ok && stderr.contains("teapot_pour") && stderr.contains("bottle_lift"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `vm-engine args` started, stdout discarded, stderr piped.
+fn spawn(args: &[&str]) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_vm-engine"))
+        .args(args)
+        .env("XDG_RUNTIME_DIR", "/tmp")
+        .env("VM_BACKEND", "cpu")
+        .env("RUST_BACKTRACE", "0")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("start vm-engine")
+}
+
+#[test]
+fn cli_a_closed_stdout_ends_quietly_with_141() {
+    // The reader is gone before the command writes its first line.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = Command::new(env!("CARGO_BIN_EXE_vm-engine"))
+        .arg("objects")
+        .env("RUST_BACKTRACE", "1")
+        .stdout(writer)
+        .output()
+        .expect("run vm-engine");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(141), "{stderr}");
+    assert!(!stderr.contains("panicked") && !stderr.contains("Broken pipe"), "{stderr}");
+}
+
+#[cfg(unix)]
+#[test]
+fn cli_sigint_and_sigterm_stop_a_long_command_without_partial_outputs() {
+    for (signal, name, code) in [(libc::SIGINT, "SIGINT", 130), (libc::SIGTERM, "SIGTERM", 143)] {
+        let dir = std::env::temp_dir().join(format!("vm-engine-cli-signal-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut child = spawn(&["synth", "--all", "-o", dir.to_str().unwrap()]);
+        // Wait until the first bundle is being staged: mid-run, with an unfinished output.
+        let staging = |dir: &Path| {
+            std::fs::read_dir(dir)
+                .into_iter()
+                .flatten()
+                .flatten()
+                .any(|e| e.file_name().to_string_lossy().ends_with(".partial"))
+        };
+        let started = std::time::Instant::now();
+        while !staging(&dir) {
+            assert!(started.elapsed().as_secs() < 120, "no staging folder appeared in {}", dir.display());
+            assert!(child.try_wait().unwrap().is_none(), "synth --all ended before it was stopped");
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        // SAFETY: a plain kill(2) of our own child.
+        assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, signal) }, 0);
+        let out = child.wait_with_output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(code), "{name}: {stderr}");
+        assert!(stderr.contains(&format!("stopped by {name}; removed 1 unfinished output")), "{stderr}");
+        assert!(!staging(&dir), "{name}: a staging folder was left in {}", dir.display());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
+
+#[test]
+fn cli_over_large_counts_and_implausible_grasps_are_refused() {
+    let dir = std::env::temp_dir().join(format!("vm-engine-cli-limits-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let ply = dir.join("huge.ply");
+    let urdf = bundled("leap/leap_right.urdf");
+    let (ok, _, stderr) = vm_engine(&["robot", "points", &urdf, "--count", "50000000", "-o", ply.to_str().unwrap()]);
+    assert!(!ok);
+    assert!(stderr.contains("--count 50000000") && stderr.contains("half the memory available now"), "{stderr}");
+    assert!(!stderr.contains("memory allocation") && !ply.exists(), "{stderr}");
+
+    let grasps = dir.join("grasps.json");
+    let run = |wrist_tx: &str, finger: &str| {
+        let text = format!(
+            r#"{{"format": "vm-engine grasps 1", "hand": "leap", "grasps": [{{"object": "mustard_bottle",
+            "joints": {{"wrist_tx": {wrist_tx}, "wrist_ty": 0, "wrist_tz": 0.05, "wrist_rx": 0, "wrist_ry": 1.57,
+            "wrist_rz": 0, "1": {finger}}}}}]}}"#
+        );
+        std::fs::write(&grasps, text).unwrap();
+        vm_engine(&["eval-grasps", "--hand", "leap", "--grasps", grasps.to_str().unwrap()])
+    };
+    let (ok, _, stderr) = run("1e300", "0.5");
+    assert!(!ok && stderr.contains("grasp 0: joint \"wrist_tx\" = 1e300 is outside its limits"), "{stderr}");
+    let (ok, _, stderr) = run("-0.09", "1e308");
+    assert!(!ok && stderr.contains("joint \"1\" = 1e308 is outside its limits"), "{stderr}");
+    let (ok, _, stderr) = run("5.0", "0.5");
+    assert!(!ok && stderr.contains("wrist is 5.000 m from the object"), "{stderr}");
+    // The same grasp within reach and limits is simulated (a test that could not fail otherwise).
+    let (ok, stdout, stderr) = run("-0.09", "0.5");
+    assert!(ok && stdout.contains("1 trials"), "{stdout}{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

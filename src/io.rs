@@ -1,10 +1,59 @@
 //! Output files: every file is written under a temporary name beside its destination and renamed
-//! when complete, so a reader never sees a half-written file.
+//! when complete, so a reader never sees a half-written file. While a temporary file or staging
+//! folder exists it is registered ([`Unfinished`]), so an interrupted process can remove it
+//! ([`remove_in_progress`], used by [`crate::interrupt`]).
 
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 
 use crate::error::{Error, Result};
+
+/// The temporary files and staging folders being written now.
+static IN_PROGRESS: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+
+fn in_progress() -> std::sync::MutexGuard<'static, Vec<PathBuf>> {
+    // A panic elsewhere while the list was held leaves it valid; keep using it.
+    IN_PROGRESS.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// A temporary output (file or folder) registered for as long as this value lives: create it
+/// before writing to `path`, and drop it after the rename into place (or after removing `path` on
+/// failure).
+#[derive(Debug)]
+pub struct Unfinished(PathBuf);
+
+impl Unfinished {
+    /// Registers `path` as an output being written.
+    pub fn new(path: &Path) -> Unfinished {
+        in_progress().push(path.to_path_buf());
+        Unfinished(path.to_path_buf())
+    }
+}
+
+impl Drop for Unfinished {
+    fn drop(&mut self) {
+        let mut list = in_progress();
+        if let Some(at) = list.iter().rposition(|p| *p == self.0) {
+            list.swap_remove(at);
+        }
+    }
+}
+
+/// Removes every registered temporary output (files and folders) and returns how many existed.
+/// For a process about to exit (see [`crate::interrupt`]): the register stays locked afterwards,
+/// so no thread can start or finish an output between the removal and the exit.
+pub fn remove_in_progress() -> usize {
+    let list = in_progress();
+    let mut removed = 0;
+    for path in list.iter() {
+        let gone = if path.is_dir() { std::fs::remove_dir_all(path) } else { std::fs::remove_file(path) };
+        removed += usize::from(gone.is_ok());
+    }
+    // Left locked on purpose when the caller exits next: nothing can start a new output.
+    std::mem::forget(list);
+    removed
+}
 
 /// Reads and parses the JSON file `path`, then checks its format tag (`format_of` picks it
 /// from the parsed value) against `expected`: every versioned hand-off file's first step.
@@ -33,6 +82,7 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
         .file_name()
         .ok_or_else(|| Error::Format { path: path.to_path_buf(), message: "not a file path".into() })?;
     let tmp = path.with_file_name(format!(".{}.tmp", file_name.to_string_lossy()));
+    let _unfinished = Unfinished::new(&tmp);
     let result = (|| {
         let mut file = std::fs::File::create(&tmp)?;
         file.write_all(bytes)?;
@@ -65,6 +115,7 @@ pub fn write_dir_atomically(out: &Path, marker: &str, fill: impl FnOnce(&Path) -
     if staging.exists() {
         std::fs::remove_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
     }
+    let _unfinished = Unfinished::new(&staging);
     std::fs::create_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
     if let Err(e) = fill(&staging) {
         let _ = std::fs::remove_dir_all(&staging);

@@ -43,11 +43,13 @@
 //! | [`demogen`] | DemoGen: one manipulation → many demos for new object placements (SE(3)), edited clouds, DP3 zarr; the seven task scenes through the chain ([`demogen::scenes`]) |
 //! | [`policy`] | DP3: the point-cloud diffusion policy trained on DemoGen's demos (burn, feature `learn`) and rolled out on the task scenes, its chunks on the engine's DP3 kernels ([`kernels::dp3`]) |
 //! | [`linalg`] | small dense solvers (Cholesky, symmetric eigen, box-limited quadratic programs) |
-//! | [`io`] | atomic output files, PLY point clouds, PNG, `.npy`, OBJ |
+//! | [`io`] | atomic output files (registered while unfinished), PLY point clouds, PNG, `.npy`, OBJ |
+//! | [`limits`] | what the machine can hold: counts and sizes from input checked before allocating |
+//! | [`interrupt`] | stopping cleanly on SIGINT, SIGTERM or a closed stdout, no half-written output |
 //! | [`mod@bench`] | the measurements behind `vm-engine bench` |
 //! | [`rng`] | the seeded generator every random draw comes from |
 //!
-//! Modules import only leftward in the data flow (error, rng, linalg, gpu, geom, io, robot,
+//! Modules import only leftward in the data flow (error, limits, rng, linalg, gpu, geom, io, interrupt, robot,
 //! kernels, human, task, capture, synth, recon, retarget, contactopt, sim, dro, demogen, policy, bench; checked by
 //! `kernels-tests/layers.rs`). The folders stages hand each other are typed values with `read` /
 //! `write`, documented in `docs/formats.md`.
@@ -78,8 +80,10 @@ pub mod error;
 pub mod geom;
 pub mod gpu;
 pub mod human;
+pub mod interrupt;
 pub mod io;
 pub mod kernels;
+pub mod limits;
 pub mod linalg;
 pub mod policy;
 pub mod recon;

@@ -7,6 +7,29 @@ use clap::{Parser, Subcommand};
 use vm_engine::bench::{self, BenchConfig};
 use vm_engine::{Backend, BackendChoice};
 
+/// `print!` for a command's results: when stdout's reader has gone (`| head`), the process ends
+/// quietly with 141 (a shell's status for SIGPIPE) after removing unfinished outputs, instead of
+/// panicking as `print!` does.
+macro_rules! out {
+    ($($arg:tt)*) => { write_stdout(format_args!($($arg)*)) };
+}
+
+/// `println!` with [`out!`]'s handling of a closed stdout.
+macro_rules! outln {
+    () => { write_stdout(format_args!("\n")) };
+    ($($arg:tt)*) => { write_stdout(format_args!("{}\n", format_args!($($arg)*))) };
+}
+
+fn write_stdout(text: std::fmt::Arguments) {
+    use std::io::Write;
+    if let Err(e) = std::io::stdout().lock().write_fmt(text) {
+        if e.kind() != std::io::ErrorKind::BrokenPipe {
+            eprintln!("vm-engine: writing to stdout: {e}");
+        }
+        vm_engine::interrupt::exit_cleanly(if e.kind() == std::io::ErrorKind::BrokenPipe { 141 } else { 74 });
+    }
+}
+
 #[derive(Parser)]
 #[command(
     name = "vm-engine",
@@ -164,9 +187,14 @@ enum Command {
         /// Scene file (datasets/scenes/*.toml) or bundled scene name.
         #[arg(required_unless_present = "all")]
         scene: Option<String>,
-        /// Every bundled scene, each into OUTPUT/NAME.
+        /// Every bundled scene, each into OUTPUT/NAME. A scene whose bundle there is complete and
+        /// was made from the same scene, seed, backend and engine version is kept, so an
+        /// interrupted run finishes the rest.
         #[arg(long, conflicts_with = "scene")]
         all: bool,
+        /// With --all: remake every bundle, also those that are up to date.
+        #[arg(long, requires = "all")]
+        force: bool,
         /// Output folder (replaced if it is a capture bundle).
         #[arg(short, long)]
         output: PathBuf,
@@ -667,6 +695,8 @@ fn load_options(packages: &[String], floating_wrist: bool) -> anyhow::Result<vm_
 }
 
 fn main() -> anyhow::Result<()> {
+    // First, before any thread starts: SIGINT and SIGTERM then stop the process cleanly.
+    vm_engine::interrupt::install().context("installing the SIGINT / SIGTERM handling")?;
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("VM_LOG")
@@ -688,7 +718,7 @@ fn main() -> anyhow::Result<()> {
             use vm_engine::capture::render::{Base, render_frame};
             let image = render_frame(&dir, frame, if rgb { Base::Rgb } else { Base::Depth })?;
             vm_engine::io::write_png(&output, image.width, image.height, 3, &image.data)?;
-            println!("wrote frame {frame} of {} to {}", dir.display(), output.display());
+            outln!("wrote frame {frame} of {} to {}", dir.display(), output.display());
             Ok(())
         }
         Command::Capture { command: CaptureCommand::Check { dir } } => run_capture_check(&dir),
@@ -699,7 +729,7 @@ fn main() -> anyhow::Result<()> {
             let trajectory = vm_engine::recon::reconstruct(&backend, &capture, &options)?;
             trajectory.write(&output)?;
             let flagged = trajectory.per_frame.iter().filter(|r| !r.flags.is_empty()).count();
-            println!(
+            outln!(
                 "{}: {} frames, scale {:.4} m/unit, t1 {} t2 {}, world from {}, {} frames flagged, {:.1} s -> {}",
                 capture.display(),
                 trajectory.frames,
@@ -713,7 +743,7 @@ fn main() -> anyhow::Result<()> {
             );
             if let Some(target) = &trajectory.target {
                 let at = target.world_T_target().translation;
-                println!(
+                outln!(
                     "target {}: scale {:.4} m/unit, at {:.3}, {:.3}, {:.3} m, IoU {:.2}, depth residual {:.1} mm",
                     target.mesh_file,
                     target.scale,
@@ -738,7 +768,7 @@ fn main() -> anyhow::Result<()> {
                     row.seconds
                 )
             })?;
-            print!("{}", vm_engine::demogen::scenes::table(&rows));
+            out!("{}", vm_engine::demogen::scenes::table(&rows));
             if let Some(path) = json {
                 vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&rows)?.as_bytes())?;
             }
@@ -749,7 +779,7 @@ fn main() -> anyhow::Result<()> {
             let scenes = vm_engine::synth::Scene::find_each(&scenes, vm_engine::synth::Scene::bundled)?;
             let options = vm_engine::recon::ReconOptions::load(options.as_deref())?;
             let rows = vm_engine::recon::eval::eval_scenes(&backend, &scenes, &work, &options)?;
-            print!("{}", vm_engine::recon::eval::format_table(&rows));
+            out!("{}", vm_engine::recon::eval::format_table(&rows));
             if let Some(path) = json {
                 vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&rows)?.as_bytes())?;
             }
@@ -787,7 +817,7 @@ fn main() -> anyhow::Result<()> {
                         video.seconds
                     );
                 })?;
-            print!("{}", vm_engine::sim::chain::table(&report));
+            out!("{}", vm_engine::sim::chain::table(&report));
             if let Some(path) = json {
                 vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&report)?.as_bytes())?;
             }
@@ -798,8 +828,8 @@ fn main() -> anyhow::Result<()> {
             let options = vm_engine::contactopt::ContactOptOptions { iterations, restarts, ..Default::default() };
             let started = std::time::Instant::now();
             let rows = vm_engine::contactopt::eval::eval_grasps(&scenes, &options, cases, 17)?;
-            print!("{}", vm_engine::contactopt::eval::table(&rows));
-            println!("{} refinements in {:.1} s", rows.len(), started.elapsed().as_secs_f64());
+            out!("{}", vm_engine::contactopt::eval::table(&rows));
+            outln!("{} refinements in {:.1} s", rows.len(), started.elapsed().as_secs_f64());
             if let Some(path) = json {
                 vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&rows)?.as_bytes())?;
             }
@@ -831,12 +861,12 @@ fn main() -> anyhow::Result<()> {
                 _ => TrajectoryHand::Human,
             };
             let (backend, reason) = Backend::select_for_lockstep(choice)?;
-            println!("refining on: {reason}");
+            outln!("refining on: {reason}");
             let started = std::time::Instant::now();
             let refined = refine_trajectory(&backend, &video, hand, &options, &targets)?;
             refined.write(&output)?;
             let (before, after) = refined.medians();
-            println!(
+            outln!(
                 "{} frames refined in {:.1} s; median over frames: max penetration {:.1} -> {:.1} mm, median penetration {:.1} -> {:.1} mm, contact gap {:.1} -> {:.1} mm -> {}",
                 refined.frames.len(),
                 started.elapsed().as_secs_f64(),
@@ -877,7 +907,7 @@ fn main() -> anyhow::Result<()> {
                 ok.iter().map(|r| f(r)).sum::<f64>() / ok.len().max(1) as f64
             };
             let settled = ok.iter().filter(|r| r.settled == Some(true)).count();
-            println!(
+            outln!(
                 "{} of {} grasps placed in {:.1} s ({} kept as they were: palm not backed out); mean depth before {:.1} mm, after {:.2} mm; wrist backed off {:.1} mm; fingers touching {:.1}{} -> {}",
                 ok.len(),
                 reports.len(),
@@ -901,7 +931,7 @@ fn main() -> anyhow::Result<()> {
             let closed = hand_file.model.configuration(&hand_file.closing)?;
             let set = vm_engine::sim::generate::grasp_set(&sim_hand, &hand, &closed, &named, count, seed)?;
             set.write(&output)?;
-            println!("{} grasps on {} objects -> {}", set.grasps.len(), named.len(), output.display());
+            outln!("{} grasps on {} objects -> {}", set.grasps.len(), named.len(), output.display());
             Ok(())
         }
         Command::Grasps {
@@ -955,7 +985,7 @@ fn main() -> anyhow::Result<()> {
                 record.label.clone_from(&label);
                 set.grasps.push(record);
                 match &entry.placement {
-                    Some(p) => println!(
+                    Some(p) => outln!(
                         "frame {} ({} joints): {}deepest point {:.1} -> {:.1} mm inside, wrist backed off {:.1} mm, {} of {} fingers opened, {} touching, enclosure {:.3}",
                         entry.frame,
                         if joints.len() == 2 { source_names[entry.source] } else { "given" },
@@ -977,11 +1007,11 @@ fn main() -> anyhow::Result<()> {
                         p.fingers_touching,
                         p.enclosure
                     ),
-                    None => println!("frame {}: joints as they are", entry.frame),
+                    None => outln!("frame {}: joints as they are", entry.frame),
                 }
             }
             set.write(&output)?;
-            println!("{} grasps ({} in all) -> {}", entries.len(), set.grasps.len(), output.display());
+            outln!("{} grasps ({} in all) -> {}", entries.len(), set.grasps.len(), output.display());
             Ok(())
         }
         Command::EvalGrasps { hand, objects, grasps, protocol, points, json, curves } => {
@@ -995,14 +1025,14 @@ fn main() -> anyhow::Result<()> {
             let protocol = vm_engine::sim::Protocol::find(&protocol)?;
             let loaded = vm_engine::sim::eval::resolve_objects(&set, &grasps, &objects)?;
             let (backend, reason) = Backend::select_for_lockstep(choice)?;
-            println!("simulating on: {reason}");
+            outln!("simulating on: {reason}");
             let started = std::time::Instant::now();
             let (outcomes, rates) =
                 vm_engine::sim::eval::evaluate(&backend, &sim_hand, &loaded, &set, &grasps, &protocol, curves)?;
             let seconds = started.elapsed().as_secs_f64();
-            print!("{}", vm_engine::sim::eval::table(&rates));
+            out!("{}", vm_engine::sim::eval::table(&rates));
             let (total, _, rate) = vm_engine::sim::eval::overall(&rates);
-            println!(
+            outln!(
                 "{total} trials ({} protocol, {} steps each), {:.1} % success, {:.1} s, {:.1} trials/s",
                 protocol.name,
                 protocol.total_steps(),
@@ -1016,7 +1046,9 @@ fn main() -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Synth { scene, all, output, seed } => run_synth(choice, scene.as_deref(), all, &output, seed),
+        Command::Synth { scene, all, output, seed, force } => {
+            run_synth(choice, scene.as_deref(), all, &output, seed, force)
+        }
         Command::Info => print_info(&Backend::select(choice)?),
         Command::Demogen {
             trajectory,
@@ -1146,9 +1178,9 @@ fn main() -> anyhow::Result<()> {
                 eprintln!("strip of {} demos -> {}", shown.len(), path.display());
             }
             if let Some(successes) = report.task_successes {
-                println!("task done in {successes} of {} demos", report.demos);
+                outln!("task done in {successes} of {} demos", report.demos);
             }
-            println!(
+            outln!(
                 "{} demos × {} frames, {} points, state {} / action {} wide in {:.2} s (poses {:.2} s, clouds {:.2} s on {reason}, zarr {:.2} s) -> {}",
                 report.demos,
                 report.frames,
@@ -1202,7 +1234,7 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
                 other => anyhow::bail!("--size {other:?}: small, simple or dp3"),
             };
             config.n_obs_steps = n_obs_steps;
-            println!(
+            outln!(
                 "training DP3 ({size}: {:?}) on {} episodes, {} windows, {} points, state {d}, action {a} ({reason}) -> {}",
                 config.down_dims,
                 dataset.episode_ends.len(),
@@ -1236,7 +1268,7 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
                 },
             )?;
             let last = info.history.last().map_or(f64::NAN, |h| h.1);
-            println!(
+            outln!(
                 "{} steps in {:.0} s; mean loss of the last {} steps {last:.5} -> {}",
                 info.step,
                 started.elapsed().as_secs_f64(),
@@ -1295,7 +1327,7 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
                 sampling,
                 &demogen::Table::default(),
             )?;
-            println!(
+            outln!(
                 "rolling out {} ({} steps trained) on {:?}: {placements} placements, chunks on the engine's DP3 kernels ({})",
                 policy.display(),
                 loaded.info.step,
@@ -1315,11 +1347,11 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
                 seed,
                 &backend,
             )?;
-            print!("{}", vm_engine::policy::eval::table(&evaluation));
+            out!("{}", vm_engine::policy::eval::table(&evaluation));
             if let Some(path) = &png {
                 let done: Vec<bool> = evaluation.rows.iter().map(|r| r.done).collect();
                 vm_engine::policy::rollout::rollout_png(&source, &evaluation.episodes, &done, path)?;
-                println!("picture -> {}", path.display());
+                outln!("picture -> {}", path.display());
             }
             if let Some(path) = &json {
                 let text = serde_json::to_string_pretty(&evaluation.rows)?;
@@ -1358,7 +1390,7 @@ fn run_grasp(command: GraspCommand, choice: BackendChoice) -> anyhow::Result<()>
             let mut config = if small { DroConfig::small() } else { DroConfig::full() };
             config.robot_input = if robot_input == "centred" { RobotInput::Centred } else { RobotInput::Wrist };
             let dataset = vm_engine::dro::data::GraspDataset::from_files(&grasps, &hand, config.points, seed, &label)?;
-            println!(
+            outln!(
                 "training on {} grasps of {} objects ({reason}); model -> {}",
                 dataset.grasps.len(),
                 dataset.objects.len(),
@@ -1380,7 +1412,7 @@ fn run_grasp(command: GraspCommand, choice: BackendChoice) -> anyhow::Result<()>
                 let _ = std::io::stderr().flush();
             })?;
             let last = info.history.last().copied().unwrap_or([f64::NAN; 2]);
-            println!(
+            outln!(
                 "{} epochs, {} steps ({} dropped) in {:.0} s; last epoch: loss {:.4}, matrix L1 {:.1} mm -> {}",
                 info.epochs,
                 info.steps,
@@ -1399,7 +1431,7 @@ fn run_grasp(command: GraspCommand, choice: BackendChoice) -> anyhow::Result<()>
             let (set, timing) = predict(&loaded, &backend, &surfaces, count, batch, seed)?;
             set.write(&output)?;
             let seconds = started.elapsed().as_secs_f64();
-            println!(
+            outln!(
                 "{} grasps of {} objects in {seconds:.1} s ({:.1} per second; network {:.1} s, multilateration {:.2} s, fit {:.1} s; {reason}) -> {}",
                 set.grasps.len(),
                 surfaces.len(),
@@ -1418,14 +1450,14 @@ fn run_objects(export: Option<&str>, output: Option<&std::path::Path>) -> anyhow
     if let (Some(name), Some(path)) = (export, output) {
         let object = vm_engine::geom::objects::bundled_object(name)?;
         vm_engine::io::write_obj(path, &object.mesh)?;
-        println!("wrote {} ({} triangles) to {}", object.name, object.mesh.triangles.len(), path.display());
+        outln!("wrote {} ({} triangles) to {}", object.name, object.mesh.triangles.len(), path.display());
         return Ok(());
     }
-    println!("{:<16} {:<16} {:>8} {:>22} {:>10}", "name", "category", "mass kg", "size m (x y z)", "triangles");
+    outln!("{:<16} {:<16} {:>8} {:>22} {:>10}", "name", "category", "mass kg", "size m (x y z)", "triangles");
     for object in vm_engine::geom::objects::bundled_objects()? {
         let (lo, hi) = object.mesh.bounds();
         let size = hi - lo;
-        println!(
+        outln!(
             "{:<16} {:<16} {:>8.3} {:>22} {:>10}",
             object.name,
             object.category,
@@ -1473,7 +1505,7 @@ fn run_retarget(
     let robot = vm_engine::retarget::retarget_trajectory(&solver, &video)?;
     let seconds = started.elapsed().as_secs_f64();
     robot.write(output)?;
-    println!(
+    outln!(
         "{}: {} of {} frames onto {:?} (scaling {:.3}), mean residual {:.1} mm, {:.0} frames/s -> {}",
         trajectory.display(),
         robot.solved(),
@@ -1496,12 +1528,12 @@ fn run_eval_retarget(
     use vm_engine::retarget::eval;
     let (reports, gaps, scalings) = eval::evaluate_bundled(captures, scaling, temporal_weight, gap_starts)?;
     for (name, scale) in scalings {
-        println!("{name}: scaling {scale:.3}");
+        outln!("{name}: scaling {scale:.3}");
     }
-    print!("{}", eval::format_reports(&reports));
+    out!("{}", eval::format_reports(&reports));
     if gap_starts > 0 {
-        println!("\noptimality gap on fast, varied motion (4 x 240 frames, {gap_starts} cold starts per frame):\n");
-        print!("{}", eval::format_gaps(&gaps));
+        outln!("\noptimality gap on fast, varied motion (4 x 240 frames, {gap_starts} cold starts per frame):\n");
+        out!("{}", eval::format_gaps(&gaps));
     }
     Ok(())
 }
@@ -1512,6 +1544,7 @@ fn run_synth(
     all: bool,
     output: &std::path::Path,
     seed: Option<u64>,
+    force: bool,
 ) -> anyhow::Result<()> {
     use vm_engine::synth::{Scene, synthesize};
     let backend = Backend::select(choice)?.backend;
@@ -1530,9 +1563,12 @@ fn run_synth(
     }
     for (scene, dir) in jobs {
         let started = std::time::Instant::now();
-        let s = synthesize(&backend, &scene, &dir, seed)?;
-        println!(
-            "{}: {} frames (t1 {}, t2 {}), mesh exported at {:.2}x, depth scale {:.3}, fingers touching: {}, least clearance {:.1} mm, {:.1} s -> {}",
+        let (s, note) = match vm_engine::synth::up_to_date(&backend, &scene, &dir, seed) {
+            Some(kept) if all && !force => (kept, " (kept: complete, made from the same scene and seed)"),
+            _ => (synthesize(&backend, &scene, &dir, seed)?, ""),
+        };
+        outln!(
+            "{}: {} frames (t1 {}, t2 {}), mesh exported at {:.2}x, depth scale {:.3}, fingers touching: {}, least clearance {:.1} mm, {:.1} s -> {}{note}",
             s.scene,
             s.frames,
             s.t1,
@@ -1550,12 +1586,12 @@ fn run_synth(
 
 fn run_capture_check(dir: &std::path::Path) -> anyhow::Result<()> {
     let report = vm_engine::capture::check(dir)?;
-    println!("{}: {}", dir.display(), report.summary());
+    outln!("{}: {}", dir.display(), report.summary());
     if !report.empty_mask_frames.is_empty() {
-        println!("flagged: empty object mask in frames {:?}", report.empty_mask_frames);
+        outln!("flagged: empty object mask in frames {:?}", report.empty_mask_frames);
     }
     for problem in &report.problems {
-        println!("problem: {problem}");
+        outln!("problem: {problem}");
     }
     if !report.problems.is_empty() {
         anyhow::bail!("{} problems in {}", report.problems.len(), dir.display());
@@ -1583,10 +1619,10 @@ fn run_bench(
     let rows = bench::run(&backends, &config)?;
     let records = serde_json::to_string_pretty(&rows)?;
     if json {
-        println!("{records}");
+        outln!("{records}");
     } else {
-        println!("backend: {}", selection.reason);
-        print!("{}", bench::format_table(&rows));
+        outln!("backend: {}", selection.reason);
+        out!("{}", bench::format_table(&rows));
     }
     if let Some(path) = output {
         vm_engine::io::write_atomically(path, records.as_bytes())?;
@@ -1600,7 +1636,7 @@ fn run_robot(command: &RobotCommand, choice: BackendChoice) -> anyhow::Result<()
     match command {
         RobotCommand::Info { urdf, packages, floating_wrist } => {
             let model = RobotModel::load(urdf, &load_options(packages, *floating_wrist)?)?;
-            print!("{}", model.describe());
+            out!("{}", model.describe());
             Ok(())
         }
         RobotCommand::Points { urdf, q, output, count, collision, packages, floating_wrist } => {
@@ -1608,47 +1644,49 @@ fn run_robot(command: &RobotCommand, choice: BackendChoice) -> anyhow::Result<()
             let mut config = model.configuration(&parse_joint_values(q)?)?;
             model.clamp(&mut config);
             let source = if *collision { SurfaceSource::Collision } else { SurfaceSource::Visual };
-            let points = model.surface_points(&SurfaceOptions { count: *count, source, seed: 0 })?;
+            let points = model
+                .surface_points(&SurfaceOptions { count: *count, source, seed: 0 })
+                .with_context(|| format!("robot points --count {count}"))?;
             let backend = Backend::select(choice)?.backend;
             let values: Vec<f32> = config.iter().map(|&v| v as f32).collect();
             let placed = hand_points(&backend, &KinematicTable::new(&model), &values, &points)?;
             vm_engine::io::write_points_ply(output, &placed.positions, &placed.normals)?;
-            println!("wrote {} points of {:?} to {}", points.len(), model.name, output.display());
+            outln!("wrote {} points of {:?} to {}", points.len(), model.name, output.display());
             Ok(())
         }
     }
 }
 
 fn print_info(selection: &vm_engine::gpu::Selection) -> anyhow::Result<()> {
-    println!("backend: {}", selection.reason);
-    println!("cpu threads: {}", rayon::current_num_threads());
+    outln!("backend: {}", selection.reason);
+    outln!("cpu threads: {}", rayon::current_num_threads());
     let Some(ctx) = selection.backend.gpu() else {
-        println!("kernels run as CPU twins (no GPU adapter in use)");
+        outln!("kernels run as CPU twins (no GPU adapter in use)");
         return Ok(());
     };
     let info = &ctx.info;
-    println!("adapter: {}", info.name);
-    println!("  type: {:?}{}", info.device_type, if ctx.is_software() { " (software: correct, not fast)" } else { "" });
-    println!("  backend: {:?}", info.backend);
-    println!("  driver: {} {}", info.driver, info.driver_info);
-    println!("  vendor/device: {:#06x}/{:#06x}", info.vendor, info.device);
+    outln!("adapter: {}", info.name);
+    outln!("  type: {:?}{}", info.device_type, if ctx.is_software() { " (software: correct, not fast)" } else { "" });
+    outln!("  backend: {:?}", info.backend);
+    outln!("  driver: {} {}", info.driver, info.driver_info);
+    outln!("  vendor/device: {:#06x}/{:#06x}", info.vendor, info.device);
     let l = &ctx.limits;
-    println!("limits granted:");
-    println!("  max_storage_buffer_binding_size: {} MiB", l.max_storage_buffer_binding_size >> 20);
-    println!("  max_buffer_size: {} MiB", l.max_buffer_size >> 20);
-    println!("  max_storage_buffers_per_shader_stage: {}", l.max_storage_buffers_per_shader_stage);
-    println!("  max_compute_invocations_per_workgroup: {}", l.max_compute_invocations_per_workgroup);
-    println!("  max_compute_workgroup_storage_size: {} bytes", l.max_compute_workgroup_storage_size);
-    println!("  max_compute_workgroups_per_dimension: {}", l.max_compute_workgroups_per_dimension);
+    outln!("limits granted:");
+    outln!("  max_storage_buffer_binding_size: {} MiB", l.max_storage_buffer_binding_size >> 20);
+    outln!("  max_buffer_size: {} MiB", l.max_buffer_size >> 20);
+    outln!("  max_storage_buffers_per_shader_stage: {}", l.max_storage_buffers_per_shader_stage);
+    outln!("  max_compute_invocations_per_workgroup: {}", l.max_compute_invocations_per_workgroup);
+    outln!("  max_compute_workgroup_storage_size: {} bytes", l.max_compute_workgroup_storage_size);
+    outln!("  max_compute_workgroups_per_dimension: {}", l.max_compute_workgroups_per_dimension);
     let adapter_limits = ctx.adapter.limits();
-    println!(
+    outln!(
         "adapter offers: max_storage_buffer_binding_size {} MiB, max_buffer_size {} MiB",
         adapter_limits.max_storage_buffer_binding_size >> 20,
         adapter_limits.max_buffer_size >> 20
     );
     let features = ctx.adapter.features();
     let has = |f: wgpu::Features| if features.contains(f) { "yes" } else { "no" };
-    println!(
+    outln!(
         "features: timestamp_query {} (in use: {}), shader_f16 {}, subgroup {}, shader_f64 {}",
         has(wgpu::Features::TIMESTAMP_QUERY),
         if ctx.has_timestamps() { "yes" } else { "no" },
@@ -1656,6 +1694,6 @@ fn print_info(selection: &vm_engine::gpu::Selection) -> anyhow::Result<()> {
         has(wgpu::Features::SUBGROUP),
         has(wgpu::Features::SHADER_F64)
     );
-    println!("subgroup size: {}..{}", info.subgroup_min_size, info.subgroup_max_size);
+    outln!("subgroup size: {}..{}", info.subgroup_min_size, info.subgroup_max_size);
     Ok(())
 }

@@ -308,6 +308,7 @@ pub fn train(
 fn write_checkpoint(trainer: &Trainer, info: &ModelInfo, dir: &Path) -> Result<()> {
     let (weights, optimizer) = (dir.join("weights.bpk"), dir.join("optimizer.bpk"));
     let (weights_tmp, optimizer_tmp) = (dir.join(".weights.bpk.tmp"), dir.join(".optimizer.bpk.tmp"));
+    let _unfinished = (crate::io::Unfinished::new(&weights_tmp), crate::io::Unfinished::new(&optimizer_tmp));
     trainer.model().clone().into_record().save(&weights_tmp).map_err(|e| record_error(&weights, e))?;
     trainer.save_optimizer(&optimizer_tmp).map_err(|e| record_error(&optimizer, e))?;
     rename(&weights_tmp, &weights)?;

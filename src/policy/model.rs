@@ -83,12 +83,14 @@ fn write_checkpoint(trainer: &PolicyTrainer, info: &PolicyInfo, dir: &Path) -> R
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let save = |name: &str, module: &Dp3Net| -> Result<()> {
         let (path, temporary) = (dir.join(name), dir.join(format!(".{name}.tmp")));
+        let _unfinished = crate::io::Unfinished::new(&temporary);
         module.clone().into_record().save(&temporary).map_err(|e| record_error(&path, e))?;
         std::fs::rename(&temporary, &path).map_err(|e| Error::io(&path, e))
     };
     save("weights.bpk", &trainer.ema)?;
     save("model.bpk", trainer.model())?;
     let (path, temporary) = (dir.join("optimizer.bpk"), dir.join(".optimizer.bpk.tmp"));
+    let _unfinished = crate::io::Unfinished::new(&temporary);
     trainer.save_optimizer(&temporary).map_err(|e| record_error(&path, e))?;
     std::fs::rename(&temporary, &path).map_err(|e| Error::io(&path, e))?;
     let json = serde_json::to_string_pretty(info).map_err(|e| record_error(&dir.join("policy.json"), e))?;

@@ -79,6 +79,11 @@ impl RobotModel {
             return Err(Error::Empty { what: format!("surface of robot {:?} (no geometry with area)", self.name) });
         }
         // Dense, area-weighted samples: each link gets its share of the total.
+        crate::limits::check_allocation(
+            "robot surface points (count)",
+            options.count,
+            OVERSAMPLING * std::mem::size_of::<PointOnLink>(),
+        )?;
         let dense_count = options.count * OVERSAMPLING;
         let mut rng = Rng::new(options.seed);
         let mut dense = Vec::with_capacity(dense_count + self.links.len());

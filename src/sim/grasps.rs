@@ -41,6 +41,39 @@ use crate::robot::RobotModel;
 /// The format tag of grasp-set files.
 pub const FORMAT: &str = "vm-engine grasps 1";
 
+/// How far past a joint's limits a grasp's value may lie, as a share of the joint's range:
+/// optimisers and rounding leave values a hair outside; anything more is an input error.
+pub const LIMIT_TOLERANCE: f64 = 0.01;
+
+/// Farthest a grasping wrist can be from the object's origin, metres: a dexterous hand spans
+/// about 0.2 m and graspable objects about 0.3 m, so a metre leaves room for any of them.
+pub const REACH: f64 = 1.0;
+
+/// Why the row-major 4 × 4 `rows` is not a rigid transform (bottom row `0 0 0 1`, rotation
+/// orthonormal with determinant +1, to 10⁻⁴), if it is not.
+fn check_rigid(rows: &[[f64; 4]; 4]) -> std::result::Result<(), String> {
+    if rows[3].iter().zip([0.0, 0.0, 0.0, 1.0]).any(|(v, e)| (v - e).abs() > 1e-9) {
+        return Err(format!("bottom row {:?} is not [0, 0, 0, 1]", rows[3]));
+    }
+    let rotation = glam::DMat3::from_cols_array_2d(&[
+        [rows[0][0], rows[1][0], rows[2][0]],
+        [rows[0][1], rows[1][1], rows[2][1]],
+        [rows[0][2], rows[1][2], rows[2][2]],
+    ]);
+    let off = (rotation.transpose() * rotation - glam::DMat3::IDENTITY)
+        .to_cols_array()
+        .iter()
+        .map(|v| v.abs())
+        .fold(0.0, f64::max);
+    if off > 1e-4 || rotation.determinant() < 0.0 {
+        return Err(format!(
+            "is not a rigid transform (RᵀR differs from I by {off:.2e}, det R = {:.4})",
+            rotation.determinant()
+        ));
+    }
+    Ok(())
+}
+
 /// One grasp.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -174,17 +207,40 @@ impl GraspSet {
 }
 
 impl GraspRecord {
-    /// The configuration of `model` this grasp names. Errors: a joint `model` lacks (named with
-    /// the grasp's index `g` and `path`).
+    /// The configuration of `model` this grasp names. Errors (named with the grasp's index `g`
+    /// and `path`): a joint `model` lacks; a value outside its joint's limits by more than
+    /// [`LIMIT_TOLERANCE`] of the range (at least 10⁻³ rad or m); a wrist (`wrist_tx … tz`) more
+    /// than [`REACH`] from the object's origin, where no hand can touch it; an `object_pose` that
+    /// is not a rigid transform.
     pub fn configuration(&self, model: &RobotModel, g: usize, path: &Path) -> Result<Vec<f64>> {
+        let fail =
+            |message: String| Error::Format { path: path.to_path_buf(), message: format!("grasp {g}: {message}") };
         let names = model.actuated_names();
         if let Some(missing) = self.joints.keys().find(|k| !names.contains(&k.as_str())) {
-            return Err(Error::Format {
-                path: path.to_path_buf(),
-                message: format!("grasp {g}: hand {:?} has no actuated joint {missing:?}", model.name),
-            });
+            return Err(fail(format!("hand {:?} has no actuated joint {missing:?}", model.name)));
         }
-        model.configuration(&self.joints)
+        let q = model.configuration(&self.joints).map_err(|e| fail(e.to_string()))?;
+        for ((name, &(lower, upper)), &value) in names.iter().zip(&model.actuated_limits()).zip(&q) {
+            let slack = if (upper - lower).is_finite() { (LIMIT_TOLERANCE * (upper - lower)).max(1e-3) } else { 0.0 };
+            if value < lower - slack || value > upper + slack {
+                let shown = if value.abs() < 1e6 { format!("{value}") } else { format!("{value:e}") };
+                return Err(fail(format!("joint {name:?} = {shown} is outside its limits [{lower}, {upper}]")));
+            }
+        }
+        if let Some(rows) = &self.object_pose {
+            check_rigid(rows).map_err(|problem| fail(format!("object_pose {problem}")))?;
+        }
+        let wrist: Vec<f64> =
+            ["wrist_tx", "wrist_ty", "wrist_tz"].iter().filter_map(|n| self.joints.get(*n).copied()).collect();
+        if let [x, y, z] = wrist[..] {
+            let distance = (glam::DVec3::new(x, y, z) - self.world_T_object().translation).length();
+            if distance > REACH {
+                return Err(fail(format!(
+                    "the wrist is {distance:.3} m from the object's origin; no hand reaches beyond {REACH} m"
+                )));
+            }
+        }
+        Ok(q)
     }
 
     /// `world_T_object`.

@@ -22,6 +22,9 @@
 //! * `truth/hand_joints.npy`: `frames × 21 × 3` float32, world frame, metres.
 //! * `truth/hand_surface.npy`: `frames × N × 6` float32, world-frame points and unit normals of
 //!   the hand's surface (N ≈ 800).
+//! * `truth/made_from.json`: the engine version, backend, scene and seed the bundle was made from,
+//!   and its [`SynthSummary`]: [`up_to_date`] keeps a complete bundle made from the same inputs, so
+//!   an interrupted `synth --all` re-run finishes the rest without redoing it.
 //!
 //! Everything random comes from the seed through per-part streams, so the same scene and seed
 //! give byte-identical files on the same backend (rendering backends may differ on pixels whose
@@ -58,7 +61,7 @@ use sensors::{Biases, HAND_ID, HandView, OBJECT_ID, ROOM_ID, TABLE_ID, TARGET_ID
 const FRAMES_PER_BATCH: usize = 8;
 
 /// What [`synthesize`] made.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct SynthSummary {
     /// Scene name.
     pub scene: String,
@@ -255,10 +258,59 @@ pub fn synthesize(backend: &Backend, scene: &Scene, out: &Path, seed: Option<u64
     let seed = seed.unwrap_or(scene.seed);
     let mut summary = None;
     crate::io::write_dir_atomically(out, "capture.toml", |staging| {
-        summary = Some(write_bundle(backend, scene, staging, seed)?);
+        let made = write_bundle(backend, scene, staging, seed)?;
+        let record = MadeFrom { inputs: BundleInputs::new(backend, scene, seed), summary: made.clone() };
+        let json = serde_json::to_string_pretty(&record)
+            .map_err(|e| Error::Format { path: staging.join(MADE_FROM), message: e.to_string() })?;
+        write_atomically(&staging.join(MADE_FROM), json.as_bytes())?;
+        summary = Some(made);
         Ok(())
     })?;
     Ok(summary.expect("filled"))
+}
+
+/// Where a bundle records what it was made from, relative to the bundle.
+const MADE_FROM: &str = "truth/made_from.json";
+
+/// What decides a bundle's bytes: the same inputs give the same files (module docs).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct BundleInputs {
+    engine: String,
+    backend: String,
+    scene: Scene,
+    seed: u64,
+}
+
+impl BundleInputs {
+    fn new(backend: &Backend, scene: &Scene, seed: u64) -> BundleInputs {
+        let backend = match backend {
+            Backend::Cpu => "cpu".to_string(),
+            Backend::Gpu(_) => backend.adapter_name(),
+        };
+        BundleInputs { engine: env!("CARGO_PKG_VERSION").into(), backend, scene: scene.clone(), seed }
+    }
+}
+
+/// `truth/made_from.json`.
+#[derive(Debug, Serialize, Deserialize)]
+struct MadeFrom {
+    #[serde(flatten)]
+    inputs: BundleInputs,
+    summary: SynthSummary,
+}
+
+/// The summary of the bundle at `out` when [`synthesize`] with these arguments would remake it
+/// byte for byte: it is complete (renamed into place, so it has its `capture.toml`) and its
+/// `truth/made_from.json` names the same engine version, backend, scene and seed. `None`
+/// otherwise (missing, older, made from other inputs, or unreadable).
+pub fn up_to_date(backend: &Backend, scene: &Scene, out: &Path, seed: Option<u64>) -> Option<SynthSummary> {
+    let seed = seed.unwrap_or(scene.seed);
+    if !out.join("capture.toml").is_file() {
+        return None;
+    }
+    let text = std::fs::read_to_string(out.join(MADE_FROM)).ok()?;
+    let record: MadeFrom = serde_json::from_str(&text).ok()?;
+    (record.inputs == BundleInputs::new(backend, scene, seed)).then_some(record.summary)
 }
 
 fn link_meshes(hand: &HumanHand) -> Vec<(usize, DAffine3, TriMesh)> {

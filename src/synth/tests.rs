@@ -61,6 +61,15 @@ fn same_seed_gives_byte_identical_bundles_and_another_seed_does_not() {
     }
     let depth = |f: &[(PathBuf, Vec<u8>)]| f.iter().find(|(p, _)| p.ends_with("depth/00003.npy")).unwrap().1.clone();
     assert_ne!(depth(&fa), depth(&fc), "another seed, other noise");
+    // A complete bundle knows what it was made from: kept for the same inputs only.
+    let kept = up_to_date(&Backend::Cpu, &scene, &a, None).expect("a is complete and made from these inputs");
+    assert_eq!(kept.frames, scene.frames());
+    assert!(up_to_date(&Backend::Cpu, &scene, &a, Some(scene.seed + 1)).is_none(), "another seed");
+    let mut moved = scene.clone();
+    moved.hand.hold_frames += 1;
+    assert!(up_to_date(&Backend::Cpu, &moved, &a, None).is_none(), "another scene");
+    std::fs::remove_file(b.join("capture.toml")).unwrap();
+    assert!(up_to_date(&Backend::Cpu, &scene, &b, None).is_none(), "incomplete");
     // Synthesizing again over a bundle replaces it; nothing is left half-written beside it.
     synthesize(&Backend::Cpu, &scene, &a, Some(7)).unwrap();
     assert!(!a.with_file_name(format!("{}.partial", a.file_name().unwrap().to_string_lossy())).exists());
