@@ -15,6 +15,7 @@ mod distances;
 mod dp3;
 #[cfg(feature = "learn")]
 mod dro;
+mod fuzz;
 mod kinematics;
 mod layers;
 mod memcopy;

@@ -214,18 +214,84 @@ pub fn write_png(path: &Path, width: u32, height: u32, channels: u32, data: &[u8
 pub fn read_npy_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let fail = |message: String| Error::Format { path: path.to_path_buf(), message };
+    // npyz's header parser backtracks without bound on deeply nested brackets; a header of a
+    // float array nests two levels (the dict, the shape tuple), so refuse deep ones first.
+    if npy_header_nesting(&bytes) > MAX_NPY_HEADER_NESTING {
+        return Err(fail(format!("the header nests brackets deeper than {MAX_NPY_HEADER_NESTING} levels")));
+    }
+    // npyz multiplies the header's dimensions unchecked: refuse a product past usize first.
+    if npy_header_shape(&bytes)
+        .is_some_and(|dims| dims.iter().try_fold(1u64, |total, &d| total.checked_mul(d)).is_none())
+    {
+        return Err(fail("the header's shape has more elements than memory can address".into()));
+    }
     let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| fail(format!("not a .npy file: {e}")))?;
     if npy.order() != npyz::Order::C {
         return Err(fail("Fortran-ordered arrays are not supported (save with C order)".into()));
     }
     let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
     let descr = npy.dtype().descr().trim_matches('\'').to_string();
+    // The header's shape must match the data the file holds, checked before the reader
+    // allocates for it (a huge shape in a small file is a malformed file, not an allocation).
+    let count = shape.iter().try_fold(1usize, |total, &d| total.checked_mul(d));
+    let item = if descr == "<f8" { 8 } else { 4 };
+    if count.and_then(|c| c.checked_mul(item)).is_none_or(|needed| needed > bytes.len()) {
+        return Err(fail(format!("shape {shape:?} needs more data than the file's {} bytes", bytes.len())));
+    }
     let values = match descr.as_str() {
         "<f4" => npy.into_vec::<f32>().map_err(|e| fail(e.to_string()))?,
         "<f8" => npy.into_vec::<f64>().map_err(|e| fail(e.to_string()))?.into_iter().map(|v| v as f32).collect(),
         other => return Err(fail(format!("dtype {other} (expected float32 <f4 or float64 <f8)"))),
     };
     Ok((shape, values))
+}
+
+/// Deepest bracket nesting a `.npy` header may have (a float array's has 2).
+const MAX_NPY_HEADER_NESTING: usize = 8;
+
+/// A `.npy` file's header text: after the magic `\x93NUMPY`, the version bytes and the header's
+/// length (2 bytes little-endian in version 1, 4 after). Empty if the preamble is malformed
+/// (npyz then says what is wrong).
+fn npy_header(bytes: &[u8]) -> &[u8] {
+    if bytes.len() < 10 || !bytes.starts_with(b"\x93NUMPY") {
+        return &[];
+    }
+    let (start, len) = if bytes[6] == 1 {
+        (10usize, usize::from(u16::from_le_bytes([bytes[8], bytes[9]])))
+    } else if bytes.len() >= 12 {
+        (12, u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize)
+    } else {
+        return &[];
+    };
+    &bytes[start..bytes.len().min(start.saturating_add(len))]
+}
+
+/// The deepest nesting of `(`, `[` and `{` in a `.npy` file's header.
+fn npy_header_nesting(bytes: &[u8]) -> usize {
+    let (mut depth, mut deepest) = (0usize, 0usize);
+    for &b in npy_header(bytes) {
+        match b {
+            b'(' | b'[' | b'{' => {
+                depth += 1;
+                deepest = deepest.max(depth);
+            }
+            b')' | b']' | b'}' => depth = depth.saturating_sub(1),
+            _ => {}
+        }
+    }
+    deepest
+}
+
+/// The dimensions in a `.npy` header's `'shape': (…)`, if it has one that reads as integers.
+fn npy_header_shape(bytes: &[u8]) -> Option<Vec<u64>> {
+    let header = npy_header(bytes);
+    let key = b"'shape'";
+    let start = header.windows(key.len()).position(|w| w == key)? + key.len();
+    let rest = &header[start..];
+    let open = rest.iter().position(|&b| b == b'(')?;
+    let close = rest[open..].iter().position(|&b| b == b')')? + open;
+    let inside = std::str::from_utf8(&rest[open + 1..close]).ok()?;
+    inside.split(',').map(str::trim).filter(|d| !d.is_empty()).map(|d| d.parse().ok()).collect()
 }
 
 /// `values` as rows of `width` (`f32` widened to `f64`); a row with any non-finite value is

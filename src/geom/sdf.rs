@@ -144,11 +144,18 @@ impl SdfGrid {
         let (lo, hi) = mesh.bounds();
         let origin = lo - Vec3::splat(band);
         let extent = hi - lo + Vec3::splat(2.0 * band);
+        if !(extent.is_finite() && origin.is_finite()) {
+            return Err(Error::InvalidValue {
+                what: format!("{what}: mesh"),
+                problem: format!("spans {lo:?} to {hi:?}, beyond what a distance grid can index"),
+            });
+        }
         let mut cell = cell;
+        // Node counts in f64: a huge extent over a small cell must coarsen, not overflow.
         let dims = loop {
-            let dims = [0, 1, 2].map(|a| (extent[a] / cell).ceil() as usize + 1);
-            if dims.iter().product::<usize>() <= MAX_NODES {
-                break dims;
+            let counts = [0, 1, 2].map(|a| (f64::from(extent[a]) / f64::from(cell)).ceil() + 1.0);
+            if counts.iter().product::<f64>() <= MAX_NODES as f64 {
+                break counts.map(|c| c as usize);
             }
             cell *= 1.25;
         };

@@ -302,11 +302,14 @@ pub struct SimObject {
 const SDF_CELL: f32 = 0.002;
 /// Distance fields are exact this far from the surface, m.
 const SDF_BAND: f32 = 0.01;
+/// The sizes (largest side of the bounding box, m) a simulated object may have: from a bead to
+/// a box a person carries with both arms; outside, the mesh's unit or scale is wrong.
+const OBJECT_SIZE: (f64, f64) = (1e-3, 2.0);
 
 impl SimObject {
     /// `mesh` (closed, outward-oriented; its own frame) with mass `mass` (kg) or none (the
-    /// protocol's density then gives it). Errors name `name`: a mesh that is not watertight, a
-    /// mass that is not positive.
+    /// protocol's density then gives it). Errors name `name`: a mesh that is not watertight or
+    /// whose size is outside 1 mm to 2 m, a mass that is not positive.
     pub fn from_mesh(mesh: &TriMesh, mass: Option<f64>, name: &str) -> Result<SimObject> {
         if let Some(m) = mass
             && !(m.is_finite() && m > 0.0)
@@ -314,6 +317,17 @@ impl SimObject {
             return Err(Error::InvalidValue {
                 what: format!("object {name:?} mass"),
                 problem: format!("{m} kg is not positive"),
+            });
+        }
+        let (lo, hi) = mesh.bounds();
+        let size = f64::from((hi - lo).max_element());
+        if !(OBJECT_SIZE.0..=OBJECT_SIZE.1).contains(&size) {
+            return Err(Error::InvalidValue {
+                what: format!("object {name:?} mesh"),
+                problem: format!(
+                    "is {size:.3e} m across; a graspable object is {} to {} m (a mesh in millimetres, or of the wrong scale?)",
+                    OBJECT_SIZE.0, OBJECT_SIZE.1
+                ),
             });
         }
         let sdf = SdfGrid::from_mesh(mesh, SDF_CELL, SDF_BAND, &format!("object {name:?}"))?;
