@@ -408,17 +408,7 @@ fn fuzz_dex_retargeting_yaml() {
 
 /// A small synthetic capture (HaMeR or MediaPipe hands per the scene) to mutate files of.
 fn small_capture(scene: &str, dir: &Path) -> vm_engine::capture::Manifest {
-    let mut scene = vm_engine::synth::Scene::find(scene).unwrap();
-    scene.width = 96;
-    scene.height = 72;
-    scene.camera.focal /= 5.0;
-    scene.hand.approach_frames = 2;
-    scene.hand.close_frames = 2;
-    scene.hand.hold_frames = 1;
-    if let Some(m) = scene.manipulation.as_mut() {
-        m.frames = 2;
-        m.tail_frames = 1;
-    }
+    let scene = vm_engine::synth::Scene::find(scene).unwrap().shortened(96);
     vm_engine::synth::synthesize(&vm_engine::Backend::Cpu, &scene, dir, None).unwrap();
     vm_engine::capture::read_manifest(dir).unwrap()
 }

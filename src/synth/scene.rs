@@ -419,6 +419,26 @@ impl Scene {
             + 1
     }
 
+    /// The scene at `width` pixels across (the height and the focal length scaled with it, so
+    /// the view stays the same) with the shortest script that still approaches, closes, holds
+    /// and manipulates (4, 3, 1 and 4 + 1 frames): a capture made in a second or two, for smoke
+    /// tests, fuzzing and previews.
+    pub fn shortened(&self, width: u32) -> Scene {
+        let mut scene = self.clone();
+        let factor = f64::from(width) / f64::from(self.width);
+        scene.width = width;
+        scene.height = ((f64::from(self.height) * factor).round() as u32).max(1);
+        scene.camera.focal *= factor;
+        scene.hand.approach_frames = 4;
+        scene.hand.close_frames = 3;
+        scene.hand.hold_frames = 1;
+        if let Some(m) = scene.manipulation.as_mut() {
+            m.frames = 4;
+            m.tail_frames = 1;
+        }
+        scene
+    }
+
     fn validate(&self) -> std::result::Result<(), String> {
         let finite = |name: &str, v: f64| if v.is_finite() { Ok(()) } else { Err(format!("{name} {v} is not finite")) };
         let range = |name: &str, v: f64, lo: f64, hi: f64| {

@@ -14,18 +14,7 @@ fn pose(value: &serde_json::Value) -> DAffine3 {
 
 /// A small, short version of a bundled scene (for tests that synthesize it several times).
 fn small(name: &str) -> Scene {
-    let mut scene = Scene::find(name).unwrap();
-    scene.width = 120;
-    scene.height = 90;
-    scene.camera.focal /= 4.0;
-    scene.hand.approach_frames = 4;
-    scene.hand.close_frames = 3;
-    scene.hand.hold_frames = 1;
-    if let Some(m) = scene.manipulation.as_mut() {
-        m.frames = 4;
-        m.tail_frames = 1;
-    }
-    scene
+    Scene::find(name).unwrap().shortened(120)
 }
 
 fn files(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
