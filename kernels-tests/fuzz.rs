@@ -423,7 +423,7 @@ fn fuzz_captures() {
         let manifest_seed = read(&dir.join("capture.toml"));
         fuzz(
             &format!("capture_toml_{scene}"),
-            &[manifest_seed.clone()],
+            std::slice::from_ref(&manifest_seed),
             "capture.toml",
             &dir,
             Box::new(|path| {

@@ -219,11 +219,17 @@ pub fn read_npy_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
     if npy_header_nesting(&bytes) > MAX_NPY_HEADER_NESTING {
         return Err(fail(format!("the header nests brackets deeper than {MAX_NPY_HEADER_NESTING} levels")));
     }
-    // npyz multiplies the header's dimensions unchecked: refuse a product past usize first.
-    if npy_header_shape(&bytes)
-        .is_some_and(|dims| dims.iter().try_fold(1u64, |total, &d| total.checked_mul(d)).is_none())
-    {
-        return Err(fail("the header's shape has more elements than memory can address".into()));
+    // npyz multiplies the header's dimensions unchecked (also into strides, so the product of
+    // the non-zero ones counts even when another is 0): refuse what would overflow first, and
+    // any shape that is not a tuple of plain integers.
+    match npy_header_shape(&bytes) {
+        Some(None) => return Err(fail("the header's shape is not a tuple of non-negative integers".into())),
+        Some(Some(dims))
+            if dims.iter().filter(|&&d| d > 0).try_fold(8u64, |total, &d| total.checked_mul(d)).is_none() =>
+        {
+            return Err(fail(format!("the header's shape {dims:?} has more elements than memory can address")));
+        }
+        _ => {}
     }
     let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| fail(format!("not a .npy file: {e}")))?;
     if npy.order() != npyz::Order::C {
@@ -282,16 +288,25 @@ fn npy_header_nesting(bytes: &[u8]) -> usize {
     deepest
 }
 
-/// The dimensions in a `.npy` header's `'shape': (…)`, if it has one that reads as integers.
-fn npy_header_shape(bytes: &[u8]) -> Option<Vec<u64>> {
+/// The dimensions in a `.npy` header's `'shape': (…)`: `None` without a `'shape'` key (npyz
+/// then says what is missing), `Some(None)` when the value is not a tuple of plain integers.
+fn npy_header_shape(bytes: &[u8]) -> Option<Option<Vec<u64>>> {
     let header = npy_header(bytes);
     let key = b"'shape'";
     let start = header.windows(key.len()).position(|w| w == key)? + key.len();
     let rest = &header[start..];
-    let open = rest.iter().position(|&b| b == b'(')?;
-    let close = rest[open..].iter().position(|&b| b == b')')? + open;
-    let inside = std::str::from_utf8(&rest[open + 1..close]).ok()?;
-    inside.split(',').map(str::trim).filter(|d| !d.is_empty()).map(|d| d.parse().ok()).collect()
+    let tuple = || {
+        let open = rest.iter().position(|&b| b == b'(')?;
+        let close = rest[open..].iter().position(|&b| b == b')')? + open;
+        let inside = std::str::from_utf8(&rest[open + 1..close]).ok()?;
+        inside
+            .split(',')
+            .map(str::trim)
+            .filter(|d| !d.is_empty())
+            .map(|d| if d.bytes().all(|b| b.is_ascii_digit()) { d.parse().ok() } else { None })
+            .collect()
+    };
+    Some(tuple())
 }
 
 /// `values` as rows of `width` (`f32` widened to `f64`); a row with any non-finite value is

@@ -27,7 +27,7 @@ pub fn allocation_limit() -> u64 {
 /// count, the bytes it needs and the limit.
 pub fn check_allocation(what: &str, count: usize, bytes_each: usize) -> Result<()> {
     let limit = allocation_limit();
-    let requested = (count as u64).checked_mul(bytes_each as u64).unwrap_or(u64::MAX);
+    let requested = (count as u64).saturating_mul(bytes_each as u64);
     if requested > limit {
         return Err(Error::LimitExceeded {
             what: format!("{what} = {count} × {bytes_each} bytes"),

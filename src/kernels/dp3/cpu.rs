@@ -3,7 +3,7 @@
 //!
 //! Parallelism: the point encoder runs one cloud per task; a convolution's product is split
 //! by output channels; GroupNorm by groups. At batch 1 (eight columns: the horizon) the products
-//! run instead on one thread through [`narrow_matmul`], from weights packed once into panels of
+//! run instead on one thread through a narrow kernel, from weights packed once into panels of
 //! eight rows ([`super::Panels`]): a pass then reads its 15 MB of weights front to back, once,
 //! and splitting products of 0.1 ms across cores cost more in wake-ups than it saved.
 
