@@ -25,8 +25,10 @@ use vm_engine::rng::Rng;
 /// Mutated inputs per loader in the bounded run.
 const DEFAULT_INPUTS: usize = 150;
 
-/// The longest any one input may take.
-const SLOW: Duration = Duration::from_secs(5);
+/// The longest any one input may take. The slowest real work here is a mesh's distance grid
+/// (up to 2²³ nodes: about 4 s on this 2-core VM under load), so this flags runaway inputs, not
+/// a busy machine.
+const SLOW: Duration = Duration::from_secs(30);
 
 fn inputs_per_loader() -> usize {
     std::env::var("VM_FUZZ_INPUTS").ok().and_then(|v| v.parse().ok()).unwrap_or(DEFAULT_INPUTS)
