@@ -35,15 +35,14 @@ pub fn install() -> std::io::Result<()> {
             set
         };
         std::thread::Builder::new().name("vm-engine-signals".into()).spawn(move || {
-            loop {
-                let mut signal: libc::c_int = 0;
-                // SAFETY: `set` is a valid, initialised signal set; `signal` a valid out-pointer.
-                if unsafe { libc::sigwait(&set, &mut signal) } == 0 {
-                    let name = if signal == libc::SIGINT { "SIGINT" } else { "SIGTERM" };
-                    let removed = crate::io::remove_in_progress();
-                    eprintln!("vm-engine: stopped by {name}; removed {removed} unfinished output(s)");
-                    std::process::exit(128 + signal);
-                }
+            let mut signal: libc::c_int = 0;
+            // SAFETY: `set` is a valid, initialised signal set; `signal` a valid out-pointer.
+            // sigwait fails only on an invalid set; then the signals simply stay blocked.
+            if unsafe { libc::sigwait(&set, &mut signal) } == 0 {
+                let name = if signal == libc::SIGINT { "SIGINT" } else { "SIGTERM" };
+                let removed = crate::io::remove_in_progress();
+                eprintln!("vm-engine: stopped by {name}; removed {removed} unfinished output(s)");
+                std::process::exit(128 + signal);
             }
         })?;
     }
