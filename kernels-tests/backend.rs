@@ -42,8 +42,15 @@ fn backend_without_any_vulkan_driver_info_and_bench_use_the_cpu() {
     assert!(ok, "info failed: {stderr}");
     assert!(stdout.contains("auto: no GPU adapter available"), "{stdout}");
     assert!(stdout.contains("using the CPU backend"), "{stdout}");
-    // The one log line says the same.
+    // Quiet by default: no log line, and nothing on a piped stderr is coloured.
+    assert!(!stderr.contains("using the CPU backend") && !stderr.contains('\x1b'), "{stderr}");
+    // With -v, one log line says the same, plain text (stderr is a pipe here).
+    let (ok, _, stderr) = vm_engine(&["-v", "info"], true);
+    assert!(ok, "info -v failed: {stderr}");
     assert_eq!(stderr.lines().filter(|l| l.contains("using the CPU backend")).count(), 1, "{stderr}");
+    assert!(!stderr.contains('\x1b'), "colour codes on a pipe: {stderr:?}");
+    let (ok, _, stderr) = vm_engine(&["--quiet", "-v", "info"], true);
+    assert!(!ok && stderr.contains("--quiet"), "{stderr}");
 
     let (ok, stdout, stderr) = vm_engine(&["bench", "--quick", "--filter", "memcopy", "--json"], true);
     assert!(ok, "bench failed: {stderr}");
@@ -84,6 +91,8 @@ fn bench_json_has_the_documented_fields() {
             "baseline_ratio",
             "items_per_s",
             "unit",
+            "host_waits_per_item",
+            "bytes_per_item",
         ] {
             assert!(row.get(field).is_some(), "row lacks {field}: {row}");
         }

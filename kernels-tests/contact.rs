@@ -181,3 +181,30 @@ fn contact_bad_input_is_refused() {
         contact_maps(&Backend::Cpu, &set, &ContactModel::Capsule { top: 0.001, bottom: 0.001, radius: 0.001 }).is_err()
     );
 }
+
+/// The host–device transfer counter behind the bench's `host_waits_per_item` and
+/// `bytes_per_item`: one contact dispatch is one wait, uploads at least the points and normals,
+/// reads back at least one record per point, and a repeat moves exactly as much again. On a
+/// context of its own: the shared one counts the other tests' work too.
+#[test]
+fn transfer_counter_sees_each_upload_wait_and_read_back() {
+    if gpu().is_none() {
+        return;
+    }
+    let ctx = std::sync::Arc::new(vm_engine::gpu::GpuContext::new().unwrap());
+    let backend = Backend::Gpu(ctx.clone());
+    let (pairs, hand, object) = (2, 100, 300);
+    let set = set_of(&grasp_pairs(pairs, hand, object, 3));
+    let count = |backend: &Backend| {
+        let before = ctx.transfers.snapshot();
+        let maps = contact_maps(backend, &set, &ContactModel::CONTACTOPT).unwrap();
+        (ctx.transfers.snapshot() - before, maps.hand.len() + maps.object.len())
+    };
+    let (moved, records) = count(&backend);
+    assert_eq!(moved.waits, 1, "{moved:?}");
+    assert!(moved.bytes_to_device >= (12 * pairs * (hand + 2 * object)) as u64, "{moved:?}");
+    assert!(moved.bytes_from_device >= 16 * records as u64, "{moved:?}");
+    assert_eq!(count(&backend).0, moved);
+    // The CPU twin moves nothing.
+    assert_eq!(count(&Backend::Cpu).0, Default::default());
+}

@@ -70,6 +70,11 @@ pub struct BenchRow {
     pub unit: Option<String>,
     /// Nearest-neighbour rows: time over the full matrix's time for the same shape and backend.
     pub vs_matrix: Option<f64>,
+    /// GPU stage rows: times the host blocked on the device, per `unit` (a lockstep batch shares
+    /// its waits, so this falls as the batch grows; see [`crate::gpu::transfers`]).
+    pub host_waits_per_item: Option<f64>,
+    /// GPU stage rows: bytes moved between host and device (both ways), per `unit`.
+    pub bytes_per_item: Option<f64>,
 }
 
 impl BenchRow {
@@ -114,6 +119,8 @@ impl BenchRow {
             items_per_s: Some(items / (median_ms * 1e-3)),
             unit: Some(unit.into()),
             vs_matrix: None,
+            host_waits_per_item: None,
+            bytes_per_item: None,
         }
     }
 }
@@ -159,6 +166,43 @@ fn measure(config: &BenchConfig, mut run_once: impl FnMut() -> Result<f64>) -> R
     }
     times.sort_by(f64::total_cmp);
     Ok((times[times.len() / 2], times.len()))
+}
+
+/// [`measure`] on `backend`, also counting what crossed between host and device per call: the
+/// host waits and bytes of one call divided by `items` (`None` on the CPU). Every call must do
+/// the same work, and nothing else may use the device meanwhile.
+fn measure_with_transfers(
+    backend: &Backend,
+    config: &BenchConfig,
+    items: usize,
+    mut run_once: impl FnMut() -> Result<f64>,
+) -> Result<((f64, usize), Option<(f64, f64)>)> {
+    let before = backend.gpu().map(|ctx| ctx.transfers.snapshot());
+    let mut calls = 0usize;
+    let measured = measure(config, || {
+        calls += 1;
+        run_once()
+    })?;
+    let per_item = match (backend.gpu(), before) {
+        (Some(ctx), Some(before)) => {
+            let moved = ctx.transfers.snapshot() - before;
+            let per = (calls * items.max(1)) as f64;
+            Some((moved.waits as f64 / per, moved.bytes() as f64 / per))
+        }
+        _ => None,
+    };
+    Ok((measured, per_item))
+}
+
+impl BenchRow {
+    /// Adds the host waits and bytes per item that [`measure_with_transfers`] counted.
+    fn with_transfers(mut self, per_item: Option<(f64, f64)>) -> BenchRow {
+        if let Some((waits, bytes)) = per_item {
+            self.host_waits_per_item = Some(waits);
+            self.bytes_per_item = Some(bytes);
+        }
+        self
+    }
 }
 
 /// Wall-clock milliseconds of `f`.
@@ -355,6 +399,8 @@ fn hand_point_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<Ben
             items_per_s: Some(HAND_CONFIGS as f64 / (m.ms * 1e-3)),
             unit: Some("configurations".into()),
             vs_matrix: None,
+            host_waits_per_item: None,
+            bytes_per_item: None,
         });
     }
     Ok(rows)
@@ -411,6 +457,8 @@ fn raster_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRo
             items_per_s: Some(f64::from(RASTER_VIEWS) / (ms * 1e-3)),
             unit: Some("frames".into()),
             vs_matrix: None,
+            host_waits_per_item: None,
+            bytes_per_item: None,
         });
     }
     Ok(rows)
@@ -521,7 +569,8 @@ fn contact_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchR
 ///
 /// On each hardware GPU in `backends` a larger batch (64 grasps: the lockstep path's throughput
 /// grows with the batch) runs through [`crate::contactopt::optimize_batch`], one contact-kernel
-/// dispatch per iteration; software adapters are skipped, their timings mean nothing.
+/// dispatch per iteration; a software adapter runs [`SOFTWARE_BATCH`] grasps, for the host waits
+/// and bytes per grasp.
 fn contactopt_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
     with_contactopt_problem(|problem, q0, setup_ms| contactopt_rows_on(backends, config, problem, q0, setup_ms))
 }
@@ -573,7 +622,7 @@ fn contactopt_rows_on(
     let options = ContactOptOptions::default();
     // `grasps` copies of the problem, the wrist shifted by `spacing` metres from one to the next,
     // refined on the full schedule on `backend`.
-    let time_batch = |backend: &Backend, grasps: usize, spacing: f64| -> Result<(f64, usize)> {
+    let time_batch = |backend: &Backend, grasps: usize, spacing: f64| {
         let starts: Vec<Vec<f64>> = (0..grasps)
             .map(|g| {
                 let mut q = q0.to_vec();
@@ -582,7 +631,8 @@ fn contactopt_rows_on(
             })
             .collect();
         let problems = vec![problem; grasps];
-        measure(&BenchConfig { warmup: 0, min_runs: 1, max_runs: 3, ..config.clone() }, || {
+        let config = BenchConfig { warmup: 0, min_runs: 1, max_runs: 3, ..config.clone() };
+        measure_with_transfers(backend, &config, grasps, || {
             let started = Instant::now();
             for result in crate::contactopt::optimize_batch(backend, &problems, &starts, &options, 1)? {
                 result?;
@@ -593,7 +643,7 @@ fn contactopt_rows_on(
     // On the CPU, a few grasps per thread, one rayon task per grasp as a grasp-dataset run does it.
     let grasps = 2 * rayon::current_num_threads().max(1);
     let threads = format!("{} threads", rayon::current_num_threads());
-    let row = |backend: &Backend, adapter: String, grasps: usize, measured: (f64, usize)| {
+    let row = |backend: &Backend, adapter: String, grasps: usize, (measured, transfers)| {
         BenchRow::throughput(
             "contactopt",
             format!("{grasps} grasps 800x2048 250itx8"),
@@ -604,24 +654,32 @@ fn contactopt_rows_on(
             grasps as f64,
             "grasps",
         )
+        .with_transfers(transfers)
     };
     let mut rows = vec![
         row(&Backend::Cpu, threads.clone(), grasps, time_batch(&Backend::Cpu, grasps, 0.004)?),
         BenchRow::setup("contactopt_setup", "hand 800 + object 2048 fields".into(), threads, setup_ms),
     ];
-    for backend in backends.iter().filter(|b| b.gpu().is_some_and(|ctx| !ctx.is_software())) {
-        rows.push(row(backend, backend.adapter_name(), 64, time_batch(backend, 64, 0.0005)?));
+    for backend in backends.iter().filter(|b| b.gpu().is_some()) {
+        // A software adapter runs a small batch: its time means nothing, but its host waits and
+        // bytes per grasp are the design's (for a batch of that size).
+        let grasps = if backend.gpu().is_some_and(|ctx| ctx.is_software()) { SOFTWARE_BATCH } else { 64 };
+        rows.push(row(backend, backend.adapter_name(), grasps, time_batch(backend, grasps, 0.0005)?));
     }
     Ok(rows)
 }
+
+/// Grasps or trials the ContactOpt and simulator rows run on a software adapter, for their host
+/// waits and bytes (lavapipe takes seconds per trial; its timings mean nothing).
+const SOFTWARE_BATCH: usize = 4;
 
 /// The `videomanip` disturbance protocol with LEAP on the YCB mustard bottle (its convex parts;
 /// the bundled mustard bottle where `../shared/assets` is absent): trials per second over a batch
 /// of generated grasps, one rayon task per trial, plus the one-off setup (distance grid, points).
 ///
 /// On each hardware GPU in `backends` the same batch runs again through the lockstep GPU path
-/// (one `sdf_sample` dispatch per substep for all trials); software adapters are skipped, their
-/// timings mean nothing.
+/// (one `sdf_sample` dispatch per substep for all trials); a software adapter runs
+/// [`SOFTWARE_BATCH`] trials once, for the host waits and bytes per trial.
 fn sim_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
     use crate::sim::{Protocol, SimHand, generate, objects::load_object, simulate_batch};
     let hand =
@@ -665,24 +723,41 @@ fn sim_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>>
         ),
         BenchRow::setup("sim_setup", format!("{object_name} distance grid + leap points"), threads, setup_ms),
     ];
-    for backend in backends.iter().filter(|b| b.gpu().is_some_and(|ctx| !ctx.is_software())) {
-        let (ms, runs) = measure(&BenchConfig { warmup: 1, min_runs: 3, max_runs: 10, ..config.clone() }, || {
+    for backend in backends.iter().filter(|b| b.gpu().is_some()) {
+        // A software adapter runs the first few trials once: its time means nothing, but its host
+        // waits and bytes per trial are the design's (for a batch of that size).
+        let software = backend.gpu().is_some_and(|ctx| ctx.is_software());
+        let (trials, shape) = if software {
+            let few = &trials[..SOFTWARE_BATCH.min(trials.len())];
+            (few, shape.replacen(&format!("{} trials", trials.len()), &format!("{} trials", few.len()), 1))
+        } else {
+            (&trials[..], shape.clone())
+        };
+        let config = if software {
+            BenchConfig { warmup: 0, min_runs: 1, max_runs: 1, ..config.clone() }
+        } else {
+            BenchConfig { warmup: 1, min_runs: 3, max_runs: 10, ..config.clone() }
+        };
+        let (measured, transfers) = measure_with_transfers(backend, &config, trials.len(), || {
             let started = Instant::now();
-            for result in simulate_batch(backend, &sim_hand, &object, &trials, &protocol, false)? {
+            for result in simulate_batch(backend, &sim_hand, &object, trials, &protocol, false)? {
                 result?;
             }
             Ok(started.elapsed().as_secs_f64() * 1e3)
         })?;
-        rows.push(BenchRow::throughput(
-            "sim_videomanip",
-            shape.clone(),
-            backend,
-            backend.adapter_name(),
-            (ms, runs),
-            "wall",
-            trials.len() as f64,
-            "trials",
-        ));
+        rows.push(
+            BenchRow::throughput(
+                "sim_videomanip",
+                shape,
+                backend,
+                backend.adapter_name(),
+                measured,
+                "wall",
+                trials.len() as f64,
+                "trials",
+            )
+            .with_transfers(transfers),
+        );
     }
     Ok(rows)
 }
@@ -1107,6 +1182,8 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
                     items_per_s: Some(items / (m.ms * 1e-3)),
                     unit: Some(unit.into()),
                     vs_matrix: None,
+                    host_waits_per_item: None,
+                    bytes_per_item: None,
                 };
 
             let matrix_floor = copy_floor(config, backend, matrix_bytes)?;
@@ -1230,9 +1307,21 @@ fn opt(value: Option<f64>, digits: usize) -> String {
 
 /// The rows as an aligned text table.
 pub fn format_table(rows: &[BenchRow]) -> String {
-    let header =
-        ["kernel", "shape", "backend", "adapter", "median ms", "GB/s", "x floor", "x plain loop", "items/s", "vs D"];
-    let body: Vec<[String; 10]> = rows
+    let header = [
+        "kernel",
+        "shape",
+        "backend",
+        "adapter",
+        "median ms",
+        "GB/s",
+        "x floor",
+        "x plain loop",
+        "items/s",
+        "vs D",
+        "waits/item",
+        "kB/item",
+    ];
+    let body: Vec<[String; 12]> = rows
         .iter()
         .map(|r| {
             [
@@ -1249,6 +1338,8 @@ pub fn format_table(rows: &[BenchRow]) -> String {
                     _ => "-".into(),
                 },
                 opt(r.vs_matrix, 2),
+                opt(r.host_waits_per_item, 1),
+                opt(r.bytes_per_item.map(|b| b / 1e3), 1),
             ]
         })
         .collect();

@@ -40,6 +40,13 @@ struct Cli {
     /// Where kernels run: auto (hardware GPU, else software Vulkan, else CPU), gpu, or cpu.
     #[arg(long, global = true, env = "VM_BACKEND", default_value = "auto")]
     backend: String,
+    /// More log lines on stderr: -v the backend choice and other notes, -vv debugging, -vvv
+    /// everything (`VM_LOG`, a tracing filter such as `info,vm_engine=debug`, overrides).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
+    /// Errors only on stderr: no warnings, no progress.
+    #[arg(short, long, global = true, conflicts_with = "verbose")]
+    quiet: bool,
     #[command(subcommand)]
     command: Command,
 }
@@ -694,18 +701,44 @@ fn load_options(packages: &[String], floating_wrist: bool) -> anyhow::Result<vm_
     Ok(options)
 }
 
+/// Log lines on stderr: warnings and errors by default, more with `-v`, errors only with `-q`;
+/// `VM_LOG` (a tracing filter) overrides both. Colour and timestamps only on a terminal: a log
+/// redirected to a file or a CI console stays plain text.
+fn init_logging(verbose: u8, quiet: bool) {
+    use std::io::IsTerminal;
+    let level = match (quiet, verbose) {
+        (true, _) => "error",
+        (false, 0) => "warn",
+        (false, 1) => "info",
+        (false, 2) => "debug",
+        (false, _) => "trace",
+    };
+    // wgpu's own layers are loud at info and below; they join only at -vvv.
+    let filter = if verbose >= 3 {
+        level.to_string()
+    } else {
+        format!("{level},wgpu_hal=off,wgpu_core=warn,naga=warn")
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_env("VM_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(filter));
+    let terminal = std::io::stderr().is_terminal();
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .with_ansi(terminal);
+    if terminal {
+        builder.init();
+    } else {
+        builder.without_time().init();
+    }
+}
+
 fn main() -> anyhow::Result<()> {
     // First, before any thread starts: SIGINT and SIGTERM then stop the process cleanly.
     vm_engine::interrupt::install().context("installing the SIGINT / SIGTERM handling")?;
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("VM_LOG")
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,wgpu_hal=off,wgpu_core=warn,naga=warn")),
-        )
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .init();
     let cli = Cli::parse();
+    init_logging(cli.verbose, cli.quiet);
     let choice: BackendChoice = cli.backend.parse()?;
     match cli.command {
         #[cfg(feature = "learn")]

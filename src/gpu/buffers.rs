@@ -31,6 +31,7 @@ pub fn check_binding(ctx: &GpuContext, what: &str, bytes: u64) -> Result<()> {
 pub fn storage_from_slice<T: Pod>(ctx: &GpuContext, label: &str, data: &[T]) -> Result<wgpu::Buffer> {
     let bytes: &[u8] = bytemuck::cast_slice(data);
     check_binding(ctx, label, bytes.len() as u64)?;
+    ctx.transfers.record_upload(bytes.len() as u64);
     let usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST;
     if (bytes.len() as u64) < MIN_BUFFER_BYTES {
         let mut padded = bytes.to_vec();
@@ -57,6 +58,7 @@ pub fn storage_output(ctx: &GpuContext, label: &str, bytes: u64) -> Result<wgpu:
 
 /// A uniform buffer holding one parameter block. `T` must be padded to a multiple of 16 bytes.
 pub fn uniform<T: Pod>(ctx: &GpuContext, label: &str, value: &T) -> wgpu::Buffer {
+    ctx.transfers.record_upload(std::mem::size_of::<T>() as u64);
     ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
         label: Some(label),
         contents: bytemuck::bytes_of(value),
@@ -105,6 +107,7 @@ pub fn read_staging_into<T: Pod>(
         return Ok(());
     }
     let mapped_len = round_up(len_bytes, wgpu::COPY_BUFFER_ALIGNMENT);
+    ctx.transfers.record_download(len_bytes);
     let (sender, receiver) = std::sync::mpsc::channel();
     staging.map_async(wgpu::MapMode::Read, 0..mapped_len, move |result| {
         // The receiver lives until after poll(); a failed send only means we already bailed out.

@@ -57,3 +57,28 @@ pub fn run(
         }
     })
 }
+
+/// Records `dispatches` and a copy of `out.len()` elements of `buffer` into a staging buffer in
+/// one submission, and reads them into `out`: one host wait for the work and its results, where
+/// [`run`] followed by [`super::buffers::read_back_into`] waits twice.
+pub fn run_and_read_back<T: bytemuck::Pod>(
+    ctx: &GpuContext,
+    kernel: &'static str,
+    dispatches: &[&Dispatch],
+    buffer: &wgpu::Buffer,
+    out: &mut [T],
+) -> Result<()> {
+    use super::buffers::{read_staging_into, round_up, staging};
+    let len_bytes = std::mem::size_of_val(out) as u64;
+    let staging_buffer = staging(ctx, "read-back", len_bytes);
+    ctx.scoped(kernel, || {
+        let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(kernel) });
+        for dispatch in dispatches {
+            dispatch.record(&mut encoder, None);
+        }
+        encoder.copy_buffer_to_buffer(buffer, 0, &staging_buffer, 0, round_up(len_bytes.max(4), 4));
+        let _ = ctx.queue.submit([encoder.finish()]);
+        Ok(())
+    })?;
+    read_staging_into(ctx, kernel, &staging_buffer, out)
+}

@@ -36,6 +36,7 @@ pub mod buffers;
 pub mod chunks;
 pub mod dispatch;
 pub mod timing;
+pub mod transfers;
 
 use std::collections::HashMap;
 use std::fmt;
@@ -223,6 +224,8 @@ pub struct GpuContext {
     pub features: wgpu::Features,
     /// The adapter's name, type, driver and backend.
     pub info: wgpu::AdapterInfo,
+    /// Host waits and bytes moved between host and device so far (see [`transfers`]).
+    pub transfers: transfers::TransferCounter,
     pipelines: Mutex<HashMap<(&'static str, &'static str), wgpu::ComputePipeline>>,
 }
 
@@ -337,6 +340,7 @@ impl GpuContext {
             limits,
             features,
             info,
+            transfers: transfers::TransferCounter::default(),
             pipelines: Mutex::new(HashMap::new()),
         })
     }
@@ -412,6 +416,7 @@ impl GpuContext {
 
     /// Blocks until all submitted work has finished.
     pub fn wait_idle(&self, kernel: &'static str) -> Result<()> {
+        self.transfers.record_wait();
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
             .map(|_| ())

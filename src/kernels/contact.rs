@@ -399,8 +399,9 @@ pub fn contact_maps(backend: &Backend, set: &ContactSet, model: &ContactModel) -
             let bind_group = ctx.scoped(KERNEL, || Ok(bind_buffers(ctx, &pipeline, "contact_maps", &bindings)))?;
             let grid = buffers::workgroup_grid((items.len() as u32).div_ceil(WORKGROUP_SIZE));
             let pass = Dispatch { label: "contact_maps", pipeline, bind_group, grid };
-            let _ = dispatch::run(ctx, KERNEL, &[&pass], None)?;
-            buffers::read_back(ctx, KERNEL, &out, items.len())?
+            let mut results = vec![bytemuck::Zeroable::zeroed(); items.len()];
+            dispatch::run_and_read_back(ctx, KERNEL, &[&pass], &out, &mut results)?;
+            results
         }
     };
     let (hand, object) = results.split_at(set.hand.len());

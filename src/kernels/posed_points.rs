@@ -159,8 +159,7 @@ pub fn place_into(
             })?;
             let groups = count.div_ceil(WORKGROUP_SIZE as usize) as u32;
             let job = Dispatch { label: "place", pipeline, bind_group, grid: buffers::workgroup_grid(groups) };
-            let _ = dispatch::run(ctx, KERNEL, &[&job], None)?;
-            buffers::read_back_into(ctx, KERNEL, &output, placed)?;
+            dispatch::run_and_read_back(ctx, KERNEL, &[&job], &output, placed)?;
         }
     }
     Ok(())

@@ -361,6 +361,7 @@ fn rasterize_gpu(
     let starts = storage_from_slice(ctx, "raster item starts", &item_starts)?;
     let image = |label: &str, fill: &[u32]| -> Result<wgpu::Buffer> {
         buffers::check_binding(ctx, label, std::mem::size_of_val(fill) as u64)?;
+        ctx.transfers.record_upload(std::mem::size_of_val(fill) as u64);
         Ok(ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some(label),
             contents: bytemuck::cast_slice(fill),

@@ -113,8 +113,8 @@ impl GpuSdf {
             bind_group,
             grid: buffers::workgroup_grid(count.div_ceil(WORKGROUP_SIZE)),
         };
-        let _ = dispatch::run(ctx, KERNEL, &[&job], None)?;
-        let read = buffers::read_back::<[f32; 4]>(ctx, KERNEL, &samples, points.len())?;
+        let mut read = vec![[0.0f32; 4]; points.len()];
+        dispatch::run_and_read_back(ctx, KERNEL, &[&job], &samples, &mut read)?;
         Ok(read.into_iter().map(|[d, x, y, z]| (d < OUTSIDE * 0.5).then(|| (d, Vec3::new(x, y, z)))).collect())
     }
 }

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use glam::{DAffine3, DVec3, Vec3};
 
+use super::step::{due_points, due_points_body};
 use super::*;
 use crate::robot::LoadOptions;
 

@@ -443,6 +443,7 @@ impl Dp3Gpu {
         let program = self.program(schedule, inputs)?;
         let arena_bytes = 4 * program.arena.len() as u64;
         check_binding(ctx, "DP3 arena (split the batch)", arena_bytes)?;
+        ctx.transfers.record_upload(arena_bytes);
         let arena = ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some("DP3 arena"),
             contents: bytemuck::cast_slice(&program.arena),
@@ -458,6 +459,7 @@ impl Dp3Gpu {
             op_bytes[i * stride as usize..i * stride as usize + std::mem::size_of::<Op>()]
                 .copy_from_slice(bytemuck::bytes_of(op));
         }
+        ctx.transfers.record_upload(op_bytes.len() as u64);
         let op_buffer = ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some("DP3 ops"),
             contents: &op_bytes,
