@@ -277,3 +277,51 @@ fn cli_over_large_counts_and_implausible_grasps_are_refused() {
     assert!(ok && stdout.contains("1 trials"), "{stdout}{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Long commands draw progress only on a terminal: with stderr piped (as in CI) their stderr holds
+/// no bar, no carriage returns and no colour codes; on a terminal (`script` gives the command
+/// one, where util-linux has it) the bar is drawn and then cleared.
+#[test]
+fn cli_progress_only_on_a_terminal() {
+    let dir = std::env::temp_dir().join(format!("vm-engine-cli-progress-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let grasps = dir.join("grasps.json");
+    let grasps_arg = grasps.display().to_string();
+    let generate = ["grasps", "generate", "--objects", "mustard_bottle", "--count", "6", "-o", &grasps_arg];
+    let (ok, _, stderr) = vm_engine(&generate);
+    assert!(ok, "{stderr}");
+    let (ok, stdout, eval_stderr) =
+        vm_engine(&["eval-grasps", "--grasps", &grasps_arg, "--protocol", "dro", "--points", "256"]);
+    assert!(ok && stdout.contains("trials"), "{eval_stderr}");
+    // The grasp file names its hand: a flag naming another is an error naming both.
+    let (ok, _, wrong_hand) = vm_engine(&["eval-grasps", "--grasps", &grasps_arg, "--hand", "inspire"]);
+    assert!(
+        !ok && wrong_hand.contains("--hand inspire contradicts") && wrong_hand.contains("\"leap\""),
+        "{wrong_hand}"
+    );
+    for text in [&stderr, &eval_stderr] {
+        assert!(!text.contains('\r') && !text.contains('\x1b') && !text.contains("left"), "{text:?}");
+    }
+
+    let has_script = Command::new("script").arg("--version").output().is_ok_and(|o| o.status.success());
+    if !has_script {
+        eprintln!("skipped the terminal half: no `script` (util-linux)");
+        return;
+    }
+    let command = format!(
+        "{} --backend cpu eval-grasps --grasps {grasps_arg} --protocol dro --points 256",
+        env!("CARGO_BIN_EXE_vm-engine")
+    );
+    let out = Command::new("script")
+        .args(["-qec", &command, "/dev/null"])
+        .env("XDG_RUNTIME_DIR", "/tmp")
+        .env("TERM", "xterm")
+        .output()
+        .expect("run script");
+    let terminal = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{terminal}");
+    assert!(terminal.contains("eval-grasps") && terminal.contains("trials"), "no bar on a terminal: {terminal:?}");
+    let (ok, _, _) = vm_engine(&["--quiet", "eval-grasps", "--grasps", &grasps_arg, "--protocol", "dro"]);
+    assert!(ok);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1099,39 +1099,34 @@ fn policy_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRo
 
 /// Every kernel on every backend in `backends`, in one run.
 pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
+    // The stage groups in table order: a name for the progress bar, the kernels whose filter
+    // selects the group, and what measures it.
+    type Rows = fn(&[Backend], &BenchConfig) -> Result<Vec<BenchRow>>;
+    let mut groups: Vec<(&str, &[&str], Rows)> = vec![
+        ("contactopt", &["contactopt"], contactopt_rows),
+        ("sim", &["sim_videomanip", "sim_setup"], sim_rows),
+        ("contact_maps", &["contact_maps"], contact_rows),
+        ("retarget", &["retarget_position", "retarget_vector", "retarget_dexpilot"], |_, config| retarget_rows(config)),
+        ("grasp_chain", &["grasp_chain"], |_, config| chain_rows(config)),
+    ];
+    #[cfg(feature = "learn")]
+    groups.push(("dro", &["dro_predict", "multilateration"], dro_rows));
+    groups.push(("demogen", &["demogen_zarr", "posed_points"], demogen_rows));
+    #[cfg(feature = "learn")]
+    groups.push(("dp3", &["dp3_predict", "dp3_chunk", "dp3_train_step"], policy_rows));
+    groups.push(("rasterize", &["rasterize"], raster_rows));
+    groups.push(("hand_points", &["hand_points"], hand_point_rows));
+    groups.retain(|(_, kernels, _)| kernels.iter().any(|k| config.wants(k)));
+    let distances_wanted = ["distance_matrix", "nearest_neighbors", "memcopy"].iter().any(|k| config.wants(k));
+    let progress =
+        crate::progress::Progress::new("bench", (groups.len() + usize::from(distances_wanted)) as u64, "groups");
     let mut rows = Vec::new();
-    if config.wants("contactopt") {
-        rows.extend(contactopt_rows(backends, config)?);
+    for (name, _, measure_rows) in groups {
+        progress.set_message(name);
+        rows.extend(measure_rows(backends, config)?);
+        progress.inc(1);
     }
-    if config.wants("sim_videomanip") || config.wants("sim_setup") {
-        rows.extend(sim_rows(backends, config)?);
-    }
-    if config.wants("contact_maps") {
-        rows.extend(contact_rows(backends, config)?);
-    }
-    if ["retarget_position", "retarget_vector", "retarget_dexpilot"].iter().any(|k| config.wants(k)) {
-        rows.extend(retarget_rows(config)?);
-    }
-    if config.wants("grasp_chain") {
-        rows.extend(chain_rows(config)?);
-    }
-    #[cfg(feature = "learn")]
-    if config.wants("dro_predict") || config.wants("multilateration") {
-        rows.extend(dro_rows(backends, config)?);
-    }
-    if config.wants("demogen_zarr") || config.wants("posed_points") {
-        rows.extend(demogen_rows(backends, config)?);
-    }
-    #[cfg(feature = "learn")]
-    if ["dp3_predict", "dp3_chunk", "dp3_train_step"].iter().any(|k| config.wants(k)) {
-        rows.extend(policy_rows(backends, config)?);
-    }
-    if config.wants("rasterize") {
-        rows.extend(raster_rows(backends, config)?);
-    }
-    if config.wants("hand_points") {
-        rows.extend(hand_point_rows(backends, config)?);
-    }
+    progress.set_message("distances");
     for shape in DISTANCE_SHAPES {
         let want_matrix = config.wants("distance_matrix");
         let want_nearest = config.wants("nearest_neighbors");

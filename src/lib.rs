@@ -86,6 +86,7 @@ pub mod kernels;
 pub mod limits;
 pub mod linalg;
 pub mod policy;
+pub mod progress;
 pub mod recon;
 pub mod retarget;
 pub mod rng;

@@ -73,9 +73,9 @@ enum Command {
     /// Run every grasp of a grasp-set file through a disturbance protocol (the hand holds the
     /// object, forces push it); print per-object success rates and trials per second.
     EvalGrasps {
-        /// Bundled hand name or hand.toml (must match the grasp file's joints).
-        #[arg(long, default_value = "leap")]
-        hand: String,
+        /// Bundled hand name or hand.toml [default: the hand the grasp file names].
+        #[arg(long)]
+        hand: Option<String>,
         /// Objects the grasps name: bundled names, YCB folders (model.urdf + collision_vhacd.obj)
         /// or mesh files; a grasp's `object` is the bundled name or the folder's or file's stem.
         /// Grasps that name their own `mesh` (grasps from videos) need none; bundled objects the
@@ -255,9 +255,10 @@ enum Command {
         /// the robot's joints instead of the human hand's.
         #[arg(long)]
         robot: Option<PathBuf>,
-        /// The robot hand (bundled name or hand.toml), with --robot.
-        #[arg(long, default_value = "leap", requires = "robot")]
-        hand: String,
+        /// The robot hand (bundled name or hand.toml), with --robot [default: the robot the
+        /// robot trajectory names].
+        #[arg(long, requires = "robot")]
+        hand: Option<String>,
         /// Contact targets predicted elsewhere: a folder with object_points.npy, object_contact.npy
         /// and optionally hand_contact.npy (see the README); default: the built-in estimate.
         #[arg(long)]
@@ -593,9 +594,10 @@ enum GraspsCommand {
     /// object, open the fingers clear, close them onto it; with --settle, also search nearby
     /// wrist poses until the protocol's squeeze settles): for predicted or imported grasps.
     Place {
-        /// Bundled hand name or hand.toml (the set's hand, or its mirror image).
-        #[arg(long, default_value = "leap")]
-        hand: String,
+        /// Bundled hand name or hand.toml, the set's hand or its mirror image [default: the hand
+        /// the grasp file names].
+        #[arg(long)]
+        hand: Option<String>,
         /// The grasp-set file.
         #[arg(long)]
         grasps: PathBuf,
@@ -701,6 +703,44 @@ fn load_options(packages: &[String], floating_wrist: bool) -> anyhow::Result<vm_
     Ok(options)
 }
 
+/// The hand a file's data is run on: `flag` (a bundled name or hand.toml) if given, else the hand
+/// the file names (`file_hand`: a grasp set's `hand`, a robot trajectory's `robot`).
+///
+/// A flag naming another bundled hand than the file's bundled hand contradicts the file: an error
+/// naming both, where running on would fail on the first joint the hands do not share.
+fn hand_spec_for_file(flag: Option<&str>, file_hand: &str, file: &std::path::Path) -> anyhow::Result<String> {
+    let base = |name: &str| {
+        let name = name.strip_suffix("_left").or_else(|| name.strip_suffix("_right")).unwrap_or(name);
+        vm_engine::robot::Hand::bundled_names().contains(&name).then(|| name.to_string())
+    };
+    match flag {
+        None => Ok(file_hand.to_string()),
+        Some(flag) => {
+            if let (Some(wanted), Some(given)) = (base(file_hand), base(flag)) {
+                anyhow::ensure!(
+                    wanted == given,
+                    "--hand {flag} contradicts {}: it is for hand {file_hand:?}",
+                    file.display()
+                );
+            }
+            Ok(flag.to_string())
+        }
+    }
+}
+
+/// The hand to run a grasp set on ([`hand_spec_for_file`]), on the side the set names (a
+/// `leap_left` set runs on the mirrored LEAP); and whether it was mirrored.
+fn hand_for_set(
+    flag: Option<&str>,
+    file_hand: &str,
+    file: &std::path::Path,
+) -> anyhow::Result<(vm_engine::robot::Hand, bool)> {
+    let spec = hand_spec_for_file(flag, file_hand, file)?;
+    let hand = vm_engine::robot::Hand::find(&spec)
+        .with_context(|| format!("{}: the grasps are for hand {file_hand:?}", file.display()))?;
+    Ok(hand.for_hand_named(file_hand))
+}
+
 /// Log lines on stderr: warnings and errors by default, more with `-v`, errors only with `-q`;
 /// `VM_LOG` (a tracing filter) overrides both. Colour and timestamps only on a terminal: a log
 /// redirected to a file or a CI console stays plain text.
@@ -714,11 +754,8 @@ fn init_logging(verbose: u8, quiet: bool) {
         (false, _) => "trace",
     };
     // wgpu's own layers are loud at info and below; they join only at -vvv.
-    let filter = if verbose >= 3 {
-        level.to_string()
-    } else {
-        format!("{level},wgpu_hal=off,wgpu_core=warn,naga=warn")
-    };
+    let filter =
+        if verbose >= 3 { level.to_string() } else { format!("{level},wgpu_hal=off,wgpu_core=warn,naga=warn") };
     let filter = tracing_subscriber::EnvFilter::try_from_env("VM_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(filter));
     let terminal = std::io::stderr().is_terminal();
@@ -739,6 +776,7 @@ fn main() -> anyhow::Result<()> {
     vm_engine::interrupt::install().context("installing the SIGINT / SIGTERM handling")?;
     let cli = Cli::parse();
     init_logging(cli.verbose, cli.quiet);
+    vm_engine::progress::enable(!cli.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()));
     let choice: BackendChoice = cli.backend.parse()?;
     match cli.command {
         #[cfg(feature = "learn")]
@@ -792,15 +830,18 @@ fn main() -> anyhow::Result<()> {
         Command::Eval { command: EvalCommand::Tasks { scenes, hand, work, json } } => {
             let backend = Backend::select(choice)?.backend;
             let scenes = vm_engine::synth::Scene::find_each(&scenes, vm_engine::synth::Scene::bundled_tasks)?;
+            let progress = vm_engine::progress::Progress::new("eval tasks", scenes.len() as u64, "scenes");
             let rows = vm_engine::demogen::scenes::evaluate_all(&backend, &scenes, &hand, &work, |row| {
-                eprintln!(
+                progress.inc(1);
+                progress.println(format!(
                     "{}: source {} ({}), {:.1} s",
                     row.scene,
                     if row.source_done { "done" } else { "NOT done" },
                     row.measured.join("; "),
                     row.seconds
-                )
+                ))
             })?;
+            drop(progress);
             out!("{}", vm_engine::demogen::scenes::table(&rows));
             if let Some(path) = json {
                 vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&rows)?.as_bytes())?;
@@ -831,9 +872,11 @@ fn main() -> anyhow::Result<()> {
             };
             let total = scenes.len() * seeds;
             let mut done = 0;
+            let progress = vm_engine::progress::Progress::new("eval grasps", total as u64, "videos");
             let report =
                 vm_engine::sim::chain::evaluate_chain(&backend, &hand_file, &hand, &scenes, &options, &mut |video| {
                     done += 1;
+                    progress.inc(1);
                     let verdicts: Vec<String> = video
                         .variants
                         .iter()
@@ -842,14 +885,15 @@ fn main() -> anyhow::Result<()> {
                             Err(e) => format!("{k} error ({e})"),
                         })
                         .collect();
-                    eprintln!(
+                    progress.println(format!(
                         "[{done}/{total}] {} seed {}: {} ({:.1} s)",
                         video.scene,
                         video.seed,
                         verdicts.join(", "),
                         video.seconds
-                    );
+                    ));
                 })?;
+            drop(progress);
             out!("{}", vm_engine::sim::chain::table(&report));
             if let Some(path) = json {
                 vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&report)?.as_bytes())?;
@@ -883,10 +927,11 @@ fn main() -> anyhow::Result<()> {
             };
             let video = vm_engine::recon::Trajectory::read(&trajectory)?;
             let (side_hand, joints) = match &robot {
-                Some(dir) => (
-                    Some(side_hand_for(&hand, &video, &trajectory)?),
-                    Some(vm_engine::retarget::RobotTrajectory::read(dir)?),
-                ),
+                Some(dir) => {
+                    let joints = vm_engine::retarget::RobotTrajectory::read(dir)?;
+                    let spec = hand_spec_for_file(hand.as_deref(), &joints.robot, dir)?;
+                    (Some(side_hand_for(&spec, &video, &trajectory)?), Some(joints))
+                }
                 None => (None, None),
             };
             let hand = match (&side_hand, &joints) {
@@ -916,7 +961,7 @@ fn main() -> anyhow::Result<()> {
         Command::Grasps { command: GraspsCommand::Place { hand, grasps, objects, settle, json, output } } => {
             use vm_engine::sim::video::{VideoPlacement, place_set};
             let set = vm_engine::sim::grasps::GraspSet::read(&grasps)?;
-            let (hand_file, mirrored) = vm_engine::robot::Hand::find(&hand)?.for_hand_named(&set.hand);
+            let (hand_file, mirrored) = hand_for_set(hand.as_deref(), &set.hand, &grasps)?;
             if mirrored {
                 eprintln!("{}: hand {:?}: placing with {:?}", grasps.display(), set.hand, hand_file.model.name);
             }
@@ -1050,7 +1095,7 @@ fn main() -> anyhow::Result<()> {
         Command::EvalGrasps { hand, objects, grasps, protocol, points, json, curves } => {
             let set = vm_engine::sim::grasps::GraspSet::read(&grasps)?;
             // A set of the other hand (`leap_left` for `--hand leap`) runs on the mirror image.
-            let (hand_file, mirrored) = vm_engine::robot::Hand::find(&hand)?.for_hand_named(&set.hand);
+            let (hand_file, mirrored) = hand_for_set(hand.as_deref(), &set.hand, &grasps)?;
             if mirrored {
                 eprintln!("{}: hand {:?}: simulating {:?}", grasps.display(), set.hand, hand_file.model.name);
             }
@@ -1196,14 +1241,11 @@ fn main() -> anyhow::Result<()> {
             let setup =
                 demogen::record::DemoSetup { hand: hand.clone(), side: video.hand_side, object_range, target_range };
             let options = demogen::GenerateOptions { planner, actions, zstd_level, task, setup: Some(setup) };
-            let report = demogen::generate(&backend, &source, &placements, &options, &output, |done, total| {
-                use std::io::Write;
-                eprint!("\rdemos {done}/{total}");
-                if done == total {
-                    eprintln!();
-                }
-                let _ = std::io::stderr().flush();
+            let progress = vm_engine::progress::Progress::new("demogen", placements.len() as u64, "demos");
+            let report = demogen::generate(&backend, &source, &placements, &options, &output, |done, _| {
+                progress.set_position(done as u64)
             })?;
+            drop(progress);
             if let Some(path) = &strip {
                 let shown: Vec<demogen::Demo> =
                     placements.iter().take(4).map(|p| demogen::synthesize(&source, p, planner)).collect();
@@ -1234,7 +1276,6 @@ fn main() -> anyhow::Result<()> {
 
 #[cfg(feature = "learn")]
 fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<()> {
-    use std::io::Write;
     use vm_engine::policy::net::UnetConfig;
     use vm_engine::policy::train::{PolicyData, TrainOptions};
     use vm_engine::policy::windows::Steps;
@@ -1282,6 +1323,7 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
                 None
             };
             let started = std::time::Instant::now();
+            let progress = vm_engine::progress::Progress::new("policy train", steps as u64, "steps");
             let info = vm_engine::policy::model::train(
                 &prepared,
                 &data.display().to_string(),
@@ -1292,14 +1334,12 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
                 &output,
                 record.as_ref(),
                 &device,
-                |step, total, loss| {
-                    eprint!("\rstep {step}/{total}: loss {loss:.5}");
-                    if step == total {
-                        eprintln!();
-                    }
-                    let _ = std::io::stderr().flush();
+                |step, _, loss| {
+                    progress.set_position(step as u64);
+                    progress.set_message(format!("loss {loss:.5}"));
                 },
             )?;
+            drop(progress);
             let last = info.history.last().map_or(f64::NAN, |h| h.1);
             outln!(
                 "{} steps in {:.0} s; mean loss of the last {} steps {last:.5} -> {}",
@@ -1397,7 +1437,6 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
 
 #[cfg(feature = "learn")]
 fn run_grasp(command: GraspCommand, choice: BackendChoice) -> anyhow::Result<()> {
-    use std::io::Write;
     use vm_engine::dro::model::{
         DroModel, Schedule, TrainOptions, burn_device, objects_for_prediction, predict, train,
     };
@@ -1432,18 +1471,19 @@ fn run_grasp(command: GraspCommand, choice: BackendChoice) -> anyhow::Result<()>
             let schedule = if schedule == "cosine" { Schedule::Cosine } else { Schedule::Constant };
             let options = TrainOptions { config, epochs, batch, learning_rate, schedule, seed };
             let started = std::time::Instant::now();
+            let progress = vm_engine::progress::Progress::new("grasp train", epochs as u64, "epochs");
             let info = train(&dataset, &grasps, &output, &options, &device, |epoch, step, steps, loss| {
-                eprint!(
-                    "\repoch {epoch}/{epochs} step {step}/{steps}: loss {:.4} (matrix L1 {:.1} mm, penetration {:.1} mm)",
+                if step == steps {
+                    progress.set_position(epoch as u64);
+                }
+                progress.set_message(format!(
+                    "step {step}/{steps}: loss {:.4} (matrix L1 {:.1} mm, penetration {:.1} mm)",
                     loss.total,
                     1e3 * loss.distance,
                     1e3 * loss.penetration
-                );
-                if step == steps {
-                    eprintln!();
-                }
-                let _ = std::io::stderr().flush();
+                ));
             })?;
+            drop(progress);
             let last = info.history.last().copied().unwrap_or([f64::NAN; 2]);
             outln!(
                 "{} epochs, {} steps ({} dropped) in {:.0} s; last epoch: loss {:.4}, matrix L1 {:.1} mm -> {}",

@@ -101,12 +101,16 @@ pub fn eval_scenes(
     options: &ReconOptions,
 ) -> Result<Vec<ReconErrors>> {
     std::fs::create_dir_all(work).map_err(|e| Error::io(work, e))?;
+    let progress = crate::progress::Progress::new("eval recon", scenes.len() as u64, "scenes");
     scenes
         .iter()
         .map(|scene| {
+            progress.set_message(scene.name.as_str());
             let dir = work.join(&scene.name);
             synthesize(backend, scene, &dir, None)?;
-            eval_capture(backend, &dir, options)
+            let errors = eval_capture(backend, &dir, options);
+            progress.inc(1);
+            errors
         })
         .collect()
 }

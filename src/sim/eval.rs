@@ -110,10 +110,12 @@ pub fn evaluate(
     }
     let mut outcomes = Vec::new();
     let mut rates = Vec::new();
+    let progress = crate::progress::Progress::new("eval-grasps", set.grasps.len() as u64, "trials");
     for (name, entries) in by_object {
         let object = &objects[name];
+        progress.set_message(name);
         let trials: Vec<Trial> = entries.iter().map(|e| e.2.clone()).collect();
-        let results = super::simulate_batch(backend, hand, object, &trials, protocol, record)?;
+        let results = super::simulate_batch_with(backend, hand, object, &trials, protocol, record, &progress)?;
         let mut rate = ObjectRate {
             object: name.into(),
             trials: 0,

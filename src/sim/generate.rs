@@ -307,6 +307,7 @@ pub fn grasp_set(
     let protocol = super::Protocol::videomanip();
     let hand = &hand.resampled(PLACEMENT_POINTS.max(hand.point_count()))?;
     let jobs: Vec<(usize, usize)> = (0..objects.len()).flat_map(|o| (0..per_object).map(move |k| (o, k))).collect();
+    let progress = crate::progress::Progress::new("grasps generate", jobs.len() as u64, "grasps");
     let grasps = jobs
         .par_iter()
         .map(|&(o, k)| -> Result<super::grasps::GraspRecord> {
@@ -373,6 +374,7 @@ pub fn grasp_set(
                 label: Some(kind.into()),
             })
         })
+        .inspect(|_| progress.inc(1))
         .collect::<Result<Vec<_>>>()?;
     Ok(super::grasps::GraspSet { format: super::grasps::FORMAT.into(), hand: hand_name.into(), grasps })
 }

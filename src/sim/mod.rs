@@ -82,6 +82,7 @@ use crate::error::{Error, Result};
 use crate::geom::TriMesh;
 use crate::geom::sdf::SdfGrid;
 pub use crate::kernels::sdf::Sample;
+use crate::progress::Progress;
 use crate::robot::{JointKind, RobotModel, SurfaceOptions, SurfaceSource};
 
 /// A hand point that can touch the object.
@@ -588,9 +589,17 @@ fn simulate_batch_cpu(
     trials: &[Trial],
     protocol: &Protocol,
     record: bool,
+    progress: &Progress,
 ) -> Vec<Result<TrialResult>> {
     use rayon::prelude::*;
-    trials.par_iter().map(|t| simulate(hand, object, t, protocol, record)).collect()
+    trials
+        .par_iter()
+        .map(|t| {
+            let result = simulate(hand, object, t, protocol, record);
+            progress.inc(1);
+            result
+        })
+        .collect()
 }
 
 /// Most trials one GPU batch steps together (one thread each, in lockstep).
@@ -611,8 +620,21 @@ pub fn simulate_batch(
     protocol: &Protocol,
     record: bool,
 ) -> Result<Vec<Result<TrialResult>>> {
+    simulate_batch_with(backend, hand, object, trials, protocol, record, &Progress::hidden())
+}
+
+/// [`simulate_batch`], advancing `progress` by one per finished trial.
+pub fn simulate_batch_with(
+    backend: &crate::Backend,
+    hand: &SimHand,
+    object: &SimObject,
+    trials: &[Trial],
+    protocol: &Protocol,
+    record: bool,
+    progress: &Progress,
+) -> Result<Vec<Result<TrialResult>>> {
     let ctx = match backend {
-        crate::Backend::Cpu => return Ok(simulate_batch_cpu(hand, object, trials, protocol, record)),
+        crate::Backend::Cpu => return Ok(simulate_batch_cpu(hand, object, trials, protocol, record, progress)),
         crate::Backend::Gpu(ctx) => ctx,
     };
     let grid = crate::kernels::sdf::GpuSdf::new(ctx, &object.sdf)?;
@@ -629,6 +651,7 @@ pub fn simulate_batch(
                         let mut sampler = |points: &[Vec3], out: &mut Vec<Sample>| batch.sample(slot, points, out);
                         let result = simulate_with(hand, object, trial, protocol, record, &mut sampler);
                         batch.leave();
+                        progress.inc(1);
                         result
                     })
                 })
