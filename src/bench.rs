@@ -168,6 +168,9 @@ fn measure(config: &BenchConfig, mut run_once: impl FnMut() -> Result<f64>) -> R
     Ok((times[times.len() / 2], times.len()))
 }
 
+/// A median time (ms) and the runs it is over, as [`measure`] gives it.
+type Timed = (f64, usize);
+
 /// [`measure`] on `backend`, also counting what crossed between host and device per call: the
 /// host waits and bytes of one call divided by `items` (`None` on the CPU). Every call must do
 /// the same work, and nothing else may use the device meanwhile.
@@ -176,7 +179,7 @@ fn measure_with_transfers(
     config: &BenchConfig,
     items: usize,
     mut run_once: impl FnMut() -> Result<f64>,
-) -> Result<((f64, usize), Option<(f64, f64)>)> {
+) -> Result<(Timed, Option<(f64, f64)>)> {
     let before = backend.gpu().map(|ctx| ctx.transfers.snapshot());
     let mut calls = 0usize;
     let measured = measure(config, || {
@@ -569,8 +572,8 @@ fn contact_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchR
 ///
 /// On each hardware GPU in `backends` a larger batch (64 grasps: the lockstep path's throughput
 /// grows with the batch) runs through [`crate::contactopt::optimize_batch`], one contact-kernel
-/// dispatch per iteration; a software adapter runs [`SOFTWARE_BATCH`] grasps, for the host waits
-/// and bytes per grasp.
+/// dispatch per iteration; a software adapter runs one grasp for [`SOFTWARE_ITERATIONS`]
+/// iterations, for the host waits and bytes.
 fn contactopt_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> {
     with_contactopt_problem(|problem, q0, setup_ms| contactopt_rows_on(backends, config, problem, q0, setup_ms))
 }
@@ -619,10 +622,10 @@ fn contactopt_rows_on(
     use crate::contactopt::ContactOptOptions;
     let problem = *problem;
     let tx = problem.hand.model.actuated_names().iter().position(|n| *n == "wrist_tx").unwrap_or(0);
-    let options = ContactOptOptions::default();
+    let full = ContactOptOptions::default();
     // `grasps` copies of the problem, the wrist shifted by `spacing` metres from one to the next,
-    // refined on the full schedule on `backend`.
-    let time_batch = |backend: &Backend, grasps: usize, spacing: f64| {
+    // refined on `backend` (on the full schedule but on a software adapter).
+    let time_batch = |backend: &Backend, grasps: usize, spacing: f64, options: &ContactOptOptions| {
         let starts: Vec<Vec<f64>> = (0..grasps)
             .map(|g| {
                 let mut q = q0.to_vec();
@@ -634,7 +637,7 @@ fn contactopt_rows_on(
         let config = BenchConfig { warmup: 0, min_runs: 1, max_runs: 3, ..config.clone() };
         measure_with_transfers(backend, &config, grasps, || {
             let started = Instant::now();
-            for result in crate::contactopt::optimize_batch(backend, &problems, &starts, &options, 1)? {
+            for result in crate::contactopt::optimize_batch(backend, &problems, &starts, options, 1)? {
                 result?;
             }
             Ok(started.elapsed().as_secs_f64() * 1e3)
@@ -643,35 +646,53 @@ fn contactopt_rows_on(
     // On the CPU, a few grasps per thread, one rayon task per grasp as a grasp-dataset run does it.
     let grasps = 2 * rayon::current_num_threads().max(1);
     let threads = format!("{} threads", rayon::current_num_threads());
-    let row = |backend: &Backend, adapter: String, grasps: usize, (measured, transfers)| {
+    let row = |backend: &Backend,
+               adapter: String,
+               grasps: usize,
+               options: &ContactOptOptions,
+               (measured, transfers)| {
         BenchRow::throughput(
             "contactopt",
-            format!("{grasps} grasps 800x2048 250itx8"),
+            format!("{grasps} grasps 800x2048 {}itx{}", options.iterations, options.restarts),
             backend,
             adapter,
             measured,
-            "wall (full schedule)",
+            if options.iterations == full.iterations { "wall (full schedule)" } else { "wall (shortened schedule)" },
             grasps as f64,
             "grasps",
         )
         .with_transfers(transfers)
     };
     let mut rows = vec![
-        row(&Backend::Cpu, threads.clone(), grasps, time_batch(&Backend::Cpu, grasps, 0.004)?),
+        row(&Backend::Cpu, threads.clone(), grasps, &full, time_batch(&Backend::Cpu, grasps, 0.004, &full)?),
         BenchRow::setup("contactopt_setup", "hand 800 + object 2048 fields".into(), threads, setup_ms),
     ];
     for backend in backends.iter().filter(|b| b.gpu().is_some()) {
-        // A software adapter runs a small batch: its time means nothing, but its host waits and
-        // bytes per grasp are the design's (for a batch of that size).
-        let grasps = if backend.gpu().is_some_and(|ctx| ctx.is_software()) { SOFTWARE_BATCH } else { 64 };
-        rows.push(row(backend, backend.adapter_name(), grasps, time_batch(backend, grasps, 0.0005)?));
+        // A software adapter runs one grasp for a few iterations (the full schedule takes it
+        // minutes): its time means nothing, but its host waits and bytes per grasp are the
+        // design's for that schedule (a lockstep batch shares its waits).
+        let (grasps, options) = if backend.gpu().is_some_and(|ctx| ctx.is_software()) {
+            (1, ContactOptOptions { iterations: SOFTWARE_ITERATIONS, ..full.clone() })
+        } else {
+            (64, full.clone())
+        };
+        rows.push(row(
+            backend,
+            backend.adapter_name(),
+            grasps,
+            &options,
+            time_batch(backend, grasps, 0.0005, &options)?,
+        ));
     }
     Ok(rows)
 }
 
-/// Grasps or trials the ContactOpt and simulator rows run on a software adapter, for their host
-/// waits and bytes (lavapipe takes seconds per trial; its timings mean nothing).
+/// Trials the simulator row runs on a software adapter, for their host waits and bytes (its
+/// timings mean nothing).
 const SOFTWARE_BATCH: usize = 4;
+
+/// ContactOpt iterations (of one grasp) on a software adapter, for the host waits and bytes.
+const SOFTWARE_ITERATIONS: usize = 10;
 
 /// The `videomanip` disturbance protocol with LEAP on the YCB mustard bottle (its convex parts;
 /// the bundled mustard bottle where `../shared/assets` is absent): trials per second over a batch

@@ -1323,7 +1323,7 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
                 None
             };
             let started = std::time::Instant::now();
-            let progress = vm_engine::progress::Progress::new("policy train", steps as u64, "steps");
+            let progress = vm_engine::progress::Progress::new("policy train", steps, "steps");
             let info = vm_engine::policy::model::train(
                 &prepared,
                 &data.display().to_string(),
@@ -1335,7 +1335,7 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
                 record.as_ref(),
                 &device,
                 |step, _, loss| {
-                    progress.set_position(step as u64);
+                    progress.set_position(step);
                     progress.set_message(format!("loss {loss:.5}"));
                 },
             )?;

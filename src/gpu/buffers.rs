@@ -137,22 +137,14 @@ pub fn read_back<T: Pod>(ctx: &GpuContext, kernel: &'static str, buffer: &wgpu::
     Ok(out)
 }
 
-/// Copies `out.len()` elements from the start of `buffer` into `out`.
+/// Copies `out.len()` elements from the start of `buffer` into `out` (one submission, one wait).
 pub fn read_back_into<T: Pod>(
     ctx: &GpuContext,
     kernel: &'static str,
     buffer: &wgpu::Buffer,
     out: &mut [T],
 ) -> Result<()> {
-    let len_bytes = std::mem::size_of_val(out) as u64;
-    let staging_buffer = staging(ctx, "read-back", len_bytes);
-    ctx.scoped(kernel, || {
-        let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(kernel) });
-        encoder.copy_buffer_to_buffer(buffer, 0, &staging_buffer, 0, round_up(len_bytes.max(4), 4));
-        let _ = ctx.queue.submit([encoder.finish()]);
-        Ok(())
-    })?;
-    read_staging_into(ctx, kernel, &staging_buffer, out)
+    super::dispatch::run_and_read_back(ctx, kernel, &[], buffer, out)
 }
 
 /// Workgroup grid for `count` workgroups, linearised as `x + y * grid_x` in the shader.

@@ -362,7 +362,7 @@ pub(super) fn sample_points(
             }
             last => {
                 let centre = pose.transform_point3(link.centre);
-                let orientation = DQuat::from_mat3(&pose.matrix3.into());
+                let orientation = DQuat::from_mat3(&pose.matrix3);
                 if let Some((last_centre, last_rotation)) = last {
                     // The angle between unit quaternions at chord c is 4·asin(c/2) ≤ (π/√2)·c.
                     let chord = (orientation - last_rotation).length().min((orientation + last_rotation).length());
