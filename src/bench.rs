@@ -1317,6 +1317,27 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
     Ok(rows)
 }
 
+/// `value` to three significant digits with an SI prefix (`11.8`, `592`, `1.23 k`, `45.6 G`).
+fn si(value: f64) -> String {
+    if !value.is_finite() || value == 0.0 {
+        return format!("{value}");
+    }
+    let (scaled, prefix) = [(1e12, " T"), (1e9, " G"), (1e6, " M"), (1e3, " k")]
+        .into_iter()
+        .find(|(scale, _)| value.abs() >= *scale)
+        .map_or((value, ""), |(scale, prefix)| (value / scale, prefix));
+    let digits = if scaled.abs() >= 100.0 {
+        0
+    } else if scaled.abs() >= 10.0 {
+        1
+    } else if scaled.abs() >= 1.0 {
+        2
+    } else {
+        3
+    };
+    format!("{scaled:.digits$}{prefix}")
+}
+
 fn opt(value: Option<f64>, digits: usize) -> String {
     value.map_or_else(|| "-".into(), |v| format!("{v:.digits$}"))
 }
@@ -1346,11 +1367,11 @@ pub fn format_table(rows: &[BenchRow]) -> String {
                 format!("{}{}", r.backend, if r.software { " (sw)" } else { "" }),
                 r.adapter.clone(),
                 format!("{:.3}", r.median_ms),
-                format!("{:.2}", r.gbps),
+                if r.gbps > 0.0 { format!("{:.2}", r.gbps) } else { "-".into() },
                 opt(r.floor_ratio, 2),
                 opt(r.baseline_ratio, 1),
                 match (r.items_per_s, &r.unit) {
-                    (Some(v), Some(u)) => format!("{v:.3e} {u}"),
+                    (Some(v), Some(u)) => format!("{} {u}", si(v)),
                     _ => "-".into(),
                 },
                 opt(r.vs_matrix, 2),
@@ -1375,5 +1396,26 @@ pub fn format_table(rows: &[BenchRow]) -> String {
     for cells in &body {
         line(&cells.iter().map(String::as_str).collect::<Vec<_>>(), &mut out);
     }
+    out.push_str(
+        "x floor: time over copying the output on the same backend; x plain loop: speed-up over a plain \
+         single-threaded loop (dp3_chunk: over burn); items/s with k, M, G prefixes; vs D: time over the full \
+         distance matrix's; waits/item, kB/item: host waits on the device and kB moved, per item (GPU stage \
+         rows); (sw): software adapter, its times mean nothing\n",
+    );
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::si;
+
+    #[test]
+    fn rates_read_with_three_digits_and_a_prefix() {
+        assert_eq!(si(11.82), "11.8");
+        assert_eq!(si(592.3), "592");
+        assert_eq!(si(0.52), "0.520");
+        assert_eq!(si(1234.0), "1.23 k");
+        assert_eq!(si(4.56e10), "45.6 G");
+        assert_eq!(si(-2.5e6), "-2.50 M");
+    }
 }

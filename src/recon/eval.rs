@@ -154,10 +154,21 @@ pub fn format_table(rows: &[ReconErrors]) -> String {
         1e3 * m(&|r| r.hand_depth_before),
         1e3 * m(&|r| r.hand_depth_after),
         gravity,
-        m(&|r| r.t1_error.abs() as f64),
-        m(&|r| r.t2_error.abs() as f64)
+        frames(m(&|r| r.t1_error as f64)),
+        frames(m(&|r| r.t2_error as f64))
+    );
+    let _ = writeln!(
+        out,
+        "scale%, trans mm, rot deg: object scale, translation and rotation error; hand mm 0/1: hand depth \
+         error before/after correction; grav deg: gravity direction error (in-the-wild captures); \
+         dt1, dt2: grasp segment start/end error, frames (signed: negative is early); flag: flagged frames"
     );
     out
+}
+
+/// A median of whole frame counts: whole, or with its half.
+fn frames(value: f64) -> String {
+    if value.fract() == 0.0 { format!("{value:.0}") } else { format!("{value:.1}") }
 }
 
 /// The ground truth of the synthetic capture in `dir` as a trajectory, for measuring what the
@@ -236,4 +247,15 @@ pub fn truth_trajectory(dir: &Path) -> Result<super::Trajectory> {
             _ => None,
         },
     })
+}
+
+#[cfg(test)]
+mod table_tests {
+    #[test]
+    fn frame_medians_keep_their_sign_and_half() {
+        let median = |values: &[i64]| super::frames(crate::linalg::median(values.iter().map(|&v| v as f64).collect()));
+        assert_eq!(median(&[-3, -1]), "-2");
+        assert_eq!(median(&[-3, 0]), "-1.5");
+        assert_eq!(median(&[4, 1, 2]), "2");
+    }
 }
