@@ -33,6 +33,10 @@ pub enum Symmetry {
     None,
     /// Any rotation about the object's z axis (bodies of revolution).
     Axial,
+    /// A body of revolution whose two ends look alike within [`ENDS_ALIKE`] (a can, a cylinder):
+    /// any rotation about z, and the half turn that swaps its ends. From images its pose is known
+    /// only up to that half turn, so the error is the angle between the axes as lines.
+    AxialEnds,
     /// Half turns about x, y and z (a box centred on its axes).
     Box,
     /// Any rotation (a ball).
@@ -48,6 +52,10 @@ impl Symmetry {
             Symmetry::None => super::rotation_angle_between(a, b),
             Symmetry::Spherical => 0.0,
             Symmetry::Axial => (a * DVec3::Z).angle_between(b * DVec3::Z),
+            Symmetry::AxialEnds => {
+                let angle = (a * DVec3::Z).angle_between(b * DVec3::Z);
+                angle.min(std::f64::consts::PI - angle)
+            }
             Symmetry::Box => [
                 DQuat::IDENTITY,
                 DQuat::from_rotation_x(std::f64::consts::PI),
@@ -77,7 +85,51 @@ fn symmetry_of(parts: &[Part]) -> Symmetry {
                 || p.torus.is_some()
                 || p.capsule.is_some())
     };
-    if parts.iter().all(axial) { Symmetry::Axial } else { Symmetry::None }
+    if !parts.iter().all(axial) {
+        return Symmetry::None;
+    }
+    let ends_alike = match parts {
+        [part] if part.cylinder.is_some() || part.capsule.is_some() => true,
+        [part] => part.revolve.as_deref().is_some_and(profile_ends_alike),
+        _ => false,
+    };
+    if ends_alike { Symmetry::AxialEnds } else { Symmetry::Axial }
+}
+
+/// How far apart (m) the radii of a body of revolution may be at mirrored heights for its ends
+/// to count as alike: about 3 % of a can's radius, under what a reconstruction from RGB frames
+/// resolves (the bundled soda can's bevels differ by up to 1.9 mm; the water bottle's neck by
+/// 22 mm).
+pub const ENDS_ALIKE: f64 = 0.002;
+
+/// Whether a revolve outline (radius, height pairs from the axis at the bottom to the axis at the
+/// top) gives the same radius, within [`ENDS_ALIKE`], at every height and its mirror about the
+/// middle. Outlines that turn back in height (a bowl's inside) are not compared: false.
+fn profile_ends_alike(outline: &[[f32; 2]]) -> bool {
+    let points: Vec<(f64, f64)> = outline.iter().map(|&[r, z]| (f64::from(r), f64::from(z))).collect();
+    if points.len() < 2 || points.windows(2).any(|w| w[1].1 < w[0].1) {
+        return false;
+    }
+    let (bottom, top) = (points[0].1, points[points.len() - 1].1);
+    if !(top > bottom) {
+        return false;
+    }
+    // The outer radius at height z (the largest where the outline has a flat step there).
+    let radius = |z: f64| {
+        points
+            .windows(2)
+            .filter(|w| w[0].1 <= z && z <= w[1].1)
+            .map(|w| {
+                let ((r0, z0), (r1, z1)) = (w[0], w[1]);
+                if z1 == z0 { r0.max(r1) } else { r0 + (r1 - r0) * (z - z0) / (z1 - z0) }
+            })
+            .fold(0.0f64, f64::max)
+    };
+    const SAMPLES: usize = 64;
+    (1..SAMPLES).all(|k| {
+        let z = bottom + (top - bottom) * k as f64 / SAMPLES as f64;
+        (radius(z) - radius(bottom + top - z)).abs() <= ENDS_ALIKE
+    })
 }
 
 #[derive(Deserialize)]
@@ -228,6 +280,16 @@ mod tests {
             assert!((20.0..5000.0).contains(&density), "{}: density {density} kg/m³", object.name);
         }
         assert_eq!(bundled_object("water_bottle").unwrap().symmetry, Symmetry::Axial);
+        // Cans: their two ends alike within 2 mm (the soda can's bevels differ by up to 1.9 mm).
+        assert_eq!(bundled_object("soup_can").unwrap().symmetry, Symmetry::AxialEnds);
+        assert_eq!(bundled_object("soda_can").unwrap().symmetry, Symmetry::AxialEnds);
+        let flipped = glam::DQuat::from_rotation_x(std::f64::consts::PI - 0.01);
+        let can = Symmetry::AxialEnds.angle_between(glam::DQuat::IDENTITY, flipped);
+        assert!((can - 0.01).abs() < 1e-9, "{can}");
+        assert!(
+            (Symmetry::Axial.angle_between(glam::DQuat::IDENTITY, flipped) - (std::f64::consts::PI - 0.01)).abs()
+                < 1e-9
+        );
         assert_eq!(bundled_object("mug").unwrap().symmetry, Symmetry::None);
         assert_eq!(bundled_object("cracker_box").unwrap().symmetry, Symmetry::Box);
         assert_eq!(bundled_object("tennis_ball").unwrap().symmetry, Symmetry::Spherical);
