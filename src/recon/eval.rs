@@ -145,7 +145,7 @@ pub fn format_table(rows: &[ReconErrors]) -> String {
     let gravity = median(rows.iter().filter_map(|r| r.gravity_error_deg).collect());
     let _ = writeln!(
         out,
-        "{:<24} {:>6} {:>8.2} {:>8.1} {:>8.2} {:>10.1} {:>10.1} {:>9.2} {:>4} {:>4}",
+        "{:<24} {:>6} {:>8.2} {:>8.1} {:>8.2} {:>10.1} {:>10.1} {:>9} {:>4} {:>4}",
         "median",
         "",
         100.0 * m(&|r| r.scale_error),
@@ -153,7 +153,7 @@ pub fn format_table(rows: &[ReconErrors]) -> String {
         m(&|r| r.rotation_error_deg),
         1e3 * m(&|r| r.hand_depth_before),
         1e3 * m(&|r| r.hand_depth_after),
-        gravity,
+        if gravity.is_nan() { "-".to_string() } else { format!("{gravity:.2}") },
         frames(m(&|r| r.t1_error as f64)),
         frames(m(&|r| r.t2_error as f64))
     );
