@@ -709,10 +709,7 @@ fn load_options(packages: &[String], floating_wrist: bool) -> anyhow::Result<vm_
 /// A flag naming another bundled hand than the file's bundled hand contradicts the file: an error
 /// naming both, where running on would fail on the first joint the hands do not share.
 fn hand_spec_for_file(flag: Option<&str>, file_hand: &str, file: &std::path::Path) -> anyhow::Result<String> {
-    let base = |name: &str| {
-        let name = name.strip_suffix("_left").or_else(|| name.strip_suffix("_right")).unwrap_or(name);
-        vm_engine::robot::Hand::bundled_names().contains(&name).then(|| name.to_string())
-    };
+    let base = vm_engine::robot::Hand::bundled_base;
     match flag {
         None => Ok(file_hand.to_string()),
         Some(flag) => {

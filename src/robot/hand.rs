@@ -82,10 +82,26 @@ struct KeypointEntry {
     offset: [f64; 3],
 }
 
+/// A bundled hand's name without its side suffix, and whether it asks for the left hand.
+fn split_side(name: &str) -> (&str, bool) {
+    match (name.strip_suffix("_left"), name.strip_suffix("_right")) {
+        (Some(base), _) => (base, true),
+        (None, Some(base)) => (base, false),
+        (None, None) => (name, false),
+    }
+}
+
 impl Hand {
     /// Names of the bundled hands.
     pub fn bundled_names() -> Vec<&'static str> {
         BUNDLED.iter().map(|b| b.0).collect()
+    }
+
+    /// The bundled hand `name` refers to, either side (`leap`, `leap_left` and `leap_right` are
+    /// all `leap`); `None` for any other name.
+    pub fn bundled_base(name: &str) -> Option<&'static str> {
+        let (base, _) = split_side(name);
+        BUNDLED.iter().map(|b| b.0).find(|b| *b == base)
     }
 
     /// The hand `spec` names, with the floating wrist: a `hand.toml` file if `spec` is a path
@@ -103,11 +119,7 @@ impl Hand {
     /// A bundled hand (`"leap"` or `"inspire"`: right hands), compiled into the binary;
     /// `NAME_right` is the same hand and `NAME_left` its [`Hand::mirrored`] left hand.
     pub fn bundled(name: &str, options: &LoadOptions) -> Result<Hand> {
-        let (base, left) = match (name.strip_suffix("_left"), name.strip_suffix("_right")) {
-            (Some(base), _) => (base, true),
-            (None, Some(base)) => (base, false),
-            (None, None) => (name, false),
-        };
+        let (base, left) = split_side(name);
         let Some(&(_, urdf, description)) = BUNDLED.iter().find(|b| b.0 == base) else {
             return Err(Error::InvalidSetting {
                 name: "hand".into(),

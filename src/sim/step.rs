@@ -322,7 +322,6 @@ pub(super) fn sample_points(
     work.contacts.clear();
     work.queries.clear();
     work.query_positions.clear();
-    work.deepest = 0.0;
     let (velocity, spin) = (state.velocity, state.spin);
     let hand_motion: f64 = state
         .q
