@@ -111,6 +111,31 @@ fn cli_synth_then_capture_check_and_render() {
         serde_json::from_slice(&std::fs::read(robot.join("robot_trajectory.json")).unwrap()).unwrap();
     assert_eq!(summary["frames"].as_array().unwrap().len(), 47);
     assert!(summary["joint_names"].as_array().unwrap().iter().any(|n| n == "wrist_rz"));
+    // Pictures of the capture, the trajectory's grasp frame with the robot, and every 10th frame.
+    let sheet = dir.join("sheet.png");
+    let (ok, stdout, stderr) =
+        vm_engine(&["view", "capture", cap.to_str().unwrap(), "--every", "10", "-o", sheet.to_str().unwrap()]);
+    assert!(ok && stdout.contains("wrote 5 frames"), "{stdout}{stderr}");
+    let frame = dir.join("grasp_frame.png");
+    let args = ["view", "frame", traj.to_str().unwrap(), "--robot", robot.to_str().unwrap(), "--views", "2"];
+    let (ok, _, stderr) = vm_engine(&[&args[..], &["--size", "120", "-o", frame.to_str().unwrap()]].concat());
+    assert!(ok, "{stderr}");
+    let picture = vm_engine::io::read_png(&frame).unwrap();
+    assert_eq!((picture.width, picture.height), (2 * 120 + 3 * 4, 26 + 120 + 2 * 4));
+    let (ok, _, stderr) = vm_engine(&[&args[..], &["--frame", "99", "-o", frame.to_str().unwrap()]].concat());
+    assert!(!ok && stderr.contains("frame 99") && stderr.contains("47 frames"), "{stderr}");
+    let (ok, _, stderr) = vm_engine(&[
+        "view",
+        "frame",
+        traj.to_str().unwrap(),
+        "--every",
+        "10",
+        "--size",
+        "96",
+        "-o",
+        frame.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stderr}");
     // DemoGen on the reconstructed, retargeted video: 16 placements on a grid.
     let demos = dir.join("demos.zarr");
     let demogen = |extra: &[&str]| {
@@ -323,5 +348,56 @@ fn cli_progress_only_on_a_terminal() {
     assert!(terminal.contains("eval-grasps") && terminal.contains("trials"), "no bar on a terminal: {terminal:?}");
     let (ok, _, _) = vm_engine(&["--quiet", "eval-grasps", "--grasps", &grasps_arg, "--protocol", "dro"]);
     assert!(ok);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `view grasp` and `view trial` on generated grasps: the pictures are there and show the object
+/// and the hand; `--gif` writes an animation; a grasp index past the end is a clear error.
+#[test]
+fn cli_view_grasp_and_trial_pictures() {
+    let dir = std::env::temp_dir().join(format!("vm-engine-cli-view-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let grasps = dir.join("grasps.json");
+    let grasps_arg = grasps.display().to_string();
+    let (ok, _, stderr) =
+        vm_engine(&["grasps", "generate", "--objects", "mustard_bottle", "--count", "2", "-o", &grasps_arg]);
+    assert!(ok, "{stderr}");
+    let png = dir.join("grasp.png");
+    let (ok, stdout, stderr) =
+        vm_engine(&["view", "grasp", &grasps_arg, "--index", "1", "--size", "160", "-o", png.to_str().unwrap()]);
+    assert!(ok && stdout.contains("on mustard_bottle") && stdout.contains("touching"), "{stdout}{stderr}");
+    let picture = vm_engine::io::read_png(&png).unwrap();
+    assert_eq!((picture.width, picture.height), (4 * 160 + 5 * 4, 26 + 160 + 2 * 4));
+    // Wood-toned object pixels and bluish link pixels are both there.
+    let object = picture.data.chunks(3).filter(|p| u16::from(p[0]) > u16::from(p[2]) + 40 && p[1] > p[2]).count();
+    let links = picture.data.chunks(3).filter(|p| u16::from(p[2]) > u16::from(p[0]) + 30).count();
+    assert!(object > 500 && links > 500, "object {object} px, links {links} px");
+    let sheet = dir.join("trial.png");
+    let gif = dir.join("trial.gif");
+    let (ok, stdout, stderr) = vm_engine(&[
+        "view",
+        "trial",
+        &grasps_arg,
+        "--index",
+        "0",
+        "--size",
+        "120",
+        "--gif",
+        gif.to_str().unwrap(),
+        "--every",
+        "30",
+        "-o",
+        sheet.to_str().unwrap(),
+    ]);
+    assert!(
+        ok && stdout.contains("under videomanip") && (stdout.contains("held") || stdout.contains("dropped")),
+        "{stdout}{stderr}"
+    );
+    // Start, squeeze and six pushes: two rows of four.
+    let picture = vm_engine::io::read_png(&sheet).unwrap();
+    assert_eq!((picture.width, picture.height), (4 * 120 + 5 * 4, 26 + 2 * 120 + 3 * 4));
+    assert!(std::fs::read(&gif).unwrap().starts_with(b"GIF89a"));
+    let (ok, _, stderr) = vm_engine(&["view", "grasp", &grasps_arg, "--index", "5", "-o", png.to_str().unwrap()]);
+    assert!(!ok && stderr.contains("grasp 5") && stderr.contains("has 2 grasps"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 const LAYERS: &[&str] = &[
     "error", "limits", "progress", "rng", "linalg", "gpu", "geom", "io", "interrupt", "robot", "kernels", "human", "task", // foundations
     "capture", "synth", "recon", "retarget", "contactopt", "sim", "dro", "demogen", "policy", // stages, in data-flow order
+    "view", // pictures of any stage
     "bench", // measures every stage
 ];
 

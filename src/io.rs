@@ -160,6 +160,33 @@ pub struct Image8 {
     pub data: Vec<u8>,
 }
 
+/// Writes RGB `frames` (all one size) as a looping animated GIF, each shown `delay_cs`
+/// hundredths of a second, atomically. Colours are quantised per frame (NeuQuant), which suits
+/// flat-shaded pictures. Errors: no frames, frames of different sizes or not RGB, a picture wider
+/// or higher than GIF's 65 535 pixels.
+pub fn write_gif(path: &Path, frames: &[Image8], delay_cs: u16) -> Result<()> {
+    let fail = |message: String| Error::Format { path: path.to_path_buf(), message };
+    let first = frames.first().ok_or_else(|| Error::Empty { what: format!("{}: GIF frames", path.display()) })?;
+    if frames.iter().any(|f| (f.width, f.height, f.channels) != (first.width, first.height, 3)) {
+        return Err(fail("GIF frames must all be RGB and of one size".into()));
+    }
+    let (width, height) = (
+        u16::try_from(first.width).map_err(|_| fail(format!("{} pixels wide; GIF allows 65535", first.width)))?,
+        u16::try_from(first.height).map_err(|_| fail(format!("{} pixels high; GIF allows 65535", first.height)))?,
+    );
+    let mut bytes = Vec::new();
+    {
+        let mut encoder = gif::Encoder::new(&mut bytes, width, height, &[]).map_err(|e| fail(format!("GIF: {e}")))?;
+        encoder.set_repeat(gif::Repeat::Infinite).map_err(|e| fail(format!("GIF: {e}")))?;
+        for image in frames {
+            let mut frame = gif::Frame::from_rgb_speed(width, height, &image.data, 10);
+            frame.delay = delay_cs;
+            encoder.write_frame(&frame).map_err(|e| fail(format!("GIF: {e}")))?;
+        }
+    }
+    write_atomically(path, &bytes)
+}
+
 /// Reads a PNG of any colour type and depth as 8-bit channels (palettes expanded, 16-bit cut).
 pub fn read_png(path: &Path) -> Result<Image8> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;

@@ -42,6 +42,7 @@
 //! | [`dro`] | DRO grasp synthesis: robot cloud, link rigid fits and the joint fit after multilateration, DRO's initial configuration |
 //! | [`demogen`] | DemoGen: one manipulation → many demos for new object placements (SE(3)), edited clouds, DP3 zarr; the seven task scenes through the chain ([`demogen::scenes`]) |
 //! | [`policy`] | DP3: the point-cloud diffusion policy trained on DemoGen's demos (burn, feature `learn`) and rolled out on the task scenes, its chunks on the engine's DP3 kernels ([`kernels::dp3`]) |
+//! | [`view`] | pictures for people: hands with objects for grasps, trajectory frames and simulated trials (contacts marked), contact sheets, animated trials |
 //! | [`linalg`] | small dense solvers (Cholesky, symmetric eigen, box-limited quadratic programs) |
 //! | [`io`] | atomic output files (registered while unfinished), PLY point clouds, PNG, `.npy`, OBJ |
 //! | [`limits`] | what the machine can hold: counts and sizes from input checked before allocating |
@@ -50,7 +51,7 @@
 //! | [`rng`] | the seeded generator every random draw comes from |
 //!
 //! Modules import only leftward in the data flow (error, limits, rng, linalg, gpu, geom, io, interrupt, robot,
-//! kernels, human, task, capture, synth, recon, retarget, contactopt, sim, dro, demogen, policy, bench; checked by
+//! kernels, human, task, capture, synth, recon, retarget, contactopt, sim, dro, demogen, policy, view, bench; checked by
 //! `kernels-tests/layers.rs`). The folders stages hand each other are typed values with `read` /
 //! `write`, documented in `docs/formats.md`.
 //!
@@ -94,6 +95,7 @@ pub mod robot;
 pub mod sim;
 pub mod synth;
 pub mod task;
+pub mod view;
 
 #[cfg(feature = "learn")]
 pub use burn;

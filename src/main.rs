@@ -112,6 +112,12 @@ enum Command {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// Pictures: a grasp with its object, a simulated trial, a trajectory frame, a capture's
+    /// contact sheet (PNG; hand points touching the object green, inside it red).
+    View {
+        #[command(subcommand)]
+        command: ViewCommand,
+    },
     /// The bundled objects: list them, or export one as OBJ.
     Objects {
         /// Export this object's mesh (metres, z up, resting on z = 0).
@@ -637,6 +643,119 @@ enum GraspsCommand {
 }
 
 #[derive(Subcommand)]
+enum ViewCommand {
+    /// One grasp of a grasp set: the hand and the object from several sides.
+    Grasp {
+        /// The grasp-set file.
+        grasps: PathBuf,
+        /// Which grasp (0-based).
+        #[arg(long, default_value_t = 0)]
+        index: usize,
+        /// Objects the grasps name, as eval-grasps takes them.
+        #[arg(long, num_args = 1..)]
+        objects: Vec<String>,
+        /// Bundled hand name or hand.toml [default: the hand the grasp file names].
+        #[arg(long)]
+        hand: Option<String>,
+        /// Views, 1 to 8 (the fourth from above).
+        #[arg(long, default_value_t = 4)]
+        views: usize,
+        /// Pixels per view (square).
+        #[arg(long, default_value_t = 360)]
+        size: u32,
+        /// Output PNG.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// One grasp of a grasp set simulated under a protocol: a sheet of the start, the squeeze and
+    /// each push, and optionally an animated GIF of the whole trial.
+    Trial {
+        /// The grasp-set file.
+        grasps: PathBuf,
+        /// Which grasp (0-based).
+        #[arg(long, default_value_t = 0)]
+        index: usize,
+        /// Objects the grasps name, as eval-grasps takes them.
+        #[arg(long, num_args = 1..)]
+        objects: Vec<String>,
+        /// Bundled hand name or hand.toml [default: the hand the grasp file names].
+        #[arg(long)]
+        hand: Option<String>,
+        /// videomanip, dro, gendexgrasp, or a protocol TOML file.
+        #[arg(long, default_value = "videomanip")]
+        protocol: String,
+        /// Contact points on the hand (as eval-grasps' --points: the same trial).
+        #[arg(long, default_value_t = vm_engine::sim::CONTACT_POINTS)]
+        points: usize,
+        /// Camera azimuth about +z, degrees [default: the side that sees most of the object].
+        #[arg(long, allow_negative_numbers = true)]
+        azimuth: Option<f64>,
+        /// Camera elevation, degrees.
+        #[arg(long, default_value_t = 25.0, allow_negative_numbers = true)]
+        elevation: f64,
+        /// Pixels per picture (square).
+        #[arg(long, default_value_t = 300)]
+        size: u32,
+        /// Also write an animated GIF of the trial here.
+        #[arg(long)]
+        gif: Option<PathBuf>,
+        /// GIF: one frame every this many control steps.
+        #[arg(long, default_value_t = 10)]
+        every: usize,
+        /// Output PNG (the key frames).
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// A reconstructed trajectory's frame (the object and the fitted human hand, and the robot
+    /// hand with --robot) from several sides, or every k-th frame from one side.
+    Frame {
+        /// Trajectory folder (from reconstruct).
+        trajectory: PathBuf,
+        /// A retarget or ContactOpt output folder (robot_q.npy): draw the robot hand.
+        #[arg(long)]
+        robot: Option<PathBuf>,
+        /// With --robot: also draw the human hand.
+        #[arg(long)]
+        human: bool,
+        /// The frame [default: the grasp segment's last frame, t2].
+        #[arg(long, conflicts_with = "every")]
+        frame: Option<usize>,
+        /// A contact sheet of every k-th frame from one side instead.
+        #[arg(long)]
+        every: Option<usize>,
+        /// Views of the one frame, 1 to 8.
+        #[arg(long, default_value_t = 4)]
+        views: usize,
+        /// Pixels per picture (square).
+        #[arg(long, default_value_t = 300)]
+        size: u32,
+        /// Bundled hand name or hand.toml [default: the hand the robot trajectory names].
+        #[arg(long)]
+        hand: Option<String>,
+        /// Output PNG.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// A capture's contact sheet: every k-th frame as `render` draws it, in a grid.
+    Capture {
+        /// The capture folder.
+        dir: PathBuf,
+        /// One frame in this many.
+        #[arg(long, default_value_t = 10)]
+        every: usize,
+        /// Pictures per row.
+        #[arg(long, default_value_t = 4)]
+        columns: usize,
+        /// Show the RGB frames underneath instead of depth.
+        #[arg(long)]
+        rgb: bool,
+        /// Output PNG.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
 enum CaptureCommand {
     /// Read every file of a capture bundle; print a summary or every problem (file, frame, what).
     Check {
@@ -790,6 +909,7 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Capture { command: CaptureCommand::Check { dir } } => run_capture_check(&dir),
+        Command::View { command } => run_view(command, choice),
         Command::Reconstruct { capture, output, t1_distance } => {
             let backend = Backend::select(choice)?.backend;
             let options = vm_engine::recon::ReconOptions { t1_distance, ..Default::default() };
@@ -1766,4 +1886,175 @@ fn print_info(selection: &vm_engine::gpu::Selection) -> anyhow::Result<()> {
     );
     outln!("subgroup size: {}..{}", info.subgroup_min_size, info.subgroup_max_size);
     Ok(())
+}
+
+/// `vm-engine view …`: pictures of grasps, trials, trajectory frames and captures.
+fn run_view(command: ViewCommand, choice: BackendChoice) -> anyhow::Result<()> {
+    use vm_engine::view;
+    let save = |image: &vm_engine::io::Image8, path: &std::path::Path| -> anyhow::Result<()> {
+        vm_engine::io::write_png(path, image.width, image.height, 3, &image.data)?;
+        Ok(())
+    };
+    match command {
+        ViewCommand::Grasp { grasps, index, objects, hand, views, size, output } => {
+            let set = vm_engine::sim::grasps::GraspSet::read(&grasps)?;
+            let (hand_file, _) = hand_for_set(hand.as_deref(), &set.hand, &grasps)?;
+            let (mesh, _) = view::grasp_object(&set, &grasps, index, &objects)?;
+            let record = &set.grasps[index];
+            let q = record.configuration(&hand_file.model, index, &grasps)?;
+            let backend = Backend::select(choice)?.backend;
+            let label = record.label.as_deref().map(|l| format!(" ({l})")).unwrap_or_default();
+            let title = format!("grasp {index}{label}: {} on {}", hand_file.model.name, record.object);
+            let (sheet, contacts) =
+                view::grasp_sheet(&backend, &hand_file.model, &q, &mesh, record.world_T_object(), views, size, &title)?;
+            save(&sheet, &output)?;
+            outln!("{title}: {} -> {}", contacts.caption(), output.display());
+            Ok(())
+        }
+        ViewCommand::Trial {
+            grasps,
+            index,
+            objects,
+            hand,
+            protocol,
+            points,
+            azimuth,
+            elevation,
+            size,
+            gif,
+            every,
+            output,
+        } => {
+            let set = vm_engine::sim::grasps::GraspSet::read(&grasps)?;
+            let (hand_file, _) = hand_for_set(hand.as_deref(), &set.hand, &grasps)?;
+            let (mesh, mass) = view::grasp_object(&set, &grasps, index, &objects)?;
+            let record = &set.grasps[index];
+            let q = record.configuration(&hand_file.model, index, &grasps)?;
+            let protocol = vm_engine::sim::Protocol::find(&protocol)?;
+            let sim_hand = vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, points)?;
+            let object = vm_engine::sim::SimObject::from_mesh(&mesh, mass, &record.object)?;
+            let trial = vm_engine::sim::Trial { q, world_T_object: record.world_T_object() };
+            // Every GIF frame and each phase's end; the sheet takes the key frames.
+            let (result, frames) = vm_engine::sim::simulate_frames(
+                &sim_hand,
+                &object,
+                &trial,
+                &protocol,
+                if gif.is_some() { every } else { usize::MAX },
+            )?;
+            let camera =
+                azimuth.map(|azimuth_deg| view::View { azimuth_deg, elevation_deg: elevation, label: String::new() });
+            let backend = Backend::select(choice)?.backend;
+            let keys = view::trial_key_frames(&frames, &result, &protocol);
+            let key_frames: Vec<vm_engine::sim::TrialFrame> = keys.iter().map(|(f, _)| (*f).clone()).collect();
+            let pictures = view::trial_pictures(&backend, &hand_file.model, &mesh, &key_frames, camera.as_ref(), size)?;
+            let captioned: Vec<(vm_engine::io::Image8, String)> =
+                pictures.into_iter().zip(keys.iter().map(|(_, c)| c.clone())).map(|((p, _), c)| (p, c)).collect();
+            let verdict = match result.verdict {
+                vm_engine::sim::Verdict::Held => format!("held, moved {:.1} mm", 1e3 * result.displacement),
+                vm_engine::sim::Verdict::Dropped => format!("dropped, moved {:.1} mm", 1e3 * result.displacement),
+                vm_engine::sim::Verdict::StartTooDeep => {
+                    format!("started {:.1} mm deep: not simulated", 1e3 * result.start.max_penetration)
+                }
+            };
+            let title = format!(
+                "grasp {index}: {} on {} under {} ({} mm): {verdict}",
+                hand_file.model.name,
+                record.object,
+                protocol.name,
+                1e3 * protocol.threshold
+            );
+            save(&view::contact_sheet(&captioned, 4, &title)?, &output)?;
+            if let Some(path) = &gif {
+                let pictures = view::trial_pictures(&backend, &hand_file.model, &mesh, &frames, camera.as_ref(), size)?;
+                let images: Vec<vm_engine::io::Image8> = pictures.into_iter().map(|(p, _)| p).collect();
+                let delay = (100.0 * protocol.dt * every as f64).round().clamp(2.0, 100.0) as u16;
+                vm_engine::io::write_gif(path, &images, delay)?;
+                outln!("wrote {} frames to {}", images.len(), path.display());
+            }
+            outln!("{title} -> {}", output.display());
+            Ok(())
+        }
+        ViewCommand::Frame { trajectory: dir, robot, human, frame, every, views, size, hand, output } => {
+            let trajectory = vm_engine::recon::Trajectory::read(&dir)?;
+            let robot_trajectory = robot.as_deref().map(vm_engine::retarget::RobotTrajectory::read).transpose()?;
+            let hand_file = match (&robot_trajectory, &robot) {
+                (Some(r), Some(path)) => Some(hand_for_set(hand.as_deref(), &r.robot, path)?.0),
+                _ => None,
+            };
+            if let (Some(r), Some(h)) = (&robot_trajectory, &hand_file) {
+                let names = h.model.actuated_names();
+                anyhow::ensure!(
+                    r.joint_names.iter().map(String::as_str).eq(names.iter().copied()),
+                    "{}: the robot trajectory's joints are not those of hand {:?}",
+                    robot.as_deref().unwrap_or(&dir).display(),
+                    h.model.name
+                );
+            }
+            let hands = view::FrameHands {
+                human: robot.is_none() || human,
+                robot: hand_file.as_ref().zip(robot_trajectory.as_ref()).map(|(h, r)| (&h.model, r.q.as_slice())),
+            };
+            let backend = Backend::select(choice)?.backend;
+            let image = match every {
+                None => {
+                    let f = frame.unwrap_or(trajectory.t2);
+                    let (scene, contacts) = view::trajectory_scene(&trajectory, f, &hands)?;
+                    let framing = scene.framing().context("nothing to draw")?;
+                    let views = view::View::around(views)?;
+                    let pictures = scene.render(&backend, &views, &framing, size)?;
+                    let captioned: Vec<_> = pictures.into_iter().zip(views.iter().map(|v| v.label.clone())).collect();
+                    let mut title = format!("{} frame {f} (grasp {}..{})", dir.display(), trajectory.t1, trajectory.t2);
+                    if hands.robot.is_some() {
+                        title += &format!(" | {}", contacts.caption());
+                    }
+                    view::contact_sheet(&captioned, views.len().min(4), &title)?
+                }
+                Some(k) => {
+                    anyhow::ensure!(k >= 1, "--every {k}: must be at least 1");
+                    let chosen: Vec<usize> = (0..trajectory.frames).step_by(k).collect();
+                    anyhow::ensure!(
+                        chosen.len() <= 64,
+                        "--every {k}: {} pictures; at most 64 on a sheet",
+                        chosen.len()
+                    );
+                    let scenes: Vec<(usize, view::Scene)> = chosen
+                        .iter()
+                        .map(|&f| Ok((f, view::trajectory_scene(&trajectory, f, &hands)?.0)))
+                        .collect::<anyhow::Result<_>>()?;
+                    let framings: Vec<view::Framing> = scenes.iter().filter_map(|(_, s)| s.framing()).collect();
+                    let framing = view::framing_union(&framings).context("nothing to draw")?;
+                    let camera = view::View { azimuth_deg: -60.0, elevation_deg: 25.0, label: String::new() };
+                    let mut captioned = Vec::new();
+                    for (f, scene) in &scenes {
+                        let picture = scene.render(&backend, std::slice::from_ref(&camera), &framing, size)?.remove(0);
+                        let phase = if (trajectory.t1..=trajectory.t2).contains(f) { " grasp" } else { "" };
+                        captioned.push((picture, format!("frame {f}{phase}")));
+                    }
+                    view::contact_sheet(&captioned, 4, &format!("{}: every {k}th frame", dir.display()))?
+                }
+            };
+            save(&image, &output)?;
+            outln!("wrote {} -> {}", dir.display(), output.display());
+            Ok(())
+        }
+        ViewCommand::Capture { dir, every, columns, rgb, output } => {
+            use vm_engine::capture::render::{Base, render_frame};
+            anyhow::ensure!(every >= 1, "--every {every}: must be at least 1");
+            let frames = vm_engine::capture::read_manifest(&dir)?.frames;
+            let chosen: Vec<usize> = (0..frames).step_by(every).collect();
+            anyhow::ensure!(chosen.len() <= 64, "--every {every}: {} pictures; at most 64 on a sheet", chosen.len());
+            let mut captioned = Vec::new();
+            for f in chosen {
+                let image = render_frame(&dir, f, if rgb { Base::Rgb } else { Base::Depth })?;
+                // Tiles at most 320 pixels wide.
+                let factor = image.width.div_ceil(320).max(1);
+                captioned.push((view::shrink(&image, factor), format!("frame {f}")));
+            }
+            let sheet = view::contact_sheet(&captioned, columns, &format!("{}: every {every}th frame", dir.display()))?;
+            save(&sheet, &output)?;
+            outln!("wrote {} frames of {} -> {}", captioned.len(), dir.display(), output.display());
+            Ok(())
+        }
+    }
 }

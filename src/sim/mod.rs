@@ -450,6 +450,52 @@ pub fn simulate_with(
     record: bool,
     sampler: &mut Sampler<'_>,
 ) -> Result<TrialResult> {
+    run_trial(hand, object, trial, protocol, record, sampler, None)
+}
+
+/// A trial's state at one control step, for pictures of what happened.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrialFrame {
+    /// 0 during the squeeze, `k` during the protocol's `k`-th push.
+    pub phase: usize,
+    /// Control steps done since the trial began (0: the start).
+    pub step: usize,
+    /// The hand's actuated joints (its model's order), rad or m.
+    pub q: Vec<f64>,
+    /// `world_T_object` of the object's mesh.
+    pub world_T_object: DAffine3,
+}
+
+/// [`simulate`] on the CPU, also returning the trial's state at the start, every `every` control
+/// steps and at the end of each phase (the squeeze, each push): what `vm-engine view trial`
+/// draws. The result is the one [`simulate`] gives.
+pub fn simulate_frames(
+    hand: &SimHand,
+    object: &SimObject,
+    trial: &Trial,
+    protocol: &Protocol,
+    every: usize,
+) -> Result<(TrialResult, Vec<TrialFrame>)> {
+    let mut on_cpu = |points: &[Vec3], out: &mut Vec<Sample>| {
+        out.extend(points.iter().map(|p| object.sdf.sample(*p)));
+        Ok(())
+    };
+    let mut frames = Vec::new();
+    let result = run_trial(hand, object, trial, protocol, false, &mut on_cpu, Some((&mut frames, every.max(1))))?;
+    Ok((result, frames))
+}
+
+/// The protocol loop: the squeeze, then each push; `frames` collects snapshots every so many
+/// control steps.
+fn run_trial(
+    hand: &SimHand,
+    object: &SimObject,
+    trial: &Trial,
+    protocol: &Protocol,
+    record: bool,
+    sampler: &mut Sampler<'_>,
+    mut frames: Option<(&mut Vec<TrialFrame>, usize)>,
+) -> Result<TrialResult> {
     use step::{SubstepWork, TrialSetup, TrialState};
     let (setup, q) = TrialSetup::new(hand, object, trial, protocol)?;
     let mut state = TrialState::new(&setup, trial, q);
@@ -460,6 +506,10 @@ pub fn simulate_with(
     let (mut contacts_after_squeeze, mut max_penetration) = (0, 0.0f64);
     // The state at the first substep's contacts (every point is sampled then).
     let mut start: Option<TrialStart> = None;
+    let mut steps_done = 0;
+    if let Some((frames, _)) = frames.as_mut() {
+        frames.push(state.snapshot(0, 0));
+    }
     // Phases: the squeeze (no force), then each push.
     let phases: Vec<(usize, DVec3)> = std::iter::once((protocol.squeeze.steps, DVec3::ZERO))
         .chain(
@@ -474,7 +524,7 @@ pub fn simulate_with(
             path_start = state.centre_of_mass(object);
         }
         let phase_start = state.centre_of_mass(object);
-        for _ in 0..steps {
+        for step in 0..steps {
             for _ in 0..protocol.substeps {
                 step::sample_points(&setup, &mut state, &mut work, sampler)?;
                 step::gather_contacts(&setup, &mut state, &mut work);
@@ -508,6 +558,12 @@ pub fn simulate_with(
             }
             if let Some(curve) = curve.as_mut() {
                 curve.push(x.as_vec3().to_array());
+            }
+            steps_done += 1;
+            if let Some((frames, every)) = frames.as_mut()
+                && (steps_done % *every == 0 || step + 1 == steps)
+            {
+                frames.push(state.snapshot(phase, steps_done));
             }
         }
         if phase >= 1 {

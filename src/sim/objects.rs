@@ -13,17 +13,18 @@ use crate::geom::TriMesh;
 /// Errors name the file: no such object, a URDF without a collision mesh, a mesh that is not
 /// watertight.
 pub fn load_object(spec: &str) -> Result<SimObject> {
-    let (mesh, mass, name) = read(spec)?;
+    let (mesh, mass, name) = read_object(spec)?;
     SimObject::from_mesh(&mesh, mass, &name)
 }
 
 /// The mesh `spec` names (as [`load_object`] reads it), in the object's frame.
 pub fn load_mesh(spec: &str) -> Result<TriMesh> {
-    Ok(read(spec)?.0)
+    Ok(read_object(spec)?.0)
 }
 
-/// The mesh, mass (if `spec` gives one) and display name of `spec`, each file read once.
-fn read(spec: &str) -> Result<(TriMesh, Option<f64>, String)> {
+/// The mesh (its own frame, metres), mass (kg, if `spec` gives one) and display name of `spec`
+/// (as [`load_object`] takes it), each file read once.
+pub fn read_object(spec: &str) -> Result<(TriMesh, Option<f64>, String)> {
     let path = Path::new(spec);
     if path.is_dir() {
         let urdf = path.join("model.urdf");

@@ -172,6 +172,16 @@ impl TrialState {
     pub fn centre_of_mass(&self, object: &SimObject) -> DVec3 {
         self.translation + self.rotation * object.centre
     }
+
+    /// The joints and the object's pose now, as a picture needs them.
+    pub fn snapshot(&self, phase: usize, step: usize) -> super::TrialFrame {
+        super::TrialFrame {
+            phase,
+            step,
+            q: self.q.clone(),
+            world_T_object: DAffine3::from_rotation_translation(self.rotation, self.translation),
+        }
+    }
 }
 
 /// Per contact, what the implicit solve needs.

@@ -780,3 +780,29 @@ fn the_chain_runs_end_to_end_and_leaves_a_loadable_grasp_set() {
     }
     std::fs::remove_dir_all(&work).unwrap();
 }
+
+#[test]
+fn recorded_frames_follow_the_trial_and_leave_its_result_as_it_is() {
+    let model = pads(5.0);
+    let hand = SimHand::new(&model, &closing(), 400).unwrap();
+    let (cube, trial) = pinch(&model);
+    // A push past the friction threshold: the cube slides out along +y.
+    let protocol = one_push([0.0, 1.0, 0.0], 80.0, 0.5, 50);
+    let plain = simulate(&hand, &cube, &trial, &protocol, false).unwrap();
+    let (result, frames) = simulate_frames(&hand, &cube, &trial, &protocol, 7).unwrap();
+    assert_eq!(format!("{result:?}"), format!("{plain:?}"), "recording changes nothing");
+    // The start, every 7th step and each phase's last step (squeeze 30, push 50 steps).
+    let steps: Vec<usize> = frames.iter().map(|f| f.step).collect();
+    let mut expected: Vec<usize> = std::iter::once(0).chain((7..=80).step_by(7)).collect();
+    expected.extend([30, 80]);
+    expected.sort_unstable();
+    expected.dedup();
+    assert_eq!(steps, expected);
+    assert!(frames.iter().all(|f| f.phase == usize::from(f.step > 30)));
+    assert_eq!(frames[0].q, trial.q);
+    assert_eq!(frames[0].world_T_object, trial.world_T_object);
+    // The last frame's object moved as far as the result says (centre of mass at the cube's origin).
+    let squeezed = frames.iter().find(|f| f.step == 30).unwrap();
+    let moved = frames.last().unwrap().world_T_object.translation.distance(squeezed.world_T_object.translation);
+    assert!(plain.displacement > 0.01 && (moved - plain.displacement).abs() < 1e-9, "{moved} vs {plain:?}");
+}
