@@ -122,6 +122,17 @@ fn cli_synth_then_capture_check_and_render() {
     assert!(ok, "{stderr}");
     let picture = vm_engine::io::read_png(&frame).unwrap();
     assert_eq!((picture.width, picture.height), (2 * 120 + 3 * 4, 26 + 120 + 2 * 4));
+    let joints = dir.join("joints.png");
+    let (ok, _, stderr) = vm_engine(&[
+        "view",
+        "joints",
+        robot.to_str().unwrap(),
+        "--trajectory",
+        traj.to_str().unwrap(),
+        "-o",
+        joints.to_str().unwrap(),
+    ]);
+    assert!(ok && vm_engine::io::read_png(&joints).unwrap().width == 820, "{stderr}");
     let (ok, _, stderr) = vm_engine(&[&args[..], &["--frame", "99", "-o", frame.to_str().unwrap()]].concat());
     assert!(!ok && stderr.contains("frame 99") && stderr.contains("47 frames"), "{stderr}");
     let (ok, _, stderr) = vm_engine(&[
@@ -386,6 +397,8 @@ fn cli_view_grasp_and_trial_pictures() {
         gif.to_str().unwrap(),
         "--every",
         "30",
+        "--plot",
+        dir.join("path.png").to_str().unwrap(),
         "-o",
         sheet.to_str().unwrap(),
     ]);
@@ -397,6 +410,11 @@ fn cli_view_grasp_and_trial_pictures() {
     let picture = vm_engine::io::read_png(&sheet).unwrap();
     assert_eq!((picture.width, picture.height), (4 * 120 + 5 * 4, 26 + 2 * 120 + 3 * 4));
     assert!(std::fs::read(&gif).unwrap().starts_with(b"GIF89a"));
+    let chart = vm_engine::io::read_png(&dir.join("path.png")).unwrap();
+    assert_eq!((chart.width, chart.height), (720, 320));
+    let bars = dir.join("bars.png");
+    let (ok, _, stderr) = vm_engine(&["eval-grasps", "--grasps", &grasps_arg, "--plot", bars.to_str().unwrap()]);
+    assert!(ok && vm_engine::io::read_png(&bars).unwrap().width == 640, "{stderr}");
     let (ok, _, stderr) = vm_engine(&["view", "grasp", &grasps_arg, "--index", "5", "-o", png.to_str().unwrap()]);
     assert!(!ok && stderr.contains("grasp 5") && stderr.contains("has 2 grasps"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);

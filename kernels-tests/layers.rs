@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 /// Every top-level module of `src/`, leftmost first. A module may use the ones before it.
 #[rustfmt::skip]
 const LAYERS: &[&str] = &[
-    "error", "limits", "progress", "rng", "linalg", "gpu", "geom", "io", "interrupt", "robot", "kernels", "human", "task", // foundations
+    "error", "table", "limits", "progress", "rng", "linalg", "gpu", "geom", "io", "interrupt", "robot", "kernels", "human", "task", // foundations
     "capture", "synth", "recon", "retarget", "contactopt", "sim", "dro", "demogen", "policy", // stages, in data-flow order
     "view", // pictures of any stage
     "bench", // measures every stage

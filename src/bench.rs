@@ -1342,9 +1342,9 @@ fn opt(value: Option<f64>, digits: usize) -> String {
     value.map_or_else(|| "-".into(), |v| format!("{v:.digits$}"))
 }
 
-/// The rows as an aligned text table.
+/// The rows as a table ([`crate::table`]) with its legend.
 pub fn format_table(rows: &[BenchRow]) -> String {
-    let header = [
+    let mut table = crate::table::Table::new([
         "kernel",
         "shape",
         "backend",
@@ -1357,52 +1357,33 @@ pub fn format_table(rows: &[BenchRow]) -> String {
         "vs D",
         "waits/item",
         "kB/item",
-    ];
-    let body: Vec<[String; 12]> = rows
-        .iter()
-        .map(|r| {
-            [
-                r.kernel.clone(),
-                r.shape.clone(),
-                format!("{}{}", r.backend, if r.software { " (sw)" } else { "" }),
-                r.adapter.clone(),
-                format!("{:.3}", r.median_ms),
-                if r.gbps > 0.0 { format!("{:.2}", r.gbps) } else { "-".into() },
-                opt(r.floor_ratio, 2),
-                opt(r.baseline_ratio, 1),
-                match (r.items_per_s, &r.unit) {
-                    (Some(v), Some(u)) => format!("{} {u}", si(v)),
-                    _ => "-".into(),
-                },
-                opt(r.vs_matrix, 2),
-                opt(r.host_waits_per_item, 1),
-                opt(r.bytes_per_item.map(|b| b / 1e3), 1),
-            ]
-        })
-        .collect();
-    let mut widths = header.map(str::len);
-    for cells in &body {
-        for (w, c) in widths.iter_mut().zip(cells) {
-            *w = (*w).max(c.len());
-        }
+    ]);
+    for r in rows {
+        table.row([
+            r.kernel.clone(),
+            r.shape.clone(),
+            format!("{}{}", r.backend, if r.software { " (sw)" } else { "" }),
+            r.adapter.clone(),
+            format!("{:.3}", r.median_ms),
+            if r.gbps > 0.0 { format!("{:.2}", r.gbps) } else { "-".into() },
+            opt(r.floor_ratio, 2),
+            opt(r.baseline_ratio, 1),
+            match (r.items_per_s, &r.unit) {
+                (Some(v), Some(u)) => format!("{} {u}", si(v)),
+                _ => "-".into(),
+            },
+            opt(r.vs_matrix, 2),
+            opt(r.host_waits_per_item, 1),
+            opt(r.bytes_per_item.map(|b| b / 1e3), 1),
+        ]);
     }
-    let mut out = String::new();
-    let line = |cells: &[&str], out: &mut String| {
-        let padded: Vec<String> = cells.iter().zip(widths).map(|(c, w)| format!("{c:<w$}")).collect();
-        out.push_str(padded.join("  ").trim_end());
-        out.push('\n');
-    };
-    line(&header, &mut out);
-    for cells in &body {
-        line(&cells.iter().map(String::as_str).collect::<Vec<_>>(), &mut out);
-    }
-    out.push_str(
+    table.legend(
         "x floor: time over copying the output on the same backend; x plain loop: speed-up over a plain \
          single-threaded loop (dp3_chunk: over burn); items/s with k, M, G prefixes; vs D: time over the full \
          distance matrix's; waits/item, kB/item: host waits on the device and kB moved, per item (GPU stage \
-         rows); (sw): software adapter, its times mean nothing\n",
+         rows); (sw): software adapter, its times mean nothing",
     );
-    out
+    table.to_string()
 }
 
 #[cfg(test)]

@@ -44,13 +44,14 @@
 //! | [`policy`] | DP3: the point-cloud diffusion policy trained on DemoGen's demos (burn, feature `learn`) and rolled out on the task scenes, its chunks on the engine's DP3 kernels ([`kernels::dp3`]) |
 //! | [`view`] | pictures for people: hands with objects for grasps, trajectory frames and simulated trials (contacts marked), contact sheets, animated trials |
 //! | [`linalg`] | small dense solvers (Cholesky, symmetric eigen, box-limited quadratic programs) |
+//! | [`table`] | the one table style of every command (padded Markdown, units in headers, legends) |
 //! | [`io`] | atomic output files (registered while unfinished), PLY point clouds, PNG, `.npy`, OBJ |
 //! | [`limits`] | what the machine can hold: counts and sizes from input checked before allocating |
 //! | [`interrupt`] | stopping cleanly on SIGINT, SIGTERM or a closed stdout, no half-written output |
 //! | [`mod@bench`] | the measurements behind `vm-engine bench` |
 //! | [`rng`] | the seeded generator every random draw comes from |
 //!
-//! Modules import only leftward in the data flow (error, limits, rng, linalg, gpu, geom, io, interrupt, robot,
+//! Modules import only leftward in the data flow (error, table, limits, rng, linalg, gpu, geom, io, interrupt, robot,
 //! kernels, human, task, capture, synth, recon, retarget, contactopt, sim, dro, demogen, policy, view, bench; checked by
 //! `kernels-tests/layers.rs`). The folders stages hand each other are typed values with `read` /
 //! `write`, documented in `docs/formats.md`.
@@ -94,6 +95,7 @@ pub mod rng;
 pub mod robot;
 pub mod sim;
 pub mod synth;
+pub mod table;
 pub mod task;
 pub mod view;
 

@@ -97,6 +97,9 @@ enum Command {
         /// Also record each trial's object path (one position per control step) in the JSON.
         #[arg(long, requires = "json")]
         curves: bool,
+        /// Chart the success rate per object as a PNG here.
+        #[arg(long)]
+        plot: Option<PathBuf>,
     },
     /// Write a PNG of one capture frame: depth colour map (or RGB), mask tints, hand keypoints.
     Render {
@@ -126,6 +129,9 @@ enum Command {
         /// Output OBJ file for --export.
         #[arg(short, long)]
         output: Option<PathBuf>,
+        /// Print the list as a JSON array of records instead of a table.
+        #[arg(long, conflicts_with = "export")]
+        json: bool,
     },
     /// DemoGen: one reconstructed, retargeted manipulation → N demonstrations for new object
     /// placements (translations and turns about gravity), written as a DP3 zarr dataset.
@@ -390,6 +396,9 @@ enum EvalCommand {
         /// and DexPilot objectives); 0 leaves the gap table out.
         #[arg(long, default_value_t = 24)]
         gap_starts: u64,
+        /// Also write the reports and gaps as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
     /// Damage every bundled scene's true grasp (1–2 cm wrist offsets; pushes 5–10 mm into the
     /// object), refine it with ContactOpt (true and estimated targets) and print before/after
@@ -699,6 +708,9 @@ enum ViewCommand {
         /// Also write an animated GIF of the trial here.
         #[arg(long)]
         gif: Option<PathBuf>,
+        /// Also chart the object's path (mm from the squeezed pose per step) as a PNG here.
+        #[arg(long)]
+        plot: Option<PathBuf>,
         /// GIF: one frame every this many control steps.
         #[arg(long, default_value_t = 10)]
         every: usize,
@@ -732,6 +744,17 @@ enum ViewCommand {
         /// Bundled hand name or hand.toml [default: the hand the robot trajectory names].
         #[arg(long)]
         hand: Option<String>,
+        /// Output PNG.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// A chart of a retargeted hand's finger joints over the frames.
+    Joints {
+        /// A retarget or ContactOpt output folder (robot_q.npy).
+        robot: PathBuf,
+        /// The trajectory it came from: mark the grasp segment t1..t2.
+        #[arg(long)]
+        trajectory: Option<PathBuf>,
         /// Output PNG.
         #[arg(short, long)]
         output: PathBuf,
@@ -900,7 +923,7 @@ fn main() -> anyhow::Result<()> {
         #[cfg(feature = "learn")]
         Command::Policy { command } => run_policy(command, choice),
         Command::Robot { command } => run_robot(&command, choice),
-        Command::Objects { export, output } => run_objects(export.as_deref(), output.as_deref()),
+        Command::Objects { export, output, json } => run_objects(export.as_deref(), output.as_deref(), json),
         Command::Render { dir, frame, rgb, output } => {
             use vm_engine::capture::render::{Base, render_frame};
             let image = render_frame(&dir, frame, if rgb { Base::Rgb } else { Base::Depth })?;
@@ -1032,8 +1055,8 @@ fn main() -> anyhow::Result<()> {
         Command::Retarget { trajectory, hand, config, urdf_dir, scaling, output } => {
             run_retarget(&trajectory, &hand, config.as_deref(), urdf_dir.as_deref(), scaling, &output)
         }
-        Command::Eval { command: EvalCommand::Retarget { captures, scaling, temporal_weight, gap_starts } } => {
-            run_eval_retarget(&captures, scaling, temporal_weight, gap_starts)
+        Command::Eval { command: EvalCommand::Retarget { captures, scaling, temporal_weight, gap_starts, json } } => {
+            run_eval_retarget(&captures, scaling, temporal_weight, gap_starts, json.as_deref())
         }
         Command::Contactopt { trajectory, output, robot, hand, targets, reach, iterations, restarts } => {
             use vm_engine::contactopt::{ContactOptOptions, TargetSource, TrajectoryHand, refine_trajectory};
@@ -1209,7 +1232,7 @@ fn main() -> anyhow::Result<()> {
             outln!("{} grasps ({} in all) -> {}", entries.len(), set.grasps.len(), output.display());
             Ok(())
         }
-        Command::EvalGrasps { hand, objects, grasps, protocol, points, json, curves } => {
+        Command::EvalGrasps { hand, objects, grasps, protocol, points, json, curves, plot } => {
             let set = vm_engine::sim::grasps::GraspSet::read(&grasps)?;
             // A set of the other hand (`leap_left` for `--hand leap`) runs on the mirror image.
             let (hand_file, mirrored) = hand_for_set(hand.as_deref(), &set.hand, &grasps)?;
@@ -1235,6 +1258,17 @@ fn main() -> anyhow::Result<()> {
                 seconds,
                 total as f64 / seconds
             );
+            if let Some(path) = &plot {
+                let bars: Vec<(String, f64)> = rates.iter().map(|r| (r.object.clone(), 100.0 * r.rate)).collect();
+                let title = format!(
+                    "{}: {} protocol, {:.1} % of {total} trials held",
+                    grasps.display(),
+                    protocol.name,
+                    100.0 * rate
+                );
+                let chart = vm_engine::view::plot::bar_chart(&title, "success %", &bars, 100.0, 640)?;
+                vm_engine::io::write_png(path, chart.width, chart.height, 3, &chart.data)?;
+            }
             if let Some(path) = json {
                 let value = serde_json::json!({ "protocol": protocol, "rates": rates, "grasps": outcomes });
                 vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&value)?.as_bytes())?;
@@ -1636,25 +1670,37 @@ fn run_grasp(command: GraspCommand, choice: BackendChoice) -> anyhow::Result<()>
     }
 }
 
-fn run_objects(export: Option<&str>, output: Option<&std::path::Path>) -> anyhow::Result<()> {
+fn run_objects(export: Option<&str>, output: Option<&std::path::Path>, json: bool) -> anyhow::Result<()> {
     if let (Some(name), Some(path)) = (export, output) {
         let object = vm_engine::geom::objects::bundled_object(name)?;
         vm_engine::io::write_obj(path, &object.mesh)?;
         outln!("wrote {} ({} triangles) to {}", object.name, object.mesh.triangles.len(), path.display());
         return Ok(());
     }
-    outln!("{:<16} {:<16} {:>8} {:>22} {:>10}", "name", "category", "mass kg", "size m (x y z)", "triangles");
+    let mut table = vm_engine::table::Table::new(["name", "category", "mass kg", "size m (x y z)", "triangles"]);
+    let mut records = Vec::new();
     for object in vm_engine::geom::objects::bundled_objects()? {
         let (lo, hi) = object.mesh.bounds();
         let size = hi - lo;
-        outln!(
-            "{:<16} {:<16} {:>8.3} {:>22} {:>10}",
-            object.name,
-            object.category,
-            object.mass,
+        table.row([
+            object.name.clone(),
+            object.category.clone(),
+            format!("{:.3}", object.mass),
             format!("{:.3} {:.3} {:.3}", size.x, size.y, size.z),
-            object.mesh.triangles.len()
-        );
+            object.mesh.triangles.len().to_string(),
+        ]);
+        records.push(serde_json::json!({
+            "name": object.name,
+            "category": object.category,
+            "mass_kg": object.mass,
+            "size_m": [size.x, size.y, size.z],
+            "triangles": object.mesh.triangles.len(),
+        }));
+    }
+    if json {
+        outln!("{}", serde_json::to_string_pretty(&records)?);
+    } else {
+        out!("{table}");
     }
     Ok(())
 }
@@ -1714,11 +1760,17 @@ fn run_eval_retarget(
     scaling: Option<f64>,
     temporal_weight: Option<f64>,
     gap_starts: u64,
+    json: Option<&std::path::Path>,
 ) -> anyhow::Result<()> {
     use vm_engine::retarget::eval;
     let (reports, gaps, scalings) = eval::evaluate_bundled(captures, scaling, temporal_weight, gap_starts)?;
-    for (name, scale) in scalings {
+    for (name, scale) in &scalings {
         outln!("{name}: scaling {scale:.3}");
+    }
+    if let Some(path) = json {
+        let scalings: std::collections::BTreeMap<&String, f64> = scalings.iter().map(|(n, s)| (n, *s)).collect();
+        let value = serde_json::json!({ "scalings": scalings, "reports": reports, "gaps": gaps });
+        vm_engine::io::write_atomically(path, serde_json::to_string_pretty(&value)?.as_bytes())?;
     }
     out!("{}", eval::format_reports(&reports));
     if gap_starts > 0 {
@@ -1922,6 +1974,7 @@ fn run_view(command: ViewCommand, choice: BackendChoice) -> anyhow::Result<()> {
             elevation,
             size,
             gif,
+            plot,
             every,
             output,
         } => {
@@ -1934,14 +1987,17 @@ fn run_view(command: ViewCommand, choice: BackendChoice) -> anyhow::Result<()> {
             let sim_hand = vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, points)?;
             let object = vm_engine::sim::SimObject::from_mesh(&mesh, mass, &record.object)?;
             let trial = vm_engine::sim::Trial { q, world_T_object: record.world_T_object() };
-            // Every GIF frame and each phase's end; the sheet takes the key frames.
-            let (result, frames) = vm_engine::sim::simulate_frames(
-                &sim_hand,
-                &object,
-                &trial,
-                &protocol,
-                if gif.is_some() { every } else { usize::MAX },
-            )?;
+            anyhow::ensure!(every >= 1, "--every {every}: must be at least 1");
+            // Every step for a chart, else every GIF frame; each phase's end for the sheet.
+            let record_every = if plot.is_some() {
+                1
+            } else if gif.is_some() {
+                every
+            } else {
+                usize::MAX
+            };
+            let (result, frames) =
+                vm_engine::sim::simulate_frames(&sim_hand, &object, &trial, &protocol, record_every)?;
             let camera =
                 azimuth.map(|azimuth_deg| view::View { azimuth_deg, elevation_deg: elevation, label: String::new() });
             let backend = Backend::select(choice)?.backend;
@@ -1965,8 +2021,22 @@ fn run_view(command: ViewCommand, choice: BackendChoice) -> anyhow::Result<()> {
                 1e3 * protocol.threshold
             );
             save(&view::contact_sheet(&captioned, 4, &title)?, &output)?;
+            if let Some(path) = &plot {
+                let chart = view::trial_chart(&frames, object.centre, &protocol, &title)?;
+                save(&chart, path)?;
+                outln!("wrote the object's path to {}", path.display());
+            }
             if let Some(path) = &gif {
-                let pictures = view::trial_pictures(&backend, &hand_file.model, &mesh, &frames, camera.as_ref(), size)?;
+                // Every `every`-th step and each phase's last.
+                let phase_ends: Vec<usize> = std::iter::once(protocol.squeeze.steps)
+                    .chain(protocol.pushes.iter().scan(protocol.squeeze.steps, |at, p| {
+                        *at += p.steps;
+                        Some(*at)
+                    }))
+                    .collect();
+                let shown: Vec<vm_engine::sim::TrialFrame> =
+                    frames.iter().filter(|f| f.step % every == 0 || phase_ends.contains(&f.step)).cloned().collect();
+                let pictures = view::trial_pictures(&backend, &hand_file.model, &mesh, &shown, camera.as_ref(), size)?;
                 let images: Vec<vm_engine::io::Image8> = pictures.into_iter().map(|(p, _)| p).collect();
                 let delay = (100.0 * protocol.dt * every as f64).round().clamp(2.0, 100.0) as u16;
                 vm_engine::io::write_gif(path, &images, delay)?;
@@ -2036,6 +2106,16 @@ fn run_view(command: ViewCommand, choice: BackendChoice) -> anyhow::Result<()> {
             };
             save(&image, &output)?;
             outln!("wrote {} -> {}", dir.display(), output.display());
+            Ok(())
+        }
+        ViewCommand::Joints { robot, trajectory, output } => {
+            let robot_trajectory = vm_engine::retarget::RobotTrajectory::read(&robot)?;
+            let segment =
+                trajectory.as_deref().map(vm_engine::recon::Trajectory::read).transpose()?.map(|t| (t.t1, t.t2));
+            let title = format!("{}: {} joints", robot.display(), robot_trajectory.robot);
+            let chart = view::joint_chart(&robot_trajectory.joint_names, &robot_trajectory.q, segment, &title)?;
+            save(&chart, &output)?;
+            outln!("wrote {} -> {}", title, output.display());
             Ok(())
         }
         ViewCommand::Capture { dir, every, columns, rgb, output } => {

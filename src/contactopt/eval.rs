@@ -219,25 +219,35 @@ pub fn eval_grasps(
 
 /// The Markdown table of `cases`: medians per damage and target source, then all.
 pub fn table(cases: &[GraspCase]) -> String {
-    let mut out = String::from(
-        "| damage | targets | grasps | median pen. mm before | after | max pen. mm before | after | contact gap mm before | after |\n|---|---|---|---|---|---|---|---|---|\n",
-    );
+    let mut table = crate::table::Table::new([
+        "damage",
+        "targets",
+        "grasps",
+        "median pen. mm before",
+        "after",
+        "max pen. mm before",
+        "after",
+        "contact gap mm before",
+        "after",
+    ]);
     let mut groups: Vec<(String, String)> = cases.iter().map(|c| (c.damage.clone(), c.targets.clone())).collect();
     groups.sort();
     groups.dedup();
     for (damage, targets) in groups {
         let group: Vec<&GraspCase> = cases.iter().filter(|c| c.damage == damage && c.targets == targets).collect();
         let m = |f: fn(&GraspCase) -> f64| median(group.iter().map(|c| f(c)).collect());
-        out.push_str(&format!(
-            "| {damage} | {targets} | {} | {:.2} | {:.2} | {:.1} | {:.1} | {:.2} | {:.2} |\n",
-            group.len(),
-            m(|c| c.penetration_before_mm),
-            m(|c| c.penetration_after_mm),
-            m(|c| c.max_penetration_before_mm),
-            m(|c| c.max_penetration_after_mm),
-            m(|c| c.gap_before_mm),
-            m(|c| c.gap_after_mm),
-        ));
+        table.row([
+            damage,
+            targets,
+            group.len().to_string(),
+            format!("{:.2}", m(|c| c.penetration_before_mm)),
+            format!("{:.2}", m(|c| c.penetration_after_mm)),
+            format!("{:.1}", m(|c| c.max_penetration_before_mm)),
+            format!("{:.1}", m(|c| c.max_penetration_after_mm)),
+            format!("{:.2}", m(|c| c.gap_before_mm)),
+            format!("{:.2}", m(|c| c.gap_after_mm)),
+        ]);
     }
-    out
+    table.legend("medians over the grasps of each group; pen.: penetration depth; after: once ContactOpt refined it");
+    table.to_string()
 }

@@ -159,26 +159,33 @@ pub fn evaluate_all(
 
 /// A Markdown table of `rows`.
 pub fn table(rows: &[TaskSceneRow]) -> String {
-    let yes = |b: bool| if b { "yes" } else { "no" };
-    let mut out = String::from(
-        "| scene | task | frames | truth | source | moved ±10 cm (+x −x +y −y) | measured on the source | target error | target scale |\n|---|---|---|---|---|---|---|---|---|\n",
-    );
+    let yes = |b: bool| (if b { "yes" } else { "no" }).to_string();
+    let mut table = crate::table::Table::new([
+        "scene",
+        "task",
+        "frames",
+        "truth",
+        "source",
+        "moved ±10 cm (+x −x +y −y)",
+        "measured on the source",
+        "target error mm",
+        "target scale %",
+    ]);
     for r in rows {
         let moved: Vec<&str> = r.moved_done.iter().map(|d| if *d { "done" } else { "not" }).collect();
-        out += &format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {:.1} mm | {:+.1} % |\n",
-            r.scene,
-            r.task,
-            r.frames,
+        table.row([
+            r.scene.clone(),
+            r.task.clone(),
+            r.frames.to_string(),
             yes(r.truth_done),
             yes(r.source_done),
             moved.join(" "),
             r.measured.join("; "),
-            1e3 * r.target_error,
-            100.0 * r.target_scale_error
-        );
+            format!("{:.1}", 1e3 * r.target_error),
+            format!("{:+.1}", 100.0 * r.target_scale_error),
+        ]);
     }
+    table.legend("truth, source: the task is done on the true and on the reconstructed source; moved: with the target moved 10 cm each way (a pass is done on the source and not when moved)");
     let passing = rows.iter().filter(|r| r.passes()).count();
-    out += &format!("\n{passing} of {} task scenes pass (done on the source, not with the target moved)\n", rows.len());
-    out
+    format!("{table}\n{passing} of {} task scenes pass (done on the source, not with the target moved)\n", rows.len())
 }

@@ -165,26 +165,25 @@ pub fn evaluate(
 
 /// A Markdown table of an evaluation, with the success count.
 pub fn table(evaluation: &Evaluation) -> String {
-    let mut out =
-        String::from("| # | object shift (mm) | target shift (mm) | done | measured |\n|---|---|---|---|---|\n");
+    let mut table =
+        crate::table::Table::new(["#", "object shift mm (x, y)", "target shift mm (x, y)", "done", "measured"]);
     let mm = |v: [f64; 3]| format!("{:+.0}, {:+.0}", 1e3 * v[0], 1e3 * v[1]);
     for (i, row) in evaluation.rows.iter().enumerate() {
-        out += &format!(
-            "| {i} | {} | {} | {} | {} |\n",
+        table.row([
+            i.to_string(),
             mm(row.object_shift),
             mm(row.target_shift),
-            if row.done { "yes" } else { "no" },
-            row.measured.join("; ")
-        );
+            (if row.done { "yes" } else { "no" }).to_string(),
+            row.measured.join("; "),
+        ]);
     }
-    out += &format!(
-        "\ndone in {} of {} placements ({} frames from source frame {}, {:.1} s, {:.1} s of it predicting)\n",
+    format!(
+        "{table}\ndone in {} of {} placements ({} frames from source frame {}, {:.1} s, {:.1} s of it predicting)\n",
         evaluation.successes(),
         evaluation.rows.len(),
         evaluation.frames,
         evaluation.start,
         evaluation.seconds[0],
         evaluation.seconds[1]
-    );
-    out
+    )
 }

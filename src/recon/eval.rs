@@ -115,55 +115,57 @@ pub fn eval_scenes(
         .collect()
 }
 
-/// The errors as a table, with medians over scenes.
+/// The errors as a table ([`crate::table`]), with medians over scenes and a legend.
 pub fn format_table(rows: &[ReconErrors]) -> String {
-    use std::fmt::Write;
-    let mut out = String::new();
-    let _ = writeln!(
-        out,
-        "{:<24} {:>6} {:>8} {:>8} {:>8} {:>10} {:>10} {:>9} {:>4} {:>4} {:>5}",
-        "scene", "wild", "scale%", "trans mm", "rot deg", "hand mm 0", "hand mm 1", "grav deg", "dt1", "dt2", "flag"
-    );
+    let mut table = crate::table::Table::new([
+        "scene",
+        "wild",
+        "scale %",
+        "trans mm",
+        "rot deg",
+        "hand mm 0",
+        "hand mm 1",
+        "grav deg",
+        "dt1",
+        "dt2",
+        "flag",
+    ]);
     for r in rows {
-        let _ = writeln!(
-            out,
-            "{:<24} {:>6} {:>8.2} {:>8.1} {:>8.2} {:>10.1} {:>10.1} {:>9} {:>4} {:>4} {:>5}",
-            r.scene,
-            if r.in_the_wild { "yes" } else { "no" },
-            100.0 * r.scale_error,
-            1e3 * r.translation_error,
-            r.rotation_error_deg,
-            1e3 * r.hand_depth_before,
-            1e3 * r.hand_depth_after,
+        table.row([
+            r.scene.clone(),
+            (if r.in_the_wild { "yes" } else { "no" }).to_string(),
+            format!("{:.2}", 100.0 * r.scale_error),
+            format!("{:.1}", 1e3 * r.translation_error),
+            format!("{:.2}", r.rotation_error_deg),
+            format!("{:.1}", 1e3 * r.hand_depth_before),
+            format!("{:.1}", 1e3 * r.hand_depth_after),
             r.gravity_error_deg.map_or("-".to_string(), |g| format!("{g:.2}")),
-            r.t1_error,
-            r.t2_error,
-            r.flagged_frames
-        );
+            r.t1_error.to_string(),
+            r.t2_error.to_string(),
+            r.flagged_frames.to_string(),
+        ]);
     }
     let m = |f: &dyn Fn(&ReconErrors) -> f64| median(rows.iter().map(f).collect());
     let gravity = median(rows.iter().filter_map(|r| r.gravity_error_deg).collect());
-    let _ = writeln!(
-        out,
-        "{:<24} {:>6} {:>8.2} {:>8.1} {:>8.2} {:>10.1} {:>10.1} {:>9} {:>4} {:>4}",
-        "median",
-        "",
-        100.0 * m(&|r| r.scale_error),
-        1e3 * m(&|r| r.translation_error),
-        m(&|r| r.rotation_error_deg),
-        1e3 * m(&|r| r.hand_depth_before),
-        1e3 * m(&|r| r.hand_depth_after),
+    table.row([
+        "**median**".to_string(),
+        "-".into(),
+        format!("{:.2}", 100.0 * m(&|r| r.scale_error)),
+        format!("{:.1}", 1e3 * m(&|r| r.translation_error)),
+        format!("{:.2}", m(&|r| r.rotation_error_deg)),
+        format!("{:.1}", 1e3 * m(&|r| r.hand_depth_before)),
+        format!("{:.1}", 1e3 * m(&|r| r.hand_depth_after)),
         if gravity.is_nan() { "-".to_string() } else { format!("{gravity:.2}") },
         frames(m(&|r| r.t1_error as f64)),
-        frames(m(&|r| r.t2_error as f64))
-    );
-    let _ = writeln!(
-        out,
-        "scale%, trans mm, rot deg: object scale, translation and rotation error; hand mm 0/1: hand depth \
+        frames(m(&|r| r.t2_error as f64)),
+        "-".into(),
+    ]);
+    table.legend(
+        "scale %, trans mm, rot deg: object scale, translation and rotation error; hand mm 0/1: hand depth \
          error before/after correction; grav deg: gravity direction error (in-the-wild captures); \
-         dt1, dt2: grasp segment start/end error, frames (signed: negative is early); flag: flagged frames"
+         dt1, dt2: grasp segment start/end error, frames (signed: negative is early); flag: flagged frames",
     );
-    out
+    table.to_string()
 }
 
 /// A median of whole frame counts: whole, or with its half.

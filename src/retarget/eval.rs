@@ -124,29 +124,28 @@ pub fn report(
 
 /// The reports as a table.
 pub fn format_reports(reports: &[RetargetReport]) -> String {
-    use std::fmt::Write;
-    let mut out = format!("{:<14} {:>7}", "hand", "frames");
-    for f in FINGERS {
-        let _ = write!(out, " {:>9}", format!("{f} mm"));
-    }
-    let _ = writeln!(out, " {:>9} {:>6} {:>10} {:>10} {:>6}", "wrist mm", "viol", "max jump", "p99 jump", "iters");
+    let mut headers = vec!["hand".to_string(), "frames".into()];
+    headers.extend(FINGERS.iter().map(|f| format!("{f} mm")));
+    headers.extend(["wrist mm", "viol", "max jump rad", "p99 jump rad", "iters"].map(String::from));
+    let mut table = crate::table::Table::new(headers);
     let mm = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.1}", 1e3 * v));
     for r in reports {
-        let _ = write!(out, "{:<14} {:>7}", r.hand, r.frames);
-        for e in r.finger_error {
-            let _ = write!(out, " {:>9}", mm(e));
-        }
-        let _ = writeln!(
-            out,
-            " {:>9} {:>6} {:>10.3} {:>10.3} {:>6.1}",
+        let mut cells = vec![r.hand.clone(), r.frames.to_string()];
+        cells.extend(r.finger_error.iter().map(|e| mm(*e)));
+        cells.extend([
             mm(r.wrist_error),
-            r.limit_violations,
-            r.max_joint_jump,
-            r.p99_joint_jump,
-            r.mean_iterations
-        );
+            r.limit_violations.to_string(),
+            format!("{:.3}", r.max_joint_jump),
+            format!("{:.3}", r.p99_joint_jump),
+            format!("{:.1}", r.mean_iterations),
+        ]);
+        table.row(cells);
     }
-    out
+    table.legend(
+        "FINGER mm, wrist mm: keypoint error; viol: frames with a joint past its limits; max, p99 jump: \
+         largest and 99th-percentile joint change between frames; iters: solver iterations per frame",
+    );
+    table.to_string()
 }
 
 /// A fast, varied human hand motion of `frames` frames at 30 fps, as a real hand moves: key
@@ -358,26 +357,30 @@ pub fn optimality_gap(
 
 /// The gap reports as a Markdown table (millimetres).
 pub fn format_gaps(reports: &[GapReport]) -> String {
-    use std::fmt::Write;
-    let mut out = String::from(
-        "| hand | objective | frames | median residual mm | gap median mm | gap p95 mm | frames > 1 mm worse | frames/s |\n|---|---|---|---|---|---|---|---|\n",
-    );
+    let mut table = crate::table::Table::new([
+        "hand",
+        "objective",
+        "frames",
+        "median residual mm",
+        "gap median mm",
+        "gap p95 mm",
+        "frames > 1 mm worse",
+        "frames/s",
+    ]);
     for r in reports {
-        let _ = writeln!(
-            out,
-            "| {} | {} | {} | {:.2} | {:.3} | {:.3} | {} | {:.0} |",
-            r.hand,
-            r.mode,
-            r.frames,
-            1e3 * r.median_residual,
-            1e3 * r.median,
-            1e3 * r.p95,
-            r.worse_than_1mm,
-            r.frames_per_second
-        );
+        table.row([
+            r.hand.clone(),
+            r.mode.clone(),
+            r.frames.to_string(),
+            format!("{:.2}", 1e3 * r.median_residual),
+            format!("{:.3}", 1e3 * r.median),
+            format!("{:.3}", 1e3 * r.p95),
+            r.worse_than_1mm.to_string(),
+            format!("{:.0}", r.frames_per_second),
+        ]);
     }
-    out.push_str("gap: the sequence's objective against the best of many cold starts on the same frame, as an equivalent RMS residual (positive: the sequence is worse)\n");
-    out
+    table.legend("gap: the sequence's objective against the best of many cold starts on the same frame, as an equivalent RMS residual (positive: the sequence is worse)");
+    table.to_string()
 }
 
 /// What `vm-engine eval retarget` measures: every bundled hand's [`report`] on 8 smooth synthetic

@@ -380,25 +380,20 @@ pub fn evaluate_chain(
 /// The Markdown table of `report`: per object category its videos and the success rate of each
 /// variant, then the overall rates and the chain's seconds per video.
 pub fn table(report: &ChainReport) -> String {
-    let mut out = format!("{} on {}: success % per variant\n\n| object | videos |", report.protocol, report.hand);
-    for v in VARIANTS {
-        out.push_str(&format!(" {v} |"));
-    }
-    out.push_str(&format!("\n|---|---|{}\n", "---|".repeat(VARIANTS.len())));
+    let mut headers = vec!["object".to_string(), "videos".into()];
+    headers.extend(VARIANTS.iter().map(|v| format!("{v} %")));
+    let mut table = crate::table::Table::new(headers);
     for row in &report.rows {
-        out.push_str(&format!("| {} | {} |", row.object, row.trials));
-        for v in VARIANTS {
-            out.push_str(&format!(" {:.0} |", 100.0 * row.rates[v]));
-        }
-        out.push('\n');
+        let mut cells = vec![row.object.clone(), row.trials.to_string()];
+        cells.extend(VARIANTS.iter().map(|v| format!("{:.0}", 100.0 * row.rates[*v])));
+        table.row(cells);
     }
-    out.push_str(&format!("| **overall** | {} |", report.videos.len()));
-    for v in VARIANTS {
-        out.push_str(&format!(" **{:.1}** |", 100.0 * report.overall[v]));
-    }
-    out.push_str(&format!(
-        "\n\nchain (reconstruct → grasp, synth excluded): {:.1} s per video\n",
-        report.seconds_per_video
-    ));
-    out
+    let mut overall = vec!["**overall**".to_string(), report.videos.len().to_string()];
+    overall.extend(VARIANTS.iter().map(|v| format!("**{:.1}**", 100.0 * report.overall[*v])));
+    table.row(overall);
+    table.legend("VARIANT %: share of the videos whose grasp of that variant held");
+    format!(
+        "{} on {}: success % per variant\n\n{table}\nchain (reconstruct → grasp, synth excluded): {:.1} s per video\n",
+        report.protocol, report.hand, report.seconds_per_video
+    )
 }

@@ -162,27 +162,26 @@ pub fn table(rates: &[ObjectRate]) -> String {
     let mut labels: Vec<&String> = rates.iter().flat_map(|r| r.by_label.keys()).collect();
     labels.sort();
     labels.dedup();
-    let mut out = String::from("| object | trials | success % | start too deep | median start depth mm |");
-    for label in &labels {
-        out.push_str(&format!(" {label} |"));
-    }
-    out.push_str(&format!("\n|---|---|---|---|---|{}\n", "---|".repeat(labels.len())));
+    let mut headers: Vec<String> =
+        ["object", "trials", "success %", "start too deep", "median start depth mm"].map(String::from).to_vec();
+    headers.extend(labels.iter().map(|l| l.to_string()));
+    let mut table = crate::table::Table::new(headers);
     for r in rates {
-        out.push_str(&format!(
-            "| {} | {} | {:.1} | {} | {:.1} |",
-            r.object,
-            r.trials,
-            100.0 * r.rate,
-            r.start_too_deep,
-            1e3 * r.median_start_penetration
-        ));
-        for label in &labels {
-            match r.by_label.get(*label) {
-                Some((n, s)) => out.push_str(&format!(" {s}/{n} |")),
-                None => out.push_str(" - |"),
-            }
-        }
-        out.push('\n');
+        let mut cells = vec![
+            r.object.clone(),
+            r.trials.to_string(),
+            format!("{:.1}", 100.0 * r.rate),
+            r.start_too_deep.to_string(),
+            format!("{:.1}", 1e3 * r.median_start_penetration),
+        ];
+        cells.extend(labels.iter().map(|label| match r.by_label.get(*label) {
+            Some((n, s)) => format!("{s}/{n}"),
+            None => "-".into(),
+        }));
+        table.row(cells);
     }
-    out
+    if !labels.is_empty() {
+        table.legend("label columns: trials held / trials with that label");
+    }
+    table.to_string()
 }

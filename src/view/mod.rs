@@ -8,6 +8,7 @@
 //! reader sees at a glance where a grasp touches and where it penetrates.
 
 pub mod draw;
+pub mod plot;
 pub mod text;
 
 use std::path::Path;
@@ -246,6 +247,66 @@ pub fn trial_key_frames<'f>(
         keys.push((last, caption));
     }
     keys
+}
+
+/// The object's path in a trial as a chart: how far its centre of mass (`centre`, mesh frame) is
+/// from where the squeeze left it, mm, per control step, with the protocol's threshold and its
+/// phases marked. `frames` should hold every step ([`crate::sim::simulate_frames`] with
+/// `every = 1`).
+pub fn trial_chart(frames: &[TrialFrame], centre: DVec3, protocol: &Protocol, title: &str) -> Result<Image8> {
+    let squeeze_end = protocol.squeeze.steps;
+    let position = |f: &TrialFrame| f.world_T_object.transform_point3(centre);
+    let reference = frames
+        .iter()
+        .find(|f| f.step == squeeze_end)
+        .or(frames.last())
+        .map(position)
+        .ok_or_else(|| Error::Empty { what: "trial frames".into() })?;
+    let path = plot::Series {
+        name: "object".into(),
+        points: frames.iter().map(|f| (f.step as f64, 1e3 * position(f).distance(reference))).collect(),
+    };
+    let last = frames.last().map_or(0, |f| f.step) as f64;
+    let threshold = plot::Series {
+        name: format!("threshold {:.0} mm", 1e3 * protocol.threshold),
+        points: vec![(0.0, 1e3 * protocol.threshold), (last, 1e3 * protocol.threshold)],
+    };
+    let mut marks = Vec::new();
+    let mut at = squeeze_end;
+    if squeeze_end > 0 {
+        marks.push((0.0, "squeeze".to_string()));
+    }
+    for push in &protocol.pushes {
+        marks.push((at as f64, direction_name(push.direction)));
+        at += push.steps;
+    }
+    plot::line_chart(title, "control step", "mm from the squeezed pose", &[path, threshold], &marks, (720, 320))
+}
+
+/// A retargeted hand's finger joints over the frames (the floating wrist left out), with the
+/// grasp segment marked when `segment` is given. `joint_names` name the columns of `q`.
+pub fn joint_chart(
+    joint_names: &[String],
+    q: &[Option<Vec<f64>>],
+    segment: Option<(usize, usize)>,
+    title: &str,
+) -> Result<Image8> {
+    let series: Vec<plot::Series> = joint_names
+        .iter()
+        .enumerate()
+        .filter(|(_, name)| !name.starts_with("wrist_"))
+        .map(|(j, name)| plot::Series {
+            name: name.clone(),
+            points: q
+                .iter()
+                .enumerate()
+                .map(|(f, row)| (f as f64, row.as_ref().and_then(|r| r.get(j)).copied().unwrap_or(f64::NAN)))
+                .collect(),
+        })
+        .collect();
+    let marks: Vec<(f64, String)> =
+        segment.map(|(t1, t2)| vec![(t1 as f64, "t1".into()), (t2 as f64, "t2".into())]).unwrap_or_default();
+    plot::line_chart(title, "frame", "joint value (rad or m)", &series, &marks, (820, 380))
 }
 
 /// `+x`, `-z`, … for an axis direction; the vector otherwise.

@@ -12,7 +12,7 @@ use ab_glyph::{Font, FontRef, PxScale, ScaleFont, point};
 
 use crate::io::Image8;
 
-static FONT_BYTES: &[u8] = include_bytes!("../../datasets/fonts/DejaVuSansMono.ttf");
+pub(super) static FONT_BYTES: &[u8] = include_bytes!("../../datasets/fonts/DejaVuSansMono.ttf");
 
 /// The parsed font; `None` only if the bundled file were corrupt (then captions are left out
 /// rather than failing a picture).
