@@ -107,3 +107,48 @@ fn the_import_reader_finds_grouped_and_nested_paths() {
     let found: Vec<(usize, String)> = imports(text);
     assert_eq!(found, vec![(1, "geom".into()), (1, "robot".into()), (2, "sim".into())]);
 }
+
+/// Library code (everything in `src/` but `main.rs` and test modules) stops on bad input with an
+/// error, never a panic: no `.unwrap()`, no `todo!` / `unimplemented!` / `dbg!`; an `.expect`
+/// states, in a literal message, the invariant that makes it impossible to fail (a value built a
+/// line earlier, a list checked not to be empty), never a property of user data. Read from the
+/// sources, so a new `.unwrap()` fails here with its file and line.
+#[test]
+fn library_code_has_no_unwrap_and_every_expect_states_its_invariant() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut files = Vec::new();
+    rust_files(&src, &mut files);
+    let mut wrong = Vec::new();
+    let mut expects = 0;
+    for file in &files {
+        let relative = file.strip_prefix(&src).unwrap();
+        if relative == Path::new("main.rs") || relative.file_name().is_some_and(|n| n == "tests.rs") {
+            continue;
+        }
+        let text = std::fs::read_to_string(file).unwrap();
+        // A file's test module comes last (the house style); everything after it is test code.
+        let library = text.split("#[cfg(test)]").next().unwrap_or("");
+        for (n, line) in library.lines().enumerate() {
+            let code = line.split("//").next().unwrap_or("");
+            for banned in [".unwrap()", "todo!(", "unimplemented!(", "dbg!(", "unwrap_unchecked("] {
+                if code.contains(banned) {
+                    wrong.push(format!("{}:{}: {banned} in library code: {}", relative.display(), n + 1, line.trim()));
+                }
+            }
+            for (at, _) in code.match_indices(".expect(") {
+                expects += 1;
+                let message = code[at + ".expect(".len()..].trim_start();
+                if !message.starts_with('"') || message.starts_with("\"\"") {
+                    wrong.push(format!(
+                        "{}:{}: .expect without a literal message naming its invariant: {}",
+                        relative.display(),
+                        n + 1,
+                        line.trim()
+                    ));
+                }
+            }
+        }
+    }
+    assert!(expects > 0, "the scan found no .expect at all: is it reading the sources?");
+    assert!(wrong.is_empty(), "{}", wrong.join("\n"));
+}

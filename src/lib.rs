@@ -70,6 +70,9 @@
 #![warn(missing_docs)]
 #![deny(unused_must_use)]
 #![forbid(unsafe_op_in_unsafe_fn)]
+// Library code returns errors on bad input, never panics on it (kernels-tests/layers.rs checks the
+// same without clippy).
+#![cfg_attr(not(test), deny(clippy::unwrap_used))]
 // Frame names follow the house convention `obj_T_world` (maps world coordinates to the object frame).
 #![allow(non_snake_case)]
 

@@ -288,4 +288,51 @@ mod tests {
         }
         assert!(values[0] >= values[1] && values[1] >= values[2]);
     }
+
+    /// Random symmetric matrices of every size the engine uses (3 for covariances, 4 for Horn's
+    /// rotation fit) and larger, with repeated eigenvalues among them: `A v = λ v` for every
+    /// pair, the vectors orthonormal, the values sorted and summing to the trace.
+    #[test]
+    fn symmetric_eigen_residuals_vanish_on_random_matrices() {
+        let mut rng = crate::rng::Rng::new(17);
+        for n in 1..=8usize {
+            for trial in 0..40 {
+                // Q diag(λ) Qᵀ with a random orthonormal Q (Gram–Schmidt) and, every other trial,
+                // a repeated eigenvalue.
+                let mut q: Vec<Vec<f64>> = Vec::new();
+                while q.len() < n {
+                    let mut v: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
+                    for u in &q {
+                        let d: f64 = v.iter().zip(u).map(|(a, b)| a * b).sum();
+                        v.iter_mut().zip(u).for_each(|(a, b)| *a -= d * b);
+                    }
+                    let norm = v.iter().map(|a| a * a).sum::<f64>().sqrt();
+                    if norm > 1e-6 {
+                        q.push(v.into_iter().map(|a| a / norm).collect());
+                    }
+                }
+                let mut lambda: Vec<f64> = (0..n).map(|_| 5.0 * rng.normal()).collect();
+                if trial % 2 == 1 && n > 1 {
+                    lambda[1] = lambda[0];
+                }
+                let a: Vec<f64> =
+                    (0..n * n).map(|e| (0..n).map(|k| lambda[k] * q[k][e / n] * q[k][e % n]).sum()).collect();
+                let (values, vectors) = symmetric_eigen(&a, n);
+                let scale = 1e-10 * (1.0 + lambda.iter().map(|l| l.abs()).fold(0.0, f64::max));
+                for k in 0..n {
+                    for i in 0..n {
+                        let av: f64 = (0..n).map(|j| a[i * n + j] * vectors[j * n + k]).sum();
+                        assert!((av - values[k] * vectors[i * n + k]).abs() < scale, "n {n} trial {trial}: residual");
+                    }
+                    for l in 0..n {
+                        let dot: f64 = (0..n).map(|r| vectors[r * n + k] * vectors[r * n + l]).sum();
+                        assert!((dot - f64::from(k == l)).abs() < 1e-9, "n {n} trial {trial}: not orthonormal");
+                    }
+                }
+                assert!(values.windows(2).all(|w| w[0] >= w[1]), "sorted: {values:?}");
+                let trace: f64 = (0..n).map(|i| a[i * n + i]).sum();
+                assert!((values.iter().sum::<f64>() - trace).abs() < scale * n as f64);
+            }
+        }
+    }
 }

@@ -158,3 +158,66 @@ pub fn rotation_from_rpy(rpy: [f64; 3]) -> DQuat {
 pub fn pose_from_xyz_rpy(xyz: [f64; 3], rpy: [f64; 3]) -> DAffine3 {
     DAffine3::from_rotation_translation(rotation_from_rpy(rpy), DVec3::from_array(xyz))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+
+    fn random_rotation(rng: &mut Rng) -> DQuat {
+        DQuat::from_xyzw(rng.normal(), rng.normal(), rng.normal(), rng.normal()).normalize()
+    }
+
+    /// On random point sets and motions: exact correspondences give the motion back; with noise
+    /// no small turn or shift of the fit lowers the squared error (it is the least-squares
+    /// optimum); the fit is always a proper rotation.
+    #[test]
+    fn rigid_fit_is_the_least_squares_motion_on_random_sets() {
+        let mut rng = Rng::new(23);
+        for trial in 0..200 {
+            let n = 3 + trial % 40;
+            let a: Vec<DVec3> = (0..n).map(|_| DVec3::new(rng.normal(), rng.normal(), rng.normal()) * 0.1).collect();
+            let motion = DAffine3::from_rotation_translation(
+                random_rotation(&mut rng),
+                DVec3::new(rng.normal(), rng.normal(), rng.normal()),
+            );
+            let exact: Vec<DVec3> = a.iter().map(|p| motion.transform_point3(*p)).collect();
+            assert!(rigid_fit(&a, &exact).abs_diff_eq(motion, 1e-8), "trial {trial}: exact motion not recovered");
+            let noisy: Vec<DVec3> =
+                exact.iter().map(|p| *p + DVec3::new(rng.normal(), rng.normal(), rng.normal()) * 0.01).collect();
+            let fit = rigid_fit(&a, &noisy);
+            assert!((fit.matrix3.determinant() - 1.0).abs() < 1e-9, "trial {trial}: not a rotation");
+            let error = |t: &DAffine3| {
+                a.iter().zip(&noisy).map(|(p, q)| t.transform_point3(*p).distance_squared(*q)).sum::<f64>()
+            };
+            let best = error(&fit);
+            for _ in 0..10 {
+                let nudge = DAffine3::from_rotation_translation(
+                    DQuat::from_scaled_axis(DVec3::new(rng.normal(), rng.normal(), rng.normal()) * 1e-3),
+                    DVec3::new(rng.normal(), rng.normal(), rng.normal()) * 1e-4,
+                );
+                assert!(error(&(nudge * fit)) >= best - 1e-12, "trial {trial}: a nudge improved the fit");
+            }
+        }
+    }
+
+    #[test]
+    fn pose_rows_round_trip_and_rotations_compose() {
+        let mut rng = Rng::new(5);
+        for _ in 0..100 {
+            let pose = DAffine3::from_rotation_translation(
+                random_rotation(&mut rng),
+                DVec3::new(rng.normal(), rng.normal(), rng.normal()),
+            );
+            assert!(pose_from_rows(&pose_rows(&pose)).abs_diff_eq(pose, 1e-12));
+            assert!(rigid_problem(&pose_rows(&pose), 1e-6).is_none());
+            // A turn by a known angle about a random axis reads as that angle, from either side.
+            let a = random_rotation(&mut rng);
+            let theta = std::f64::consts::PI * rng.next_f64();
+            let axis = DVec3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+            let turned = a * DQuat::from_axis_angle(axis, theta);
+            assert!((rotation_angle_between(turned, a) - theta).abs() < 1e-6, "{theta}");
+            assert!((rotation_angle_between(-turned, a) - theta).abs() < 1e-6, "q and -q are one rotation");
+        }
+    }
+}
