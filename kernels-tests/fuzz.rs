@@ -459,3 +459,160 @@ fn fuzz_captures() {
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
+
+/// Base64 (standard alphabet, padded) for the glTF seed's data URI.
+fn base64(bytes: &[u8]) -> String {
+    const ALPHABET: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    let mut out = String::new();
+    for chunk in bytes.chunks(3) {
+        let b = [chunk[0], *chunk.get(1).unwrap_or(&0), *chunk.get(2).unwrap_or(&0)];
+        let n = (u32::from(b[0]) << 16) | (u32::from(b[1]) << 8) | u32::from(b[2]);
+        for k in 0..4 {
+            if k <= chunk.len() {
+                out.push(ALPHABET[((n >> (18 - 6 * k)) & 63) as usize] as char);
+            } else {
+                out.push('=');
+            }
+        }
+    }
+    out
+}
+
+/// A cube as glTF: the JSON with its buffer embedded as a data URI, and the same as a binary GLB.
+fn gltf_seeds() -> (Vec<u8>, Vec<u8>) {
+    let cube = vm_engine::geom::TriMesh::cuboid(glam::Vec3::splat(0.05));
+    let mut buffer: Vec<u8> = cube.vertices.iter().flat_map(|v| v.to_array()).flat_map(f32::to_le_bytes).collect();
+    let positions = buffer.len();
+    buffer.extend(cube.triangles.iter().flatten().flat_map(|&i| (i as u16).to_le_bytes()));
+    let indices = buffer.len() - positions;
+    while buffer.len() % 4 != 0 {
+        buffer.push(0);
+    }
+    let json = |uri: Option<String>| {
+        let uri = uri.map(|u| format!(r#""uri": "{u}", "#)).unwrap_or_default();
+        format!(
+            r#"{{"asset": {{"version": "2.0"}}, "scene": 0, "scenes": [{{"nodes": [0]}}],
+  "nodes": [{{"mesh": 0, "translation": [0.1, 0, 0], "scale": [1, 2, 1]}}],
+  "meshes": [{{"primitives": [{{"attributes": {{"POSITION": 0}}, "indices": 1}}]}}],
+  "buffers": [{{{uri}"byteLength": {}}}],
+  "bufferViews": [{{"buffer": 0, "byteOffset": 0, "byteLength": {positions}}}, {{"buffer": 0, "byteOffset": {positions}, "byteLength": {indices}}}],
+  "accessors": [{{"bufferView": 0, "componentType": 5126, "count": {}, "type": "VEC3", "min": [-0.025, -0.025, -0.025], "max": [0.025, 0.025, 0.025]}},
+                {{"bufferView": 1, "componentType": 5123, "count": {}, "type": "SCALAR"}}]}}"#,
+            buffer.len(),
+            cube.vertices.len(),
+            3 * cube.triangles.len()
+        )
+    };
+    let embedded = json(Some(format!("data:application/octet-stream;base64,{}", base64(&buffer))));
+    let mut chunk = json(None).into_bytes();
+    while chunk.len() % 4 != 0 {
+        chunk.push(b' ');
+    }
+    let mut glb = Vec::new();
+    glb.extend(b"glTF");
+    glb.extend(2u32.to_le_bytes());
+    glb.extend(((12 + 8 + chunk.len() + 8 + buffer.len()) as u32).to_le_bytes());
+    glb.extend((chunk.len() as u32).to_le_bytes());
+    glb.extend(b"JSON");
+    glb.extend(&chunk);
+    glb.extend((buffer.len() as u32).to_le_bytes());
+    glb.extend(b"BIN\0");
+    glb.extend(&buffer);
+    (embedded.into_bytes(), glb)
+}
+
+#[test]
+fn fuzz_gltf() {
+    use vm_engine::geom::TriMesh;
+    let (gltf, glb) = gltf_seeds();
+    // The seeds themselves load: the cube, 2× tall, 10 cm along x.
+    let dir = work("gltf-seed");
+    std::fs::create_dir_all(&dir).unwrap();
+    for (name, bytes) in [("cube.gltf", &gltf), ("cube.glb", &glb)] {
+        std::fs::write(dir.join(name), bytes).unwrap();
+        let mesh = TriMesh::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let (lo, hi) = mesh.bounds();
+        assert!((hi.y - lo.y - 0.1).abs() < 1e-6 && (lo.x - 0.075).abs() < 1e-6, "{name}: {lo} {hi}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    for (name, seed, file) in [("gltf", gltf, "m.gltf"), ("glb", glb, "m.glb")] {
+        fuzz(
+            name,
+            &[seed],
+            file,
+            &work(name),
+            Box::new(|path| {
+                if let Ok(mesh) = TriMesh::load(path) {
+                    let _ = vm_engine::sim::SimObject::from_mesh(&mesh, None, "fuzzed");
+                }
+            }),
+        );
+    }
+}
+
+/// A trajectory folder as `reconstruct` writes it (the truth of a small synthetic capture), with
+/// its `trajectory.json` mutated; reading it and using its poses and hand must not panic.
+#[test]
+fn fuzz_trajectory_json() {
+    use vm_engine::recon::Trajectory;
+    let capture = work("trajectory-capture");
+    let _ = small_capture("can_grasp", &capture);
+    let truth = vm_engine::recon::eval::truth_trajectory(&capture).unwrap();
+    let dir = work("trajectory");
+    truth.write(&dir).unwrap();
+    let seed = read(&dir.join("trajectory.json"));
+    let _ = std::fs::remove_dir_all(&capture);
+    fuzz(
+        "trajectory_json",
+        &[seed],
+        "trajectory.json",
+        &dir,
+        Box::new(|path| {
+            if let Ok(trajectory) = Trajectory::read(path.parent().unwrap()) {
+                let _ = trajectory.human();
+                for f in [0, trajectory.t1, trajectory.t2, trajectory.frames.saturating_sub(1)] {
+                    if f < trajectory.frames {
+                        let _ = trajectory.object_pose(f);
+                    }
+                }
+                let _ = trajectory.grasp_segment().count();
+            }
+        }),
+    );
+}
+
+/// A DP3 zarr dataset as DemoGen writes it, with its `point_cloud` array's metadata or first chunk
+/// mutated; reading it must not panic.
+#[test]
+fn fuzz_zarr() {
+    use vm_engine::demogen::zarr::{Dp3Shape, Dp3Writer, read_dp3};
+    let make = |dir: &Path| {
+        let _ = std::fs::remove_dir_all(dir);
+        std::fs::create_dir_all(dir).unwrap();
+        let shape = Dp3Shape { zstd_level: 3, frames: 6, points: 8, state: 4, action: 4 };
+        let mut writer = Dp3Writer::create(dir, shape).unwrap();
+        let values = |n: usize| (0..n).map(|k| (k as f32 * 0.37).sin()).collect::<Vec<f32>>();
+        for _ in 0..2 {
+            writer.push_episode(&values(3 * 8 * 3), &values(3 * 4), &values(3 * 4)).unwrap();
+        }
+        writer.finish().unwrap();
+    };
+    for (name, file) in [("zarr_metadata", ".zarray"), ("zarr_chunk", "0.0.0")] {
+        let dir = work(name);
+        make(&dir);
+        let array = dir.join("data/point_cloud");
+        let seed_path = array.join(file);
+        assert!(seed_path.is_file(), "{} (the layout the writer uses)", seed_path.display());
+        assert_eq!(read_dp3(&dir).unwrap().episode_ends, vec![3, 6]);
+        fuzz(
+            name,
+            &[read(&seed_path)],
+            file,
+            &array,
+            Box::new(|path| {
+                let _ = read_dp3(path.parent().unwrap().parent().unwrap().parent().unwrap());
+            }),
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
