@@ -419,3 +419,26 @@ fn cli_view_grasp_and_trial_pictures() {
     assert!(!ok && stderr.contains("grasp 5") && stderr.contains("has 2 grasps"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `eval recon` run again into the same work folder keeps the scenes it finished (nothing redone)
+/// and prints the same table.
+#[test]
+fn cli_eval_recon_resumes_what_it_finished() {
+    let dir = std::env::temp_dir().join(format!("vm-engine-cli-resume-{}", std::process::id()));
+    let work = dir.join("work");
+    let args = ["eval", "recon", "can_grasp", "--work", work.to_str().unwrap()];
+    let (ok, first, stderr) = vm_engine(&args);
+    assert!(ok && first.contains("can_grasp"), "{first}{stderr}");
+    assert!(!stderr.contains("kept"), "nothing to keep on a first run: {stderr}");
+    let modified = |file: &str| std::fs::metadata(work.join("can_grasp").join(file)).unwrap().modified().unwrap();
+    let before = (modified("capture.toml"), modified("eval_recon.json"));
+    let (ok, second, stderr) = vm_engine(&args);
+    assert!(ok && stderr.contains("1 of 1 scenes kept"), "{stderr}");
+    assert_eq!(first, second, "the kept scene reads the same");
+    assert_eq!(
+        before,
+        (modified("capture.toml"), modified("eval_recon.json")),
+        "kept, not synthesized or evaluated again"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

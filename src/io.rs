@@ -160,6 +160,51 @@ pub struct Image8 {
     pub data: Vec<u8>,
 }
 
+/// What makes a stored result reusable by [`resume`]: the running build (the executable's size
+/// and modification time, so a rebuilt engine never reuses an older build's results) and the
+/// inputs that made it. `None` where the executable cannot be inspected (then nothing is reused).
+fn resume_key(inputs: &serde_json::Value) -> Option<serde_json::Value> {
+    let exe = std::env::current_exe().ok()?;
+    let meta = std::fs::metadata(exe).ok()?;
+    let modified = meta.modified().ok()?.duration_since(std::time::UNIX_EPOCH).ok()?.as_nanos();
+    Some(serde_json::json!({
+        "build": { "version": env!("CARGO_PKG_VERSION"), "bytes": meta.len(), "modified_ns": modified.to_string() },
+        "inputs": inputs,
+    }))
+}
+
+/// The result of one unit of a long evaluation (a scene, a video), kept at `path` so that a run
+/// stopped part way and started again redoes only the units it had not finished: the value
+/// stored there if it was made by this build from the same `inputs`, else `compute()`'s, then
+/// stored (atomically, so an interrupted unit leaves nothing). Returns the value and whether it
+/// was reused. A stored file that is unreadable or from other inputs is recomputed and replaced.
+pub fn resume<T: serde::Serialize + serde::de::DeserializeOwned>(
+    path: &Path,
+    inputs: &serde_json::Value,
+    compute: impl FnOnce() -> Result<T>,
+) -> Result<(T, bool)> {
+    #[derive(serde::Deserialize)]
+    struct Stored<T> {
+        key: serde_json::Value,
+        value: T,
+    }
+    let key = resume_key(inputs);
+    if let Some(key) = &key
+        && let Ok(text) = std::fs::read_to_string(path)
+        && let Ok(stored) = serde_json::from_str::<Stored<T>>(&text)
+        && &stored.key == key
+    {
+        return Ok((stored.value, true));
+    }
+    let value = compute()?;
+    if let Some(key) = key {
+        let text = serde_json::to_string_pretty(&serde_json::json!({ "key": key, "value": &value }))
+            .map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })?;
+        write_atomically(path, text.as_bytes())?;
+    }
+    Ok((value, false))
+}
+
 /// Writes RGB `frames` (all one size) as a looping animated GIF, each shown `delay_cs`
 /// hundredths of a second, atomically. Colours are quantised per frame (NeuQuant), which suits
 /// flat-shaded pictures. Errors: no frames, frames of different sizes or not RGB, a picture wider
@@ -409,6 +454,33 @@ pub fn write_obj(path: &Path, mesh: &crate::geom::TriMesh) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn resume_keeps_a_result_made_from_the_same_inputs_only() {
+        let dir = std::env::temp_dir().join(format!("vm-engine-resume-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("unit.json");
+        let calls = std::cell::Cell::new(0);
+        let compute = |v: f64| {
+            calls.set(calls.get() + 1);
+            Ok(vec![v, f64::from(calls.get())])
+        };
+        let inputs = serde_json::json!({ "scene": "mug", "seed": 3 });
+        let (first, kept) = resume(&path, &inputs, || compute(1.5)).unwrap();
+        assert!(!kept && calls.get() == 1);
+        let (again, kept) = resume(&path, &inputs, || compute(9.0)).unwrap();
+        assert!(kept && again == first && calls.get() == 1, "same inputs: kept, not recomputed");
+        let other = serde_json::json!({ "scene": "mug", "seed": 4 });
+        let (changed, kept) = resume(&path, &other, || compute(2.0)).unwrap();
+        assert!(!kept && changed[0] == 2.0 && calls.get() == 2, "other inputs: recomputed");
+        std::fs::write(&path, "{ not json").unwrap();
+        let (_, kept) = resume(&path, &other, || compute(2.0)).unwrap();
+        assert!(!kept && calls.get() == 3, "an unreadable record is recomputed");
+        let failed: Result<(Vec<f64>, bool)> =
+            resume(&dir.join("failed.json"), &inputs, || Err(Error::Empty { what: "nothing".into() }));
+        assert!(failed.is_err() && !dir.join("failed.json").exists(), "a failed unit leaves no record");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn npy_and_png_round_trip() {

@@ -992,7 +992,14 @@ fn main() -> anyhow::Result<()> {
             let backend = Backend::select(choice)?.backend;
             let scenes = vm_engine::synth::Scene::find_each(&scenes, vm_engine::synth::Scene::bundled)?;
             let options = vm_engine::recon::ReconOptions::load(options.as_deref())?;
-            let rows = vm_engine::recon::eval::eval_scenes(&backend, &scenes, &work, &options)?;
+            let (rows, reused) = vm_engine::recon::eval::eval_scenes(&backend, &scenes, &work, &options)?;
+            if reused > 0 {
+                eprintln!(
+                    "{reused} of {} scenes kept from an earlier run of this build in {}",
+                    rows.len(),
+                    work.display()
+                );
+            }
             out!("{}", vm_engine::recon::eval::format_table(&rows));
             if let Some(path) = json {
                 vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&rows)?.as_bytes())?;

@@ -19,7 +19,7 @@ use crate::synth::{CaptureTruth, Scene};
 pub const TARGET_SHIFTS: [[f64; 2]; 4] = [[0.1, 0.0], [-0.1, 0.0], [0.0, 0.1], [0.0, -0.1]];
 
 /// One task scene through the chain.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct TaskSceneRow {
     /// Scene name.
     pub scene: String,
@@ -139,7 +139,8 @@ fn target_errors(truth: &CaptureTruth, trajectory: &crate::recon::Trajectory) ->
 }
 
 /// Every scene of `scenes` through [`evaluate`]; `progress(row)` after each. The first error
-/// stops the run.
+/// stops the run. A scene evaluated before into `work` by this build with the same inputs is
+/// kept ([`crate::io::resume`]), so a stopped run finishes the rest.
 pub fn evaluate_all(
     backend: &Backend,
     scenes: &[Scene],
@@ -150,7 +151,16 @@ pub fn evaluate_all(
     scenes
         .iter()
         .map(|scene| {
-            let row = evaluate(backend, scene, hand, work, &SourceOptions::default())?;
+            // A scene finished before by this build with the same inputs is kept (`task_row.json`).
+            let options = SourceOptions::default();
+            let inputs = serde_json::json!({
+                "scene": scene,
+                "hand": hand,
+                "options": format!("{options:?}"),
+                "backend": backend.adapter_name(),
+            });
+            let record = work.join(&scene.name).join("task_row.json");
+            let (row, _) = crate::io::resume(&record, &inputs, || evaluate(backend, scene, hand, work, &options))?;
             progress(&row);
             Ok(row)
         })

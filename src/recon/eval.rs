@@ -20,7 +20,7 @@ use crate::linalg::median;
 use crate::synth::{CaptureTruth, Scene, synthesize};
 
 /// Errors of one reconstructed capture (medians over frames).
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct ReconErrors {
     /// Scene name.
     pub scene: String,
@@ -93,26 +93,40 @@ pub fn eval_capture(backend: &Backend, dir: &Path, options: &ReconOptions) -> Re
     })
 }
 
-/// Synthesizes every scene into `work/NAME` and evaluates its reconstruction.
+/// The file in a scene's work folder that keeps its evaluation for [`crate::io::resume`].
+pub const EVAL_RECORD: &str = "eval_recon.json";
+
+/// Synthesizes every scene into `work/NAME` and evaluates its reconstruction. A scene evaluated
+/// before into the same folder by this build with the same scene and options is not redone (its
+/// [`EVAL_RECORD`]), so a run stopped part way finishes the rest; the count reused is returned
+/// beside the rows.
 pub fn eval_scenes(
     backend: &Backend,
     scenes: &[Scene],
     work: &Path,
     options: &ReconOptions,
-) -> Result<Vec<ReconErrors>> {
+) -> Result<(Vec<ReconErrors>, usize)> {
     std::fs::create_dir_all(work).map_err(|e| Error::io(work, e))?;
     let progress = crate::progress::Progress::new("eval recon", scenes.len() as u64, "scenes");
-    scenes
+    let mut reused = 0;
+    let rows = scenes
         .iter()
         .map(|scene| {
             progress.set_message(scene.name.as_str());
             let dir = work.join(&scene.name);
-            synthesize(backend, scene, &dir, None)?;
-            let errors = eval_capture(backend, &dir, options);
+            let inputs = serde_json::json!({ "scene": scene, "options": options, "backend": backend.adapter_name() });
+            let (errors, kept) = crate::io::resume(&dir.join(EVAL_RECORD), &inputs, || {
+                if crate::synth::up_to_date(backend, scene, &dir, None).is_none() {
+                    synthesize(backend, scene, &dir, None)?;
+                }
+                eval_capture(backend, &dir, options)
+            })?;
+            reused += usize::from(kept);
             progress.inc(1);
-            errors
+            Ok(errors)
         })
-        .collect()
+        .collect::<Result<Vec<_>>>()?;
+    Ok((rows, reused))
 }
 
 /// The errors as a table ([`crate::table`]), with medians over scenes and a legend.

@@ -54,7 +54,7 @@ pub struct ChainOptions {
 }
 
 /// One video through the chain.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct ChainVideo {
     /// Scene name.
     pub scene: String,
@@ -343,7 +343,18 @@ pub fn evaluate_chain(
             let seed = scene.seed + k as u64;
             let dir = options.work.join(format!("{}-{hand_name}-{seed}", scene.name));
             let side_hand = &hands[usize::from(scene.hand.side == crate::capture::Side::Left)];
-            let video = run_video(backend, side_hand, scene, seed, &dir, options)?;
+            // A video finished before by this build with the same inputs is kept (`video.json`).
+            let inputs = serde_json::json!({
+                "scene": scene,
+                "seed": seed,
+                "hand": hand_name,
+                "model": side_hand.hand.model.name,
+                "options": format!("{options:?}"),
+                "backend": backend.adapter_name(),
+            });
+            let (video, _) = crate::io::resume(&dir.join("video.json"), &inputs, || {
+                run_video(backend, side_hand, scene, seed, &dir, options)
+            })?;
             progress(&video);
             videos.push(video);
         }

@@ -363,7 +363,7 @@ pub struct Trial {
 
 /// How a trial started: the hand at the squeeze's starting configuration against the object at
 /// its given pose, before any force acts.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TrialStart {
     /// Deepest hand point inside the object, m (0 when none is inside).
     pub max_penetration: f64,
@@ -396,8 +396,13 @@ impl Verdict {
     }
 }
 
+/// JSON's `null` (how serde writes NaN) read back as NaN.
+fn nan_if_null<'de, D: serde::Deserializer<'de>>(deserializer: D) -> std::result::Result<f64, D::Error> {
+    <Option<f64> as serde::Deserialize>::deserialize(deserializer).map(|v| v.unwrap_or(f64::NAN))
+}
+
 /// The outcome of one trial.
-#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TrialResult {
     /// Whether the object stayed within the threshold under the protocol's criterion (false for
     /// a trial that started too deep).
@@ -408,6 +413,7 @@ pub struct TrialResult {
     pub start: TrialStart,
     /// The displacement the criterion judged, m (NaN, `null` in JSON, for a trial that started
     /// too deep).
+    #[serde(deserialize_with = "nan_if_null")]
     pub displacement: f64,
     /// Each push's own displacement (end − start), m.
     pub push_displacements: Vec<f64>,
