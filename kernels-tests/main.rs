@@ -20,6 +20,7 @@ mod kinematics;
 mod layers;
 mod memcopy;
 mod multilateration;
+mod parry;
 mod posed_points;
 mod raster;
 mod sdf;
