@@ -4,6 +4,7 @@
 //! Frames follow the house rule: a pose named `a_T_b` maps coordinates in frame `b` to frame `a`.
 //! Lengths are metres.
 
+pub mod convex;
 pub mod grid;
 pub mod mesh;
 pub mod objects;

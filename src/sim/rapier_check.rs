@@ -1,7 +1,8 @@
 //! The same disturbance trials in rapier (a trusted rigid-body engine), to cross-check our
 //! verdicts: the hand as rigid links on motorised multibody (reduced-coordinate) joints (position
 //! targets, stiffness, damping, the URDF effort as the motor's force limit) under a fixed root at
-//! the grasp's wrist pose; the object as one dynamic body made of the convex hulls of its mesh's closed parts,
+//! the grasp's wrist pose; the object as one dynamic body made of convex parts (its mesh's closed
+//! parts, or their VHACD decomposition where those are not convex: [`crate::geom::convex`]),
 //! with the same mass; the protocol's time step, substeps, friction, pushes and criterion.
 //!
 //! The two engines model different things on purpose (rapier: rigid contacts, link masses,
@@ -25,30 +26,6 @@ pub const REFINE: usize = 8;
 fn pose(a: &DAffine3) -> Pose {
     let (_, r, t) = a.to_scale_rotation_translation();
     Pose::from_parts(t.as_vec3(), r.as_quat())
-}
-
-/// The closed parts of `mesh` (triangles connected through shared vertices).
-pub fn parts(mesh: &TriMesh) -> Vec<Vec<Vec3>> {
-    let mut parent: Vec<usize> = (0..mesh.vertices.len()).collect();
-    fn find(parent: &mut [usize], mut i: usize) -> usize {
-        while parent[i] != i {
-            parent[i] = parent[parent[i]];
-            i = parent[i];
-        }
-        i
-    }
-    for t in &mesh.triangles {
-        for k in 1..3 {
-            let (a, b) = (find(&mut parent, t[0] as usize), find(&mut parent, t[k] as usize));
-            parent[a] = b;
-        }
-    }
-    let mut groups: std::collections::BTreeMap<usize, Vec<Vec3>> = Default::default();
-    for i in 0..mesh.vertices.len() {
-        let root = find(&mut parent, i);
-        groups.entry(root).or_default().push(mesh.vertices[i]);
-    }
-    groups.into_values().filter(|g| g.len() >= 4).collect()
 }
 
 /// A hand (and optionally an object) built in rapier: the world, each model link's body (`None`
@@ -185,8 +162,10 @@ impl Scene {
         }
         // The object: one body of convex parts, the given mass spread by hull volume.
         let object = object.map(|(object_mesh, mass, world_T_object)| {
-            let hulls: Vec<ColliderBuilder> =
-                parts(object_mesh).iter().filter_map(|p| ColliderBuilder::convex_hull(p)).collect();
+            // Its own closed parts where they are convex enough, else parry's VHACD pieces.
+            let parts = crate::geom::convex::convex_parts(object_mesh)
+                .unwrap_or_else(|_| crate::geom::convex::closed_parts(object_mesh));
+            let hulls: Vec<ColliderBuilder> = parts.iter().filter_map(|p| ColliderBuilder::convex_hull(p)).collect();
             let total: f32 = hulls.iter().map(|c| c.shape.mass_properties(1.0).mass()).sum();
             // Damping as PhysX's (and ours): velocities scaled by 1 / (1 + h · damping) per substep.
             let object = bodies.insert(
@@ -339,22 +318,4 @@ impl World {
             &(),
         );
     }
-}
-
-/// How much of its convex parts' hulls the mesh fills: the mesh's volume over the hulls' (1 for
-/// convex parts; a mug's handle gap or a bowl's hollow bring it well below 1). Rapier sees the
-/// hulls, so a cross-check on a mesh that fills them poorly compares two different objects.
-pub fn hull_fill(mesh: &TriMesh) -> f64 {
-    let volume: f64 = (0..mesh.triangles.len())
-        .map(|t| {
-            let [a, b, c] = mesh.corners(t);
-            f64::from(a.dot(b.cross(c))) / 6.0
-        })
-        .sum();
-    let hulls: f64 = parts(mesh)
-        .iter()
-        .filter_map(|p| ColliderBuilder::convex_hull(p))
-        .map(|c| f64::from(c.shape.mass_properties(1.0).mass()))
-        .sum();
-    volume / hulls.max(f64::MIN_POSITIVE)
 }

@@ -641,9 +641,9 @@ fn grasp_sets_name_meshes_and_missing_ones_are_clear_errors() {
 
 /// Ours against rapier on the grasp sets `eval grasps` wrote (`VM_RAPIER_SETS`: its work
 /// folder; one `grasps.json` per video, labelled by variant), per variant and per scene:
-/// unlike generated sets these have holding and failing grasps on every object. Objects whose
-/// mesh fills less than `VM_RAPIER_FILL` (default 0.9) of its convex hull are left out (rapier
-/// sees the hull; the harness has no convex decomposition).
+/// unlike generated sets these have holding and failing grasps on every object. Rapier sees the
+/// object as convex parts (its closed parts, or their VHACD decomposition); objects whose mesh
+/// fills less than `VM_RAPIER_FILL` (default 0.5) of its parts' hulls are left out.
 #[test]
 #[ignore]
 fn rapier_cross_check_video_grasps() {
@@ -652,7 +652,7 @@ fn rapier_cross_check_video_grasps() {
         eprintln!("skipped: VM_RAPIER_SETS is not set");
         return;
     };
-    let min_fill: f64 = std::env::var("VM_RAPIER_FILL").ok().and_then(|v| v.parse().ok()).unwrap_or(0.9);
+    let min_fill: f64 = std::env::var("VM_RAPIER_FILL").ok().and_then(|v| v.parse().ok()).unwrap_or(0.5);
     // `VM_RAPIER_SEEDS`: the first this many seeds of each scene (all by default).
     let seeds: usize = std::env::var("VM_RAPIER_SEEDS").ok().and_then(|v| v.parse().ok()).unwrap_or(usize::MAX);
     let protocol = Protocol::videomanip();
@@ -681,7 +681,7 @@ fn rapier_cross_check_video_grasps() {
         let scene = dir.file_name().unwrap().to_string_lossy().split('-').next().unwrap().to_string();
         for (g, record) in set.grasps.iter().enumerate() {
             let mesh = TriMesh::load(&dir.join(record.mesh.as_ref().unwrap())).unwrap();
-            let fill = rapier_check::hull_fill(&mesh);
+            let fill = crate::geom::convex::fill(&mesh, &crate::geom::convex::convex_parts(&mesh).unwrap());
             if fill < min_fill {
                 let _ = skipped.insert(scene.clone(), fill);
                 continue;
@@ -713,7 +713,7 @@ fn rapier_cross_check_video_grasps() {
         })
         .collect();
     for (scene, fill) in &skipped {
-        eprintln!("left out {scene}: the mesh fills {:.0} % of its hull", 100.0 * fill);
+        eprintln!("left out {scene}: the mesh fills {:.0} % of its parts' hulls", 100.0 * fill);
     }
     let summary = |picked: &[&(String, String, bool, bool)]| {
         let n = picked.len().max(1) as f64;

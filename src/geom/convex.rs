@@ -1,0 +1,132 @@
+//! Convex parts of closed meshes, for engines that collide convex shapes (rapier in the
+//! simulator's cross-check, PhysX in IsaacGym): a mesh made of convex closed parts keeps them; any
+//! other (a reconstructed `object.obj`, a mug with its handle, a bowl) is decomposed by parry's
+//! VHACD (voxelise, split along the planes that reduce concavity most, hull each piece from the
+//! original triangles it holds).
+//!
+//! How well the parts stand for the mesh is [`fill`]: the mesh's volume over the sum of the parts'
+//! hull volumes (1 when the hulls are the mesh; a mug's single hull, which closes its handle's gap
+//! and its hollow, fills well under 1).
+
+use glam::Vec3;
+use parry3d::transformation::vhacd::{VHACD, VHACDParameters};
+
+use super::TriMesh;
+use crate::error::{Error, Result};
+
+/// Closed parts whose hulls fill them at least this well are kept as they are.
+pub const KEEP_PARTS_FILL: f64 = 0.9;
+/// Most convex parts a decomposition makes.
+pub const MAX_PARTS: u32 = 32;
+/// Voxels along the longest side in the decomposition.
+pub const RESOLUTION: u32 = 64;
+
+/// The closed parts of `mesh` (triangles connected through shared vertices), as their vertices;
+/// parts with fewer than four vertices (no volume) are left out.
+pub fn closed_parts(mesh: &TriMesh) -> Vec<Vec<Vec3>> {
+    let mut parent: Vec<usize> = (0..mesh.vertices.len()).collect();
+    fn root(parent: &mut [usize], mut i: usize) -> usize {
+        while parent[i] != i {
+            parent[i] = parent[parent[i]];
+            i = parent[i];
+        }
+        i
+    }
+    for t in &mesh.triangles {
+        for k in 1..3 {
+            let (a, b) = (root(&mut parent, t[0] as usize), root(&mut parent, t[k] as usize));
+            parent[a] = b;
+        }
+    }
+    let mut groups: std::collections::BTreeMap<usize, Vec<Vec3>> = Default::default();
+    for i in 0..mesh.vertices.len() {
+        let r = root(&mut parent, i);
+        groups.entry(r).or_default().push(mesh.vertices[i]);
+    }
+    groups.into_values().filter(|g| g.len() >= 4).collect()
+}
+
+/// Volume of the convex hull of `points`, m³ (0 for fewer than four or flat points).
+pub fn hull_volume(points: &[Vec3]) -> f64 {
+    if points.len() < 4 {
+        return 0.0;
+    }
+    let (vertices, triangles) = parry3d::transformation::convex_hull(points);
+    triangles
+        .iter()
+        .map(|t| {
+            let [a, b, c] = t.map(|i| vertices[i as usize].as_dvec3());
+            a.dot(b.cross(c)) / 6.0
+        })
+        .sum::<f64>()
+        .abs()
+}
+
+/// The mesh's volume over the sum of `parts`' hull volumes.
+pub fn fill(mesh: &TriMesh, parts: &[Vec<Vec3>]) -> f64 {
+    let volume = super::shapes::mass_properties(mesh).volume;
+    volume / parts.iter().map(|p| hull_volume(p)).sum::<f64>().max(f64::MIN_POSITIVE)
+}
+
+/// Convex parts standing for `mesh` (closed, outward-oriented), each as the vertices of its hull:
+/// the mesh's own closed parts if their hulls fill them ([`KEEP_PARTS_FILL`]), else a VHACD
+/// decomposition into at most [`MAX_PARTS`]. Errors: an empty mesh, a mesh that does not validate,
+/// a decomposition that finds no part with volume.
+pub fn convex_parts(mesh: &TriMesh) -> Result<Vec<Vec<Vec3>>> {
+    mesh.validate().map_err(|problem| Error::InvalidValue { what: "mesh to decompose".into(), problem })?;
+    if mesh.triangles.is_empty() {
+        return Err(Error::Empty { what: "mesh to decompose".into() });
+    }
+    let parts = closed_parts(mesh);
+    if !parts.is_empty() && fill(mesh, &parts) >= KEEP_PARTS_FILL {
+        return Ok(parts);
+    }
+    let params = VHACDParameters { resolution: RESOLUTION, max_convex_hulls: MAX_PARTS, ..Default::default() };
+    let decomposition = VHACD::decompose(&params, &mesh.vertices, &mesh.triangles, true);
+    let hulls: Vec<Vec<Vec3>> = decomposition
+        .compute_exact_convex_hulls(&mesh.vertices, &mesh.triangles)
+        .into_iter()
+        .map(|(vertices, _)| vertices)
+        .filter(|v| hull_volume(v) > 0.0)
+        .collect();
+    if hulls.is_empty() {
+        return Err(Error::InvalidValue {
+            what: "mesh to decompose".into(),
+            problem: "the convex decomposition found no part with volume (is it closed?)".into(),
+        });
+    }
+    Ok(hulls)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn convex_meshes_keep_their_parts_and_concave_ones_are_split_and_fill_better() {
+        let cube = TriMesh::cuboid(Vec3::splat(0.05));
+        let parts = convex_parts(&cube).unwrap();
+        assert_eq!(parts.len(), 1);
+        assert!((fill(&cube, &parts) - 1.0).abs() < 1e-6);
+        for name in ["mug", "bowl"] {
+            let mesh = crate::geom::objects::bundled_object(name).unwrap().mesh;
+            let own = closed_parts(&mesh);
+            let before = fill(&mesh, &own);
+            let parts = convex_parts(&mesh).unwrap();
+            let after = fill(&mesh, &parts);
+            eprintln!(
+                "{name}: {} closed parts fill {before:.2}; {} convex parts fill {after:.2}",
+                own.len(),
+                parts.len()
+            );
+            assert!(
+                before < KEEP_PARTS_FILL && parts.len() > own.len() && after > before + 0.1,
+                "{name}: {before} -> {after}"
+            );
+            // Every part lies within the mesh's bounds.
+            let (lo, hi) = mesh.bounds();
+            assert!(parts.iter().flatten().all(|p| p.cmpge(lo - 1e-4).all() && p.cmple(hi + 1e-4).all()));
+        }
+        assert!(convex_parts(&TriMesh::default()).is_err());
+    }
+}
