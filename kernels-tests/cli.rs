@@ -442,3 +442,31 @@ fn cli_eval_recon_resumes_what_it_finished() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `objects --urdf` writes a URDF object folder with convex collision parts, which `--objects`
+/// reads back; a mesh file needs its mass.
+#[test]
+fn cli_objects_urdf_folder() {
+    let dir = std::env::temp_dir().join(format!("vm-engine-cli-urdf-{}", std::process::id()));
+    let folder = dir.join("mug");
+    let (ok, stdout, stderr) = vm_engine(&["objects", "--urdf", "mug", "-o", folder.to_str().unwrap()]);
+    assert!(ok && stdout.contains("convex collision parts"), "{stdout}{stderr}");
+    for file in ["model.urdf", "textured.obj", "collision_vhacd.obj"] {
+        assert!(folder.join(file).is_file(), "{file}");
+    }
+    let obj = dir.join("mug.obj");
+    let (ok, _, stderr) = vm_engine(&["objects", "--export", "mug", "-o", obj.to_str().unwrap()]);
+    assert!(ok, "{stderr}");
+    let (ok, _, stderr) =
+        vm_engine(&["objects", "--urdf", obj.to_str().unwrap(), "-o", dir.join("x").to_str().unwrap()]);
+    assert!(!ok && stderr.contains("--mass"), "{stderr}");
+    let grasps = dir.join("grasps.json");
+    let generate =
+        ["grasps", "generate", "--objects", folder.to_str().unwrap(), "--count", "1", "-o", grasps.to_str().unwrap()];
+    let (ok, _, stderr) = vm_engine(&generate);
+    assert!(ok, "{stderr}");
+    let (ok, stdout, stderr) =
+        vm_engine(&["eval-grasps", "--grasps", grasps.to_str().unwrap(), "--objects", folder.to_str().unwrap()]);
+    assert!(ok && stdout.contains("| mug "), "{stdout}{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -132,6 +132,14 @@ enum Command {
         /// Print the list as a JSON array of records instead of a table.
         #[arg(long, conflicts_with = "export")]
         json: bool,
+        /// Write this object (a bundled name or a closed mesh file, e.g. a reconstructed
+        /// object.obj) as a URDF object folder in --output: model.urdf, textured.obj and its convex
+        /// parts as collision_vhacd.obj, for pybullet or IsaacGym (and --objects here).
+        #[arg(long, value_name = "NAME|MESH", requires = "output", conflicts_with_all = ["export", "json"])]
+        urdf: Option<String>,
+        /// With --urdf: the object's mass, kg [default: a bundled object's own; required for a mesh file].
+        #[arg(long, requires = "urdf")]
+        mass: Option<f64>,
     },
     /// DemoGen: one reconstructed, retargeted manipulation → N demonstrations for new object
     /// placements (translations and turns about gravity), written as a DP3 zarr dataset.
@@ -923,7 +931,15 @@ fn main() -> anyhow::Result<()> {
         #[cfg(feature = "learn")]
         Command::Policy { command } => run_policy(command, choice),
         Command::Robot { command } => run_robot(&command, choice),
-        Command::Objects { export, output, json } => run_objects(export.as_deref(), output.as_deref(), json),
+        Command::Objects { urdf: Some(spec), output: Some(output), mass, .. } => {
+            let (mesh, own_mass, name) = vm_engine::sim::objects::read_object(&spec)?;
+            let mass = mass.or(own_mass).with_context(|| format!("--urdf {spec}: give its mass with --mass KG"))?;
+            let stem = std::path::Path::new(&spec).file_stem().and_then(|s| s.to_str()).unwrap_or(&spec);
+            let parts = vm_engine::sim::objects::write_object_folder(&mesh, mass, stem, &output)?;
+            outln!("{name}: {mass} kg, {parts} convex collision parts -> {}", output.display());
+            Ok(())
+        }
+        Command::Objects { export, output, json, .. } => run_objects(export.as_deref(), output.as_deref(), json),
         Command::Render { dir, frame, rgb, output } => {
             use vm_engine::capture::render::{Base, render_frame};
             let image = render_frame(&dir, frame, if rgb { Base::Rgb } else { Base::Depth })?;

@@ -62,6 +62,23 @@ pub fn hull_volume(points: &[Vec3]) -> f64 {
         .abs()
 }
 
+/// The convex hull of `points` as a closed, outward-oriented mesh (empty for fewer than four
+/// points).
+pub fn hull_mesh(points: &[Vec3]) -> TriMesh {
+    if points.len() < 4 {
+        return TriMesh::default();
+    }
+    let (vertices, triangles) = parry3d::transformation::convex_hull(points);
+    let mut mesh = TriMesh { vertices, triangles };
+    // Outward: the signed volume is positive.
+    if super::shapes::signed_volume(&mesh) < 0.0 {
+        for t in &mut mesh.triangles {
+            t.swap(1, 2);
+        }
+    }
+    mesh
+}
+
 /// The mesh's volume over the sum of `parts`' hull volumes.
 pub fn fill(mesh: &TriMesh, parts: &[Vec<Vec3>]) -> f64 {
     let volume = super::shapes::mass_properties(mesh).volume;
@@ -128,5 +145,9 @@ mod tests {
             assert!(parts.iter().flatten().all(|p| p.cmpge(lo - 1e-4).all() && p.cmple(hi + 1e-4).all()));
         }
         assert!(convex_parts(&TriMesh::default()).is_err());
+        // Hull meshes are closed and face outwards.
+        let hull = hull_mesh(&convex_parts(&cube).unwrap()[0]);
+        assert!(crate::geom::shapes::is_watertight(&hull));
+        assert!((f64::from(crate::geom::shapes::signed_volume(&hull)) - 1.25e-4).abs() < 1e-9);
     }
 }
