@@ -344,6 +344,22 @@ pub fn read_dp3(path: &Path) -> Result<Dp3Dataset> {
         let text = std::fs::read_to_string(&meta_path).map_err(|e| fail(format!("{key}: {e}")))?;
         let meta: serde_json::Value = serde_json::from_str(&text).map_err(|e| fail(format!("{key}/.zarray: {e}")))?;
         let dtype = meta["dtype"].as_str().unwrap_or_default().to_string();
+        // The values are read whole, a chunk at a time: refuse a shape or chunk shape the machine
+        // cannot hold, or whose element count overflows, before zarrs allocates for it (it
+        // multiplies the chunk shape unchecked).
+        for field in ["shape", "chunks"] {
+            let dims: Option<Vec<u64>> =
+                meta[field].as_array().map(|a| a.iter().filter_map(serde_json::Value::as_u64).collect());
+            let dims = dims
+                .filter(|d| Some(d.len()) == meta[field].as_array().map(Vec::len))
+                .ok_or_else(|| fail(format!("{key}/.zarray: {field} is not a list of whole numbers")))?;
+            let elements = dims
+                .iter()
+                .try_fold(1u64, |n, &d| n.checked_mul(d))
+                .and_then(|n| usize::try_from(n).ok())
+                .ok_or_else(|| fail(format!("{key}/.zarray: {field} {dims:?} has more elements than can be counted")))?;
+            crate::limits::check_allocation(&format!("{}: {key} {field} elements", path.display()), elements, 8)?;
+        }
         let array = Array::open(store.clone(), key).map_err(|e| fail(format!("{key}: {e}")))?;
         Ok((array.shape().to_vec(), dtype, array))
     };
