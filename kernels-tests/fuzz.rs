@@ -534,6 +534,24 @@ fn fuzz_gltf() {
         let (lo, hi) = mesh.bounds();
         assert!((hi.y - lo.y - 0.1).abs() < 1e-6 && (lo.x - 0.075).abs() < 1e-6, "{name}: {lo} {hi}");
     }
+    // What a 1M-input run found panicking inside the gltf crate, now refused first: an accessor
+    // index past the list, float or vector indices, an empty accessor, a GLB length below its header.
+    let text = String::from_utf8(gltf.clone()).unwrap();
+    let broken = [
+        ("accessor past the list", text.replace("\"indices\": 1", "\"indices\": 7")),
+        ("float indices", text.replace("\"componentType\": 5123", "\"componentType\": 5126")),
+        ("vector indices", text.replace("\"type\": \"SCALAR\"", "\"type\": \"VEC3\"")),
+        ("no positions", text.replacen("\"count\": 8", "\"count\": 0", 1)),
+    ];
+    for (what, input) in broken {
+        assert_ne!(input, text, "{what}: the seed changed");
+        std::fs::write(dir.join("broken.gltf"), input).unwrap();
+        assert!(TriMesh::load(&dir.join("broken.gltf")).is_err(), "{what}: refused");
+    }
+    let mut short = glb.clone();
+    short[8..12].copy_from_slice(&4u32.to_le_bytes());
+    std::fs::write(dir.join("broken.glb"), short).unwrap();
+    assert!(TriMesh::load(&dir.join("broken.glb")).is_err(), "GLB length 4: refused");
     let _ = std::fs::remove_dir_all(&dir);
     for (name, seed, file) in [("gltf", gltf, "m.gltf"), ("glb", glb, "m.glb")] {
         fuzz(

@@ -353,11 +353,10 @@ pub fn read_dp3(path: &Path) -> Result<Dp3Dataset> {
             let dims = dims
                 .filter(|d| Some(d.len()) == meta[field].as_array().map(Vec::len))
                 .ok_or_else(|| fail(format!("{key}/.zarray: {field} is not a list of whole numbers")))?;
-            let elements = dims
-                .iter()
-                .try_fold(1u64, |n, &d| n.checked_mul(d))
-                .and_then(|n| usize::try_from(n).ok())
-                .ok_or_else(|| fail(format!("{key}/.zarray: {field} {dims:?} has more elements than can be counted")))?;
+            let elements =
+                dims.iter().try_fold(1u64, |n, &d| n.checked_mul(d)).and_then(|n| usize::try_from(n).ok()).ok_or_else(
+                    || fail(format!("{key}/.zarray: {field} {dims:?} has more elements than can be counted")),
+                )?;
             crate::limits::check_allocation(&format!("{}: {key} {field} elements", path.display()), elements, 8)?;
         }
         let array = Array::open(store.clone(), key).map_err(|e| fail(format!("{key}: {e}")))?;

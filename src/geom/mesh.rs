@@ -280,6 +280,32 @@ fn load_ply(path: &Path) -> Result<TriMesh> {
 
 fn load_gltf(path: &Path) -> Result<TriMesh> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    // A GLB header's total length below the header's own 12 bytes underflows in the gltf crate.
+    if bytes.starts_with(b"glTF") {
+        let length = bytes.get(8..12).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize);
+        if !length.is_some_and(|n| (12..=bytes.len()).contains(&n)) {
+            return Err(format_error(
+                path,
+                format!("GLB header gives a length of {length:?} bytes for a {}-byte file", bytes.len()),
+            ));
+        }
+    }
+    // The gltf crate's own validation indexes a primitive's accessors before checking that they
+    // exist (and panics on a bad index; found by fuzzing): check the references first.
+    let unchecked =
+        gltf::Gltf::from_slice_without_validation(&bytes).map_err(|e| format_error(path, format!("glTF: {e}")))?;
+    let root = unchecked.document.as_json();
+    for (m, mesh) in root.meshes.iter().enumerate() {
+        for (p, primitive) in mesh.primitives.iter().enumerate() {
+            let references = primitive.attributes.values().chain(primitive.indices.as_ref());
+            if let Some(bad) = references.map(|i| i.value()).find(|&i| i >= root.accessors.len()) {
+                return Err(format_error(
+                    path,
+                    format!("glTF mesh {m} primitive {p} names accessor {bad}; there are {}", root.accessors.len()),
+                ));
+            }
+        }
+    }
     let gltf = gltf::Gltf::from_slice(&bytes).map_err(|e| format_error(path, format!("glTF: {e}")))?;
     let mut buffers = Vec::new();
     for buffer in gltf.buffers() {
@@ -320,11 +346,49 @@ fn load_gltf(path: &Path) -> Result<TriMesh> {
                 if primitive.mode() != gltf::mesh::Mode::Triangles {
                     continue;
                 }
+                // The gltf crate's readers trust the accessors' counts, strides and types
+                // (debug assertions and unchecked arithmetic; found by fuzzing): check them first.
+                let position = primitive.get(&gltf::Semantic::Positions);
+                if let Some(accessor) = &position {
+                    let is_vec3_f32 = accessor.data_type() == gltf::accessor::DataType::F32
+                        && accessor.dimensions() == gltf::accessor::Dimensions::Vec3;
+                    if !is_vec3_f32 {
+                        return Err(format_error(
+                            path,
+                            format!("glTF POSITION accessor {} is not float VEC3", accessor.index()),
+                        ));
+                    }
+                }
+                for accessor in position.iter().chain(primitive.indices().as_ref()) {
+                    accessor_fits(accessor, &buffers).map_err(|problem| {
+                        format_error(path, format!("glTF accessor {}: {problem}", accessor.index()))
+                    })?;
+                }
                 let reader = primitive.reader(|b| buffers.get(b.index()).map(Vec::as_slice));
                 let Some(positions) = reader.read_positions() else { continue };
                 let base = mesh.vertices.len() as u32;
                 mesh.vertices.extend(positions.map(|p| world.transform_point3(Vec3::from_array(p))));
                 let count = mesh.vertices.len() as u32 - base;
+                // Indices must be unsigned integers (the gltf crate's reader panics on others).
+                if let Some(accessor) = primitive.indices()
+                    && (accessor.dimensions() != gltf::accessor::Dimensions::Scalar
+                        || !matches!(
+                            accessor.data_type(),
+                            gltf::accessor::DataType::U8
+                                | gltf::accessor::DataType::U16
+                                | gltf::accessor::DataType::U32
+                        ))
+                {
+                    return Err(format_error(
+                        path,
+                        format!(
+                            "glTF index accessor {} is {:?} {:?}, not unsigned integer scalars",
+                            accessor.index(),
+                            accessor.data_type(),
+                            accessor.dimensions()
+                        ),
+                    ));
+                }
                 let indices: Vec<u32> = match reader.read_indices() {
                     Some(indices) => indices.into_u32().collect(),
                     None => (0..count).collect(),
@@ -335,6 +399,38 @@ fn load_gltf(path: &Path) -> Result<TriMesh> {
         stack.extend(node.children().map(|child| (child, world)));
     }
     Ok(mesh)
+}
+
+/// Why the elements of `accessor` do not lie inside its buffer view and buffer, if they do not:
+/// no elements, a sparse or view-less accessor, a stride shorter than an element, an end past the
+/// view (all in checked arithmetic).
+fn accessor_fits(accessor: &gltf::Accessor<'_>, buffers: &[Vec<u8>]) -> std::result::Result<(), String> {
+    if accessor.sparse().is_some() {
+        return Err("sparse accessors are not read".into());
+    }
+    let view = accessor.view().ok_or("has no buffer view")?;
+    let (count, size) = (accessor.count(), accessor.size());
+    if count == 0 || size == 0 {
+        return Err(format!("{count} elements of {size} bytes"));
+    }
+    let stride = view.stride().unwrap_or(size);
+    if stride < size {
+        return Err(format!("stride {stride} is shorter than an element ({size} bytes)"));
+    }
+    let end = stride
+        .checked_mul(count - 1)
+        .and_then(|n| n.checked_add(size))
+        .and_then(|n| n.checked_add(accessor.offset()))
+        .ok_or("its extent overflows")?;
+    if end > view.length() {
+        return Err(format!("its elements end at byte {end} of a {}-byte view", view.length()));
+    }
+    let view_end = view.offset().checked_add(view.length()).ok_or("its view's extent overflows")?;
+    let buffer = buffers.get(view.buffer().index()).map_or(0, Vec::len);
+    if view_end > buffer {
+        return Err(format!("its view ends at byte {view_end} of a {buffer}-byte buffer"));
+    }
+    Ok(())
 }
 
 /// Standard base64 (RFC 4648, padding optional); `None` on any other character.
