@@ -485,7 +485,7 @@ fn gltf_seeds() -> (Vec<u8>, Vec<u8>) {
     let positions = buffer.len();
     buffer.extend(cube.triangles.iter().flatten().flat_map(|&i| (i as u16).to_le_bytes()));
     let indices = buffer.len() - positions;
-    while buffer.len() % 4 != 0 {
+    while !buffer.len().is_multiple_of(4) {
         buffer.push(0);
     }
     let json = |uri: Option<String>| {
@@ -505,7 +505,7 @@ fn gltf_seeds() -> (Vec<u8>, Vec<u8>) {
     };
     let embedded = json(Some(format!("data:application/octet-stream;base64,{}", base64(&buffer))));
     let mut chunk = json(None).into_bytes();
-    while chunk.len() % 4 != 0 {
+    while !chunk.len().is_multiple_of(4) {
         chunk.push(b' ');
     }
     let mut glb = Vec::new();

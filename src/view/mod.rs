@@ -170,6 +170,7 @@ pub fn views_facing(
 /// A picture of `model` at `q` holding `mesh` at `world_T_object` from `views` sides
 /// ([`views_facing`]; `size` pixels square each), side by side under `title`, each view's caption
 /// its angle; and the contacts (the same in every view).
+#[allow(clippy::too_many_arguments)] // the grasp, its object and the picture's settings, each once
 pub fn grasp_sheet(
     backend: &crate::Backend,
     model: &RobotModel,
