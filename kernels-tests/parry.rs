@@ -32,28 +32,12 @@ fn parry_mesh(mesh: &TriMesh) -> ParryMesh {
     ParryMesh::with_flags(vertices, mesh.triangles.clone(), TriMeshFlags::ORIENTED).unwrap()
 }
 
-/// The closed parts of `mesh` (triangles joined through shared vertices), each as a parry mesh.
+/// The closed parts of `mesh`, each as a parry mesh.
 fn parry_parts(mesh: &TriMesh) -> Vec<ParryMesh> {
-    let mut parent: Vec<usize> = (0..mesh.vertices.len()).collect();
-    fn root(parent: &mut [usize], mut i: usize) -> usize {
-        while parent[i] != i {
-            parent[i] = parent[parent[i]];
-            i = parent[i];
-        }
-        i
-    }
-    for t in &mesh.triangles {
-        for k in 1..3 {
-            let (a, b) = (root(&mut parent, t[0] as usize), root(&mut parent, t[k] as usize));
-            parent[a] = b;
-        }
-    }
-    let mut groups: std::collections::BTreeMap<usize, Vec<[u32; 3]>> = Default::default();
-    for t in &mesh.triangles {
-        let r = root(&mut parent, t[0] as usize);
-        groups.entry(r).or_default().push(*t);
-    }
-    groups.into_values().map(|triangles| parry_mesh(&TriMesh { vertices: mesh.vertices.clone(), triangles })).collect()
+    vm_engine::geom::convex::closed_part_triangles(mesh)
+        .into_iter()
+        .map(|triangles| parry_mesh(&TriMesh { vertices: mesh.vertices.clone(), triangles }))
+        .collect()
 }
 
 /// Every grid node within the band (where the grid stores exact distances) holds parry's signed

@@ -659,21 +659,49 @@ enum GraspsCommand {
     },
 }
 
+/// One grasp of a grasp set, as `view grasp` and `view trial` take it.
+#[derive(clap::Args)]
+struct GraspPick {
+    /// The grasp-set file.
+    grasps: PathBuf,
+    /// Which grasp (0-based).
+    #[arg(long, default_value_t = 0)]
+    index: usize,
+    /// Objects the grasps name, as eval-grasps takes them.
+    #[arg(long, num_args = 1..)]
+    objects: Vec<String>,
+    /// Bundled hand name or hand.toml [default: the hand the grasp file names].
+    #[arg(long)]
+    hand: Option<String>,
+}
+
+impl GraspPick {
+    /// The grasp: its record, the hand (on the side the set names), the object's mesh and mass,
+    /// and the hand's configuration. Errors name the grasp file.
+    fn load(
+        &self,
+    ) -> anyhow::Result<(
+        vm_engine::sim::grasps::GraspRecord,
+        vm_engine::robot::Hand,
+        vm_engine::geom::TriMesh,
+        Option<f64>,
+        Vec<f64>,
+    )> {
+        let set = vm_engine::sim::grasps::GraspSet::read(&self.grasps)?;
+        let (hand, _) = hand_for_set(self.hand.as_deref(), &set.hand, &self.grasps)?;
+        let (mesh, mass) = vm_engine::view::grasp_object(&set, &self.grasps, self.index, &self.objects)?;
+        let record = set.grasps[self.index].clone();
+        let q = record.configuration(&hand.model, self.index, &self.grasps)?;
+        Ok((record, hand, mesh, mass, q))
+    }
+}
+
 #[derive(Subcommand)]
 enum ViewCommand {
     /// One grasp of a grasp set: the hand and the object from several sides.
     Grasp {
-        /// The grasp-set file.
-        grasps: PathBuf,
-        /// Which grasp (0-based).
-        #[arg(long, default_value_t = 0)]
-        index: usize,
-        /// Objects the grasps name, as eval-grasps takes them.
-        #[arg(long, num_args = 1..)]
-        objects: Vec<String>,
-        /// Bundled hand name or hand.toml [default: the hand the grasp file names].
-        #[arg(long)]
-        hand: Option<String>,
+        #[command(flatten)]
+        pick: GraspPick,
         /// Views, 1 to 8 (the fourth from above).
         #[arg(long, default_value_t = 4)]
         views: usize,
@@ -687,17 +715,8 @@ enum ViewCommand {
     /// One grasp of a grasp set simulated under a protocol: a sheet of the start, the squeeze and
     /// each push, and optionally an animated GIF of the whole trial.
     Trial {
-        /// The grasp-set file.
-        grasps: PathBuf,
-        /// Which grasp (0-based).
-        #[arg(long, default_value_t = 0)]
-        index: usize,
-        /// Objects the grasps name, as eval-grasps takes them.
-        #[arg(long, num_args = 1..)]
-        objects: Vec<String>,
-        /// Bundled hand name or hand.toml [default: the hand the grasp file names].
-        #[arg(long)]
-        hand: Option<String>,
+        #[command(flatten)]
+        pick: GraspPick,
         /// videomanip, dro, gendexgrasp, or a protocol TOML file.
         #[arg(long, default_value = "videomanip")]
         protocol: String,
@@ -1971,12 +1990,9 @@ fn run_view(command: ViewCommand, choice: BackendChoice) -> anyhow::Result<()> {
         Ok(())
     };
     match command {
-        ViewCommand::Grasp { grasps, index, objects, hand, views, size, output } => {
-            let set = vm_engine::sim::grasps::GraspSet::read(&grasps)?;
-            let (hand_file, _) = hand_for_set(hand.as_deref(), &set.hand, &grasps)?;
-            let (mesh, _) = view::grasp_object(&set, &grasps, index, &objects)?;
-            let record = &set.grasps[index];
-            let q = record.configuration(&hand_file.model, index, &grasps)?;
+        ViewCommand::Grasp { pick, views, size, output } => {
+            let (record, hand_file, mesh, _, q) = pick.load()?;
+            let index = pick.index;
             let backend = Backend::select(choice)?.backend;
             let label = record.label.as_deref().map(|l| format!(" ({l})")).unwrap_or_default();
             let title = format!("grasp {index}{label}: {} on {}", hand_file.model.name, record.object);
@@ -1986,26 +2002,9 @@ fn run_view(command: ViewCommand, choice: BackendChoice) -> anyhow::Result<()> {
             outln!("{title}: {} -> {}", contacts.caption(), output.display());
             Ok(())
         }
-        ViewCommand::Trial {
-            grasps,
-            index,
-            objects,
-            hand,
-            protocol,
-            points,
-            azimuth,
-            elevation,
-            size,
-            gif,
-            plot,
-            every,
-            output,
-        } => {
-            let set = vm_engine::sim::grasps::GraspSet::read(&grasps)?;
-            let (hand_file, _) = hand_for_set(hand.as_deref(), &set.hand, &grasps)?;
-            let (mesh, mass) = view::grasp_object(&set, &grasps, index, &objects)?;
-            let record = &set.grasps[index];
-            let q = record.configuration(&hand_file.model, index, &grasps)?;
+        ViewCommand::Trial { pick, protocol, points, azimuth, elevation, size, gif, plot, every, output } => {
+            let (record, hand_file, mesh, mass, q) = pick.load()?;
+            let index = pick.index;
             let protocol = vm_engine::sim::Protocol::find(&protocol)?;
             let sim_hand = vm_engine::sim::SimHand::new(&hand_file.model, &hand_file.closing, points)?;
             let object = vm_engine::sim::SimObject::from_mesh(&mesh, mass, &record.object)?;

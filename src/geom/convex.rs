@@ -21,9 +21,9 @@ pub const MAX_PARTS: u32 = 32;
 /// Voxels along the longest side in the decomposition.
 pub const RESOLUTION: u32 = 64;
 
-/// The closed parts of `mesh` (triangles connected through shared vertices), as their vertices;
-/// parts with fewer than four vertices (no volume) are left out.
-pub fn closed_parts(mesh: &TriMesh) -> Vec<Vec<Vec3>> {
+/// The triangles of each closed part of `mesh` (triangles connected through shared vertices),
+/// in the order of their first triangle.
+pub fn closed_part_triangles(mesh: &TriMesh) -> Vec<Vec<[u32; 3]>> {
     let mut parent: Vec<usize> = (0..mesh.vertices.len()).collect();
     fn root(parent: &mut [usize], mut i: usize) -> usize {
         while parent[i] != i {
@@ -38,12 +38,31 @@ pub fn closed_parts(mesh: &TriMesh) -> Vec<Vec<Vec3>> {
             parent[a] = b;
         }
     }
-    let mut groups: std::collections::BTreeMap<usize, Vec<Vec3>> = Default::default();
-    for i in 0..mesh.vertices.len() {
-        let r = root(&mut parent, i);
-        groups.entry(r).or_default().push(mesh.vertices[i]);
+    let mut order: Vec<usize> = Vec::new();
+    let mut groups: std::collections::BTreeMap<usize, Vec<[u32; 3]>> = Default::default();
+    for t in &mesh.triangles {
+        let r = root(&mut parent, t[0] as usize);
+        if !groups.contains_key(&r) {
+            order.push(r);
+        }
+        groups.entry(r).or_default().push(*t);
     }
-    groups.into_values().filter(|g| g.len() >= 4).collect()
+    order.into_iter().filter_map(|r| groups.remove(&r)).collect()
+}
+
+/// The closed parts of `mesh` as their vertices; parts with fewer than four vertices (no volume)
+/// are left out.
+pub fn closed_parts(mesh: &TriMesh) -> Vec<Vec<Vec3>> {
+    closed_part_triangles(mesh)
+        .into_iter()
+        .map(|triangles| {
+            let mut used: Vec<u32> = triangles.iter().flatten().copied().collect();
+            used.sort_unstable();
+            used.dedup();
+            used.into_iter().map(|i| mesh.vertices[i as usize]).collect::<Vec<Vec3>>()
+        })
+        .filter(|vertices| vertices.len() >= 4)
+        .collect()
 }
 
 /// Volume of the convex hull of `points`, m³ (0 for fewer than four or flat points).

@@ -435,17 +435,21 @@ pub fn simulate(
     protocol: &Protocol,
     record: bool,
 ) -> Result<TrialResult> {
-    let mut on_cpu = |points: &[Vec3], out: &mut Vec<Sample>| {
-        out.extend(points.iter().map(|p| object.sdf.sample(*p)));
-        Ok(())
-    };
-    simulate_with(hand, object, trial, protocol, record, &mut on_cpu)
+    simulate_with(hand, object, trial, protocol, record, &mut cpu_sampler(object))
 }
 
 /// Where a trial's contact samples come from: given hand points in the object's mesh frame,
 /// append one [`Sample`] per point to `out` (the grid's [`SdfGrid::sample`] on the CPU, the
 /// `sdf_sample` kernel on the GPU).
 pub type Sampler<'s> = dyn FnMut(&[Vec3], &mut Vec<Sample>) -> Result<()> + 's;
+
+/// The CPU's [`Sampler`]: `object`'s distance grid read at each point.
+fn cpu_sampler(object: &SimObject) -> impl FnMut(&[Vec3], &mut Vec<Sample>) -> Result<()> + '_ {
+    |points: &[Vec3], out: &mut Vec<Sample>| {
+        out.extend(points.iter().map(|p| object.sdf.sample(*p)));
+        Ok(())
+    }
+}
 
 /// [`simulate`] with contact samples from `sampler`.
 pub fn simulate_with(
@@ -482,12 +486,9 @@ pub fn simulate_frames(
     protocol: &Protocol,
     every: usize,
 ) -> Result<(TrialResult, Vec<TrialFrame>)> {
-    let mut on_cpu = |points: &[Vec3], out: &mut Vec<Sample>| {
-        out.extend(points.iter().map(|p| object.sdf.sample(*p)));
-        Ok(())
-    };
     let mut frames = Vec::new();
-    let result = run_trial(hand, object, trial, protocol, false, &mut on_cpu, Some((&mut frames, every.max(1))))?;
+    let result =
+        run_trial(hand, object, trial, protocol, false, &mut cpu_sampler(object), Some((&mut frames, every.max(1))))?;
     Ok((result, frames))
 }
 
