@@ -362,8 +362,13 @@ pub fn read_dp3(path: &Path) -> Result<Dp3Dataset> {
         let array = Array::open(store.clone(), key).map_err(|e| fail(format!("{key}: {e}")))?;
         Ok((array.shape().to_vec(), dtype, array))
     };
-    let floats = |key: &str| -> Result<(Vec<u64>, Vec<f32>)> {
+    // `expect`: the shape the array must have, checked before its values are read (a cloud of
+    // nine million channels is refused at once, not read for a minute).
+    let floats = |key: &str, expect: &dyn Fn(&[u64]) -> Option<String>| -> Result<(Vec<u64>, Vec<f32>)> {
         let (shape, dtype, array) = open(key)?;
+        if let Some(problem) = expect(&shape) {
+            return Err(fail(format!("{key}: shape {shape:?}; {problem}")));
+        }
         let all = array.subset_all();
         let values = match dtype.as_str() {
             "<f4" => array.retrieve_array_subset::<Vec<f32>>(&all).map_err(|e| fail(format!("{key}: {e}")))?,
@@ -377,13 +382,17 @@ pub fn read_dp3(path: &Path) -> Result<Dp3Dataset> {
         };
         Ok((shape, values))
     };
-    let (cloud_shape, point_cloud) = floats("/data/point_cloud")?;
-    if cloud_shape.len() != 3 || !(cloud_shape[2] == 3 || cloud_shape[2] == 6) {
-        return Err(fail(format!("data/point_cloud: shape {cloud_shape:?}; T × N × 3 or × 6 expected")));
-    }
+    let cloud = |shape: &[u64]| {
+        (shape.len() != 3 || !(shape[2] == 3 || shape[2] == 6)).then(|| "T × N × 3 or × 6 expected".to_string())
+    };
+    let (cloud_shape, point_cloud) = floats("/data/point_cloud", &cloud)?;
+    let frames = cloud_shape[0];
+    let rows = |shape: &[u64]| {
+        (shape.len() != 2 || shape[0] != frames).then(|| format!("{frames} × D expected (as data/point_cloud)"))
+    };
     let state_key = if path.join("data/state/.zarray").exists() { "/data/state" } else { "/data/agent_pos" };
-    let (state_shape, state) = floats(state_key)?;
-    let (action_shape, action) = floats("/data/action")?;
+    let (state_shape, state) = floats(state_key, &rows)?;
+    let (action_shape, action) = floats("/data/action", &rows)?;
     let (ends_shape, ends_dtype, ends_array) = open("/meta/episode_ends")?;
     let episode_ends: Vec<i64> = match ends_dtype.as_str() {
         "<i8" => ends_array
@@ -397,12 +406,6 @@ pub fn read_dp3(path: &Path) -> Result<Dp3Dataset> {
             .collect(),
         other => return Err(fail(format!("meta/episode_ends: dtype {other:?}; int64 expected"))),
     };
-    let frames = cloud_shape[0];
-    for (key, shape) in [(state_key, &state_shape), ("/data/action", &action_shape)] {
-        if shape.len() != 2 || shape[0] != frames {
-            return Err(fail(format!("{key}: shape {shape:?}; {frames} × D expected (as data/point_cloud)")));
-        }
-    }
     if ends_shape.len() != 1
         || episode_ends.windows(2).any(|w| w[0] >= w[1])
         || episode_ends.first().is_some_and(|&e| e <= 0)
