@@ -2083,9 +2083,15 @@ fn run_view(command: ViewCommand, choice: BackendChoice) -> anyhow::Result<()> {
                     h.model.name
                 );
             }
+            // One distance grid for the contacts of every frame drawn.
+            let object_sdf = robot_trajectory
+                .as_ref()
+                .map(|_| view::object_distance_grid(&trajectory.object_mesh, "trajectory object"))
+                .transpose()?;
             let hands = view::FrameHands {
                 human: robot.is_none() || human,
                 robot: hand_file.as_ref().zip(robot_trajectory.as_ref()).map(|(h, r)| (&h.model, r.q.as_slice())),
+                object_sdf: object_sdf.as_ref(),
             };
             let backend = Backend::select(choice)?.backend;
             let image = match every {

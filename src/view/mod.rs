@@ -205,7 +205,10 @@ pub fn trial_pictures(
 ) -> Result<Vec<(Image8, ContactSummary)>> {
     let first = frames.first().ok_or_else(|| Error::Empty { what: "trial frames".into() })?;
     let sdf = object_distance_grid(mesh, "object")?;
-    let (mut scene, robot, object, _) = hand_with_object(model, &first.q, mesh, &sdf, first.world_T_object)?;
+    // Markers are found per frame below; the scene needs only the parts.
+    let mut scene = Scene::new();
+    let object = scene.add_mesh(mesh, first.world_T_object, draw::OBJECT_COLOUR)?;
+    let robot = scene.add_robot(model, &first.q)?;
     let mut framing = scene.framing().ok_or_else(|| Error::Empty { what: "scene to draw".into() })?;
     let view = match view {
         Some(view) => view.clone(),
@@ -326,6 +329,9 @@ pub struct FrameHands<'a> {
     pub human: bool,
     /// A robot and its trajectory's configuration per frame (`None`: unsolved frame).
     pub robot: Option<(&'a RobotModel, &'a [Option<Vec<f64>>])>,
+    /// The trajectory object's distance grid ([`object_distance_grid`]), built once by the caller
+    /// for every frame it draws; needed with `robot` (the contacts).
+    pub object_sdf: Option<&'a SdfGrid>,
 }
 
 /// The scene of frame `f` of `trajectory`: the object at its pose, and the hands `hands` asks
@@ -351,10 +357,11 @@ pub fn trajectory_scene(trajectory: &Trajectory, f: usize, hands: &FrameHands<'_
         && let Some(Some(q)) = qs.get(f)
     {
         let _ = scene.add_robot(model, q)?;
-        let sdf = object_distance_grid(&trajectory.object_mesh, "trajectory object")?;
-        let (markers, summary) = hand_contacts(model, q, &sdf, &world_T_object, CONTACT_POINTS)?;
-        scene.markers = markers;
-        contacts = summary;
+        if let Some(sdf) = hands.object_sdf {
+            let (markers, summary) = hand_contacts(model, q, sdf, &world_T_object, CONTACT_POINTS)?;
+            scene.markers = markers;
+            contacts = summary;
+        }
     }
     Ok((scene, contacts))
 }
