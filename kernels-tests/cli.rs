@@ -470,3 +470,161 @@ fn cli_objects_urdf_folder() {
     assert!(ok && stdout.contains("| mug "), "{stdout}{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Every file under `dir` whose name marks an unfinished output (`.NAME.tmp`, `NAME.partial`).
+fn unfinished_outputs(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut found = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(at) = stack.pop() {
+        for entry in std::fs::read_dir(&at).into_iter().flatten().flatten() {
+            let path = entry.path();
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if name.ends_with(".tmp") || name.ends_with(".partial") {
+                found.push(path.clone());
+            }
+            if path.is_dir() {
+                stack.push(path);
+            }
+        }
+    }
+    found
+}
+
+/// `report.json` of a run folder with what differs between two runs of the same work taken out:
+/// timings (every `seconds` field) and the run folder's own path; stage statuses (ran or kept)
+/// are compared by name only.
+fn run_results(dir: &Path) -> serde_json::Value {
+    fn strip(value: &mut serde_json::Value) {
+        match value {
+            serde_json::Value::Object(map) => {
+                map.retain(|k, _| !k.contains("seconds"));
+                map.values_mut().for_each(strip);
+            }
+            serde_json::Value::Array(items) => items.iter_mut().for_each(strip),
+            _ => {}
+        }
+    }
+    let text = std::fs::read_to_string(dir.join("report.json")).unwrap();
+    let text = text.replace(&dir.display().to_string(), "RUN");
+    let mut value: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let names: Vec<serde_json::Value> = value["stages"].as_array().unwrap().iter().map(|s| s["name"].clone()).collect();
+    value["stages"] = serde_json::Value::Array(names);
+    strip(&mut value);
+    value
+}
+
+#[cfg(unix)]
+#[test]
+fn cli_run_stopped_mid_stage_resumes_to_the_uninterrupted_result() {
+    let dir = std::env::temp_dir().join(format!("vm-engine-cli-run-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = dir.join("run.toml");
+    std::fs::write(
+        &config,
+        "[grasps]\nenabled = false\n[tasks]\nscenes = [\"can_place\"]\ndemos = 4\n\
+         [policy]\nsteps = 3\nbatch = 4\nplacements = 2\n[ablations]\ndemo_counts = [2]\n[report]\npictures = false\n",
+    )
+    .unwrap();
+    let (whole, stopped) = (dir.join("whole"), dir.join("stopped"));
+    let (ok, stdout, stderr) = vm_engine(&["run", config.to_str().unwrap(), "--out", whole.to_str().unwrap()]);
+    assert!(ok, "{stdout}{stderr}");
+    assert!(stdout.contains("tasks.passing: 1.000"), "{stdout}");
+
+    // Stopped while the tasks stage reconstructs (its capture is synthesised by then).
+    let mut child = spawn(&["run", config.to_str().unwrap(), "--out", stopped.to_str().unwrap()]);
+    let manifest = stopped.join("tasks/scenes/can_place/capture/capture.toml");
+    let started = std::time::Instant::now();
+    while !manifest.exists() {
+        assert!(started.elapsed().as_secs() < 300, "no capture appeared at {}", manifest.display());
+        assert!(child.try_wait().unwrap().is_none(), "the run ended before it was stopped");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    // SAFETY: a plain kill(2) of our own child.
+    assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) }, 0);
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(143), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(unfinished_outputs(&stopped), Vec::<std::path::PathBuf>::new());
+    assert!(!stopped.join("stages/tasks.json").exists(), "a stopped stage has no record");
+    assert!(!stopped.join("report.json").exists());
+
+    let (ok, stdout, stderr) = vm_engine(&["run", config.to_str().unwrap(), "--out", stopped.to_str().unwrap()]);
+    assert!(ok, "{stdout}{stderr}");
+    assert_eq!(run_results(&stopped), run_results(&whole));
+    // Once more: every stage kept, the same results.
+    let (ok, _, stderr) = vm_engine(&["run", config.to_str().unwrap(), "--out", stopped.to_str().unwrap()]);
+    assert!(ok && !stderr.contains(": running") && stderr.contains("tasks: kept"), "{stderr}");
+    assert_eq!(run_results(&stopped), run_results(&whole));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn cli_a_sweep_in_three_shards_merges_to_the_unsplit_table() {
+    let dir = std::env::temp_dir().join(format!("vm-engine-cli-sweep-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    // The user's capture: a synthesised one, through the chain as any capture folder.
+    let (ok, _, stderr) = vm_engine(&["synth", "can_top_grasp", "-o", dir.join("can").to_str().unwrap()]);
+    assert!(ok, "{stderr}");
+    std::fs::write(
+        dir.join("base.toml"),
+        "[grasps]\nscenes = []\ncaptures = [\"can\"]\ncontactopt_iterations = 30\ncontactopt_restarts = 1\n\
+         [dro]\nepochs = 1\n[tasks]\nenabled = false\n[ablations]\nmore_videos = 0\n[report]\npictures = false\n",
+    )
+    .unwrap();
+    let sweep = dir.join("sweep.toml");
+    std::fs::write(&sweep, "base = \"base.toml\"\n[grid]\n\"dro.grasps_per_object\" = [1, 2, 3]\n").unwrap();
+    let (whole, split) = (dir.join("whole"), dir.join("split"));
+    let (ok, stdout, stderr) = vm_engine(&["sweep", "run", sweep.to_str().unwrap(), "--out", whole.to_str().unwrap()]);
+    assert!(ok, "{stdout}{stderr}");
+    for shard in ["0/3", "1/3"] {
+        let (ok, stdout, stderr) =
+            vm_engine(&["sweep", "run", sweep.to_str().unwrap(), "--out", split.to_str().unwrap(), "--shard", shard]);
+        assert!(ok && stdout.contains("1 of 3 points"), "{shard}: {stdout}{stderr}");
+    }
+    // The last shard as a Slurm array task runs it (the script the README gives for clusters).
+    let out = Command::new("bash")
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/sweep.slurm"))
+        .args([sweep.to_str().unwrap(), split.to_str().unwrap()])
+        .env("SLURM_ARRAY_TASK_ID", "2")
+        .env("SLURM_ARRAY_TASK_COUNT", "3")
+        .env("VM_ENGINE", env!("CARGO_BIN_EXE_vm-engine"))
+        .env("VM_BACKEND", "cpu")
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && stdout.contains("1 of 3 points"),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // The capture's chain ran once per sweep folder: the other points took its stage.
+    let chains = (0..3)
+        .filter(|p| {
+            let report = std::fs::read_to_string(split.join(format!("points/p{p:04}/report.json"))).unwrap();
+            let report: serde_json::Value = serde_json::from_str(&report).unwrap();
+            let stages = report["stages"].as_array().unwrap();
+            stages.iter().any(|s| s["name"] == "capture_chain" && s["status"] == "ran")
+        })
+        .count();
+    assert_eq!(chains, 1);
+    for out in [&whole, &split] {
+        let (ok, stdout, stderr) = vm_engine(&["sweep", "merge", out.to_str().unwrap(), "--metric", "dro.success"]);
+        assert!(ok && stdout.contains("3 points"), "{stdout}{stderr}");
+        assert!(out.join("sweep.png").exists());
+    }
+    let (a, b) = (
+        std::fs::read_to_string(whole.join("sweep.csv")).unwrap(),
+        std::fs::read_to_string(split.join("sweep.csv")).unwrap(),
+    );
+    assert_eq!(a, b);
+    let header = a.lines().next().unwrap();
+    assert!(header.starts_with("point,dro.grasps_per_object,") && header.contains("captures.contactopt"), "{a}");
+    assert_eq!(a.lines().count(), 4, "{a}");
+    // A shard index out of range is refused before anything runs.
+    let (ok, _, stderr) =
+        vm_engine(&["sweep", "run", sweep.to_str().unwrap(), "--out", split.to_str().unwrap(), "--shard", "3/3"]);
+    assert!(!ok && stderr.contains("I/N"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

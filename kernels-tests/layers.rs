@@ -12,6 +12,7 @@ const LAYERS: &[&str] = &[
     "capture", "synth", "recon", "retarget", "contactopt", "sim", "dro", "demogen", "policy", // stages, in data-flow order
     "view", // pictures of any stage
     "bench", // measures every stage
+    "run",   // the whole pipeline, its report and sweeps
 ];
 
 fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {

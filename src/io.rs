@@ -163,14 +163,61 @@ pub struct Image8 {
 /// What makes a stored result reusable by [`resume`]: the running build (the executable's size
 /// and modification time, so a rebuilt engine never reuses an older build's results) and the
 /// inputs that made it. `None` where the executable cannot be inspected (then nothing is reused).
-fn resume_key(inputs: &serde_json::Value) -> Option<serde_json::Value> {
+/// What identifies the running build: the package version, the executable's size and its
+/// modification time (a rebuild changes them). `None` where the executable cannot be found.
+pub fn build_identity() -> Option<serde_json::Value> {
     let exe = std::env::current_exe().ok()?;
     let meta = std::fs::metadata(exe).ok()?;
     let modified = meta.modified().ok()?.duration_since(std::time::UNIX_EPOCH).ok()?.as_nanos();
-    Some(serde_json::json!({
-        "build": { "version": env!("CARGO_PKG_VERSION"), "bytes": meta.len(), "modified_ns": modified.to_string() },
-        "inputs": inputs,
-    }))
+    Some(
+        serde_json::json!({ "version": env!("CARGO_PKG_VERSION"), "bytes": meta.len(), "modified_ns": modified.to_string() }),
+    )
+}
+
+fn resume_key(inputs: &serde_json::Value) -> Option<serde_json::Value> {
+    Some(serde_json::json!({ "build": build_identity()?, "inputs": inputs }))
+}
+
+/// FNV-1a, 64 bits: a fast, stable content hash (the same bytes give the same value on every
+/// machine and build), for telling whether inputs changed; not for security.
+pub fn fnv1a(bytes: &[u8], mut hash: u64) -> u64 {
+    for &b in bytes {
+        hash ^= u64::from(b);
+        hash = hash.wrapping_mul(0x0000_0100_0000_01B3);
+    }
+    hash
+}
+
+/// The FNV-1a offset basis, the hash of nothing.
+pub const FNV_OFFSET: u64 = 0xCBF2_9CE4_8422_2325;
+
+/// A digest of every file under `dir` (relative paths in sorted order, each file's bytes), as
+/// 16 hex digits: two folders with the same files give the same digest. Errors: an unreadable
+/// folder or file (naming it).
+pub fn folder_digest(dir: &Path) -> Result<String> {
+    fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+        let entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
+        for entry in entries {
+            let path = entry.map_err(|e| Error::io(dir, e))?.path();
+            if path.is_dir() {
+                walk(&path, out)?;
+            } else {
+                out.push(path);
+            }
+        }
+        Ok(())
+    }
+    let mut files = Vec::new();
+    walk(dir, &mut files)?;
+    files.sort();
+    let mut hash = FNV_OFFSET;
+    for file in &files {
+        let relative = file.strip_prefix(dir).unwrap_or(file);
+        hash = fnv1a(relative.to_string_lossy().as_bytes(), hash);
+        hash = fnv1a(&[0], hash);
+        hash = fnv1a(&std::fs::read(file).map_err(|e| Error::io(file, e))?, hash);
+    }
+    Ok(format!("{hash:016x}"))
 }
 
 /// The result of one unit of a long evaluation (a scene, a video), kept at `path` so that a run

@@ -49,10 +49,11 @@
 //! | [`limits`] | what the machine can hold: counts and sizes from input checked before allocating |
 //! | [`interrupt`] | stopping cleanly on SIGINT, SIGTERM or a closed stdout, no half-written output |
 //! | [`mod@bench`] | the measurements behind `vm-engine bench` |
+//! | [`run`] | `vm-engine run`: the whole pipeline into one folder, its report, sweeps |
 //! | [`rng`] | the seeded generator every random draw comes from |
 //!
 //! Modules import only leftward in the data flow (error, table, limits, rng, linalg, gpu, geom, io, interrupt, robot,
-//! kernels, human, task, capture, synth, recon, retarget, contactopt, sim, dro, demogen, policy, view, bench; checked by
+//! kernels, human, task, capture, synth, recon, retarget, contactopt, sim, dro, demogen, policy, view, bench, run; checked by
 //! `kernels-tests/layers.rs`). The folders stages hand each other are typed values with `read` /
 //! `write`, documented in `docs/formats.md`.
 //!
@@ -96,6 +97,7 @@ pub mod recon;
 pub mod retarget;
 pub mod rng;
 pub mod robot;
+pub mod run;
 pub mod sim;
 pub mod synth;
 pub mod table;

@@ -53,6 +53,27 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The whole pipeline: grasp videos → reconstruct → retarget → ContactOpt → grasps → DRO →
+    /// disturbance checks, task videos → DemoGen → DP3 → rollouts, the paper's ablations, and a
+    /// report (report.md, report.json, pictures/). Re-running on the same folder skips every
+    /// stage whose inputs and settings are unchanged, so a stopped run resumes.
+    Run {
+        /// The run config (TOML; every key optional, defaults from --print-config) [default: the
+        /// bundled default].
+        config: Option<PathBuf>,
+        /// The run folder.
+        #[arg(long, required_unless_present = "print_config")]
+        out: Option<PathBuf>,
+        /// Print the documented default config and exit.
+        #[arg(long)]
+        print_config: bool,
+    },
+    /// Parameter sweeps: every combination of a grid of config keys, one run each; `--shard
+    /// I/N` runs one part of it (a cluster job array), `sweep merge` gathers the parts.
+    Sweep {
+        #[command(subcommand)]
+        command: SweepCommand,
+    },
     /// DRO grasp synthesis: train a model on grasp sets, predict grasps for objects.
     #[cfg(feature = "learn")]
     Grasp {
@@ -324,6 +345,29 @@ enum Command {
         /// Shorter measurement (fewer repetitions), for smoke tests.
         #[arg(long)]
         quick: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum SweepCommand {
+    /// Run the points of a sweep file (all, or one shard's) into OUT/points/.
+    Run {
+        /// The sweep file (TOML: base, [set], [grid]; see the README).
+        sweep: PathBuf,
+        /// The sweep folder (shards of one sweep share it; each writes only its points).
+        #[arg(long)]
+        out: PathBuf,
+        /// Only this shard: I/N, I from 0 to N-1 (a Slurm array's task id and count).
+        #[arg(long)]
+        shard: Option<vm_engine::run::sweep::Shard>,
+    },
+    /// Gather every point's metrics into OUT/sweep.csv and a chart of one metric (OUT/sweep.png).
+    Merge {
+        /// The sweep folder.
+        out: PathBuf,
+        /// The metric charted [default: the first in the table].
+        #[arg(long)]
+        metric: Option<String>,
     },
 }
 
@@ -1006,16 +1050,23 @@ fn main() -> anyhow::Result<()> {
             let backend = Backend::select(choice)?.backend;
             let scenes = vm_engine::synth::Scene::find_each(&scenes, vm_engine::synth::Scene::bundled_tasks)?;
             let progress = vm_engine::progress::Progress::new("eval tasks", scenes.len() as u64, "scenes");
-            let rows = vm_engine::demogen::scenes::evaluate_all(&backend, &scenes, &hand, &work, |row| {
-                progress.inc(1);
-                progress.println(format!(
-                    "{}: source {} ({}), {:.1} s",
-                    row.scene,
-                    if row.source_done { "done" } else { "NOT done" },
-                    row.measured.join("; "),
-                    row.seconds
-                ))
-            })?;
+            let rows = vm_engine::demogen::scenes::evaluate_all(
+                &backend,
+                &scenes,
+                &hand,
+                &work,
+                &Default::default(),
+                |row| {
+                    progress.inc(1);
+                    progress.println(format!(
+                        "{}: source {} ({}), {:.1} s",
+                        row.scene,
+                        if row.source_done { "done" } else { "NOT done" },
+                        row.measured.join("; "),
+                        row.seconds
+                    ))
+                },
+            )?;
             drop(progress);
             out!("{}", vm_engine::demogen::scenes::table(&rows));
             if let Some(path) = json {
@@ -1464,7 +1515,87 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench { json, output, filter, quick } => run_bench(choice, json, output.as_deref(), filter, quick),
+        Command::Run { print_config: true, .. } => {
+            out!("{}", vm_engine::run::config::DEFAULT_TOML);
+            Ok(())
+        }
+        Command::Run { config, out: Some(out), .. } => {
+            let config = match &config {
+                Some(path) => vm_engine::run::RunConfig::read(path)?,
+                None => vm_engine::run::RunConfig::default(),
+            };
+            run_pipeline(choice, &config, &out, Vec::new())
+        }
+        Command::Run { out: None, .. } => anyhow::bail!("run: give the run folder with --out DIR"),
+        Command::Sweep { command: SweepCommand::Run { sweep, out, shard } } => {
+            let sweep = vm_engine::run::sweep::Sweep::read(&sweep)?;
+            let points = sweep.shard_points(shard);
+            outln!("{} of {} points of {} -> {}", points.len(), sweep.points(), sweep.path.display(), out.display());
+            let mut failed = Vec::new();
+            for p in points {
+                let point = sweep.point(p);
+                let values: Vec<String> = point.values.iter().map(|(k, v)| format!("{k} = {v}")).collect();
+                outln!("point {p}: {}", values.join(", "));
+                let dir = vm_engine::run::sweep::write_point(&out, &point)?;
+                let shared = vm_engine::run::sweep::other_points(&out, p);
+                // A point whose stages fail still has its report; the others run on.
+                if let Err(e) = run_pipeline(choice, &sweep.config(p)?, &dir, shared) {
+                    eprintln!("point {p}: {e:#}");
+                    failed.push(p);
+                }
+            }
+            anyhow::ensure!(failed.is_empty(), "points {failed:?} had failed stages (see their report.md)");
+            Ok(())
+        }
+        Command::Sweep { command: SweepCommand::Merge { out, metric } } => {
+            let merged = vm_engine::run::sweep::merge(&out)?;
+            out!("{}", merged.table());
+            vm_engine::io::write_atomically(&out.join("sweep.csv"), merged.csv().as_bytes())?;
+            let metric = metric.or_else(|| merged.metrics.first().cloned());
+            if let Some(metric) = metric {
+                let chart = merged.chart(&metric)?;
+                vm_engine::io::write_png(&out.join("sweep.png"), chart.width, chart.height, 3, &chart.data)?;
+            }
+            outln!("{} points -> {}", merged.rows.len(), out.join("sweep.csv").display());
+            Ok(())
+        }
     }
+}
+
+/// `vm-engine run` on `config` into `out` (`shared`: earlier sweep points whose stages may be
+/// taken): the stages, then the report; prints the stage table and where the report is. Fails
+/// (after writing the report) when a stage failed.
+fn run_pipeline(
+    choice: BackendChoice,
+    config: &vm_engine::run::RunConfig,
+    out: &std::path::Path,
+    shared: Vec<PathBuf>,
+) -> anyhow::Result<()> {
+    let (backend, reason) = Backend::select_for_lockstep(choice)?;
+    outln!("run -> {} (kernels: {reason})", out.display());
+    let started = std::time::Instant::now();
+    let (results, stages) =
+        vm_engine::run::run(&backend, config, out, shared, Box::new(|line| eprintln!("[run] {line}")))?;
+    let report = vm_engine::run::report::write(&backend, out, config, stages, results)?;
+    let failed: Vec<&str> = report
+        .stages
+        .iter()
+        .filter(|s| s.status == vm_engine::run::stages::StageStatus::Failed)
+        .map(|s| s.name.as_str())
+        .collect();
+    outln!(
+        "{} stages in {:.0} s; report -> {}",
+        report.stages.len(),
+        started.elapsed().as_secs_f64(),
+        out.join("report.md").display()
+    );
+    for (name, value) in &report.metrics {
+        outln!("  {name}: {value:.3}");
+    }
+    if !failed.is_empty() {
+        anyhow::bail!("stages failed: {} (errors in {})", failed.join(", "), out.join("report.md").display());
+    }
+    Ok(())
 }
 
 #[cfg(feature = "learn")]
@@ -1544,7 +1675,7 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
             Ok(())
         }
         PolicyCommand::Eval { policy, task, placements, range, target_range, yaw_range_deg, seed, png, json } => {
-            use vm_engine::demogen::{self, Sampling};
+            use vm_engine::demogen;
             let loaded = vm_engine::policy::model::Policy::read(&policy, &device)?;
             let Some(record) = &loaded.source else {
                 anyhow::bail!(
@@ -1583,16 +1714,8 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
                 let half = degrees.to_radians();
                 (object_box.yaw, target_box.yaw) = ([-half, half], [-half, half]);
             }
-            // Another stream than DemoGen's placements of the same seed.
-            let sampling = Sampling::Random { seed: seed ^ 0x5EED_E7A1_0000_0000 };
-            let chosen = demogen::placements(
-                &source,
-                &object_box,
-                &target_box,
-                placements,
-                sampling,
-                &demogen::Table::default(),
-            )?;
+            let chosen =
+                vm_engine::policy::eval::evaluation_placements(&source, &object_box, &target_box, placements, seed)?;
             outln!(
                 "rolling out {} ({} steps trained) on {:?}: {placements} placements, chunks on the engine's DP3 kernels ({})",
                 policy.display(),

@@ -404,6 +404,22 @@ impl Default for Table {
     }
 }
 
+impl PlacementRange {
+    /// Translations of up to `half_xy` m either way in x and y and turns of up to `half_yaw` rad,
+    /// narrowed on each side so that `pivot` (world, m) stays at least 1 cm inside `table`'s
+    /// edge (a side the pivot is already past allows no move that way).
+    pub fn on_table(pivot: DVec3, half_xy: f64, half_yaw: f64, table: &Table) -> PlacementRange {
+        const MARGIN: f64 = 0.01;
+        let mut range = PlacementRange::square(half_xy, half_yaw);
+        for axis in 0..2 {
+            let (centre, half, at) = (table.centre[axis], table.half_extent[axis] - MARGIN, pivot[axis]);
+            range.translation_min[axis] = range.translation_min[axis].max(centre - half - at).min(0.0);
+            range.translation_max[axis] = range.translation_max[axis].min(centre + half - at).max(0.0);
+        }
+        range
+    }
+}
+
 impl Table {
     /// Whether `p` (world, m) stands over the table top.
     pub fn holds(&self, p: DVec3) -> bool {
@@ -806,7 +822,7 @@ impl Demo {
 }
 
 /// What [`generate`] did.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct GenerateReport {
     /// Demos written.
     pub demos: usize,

@@ -55,16 +55,17 @@ impl TaskSceneRow {
     }
 }
 
-/// Runs `scene` (with a `[target]` and a `[task]`) through synth, reconstruct and retarget onto
-/// the hand `hand` (bundled name or hand.toml) under `work/SCENE/` (capture, trajectory and
-/// robot folders, kept for inspection), builds its DemoGen source with `options` and checks the
-/// task. Errors: a scene without a task, any stage's error (naming its folder).
+/// Runs `scene` (with a `[target]` and a `[task]`) through synth, reconstruct (with `recon`) and
+/// retarget onto the hand `hand` (bundled name or hand.toml) under `work/SCENE/` (capture,
+/// trajectory and robot folders, kept for inspection), builds its DemoGen source with `options`
+/// and checks the task. Errors: a scene without a task, any stage's error (naming its folder).
 pub fn evaluate(
     backend: &Backend,
     scene: &Scene,
     hand: &str,
     work: &Path,
     options: &SourceOptions,
+    recon: &crate::recon::ReconOptions,
 ) -> Result<TaskSceneRow> {
     let task_spec = scene.task.as_ref().ok_or_else(|| Error::InvalidValue {
         what: format!("scene {:?}", scene.name),
@@ -74,7 +75,7 @@ pub fn evaluate(
     let capture = folder.join("capture");
     crate::synth::synthesize(backend, scene, &capture, None)?;
     let started = std::time::Instant::now();
-    let trajectory = crate::recon::reconstruct(backend, &capture, &Default::default())?;
+    let trajectory = crate::recon::reconstruct(backend, &capture, recon)?;
     trajectory.write(&folder.join("trajectory"))?;
     let setup =
         crate::retarget::RetargetSetup::new(crate::retarget::RobotSpec::Hand(hand), trajectory.hand_side, None)?;
@@ -138,14 +139,16 @@ fn target_errors(truth: &CaptureTruth, trajectory: &crate::recon::Trajectory) ->
     Ok(((cam_T_mesh.translation - true_cam_T_mesh.translation).length(), fitted.scale / t.mesh_scale - 1.0))
 }
 
-/// Every scene of `scenes` through [`evaluate`]; `progress(row)` after each. The first error
-/// stops the run. A scene evaluated before into `work` by this build with the same inputs is
-/// kept ([`crate::io::resume`]), so a stopped run finishes the rest.
+/// Every scene of `scenes` through [`evaluate`] (reconstructed with `recon`); `progress(row)`
+/// after each. The first error stops the run. A scene evaluated before into `work` by this
+/// build with the same inputs is kept ([`crate::io::resume`]), so a stopped run finishes the
+/// rest.
 pub fn evaluate_all(
     backend: &Backend,
     scenes: &[Scene],
     hand: &str,
     work: &Path,
+    recon: &crate::recon::ReconOptions,
     mut progress: impl FnMut(&TaskSceneRow),
 ) -> Result<Vec<TaskSceneRow>> {
     scenes
@@ -157,14 +160,84 @@ pub fn evaluate_all(
                 "scene": scene,
                 "hand": hand,
                 "options": format!("{options:?}"),
+                "recon": recon,
                 "backend": backend.adapter_name(),
             });
             let record = work.join(&scene.name).join("task_row.json");
-            let (row, _) = crate::io::resume(&record, &inputs, || evaluate(backend, scene, hand, work, &options))?;
+            let (row, _) =
+                crate::io::resume(&record, &inputs, || evaluate(backend, scene, hand, work, &options, recon))?;
             progress(&row);
             Ok(row)
         })
         .collect()
+}
+
+/// How [`demos_for_scene`] makes a task scene's demonstrations.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct SceneDemos {
+    /// Demonstrations.
+    pub n: usize,
+    /// Half range of the grasped object's (and the target's) placement in x and y, m.
+    pub range: f64,
+    /// Half range of their turn about gravity, degrees.
+    pub yaw_range_deg: f64,
+    /// Points per cloud: object, target, hand.
+    pub points: [usize; 3],
+    /// Seed of the placements and the clouds.
+    pub seed: u64,
+    /// The action form.
+    pub actions: super::ActionForm,
+}
+
+/// DemoGen on a task scene as [`evaluate`] leaves it in `folder` (`capture`, `trajectory`,
+/// `robot`): the source with its reconstructed target, the scene's task stated in the
+/// reconstruction's frames, `settings.n` random placements (DemoGen's stepped planner; the
+/// ranges narrowed where an object would leave the table, [`PlacementRange::on_table`]), written
+/// with the source record as a zarr dataset at `output`. Errors: a folder without those
+/// stages' files, a trajectory without a reconstructed target, [`super::generate`]'s.
+pub fn demos_for_scene(
+    backend: &Backend,
+    folder: &Path,
+    hand: &str,
+    settings: &SceneDemos,
+    output: &Path,
+) -> Result<super::GenerateReport> {
+    use super::{GenerateOptions, PlacementRange, Planner, Sampling, record::DemoSetup};
+    let video = crate::recon::Trajectory::read(&folder.join("trajectory"))?;
+    let robot = crate::retarget::RobotTrajectory::read(&folder.join("robot"))?;
+    let side_hand = crate::retarget::hand_for_trajectory(hand, video.hand_side)?;
+    let fitted = video.target.as_ref().ok_or_else(|| Error::InvalidValue {
+        what: format!("trajectory {}", folder.join("trajectory").display()),
+        problem: "no target was reconstructed".into(),
+    })?;
+    let target = TargetObject { mesh: fitted.mesh.clone(), world_T_target: fitted.world_T_target() };
+    let [object_points, target_points, hand_points] = settings.points;
+    let options =
+        SourceOptions { object_points, target_points, hand_points, seed: settings.seed, ..Default::default() };
+    let (source, _) = source::from_video(&side_hand.hand.model, &video, &robot, Some(&target), &options)?;
+    let task = Task::for_capture(&folder.join("capture"), &video)?;
+    let table = super::Table::default();
+    let (object_pivot, target_pivot) = source.pivots();
+    let half_yaw = settings.yaw_range_deg.to_radians();
+    let object_range = PlacementRange::on_table(object_pivot, settings.range, half_yaw, &table);
+    let target_range = PlacementRange::on_table(target_pivot.unwrap_or(object_pivot), settings.range, half_yaw, &table);
+    let placements = super::placements(
+        &source,
+        &object_range,
+        &target_range,
+        settings.n,
+        Sampling::Random { seed: settings.seed },
+        &table,
+    )?;
+    let setup = DemoSetup { hand: hand.to_string(), side: video.hand_side, object_range, target_range };
+    let options = GenerateOptions {
+        planner: Planner::Stepped { vertical_step: 0.015 },
+        actions: settings.actions,
+        zstd_level: 1,
+        task: Some(task),
+        setup: Some(setup),
+    };
+    super::generate(backend, &source, &placements, &options, output, |_, _| {})
 }
 
 /// A Markdown table of `rows`.

@@ -528,7 +528,7 @@ fn a_task_stated_in_other_frames_checks_the_same_and_travels_in_the_zarr() {
 fn every_task_scene_is_done_on_its_reconstructed_source_and_not_with_the_target_moved() {
     let scenes = crate::synth::Scene::bundled_tasks().unwrap();
     let work = std::env::temp_dir().join(format!("vm-task-scenes-{}", std::process::id()));
-    let rows = scenes::evaluate_all(&crate::Backend::Cpu, &scenes, "leap", &work, |row| {
+    let rows = scenes::evaluate_all(&crate::Backend::Cpu, &scenes, "leap", &work, &Default::default(), |row| {
         eprintln!("{} {:.1} s: {:?}", row.scene, row.seconds, row.measured)
     })
     .unwrap();

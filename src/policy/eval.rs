@@ -15,7 +15,7 @@ use crate::kernels::dp3::{ChunkInputs, Dp3Predictor, Schedule};
 use crate::rng::Rng;
 
 /// One evaluated episode.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct EvalRow {
     /// The placement's translation of the grasped object and of the target (world, m).
     pub object_shift: [f64; 3],
@@ -161,6 +161,20 @@ pub fn evaluate(
         })
         .collect::<Result<Vec<_>>>()?;
     Ok(Evaluation { rows, episodes, start, frames, seconds: [started.elapsed().as_secs_f64(), predicting] })
+}
+
+/// `count` evaluation placements of `source` within `object_range` and `target_range` (the
+/// dataset's own ranges unless overridden), drawn from another random stream than DemoGen's
+/// placements of the same `seed`, so they are not the training demos'.
+pub fn evaluation_placements(
+    source: &Source,
+    object_range: &crate::demogen::PlacementRange,
+    target_range: &crate::demogen::PlacementRange,
+    count: usize,
+    seed: u64,
+) -> Result<Vec<Placement>> {
+    let sampling = crate::demogen::Sampling::Random { seed: seed ^ 0x5EED_E7A1_0000_0000 };
+    crate::demogen::placements(source, object_range, target_range, count, sampling, &crate::demogen::Table::default())
 }
 
 /// A Markdown table of an evaluation, with the success count.

@@ -110,6 +110,13 @@ pub struct ReconOptions {
     pub front_faces_only: bool,
     /// Scale candidates that sink more than 1 cm into the table are dropped. Default true.
     pub on_the_table: bool,
+    /// An in-the-wild video (no `world_T_cam` in the manifest) is reconstructed in a
+    /// gravity-aligned frame found from the support plane. Default true; `false` is the paper's
+    /// ablation: the world is the camera's own frame, levelled as if the camera were (x right,
+    /// y forward, z up in the picture), with its origin on the table under the object, so
+    /// everything downstream takes the camera's tilt for the horizontal; scale candidates are
+    /// then not held to a table (there is none in that frame).
+    pub gravity_align: bool,
 }
 
 impl ReconOptions {
@@ -124,7 +131,7 @@ impl ReconOptions {
 
     /// The support for [`object::fit_scale`]: `world_T_cam` when fits must stand on the table.
     fn support<'a>(&self, world_T_cam: &'a DAffine3) -> Option<&'a DAffine3> {
-        self.on_the_table.then_some(world_T_cam)
+        (self.on_the_table && self.gravity_align).then_some(world_T_cam)
     }
 
     /// Reads options from a JSON file (missing fields take their defaults); the defaults
@@ -162,6 +169,7 @@ impl Default for ReconOptions {
             hinted_scale_steps: 2,
             front_faces_only: true,
             on_the_table: true,
+            gravity_align: true,
         }
     }
 }
@@ -259,6 +267,11 @@ pub fn reconstruct(backend: &Backend, dir: &Path, options: &ReconOptions) -> Res
     // World frame.
     let (world_T_cam, world_source) = match (manifest.world_t_cam, plane) {
         (Some(rows), _) => (pose_from_rows(&rows), "manifest world_T_cam".to_string()),
+        (None, plane) if !options.gravity_align => {
+            let anchor = frames::back_project(&k, k.cx, k.cy, object_depth / depth_scale_correction);
+            let foot = plane.map_or(anchor, |p| anchor - p.normal * p.distance(anchor));
+            (plane::level_camera_frame(foot), "the camera's own frame, levelled (gravity alignment off)".to_string())
+        }
         (None, Some(p)) => {
             let p = plane::Plane { offset: p.offset / depth_scale_correction, ..p };
             let anchor = frames::back_project(&k, k.cx, k.cy, object_depth / depth_scale_correction);

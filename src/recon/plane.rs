@@ -109,6 +109,14 @@ pub fn gravity_frame(plane: &Plane, anchor: DVec3) -> DAffine3 {
     cam_T_world.inverse()
 }
 
+/// `world_T_cam` of the camera's own frame taken as level: x the camera's x, y its viewing
+/// direction, z up in the picture (the camera's −y), origin at `origin` (camera frame). What a
+/// pipeline without gravity alignment works in; a tilted camera's tilt becomes the world's.
+pub fn level_camera_frame(origin: DVec3) -> DAffine3 {
+    let cam_T_world = DAffine3::from_mat3_translation(DMat3::from_cols(DVec3::X, DVec3::Z, DVec3::NEG_Y), origin);
+    cam_T_world.inverse()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -69,7 +69,7 @@ pub struct ChainVideo {
 }
 
 /// One row of the table: an object category over its scenes and seeds.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct ChainRow {
     /// Object category.
     pub object: String,
@@ -80,7 +80,7 @@ pub struct ChainRow {
 }
 
 /// The whole evaluation.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct ChainReport {
     /// The robot hand.
     pub hand: String,
@@ -245,7 +245,7 @@ fn hand_of_side(hand: &Hand, hand_name: &str, left: bool) -> (Hand, String) {
 }
 
 /// One video of `scene` at seed `seed` through the chain, in `dir`, on the robot hand of the
-/// scene's side.
+/// scene's side: synthesised into `dir/capture`, then [`judge_capture`] with the truth variant.
 fn run_video(
     backend: &Backend,
     side_hand: &SideHand<'_>,
@@ -254,34 +254,59 @@ fn run_video(
     dir: &Path,
     options: &ChainOptions,
 ) -> Result<ChainVideo> {
-    let SideHand { hand, name: hand_name, sim: sim_hand } = side_hand;
     let capture = dir.join("capture");
     let _ = crate::synth::synthesize(backend, scene, &capture, Some(seed))?;
     let category = crate::geom::objects::bundled_object(&scene.object.name)?.category;
+    let mut video = judge_capture(backend, side_hand, &capture, dir, true, options)?;
+    (video.scene, video.object, video.seed) = (scene.name.clone(), category, seed);
+    Ok(video)
+}
+
+/// The chain on the capture `capture` ([`chain_from_capture`], plus the `truth` variant where
+/// `truth` is set and the capture is synthetic), every variant's grasp judged together; the
+/// grasp set (`grasps.json`) and the verdicts (`results.json`) are written into `dir`. The
+/// returned video is named after the capture's folder, seed 0.
+fn judge_capture(
+    backend: &Backend,
+    side_hand: &SideHand<'_>,
+    capture: &Path,
+    dir: &Path,
+    truth: bool,
+    options: &ChainOptions,
+) -> Result<ChainVideo> {
+    let SideHand { hand, name: hand_name, sim: sim_hand } = side_hand;
     let grasp_file = dir.join("grasps.json");
     let started = std::time::Instant::now();
-    let mut entries = chain_from_capture(backend, hand, sim_hand, &capture, dir, &grasp_file, options);
+    let mut entries = chain_from_capture(backend, hand, sim_hand, capture, dir, &grasp_file, options);
     let seconds = started.elapsed().as_secs_f64();
-    let truth = dir.join("truth_trajectory");
     let settle = VideoPlacement::Settle(options.protocol.clone());
     let take = |trajectory: &Path, joints: &[JointSource], placement: &VideoPlacement, name: &str| {
         grasps_from_video(sim_hand, trajectory, joints, None, placement, name, &grasp_file)
             .map(|mut e| e.remove(0).record)
     };
-    let truth_entry = crate::recon::eval::truth_trajectory(&capture)
-        .and_then(|t| t.write(&truth))
-        .and_then(|()| retarget(hand, &truth, &dir.join("truth_robot")))
-        .and_then(|()| {
-            robot_contactopt(hand, &truth, &dir.join("truth_robot"), &dir.join("truth_contactopt"), &options.contactopt)
-        })
-        .and_then(|()| {
-            let sources = [
-                JointSource::read_contactopt(&dir.join("truth_contactopt"))?,
-                JointSource::read_retargeted(&dir.join("truth_robot"))?,
-            ];
-            take(&truth, &sources, &settle, "truth")
-        });
-    entries.insert("truth".into(), truth_entry.map_err(|e| e.to_string()));
+    if truth {
+        let truth = dir.join("truth_trajectory");
+        let truth_entry = crate::recon::eval::truth_trajectory(capture)
+            .and_then(|t| t.write(&truth))
+            .and_then(|()| retarget(hand, &truth, &dir.join("truth_robot")))
+            .and_then(|()| {
+                robot_contactopt(
+                    hand,
+                    &truth,
+                    &dir.join("truth_robot"),
+                    &dir.join("truth_contactopt"),
+                    &options.contactopt,
+                )
+            })
+            .and_then(|()| {
+                let sources = [
+                    JointSource::read_contactopt(&dir.join("truth_contactopt"))?,
+                    JointSource::read_retargeted(&dir.join("truth_robot"))?,
+                ];
+                take(&truth, &sources, &settle, "truth")
+            });
+        entries.insert("truth".into(), truth_entry.map_err(|e| e.to_string()));
+    }
     // The variants that have a grasp, as one grasp set (kept in `dir`), judged together.
     let mut set = super::grasps::GraspSet {
         format: super::grasps::FORMAT.into(),
@@ -297,13 +322,15 @@ fn run_video(
             order.push(variant.clone());
         }
     }
-    set.write(&grasp_file)?;
-    let objects = set.mesh_objects(&grasp_file)?;
-    let (outcomes, _) =
-        super::eval::evaluate(&Backend::Cpu, sim_hand, &objects, &set, &grasp_file, &options.protocol, false)?;
     let mut variants: BTreeMap<String, std::result::Result<TrialResult, String>> = BTreeMap::new();
-    for (variant, outcome) in order.iter().zip(outcomes) {
-        variants.insert(variant.clone(), Ok(outcome.result));
+    if !set.grasps.is_empty() {
+        set.write(&grasp_file)?;
+        let objects = set.mesh_objects(&grasp_file)?;
+        let (outcomes, _) =
+            super::eval::evaluate(&Backend::Cpu, sim_hand, &objects, &set, &grasp_file, &options.protocol, false)?;
+        for (variant, outcome) in order.iter().zip(outcomes) {
+            variants.insert(variant.clone(), Ok(outcome.result));
+        }
     }
     for (variant, entry) in entries {
         if let Err(e) = entry {
@@ -313,7 +340,59 @@ fn run_video(
     let results = serde_json::to_string_pretty(&variants)
         .map_err(|e| Error::Format { path: dir.join("results.json"), message: e.to_string() })?;
     crate::io::write_atomically(&dir.join("results.json"), results.as_bytes())?;
-    Ok(ChainVideo { scene: scene.name.clone(), object: category, seed, seconds, variants })
+    let name = capture.file_name().map_or_else(|| capture.display().to_string(), |n| n.to_string_lossy().into_owned());
+    Ok(ChainVideo { scene: name.clone(), object: name, seed: 0, seconds, variants })
+}
+
+/// The folder [`evaluate_captures`] gives the capture folder named `name` for the hand named
+/// `hand_name` in `work`.
+pub fn capture_video_dir(work: &Path, name: &str, hand_name: &str) -> PathBuf {
+    work.join(format!("{name}-{hand_name}"))
+}
+
+/// The chain on the user's capture folders (no truth variant), each into `work/NAME`
+/// (the folder's name), on the robot hand of the capture's side. Videos finished before by
+/// this build from the same capture files and options are kept. `progress` is told of each.
+/// Errors: an unreadable capture manifest, a work folder that cannot be written.
+pub fn evaluate_captures(
+    backend: &Backend,
+    hand: &Hand,
+    hand_name: &str,
+    captures: &[PathBuf],
+    options: &ChainOptions,
+    progress: &mut dyn FnMut(&ChainVideo),
+) -> Result<Vec<ChainVideo>> {
+    let sides = [hand_of_side(hand, hand_name, false), hand_of_side(hand, hand_name, true)];
+    let mut hands = Vec::with_capacity(2);
+    for (hand, name) in &sides {
+        hands.push(SideHand { hand, name, sim: SimHand::new(&hand.model, &hand.closing, super::CONTACT_POINTS)? });
+    }
+    let mut videos = Vec::with_capacity(captures.len());
+    for capture in captures {
+        let manifest = crate::capture::read_manifest(capture)?;
+        let side_hand = &hands[usize::from(manifest.hand.side == crate::capture::Side::Left)];
+        let name = capture.file_name().map_or_else(|| "capture".into(), |n| n.to_string_lossy().into_owned());
+        let dir = capture_video_dir(&options.work, &name, hand_name);
+        let inputs = serde_json::json!({
+            "capture": crate::io::folder_digest(capture)?,
+            "hand": hand_name,
+            "model": side_hand.hand.model.name,
+            "options": format!("{options:?}"),
+            "backend": backend.adapter_name(),
+        });
+        let (video, _) = crate::io::resume(&dir.join("video.json"), &inputs, || {
+            judge_capture(backend, side_hand, capture, &dir, false, options)
+        })?;
+        progress(&video);
+        videos.push(video);
+    }
+    Ok(videos)
+}
+
+/// The folder [`evaluate_chain`] gives the video of scene `scene` at seed `seed` for the hand
+/// named `hand_name` in `work`: its capture, every stage's folder and `grasps.json`.
+pub fn video_dir(work: &Path, scene: &str, hand_name: &str, seed: u64) -> PathBuf {
+    work.join(format!("{scene}-{hand_name}-{seed}"))
 }
 
 /// Runs the chain on every scene of `scenes` with `options.seeds` seeds each, for `hand`
@@ -341,7 +420,7 @@ pub fn evaluate_chain(
     for k in 0..options.seeds {
         for scene in scenes {
             let seed = scene.seed + k as u64;
-            let dir = options.work.join(format!("{}-{hand_name}-{seed}", scene.name));
+            let dir = video_dir(&options.work, &scene.name, hand_name, seed);
             let side_hand = &hands[usize::from(scene.hand.side == crate::capture::Side::Left)];
             // A video finished before by this build with the same inputs is kept (`video.json`).
             let inputs = serde_json::json!({
@@ -359,6 +438,13 @@ pub fn evaluate_chain(
             videos.push(video);
         }
     }
+    Ok(summarise(hand_name, &options.protocol.name, videos))
+}
+
+/// The report of `videos` judged by the protocol named `protocol` for the hand `hand_name`:
+/// per object category the success rate of each variant (a variant whose chain failed counts
+/// as a failure), overall rates, and the mean seconds per video.
+pub fn summarise(hand_name: &str, protocol: &str, videos: Vec<ChainVideo>) -> ChainReport {
     let rate = |videos: &[&ChainVideo], variant: &str| {
         let held = videos.iter().filter(|v| matches!(v.variants.get(variant), Some(Ok(r)) if r.success)).count();
         held as f64 / videos.len().max(1) as f64
@@ -378,14 +464,7 @@ pub fn evaluate_chain(
     let all: Vec<&ChainVideo> = videos.iter().collect();
     let overall = VARIANTS.iter().map(|v| (v.to_string(), rate(&all, v))).collect();
     let seconds_per_video = videos.iter().map(|v| v.seconds).sum::<f64>() / videos.len().max(1) as f64;
-    Ok(ChainReport {
-        hand: hand_name.into(),
-        protocol: options.protocol.name.clone(),
-        rows,
-        overall,
-        seconds_per_video,
-        videos,
-    })
+    ChainReport { hand: hand_name.into(), protocol: protocol.into(), rows, overall, seconds_per_video, videos }
 }
 
 /// The Markdown table of `report`: per object category its videos and the success rate of each

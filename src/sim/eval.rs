@@ -23,7 +23,7 @@ pub struct GraspOutcome {
 }
 
 /// Success rate of one object (and per label).
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct ObjectRate {
     /// Object name.
     pub object: String,
