@@ -522,14 +522,22 @@ fn cli_run_stopped_mid_stage_resumes_to_the_uninterrupted_result() {
     let config = dir.join("run.toml");
     std::fs::write(
         &config,
-        "[grasps]\nenabled = false\n[tasks]\nscenes = [\"can_place\"]\ndemos = 4\n\
+        "[grasps]\nscenes = []\ncaptures = [\"broken\"]\n[tasks]\nscenes = [\"can_place\"]\ndemos = 4\n\
          [policy]\nsteps = 3\nbatch = 4\nplacements = 2\n[ablations]\ndemo_counts = [2]\n[report]\npictures = false\n",
     )
     .unwrap();
+    // The user's capture is broken (no capture.toml): its stages fail or are blocked, the task
+    // stages still run, the report says so and the command fails.
+    std::fs::create_dir_all(dir.join("broken")).unwrap();
     let (whole, stopped) = (dir.join("whole"), dir.join("stopped"));
     let (ok, stdout, stderr) = vm_engine(&["run", config.to_str().unwrap(), "--out", whole.to_str().unwrap()]);
-    assert!(ok, "{stdout}{stderr}");
-    assert!(stdout.contains("tasks.passing: 1.000"), "{stdout}");
+    assert!(!ok && stderr.contains("stages failed: capture_check"), "{stdout}{stderr}");
+    assert!(stdout.contains("tasks.passing: 1.000") && stdout.contains("policy.can_place"), "{stdout}");
+    let report = std::fs::read_to_string(whole.join("report.md")).unwrap();
+    assert!(
+        report.contains("FAILED") && report.contains("broken") && report.contains("needs stage capture_check"),
+        "{report}"
+    );
 
     // Stopped while the tasks stage reconstructs (its capture is synthesised by then).
     let mut child = spawn(&["run", config.to_str().unwrap(), "--out", stopped.to_str().unwrap()]);
@@ -549,11 +557,13 @@ fn cli_run_stopped_mid_stage_resumes_to_the_uninterrupted_result() {
     assert!(!stopped.join("report.json").exists());
 
     let (ok, stdout, stderr) = vm_engine(&["run", config.to_str().unwrap(), "--out", stopped.to_str().unwrap()]);
-    assert!(ok, "{stdout}{stderr}");
+    assert!(!ok && stderr.contains("stages failed: capture_check"), "{stdout}{stderr}");
     assert_eq!(run_results(&stopped), run_results(&whole));
-    // Once more: every stage kept, the same results.
-    let (ok, _, stderr) = vm_engine(&["run", config.to_str().unwrap(), "--out", stopped.to_str().unwrap()]);
-    assert!(ok && !stderr.contains(": running") && stderr.contains("tasks: kept"), "{stderr}");
+    // Once more: every stage that finished is kept (the failed check runs again), the same results.
+    let (_, _, stderr) = vm_engine(&["run", config.to_str().unwrap(), "--out", stopped.to_str().unwrap()]);
+    let running: Vec<&str> = stderr.lines().filter(|l| l.ends_with(": running")).collect();
+    assert_eq!(running, vec!["[run] capture_check: running"], "{stderr}");
+    assert!(stderr.contains("tasks: kept"), "{stderr}");
     assert_eq!(run_results(&stopped), run_results(&whole));
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -166,6 +166,12 @@ pub struct Results {
     pub demo_counts: Vec<PolicyResult>,
 }
 
+/// A stage's error for scenes of the config that could not be found (found before the stage,
+/// reported by it, so that the stages that need no scenes still run).
+fn scenes_error(e: &Error) -> Error {
+    Error::InvalidValue { what: "scenes of the config".into(), problem: e.to_string() }
+}
+
 /// The scenes a section names: `"bundled"` expands to `bundled()`.
 fn scenes_of(entries: &[String], bundled: fn() -> Result<Vec<Scene>>) -> Result<Vec<Scene>> {
     let mut scenes = Vec::new();
@@ -198,26 +204,12 @@ pub fn run(
     let grasps = &config.grasps;
     if grasps.enabled {
         let hand = crate::robot::Hand::find(&grasps.hand)?;
-        let chain_options = |work: PathBuf| -> Result<ChainOptions> {
-            Ok(ChainOptions {
-                seeds: grasps.seeds,
-                protocol: crate::sim::Protocol::find(&grasps.protocol)?,
-                contactopt: crate::contactopt::ContactOptOptions {
-                    iterations: grasps.contactopt_iterations,
-                    restarts: grasps.contactopt_restarts,
-                    ..Default::default()
-                },
-                work,
-                recon: crate::recon::ReconOptions::default(),
-            })
-        };
+        let chain_options = |work: PathBuf| chain_options(config, work, crate::recon::ReconOptions::default());
         let scenes = scenes_of(&grasps.scenes, Scene::bundled_grasps);
         let settings = serde_json::json!({ "grasps": grasps, "scenes": scenes.as_ref().ok() });
         if !grasps.scenes.is_empty() {
             results.grasp_chain = runner.stage("grasp_chain", &[], &settings, |folder| {
-                let scenes = scenes
-                    .as_ref()
-                    .map_err(|e| Error::InvalidValue { what: "scenes of the config".into(), problem: e.to_string() })?;
+                let scenes = scenes.as_ref().map_err(scenes_error)?;
                 let options = chain_options(folder.join("videos"))?;
                 let progress =
                     crate::progress::Progress::new("grasp chain", (scenes.len() * grasps.seeds) as u64, "videos");
@@ -307,9 +299,7 @@ pub fn run(
         let scenes = scenes_of(&config.tasks.scenes, Scene::bundled_tasks);
         let settings = serde_json::json!({ "hand": config.tasks.hand, "scenes": scenes.as_ref().ok() });
         results.tasks = runner.stage("tasks", &[], &settings, |folder| {
-            let scenes = scenes
-                .as_ref()
-                .map_err(|e| Error::InvalidValue { what: "scenes of the config".into(), problem: e.to_string() })?;
+            let scenes = scenes.as_ref().map_err(scenes_error)?;
             let work = folder.join("scenes");
             let progress = crate::progress::Progress::new("tasks", scenes.len() as u64, "scenes");
             let rows = crate::demogen::scenes::evaluate_all(
@@ -354,6 +344,22 @@ pub fn run(
     Ok((results, runner.stages))
 }
 
+/// The grasp chain's options of `config`, writing into `work`, reconstructing with `recon`.
+fn chain_options(config: &RunConfig, work: PathBuf, recon: crate::recon::ReconOptions) -> Result<ChainOptions> {
+    let grasps = &config.grasps;
+    Ok(ChainOptions {
+        seeds: grasps.seeds,
+        protocol: crate::sim::Protocol::find(&grasps.protocol)?,
+        contactopt: crate::contactopt::ContactOptOptions {
+            iterations: grasps.contactopt_iterations,
+            restarts: grasps.contactopt_restarts,
+            ..Default::default()
+        },
+        work,
+        recon,
+    })
+}
+
 /// The in-the-wild scenes among `scenes`.
 fn in_the_wild(scenes: Result<Vec<Scene>>) -> Result<Vec<Scene>> {
     Ok(scenes?.into_iter().filter(|s| s.camera.kind == crate::synth::scene::CameraKind::InTheWild).collect())
@@ -378,23 +384,13 @@ fn gravity_off(runner: &mut Runner, backend: &Backend, config: &RunConfig) -> Op
         "grasp_scenes": grasp_scenes.as_ref().ok(), "task_scenes": task_scenes.as_ref().ok(),
     });
     runner.stage("gravity_off", &[], &settings, |folder| {
-        let bad = |e: &Error| Error::InvalidValue { what: "scenes of the config".into(), problem: e.to_string() };
-        let (grasp_scenes, task_scenes) = (grasp_scenes.as_ref().map_err(bad)?, task_scenes.as_ref().map_err(bad)?);
+        let (grasp_scenes, task_scenes) =
+            (grasp_scenes.as_ref().map_err(scenes_error)?, task_scenes.as_ref().map_err(scenes_error)?);
         let grasps = if grasp_scenes.is_empty() {
             None
         } else {
             let hand = crate::robot::Hand::find(&config.grasps.hand)?;
-            let options = ChainOptions {
-                seeds: config.grasps.seeds,
-                protocol: crate::sim::Protocol::find(&config.grasps.protocol)?,
-                contactopt: crate::contactopt::ContactOptOptions {
-                    iterations: config.grasps.contactopt_iterations,
-                    restarts: config.grasps.contactopt_restarts,
-                    ..Default::default()
-                },
-                work: folder.join("grasps"),
-                recon: recon.clone(),
-            };
+            let options = chain_options(config, folder.join("grasps"), recon.clone())?;
             let progress = crate::progress::Progress::new(
                 "gravity off: grasps",
                 (grasp_scenes.len() * options.seeds) as u64,

@@ -323,6 +323,8 @@ fn draw_pictures(
     notes: &mut Vec<String>,
 ) -> Vec<Picture> {
     let mut pictures = Vec::new();
+    // Results name their files by absolute path (the runner's folder is canonical).
+    let absolute = std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf());
     let save =
         |pictures: &mut Vec<Picture>, notes: &mut Vec<String>, title: String, name: &str, image: Result<Image8>| {
             let file = PathBuf::from("pictures").join(name);
@@ -399,7 +401,7 @@ fn draw_pictures(
     }
     for policy in &results.policies {
         if let Some(picture) = &policy.picture {
-            match picture.strip_prefix(dir) {
+            match picture.strip_prefix(&absolute) {
                 Ok(relative) if picture.exists() => pictures.push(Picture {
                     title: format!("{}: rollouts from above (green done, red not)", policy.scene),
                     file: relative.to_path_buf(),

@@ -70,11 +70,14 @@ pub struct Runner {
 }
 
 impl Runner {
-    /// A runner on the run folder `dir` (created). Errors: a folder that cannot be made.
+    /// A runner on the run folder `dir` (created; kept as an absolute path). Errors: a folder
+    /// that cannot be made.
     pub fn new(dir: &Path) -> Result<Runner> {
         std::fs::create_dir_all(dir.join("stages")).map_err(|e| Error::io(dir, e))?;
+        // Absolute: results name the files they made, and a re-run from another folder finds them.
+        let dir = std::fs::canonicalize(dir).map_err(|e| Error::io(dir, e))?;
         Ok(Runner {
-            dir: dir.to_path_buf(),
+            dir,
             build: crate::io::build_identity().unwrap_or(serde_json::Value::Null),
             keys: BTreeMap::new(),
             stages: Vec::new(),
