@@ -192,7 +192,7 @@ pub struct SceneDemos {
 /// DemoGen on a task scene as [`evaluate`] leaves it in `folder` (`capture`, `trajectory`,
 /// `robot`): the source with its reconstructed target, the scene's task stated in the
 /// reconstruction's frames, `settings.n` random placements (DemoGen's stepped planner; the
-/// ranges narrowed where an object would leave the table, [`PlacementRange::on_table`]), written
+/// ranges narrowed where an object would leave the table, [`super::PlacementRange::on_table`]), written
 /// with the source record as a zarr dataset at `output`. Errors: a folder without those
 /// stages' files, a trajectory without a reconstructed target, [`super::generate`]'s.
 pub fn demos_for_scene(

@@ -58,6 +58,21 @@ fn in_scene_and_in_the_wild_captures_reconstruct_within_the_targets() {
 }
 
 #[test]
+fn without_gravity_alignment_a_wild_video_is_reconstructed_in_the_levelled_camera_frame() {
+    let off = ReconOptions { gravity_align: false, ..Default::default() };
+    let errors = eval::eval_capture(&Backend::Cpu, &capture("jar_pour_wild"), &off).unwrap();
+    // The scene's camera looks down at the table: its tilt becomes the world's.
+    assert!(errors.gravity_error_deg.is_some_and(|g| g > 10.0), "{errors:?}");
+    let trajectory = reconstruct(&Backend::Cpu, &capture("jar_pour_wild"), &off).unwrap();
+    assert!(trajectory.world_source.contains("gravity alignment off"), "{}", trajectory.world_source);
+    let up_in_camera = trajectory.world_T_cam.inverse().transform_vector3(DVec3::Z);
+    assert!((up_in_camera - DVec3::NEG_Y).length() < 1e-9, "{up_in_camera}");
+    // A calibrated camera keeps the manifest's world: there is nothing to align.
+    let in_scene = reconstruct(&Backend::Cpu, &capture("bottle_lift"), &off).unwrap();
+    assert_eq!(in_scene.world_source, "manifest world_T_cam");
+}
+
+#[test]
 fn trajectory_files_have_their_documented_shapes_and_replace_only_trajectories() {
     let trajectory = reconstruct(&Backend::Cpu, &capture("bottle_lift"), &ReconOptions::default()).unwrap();
     let out = std::env::temp_dir().join(format!("vm-engine-traj-{}", std::process::id()));
