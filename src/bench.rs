@@ -409,6 +409,76 @@ fn hand_point_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<Ben
     Ok(rows)
 }
 
+/// The simulator's signed distance grid of the bundled mustard bottle and mug (2 mm cells, exact
+/// within 1 cm), built ours (winding-number signs, exact distances in the band, chamfer depth
+/// beyond: [`crate::geom::sdf::SdfGrid::from_mesh`]) and with parry's mesh queries at every node of the
+/// same grid (BVH point projection for the distance, pseudo-normal inside test per closed part for
+/// the sign, rayon over the nodes): the setup the simulator and ContactOpt pay per object, side
+/// by side. The shape says how far apart the two grids are within the band.
+fn sdf_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
+    use parry3d::query::PointQuery;
+    use parry3d::shape::{TriMesh as ParryMesh, TriMeshFlags};
+    use rayon::prelude::*;
+    let threads = format!("{} threads", rayon::current_num_threads());
+    let repeats = if config.target_seconds < 0.5 { 1 } else { 3 };
+    let runs = BenchConfig { warmup: 0, min_runs: repeats, max_runs: repeats, ..config.clone() };
+    let mut rows = Vec::new();
+    for name in ["mustard_bottle", "mug"] {
+        let mesh = crate::geom::objects::bundled_object(name)?.mesh;
+        let (cell, band) = (0.002_f32, 0.01_f32);
+        let (ours_ms, _) = measure(&runs, || {
+            let started = Instant::now();
+            crate::geom::sdf::SdfGrid::from_mesh(&mesh, cell, band, name)?;
+            Ok(started.elapsed().as_secs_f64() * 1e3)
+        })?;
+        let grid = crate::geom::sdf::SdfGrid::from_mesh(&mesh, cell, band, name)?;
+        let [nx, ny, _] = grid.dims();
+        let parry_mesh = |triangles: Vec<[u32; 3]>| {
+            ParryMesh::with_flags(mesh.vertices.clone(), triangles, TriMeshFlags::ORIENTED).map_err(|e| {
+                crate::error::Error::InvalidValue { what: format!("{name}: parry mesh"), problem: e.to_string() }
+            })
+        };
+        let parry_values = || -> Result<Vec<f32>> {
+            let whole = parry_mesh(mesh.triangles.clone())?;
+            let parts = crate::geom::convex::closed_part_triangles(&mesh)
+                .into_iter()
+                .map(parry_mesh)
+                .collect::<Result<Vec<_>>>()?;
+            Ok((0..grid.values().len())
+                .into_par_iter()
+                .map(|index| {
+                    let (i, j, k) = (index % nx, (index / nx) % ny, index / (nx * ny));
+                    let p = grid.origin() + grid.cell() * glam::Vec3::new(i as f32, j as f32, k as f32);
+                    let distance = p.distance(whole.project_local_point(p, false).point);
+                    let inside = parts.iter().any(|part| part.project_local_point(p, false).is_inside);
+                    if inside { -distance } else { distance.min(band) }
+                })
+                .collect())
+        };
+        let (parry_ms, _) = measure(&runs, || {
+            let started = Instant::now();
+            parry_values()?;
+            Ok(started.elapsed().as_secs_f64() * 1e3)
+        })?;
+        let parry = parry_values()?;
+        let worst = grid
+            .values()
+            .iter()
+            .zip(&parry)
+            .filter(|(_, p)| p.abs() < band - 1e-4)
+            .map(|(ours, p)| (ours - p).abs())
+            .fold(0.0_f32, f32::max);
+        let shape = format!(
+            "{name}, {} nodes, 2 mm cells, 1 cm band; grids {:.1} µm apart in it",
+            grid.values().len(),
+            1e6 * worst
+        );
+        rows.push(BenchRow::setup("sdf_grid", shape.clone(), format!("ours, {threads}"), ours_ms));
+        rows.push(BenchRow::setup("sdf_grid", shape, format!("parry3d queries, {threads}"), parry_ms));
+    }
+    Ok(rows)
+}
+
 /// Views per run of the raster rows.
 pub const RASTER_VIEWS: u32 = 16;
 
@@ -1126,6 +1196,7 @@ pub fn run(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>> 
     let mut groups: Vec<(&str, &[&str], Rows)> = vec![
         ("contactopt", &["contactopt"], contactopt_rows),
         ("sim", &["sim_videomanip", "sim_setup"], sim_rows),
+        ("sdf_grid", &["sdf_grid"], |_, config| sdf_rows(config)),
         ("contact_maps", &["contact_maps"], contact_rows),
         ("retarget", &["retarget_position", "retarget_vector", "retarget_dexpilot"], |_, config| retarget_rows(config)),
         ("grasp_chain", &["grasp_chain"], |_, config| chain_rows(config)),

@@ -160,20 +160,27 @@ pub struct Image8 {
     pub data: Vec<u8>,
 }
 
+/// What identifies the running build: the package version, the executable's size and its
+/// modification time (a rebuild changes them). `None` where the executable cannot be found.
+/// Read once per process, so that a rebuild while a long run goes on does not change the
+/// identity its records are keyed by half-way through.
+pub fn build_identity() -> Option<serde_json::Value> {
+    static IDENTITY: std::sync::OnceLock<Option<serde_json::Value>> = std::sync::OnceLock::new();
+    IDENTITY
+        .get_or_init(|| {
+            let exe = std::env::current_exe().ok()?;
+            let meta = std::fs::metadata(exe).ok()?;
+            let modified = meta.modified().ok()?.duration_since(std::time::UNIX_EPOCH).ok()?.as_nanos();
+            Some(serde_json::json!({
+                "version": env!("CARGO_PKG_VERSION"), "bytes": meta.len(), "modified_ns": modified.to_string(),
+            }))
+        })
+        .clone()
+}
+
 /// What makes a stored result reusable by [`resume`]: the running build (the executable's size
 /// and modification time, so a rebuilt engine never reuses an older build's results) and the
 /// inputs that made it. `None` where the executable cannot be inspected (then nothing is reused).
-/// What identifies the running build: the package version, the executable's size and its
-/// modification time (a rebuild changes them). `None` where the executable cannot be found.
-pub fn build_identity() -> Option<serde_json::Value> {
-    let exe = std::env::current_exe().ok()?;
-    let meta = std::fs::metadata(exe).ok()?;
-    let modified = meta.modified().ok()?.duration_since(std::time::UNIX_EPOCH).ok()?.as_nanos();
-    Some(
-        serde_json::json!({ "version": env!("CARGO_PKG_VERSION"), "bytes": meta.len(), "modified_ns": modified.to_string() }),
-    )
-}
-
 fn resume_key(inputs: &serde_json::Value) -> Option<serde_json::Value> {
     Some(serde_json::json!({ "build": build_identity()?, "inputs": inputs }))
 }

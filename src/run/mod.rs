@@ -620,6 +620,9 @@ mod learned {
                 results.demo_counts.push(result);
             }
         }
+        if config.ablations.demo_counts.is_empty() {
+            return;
+        }
         if let Some(main) = results.policies.iter().find(|p| p.scene == first.scene) {
             results.demo_counts.push(main.clone());
         }
