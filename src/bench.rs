@@ -426,12 +426,13 @@ fn sdf_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
     for name in ["mustard_bottle", "mug"] {
         let mesh = crate::geom::objects::bundled_object(name)?.mesh;
         let (cell, band) = (0.002_f32, 0.01_f32);
+        let mut built = None;
         let (ours_ms, _) = measure(&runs, || {
             let started = Instant::now();
-            crate::geom::sdf::SdfGrid::from_mesh(&mesh, cell, band, name)?;
+            built = Some(crate::geom::sdf::SdfGrid::from_mesh(&mesh, cell, band, name)?);
             Ok(started.elapsed().as_secs_f64() * 1e3)
         })?;
-        let grid = crate::geom::sdf::SdfGrid::from_mesh(&mesh, cell, band, name)?;
+        let grid = built.expect("measure runs its closure at least once");
         let [nx, ny, _] = grid.dims();
         let parry_mesh = |triangles: Vec<[u32; 3]>| {
             ParryMesh::with_flags(mesh.vertices.clone(), triangles, TriMeshFlags::ORIENTED).map_err(|e| {
@@ -455,12 +456,13 @@ fn sdf_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
                 })
                 .collect())
         };
+        let mut queried = Vec::new();
         let (parry_ms, _) = measure(&runs, || {
             let started = Instant::now();
-            parry_values()?;
+            queried = parry_values()?;
             Ok(started.elapsed().as_secs_f64() * 1e3)
         })?;
-        let parry = parry_values()?;
+        let parry = queried;
         let worst = grid
             .values()
             .iter()

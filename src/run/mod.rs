@@ -202,10 +202,14 @@ pub fn run(
     runner.log = log;
     let mut results = Results::default();
     let grasps = &config.grasps;
+    // Found once (read from disk) for the main stages and the gravity ablation; an error is the
+    // failure of the stages that need them.
+    let grasp_scenes = scenes_of(&grasps.scenes, Scene::bundled_grasps);
+    let task_scenes = scenes_of(&config.tasks.scenes, Scene::bundled_tasks);
     if grasps.enabled {
         let hand = crate::robot::Hand::find(&grasps.hand)?;
         let chain_options = |work: PathBuf| chain_options(config, work, crate::recon::ReconOptions::default());
-        let scenes = scenes_of(&grasps.scenes, Scene::bundled_grasps);
+        let scenes = &grasp_scenes;
         let settings = serde_json::json!({ "grasps": grasps, "scenes": scenes.as_ref().ok() });
         if !grasps.scenes.is_empty() {
             results.grasp_chain = runner.stage("grasp_chain", &[], &settings, |folder| {
@@ -217,14 +221,15 @@ pub fn run(
                     crate::sim::chain::evaluate_chain(backend, &hand, &grasps.hand, scenes, &options, &mut |_| {
                         progress.inc(1);
                     })?;
-                let mut videos = Vec::new();
-                for k in 0..grasps.seeds {
-                    for scene in scenes {
-                        let seed = scene.seed + k as u64;
-                        let dir = crate::sim::chain::video_dir(&options.work, &scene.name, &grasps.hand, seed);
-                        videos.push((dir, scene.object.name.clone()));
-                    }
-                }
+                let videos = report
+                    .videos
+                    .iter()
+                    .map(|v| {
+                        let dir = crate::sim::chain::video_dir(&options.work, &v.scene, &grasps.hand, v.seed);
+                        let object = scenes.iter().find(|s| s.name == v.scene).map(|s| s.object.name.clone());
+                        (dir, object.unwrap_or_else(|| v.object.clone()))
+                    })
+                    .collect();
                 Ok(ChainStage { report, videos })
             });
         }
@@ -287,7 +292,8 @@ pub fn run(
         {
             let settings = serde_json::json!({ "grasps": grasps, "more_videos": config.ablations.more_videos });
             results.more_videos = runner.stage("more_videos", &["grasp_chain"], &settings, |folder| {
-                more_videos(backend, &hand, config, chain, &chain_options(folder.join("videos"))?)
+                let scenes = grasp_scenes.as_ref().map_err(scenes_error)?;
+                more_videos(backend, &hand, config, scenes, chain, &chain_options(folder.join("videos"))?)
             });
         }
         #[cfg(feature = "learn")]
@@ -296,7 +302,7 @@ pub fn run(
         }
     }
     if config.tasks.enabled {
-        let scenes = scenes_of(&config.tasks.scenes, Scene::bundled_tasks);
+        let scenes = &task_scenes;
         let settings = serde_json::json!({ "hand": config.tasks.hand, "scenes": scenes.as_ref().ok() });
         results.tasks = runner.stage("tasks", &[], &settings, |folder| {
             let scenes = scenes.as_ref().map_err(scenes_error)?;
@@ -330,7 +336,7 @@ pub fn run(
                 }
             }
             None => {
-                let _: Option<()> = runner.stage("demogen", &["tasks"], &settings, |_| Ok(()));
+                runner.block("demogen", "tasks");
             }
         }
         #[cfg(feature = "learn")]
@@ -339,7 +345,13 @@ pub fn run(
         }
     }
     if config.ablations.gravity {
-        results.gravity_off = gravity_off(&mut runner, backend, config);
+        let wild = |enabled: bool, scenes: &Result<Vec<Scene>>| match (enabled, scenes) {
+            (false, _) => Ok(Vec::new()),
+            (true, Ok(scenes)) => Ok(in_the_wild(scenes)),
+            (true, Err(e)) => Err(scenes_error(e)),
+        };
+        let (grasps, tasks) = (wild(grasps.enabled, &grasp_scenes), wild(config.tasks.enabled, &task_scenes));
+        results.gravity_off = gravity_off(&mut runner, backend, config, grasps, tasks);
     }
     Ok((results, runner.stages))
 }
@@ -361,31 +373,27 @@ fn chain_options(config: &RunConfig, work: PathBuf, recon: crate::recon::ReconOp
 }
 
 /// The in-the-wild scenes among `scenes`.
-fn in_the_wild(scenes: Result<Vec<Scene>>) -> Result<Vec<Scene>> {
-    Ok(scenes?.into_iter().filter(|s| s.camera.kind == crate::synth::scene::CameraKind::InTheWild).collect())
+fn in_the_wild(scenes: &[Scene]) -> Vec<Scene> {
+    scenes.iter().filter(|s| s.camera.kind == crate::synth::scene::CameraKind::InTheWild).cloned().collect()
 }
 
-/// The gravity ablation's stage: the in-the-wild grasp scenes through the chain and the
-/// in-the-wild task scenes through theirs, reconstructed in the camera's levelled frame.
-fn gravity_off(runner: &mut Runner, backend: &Backend, config: &RunConfig) -> Option<GravityOff> {
-    let grasp_scenes = if config.grasps.enabled {
-        in_the_wild(scenes_of(&config.grasps.scenes, Scene::bundled_grasps))
-    } else {
-        Ok(Vec::new())
-    };
-    let task_scenes = if config.tasks.enabled {
-        in_the_wild(scenes_of(&config.tasks.scenes, Scene::bundled_tasks))
-    } else {
-        Ok(Vec::new())
-    };
+/// The gravity ablation's stage: the in-the-wild grasp scenes (`grasp_scenes`) through the
+/// chain and the in-the-wild task scenes (`task_scenes`) through theirs, reconstructed in the
+/// camera's levelled frame.
+fn gravity_off(
+    runner: &mut Runner,
+    backend: &Backend,
+    config: &RunConfig,
+    grasp_scenes: Result<Vec<Scene>>,
+    task_scenes: Result<Vec<Scene>>,
+) -> Option<GravityOff> {
     let recon = crate::recon::ReconOptions { gravity_align: false, ..Default::default() };
     let settings = serde_json::json!({
         "grasps": config.grasps, "tasks_hand": config.tasks.hand, "recon": recon,
         "grasp_scenes": grasp_scenes.as_ref().ok(), "task_scenes": task_scenes.as_ref().ok(),
     });
     runner.stage("gravity_off", &[], &settings, |folder| {
-        let (grasp_scenes, task_scenes) =
-            (grasp_scenes.as_ref().map_err(scenes_error)?, task_scenes.as_ref().map_err(scenes_error)?);
+        let (grasp_scenes, task_scenes) = (&grasp_scenes?, &task_scenes?);
         let grasps = if grasp_scenes.is_empty() {
             None
         } else {
@@ -448,11 +456,12 @@ fn held(video: &ChainVideo) -> bool {
 }
 
 /// The more-videos ablation: `config.ablations.more_videos` more seeds of every scene of `chain`
-/// none of whose videos' `contactopt` grasp held.
+/// (of `scenes`, the scenes it ran) none of whose videos' `contactopt` grasp held.
 fn more_videos(
     backend: &Backend,
     hand: &crate::robot::Hand,
     config: &RunConfig,
+    scenes: &[Scene],
     chain: &ChainStage,
     options: &ChainOptions,
 ) -> Result<MoreVideos> {
@@ -460,15 +469,12 @@ fn more_videos(
     for video in &chain.report.videos {
         *by_scene.entry(&video.scene).or_default() |= held(video);
     }
-    let failed: Vec<Scene> = by_scene
+    // The scene itself, not found again by name: a scene given as a file has no bundled name.
+    let failed: Vec<Scene> = scenes
         .iter()
-        .filter(|(_, held)| !**held)
-        .map(|(name, _)| {
-            let mut scene = Scene::find(name)?;
-            scene.seed += config.grasps.seeds as u64;
-            Ok(scene)
-        })
-        .collect::<Result<_>>()?;
+        .filter(|scene| by_scene.get(scene.name.as_str()) == Some(&false))
+        .map(|scene| Scene { seed: scene.seed + config.grasps.seeds as u64, ..scene.clone() })
+        .collect();
     let options = ChainOptions { seeds: config.ablations.more_videos, ..options.clone() };
     let progress = crate::progress::Progress::new("more videos", (failed.len() * options.seeds) as u64, "videos");
     let report = crate::sim::chain::evaluate_chain(backend, hand, &config.grasps.hand, &failed, &options, &mut |_| {
@@ -506,8 +512,7 @@ mod learned {
             .map(|(n, _)| n)
             .collect();
         if needs.is_empty() {
-            let needs = if config.grasps.captures.is_empty() { vec!["grasp_chain"] } else { vec!["capture_chain"] };
-            let _: Option<()> = runner.stage("dro_train", &needs, &(), |_| Ok(()));
+            runner.block("dro_train", if config.grasps.captures.is_empty() { "grasp_chain" } else { "capture_chain" });
             return;
         }
         let (device, _) = burn_device(backend);
@@ -569,7 +574,7 @@ mod learned {
             })
         });
         let Some(trained) = trained else {
-            let _: Option<()> = runner.stage("dro_grasps", &["dro_train"], &(), |_| Ok(()));
+            runner.block("dro_grasps", "dro_train");
             return;
         };
         let settings = serde_json::json!({ "dro": dro, "objects": objects, "protocol": config.grasps.protocol });

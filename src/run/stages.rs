@@ -103,9 +103,7 @@ impl Runner {
         compute: impl FnOnce(&Path) -> Result<T>,
     ) -> Option<T> {
         if let Some(missing) = needs.iter().find(|n| !self.keys.contains_key(**n)) {
-            let message = format!("needs stage {missing}, which has no result");
-            (self.log)(&format!("{name}: blocked ({message})"));
-            self.report(name, StageStatus::Blocked, 0.0, Some(message));
+            self.block(name, missing);
             return None;
         }
         let upstream: BTreeMap<&str, &String> = needs.iter().map(|n| (*n, &self.keys[*n])).collect();
@@ -159,6 +157,14 @@ impl Runner {
                 None
             }
         }
+    }
+
+    /// Reports the stage `name` as blocked by the stage `missing`, which has no result (it
+    /// failed, was blocked itself, or never ran), without running it.
+    pub fn block(&mut self, name: &str, missing: &str) {
+        let message = format!("needs stage {missing}, which has no result");
+        (self.log)(&format!("{name}: blocked ({message})"));
+        self.report(name, StageStatus::Blocked, 0.0, Some(message));
     }
 
     fn report(&mut self, name: &str, status: StageStatus, seconds: f64, message: Option<String>) {

@@ -126,25 +126,35 @@ impl Sweep {
         self.grid.iter().map(|(_, v)| v.len()).product()
     }
 
+    /// Point `p`'s value of each grid key, in the grid's order (the last key varying fastest).
+    fn values(&self, p: usize) -> Vec<(&str, &toml::Value)> {
+        let mut rest = p;
+        let mut values: Vec<(&str, &toml::Value)> = self
+            .grid
+            .iter()
+            .rev()
+            .map(|(key, options)| {
+                let value = &options[rest % options.len()];
+                rest /= options.len();
+                (key.as_str(), value)
+            })
+            .collect();
+        values.reverse();
+        values
+    }
+
     /// Point `p`'s grid values.
     pub fn point(&self, p: usize) -> Point {
-        let mut rest = p;
-        let mut values = vec![(String::new(), String::new()); self.grid.len()];
-        for (slot, (key, options)) in values.iter_mut().zip(&self.grid).rev() {
-            *slot = (key.clone(), options[rest % options.len()].to_string());
-            rest /= options.len();
-        }
+        let values = self.values(p).into_iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
         Point { index: p, values }
     }
 
     /// Point `p`'s config. Errors: a grid key that is no config key, a value of the wrong type.
     pub fn config(&self, p: usize) -> Result<RunConfig> {
         let mut value = self.base.clone();
-        let mut rest = p;
-        for (key, options) in self.grid.iter().rev() {
-            super::config::set_key(&mut value, key, options[rest % options.len()].clone())
+        for (key, option) in self.values(p) {
+            super::config::set_key(&mut value, key, option.clone())
                 .map_err(|e| Error::Format { path: self.path.clone(), message: format!("[grid] {e}") })?;
-            rest /= options.len();
         }
         RunConfig::from_value(value, &self.path)
     }

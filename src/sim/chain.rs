@@ -244,6 +244,17 @@ fn hand_of_side(hand: &Hand, hand_name: &str, left: bool) -> (Hand, String) {
     (chosen, name)
 }
 
+/// The right and the left hand of `sides` (from [`hand_of_side`]) with their simulator hands;
+/// index with `usize::from(left)`.
+fn side_hands(sides: &[(Hand, String); 2]) -> Result<Vec<SideHand<'_>>> {
+    sides
+        .iter()
+        .map(|(hand, name)| {
+            Ok(SideHand { hand, name, sim: SimHand::new(&hand.model, &hand.closing, super::CONTACT_POINTS)? })
+        })
+        .collect()
+}
+
 /// One video of `scene` at seed `seed` through the chain, in `dir`, on the robot hand of the
 /// scene's side: synthesised into `dir/capture`, then [`judge_capture`] with the truth variant.
 fn run_video(
@@ -363,10 +374,7 @@ pub fn evaluate_captures(
     progress: &mut dyn FnMut(&ChainVideo),
 ) -> Result<Vec<ChainVideo>> {
     let sides = [hand_of_side(hand, hand_name, false), hand_of_side(hand, hand_name, true)];
-    let mut hands = Vec::with_capacity(2);
-    for (hand, name) in &sides {
-        hands.push(SideHand { hand, name, sim: SimHand::new(&hand.model, &hand.closing, super::CONTACT_POINTS)? });
-    }
+    let hands = side_hands(&sides)?;
     let mut videos = Vec::with_capacity(captures.len());
     for capture in captures {
         let manifest = crate::capture::read_manifest(capture)?;
@@ -410,10 +418,7 @@ pub fn evaluate_chain(
     progress: &mut dyn FnMut(&ChainVideo),
 ) -> Result<ChainReport> {
     let sides = [hand_of_side(hand, hand_name, false), hand_of_side(hand, hand_name, true)];
-    let mut hands = Vec::with_capacity(2);
-    for (hand, name) in &sides {
-        hands.push(SideHand { hand, name, sim: SimHand::new(&hand.model, &hand.closing, super::CONTACT_POINTS)? });
-    }
+    let hands = side_hands(&sides)?;
     std::fs::create_dir_all(&options.work).map_err(|e| Error::io(&options.work, e))?;
     let mut videos = Vec::new();
     // Seed by seed over every scene: a run cut short still covers every scene.
