@@ -138,15 +138,29 @@ pub struct BenchConfig {
     pub target_seconds: f64,
     /// Upper bound of timed runs.
     pub max_runs: usize,
+    /// A smoke run: every benchmark once, with no warm-up, on its smallest shape only (one DRO
+    /// and DP3 size, batch 1, a short video, 20 demos). It shows that every benchmark works and
+    /// that its rows have their fields; its figures are not measurements.
+    pub smoke: bool,
 }
 
 impl Default for BenchConfig {
     fn default() -> Self {
-        BenchConfig { filter: None, warmup: 2, min_runs: 7, target_seconds: 0.5, max_runs: 200 }
+        BenchConfig { filter: None, warmup: 2, min_runs: 7, target_seconds: 0.5, max_runs: 200, smoke: false }
     }
 }
 
 impl BenchConfig {
+    /// The smoke run: see [`BenchConfig::smoke`].
+    pub fn smoke() -> Self {
+        BenchConfig { warmup: 0, min_runs: 1, target_seconds: 0.0, max_runs: 1, smoke: true, ..BenchConfig::default() }
+    }
+
+    /// `all` in a full run; its first (smallest) entry only in a smoke run.
+    fn sizes<'a, T>(&self, all: &'a [T]) -> &'a [T] {
+        if self.smoke { &all[..all.len().min(1)] } else { all }
+    }
+
     fn wants(&self, kernel: &str) -> bool {
         self.filter.as_deref().is_none_or(|f| kernel.contains(f))
     }
@@ -154,6 +168,9 @@ impl BenchConfig {
 
 /// Median of the timings (ms) that `run_once` returns, after `warmup` untimed runs.
 fn measure(config: &BenchConfig, mut run_once: impl FnMut() -> Result<f64>) -> Result<(f64, usize)> {
+    // Groups narrow the configuration for their own slow kernels; a smoke run stays one run.
+    let smoke = BenchConfig::smoke();
+    let config = if config.smoke { &smoke } else { config };
     for _ in 0..config.warmup {
         let _ = run_once()?;
     }
@@ -866,6 +883,8 @@ fn chain_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
     let sim_hand = crate::sim::SimHand::new(&hand.model, &hand.closing, crate::sim::CONTACT_POINTS)?;
     let work = std::env::temp_dir().join(format!("vm-engine-bench-chain-{}", std::process::id()));
     let scene = crate::synth::Scene::find("bottle_lift")?;
+    // A smoke run takes the short version of the video (fewer frames, a smaller image).
+    let scene = if config.smoke { scene.shortened(96) } else { scene };
     let capture = work.join("capture");
     let _ = crate::synth::synthesize(&Backend::Cpu, &scene, &capture, None)?;
     let options = ChainOptions {
@@ -924,15 +943,16 @@ fn demogen_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchR
     use crate::demogen::{self, ActionForm, PlacementRange, Planner, Sampling, Table};
     let source = demogen::example_source(200, [384, 128, 512], true)?;
     let range = PlacementRange::square(0.1, 0.5);
+    let demos = if config.smoke { 20 } else { 1000 };
     let placements =
-        demogen::placements(&source, &range, &range, 1000, Sampling::Random { seed: 7 }, &Table::default())?;
+        demogen::placements(&source, &range, &range, demos, Sampling::Random { seed: 7 }, &Table::default())?;
     let output = std::env::temp_dir().join(format!("vm-engine-bench-demogen-{}.zarr", std::process::id()));
     let planner = Planner::Stepped { vertical_step: 0.015 };
     let threads = format!("{} threads", rayon::current_num_threads());
     let mut rows = Vec::new();
     if config.wants("demogen_zarr") {
         // The default (zstd 1), then DP3's own level (3).
-        for zstd_level in [1, crate::demogen::zarr::DP3_ZSTD_LEVEL] {
+        for &zstd_level in config.sizes(&[1, crate::demogen::zarr::DP3_ZSTD_LEVEL]) {
             let options = demogen::GenerateOptions {
                 planner,
                 actions: ActionForm::Delta { fingers: true },
@@ -954,15 +974,15 @@ fn demogen_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchR
             });
             let mut row = BenchRow::throughput(
                 "demogen_zarr",
-                format!("1000 demos x 200 frames x 1024 points, zstd {zstd_level} ({:.0} MB)", bytes as f64 / 1e6),
+                format!("{demos} demos x 200 frames x 1024 points, zstd {zstd_level} ({:.0} MB)", bytes as f64 / 1e6),
                 &Backend::Cpu,
                 threads.clone(),
                 measured?,
                 "wall (synthesis, clouds, Blosc zstd, files)",
-                1000.0,
+                demos as f64,
                 "demos",
             );
-            row.gbps = (1000u64 * 200 * 1024 * 12) as f64 / (row.median_ms * 1e-3) / 1e9;
+            row.gbps = (demos as u64 * 200 * 1024 * 12) as f64 / (row.median_ms * 1e-3) / 1e9;
             rows.push(row);
         }
     }
@@ -1015,7 +1035,7 @@ fn dro_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>>
     let (device, reason) = burn_device(backend);
     let threads = format!("{} threads; {reason}", rayon::current_num_threads());
     if config.wants("dro_predict") {
-        for (name, dro) in [("small", DroConfig::small()), ("full", DroConfig::full())] {
+        for (name, dro) in config.sizes(&[("small", DroConfig::small()), ("full", DroConfig::full())]).iter().cloned() {
             let batch = 8;
             let shape = format!("{name} {0}+{0} points, inspire, batch {batch}", dro.points);
             let model = DroModel::untrained(dro, "inspire", &device, 1)?;
@@ -1084,7 +1104,7 @@ fn policy_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRo
     // burn's chunk time per batch, for the engine rows' ratio.
     let mut burn_ms = std::collections::HashMap::new();
     if config.wants("dp3_predict") {
-        for batch in [1usize, 256] {
+        for &batch in config.sizes(&[1usize, 256]) {
             let clouds = Tensor::<4>::random([batch, 2, 1024, 3], Distribution::Uniform(-1.0, 1.0), &device);
             let states = Tensor::<3>::random([batch, 2, 25], Distribution::Uniform(-1.0, 1.0), &device);
             let mut rng = crate::rng::Rng::new(1);
@@ -1116,7 +1136,7 @@ fn policy_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRo
                 Backend::Cpu => format!("{} threads", rayon::current_num_threads()),
                 Backend::Gpu(ctx) => ctx.info.name.clone(),
             };
-            for batch in [1usize, 256] {
+            for &batch in config.sizes(&[1usize, 256]) {
                 if batch > 1 && engine_backend.gpu().is_some_and(|ctx| ctx.is_software()) {
                     continue; // minutes on a software adapter, and its timings mean nothing
                 }
@@ -1169,7 +1189,8 @@ fn policy_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRo
             episode_ends: (1..=episodes).map(|e| (e * frames) as i64).collect(),
         };
         let data = crate::policy::train::PolicyData::new(&dataset, &Default::default())?;
-        let options = crate::policy::train::TrainOptions { batch: 128, ..Default::default() };
+        let batch = if config.smoke { 8 } else { 128 };
+        let options = crate::policy::train::TrainOptions { batch, ..Default::default() };
         let mut trainer = crate::policy::train::PolicyTrainer::new(net_config.clone(), &device, options)?;
         let measured = measure(&slow, || {
             let started = Instant::now();
@@ -1178,12 +1199,12 @@ fn policy_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRo
         })?;
         rows.push(BenchRow::throughput(
             "dp3_train_step",
-            format!("small {:?}, 1024 points, batch 128", net_config.down_dims),
+            format!("small {:?}, 1024 points, batch {batch}", net_config.down_dims),
             backend,
             threads,
             measured,
             "wall",
-            128.0,
+            batch as f64,
             "windows",
         ));
     }

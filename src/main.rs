@@ -342,7 +342,8 @@ enum Command {
         /// Run only kernels whose name contains this.
         #[arg(long, value_name = "NAME")]
         filter: Option<String>,
-        /// Shorter measurement (fewer repetitions), for smoke tests.
+        /// A smoke run: every benchmark once, on its smallest shape (its figures are not
+        /// measurements; for checking that the benchmarks work).
         #[arg(long)]
         quick: bool,
     },
@@ -2014,10 +2015,7 @@ fn run_bench(
     quick: bool,
 ) -> anyhow::Result<()> {
     let selection = Backend::select(choice)?;
-    let mut config = BenchConfig { filter, ..BenchConfig::default() };
-    if quick {
-        config = BenchConfig { warmup: 1, min_runs: 3, target_seconds: 0.05, max_runs: 5, ..config };
-    }
+    let config = BenchConfig { filter, ..if quick { BenchConfig::smoke() } else { BenchConfig::default() } };
     // The CPU twin is always measured; the GPU beside it when one was chosen.
     let mut backends = vec![Backend::Cpu];
     if selection.backend.gpu().is_some() {
