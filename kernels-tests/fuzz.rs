@@ -163,6 +163,15 @@ fn fuzz(name: &str, seeds: &[Vec<u8>], file_name: &str, work: &Path, loader: Loa
         let seed = &seeds[i % seeds.len()];
         let input = mutate(seed, &mut rng);
         run(&input, format!("input{i}"), &mut failures);
+        // A long run says how far it got, so that one stopped part way still has figures.
+        if (i + 1) % 100_000 == 0 {
+            eprintln!(
+                "fuzz {name}: {} inputs in {:.0} s so far, {} failures",
+                i + 1,
+                started.elapsed().as_secs_f64(),
+                failures.len()
+            );
+        }
     }
     let seconds = started.elapsed().as_secs_f64();
     eprintln!(
@@ -226,12 +235,10 @@ fn fuzz_hand_toml() {
     );
 }
 
-/// A closed mesh of a bundled object, in every format the loader reads (OBJ as the engine writes
-/// it; binary and ASCII STL and ASCII PLY written here).
-fn mesh_seeds() -> (Vec<u8>, Vec<u8>, Vec<u8>, Vec<u8>) {
-    let object = vm_engine::geom::objects::bundled_object("tennis_ball").unwrap();
-    let mesh = &object.mesh;
-    let dir = work("mesh-seed");
+/// A closed mesh in every format the loader reads (OBJ as the engine writes it; binary and ASCII
+/// STL and ASCII PLY written here).
+fn mesh_seeds(mesh: &vm_engine::geom::TriMesh, label: &str) -> (Vec<u8>, Vec<u8>, Vec<u8>, Vec<u8>) {
+    let dir = work(&format!("mesh-seed-{label}"));
     std::fs::create_dir_all(&dir).unwrap();
     vm_engine::io::write_obj(&dir.join("m.obj"), mesh).unwrap();
     let obj = read(&dir.join("m.obj"));
@@ -272,7 +279,24 @@ fn mesh_seeds() -> (Vec<u8>, Vec<u8>, Vec<u8>, Vec<u8>) {
 #[test]
 fn fuzz_meshes() {
     use vm_engine::geom::TriMesh;
-    let (obj, stl, ascii_stl, ply) = mesh_seeds();
+    // Two closed meshes: the bundled tennis ball (its real size: 80 KB of OBJ, a distance grid of
+    // tens of thousands of nodes) and a 2 cm, 24-triangle sphere. Each loaded mesh gets the
+    // simulator's distance grid, which costs most of an input's time, so the small sphere is
+    // seven seeds in eight: the parsers see the same syntax at ten times the rate, and the long
+    // run reaches its million inputs per format in minutes rather than hours.
+    let ball = vm_engine::geom::objects::bundled_object("tennis_ball").unwrap().mesh;
+    let small = vm_engine::geom::TriMesh::sphere(0.01, 6);
+    let (ball_obj, ball_stl, ball_ascii, ball_ply) = mesh_seeds(&ball, "ball");
+    let (small_obj, small_stl, small_ascii, small_ply) = mesh_seeds(&small, "small");
+    let weighted = |small: Vec<u8>, big: Vec<u8>| {
+        let mut seeds = vec![small; 7];
+        seeds.push(big);
+        seeds
+    };
+    let obj = weighted(small_obj, ball_obj);
+    let stl: Vec<Vec<u8>> =
+        weighted(small_stl, ball_stl).into_iter().zip(weighted(small_ascii, ball_ascii)).flat_map(|(b, a)| [b, a]).collect();
+    let ply = weighted(small_ply, ball_ply);
     let load = || {
         Box::new(|path: &Path| {
             if let Ok(mesh) = TriMesh::load(path) {
@@ -282,9 +306,9 @@ fn fuzz_meshes() {
             }
         }) as Loader
     };
-    fuzz("obj", &[obj], "mesh.obj", &work("obj"), load());
-    fuzz("stl", &[stl, ascii_stl], "mesh.stl", &work("stl"), load());
-    fuzz("ply", &[ply], "mesh.ply", &work("ply"), load());
+    fuzz("obj", &obj, "mesh.obj", &work("obj"), load());
+    fuzz("stl", &stl, "mesh.stl", &work("stl"), load());
+    fuzz("ply", &ply, "mesh.ply", &work("ply"), load());
 }
 
 /// Two `.npy` arrays and two PNGs (a mask and a colour image) as the engine writes them.
