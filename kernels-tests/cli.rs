@@ -291,6 +291,19 @@ fn cli_over_large_counts_and_implausible_grasps_are_refused() {
     assert!(!ok);
     assert!(stderr.contains("--count 50000000") && stderr.contains("half the memory available now"), "{stderr}");
     assert!(!stderr.contains("memory allocation") && !ply.exists(), "{stderr}");
+    let generated = dir.join("generated.json");
+    let (ok, _, stderr) = vm_engine(&[
+        "grasps",
+        "generate",
+        "--objects",
+        "mustard_bottle",
+        "--count",
+        "1000000000000000",
+        "-o",
+        generated.to_str().unwrap(),
+    ]);
+    assert!(!ok && stderr.contains("(--count × objects) = 1000000000000000"), "{stderr}");
+    assert!(!stderr.contains("memory allocation") && !generated.exists(), "{stderr}");
 
     let grasps = dir.join("grasps.json");
     let run = |wrist_tx: &str, finger: &str| {

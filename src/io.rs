@@ -78,14 +78,24 @@ pub fn read_versioned_json<T: serde::de::DeserializeOwned>(
 
 /// Writes `bytes` to `path` atomically (temporary file in the same folder, synced, renamed).
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
+    write_atomically_with(path, |out| out.write_all(bytes))
+}
+
+/// Writes `path` atomically as it is produced: `fill` streams into a buffered temporary file in
+/// the same folder, which is then synced and renamed into place. Large outputs (a grasp set of a
+/// million grasps, a dense point cloud) never exist whole in memory, and on any error, or an
+/// interrupt while `fill` runs, the temporary file goes and `path` is left as it was. Errors name
+/// `path`.
+pub fn write_atomically_with(path: &Path, fill: impl FnOnce(&mut dyn Write) -> std::io::Result<()>) -> Result<()> {
     let file_name = path
         .file_name()
         .ok_or_else(|| Error::Format { path: path.to_path_buf(), message: "not a file path".into() })?;
     let tmp = path.with_file_name(format!(".{}.tmp", file_name.to_string_lossy()));
     let _unfinished = Unfinished::new(&tmp);
     let result = (|| {
-        let mut file = std::fs::File::create(&tmp)?;
-        file.write_all(bytes)?;
+        let mut out = std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(&tmp)?);
+        fill(&mut out)?;
+        let file = out.into_inner().map_err(std::io::IntoInnerError::into_error)?;
         file.sync_all()?;
         std::fs::rename(&tmp, path)
     })();
@@ -93,6 +103,13 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
         let _ = std::fs::remove_file(&tmp);
         Error::io(path, e)
     })
+}
+
+/// Writes `value` to `path` as pretty-printed JSON, streamed and atomic
+/// ([`write_atomically_with`]): the same bytes as `serde_json::to_string_pretty`, without the
+/// whole text in memory.
+pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
+    write_atomically_with(path, |out| serde_json::to_writer_pretty(out, value).map_err(std::io::Error::from))
 }
 
 /// Builds the folder `out` whole or not at all: `fill` writes into `OUT.partial` (cleared first);
@@ -137,14 +154,17 @@ pub fn write_points_ply(path: &Path, positions: &[[f32; 4]], normals: &[[f32; 4]
             got: normals.len(),
         });
     }
-    let mut text = format!(
-        "ply\nformat ascii 1.0\ncomment vm-engine points, metres\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty float nx\nproperty float ny\nproperty float nz\nend_header\n",
-        positions.len()
-    );
-    for (p, n) in positions.iter().zip(normals) {
-        text.push_str(&format!("{} {} {} {} {} {}\n", p[0], p[1], p[2], n[0], n[1], n[2]));
-    }
-    write_atomically(path, text.as_bytes())
+    write_atomically_with(path, |out| {
+        write!(
+            out,
+            "ply\nformat ascii 1.0\ncomment vm-engine points, metres\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty float nx\nproperty float ny\nproperty float nz\nend_header\n",
+            positions.len()
+        )?;
+        for (p, n) in positions.iter().zip(normals) {
+            writeln!(out, "{} {} {} {} {} {}", p[0], p[1], p[2], n[0], n[1], n[2])?;
+        }
+        Ok(())
+    })
 }
 
 /// A decoded 8-bit image: `height × width × channels` bytes, row-major.
@@ -252,9 +272,7 @@ pub fn resume<T: serde::Serialize + serde::de::DeserializeOwned>(
     }
     let value = compute()?;
     if let Some(key) = key {
-        let text = serde_json::to_string_pretty(&serde_json::json!({ "key": key, "value": &value }))
-            .map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })?;
-        write_atomically(path, text.as_bytes())?;
+        write_json(path, &serde_json::json!({ "key": key, "value": &value }))?;
     }
     Ok((value, false))
 }
@@ -494,20 +512,45 @@ pub fn write_npy_f32(path: &Path, shape: &[usize], values: &[f32]) -> Result<()>
 
 /// Writes `mesh` as a Wavefront OBJ (vertices and triangles, 1-based), atomically.
 pub fn write_obj(path: &Path, mesh: &crate::geom::TriMesh) -> Result<()> {
-    use std::fmt::Write as _;
-    let mut text = String::from("# vm-engine mesh, metres\n");
-    for v in &mesh.vertices {
-        let _ = writeln!(text, "v {} {} {}", v.x, v.y, v.z);
-    }
-    for t in &mesh.triangles {
-        let _ = writeln!(text, "f {} {} {}", t[0] + 1, t[1] + 1, t[2] + 1);
-    }
-    write_atomically(path, text.as_bytes())
+    write_atomically_with(path, |out| {
+        writeln!(out, "# vm-engine mesh, metres")?;
+        for v in &mesh.vertices {
+            writeln!(out, "v {} {} {}", v.x, v.y, v.z)?;
+        }
+        for t in &mesh.triangles {
+            writeln!(out, "f {} {} {}", t[0] + 1, t[1] + 1, t[2] + 1)?;
+        }
+        Ok(())
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_streamed_write_that_fails_leaves_the_old_file_and_no_temporary() {
+        let dir = std::env::temp_dir().join(format!("vm-engine-stream-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("set.json");
+        let value = serde_json::json!({ "format": "x", "grasps": [{ "q": [0.5, -1.0] }, { "q": [] }] });
+        write_json(&path, &value).unwrap();
+        // The same bytes as the in-memory pretty printer.
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), serde_json::to_string_pretty(&value).unwrap());
+        // More than the buffer holds has reached the temporary file when the writer fails.
+        let e = write_atomically_with(&path, |out| {
+            out.write_all(&vec![b'x'; 3 << 20])?;
+            Err(std::io::Error::other("disk full"))
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("set.json") && e.contains("disk full"), "{e}");
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), serde_json::to_string_pretty(&value).unwrap());
+        let names: Vec<String> =
+            std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        assert_eq!(names, ["set.json"], "no temporary file left");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn resume_keeps_a_result_made_from_the_same_inputs_only() {

@@ -1071,7 +1071,7 @@ fn main() -> anyhow::Result<()> {
             drop(progress);
             out!("{}", vm_engine::demogen::scenes::table(&rows));
             if let Some(path) = json {
-                vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&rows)?.as_bytes())?;
+                vm_engine::io::write_json(&path, &rows)?;
             }
             Ok(())
         }
@@ -1089,7 +1089,7 @@ fn main() -> anyhow::Result<()> {
             }
             out!("{}", vm_engine::recon::eval::format_table(&rows));
             if let Some(path) = json {
-                vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&rows)?.as_bytes())?;
+                vm_engine::io::write_json(&path, &rows)?;
             }
             Ok(())
         }
@@ -1130,7 +1130,7 @@ fn main() -> anyhow::Result<()> {
             drop(progress);
             out!("{}", vm_engine::sim::chain::table(&report));
             if let Some(path) = json {
-                vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&report)?.as_bytes())?;
+                vm_engine::io::write_json(&path, &report)?;
             }
             Ok(())
         }
@@ -1142,7 +1142,7 @@ fn main() -> anyhow::Result<()> {
             out!("{}", vm_engine::contactopt::eval::table(&rows));
             outln!("{} refinements in {:.1} s", rows.len(), started.elapsed().as_secs_f64());
             if let Some(path) = json {
-                vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&rows)?.as_bytes())?;
+                vm_engine::io::write_json(&path, &rows)?;
             }
             Ok(())
         }
@@ -1210,8 +1210,7 @@ fn main() -> anyhow::Result<()> {
             let (placed, reports) = place_set(&sim_hand, &loaded, &set, &grasps, &placement, &output)?;
             placed.write(&output)?;
             if let Some(path) = &json {
-                let text = serde_json::to_string_pretty(&reports)?;
-                vm_engine::io::write_atomically(path, text.as_bytes())?;
+                vm_engine::io::write_json(path, &reports)?;
             }
             let ok: Vec<&vm_engine::sim::video::PlacementReport> =
                 reports.iter().filter_map(|r| r.outcome.as_ref().ok()).collect();
@@ -1365,7 +1364,7 @@ fn main() -> anyhow::Result<()> {
             }
             if let Some(path) = json {
                 let value = serde_json::json!({ "protocol": protocol, "rates": rates, "grasps": outcomes });
-                vm_engine::io::write_atomically(&path, serde_json::to_string_pretty(&value)?.as_bytes())?;
+                vm_engine::io::write_json(&path, &value)?;
             }
             Ok(())
         }
@@ -1744,8 +1743,7 @@ fn run_policy(command: PolicyCommand, choice: BackendChoice) -> anyhow::Result<(
                 outln!("picture -> {}", path.display());
             }
             if let Some(path) = &json {
-                let text = serde_json::to_string_pretty(&evaluation.rows)?;
-                vm_engine::io::write_atomically(path, text.as_bytes())?;
+                vm_engine::io::write_json(path, &evaluation.rows)?;
             }
             Ok(())
         }
@@ -1936,7 +1934,7 @@ fn run_eval_retarget(
     if let Some(path) = json {
         let scalings: std::collections::BTreeMap<&String, f64> = scalings.iter().map(|(n, s)| (n, *s)).collect();
         let value = serde_json::json!({ "scalings": scalings, "reports": reports, "gaps": gaps });
-        vm_engine::io::write_atomically(path, serde_json::to_string_pretty(&value)?.as_bytes())?;
+        vm_engine::io::write_json(path, &value)?;
     }
     out!("{}", eval::format_reports(&reports));
     if gap_starts > 0 {

@@ -229,9 +229,7 @@ impl RefinedTrajectory {
         }
         crate::io::write_dir_atomically(out, CONTACTOPT_FILE, |staging| {
             let summary = RefinedSummary { format: CONTACTOPT_FORMAT.to_string(), refined: self };
-            let json = serde_json::to_string_pretty(&summary)
-                .map_err(|e| Error::Format { path: staging.join(CONTACTOPT_FILE), message: e.to_string() })?;
-            crate::io::write_atomically(&staging.join(CONTACTOPT_FILE), json.as_bytes())?;
+            crate::io::write_json(&staging.join(CONTACTOPT_FILE), &summary)?;
             let q: Vec<f32> = self
                 .q
                 .iter()

@@ -949,9 +949,7 @@ pub fn generate(
         if let Some(task) = task {
             let attributes = serde_json::json!({ "vm_engine_task": task });
             let path = folder.join(".zattrs");
-            let text = serde_json::to_string_pretty(&attributes)
-                .map_err(|e| Error::Format { path: path.clone(), message: e.to_string() })?;
-            crate::io::write_atomically(&path, text.as_bytes())?;
+            crate::io::write_json(&path, &attributes)?;
         }
         if let Some(setup) = setup {
             record::SourceRecord::new(source, setup.clone(), planner, actions, task.clone()).write(folder)?;

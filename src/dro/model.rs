@@ -313,8 +313,7 @@ fn write_checkpoint(trainer: &Trainer, info: &ModelInfo, dir: &Path) -> Result<(
     trainer.save_optimizer(&optimizer_tmp).map_err(|e| record_error(&optimizer, e))?;
     rename(&weights_tmp, &weights)?;
     rename(&optimizer_tmp, &optimizer)?;
-    let json = serde_json::to_string_pretty(info).map_err(|e| record_error(&dir.join("model.json"), e))?;
-    crate::io::write_atomically(&dir.join("model.json"), json.as_bytes())
+    crate::io::write_json(&dir.join("model.json"), info)
 }
 
 /// Grasps predicted per second and their parts, for `vm-engine bench`.
@@ -345,6 +344,11 @@ pub fn predict(
     batch: usize,
     seed: u64,
 ) -> Result<(GraspSet, PredictTiming)> {
+    crate::limits::check_allocation(
+        "DRO grasps to predict (--count × objects)",
+        objects.len().saturating_mul(count),
+        crate::sim::grasps::GRASP_BYTES,
+    )?;
     let starts: Vec<Vec<Vec<f64>>> = (0..objects.len())
         .map(|o| {
             let mut rng = Rng::stream(seed, 0x5_7A27 + o as u64);
@@ -398,6 +402,16 @@ pub fn predict_from(
     }
     let config = &model.info.config;
     let (n, m) = (config.points, config.points);
+    // The distance head runs on every robot–object pair of a batch at once: its hidden layers
+    // (and the one being built from them) are the batch's largest tensors, so a batch is
+    // checked against memory before the network allocates it.
+    let largest = starts.iter().map(Vec::len).max().unwrap_or(0);
+    let [first, second] = config.head_hidden;
+    crate::limits::check_allocation(
+        "DRO network batch (--batch grasps; robot × object pairs × head widths × 4 bytes each)",
+        batch.max(1).min(largest),
+        n.saturating_mul(m).saturating_mul(2 * first + second).saturating_mul(4),
+    )?;
     let mut timing = PredictTiming::default();
     let mut set =
         GraspSet { format: crate::sim::grasps::FORMAT.into(), hand: model.info.hand.clone(), grasps: Vec::new() };

@@ -398,6 +398,12 @@ mod learned {
             .unwrap()
             .to_string();
         assert!(e.contains("DRO start 0"), "{e}");
+        // A count beyond memory is refused before anything is allocated for it.
+        let e = super::super::model::predict(&model, &crate::gpu::Backend::Cpu, &objects, usize::MAX / 2, 1, 0)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("--count × objects") && e.contains("half the memory available now"), "{e}");
         let json_path = model_dir.join("model.json");
         let json = std::fs::read_to_string(&json_path).unwrap();
         // Weights of another configuration than model.json says.

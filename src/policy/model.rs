@@ -93,8 +93,7 @@ fn write_checkpoint(trainer: &PolicyTrainer, info: &PolicyInfo, dir: &Path) -> R
     let _unfinished = crate::io::Unfinished::new(&temporary);
     trainer.save_optimizer(&temporary).map_err(|e| record_error(&path, e))?;
     std::fs::rename(&temporary, &path).map_err(|e| Error::io(&path, e))?;
-    let json = serde_json::to_string_pretty(info).map_err(|e| record_error(&dir.join("policy.json"), e))?;
-    crate::io::write_atomically(&dir.join("policy.json"), json.as_bytes())
+    crate::io::write_json(&dir.join("policy.json"), info)
 }
 
 /// Trains a policy of `config` on `data` (from `dataset`, its name recorded) into `dir` until

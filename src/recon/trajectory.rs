@@ -24,7 +24,7 @@ use super::ReconOptions;
 use crate::error::{Error, Result};
 use crate::geom::{TriMesh, affine_from_rows, pose_from_rows, pose_rows};
 use crate::human::{HandShape, HumanHand, Side};
-use crate::io::{read_npy_f32_shaped, write_atomically, write_npy_f32, write_obj};
+use crate::io::{read_npy_f32_shaped, write_npy_f32, write_obj};
 
 /// The format string of `trajectory.json`.
 pub const TRAJECTORY_FORMAT: &str = "vm-engine trajectory 1";
@@ -203,9 +203,7 @@ impl Trajectory {
                 world_t_cam: pose_rows(&self.world_T_cam),
                 manipulation: [self.t2, self.frames - 1],
             };
-            let json = serde_json::to_string_pretty(&summary)
-                .map_err(|e| Error::Format { path: staging.join(TRAJECTORY_FILE), message: e.to_string() })?;
-            write_atomically(&staging.join(TRAJECTORY_FILE), json.as_bytes())?;
+            crate::io::write_json(&staging.join(TRAJECTORY_FILE), &summary)?;
             write_npy_f32(&staging.join("hand_joints.npy"), &[self.frames, 21, 3], &joint_values(&self.hand_world))?;
             let cam: Vec<Option<[DVec3; 21]>> = self.per_frame.iter().map(|r| r.hand_cam).collect();
             write_npy_f32(&staging.join("hand_joints_cam.npy"), &[self.frames, 21, 3], &joint_values(&cam))?;

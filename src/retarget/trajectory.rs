@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{Retargeter, Solution};
 use crate::error::{Error, Result};
-use crate::io::{read_npy_f32_shaped, write_atomically, write_npy_f32};
+use crate::io::{read_npy_f32_shaped, write_npy_f32};
 
 /// The format string of `robot_trajectory.json`.
 pub const ROBOT_TRAJECTORY_FORMAT: &str = "vm-engine robot trajectory 1";
@@ -94,9 +94,7 @@ impl RobotTrajectory {
         }
         crate::io::write_dir_atomically(out, ROBOT_TRAJECTORY_FILE, |staging| {
             let summary = Summary { format: ROBOT_TRAJECTORY_FORMAT.to_string(), trajectory: self };
-            let json = serde_json::to_string_pretty(&summary)
-                .map_err(|e| Error::Format { path: staging.join(ROBOT_TRAJECTORY_FILE), message: e.to_string() })?;
-            write_atomically(&staging.join(ROBOT_TRAJECTORY_FILE), json.as_bytes())?;
+            crate::io::write_json(&staging.join(ROBOT_TRAJECTORY_FILE), &summary)?;
             let q: Vec<f32> = self
                 .q
                 .iter()

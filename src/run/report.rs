@@ -153,9 +153,7 @@ pub fn write(
     };
     let report =
         Report { format: FORMAT.into(), config: config.clone(), stages, metrics: metrics(&results), results, pictures };
-    let json = serde_json::to_string_pretty(&report)
-        .map_err(|e| Error::Format { path: dir.join("report.json"), message: e.to_string() })?;
-    crate::io::write_atomically(&dir.join("report.json"), json.as_bytes())?;
+    crate::io::write_json(&dir.join("report.json"), &report)?;
     crate::io::write_atomically(&dir.join("report.md"), markdown(&report, &notes).as_bytes())?;
     Ok(report)
 }

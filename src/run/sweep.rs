@@ -189,9 +189,7 @@ pub fn other_points(out: &Path, p: usize) -> Vec<PathBuf> {
 pub fn write_point(out: &Path, point: &Point) -> Result<PathBuf> {
     let dir = point_dir(out, point.index);
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-    let text = serde_json::to_string_pretty(point)
-        .map_err(|e| Error::Format { path: dir.join("point.json"), message: e.to_string() })?;
-    crate::io::write_atomically(&dir.join("point.json"), text.as_bytes())?;
+    crate::io::write_json(&dir.join("point.json"), point)?;
     Ok(dir)
 }
 

@@ -348,9 +348,7 @@ fn judge_capture(
             variants.insert(variant, Err(e));
         }
     }
-    let results = serde_json::to_string_pretty(&variants)
-        .map_err(|e| Error::Format { path: dir.join("results.json"), message: e.to_string() })?;
-    crate::io::write_atomically(&dir.join("results.json"), results.as_bytes())?;
+    crate::io::write_json(&dir.join("results.json"), &variants)?;
     let name = capture.file_name().map_or_else(|| capture.display().to_string(), |n| n.to_string_lossy().into_owned());
     Ok(ChainVideo { scene: name.clone(), object: name, seed: 0, seconds, variants })
 }

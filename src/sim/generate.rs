@@ -303,6 +303,11 @@ pub fn grasp_set(
     seed: u64,
 ) -> Result<super::grasps::GraspSet> {
     use rayon::prelude::*;
+    crate::limits::check_allocation(
+        "grasps to generate (--count × objects)",
+        objects.len().saturating_mul(per_object),
+        super::grasps::GRASP_BYTES,
+    )?;
     let sim_hand = hand;
     let protocol = super::Protocol::videomanip();
     let hand = &hand.resampled(PLACEMENT_POINTS.max(hand.point_count()))?;

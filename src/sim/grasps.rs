@@ -49,6 +49,12 @@ pub const LIMIT_TOLERANCE: f64 = 0.01;
 /// about 0.2 m and graspable objects about 0.3 m, so a metre leaves room for any of them.
 pub const REACH: f64 = 1.0;
 
+/// Memory one grasp takes while a set is generated or predicted, bytes, generously: its record
+/// (about 30 joint names and values, a pose) and the working copies made for it (start, trial,
+/// configuration). Counts are checked against it before anything is allocated
+/// ([`crate::limits::check_allocation`]).
+pub const GRASP_BYTES: usize = 4096;
+
 /// Why the row-major 4 × 4 `rows` is not a rigid transform (bottom row `0 0 0 1`, rotation
 /// orthonormal with determinant +1, to 10⁻⁴), if it is not.
 fn check_rigid(rows: &[[f64; 4]; 4]) -> std::result::Result<(), String> {
@@ -200,9 +206,7 @@ impl GraspSet {
 
     /// Writes the set to `path` (atomically).
     pub fn write(&self, path: &Path) -> Result<()> {
-        let json = serde_json::to_string_pretty(self)
-            .map_err(|e| Error::Format { path: path.to_path_buf(), message: e.to_string() })?;
-        crate::io::write_atomically(path, json.as_bytes())
+        crate::io::write_json(path, self)
     }
 }
 

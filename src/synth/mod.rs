@@ -260,9 +260,7 @@ pub fn synthesize(backend: &Backend, scene: &Scene, out: &Path, seed: Option<u64
     crate::io::write_dir_atomically(out, "capture.toml", |staging| {
         let made = write_bundle(backend, scene, staging, seed)?;
         let record = MadeFrom { inputs: BundleInputs::new(backend, scene, seed), summary: made.clone() };
-        let json = serde_json::to_string_pretty(&record)
-            .map_err(|e| Error::Format { path: staging.join(MADE_FROM), message: e.to_string() })?;
-        write_atomically(&staging.join(MADE_FROM), json.as_bytes())?;
+        crate::io::write_json(&staging.join(MADE_FROM), &record)?;
         summary = Some(made);
         Ok(())
     })?;
@@ -701,9 +699,7 @@ fn write_bundle(backend: &Backend, scene: &Scene, dir: &Path, seed: u64) -> Resu
         task: scene.task.clone(),
         hand_joints: Vec::new(),
     };
-    let json = serde_json::to_string_pretty(&truth)
-        .map_err(|e| Error::Format { path: dir.join("truth/truth.json"), message: e.to_string() })?;
-    write_atomically(&dir.join("truth/truth.json"), json.as_bytes())?;
+    crate::io::write_json(&dir.join("truth/truth.json"), &truth)?;
     Ok(SynthSummary {
         scene: scene.name.clone(),
         seed,
