@@ -404,6 +404,16 @@ mod learned {
             .unwrap()
             .to_string();
         assert!(e.contains("--count × objects") && e.contains("half the memory available now"), "{e}");
+        // So is a network batch whose pair tensors would not fit, before the network runs.
+        let c = &model.info.config;
+        let per_grasp = (c.points * c.points * (2 * c.head_hidden[0] + c.head_hidden[1]) * 4) as u64;
+        let too_many = (crate::limits::allocation_limit() / per_grasp + 1) as usize;
+        let starts = vec![vec![vec![0.0; model.hand.model.actuated_len()]; too_many]];
+        let e = super::super::model::predict_from(&model, &crate::gpu::Backend::Cpu, &objects, &starts, too_many, 0)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("DRO network batch (--batch grasps") && e.contains(&format!("= {too_many} ×")), "{e}");
         let json_path = model_dir.join("model.json");
         let json = std::fs::read_to_string(&json_path).unwrap();
         // Weights of another configuration than model.json says.
