@@ -437,8 +437,8 @@ fn sdf_rows(config: &BenchConfig) -> Result<Vec<BenchRow>> {
     use parry3d::shape::{TriMesh as ParryMesh, TriMeshFlags};
     use rayon::prelude::*;
     let threads = format!("{} threads", rayon::current_num_threads());
-    let repeats = if config.target_seconds < 0.5 { 1 } else { 3 };
-    let runs = BenchConfig { warmup: 0, min_runs: repeats, max_runs: repeats, ..config.clone() };
+    // Three runs each (one in a smoke run: `measure` sees to that).
+    let runs = BenchConfig { warmup: 0, min_runs: 3, max_runs: 3, ..config.clone() };
     let mut rows = Vec::new();
     for name in ["mustard_bottle", "mug"] {
         let mesh = crate::geom::objects::bundled_object(name)?.mesh;
@@ -801,7 +801,7 @@ fn sim_rows(backends: &[Backend], config: &BenchConfig) -> Result<Vec<BenchRow>>
     let sim_hand = SimHand::new(&hand.model, &hand.closing, crate::sim::CONTACT_POINTS)?;
     let setup_ms = setup_started.elapsed().as_secs_f64() * 1e3;
     let closed = hand.model.configuration(&hand.closing)?;
-    let trials_n = if config.target_seconds < 0.5 { 32 } else { 96 };
+    let trials_n = if config.smoke { 32 } else { 96 };
     let set = generate::grasp_set(&sim_hand, "leap", &closed, &[("mustard".into(), &object)], trials_n, 7)?;
     let trials = set.trials(&hand.model, std::path::Path::new("bench"))?;
     let protocol = Protocol::videomanip();
