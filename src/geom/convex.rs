@@ -118,13 +118,7 @@ pub fn convex_parts(mesh: &TriMesh) -> Result<Vec<Vec<Vec3>>> {
         return Ok(parts);
     }
     let params = VHACDParameters { resolution: RESOLUTION, max_convex_hulls: MAX_PARTS, ..Default::default() };
-    let decomposition = VHACD::decompose(&params, &mesh.vertices, &mesh.triangles, true);
-    let hulls: Vec<Vec<Vec3>> = decomposition
-        .compute_exact_convex_hulls(&mesh.vertices, &mesh.triangles)
-        .into_iter()
-        .map(|(vertices, _)| vertices)
-        .filter(|v| hull_volume(v) > 0.0)
-        .collect();
+    let hulls = decompose(mesh, &params);
     if hulls.is_empty() {
         return Err(Error::InvalidValue {
             what: "mesh to decompose".into(),
@@ -132,6 +126,17 @@ pub fn convex_parts(mesh: &TriMesh) -> Result<Vec<Vec<Vec3>>> {
         });
     }
     Ok(hulls)
+}
+
+/// VHACD's convex parts of `mesh` under `params`, each as its hull's vertices (hulls of the
+/// original triangles each piece holds); parts without volume are left out.
+fn decompose(mesh: &TriMesh, params: &VHACDParameters) -> Vec<Vec<Vec3>> {
+    VHACD::decompose(params, &mesh.vertices, &mesh.triangles, true)
+        .compute_exact_convex_hulls(&mesh.vertices, &mesh.triangles)
+        .into_iter()
+        .map(|(vertices, _)| vertices)
+        .filter(|v| hull_volume(v) > 0.0)
+        .collect()
 }
 
 #[cfg(test)]
@@ -168,5 +173,64 @@ mod tests {
         let hull = hull_mesh(&convex_parts(&cube).unwrap()[0]);
         assert!(crate::geom::shapes::is_watertight(&hull));
         assert!((f64::from(crate::geom::shapes::signed_volume(&hull)) - 1.25e-4).abs() < 1e-9);
+    }
+
+    /// How far VHACD's hulls stand out of the mesh (signed distance of points spread over each
+    /// hull's surface, 3 cm band), per parameter set: a measurement, not a check. The bundled mug
+    /// and bowl, plus `VM_MESHES` (paths joined by `:`); `VM_SETS`: `resolution,concavity,max_parts`
+    /// sets joined by spaces. At the defaults (64, 0.01, 32) a mug's hulls stand out by 5 mm at the
+    /// 99th percentile and over 1 cm at most (the handle's gap, the hollow); at (128, 0.0005, 128)
+    /// by 1 to 1.6 mm and 3 to 7 mm, at 3 to 11 s a mesh.
+    #[test]
+    #[ignore]
+    fn vhacd_hull_overhang_per_parameter_set() {
+        let mut meshes: Vec<(String, TriMesh)> = ["mug", "bowl"]
+            .iter()
+            .map(|n| (n.to_string(), crate::geom::objects::bundled_object(n).unwrap().mesh))
+            .collect();
+        if let Ok(extra) = std::env::var("VM_MESHES") {
+            for path in extra.split(':') {
+                meshes.push((path.to_string(), TriMesh::load(std::path::Path::new(path)).unwrap()));
+            }
+        }
+        let sets: Vec<(u32, f32, u32)> = std::env::var("VM_SETS")
+            .unwrap_or("64,0.01,32 128,0.01,64 64,0.002,64 128,0.002,64 128,0.0005,128".into())
+            .split(' ')
+            .map(|t| {
+                let v: Vec<&str> = t.split(',').collect();
+                (v[0].parse().unwrap(), v[1].parse().unwrap(), v[2].parse().unwrap())
+            })
+            .collect();
+        for (name, mesh) in &meshes {
+            let sdf = crate::geom::sdf::SdfGrid::from_mesh(mesh, 0.002, 0.03, name).unwrap();
+            for &(resolution, concavity, max) in &sets {
+                let started = std::time::Instant::now();
+                let params = VHACDParameters { resolution, concavity, max_convex_hulls: max, ..Default::default() };
+                let parts = decompose(mesh, &params);
+                let seconds = started.elapsed().as_secs_f64();
+                let mut bloat = Vec::new();
+                for p in &parts {
+                    let hm = hull_mesh(p);
+                    for t in &hm.triangles {
+                        let [a, b, c] = t.map(|i| hm.vertices[i as usize]);
+                        for (u, v) in [(0.33, 0.33), (0.8, 0.1), (0.1, 0.8), (0.1, 0.1), (1.0, 0.0), (0.5, 0.5)] {
+                            let q = a + u * (b - a) + v * (c - a);
+                            bloat.push(sdf.sample(q).map(|s| s.0).unwrap_or(0.03));
+                        }
+                    }
+                }
+                bloat.sort_by(f32::total_cmp);
+                let pct = |f: f64| 1e3 * bloat[((bloat.len() - 1) as f64 * f) as usize];
+                eprintln!(
+                    "{name} res {resolution} conc {concavity} max {max}: {} parts fill {:.2} bloat p90 {:.1} p99 {:.1} p99.9 {:.1} max {:.1} mm; {seconds:.1} s",
+                    parts.len(),
+                    fill(mesh, &parts),
+                    pct(0.9),
+                    pct(0.99),
+                    pct(0.999),
+                    pct(1.0)
+                );
+            }
+        }
     }
 }

@@ -28,6 +28,18 @@ fn pose(a: &DAffine3) -> Pose {
     Pose::from_parts(t.as_vec3(), r.as_quat())
 }
 
+/// What rapier collides the object as.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ObjectCollision {
+    /// Convex parts ([`crate::geom::convex::convex_parts`]): what URDF simulators (PhysX,
+    /// pybullet) take. Their hulls can stand out of a hollow or handled mesh by a centimetre
+    /// (a mug's handle gap).
+    ConvexParts,
+    /// The mesh itself, as one triangle-mesh collider (exact surface, no interior: a finger
+    /// pressed through a wall is not pushed back).
+    Mesh,
+}
+
 /// A hand (and optionally an object) built in rapier: the world, each model link's body (`None`
 /// for the virtual wrist links), and the object's body.
 pub struct Scene {
@@ -40,12 +52,25 @@ pub struct Scene {
 
 impl Scene {
     /// Builds `hand` at configuration `start`, its finger motors aiming at `target`, and
-    /// `object` (mesh in its own frame, mass kg, world_T_object) under `protocol`.
+    /// `object` (mesh in its own frame, mass kg, world_T_object; as convex parts) under
+    /// `protocol`.
     pub fn new(
         hand: &SimHand,
         start: &[f64],
         target: &[f64],
         object: Option<(&TriMesh, f64, DAffine3)>,
+        protocol: &Protocol,
+    ) -> Scene {
+        Scene::with_collision(hand, start, target, object, ObjectCollision::ConvexParts, protocol)
+    }
+
+    /// [`Scene::new`] with the object's collision shape chosen.
+    pub fn with_collision(
+        hand: &SimHand,
+        start: &[f64],
+        target: &[f64],
+        object: Option<(&TriMesh, f64, DAffine3)>,
+        collision: ObjectCollision,
         protocol: &Protocol,
     ) -> Scene {
         let model = hand.model;
@@ -162,10 +187,26 @@ impl Scene {
         }
         // The object: one body of convex parts, the given mass spread by hull volume.
         let object = object.map(|(object_mesh, mass, world_T_object)| {
-            // Its own closed parts where they are convex enough, else parry's VHACD pieces.
-            let parts = crate::geom::convex::convex_parts(object_mesh)
-                .unwrap_or_else(|_| crate::geom::convex::closed_parts(object_mesh));
-            let hulls: Vec<ColliderBuilder> = parts.iter().filter_map(|p| ColliderBuilder::convex_hull(p)).collect();
+            let hulls: Vec<ColliderBuilder> = match collision {
+                ObjectCollision::ConvexParts => {
+                    // Its own closed parts where they are convex enough, else parry's VHACD pieces.
+                    let parts = crate::geom::convex::convex_parts(object_mesh)
+                        .unwrap_or_else(|_| crate::geom::convex::closed_parts(object_mesh));
+                    parts.iter().filter_map(|p| ColliderBuilder::convex_hull(p)).collect()
+                }
+                ObjectCollision::Mesh => {
+                    // Internal-edge fixing keeps a finger sliding over an edge between two
+                    // triangles from catching on it. Parry gives a closed mesh's solid mass.
+                    let flags = TriMeshFlags::FIX_INTERNAL_EDGES | TriMeshFlags::ORIENTED;
+                    ColliderBuilder::trimesh_with_flags(
+                        object_mesh.vertices.clone(),
+                        object_mesh.triangles.clone(),
+                        flags,
+                    )
+                    .into_iter()
+                    .collect()
+                }
+            };
             let total: f32 = hulls.iter().map(|c| c.shape.mass_properties(1.0).mass()).sum();
             // Damping as PhysX's (and ours): velocities scaled by 1 / (1 + h · damping) per substep.
             let object = bodies.insert(
@@ -241,9 +282,28 @@ pub fn simulate_rapier(
     trial: &Trial,
     protocol: &Protocol,
 ) -> (bool, f64, f64) {
+    simulate_rapier_as(hand, object_mesh, ObjectCollision::ConvexParts, mass, trial, protocol)
+}
+
+/// [`simulate_rapier`] with the object collided as `collision`.
+pub fn simulate_rapier_as(
+    hand: &SimHand,
+    object_mesh: &TriMesh,
+    collision: ObjectCollision,
+    mass: f64,
+    trial: &Trial,
+    protocol: &Protocol,
+) -> (bool, f64, f64) {
     assert!(!protocol.wrist_pd, "the rapier harness holds the wrist fixed; protocol {:?} drives it", protocol.name);
     let (start, target) = hand.squeeze(&trial.q, protocol);
-    let mut scene = Scene::new(hand, &start, &target, Some((object_mesh, mass, trial.world_T_object)), protocol);
+    let mut scene = Scene::with_collision(
+        hand,
+        &start,
+        &target,
+        Some((object_mesh, mass, trial.world_T_object)),
+        collision,
+        protocol,
+    );
     let object = scene.object.expect("object built");
     let world = &mut scene.world;
     let mass_f = world.bodies[object].mass();
@@ -317,5 +377,186 @@ impl World {
             &(),
             &(),
         );
+    }
+}
+
+/// The object collision the ignored cross-check tests use: `VM_RAPIER_COLLISION=mesh` for the
+/// mesh itself, else convex parts.
+#[cfg(test)]
+pub(crate) fn collision_from_env() -> ObjectCollision {
+    match std::env::var("VM_RAPIER_COLLISION").as_deref() {
+        Ok("mesh") => ObjectCollision::Mesh,
+        _ => ObjectCollision::ConvexParts,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::robot::LoadOptions;
+    use crate::sim::{SimObject, grasps};
+    use parry3d::query::PointQuery;
+    use parry3d::shape::ConvexPolyhedron;
+    use std::collections::BTreeMap;
+
+    /// Where the two engines part on the grasp sets `eval grasps` wrote (`VM_RAPIER_SETS`: its
+    /// work folder; `VM_RAPIER_LABEL`: the variant, `truth` by default): per grasp, how close the
+    /// hand starts to the mesh, how many of its contact points start outside the mesh but inside
+    /// the object's convex parts and how deep, and the object's path through the squeeze in each
+    /// engine. A measurement for investigating disagreements, not a check.
+    #[test]
+    #[ignore]
+    fn rapier_where_grasps_part() {
+        let Ok(work) = std::env::var("VM_RAPIER_SETS") else {
+            eprintln!("skipped: VM_RAPIER_SETS is not set");
+            return;
+        };
+        let label = std::env::var("VM_RAPIER_LABEL").unwrap_or_else(|_| "truth".into());
+        let collision = collision_from_env();
+        let protocol = Protocol::videomanip();
+        let options = LoadOptions { floating_wrist: true, ..Default::default() };
+        let mut dirs: Vec<_> = std::fs::read_dir(&work).unwrap().map(|e| e.unwrap().path()).collect();
+        dirs.sort();
+        for dir in dirs {
+            let path = dir.join("grasps.json");
+            let set = grasps::GraspSet::read(&path).unwrap();
+            let hand = crate::robot::Hand::bundled(&set.hand, &options).unwrap();
+            // `VM_SIM_POINTS`: our hand points (default [`crate::sim::CONTACT_POINTS`]).
+            let points =
+                std::env::var("VM_SIM_POINTS").ok().and_then(|v| v.parse().ok()).unwrap_or(crate::sim::CONTACT_POINTS);
+            let sim_hand = SimHand::new(&hand.model, &hand.closing, points).unwrap();
+            let trials = set.trials(&hand.model, &path).unwrap();
+            for (g, record) in set.grasps.iter().enumerate() {
+                if record.label.as_deref() != Some(label.as_str()) {
+                    continue;
+                }
+                let mesh = TriMesh::load(&dir.join(record.mesh.as_ref().unwrap())).unwrap();
+                let object = SimObject::from_mesh(&mesh, record.mass, "object").unwrap();
+                let trial = &trials[g];
+                let hulls: Vec<ConvexPolyhedron> = crate::geom::convex::convex_parts(&mesh)
+                    .unwrap()
+                    .iter()
+                    .filter_map(|p| ConvexPolyhedron::from_convex_hull(p))
+                    .collect();
+                let (start, target) = sim_hand.squeeze(&trial.q, &protocol);
+                let poses = hand.model.forward(&start);
+                let object_T_world = trial.world_T_object.inverse();
+                let (mut clearance, mut in_hulls_only, mut hull_depth) = (f32::MAX, 0, 0f32);
+                for point in &sim_hand.points {
+                    let p = object_T_world.transform_point3(poses[point.link].transform_point3(point.local)).as_vec3();
+                    let distance = object.sdf.sample(p).map_or(f32::MAX, |s| s.0);
+                    clearance = clearance.min(distance);
+                    let depth = hulls
+                        .iter()
+                        .filter(|h| h.contains_local_point(p))
+                        .map(|h| h.distance_to_local_point(p, false).abs())
+                        .fold(None, |a: Option<f32>, d| Some(a.map_or(d, |a| a.max(d))));
+                    if let Some(depth) = depth
+                        && distance > 0.0
+                    {
+                        in_hulls_only += 1;
+                        hull_depth = hull_depth.max(depth);
+                    }
+                }
+                let ours = crate::sim::simulate(&sim_hand, &object, trial, &protocol, true).unwrap();
+                let curve = ours.curve.as_ref().unwrap();
+                let placed = trial.world_T_object.transform_point3(object.centre);
+                let ours_path: Vec<String> = [0, 3, 7, 15, 31, protocol.squeeze.steps - 1]
+                    .iter()
+                    .map(|&k| format!("{}:{:.1}", k + 1, 1e3 * Vec3::from_array(curve[k]).as_dvec3().distance(placed)))
+                    .collect();
+                let mass = object.mass_under(&protocol);
+                let object_start = Some((&mesh, mass, trial.world_T_object));
+                let mut scene = Scene::with_collision(&sim_hand, &start, &target, object_start, collision, &protocol);
+                let body = scene.object.unwrap();
+                let com = |scene: &Scene| scene.world.bodies[body].center_of_mass().as_dvec3();
+                let com_start = com(&scene);
+                let mut theirs_path = Vec::new();
+                for step in 0..protocol.squeeze.steps {
+                    for _ in 0..protocol.substeps {
+                        scene.step();
+                    }
+                    if [0, 3, 7, 15, 31, protocol.squeeze.steps - 1].contains(&step) {
+                        theirs_path.push(format!("{}:{:.1}", step + 1, 1e3 * com(&scene).distance(com_start)));
+                    }
+                }
+                // Rapier's grip at the end of the squeeze: per hand link touching, its normal
+                // force and the direction it pushes the object (world frame).
+                let (mut touching, mut impulse) = (0, 0.0f32);
+                let mut per_link: BTreeMap<String, (f32, Vec3)> = BTreeMap::new();
+                let link_of = |collider: ColliderHandle| {
+                    let body = scene.world.colliders[collider].parent()?;
+                    scene.links.iter().position(|h| *h == Some(body))
+                };
+                for pair in scene.world.narrow_phase.contact_pairs() {
+                    if pair.has_any_active_contact() {
+                        touching += 1;
+                        impulse += pair.total_impulse_magnitude();
+                        let Some(l) = link_of(pair.collider1).or_else(|| link_of(pair.collider2)) else { continue };
+                        let sign = if link_of(pair.collider1).is_some() { 1.0 } else { -1.0 };
+                        let entry = per_link.entry(hand.model.links[l].name.clone()).or_default();
+                        entry.0 += pair.total_impulse_magnitude() / scene.world.parameters.dt;
+                        entry.1 += sign * pair.total_impulse() / scene.world.parameters.dt;
+                    }
+                }
+                let grip = impulse / scene.world.parameters.dt;
+                for (name, (force, push)) in &per_link {
+                    eprintln!(
+                        "    rapier {name}: {force:.1} N, pushes the object {:.1} N along {:.2}",
+                        push.length(),
+                        push.normalize_or_zero()
+                    );
+                }
+                // Ours at the end of the squeeze: hand points in contact per link; how far each
+                // link ends from where rapier's ends, in the object's frame.
+                let (_, frames) =
+                    crate::sim::simulate_frames(&sim_hand, &object, trial, &protocol, protocol.squeeze.steps).unwrap();
+                let squeezed_frame = frames.iter().find(|f| f.step == protocol.squeeze.steps).unwrap();
+                let ours_poses = hand.model.forward(&squeezed_frame.q);
+                let ours_object_T_world = squeezed_frame.world_T_object.inverse();
+                let mut ours_touching: BTreeMap<String, usize> = BTreeMap::new();
+                for point in &sim_hand.points {
+                    let p = ours_object_T_world
+                        .transform_point3(ours_poses[point.link].transform_point3(point.local))
+                        .as_vec3();
+                    if object.sdf.sample(p).is_some_and(|s| s.0 < 0.0) {
+                        *ours_touching.entry(hand.model.links[point.link].name.clone()).or_default() += 1;
+                    }
+                }
+                eprintln!("    ours touching points per link: {ours_touching:?}");
+                // Finger configurations compared in the hand's root frame (the fixed wrist).
+                let root = (0..hand.model.links.len()).find(|&l| scene.links[l].is_some()).unwrap();
+                let (theirs_root, ours_root) = (scene.link_pose(root).unwrap().inverse(), ours_poses[root].inverse());
+                let mut apart: Vec<(f64, String)> = (0..hand.model.links.len())
+                    .filter_map(|l| {
+                        let theirs = theirs_root * scene.link_pose(l)?;
+                        let ours = ours_root * ours_poses[l];
+                        Some((theirs.translation.distance(ours.translation), hand.model.links[l].name.clone()))
+                    })
+                    .collect();
+                apart.sort_by(|a, b| b.0.total_cmp(&a.0));
+                let apart: Vec<String> = apart.iter().take(4).map(|(d, n)| format!("{n} {:.1} mm", 1e3 * d)).collect();
+                eprintln!("    links farthest apart between the engines (hand root frame): {}", apart.join(", "));
+                let squeezed = crate::sim::squeeze_check(&sim_hand, &object, trial, &protocol).unwrap();
+                eprintln!(
+                    "  grip after the squeeze: ours {} contact points; rapier {touching} colliders, {grip:.2} N",
+                    squeezed.contacts
+                );
+                let theirs = simulate_rapier_as(&sim_hand, &mesh, collision, mass, trial, &protocol);
+                eprintln!(
+                    "{} {label}: start clearance {:.2} mm; {in_hulls_only} points inside the parts only, {:.1} mm deep",
+                    dir.file_name().unwrap().to_string_lossy(),
+                    1e3 * clearance,
+                    1e3 * hull_depth,
+                );
+                eprintln!(
+                    "  ours holds {} ({:.4} m), squeeze path mm {}",
+                    ours.success,
+                    ours.displacement,
+                    ours_path.join(" ")
+                );
+                eprintln!("  rapier holds {} ({:.4} m), squeeze path mm {}", theirs.0, theirs.1, theirs_path.join(" "));
+            }
+        }
     }
 }

@@ -376,15 +376,19 @@ fn rapier_agrees_on_free_flight_and_the_pinch_threshold() {
     let mesh = TriMesh::cuboid(Vec3::splat(0.04));
     let mu = 0.5;
     let threshold = 2.0 * mu * effort / 0.1;
-    for (factor, holds) in [(0.9, true), (1.1, false)] {
-        let (_, moved, _) = rapier_check::simulate_rapier(
-            &hand,
-            &mesh,
-            0.1,
-            &trial,
-            &one_push([0.0, 1.0, 0.0], factor * threshold, mu, 60),
-        );
-        assert_eq!(moved < 0.005, holds, "rapier at {factor} x threshold moved {moved}");
+    // As convex parts (here the box itself) and as its triangle mesh.
+    for collision in [rapier_check::ObjectCollision::ConvexParts, rapier_check::ObjectCollision::Mesh] {
+        for (factor, holds) in [(0.9, true), (1.1, false)] {
+            let (_, moved, _) = rapier_check::simulate_rapier_as(
+                &hand,
+                &mesh,
+                collision,
+                0.1,
+                &trial,
+                &one_push([0.0, 1.0, 0.0], factor * threshold, mu, 60),
+            );
+            assert_eq!(moved < 0.005, holds, "rapier ({collision:?}) at {factor} x threshold moved {moved}");
+        }
     }
     let far = Trial { world_T_object: DAffine3::from_translation(DVec3::new(0.0, 0.0, 1.0)), ..trial };
     let protocol = free_push(2.0);
@@ -424,27 +428,30 @@ fn both_engines_damp_a_free_object_alike() {
 #[test]
 fn rapier_hand_starts_where_placed_and_tracks_its_targets() {
     let options = LoadOptions { floating_wrist: true, ..Default::default() };
-    let leap = crate::robot::Hand::bundled("leap", &options).unwrap();
-    let hand = SimHand::new(&leap.model, &leap.closing, 256).unwrap();
-    let closed = leap.model.configuration(&leap.closing).unwrap();
-    let half: Vec<f64> = closed.iter().map(|v| 0.5 * v).collect();
-    let protocol = Protocol { gravity: [0.0; 3], ..Protocol::videomanip() };
-    let worst = |scene: &rapier_check::Scene, q: &[f64]| {
-        let fk = leap.model.forward(q);
-        (0..leap.model.links.len())
-            .filter_map(|l| scene.link_pose(l).map(|p| p.translation.distance(fk[l].translation)))
-            .fold(0.0, f64::max)
-    };
-    let mut scene = rapier_check::Scene::new(&hand, &half, &half, None, &protocol);
-    for _ in 0..10 {
-        scene.step();
+    // Both sides: the left hand is the right one mirrored (its joint frames reflected).
+    for side in ["leap", "leap_left"] {
+        let leap = crate::robot::Hand::bundled(side, &options).unwrap();
+        let hand = SimHand::new(&leap.model, &leap.closing, 256).unwrap();
+        let closed = leap.model.configuration(&leap.closing).unwrap();
+        let half: Vec<f64> = closed.iter().map(|v| 0.5 * v).collect();
+        let protocol = Protocol { gravity: [0.0; 3], ..Protocol::videomanip() };
+        let worst = |scene: &rapier_check::Scene, q: &[f64]| {
+            let fk = leap.model.forward(q);
+            (0..leap.model.links.len())
+                .filter_map(|l| scene.link_pose(l).map(|p| p.translation.distance(fk[l].translation)))
+                .fold(0.0, f64::max)
+        };
+        let mut scene = rapier_check::Scene::new(&hand, &half, &half, None, &protocol);
+        for _ in 0..10 {
+            scene.step();
+        }
+        assert!(worst(&scene, &half) < 1e-3, "{side}: held still, moved {} m", worst(&scene, &half));
+        let mut scene = rapier_check::Scene::new(&hand, &half, &closed, None, &protocol);
+        for _ in 0..600 {
+            scene.step();
+        }
+        assert!(worst(&scene, &closed) < 0.003, "{side}: {} m off the targets", worst(&scene, &closed));
     }
-    assert!(worst(&scene, &half) < 1e-3, "held still, moved {} m", worst(&scene, &half));
-    let mut scene = rapier_check::Scene::new(&hand, &half, &closed, None, &protocol);
-    for _ in 0..600 {
-        scene.step();
-    }
-    assert!(worst(&scene, &closed) < 0.003, "{} m off the targets", worst(&scene, &closed));
 }
 
 /// One pad presses a free cube (no gravity, nothing opposite) while sliding along it. The
@@ -642,8 +649,16 @@ fn grasp_sets_name_meshes_and_missing_ones_are_clear_errors() {
 /// Ours against rapier on the grasp sets `eval grasps` wrote (`VM_RAPIER_SETS`: its work
 /// folder; one `grasps.json` per video, labelled by variant), per variant and per scene:
 /// unlike generated sets these have holding and failing grasps on every object. Rapier sees the
-/// object as convex parts (its closed parts, or their VHACD decomposition); objects whose mesh
-/// fills less than `VM_RAPIER_FILL` (default 0.5) of its parts' hulls are left out.
+/// object as convex parts (its closed parts, or their VHACD decomposition), or with
+/// `VM_RAPIER_COLLISION=mesh` as the mesh itself; objects whose mesh fills less than
+/// `VM_RAPIER_FILL` (default 0.5) of its parts' hulls are left out.
+///
+/// On the 21 grasp scenes at one seed on LEAP (105 trials, `eval grasps --hand leap --seeds 1`,
+/// `VM_RAPIER_FILL=0`) the engines agree on 64 (61 %): ours holds 55 %, rapier 35 %. A finer
+/// decomposition (resolution 128, concavity 0.0005, 128 parts: hulls standing out 1 to 1.6 mm at
+/// the 99th percentile instead of 5) agrees on 61; the gap is on thin-walled and hollow objects
+/// (cup 0 of 5, mug 1, plate 2, bowl 3), where rapier loses the object in the squeeze or lets it
+/// drift free under the pushes.
 #[test]
 #[ignore]
 fn rapier_cross_check_video_grasps() {
@@ -655,6 +670,7 @@ fn rapier_cross_check_video_grasps() {
     let min_fill: f64 = std::env::var("VM_RAPIER_FILL").ok().and_then(|v| v.parse().ok()).unwrap_or(0.5);
     // `VM_RAPIER_SEEDS`: the first this many seeds of each scene (all by default).
     let seeds: usize = std::env::var("VM_RAPIER_SEEDS").ok().and_then(|v| v.parse().ok()).unwrap_or(usize::MAX);
+    let collision = rapier_check::collision_from_env();
     let protocol = Protocol::videomanip();
     let options = LoadOptions { floating_wrist: true, ..Default::default() };
     let mut dirs: Vec<_> = std::fs::read_dir(&work).unwrap().map(|e| e.unwrap().path()).collect();
@@ -706,8 +722,14 @@ fn rapier_cross_check_video_grasps() {
                     .unwrap()
                     .remove(0)
                     .unwrap();
-            let theirs =
-                rapier_check::simulate_rapier(&sim_hand, &mesh, object.mass_under(&protocol), trial, &protocol);
+            let theirs = rapier_check::simulate_rapier_as(
+                &sim_hand,
+                &mesh,
+                collision,
+                object.mass_under(&protocol),
+                trial,
+                &protocol,
+            );
             eprintln!("row {scene} {label} ours {} rapier {}", ours.success, theirs.0);
             (scene.clone(), label.clone(), ours.success, theirs.0)
         })
