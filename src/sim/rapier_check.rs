@@ -403,7 +403,10 @@ mod tests {
     /// work folder; `VM_RAPIER_LABEL`: the variant, `truth` by default): per grasp, how close the
     /// hand starts to the mesh, how many of its contact points start outside the mesh but inside
     /// the object's convex parts and how deep, and the object's path through the squeeze in each
-    /// engine. A measurement for investigating disagreements, not a check.
+    /// engine; after the squeeze, the links touching in each engine (rapier's normal forces per
+    /// link), the squeezed joints' values in both, and the links whose positions differ most.
+    /// `VM_RAPIER_COLLISION=mesh` collides the mesh, `VM_SIM_POINTS` sets our hand points. A
+    /// measurement for investigating disagreements, not a check.
     #[test]
     #[ignore]
     fn rapier_where_grasps_part() {
@@ -481,7 +484,7 @@ mod tests {
                     }
                 }
                 // Rapier's grip at the end of the squeeze: per hand link touching, its normal
-                // force and the direction it pushes the object (world frame).
+                // force (friction is not in it) and their vector sum on the object (world frame).
                 let (mut touching, mut impulse) = (0, 0.0f32);
                 let mut per_link: BTreeMap<String, (f32, Vec3)> = BTreeMap::new();
                 let link_of = |collider: ColliderHandle| {
@@ -502,7 +505,7 @@ mod tests {
                 let grip = impulse / scene.world.parameters.dt;
                 for (name, (force, push)) in &per_link {
                     eprintln!(
-                        "    rapier {name}: {force:.1} N, pushes the object {:.1} N along {:.2}",
+                        "    rapier {name}: normal force {force:.1} N, summed as vectors {:.1} N along {:.2}",
                         push.length(),
                         push.normalize_or_zero()
                     );
@@ -524,6 +527,31 @@ mod tests {
                     }
                 }
                 eprintln!("    ours touching points per link: {ours_touching:?}");
+                // Squeezed joints at the end of the squeeze: start, target, ours, rapier's (from
+                // its bodies' relative rotation), and the limits.
+                for joint in &hand.model.joints {
+                    let crate::robot::JointSource::Actuated(i) = joint.source else { continue };
+                    if (target[i] - start[i]).abs() < 1e-9 {
+                        continue;
+                    }
+                    let (Some(parent), Some(child)) = (scene.link_pose(joint.parent), scene.link_pose(joint.child))
+                    else {
+                        continue;
+                    };
+                    let turn = (joint.origin.inverse() * parent.inverse() * child).to_scale_rotation_translation().1;
+                    let (axis, angle) = turn.to_axis_angle();
+                    let theirs = angle * axis.dot(joint.axis);
+                    let (lo, hi) = joint.limits.unwrap_or((f64::NEG_INFINITY, f64::INFINITY));
+                    eprintln!(
+                        "    joint {} ({}): start {:.3} target {:.3} ours {:.3} rapier {:.3} limits [{lo:.2}, {hi:.2}]",
+                        joint.name,
+                        hand.model.links[joint.child].name,
+                        start[i],
+                        target[i],
+                        squeezed_frame.q[i],
+                        theirs
+                    );
+                }
                 // Finger configurations compared in the hand's root frame (the fixed wrist).
                 let root = (0..hand.model.links.len()).find(|&l| scene.links[l].is_some()).unwrap();
                 let (theirs_root, ours_root) = (scene.link_pose(root).unwrap().inverse(), ours_poses[root].inverse());
