@@ -396,6 +396,64 @@ fn rapier_agrees_on_free_flight_and_the_pinch_threshold() {
     assert!((moved - 1.0).abs() < 0.02, "{moved}");
 }
 
+/// Two 2 × 6 × 2 cm box pads hanging `lever` m below hinges about ±y, their inner faces on a
+/// 4 cm cube's faces at zero (x = ±2 cm) and swinging inwards as the joints close. A drive of `effort` N·m
+/// presses its pad with `effort / lever` N.
+fn hinged_pads(effort: f64, lever: f64) -> RobotModel {
+    // Each hinge sits straight above its pad's inner face, so friction along z on the face has
+    // no lever about the hinge and only the normal force loads the drive.
+    let pad = |name: &str, x: f64, axis: f64| {
+        format!(
+            r#"<link name="{name}_pad"><collision><origin xyz="{} 0 {}"/><geometry><box size="0.02 0.06 0.02"/></geometry></collision></link>
+            <joint name="{name}" type="revolute"><parent link="palm"/><child link="{name}_pad"/><origin xyz="{x} 0 {lever}"/>
+            <axis xyz="0 {axis} 0"/><limit lower="-0.3" upper="0.3" effort="{effort}" velocity="1"/></joint>"#,
+            0.5 * x,
+            -lever
+        )
+    };
+    let urdf = format!(
+        r#"<robot name="hinged"><link name="palm"/>{}{}</robot>"#,
+        pad("left", -0.02, -1.0),
+        pad("right", 0.02, 1.0)
+    );
+    let options = LoadOptions { floating_wrist: true, ..Default::default() };
+    RobotModel::from_urdf_str(&urdf, Path::new("hinged.urdf"), Path::new("."), &options).unwrap()
+}
+
+/// Revolute drives press through their lever: pads on hinges 5 cm above the contact, with
+/// 0.25 N·m drives, press 5 N each, so friction holds the pinched cube up to 2 μ · 5 N in both
+/// engines (rapier with the cube as its convex part and as its mesh). A drive that gave more than
+/// its effort at a lever (as a contact near a joint's axis can draw) would hold past it.
+#[test]
+fn hinged_drives_press_with_effort_over_lever_in_both_engines() {
+    let (effort, lever, mu, mass) = (0.25, 0.05, 0.5, 0.1);
+    let model = hinged_pads(effort, lever);
+    let closing = BTreeMap::from([("left".to_string(), 0.3), ("right".to_string(), 0.3)]);
+    let hand = SimHand::new(&model, &closing, 600).unwrap();
+    let cube = SimObject::from_mesh(&TriMesh::cuboid(Vec3::splat(0.04)), Some(mass), "cube").unwrap();
+    let q = model.configuration(&BTreeMap::new()).unwrap();
+    let trial = Trial { q, world_T_object: DAffine3::IDENTITY };
+    let mesh = TriMesh::cuboid(Vec3::splat(0.04));
+    let threshold = 2.0 * mu * (effort / lever) / mass;
+    for (factor, holds) in [(0.9, true), (1.1, false)] {
+        for direction in [[0.0, 1.0, 0.0], [0.0, 0.0, -1.0]] {
+            let protocol = one_push(direction, factor * threshold, mu, 60);
+            let ours = simulate(&hand, &cube, &trial, &protocol, false).unwrap();
+            eprintln!("ours at {factor} x threshold along {direction:?}: moved {:.4} m", ours.displacement);
+            assert_eq!(ours.displacement < 0.005, holds, "ours at {factor} x threshold along {direction:?}: {ours:?}");
+            for collision in [rapier_check::ObjectCollision::ConvexParts, rapier_check::ObjectCollision::Mesh] {
+                let (_, moved, _) = rapier_check::simulate_rapier_as(&hand, &mesh, collision, mass, &trial, &protocol);
+                eprintln!("rapier ({collision:?}) at {factor} x threshold along {direction:?}: moved {moved:.4} m");
+                assert_eq!(
+                    moved < 0.005,
+                    holds,
+                    "rapier ({collision:?}) at {factor} x threshold along {direction:?}: {moved}"
+                );
+            }
+        }
+    }
+}
+
 /// Object damping (GenDexGrasp's 10 /s) acts alike in both engines: a free object under a
 /// constant push approaches the terminal speed a/d. Over one second (60 steps of 1/60 s) it
 /// travels (a/d)·(t − (1 − e^{−d·t})/d) in continuous time. Ours (damped velocity, then the
