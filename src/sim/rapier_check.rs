@@ -540,7 +540,10 @@ mod tests {
                     };
                     let turn = (joint.origin.inverse() * parent.inverse() * child).to_scale_rotation_translation().1;
                     let (axis, angle) = turn.to_axis_angle();
-                    let theirs = angle * axis.dot(joint.axis);
+                    // Axis-angle gives [0, 2π): wrap into (−π, π] as joint values are.
+                    let theirs = (angle * axis.dot(joint.axis) + std::f64::consts::PI)
+                        .rem_euclid(std::f64::consts::TAU)
+                        - std::f64::consts::PI;
                     let (lo, hi) = joint.limits.unwrap_or((f64::NEG_INFINITY, f64::INFINITY));
                     eprintln!(
                         "    joint {} ({}): start {:.3} target {:.3} ours {:.3} rapier {:.3} limits [{lo:.2}, {hi:.2}]",
