@@ -185,9 +185,9 @@ impl Scene {
             body.forward_kinematics(&bodies, true);
             body.update_rigid_bodies(&mut bodies, true);
         }
-        // The object: one body of convex parts, the given mass spread by hull volume.
+        // The object: one body of convex parts (or its mesh), the given mass spread by volume.
         let object = object.map(|(object_mesh, mass, world_T_object)| {
-            let hulls: Vec<ColliderBuilder> = match collision {
+            let shapes: Vec<ColliderBuilder> = match collision {
                 ObjectCollision::ConvexParts => {
                     // Its own closed parts where they are convex enough, else parry's VHACD pieces.
                     let parts = crate::geom::convex::convex_parts(object_mesh)
@@ -207,7 +207,7 @@ impl Scene {
                     .collect()
                 }
             };
-            let total: f32 = hulls.iter().map(|c| c.shape.mass_properties(1.0).mass()).sum();
+            let total: f32 = shapes.iter().map(|c| c.shape.mass_properties(1.0).mass()).sum();
             // Damping as PhysX's (and ours): velocities scaled by 1 / (1 + h · damping) per substep.
             let object = bodies.insert(
                 RigidBodyBuilder::dynamic()
@@ -216,8 +216,8 @@ impl Scene {
                     .angular_damping(protocol.object_angular_damping as f32)
                     .build(),
             );
-            for hull in hulls {
-                let collider = hull
+            for shape in shapes {
+                let collider = shape
                     .density(mass as f32 / total)
                     .friction(protocol.friction as f32)
                     .restitution(0.0)
@@ -305,35 +305,45 @@ pub fn simulate_rapier_as(
         protocol,
     );
     let object = scene.object.expect("object built");
-    let world = &mut scene.world;
-    let mass_f = world.bodies[object].mass();
-    let com = |bodies: &RigidBodySet| bodies[object].center_of_mass().as_dvec3();
-    let placed = com(&world.bodies);
+    let placed = scene.world.bodies[object].center_of_mass().as_dvec3();
     for _ in 0..protocol.squeeze.steps * protocol.substeps {
-        world.step();
+        scene.step();
     }
-    let bodies = &world.bodies;
-    let path_start = com(bodies);
-    let (mut max_distance, mut each) = (0.0f64, 0.0f64);
-    for push in &protocol.pushes {
-        let push_start = com(&world.bodies);
-        let force = Vec3::from_array(push.direction.map(|d| d as f32)) * (protocol.force_per_mass as f32 * mass_f);
-        for _ in 0..push.steps {
-            for _ in 0..protocol.substeps {
-                world.bodies[object].reset_forces(true);
-                world.bodies[object].add_force(force, true);
-                world.step();
+    scene.push_and_judge(protocol, placed)
+}
+
+impl Scene {
+    /// The protocol's pushes on the object from where the squeeze left it, judged by its
+    /// criterion; `placed` is the object's centre of mass before the squeeze. Returns (success,
+    /// displacement judged, how far the squeeze moved the centre of mass). Panics without an
+    /// object.
+    pub fn push_and_judge(&mut self, protocol: &Protocol, placed: DVec3) -> (bool, f64, f64) {
+        let object = self.object.expect("pushes need the object the scene was built with");
+        let world = &mut self.world;
+        let mass_f = world.bodies[object].mass();
+        let com = |bodies: &RigidBodySet| bodies[object].center_of_mass().as_dvec3();
+        let path_start = com(&world.bodies);
+        let (mut max_distance, mut each) = (0.0f64, 0.0f64);
+        for push in &protocol.pushes {
+            let push_start = com(&world.bodies);
+            let force = Vec3::from_array(push.direction.map(|d| d as f32)) * (protocol.force_per_mass as f32 * mass_f);
+            for _ in 0..push.steps {
+                for _ in 0..protocol.substeps {
+                    world.bodies[object].reset_forces(true);
+                    world.bodies[object].add_force(force, true);
+                    world.step();
+                }
+                max_distance = max_distance.max(com(&world.bodies).distance(path_start));
             }
-            max_distance = max_distance.max(com(&world.bodies).distance(path_start));
+            each = each.max(com(&world.bodies).distance(push_start));
         }
-        each = each.max(com(&world.bodies).distance(push_start));
+        let displacement = match protocol.criterion {
+            Criterion::Final => com(&world.bodies).distance(path_start),
+            Criterion::EachPush => each,
+            Criterion::Max => max_distance,
+        };
+        (displacement.is_finite() && displacement <= protocol.threshold, displacement, path_start.distance(placed))
     }
-    let displacement = match protocol.criterion {
-        Criterion::Final => com(&world.bodies).distance(path_start),
-        Criterion::EachPush => each,
-        Criterion::Max => max_distance,
-    };
-    (displacement.is_finite() && displacement <= protocol.threshold, displacement, path_start.distance(placed))
 }
 
 /// A rapier world and its stepping state.
@@ -390,6 +400,24 @@ pub(crate) fn collision_from_env() -> ObjectCollision {
     }
 }
 
+/// Our hand points in the cross-check tests: `VM_SIM_POINTS`, else
+/// [`crate::sim::CONTACT_POINTS`].
+#[cfg(test)]
+pub(crate) fn sim_points_from_env() -> usize {
+    std::env::var("VM_SIM_POINTS").ok().and_then(|v| v.parse().ok()).unwrap_or(crate::sim::CONTACT_POINTS)
+}
+
+/// The per-video folders of an `eval grasps` work folder (`VM_RAPIER_SETS`), sorted; `None`
+/// when the variable is not set.
+#[cfg(test)]
+pub(crate) fn video_dirs_from_env() -> Option<Vec<std::path::PathBuf>> {
+    let work = std::env::var("VM_RAPIER_SETS").ok()?;
+    let mut dirs: Vec<_> =
+        std::fs::read_dir(&work).expect("VM_RAPIER_SETS is a folder").map(|e| e.expect("listed").path()).collect();
+    dirs.sort();
+    Some(dirs)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -410,7 +438,7 @@ mod tests {
     #[test]
     #[ignore]
     fn rapier_where_grasps_part() {
-        let Ok(work) = std::env::var("VM_RAPIER_SETS") else {
+        let Some(dirs) = video_dirs_from_env() else {
             eprintln!("skipped: VM_RAPIER_SETS is not set");
             return;
         };
@@ -418,16 +446,11 @@ mod tests {
         let collision = collision_from_env();
         let protocol = Protocol::videomanip();
         let options = LoadOptions { floating_wrist: true, ..Default::default() };
-        let mut dirs: Vec<_> = std::fs::read_dir(&work).unwrap().map(|e| e.unwrap().path()).collect();
-        dirs.sort();
         for dir in dirs {
             let path = dir.join("grasps.json");
             let set = grasps::GraspSet::read(&path).unwrap();
             let hand = crate::robot::Hand::bundled(&set.hand, &options).unwrap();
-            // `VM_SIM_POINTS`: our hand points (default [`crate::sim::CONTACT_POINTS`]).
-            let points =
-                std::env::var("VM_SIM_POINTS").ok().and_then(|v| v.parse().ok()).unwrap_or(crate::sim::CONTACT_POINTS);
-            let sim_hand = SimHand::new(&hand.model, &hand.closing, points).unwrap();
+            let sim_hand = SimHand::new(&hand.model, &hand.closing, sim_points_from_env()).unwrap();
             let trials = set.trials(&hand.model, &path).unwrap();
             for (g, record) in set.grasps.iter().enumerate() {
                 if record.label.as_deref() != Some(label.as_str()) {
@@ -461,12 +484,19 @@ mod tests {
                         hull_depth = hull_depth.max(depth);
                     }
                 }
-                let ours = crate::sim::simulate(&sim_hand, &object, trial, &protocol, true).unwrap();
-                let curve = ours.curve.as_ref().unwrap();
+                // Ours once, with its state at every control step.
+                let (ours, frames) = crate::sim::simulate_frames(&sim_hand, &object, trial, &protocol, 1).unwrap();
                 let placed = trial.world_T_object.transform_point3(object.centre);
                 let ours_path: Vec<String> = [0, 3, 7, 15, 31, protocol.squeeze.steps - 1]
                     .iter()
-                    .map(|&k| format!("{}:{:.1}", k + 1, 1e3 * Vec3::from_array(curve[k]).as_dvec3().distance(placed)))
+                    .filter_map(|&k| frames.iter().find(|f| f.step == k + 1))
+                    .map(|f| {
+                        format!(
+                            "{}:{:.1}",
+                            f.step,
+                            1e3 * f.world_T_object.transform_point3(object.centre).distance(placed)
+                        )
+                    })
                     .collect();
                 let mass = object.mass_under(&protocol);
                 let object_start = Some((&mesh, mass, trial.world_T_object));
@@ -510,10 +540,7 @@ mod tests {
                         push.normalize_or_zero()
                     );
                 }
-                // Ours at the end of the squeeze: hand points in contact per link; how far each
-                // link ends from where rapier's ends, in the object's frame.
-                let (_, frames) =
-                    crate::sim::simulate_frames(&sim_hand, &object, trial, &protocol, protocol.squeeze.steps).unwrap();
+                // Ours at the end of the squeeze: hand points in contact per link.
                 let squeezed_frame = frames.iter().find(|f| f.step == protocol.squeeze.steps).unwrap();
                 let ours_poses = hand.model.forward(&squeezed_frame.q);
                 let ours_object_T_world = squeezed_frame.world_T_object.inverse();
@@ -568,12 +595,12 @@ mod tests {
                 apart.sort_by(|a, b| b.0.total_cmp(&a.0));
                 let apart: Vec<String> = apart.iter().take(4).map(|(d, n)| format!("{n} {:.1} mm", 1e3 * d)).collect();
                 eprintln!("    links farthest apart between the engines (hand root frame): {}", apart.join(", "));
-                let squeezed = crate::sim::squeeze_check(&sim_hand, &object, trial, &protocol).unwrap();
                 eprintln!(
                     "  grip after the squeeze: ours {} contact points; rapier {touching} colliders, {grip:.2} N",
-                    squeezed.contacts
+                    ours.contacts_after_squeeze
                 );
-                let theirs = simulate_rapier_as(&sim_hand, &mesh, collision, mass, trial, &protocol);
+                // Rapier's trial goes on from the squeeze it has done.
+                let theirs = scene.push_and_judge(&protocol, com_start);
                 eprintln!(
                     "{} {label}: start clearance {:.2} mm; {in_hulls_only} points inside the parts only, {:.1} mm deep",
                     dir.file_name().unwrap().to_string_lossy(),

@@ -284,8 +284,7 @@ fn generated_leap_grasps_on_ycb_and_bundled_objects() {
 fn cross_check(per_object: usize, specs: &[String]) -> Vec<(String, String, bool, bool, f64, f64, f64, f64)> {
     let options = LoadOptions { floating_wrist: true, ..Default::default() };
     let leap = crate::robot::Hand::bundled("leap", &options).unwrap();
-    let points = std::env::var("VM_SIM_POINTS").ok().and_then(|v| v.parse().ok()).unwrap_or(CONTACT_POINTS);
-    let hand = SimHand::new(&leap.model, &leap.closing, points).unwrap();
+    let hand = SimHand::new(&leap.model, &leap.closing, rapier_check::sim_points_from_env()).unwrap();
     // `VM_RAPIER_PROTOCOL` picks another protocol with a fixed wrist (gendexgrasp).
     let protocol =
         Protocol::find(&std::env::var("VM_RAPIER_PROTOCOL").unwrap_or_else(|_| "videomanip".into())).unwrap();
@@ -430,10 +429,10 @@ fn hinged_drives_press_with_effort_over_lever_in_both_engines() {
     let model = hinged_pads(effort, lever);
     let closing = BTreeMap::from([("left".to_string(), 0.3), ("right".to_string(), 0.3)]);
     let hand = SimHand::new(&model, &closing, 600).unwrap();
-    let cube = SimObject::from_mesh(&TriMesh::cuboid(Vec3::splat(0.04)), Some(mass), "cube").unwrap();
+    let mesh = TriMesh::cuboid(Vec3::splat(0.04));
+    let cube = SimObject::from_mesh(&mesh, Some(mass), "cube").unwrap();
     let q = model.configuration(&BTreeMap::new()).unwrap();
     let trial = Trial { q, world_T_object: DAffine3::IDENTITY };
-    let mesh = TriMesh::cuboid(Vec3::splat(0.04));
     let threshold = 2.0 * mu * (effort / lever) / mass;
     for (factor, holds) in [(0.9, true), (1.1, false)] {
         for direction in [[0.0, 1.0, 0.0], [0.0, 0.0, -1.0]] {
@@ -721,7 +720,7 @@ fn grasp_sets_name_meshes_and_missing_ones_are_clear_errors() {
 #[ignore]
 fn rapier_cross_check_video_grasps() {
     use rayon::prelude::*;
-    let Ok(work) = std::env::var("VM_RAPIER_SETS") else {
+    let Some(mut dirs) = rapier_check::video_dirs_from_env() else {
         eprintln!("skipped: VM_RAPIER_SETS is not set");
         return;
     };
@@ -731,8 +730,6 @@ fn rapier_cross_check_video_grasps() {
     let collision = rapier_check::collision_from_env();
     let protocol = Protocol::videomanip();
     let options = LoadOptions { floating_wrist: true, ..Default::default() };
-    let mut dirs: Vec<_> = std::fs::read_dir(&work).unwrap().map(|e| e.unwrap().path()).collect();
-    dirs.sort();
     let mut per_scene: BTreeMap<String, usize> = BTreeMap::new();
     dirs.retain(|dir| {
         let scene = dir.file_name().unwrap().to_string_lossy().split('-').next().unwrap().to_string();
